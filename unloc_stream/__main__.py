@@ -1,0 +1,7 @@
+"""`python -m unloc_stream` runs the `unloc` command line."""
+
+import sys
+
+from unloc_stream.cli import main
+
+sys.exit(main())

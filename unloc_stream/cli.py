@@ -1,0 +1,84 @@
+"""The `unloc` command line: one module per subcommand, imported only when that subcommand runs."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from unloc_stream.errors import UnlocError
+
+# name -> (module, one-line help). Each module defines `add_arguments(parser)` and `run(args) -> int`.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "info": ("unloc_stream.cmd_info", "describe an MCAP file: channels, rates, times, metadata, damage"),
+    "convert": ("unloc_stream.cmd_convert", "convert a raw dataset folder (oxford, apollo, kitti, pcd) to MCAP"),
+    "model": ("unloc_stream.cmd_model", "print the network's stage shapes and parameter counts for a preset"),
+    "train": ("unloc_stream.cmd_train", "train UnLoc on the common-ground-truth samples of MCAP files"),
+    "score": ("unloc_stream.cmd_score", "run a model over MCAP files in batch; write poses and a report"),
+    "replay": ("unloc_stream.cmd_replay", "publish an MCAP file's channels over Zenoh at their recorded pace"),
+    "localize": ("unloc_stream.cmd_localize", "live worker: localize from the sensors on Zenoh, on demand"),
+    "record": ("unloc_stream.cmd_record", "record Zenoh traffic to MCAP, bytes and times unchanged"),
+    "pipeline": ("unloc_stream.cmd_pipeline", "replay + worker + recorder as three processes, then a summary"),
+    "sensors": ("unloc_stream.cmd_sensors", "get or set the sensors a running worker uses, or read its status"),
+    "view": ("unloc_stream.cmd_view", "serve the live system to the Foxglove app over WebSocket"),
+}
+
+EPILOG = """examples:
+  unloc convert oxford ~/data/2019-01-10-14-36-48-radar-oxford-10k -o drive.mcap
+  unloc info drive.mcap
+  unloc train train.mcap -o model.pt --preset small --epochs 20
+  unloc score test.mcap --model model.pt -o scored.mcap --report report/ --ablation
+  unloc pipeline test.mcap --model model.pt -o poses.mcap
+  unloc <command> --help   (every command lists its own examples)
+"""
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser with every subcommand whose module is present."""
+    parser = argparse.ArgumentParser(
+        prog="unloc",
+        description="Sensor logs to MCAP, UnLoc localization (live over Zenoh or batch), poses back to MCAP.",
+        epilog=EPILOG,
+        formatter_class=_Formatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name == module_name:
+                continue
+            raise
+        doc = (module.__doc__ or help_text).strip()
+        cmd = sub.add_parser(
+            name, help=help_text, description=doc, epilog=getattr(module, "EXAMPLES", None),
+            formatter_class=_Formatter,
+        )
+        module.add_arguments(cmd)
+        cmd.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except UnlocError as exc:
+        print(f"unloc {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("unloc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
