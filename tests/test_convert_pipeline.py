@@ -1,0 +1,147 @@
+"""The shared conversion engine: parallel decode gives byte-identical files, schemas, readers, frames."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tools.fixtures.mcap_dump import summary  # noqa: E402
+from tools.fixtures.oxford_sequence import write_oxford_sequence  # noqa: E402
+from unloc_stream.cli import main  # noqa: E402
+from unloc_stream.groundtruth import Trajectory, build_samples, frame_poses  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipe") / "seq"
+    write_oxford_sequence(
+        root, duration_s=0.8, sensors=("radar", "velodyne_left", "mono_left", "stereo"), with_gps=False
+    )
+    return root
+
+
+def test_parallel_decode_is_byte_identical(seq, tmp_path, capsys):
+    one, two = tmp_path / "one.mcap", tmp_path / "two.mcap"
+    assert main(["convert", "oxford", str(seq), "-o", str(one), "--jobs", "1", "--quiet"]) == 0
+    assert (
+        main(["convert", "oxford", str(seq), "-o", str(two), "--jobs", "2", "--chunk-size", "4194304"]) == 0
+    )
+    err = capsys.readouterr().err
+    assert "frames/s" in err and "MB/s" in err and "wrote" in err
+    assert one.read_bytes() == two.read_bytes()
+    assert main(["convert", "oxford", str(seq), "-o", str(two), "--jobs", "1", "--quiet"]) == 2
+    assert "exists (use --force" in capsys.readouterr().err
+
+
+def test_schemas_are_foxglove_and_independent_tools_accept(seq, tmp_path):
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from google.protobuf.descriptor_pb2 import FileDescriptorSet
+
+    out = tmp_path / "f.mcap"
+    assert (
+        main(
+            ["convert", "oxford", str(seq), "-o", str(out), "--jobs", "1", "--quiet", "--compression", "zstd"]
+        )
+        == 0
+    )
+    s = summary(out)
+    names = {sc.name: sc for sc in s.schemas.values()}
+    assert {
+        "foxglove.PointCloud",
+        "foxglove.RawImage",
+        "foxglove.CompressedImage",
+        "foxglove.PoseInFrame",
+        "foxglove.FrameTransform",
+        "foxglove.LocationFix",
+        "unloc.Sample",
+    } <= set(names)
+    fds = FileDescriptorSet.FromString(names["foxglove.PointCloud"].data)
+    assert PointCloud.DESCRIPTOR.file.name in [f.name for f in fds.file]
+    assert s.statistics.message_count == sum(s.statistics.channel_message_counts.values())
+    cli = shutil.which("pymcap-cli") or str(Path(sys.executable).parent / "pymcap-cli")
+    done = subprocess.run([cli, "doctor", str(out)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_unloc_reader_and_to_frame(seq, tmp_path):
+    import cv2
+
+    from unloc_stream.mcap_reader import McapReader, decode
+    from unloc_stream.sensor_frames import to_frame
+
+    out = tmp_path / "r.mcap"
+    assert main(["convert", "oxford", str(seq), "-o", str(out), "--jobs", "1", "--quiet"]) == 0
+    seen = set()
+    with McapReader(out) as r:
+        for raw in r.messages(topics=["/radar", "/velodyne_left", "/mono_left", "/stereo_centre"]):
+            sensor = raw.topic.strip("/")
+            if sensor in seen:
+                continue
+            seen.add(sensor)
+            frame = to_frame(sensor, decode(raw))
+            assert frame.timestamp_ns == raw.log_time_ns
+            ts = raw.log_time_ns // 1000
+            if sensor == "radar":
+                img = cv2.imread(str(seq / "radar" / f"{ts}.png"), cv2.IMREAD_UNCHANGED)
+                np.testing.assert_allclose(frame.fft, img[:, 11:] / 255.0, atol=1e-6)
+            elif sensor == "velodyne_left":
+                assert frame.points.dtype == np.float32 and frame.points.shape[1] == 4
+                assert frame.points.shape[0] > 1000
+            else:
+                folder = "stereo/centre" if sensor == "stereo_centre" else sensor
+                img = cv2.imread(str(seq / folder / f"{ts}.png"), cv2.IMREAD_UNCHANGED)
+                np.testing.assert_array_equal(frame.image, img)
+                assert frame.encoding == ("bayer_gbrg8" if sensor.startswith("stereo") else "bayer_rggb8")
+    assert seen == {"radar", "velodyne_left", "mono_left", "stereo_centre"}
+
+
+def test_interpolation_uses_true_division_and_drops_outside_anchors():
+    traj = Trajectory(
+        np.array([0, 1000]),
+        np.array([[0.0, 0, 0], [10.0, 0, 0]]),
+        np.array([[0, 0, 0, 1.0], [0, 0, np.sin(0.5), np.cos(0.5)]]),
+        "ins",
+    )
+    fp = frame_poses(traj, np.array([-5, 250, 999, 1001]))
+    assert list(fp.covered) == [False, True, True, False]
+    np.testing.assert_allclose(fp.positions[:, 0], [2.5, 9.99])  # the SDK's // would give 0 and 0
+    np.testing.assert_allclose(fp.quats_xyzw[0], [0, 0, np.sin(0.125), np.cos(0.125)], atol=1e-12)
+    cam = frame_poses(traj, np.array([100, 260, 700]))
+    samples = build_samples(
+        traj,
+        {"radar": fp, "mono_left": cam},
+        {"radar": "/radar", "mono_left": "/mono_left"},
+        "radar",
+        max_gap_ns=None,
+    )
+    assert [s["timestamp_ns"] for s in samples] == [250, 999]
+    assert samples[0]["frames"]["mono_left"]["timestamp_ns"] == 260
+    assert samples[1]["frames"]["mono_left"]["timestamp_ns"] == 700
+    assert samples[0]["frames"]["mono_left"]["distance_m"] == pytest.approx(0.1)
+    gapped = build_samples(
+        traj,
+        {"radar": fp, "mono_left": cam},
+        {"radar": "/radar", "mono_left": "/mono_left"},
+        "radar",
+        max_gap_ns=200,
+    )
+    assert "mono_left" not in gapped[1]["frames"]
+
+
+def test_parallel_failure_leaves_nothing(seq, tmp_path, capsys):
+    bad = tmp_path / "seq"
+    shutil.copytree(seq, bad)
+    victim = sorted((bad / "mono_left").glob("*.png"))[-1]
+    victim.write_bytes(victim.read_bytes()[:100])
+    out = tmp_path / "bad.mcap"
+    assert main(["convert", "oxford", str(bad), "-o", str(out), "--jobs", "2", "--quiet"]) == 2
+    assert str(victim) in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "bad.mcap.partial").exists()

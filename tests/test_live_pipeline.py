@@ -1,0 +1,91 @@
+"""`unloc pipeline` end to end, and replay -> router -> worker -> recorder across four processes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+from live_helpers import GT_TOPIC, processes, session, tiny_checkpoint, unloc, wait_for, write_drive
+
+from unloc_stream import schemas
+from unloc_stream.mcap_reader import McapReader, decode
+from unloc_stream.recorder import recorder_token_key
+from unloc_stream.worker import worker_token_key
+from unloc_stream.zenoh_config import free_port
+
+
+def _read(path: Path) -> dict[str, list]:
+    out: dict[str, list] = {}
+    with McapReader(path) as r:
+        for m in r.messages():
+            out.setdefault(m.topic, []).append(m)
+    return out
+
+
+def test_pipeline_replays_localizes_records_and_sums_up(tmp_path: Path) -> None:
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt")
+    drive = tmp_path / "drive.mcap"
+    counts = write_drive(drive, seconds=1.5)
+    out = tmp_path / "poses.mcap"
+    summary_path = tmp_path / "summary.json"
+    argv = ["pipeline", str(drive), "--model", str(ckpt), "-o", str(out), "--sensors", "L1,C1",
+            "--drain", "1.5", "--prefix", "unloc/pipe", "--summary-json", str(summary_path)]
+    res = subprocess.run(unloc(*argv), capture_output=True, text=True, timeout=150)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads(summary_path.read_text())
+    assert summary["exit_codes"] == {"replay": 0, "worker": 0, "recorder": 0}
+    assert summary["frames_replayed"] == sum(counts.values())
+    assert summary["sensors"]["velodyne_left"]["sent"] == counts["/velodyne_left"]
+    assert summary["sensors"]["velodyne_left"]["lost"] == 0
+    assert summary["poses"] > 0 and summary["recorded_estimates"] == summary["poses"]
+    assert "latency p50" in res.stdout and "velodyne_left" in res.stdout
+    msgs = _read(out)
+    # The replayed channels come back unchanged.
+    with McapReader(drive) as r:
+        for topic in counts:
+            src = [(m.log_time_ns, m.data) for m in r.messages([topic])]
+            assert sorted((m.log_time_ns, m.data) for m in msgs[topic]) == sorted(src), topic
+    ests = [decode(m) for m in msgs["/unloc/estimate/worker"]]
+    assert len(ests) == summary["poses"] == len(msgs["/unloc/pose/worker"])
+    lidar_times = {m.log_time_ns for m in msgs["/velodyne_left"]}
+    for m, est in zip(msgs["/unloc/estimate/worker"], ests, strict=True):
+        schemas.validate("unloc.PoseEstimate", est)
+        assert m.log_time_ns == est["timestamp_ns"] and est["timestamp_ns"] in lidar_times
+        assert {s["sensor"] for s in est["sensors"]} <= {"velodyne_left", "mono_left"}
+    assert "/unloc/worker/worker/status" in msgs and GT_TOPIC in msgs
+
+
+def test_router_mode_replay_router_worker_recorder(tmp_path: Path) -> None:
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt", sensors=("velodyne_left",))
+    drive = tmp_path / "drive.mcap"
+    write_drive(drive, seconds=1.0, sensors=("velodyne_left",), extra_topics=False)
+    out = tmp_path / "rec.mcap"
+    port = free_port()
+    router_cfg = tmp_path / "router.json5"
+    router_cfg.write_text(json.dumps({"mode": "router", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}))
+    client = ["--prefix", "unloc/rt", "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}"]
+    with processes(tmp_path) as procs:
+        # The router: a Python session in router mode (the view, which needs no model), from a config file.
+        procs.start("router", unloc("view", "--port", "0", "--prefix", "unloc/rt", "--zenoh-config",
+                                    str(router_cfg)))
+        wait_for(lambda: "serving on" in procs.stdout("router"), 20.0, "the router")
+        procs.start("record", unloc("record", str(out), "--quiet", *client))
+        procs.start("worker", unloc("localize", "--model", str(ckpt), *client))
+        with session(port, mode="client") as s:
+            for key in (recorder_token_key("unloc/rt", "recorder"), worker_token_key("unloc/rt", "worker")):
+                wait_for(lambda k=key: any(r.ok is not None for r in s.liveliness().get(k, timeout=0.3)),
+                         60.0, key)
+            info = s.info
+            assert info.routers_zid() and not info.peers_zid()
+        rep = procs.start("replay", unloc("replay", str(drive), "--quiet", *client))
+        assert rep.wait(timeout=30) == 0, procs.stderr("replay")
+        time.sleep(1.5)
+        assert procs.stop("worker") == 0, procs.stderr("worker")
+        assert procs.stop("record") == 0, procs.stderr("record")
+        assert procs.stop("router") == 0, procs.stderr("router")
+    msgs = _read(out)
+    assert len(msgs["/velodyne_left"]) == 20
+    ests = [decode(m) for m in msgs["/unloc/estimate/worker"]]
+    assert ests and all(e["combination"] == "L1" for e in ests)

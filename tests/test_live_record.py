@@ -1,0 +1,132 @@
+"""Replay -> Zenoh -> record between real processes: bytes and times unchanged, crash safety, bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from live_helpers import T0, processes, session, unloc, wait_for, write_drive, write_no_sensor_file
+
+from unloc_stream.cli import main
+from unloc_stream.mcap_reader import McapReader
+from unloc_stream.recorder import recorder_token_key
+from unloc_stream.zenoh_config import free_port
+
+PREFIX = "unloc/test"
+
+
+def _messages(path: Path, tolerate: bool = False) -> dict[str, list[tuple[int, int, int, bytes]]]:
+    out: dict[str, list[tuple[int, int, int, bytes]]] = {}
+    with McapReader(path, tolerate_damage=tolerate) as r:
+        for m in r.messages():
+            out.setdefault(m.topic, []).append((m.log_time_ns, m.publish_time_ns, m.sequence, m.data))
+    return out
+
+
+def _schemas(path: Path) -> dict[str, tuple[str, str, str, bytes]]:
+    with McapReader(path) as r:
+        return {t: (i.schema_name, i.schema_encoding, i.message_encoding, i.schema_data)
+                for t, i in r.topics().items()}
+
+
+def _token_up(port: int, key: str) -> bool:
+    with session(port) as s:
+        return wait_for(lambda: any(r.ok is not None for r in s.liveliness().get(key, timeout=0.3)),
+                        15.0, f"liveliness token {key}")
+
+
+def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path) -> None:
+    src = tmp_path / "drive.mcap"
+    counts = write_drive(src, seconds=1.0)
+    out = tmp_path / "rec.mcap"
+    port = free_port()
+    net = ["--prefix", PREFIX]
+    with processes(tmp_path) as procs:
+        procs.start("record", unloc("record", str(out), "--quiet", *net, "--listen", f"tcp/127.0.0.1:{port}"))
+        _token_up(port, recorder_token_key(PREFIX, "recorder"))
+        rep = procs.start("replay", unloc("replay", str(src), "--fast", "--quiet", *net,
+                                          "--connect", f"tcp/127.0.0.1:{port}"))
+        assert rep.wait(timeout=30) == 0, procs.stderr("replay")
+        time.sleep(1.0)
+        assert procs.stop("record") == 0, procs.stderr("record")
+    assert out.is_file() and not (tmp_path / "rec.mcap.partial").exists()
+    source, recorded = _messages(src), _messages(out)
+    assert {t: len(v) for t, v in source.items()} == counts
+    assert set(recorded) == set(source)
+    for topic, msgs in source.items():
+        assert sorted(recorded[topic]) == sorted(msgs), topic
+    assert _schemas(out) == _schemas(src)
+
+
+def test_sigkill_of_recorder_leaves_file_readable_to_its_last_second(tmp_path: Path) -> None:
+    src = tmp_path / "drive.mcap"
+    write_drive(src, seconds=4.0, sensors=("velodyne_left",), extra_topics=False)
+    out = tmp_path / "rec.mcap"
+    port = free_port()
+    net = ["--prefix", PREFIX]
+    with processes(tmp_path) as procs:
+        rec = procs.start("record", unloc("record", str(out), "--quiet", *net,
+                                          "--listen", f"tcp/127.0.0.1:{port}"))
+        _token_up(port, recorder_token_key(PREFIX, "recorder"))
+        procs.start("replay", unloc("replay", str(src), "--quiet", *net,
+                                    "--connect", f"tcp/127.0.0.1:{port}"))
+        wait_for(lambda: "replay" in procs.procs and (tmp_path / "rec.mcap.partial").stat().st_size > 4096,
+                 20.0, "the recorder to flush its first chunk")
+        flushed_at = time.monotonic()
+        time.sleep(1.6)
+        rec.kill()
+        rec.wait(timeout=10)
+        elapsed = time.monotonic() - flushed_at
+    partial = tmp_path / "rec.mcap.partial"
+    assert not out.exists() and partial.is_file()
+    got = _messages(partial, tolerate=True)
+    source = _messages(src)
+    lidar = got["/velodyne_left"]
+    # Everything more than a second before the kill is on disk (the writer flushes every second).
+    assert lidar[-1][0] - T0 >= (elapsed - 1.2) * 1e9
+    assert len(lidar) >= 10
+    assert lidar == source["/velodyne_left"][:len(lidar)]
+    assert got["/ground_truth/velodyne_left"] == source["/ground_truth/velodyne_left"][:len(
+        got["/ground_truth/velodyne_left"])]
+
+
+def test_replay_without_sensor_topics_is_one_line_error(tmp_path: Path) -> None:
+    src = tmp_path / "gt_only.mcap"
+    write_no_sensor_file(src)
+    port = free_port()
+    res = subprocess.run(unloc("replay", str(src), "--listen", f"tcp/127.0.0.1:{port}"), capture_output=True,
+                         text=True, timeout=30)
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "gt_only.mcap: no sensor topics" in lines[0], res.stderr
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--topics", "/nope"], "no channel '/nope'"),
+    (["--rate", "0"], "--rate 0.0: must be > 0"),
+    (["--prefix", "a/**"], "wildcard"),
+])
+def test_replay_bad_arguments(tmp_path: Path, argv: list[str], message: str,
+                              capsys: pytest.CaptureFixture[str]) -> None:
+    src = tmp_path / "drive.mcap"
+    write_drive(src, seconds=0.2, sensors=("velodyne_left",), extra_topics=False)
+    port = free_port()
+    assert main(["replay", str(src), "--quiet", "--listen", f"tcp/127.0.0.1:{port}", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_record_and_localize_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["record", str(tmp_path / "missing" / "out.mcap")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["record", str(tmp_path / "out.txt")]) == 2
+    assert "must end in .mcap" in capsys.readouterr().err
+    assert main(["localize", "--model", str(tmp_path / "none.pt")]) == 2
+    assert "none.pt: no such checkpoint" in capsys.readouterr().err
+    (tmp_path / "m.pt").write_bytes(b"x")
+    assert main(["localize", "--model", str(tmp_path / "m.pt"), "--sensors", "L1,Z3"]) == 2
+    assert "unknown sensor 'Z3'" in capsys.readouterr().err
+    assert main(["localize", "--model", str(tmp_path / "m.pt"), "--name", "a/b"]) == 2
+    assert "one key chunk" in capsys.readouterr().err

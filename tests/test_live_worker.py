@@ -1,0 +1,279 @@
+"""The live worker between real processes: on-demand sensors, dead publishers, garbage, the live view.
+
+One worker process (a tiny random-weight checkpoint) and one replay process per sensor serve every
+test of this module, in order; the test process is the hub of the loopback peer network.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import struct
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import pytest
+from live_helpers import (
+    GT_TOPIC,
+    EstimateTap,
+    Procs,
+    processes,
+    query,
+    session,
+    tiny_checkpoint,
+    unloc,
+    wait_for,
+    write_drive,
+)
+
+from unloc_stream import schemas
+from unloc_stream.worker import sensors_key, status_key
+from unloc_stream.zenoh_config import free_port
+from unloc_stream.zenoh_wire import WireTimes
+
+PREFIX = "unloc/wt"
+NAME = "w1"
+ALL = ["velodyne_left", "velodyne_right", "mono_left"]
+# Two publisher processes: the right LiDAR alone (to be killed), and the rest.
+GROUPS = {"right": ["/velodyne_right"], "rest": ["/velodyne_left", "/mono_left", GT_TOPIC, "/tf_static"]}
+
+
+class Live:
+    """The running system of this module."""
+
+    def __init__(self, procs: Procs, port: int, drive: Path, sess: Any, view_port: int) -> None:
+        self.procs = procs
+        self.port = port
+        self.drive = drive
+        self.session = sess
+        self.view_port = view_port
+        self.tap = EstimateTap(sess, PREFIX, NAME)
+
+    def start_group(self, group: str) -> None:
+        """A looping replay of one group of topics in its own process."""
+        self.procs.start(f"replay-{group}", unloc(
+            "replay", str(self.drive), "--loop", "--quiet", "--wait-subscribers", "0", "--prefix", PREFIX,
+            "--connect", f"tcp/127.0.0.1:{self.port}", "--topics", *GROUPS[group]))
+
+    def status(self) -> dict[str, Any]:
+        """The worker's status through its queryable."""
+        return query(self.session, status_key(PREFIX, NAME), {"op": "status"})
+
+    def estimates_after(self, t: float, n: int, timeout_s: float, what: str) -> list[dict[str, Any]]:
+        """At least n estimates received after t."""
+        return wait_for(lambda: (lambda e: e if len(e) >= n else None)(self.tap.since(t)), timeout_s, what)
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
+    tmp = tmp_path_factory.mktemp("live_worker")
+    ckpt = tiny_checkpoint(tmp / "tiny.pt")
+    drive = tmp / "drive.mcap"
+    write_drive(drive, seconds=2.0)
+    port, view_port = free_port(), free_port()
+    with processes(tmp) as procs, session(port, listen=True) as sess:
+        net = ["--prefix", PREFIX, "--connect", f"tcp/127.0.0.1:{port}"]
+        procs.start("worker", unloc("localize", "--model", str(ckpt), "--name", NAME, *net))
+        procs.start("view", unloc("view", "--port", str(view_port), *net))
+        state = Live(procs, port, drive, sess, view_port)
+        for group in GROUPS:
+            state.start_group(group)
+        try:
+            wait_for(lambda: state.tap.since(0), 90.0, "the first estimate")
+            yield state
+        finally:
+            state.tap.close()
+            for name in list(procs.procs):
+                if procs.procs[name].poll() is None:
+                    procs.procs[name].send_signal(signal.SIGINT)
+            for name in ("worker", "view"):
+                try:
+                    procs.procs[name].wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    pytest.fail(f"{name} did not stop on SIGINT: {procs.stderr(name)[-2000:]}")
+
+
+def test_estimates_use_every_selected_sensor_with_the_pacing_time(live: Live) -> None:
+    t = time.monotonic()
+    ests = live.estimates_after(t, 5, 20.0, "estimates from all three sensors")
+    full = [e for e in ests if {s["sensor"] for s in e["sensors"]} == set(ALL)]
+    assert full, ests[-1]
+    for est in full:
+        schemas.validate("unloc.PoseEstimate", est)
+        assert est["combination"] == "L1+L2+C1"
+        times = {s["sensor"]: s["timestamp_ns"] for s in est["sensors"]}
+        # Pacing: both LiDARs run at 20 Hz; the first selected one paces and gives the estimate its time.
+        assert est["timestamp_ns"] == times["velodyne_left"]
+        assert abs(times["mono_left"] - est["timestamp_ns"]) < 0.8e9
+        assert est["latency_ms"] > 0 and est["model_id"].startswith("sha256:")
+    status = live.status()
+    schemas.validate("unloc.WorkerStatus", status)
+    assert status["state"] == "running" and sorted(status["sensors_alive"]) == sorted(ALL)
+    assert status["estimates_published"] >= len(full)
+    lat = status["latency_ms"]
+    assert lat["count"] > 0 and lat["p95"] >= lat["p50"] > 0
+
+
+def test_setting_sensors_changes_the_estimates_that_follow(live: Live) -> None:
+    key = sensors_key(PREFIX, NAME)
+    reply = query(live.session, key, {"op": "set", "sensors": ["C1", "L2"]})
+    schemas.validate("unloc.SensorsReply", reply)
+    assert reply == {"ok": True, "sensors": ["mono_left", "velodyne_right"]}
+    t = time.monotonic()
+    # One prediction may have been under way with the old selection when the reply came.
+    ests = live.estimates_after(t, 5, 10.0, "estimates after the change")[1:]
+    assert all({s["sensor"] for s in e["sensors"]} <= {"mono_left", "velodyne_right"} for e in ests)
+    assert any(e["combination"] == "C1+L2" for e in ests)
+    # Each estimate has its pacing frame's time; the fastest selected sensor (L2, 20 Hz) paces while alive.
+    paced = [{s["sensor"]: s["timestamp_ns"] for s in e["sensors"]}.get("velodyne_right") == e["timestamp_ns"]
+             for e in ests]
+    assert all(e["timestamp_ns"] in {s["timestamp_ns"] for s in e["sensors"]} for e in ests)
+    assert sum(paced) >= 0.75 * len(paced), paced
+    assert query(live.session, key, {"op": "get"}) == {"ok": True, "sensors": ["mono_left", "velodyne_right"]}
+
+    bad = query(live.session, key, {"op": "set", "sensors": ["L1", "X9", "radar"]})
+    schemas.validate("unloc.SensorsReply", bad)
+    assert bad["ok"] is False and bad["unknown"] == ["X9", "radar"] and "X9" in bad["error"]
+    assert bad["sensors"] == ["mono_left", "velodyne_right"]
+    assert query(live.session, key, {"op": "get"})["sensors"] == ["mono_left", "velodyne_right"]
+
+    assert query(live.session, key, {"op": "set", "sensors": ALL})["ok"] is True
+    t = time.monotonic()
+    ests = live.estimates_after(t, 3, 10.0, "estimates with all sensors again")
+    assert any({s["sensor"] for s in e["sensors"]} == set(ALL) for e in ests)
+
+
+def test_garbage_payload_is_counted_not_fatal(live: Live) -> None:
+    before = live.status()["sensors"]["velodyne_right"]["bad_payloads"]
+    key = f"{PREFIX}/velodyne_right"
+
+    def bad_counted() -> bool:
+        # The worker keeps only a sensor's newest sample, so a real frame may hide one: send both kinds again.
+        times = WireTimes(10**18, 10**18, 999_999, "/velodyne_right").pack()
+        live.session.put(key, b"\xff\x00garbage" * 10, encoding="application/protobuf;foxglove.PointCloud",
+                         attachment=times)
+        live.session.put(key, b"no attachment at all")
+        err = live.procs.stderr("worker")
+        return ("bad payload on /velodyne_right" in err and "attachment: sample has no attachment" in err
+                and live.status()["sensors"]["velodyne_right"]["bad_payloads"] >= before + 2)
+
+    wait_for(bad_counted, 10.0, "bad payloads counted", poll_s=0.2)
+    assert live.procs.procs["worker"].poll() is None
+    t = time.monotonic()
+    live.estimates_after(t, 3, 5.0, "estimates after the garbage")
+
+
+def test_unloc_sensors_client(live: Live) -> None:
+    net = ["--prefix", PREFIX, "--connect", f"tcp/127.0.0.1:{live.port}"]
+    ok = subprocess.run(unloc("sensors", "--name", NAME, "--status", *net), capture_output=True, text=True,
+                        timeout=30)
+    assert ok.returncode == 0, ok.stderr
+    out = json.loads(ok.stdout)
+    assert out["status"]["name"] == NAME and sorted(out["status"]["sensors_selected"]) == sorted(ALL)
+    bad = subprocess.run(unloc("sensors", "--name", NAME, "--set", "L1,Q7", *net), capture_output=True,
+                         text=True, timeout=30)
+    assert bad.returncode == 2 and "Q7" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    t0 = time.monotonic()
+    gone = subprocess.run(unloc("sensors", "--name", "nobody", "--timeout", "1", *net), capture_output=True,
+                          text=True, timeout=30)
+    assert gone.returncode == 2 and "no worker answered within 1 s" in gone.stderr
+    assert time.monotonic() - t0 < 15
+    wrong = subprocess.run(unloc("sensors", "--name", NAME, "--timeout", "1", "--prefix", "unloc/other",
+                                 "--connect", f"tcp/127.0.0.1:{live.port}"), capture_output=True, text=True,
+                           timeout=30)
+    assert wrong.returncode == 2 and "unloc/other/worker/w1/sensors" in wrong.stderr
+
+
+def _ws_messages(port: int, topics: set[str], timeout_s: float) -> tuple[dict[str, dict], dict[str, bytes]]:
+    from websockets.sync.client import connect
+
+    channels: dict[str, dict] = {}
+    got: dict[str, bytes] = {}
+    deadline = time.monotonic() + timeout_s
+    with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
+        sub_ids: dict[int, str] = {}
+        while time.monotonic() < deadline and (set(got) < topics):
+            try:
+                msg = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+            except TimeoutError:
+                break
+            if isinstance(msg, str):
+                obj = json.loads(msg)
+                if obj.get("op") == "advertise":
+                    new = []
+                    for ch in obj["channels"]:
+                        channels[ch["topic"]] = ch
+                        if ch["topic"] in topics:
+                            sid = len(sub_ids) + 1
+                            sub_ids[sid] = ch["topic"]
+                            new.append({"id": sid, "channelId": ch["id"]})
+                    if new:
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+            elif msg[0] == 0x01:
+                sid, _t = struct.unpack_from("<IQ", msg, 1)
+                got.setdefault(sub_ids[sid], bytes(msg[13:]))
+    return channels, got
+
+
+def test_live_view_serves_frames_estimates_truth_and_status(live: Live) -> None:
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    want = {"/velodyne_left", "/mono_left", GT_TOPIC, f"/unloc/pose/{NAME}", f"/unloc/estimate/{NAME}",
+            f"/unloc/worker/{NAME}/status", f"/unloc/view/error/{NAME}"}
+    channels, got = _ws_messages(live.view_port, want, 25.0)
+    assert want <= set(channels), sorted(channels)
+    assert set(got) == want, sorted(got)
+    assert channels["/velodyne_left"]["schemaName"] == "foxglove.PointCloud"
+    assert channels["/velodyne_left"]["encoding"] == "protobuf"
+    assert channels[f"/unloc/estimate/{NAME}"]["schemaName"] == "unloc.PoseEstimate"
+    assert len(PointCloud.FromString(got["/velodyne_left"]).data) == 300 * 22
+    assert RawImage.FromString(got["/mono_left"]).encoding == "bayer_rggb8"
+    assert PoseInFrame.FromString(got[GT_TOPIC]).frame_id == "world"
+    assert PoseInFrame.FromString(got[f"/unloc/pose/{NAME}"]).frame_id == "world"
+    schemas.validate("unloc.PoseEstimate", json.loads(got[f"/unloc/estimate/{NAME}"]))
+    schemas.validate("unloc.WorkerStatus", json.loads(got[f"/unloc/worker/{NAME}/status"]))
+    err = json.loads(got[f"/unloc/view/error/{NAME}"])
+    assert err["ground_truth_topic"] == GT_TOPIC and err["translation_error_m"] >= 0
+    assert 0 <= err["rotation_error_deg"] <= 180
+
+
+def test_sigkill_of_a_sensor_leaves_it_out_within_a_second_and_back_on_return(live: Live) -> None:
+    live.procs.procs["replay-right"].kill()
+    killed = time.monotonic()
+    live.procs.procs["replay-right"].wait(timeout=10)
+    wait_for(lambda: "velodyne_right" not in live.status()["sensors_alive"], 1.5, "velodyne_right gone")
+    ests = live.estimates_after(killed + 1.0, 3, 5.0, "estimates from the rest")
+    assert all("velodyne_right" not in {s["sensor"] for s in e["sensors"]} for e in ests)
+    assert all({s["sensor"] for s in e["sensors"]} == {"velodyne_left", "mono_left"} for e in ests)
+    status = live.status()
+    assert status["sensors"]["velodyne_right"]["alive"] is False and status["state"] == "degraded"
+    assert "velodyne_right" in status["message"]
+
+    live.start_group("right")
+    t = time.monotonic()
+    wait_for(lambda: any({s["sensor"] for s in e["sensors"]} == set(ALL) for e in live.tap.since(t)), 20.0,
+             "velodyne_right taken back")
+
+
+def test_no_sensor_alive_publishes_nothing_and_says_so(live: Live) -> None:
+    for group in GROUPS:
+        live.procs.procs[f"replay-{group}"].kill()
+    for group in GROUPS:
+        live.procs.procs[f"replay-{group}"].wait(timeout=10)
+    time.sleep(1.0)
+    t = time.monotonic()
+    time.sleep(1.0)
+    assert live.tap.since(t) == []
+    status = live.status()
+    assert status["sensors_alive"] == [] and status["state"] == "idle_no_sensors"
+    assert "no selected sensor alive" in status["message"]
+    assert live.procs.procs["worker"].poll() is None
+    # The status queryable still answers a request in the schema's form.
+    reply = live.session.get(status_key(PREFIX, NAME), payload=msgpack.packb({"op": "status"}), timeout=5)
+    assert any(r.ok is not None for r in reply)

@@ -1,0 +1,160 @@
+"""Stream shapes of the paper preset, slot attention order invariance, loss minimum, ResNet weight names."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from unloc_core.config import PAPER, ModelConfig, preset
+from unloc_core.frames import LidarFrame
+from unloc_core.image_stream import ImageStream
+from unloc_core.lidar_stream import LidarStream
+from unloc_core.loss import PoseLoss, logq_to_quat_torch, quat_to_logq_torch
+from unloc_core.model import UnLoc
+from unloc_core.preprocess import Preprocessor
+from unloc_core.resnet import ResNetPrefix
+from unloc_core.slot_attention import SlotAttention
+
+
+def test_paper_lidar_encoder_shape() -> None:
+    torch.manual_seed(0)
+    assert PAPER.grid_size == (480, 360, 32)
+    assert PAPER.lidar_out_shape == (30, 23, 8)
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-45, 45, (300, 2)), rng.uniform(-3.5, 1.5, 300), rng.uniform(0, 1, 300)]
+    pre = Preprocessor(PAPER)
+    frames = [LidarFrame(pts.astype(np.float32), 1), LidarFrame(pts[::2].astype(np.float32), 2)]
+    batch = pre.collate("velodyne_left", [pre.prepare("velodyne_left", f) for f in frames])
+    stream = LidarStream(PAPER).eval()
+    with torch.no_grad():
+        enc = stream.encode(batch.tensors["features"], batch.tensors["coords"], 2)
+        feat = stream(batch.tensors["features"], batch.tensors["coords"], 2)
+    assert tuple(enc.spatial_shape) == (30, 23, 8)
+    assert enc.features.shape[1] == 512
+    assert set(enc.indices[:, 0].tolist()) == {0, 1}
+    assert feat.shape == (2, 1024)
+
+
+def test_paper_image_streams_give_d_1024() -> None:
+    torch.manual_seed(0)
+    cam = ImageStream(PAPER, 3, 512).eval()
+    assert cam.pos_enc.pe.shape == (1, 512, 16, 16)  # H/32 x W/32 tokens: HW/1024 = 256
+    with torch.no_grad():
+        x = torch.randn(1, 3, 512, 512)
+        fmap = cam.resnet(x)
+        assert fmap.shape == (1, 512, 64, 64)  # ResNet-152 prefix: 512 x H/8 x W/8
+        tokens = cam.linear(cam.pos_enc(cam.finetune(fmap)).flatten(2).transpose(1, 2))
+        assert tokens.shape == (1, 256, 1024)
+        out = cam.head(cam.slots(tokens))
+    assert out.shape == (1, 1024)
+    assert cam.slots.num_slots == 20 and cam.slots.iters == 3
+    # the radar stream: the same architecture after a 3x3 conv from 1 to 3 channels (small input here)
+    cfg = PAPER.with_(name="paper-64", radar_size=64)
+    radar = ImageStream(cfg, 1, 64).eval()
+    assert radar.radar_conv.in_channels == 1 and radar.radar_conv.out_channels == 3
+    with torch.no_grad():
+        assert radar(torch.randn(2, 1, 64, 64)).shape == (2, 1024)
+    with pytest.raises(ValueError, match="expects"):
+        radar(torch.randn(2, 3, 64, 64))
+
+
+def test_slot_attention_is_invariant_to_input_order() -> None:
+    torch.manual_seed(1)
+    sa = SlotAttention(32, 5, iters=3).eval()
+    x = torch.randn(2, 40, 32)
+    perm = torch.randperm(40)
+    with torch.no_grad():
+        a = sa(x)
+        b = sa(x[:, perm])
+        c = sa(x[:, :20])
+    assert a.shape == (2, 5, 32)
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    assert (a - c).abs().max() > 1e-3  # it does depend on the inputs themselves
+    sa.train()
+    slots = sa.initial_slots(2)
+    torch.testing.assert_close(sa(x, slots=slots), sa(x[:, perm], slots=slots), rtol=1e-5, atol=1e-5)
+
+
+def test_loss_is_minimal_at_the_truth() -> None:
+    torch.manual_seed(2)
+    loss = PoseLoss()
+    assert float(loss.s_t) == 0.0 and float(loss.s_r) == -3.0
+    t = torch.randn(6, 3)
+    q = torch.randn(6, 3) * 0.2
+    with torch.no_grad():
+        at_truth = float(loss(t, q, t, q))
+        assert at_truth == pytest.approx(-3.0)
+        for _ in range(20):
+            dt, dq = torch.randn(6, 3) * 0.1, torch.randn(6, 3) * 0.01
+            assert float(loss(t + dt, q, t, q)) > at_truth
+            assert float(loss(t, q + dq, t, q)) > at_truth
+        # the rotation term weighs exp(3) ~ 20x: 0.01 in log-q costs as much as 0.2 in translation
+        assert float(loss(t, q + 0.01, t, q)) - at_truth == pytest.approx(0.01 * np.exp(3.0), rel=1e-4)
+        # summed over sensors
+        total = loss.total({"velodyne_left": (t, q), "radar": (t + 1, q)}, t, q)
+        assert float(total) == pytest.approx(-3.0 + (1.0 - 3.0))
+    # with learned weights the loss still has a minimum: d/ds_t = 1 - exp(-s_t)|e| = 0 at s_t = log|e|
+    err = torch.full((4, 3), 0.5)
+    s_t = torch.tensor(0.0, requires_grad=True)
+    opt = torch.optim.SGD([s_t], lr=0.1)
+    for _ in range(300):
+        opt.zero_grad()
+        v = torch.exp(-s_t) * err.abs().mean() + s_t
+        v.backward()
+        opt.step()
+    assert float(s_t) == pytest.approx(np.log(0.5), abs=1e-3)
+
+
+def test_torch_log_quaternion_round_trip_and_hemisphere() -> None:
+    q = torch.nn.functional.normalize(torch.randn(100, 4, dtype=torch.float64), dim=1)
+    lq = quat_to_logq_torch(q)
+    back = logq_to_quat_torch(lq)
+    canon = torch.where(q[:, 3:4] < 0, -q, q)
+    torch.testing.assert_close(back, canon)
+    torch.testing.assert_close(quat_to_logq_torch(-q), lq)
+
+
+def test_small_preset_is_a_smaller_config_of_the_same_model() -> None:
+    small = preset("small")
+    assert small.feature_dim < PAPER.feature_dim and small.image_size < PAPER.image_size
+    assert small.num_slots <= 20
+    custom = preset("small", image_size=64, name="tiny")
+    assert custom.image_size == 64 and custom.name == "tiny"
+    assert ModelConfig.from_dict(custom.to_dict()) == custom
+    with pytest.raises(ValueError, match="unknown model preset"):
+        preset("huge")
+    with pytest.raises(ValueError, match="unknown fields"):
+        ModelConfig.from_dict({**small.to_dict(), "bogus": 1})
+
+
+def test_resnet_weights_load_by_torchvision_names(tmp_path: Path) -> None:
+    cfg = preset("small")
+    torch.manual_seed(3)
+    src = UnLoc(cfg)
+    state = src.camera.resnet.state_dict()
+    # torchvision's names: conv1.weight, bn1.*, layer1.0.conv1.weight, layer1.0.downsample.0.weight, ...
+    assert "conv1.weight" in state and "bn1.running_mean" in state
+    assert "layer1.0.downsample.0.weight" in state and "layer2.1.conv3.weight" in state
+    full = dict(state)
+    full["fc.weight"] = torch.zeros(10, 4)  # a whole-network file has more; those entries are ignored
+    full["layer3.0.conv1.weight"] = torch.zeros(1)
+    path = tmp_path / "resnet152.pth"
+    torch.save(full, path)
+    dst = UnLoc(cfg)
+    assert not torch.equal(dst.camera.resnet.conv1.weight, src.camera.resnet.conv1.weight)
+    n = dst.load_resnet_weights(path)
+    assert n == 2 * len(state)
+    for name in ("camera", "radar"):
+        torch.testing.assert_close(getattr(dst, name).resnet.layer2[0].downsample[0].weight,
+                                   src.camera.resnet.layer2[0].downsample[0].weight)
+    del full["layer1.0.conv2.weight"]
+    torch.save(full, path)
+    with pytest.raises(ValueError, match=r"lack 'layer1\.0\.conv2\.weight'"):
+        UnLoc(cfg).load_resnet_weights(path)
+    paper_resnet = ResNetPrefix(PAPER.resnet_width, PAPER.resnet_layers).state_dict()
+    torch.save(paper_resnet, path)
+    with pytest.raises(ValueError, match="has shape"):
+        UnLoc(cfg).load_resnet_weights(path)

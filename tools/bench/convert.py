@@ -1,0 +1,168 @@
+"""Benchmark `unloc convert oxford` against `cp -r` of the same input folder, in one run.
+
+Writes a sequence of the given length in the Oxford Radar RobotCar layout (realistic frame sizes: 400 × 3779
+radar, 1080-column HDL-32E scans, 1280 × 960 stereo and 1024 × 1024 mono Bayer images, 50 Hz INS), copies
+it with `cp -r`, converts it, and prints the output MB/s, the ratio to the copy, the real-time factor and
+the peak resident memory of the converter (all its processes together).
+
+    .venv/bin/python tools/bench/convert.py --seconds 10 --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from tools.fixtures.oxford_sequence import write_oxford_sequence  # noqa: E402
+
+SENSORS = (
+    "radar",
+    "velodyne_left",
+    "velodyne_right",
+    "stereo",
+    "mono_left",
+    "mono_right",
+    "mono_rear",
+    "lms_front",
+    "lms_rear",
+)
+
+
+def folder_bytes(path: Path) -> int:
+    """Total size of the files under `path`."""
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def _tree_rss_kib(pid: int) -> int:
+    """Resident memory of a process and all its descendants, from /proc (KiB)."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo.extend(int(c) for c in (task / "children").read_text().split())
+        except (FileNotFoundError, ProcessLookupError, PermissionError):
+            continue
+    return total
+
+
+def run_with_peak_rss(cmd: list[str]) -> tuple[float, int, subprocess.CompletedProcess]:
+    """Run `cmd`; wall seconds, the peak summed RSS of its process tree (KiB), the result."""
+    peak = 0
+    start = time.monotonic()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    done = threading.Event()
+
+    def sample() -> None:
+        nonlocal peak
+        while not done.wait(0.05):
+            peak = max(peak, _tree_rss_kib(proc.pid))
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    out, err = proc.communicate()
+    elapsed = time.monotonic() - start
+    done.set()
+    sampler.join()
+    return elapsed, peak, subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Generate, copy, convert, report."""
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--seconds", type=float, default=10.0, help="length of the generated drive")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="converter decoder processes")
+    parser.add_argument("--compression", default="lz4", choices=("zstd", "lz4", "none"))
+    parser.add_argument(
+        "--small", action="store_true", help="64×64 images and 96-column scans (a quick check)"
+    )
+    parser.add_argument("--workdir", type=Path, default=None, help="where to write (default: a temp folder)")
+    parser.add_argument("--keep", action="store_true", help="keep the generated folder and the output")
+    args = parser.parse_args(argv)
+
+    work = Path(tempfile.mkdtemp(prefix="unloc-bench-", dir=args.workdir))
+    try:
+        seq = work / "2019-01-10-14-36-48-radar-oxford-10k"
+        t0 = time.monotonic()
+        size = (64, 64) if args.small else (960, 1280)
+        # Bumblebee XB3 stereo 1280 × 960, Grasshopper2 mono 1024 × 1024.
+        write_oxford_sequence(
+            seq,
+            duration_s=args.seconds,
+            sensors=SENSORS,
+            image_size=size,
+            mono_size=(64, 64) if args.small else (1024, 1024),
+            velodyne_columns=96 if args.small else 1080,
+            lms_points=541,
+        )
+        gen_s = time.monotonic() - t0
+        in_bytes = folder_bytes(seq)
+        print(f"generated {args.seconds:g} s drive: {in_bytes / 1e6:.1f} MB in {gen_s:.1f} s ({seq})")
+
+        subprocess.run(["sync"], check=False)
+        t0 = time.monotonic()
+        subprocess.run(["cp", "-r", str(seq), str(work / "copy")], check=True)
+        subprocess.run(["sync"], check=False)
+        cp_s = time.monotonic() - t0
+        shutil.rmtree(work / "copy")
+
+        out = work / "drive.mcap"
+        cmd = [
+            sys.executable,
+            "-m",
+            "unloc_stream",
+            "convert",
+            "oxford",
+            str(seq),
+            "-o",
+            str(out),
+            "--jobs",
+            str(args.jobs),
+            "--compression",
+            args.compression,
+            "--quiet",
+        ]
+        conv_s, peak_kib, res = run_with_peak_rss(cmd)
+        if res.returncode != 0:
+            print(res.stderr, file=sys.stderr)
+            return res.returncode
+        out_bytes = out.stat().st_size
+        out_mb_s = out_bytes / 1e6 / conv_s
+        cp_mb_s = in_bytes / 1e6 / cp_s
+        print(f"cp -r:    {in_bytes / 1e6:.1f} MB in {cp_s:.2f} s = {cp_mb_s:.1f} MB/s")
+        print(
+            f"convert:  {out_bytes / 1e6:.1f} MB in {conv_s:.2f} s = {out_mb_s:.1f} MB/s output "
+            f"({in_bytes / 1e6 / conv_s:.1f} MB/s input), jobs {args.jobs}, {args.compression}"
+        )
+        print(
+            f"ratio to cp -r (output MB/s / copy MB/s): {out_mb_s / cp_mb_s:.2f}   "
+            f"(copy time / convert time: {cp_s / conv_s:.2f})"
+        )
+        print(
+            f"real-time factor: {args.seconds / conv_s:.1f}x   peak RSS (all processes): {peak_kib / 1024:.0f} MiB"
+        )
+        if args.keep:
+            print(f"kept {work}")
+        return 0
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

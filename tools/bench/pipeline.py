@@ -1,0 +1,300 @@
+"""Benchmark the live path: raw Zenoh against replay -> worker and replay -> recorder, then all six sensors.
+
+1. Raw zenoh-python, for each sensor's payload size: put -> callback latency (paced at the sensor's
+   rate) and throughput (flat out), publisher and subscriber in two processes.
+2. The same payloads through the project: `unloc replay` -> `unloc localize` (the worker's receive
+   time; the worker selects another sensor so it only receives) and -> `unloc record` (written).
+3. All six sensor streams at their real rates for --seconds: frames lost (sent - received - skipped
+   by the worker's newest-only ring), latency p50/p99 against raw, the worker's RSS over time.
+
+Payload sizes are the real ones: HDL-32E scans of 34,560 points x 22 bytes, 1024x1024 Bayer mono
+images, the real Navtech PNGs of ../shared/realdata. Run:
+`.venv/bin/python tools/bench/pipeline.py [--seconds 10] [--json out.json]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+REALDATA = REPO.parent / "shared" / "realdata"
+T0 = 1_547_131_046_353_776_000
+SENSORS = {  # sensor: (rate Hz, kind)
+    "velodyne_left": (20.0, "lidar"), "velodyne_right": (20.0, "lidar"),
+    "mono_left": (11.1, "camera"), "mono_right": (11.1, "camera"), "mono_rear": (11.1, "camera"),
+    "radar": (4.0, "radar"),
+}
+LIDAR_POINTS = 32 * 1080
+
+
+def payloads() -> dict[str, list[bytes]]:
+    """Serialized messages of each kind at real size (a few distinct frames, cycled)."""
+    from unloc_stream import foxglove_msgs as fm
+
+    rng = np.random.default_rng(0)
+    out: dict[str, list[bytes]] = {"lidar": [], "camera": [], "radar": []}
+    for i in range(3):
+        pts = np.zeros(LIDAR_POINTS, [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"),
+                                      ("ring", "<u2"), ("time", "<f4")])
+        az = np.linspace(-np.pi, np.pi, LIDAR_POINTS)
+        r = 5 + 40 * rng.random(LIDAR_POINTS)
+        pts["x"], pts["y"], pts["z"] = r * np.cos(az), r * np.sin(az), rng.normal(-1, 1, LIDAR_POINTS)
+        pts["intensity"], pts["ring"] = rng.random(LIDAR_POINTS), np.arange(LIDAR_POINTS) % 32
+        out["lidar"].append(fm.point_cloud(pts, T0 + i, "velodyne_left").SerializeToString())
+        img = rng.integers(0, 255, (1024, 1024), dtype=np.uint8)
+        out["camera"].append(fm.raw_image(img, "bayer_rggb8", T0 + i, "mono_left").SerializeToString())
+    for png in sorted((REALDATA / "oxford-radar").glob("*.png"))[:3]:
+        out["radar"].append(fm.compressed_image(png.read_bytes(), "png", T0, "radar").SerializeToString())
+    return out
+
+
+def write_drive(path: Path, seconds: float, data: dict[str, list[bytes]]) -> dict[str, int]:
+    """An MCAP with the six sensor streams at their real rates (payloads written with write_raw)."""
+    from unloc_stream import foxglove_msgs as fm
+    from unloc_stream.mcap_writer import McapWriter
+
+    schema = {"lidar": fm.POINT_CLOUD, "camera": fm.RAW_IMAGE, "radar": fm.COMPRESSED_IMAGE}
+    events = []
+    for sensor, (hz, kind) in SENSORS.items():
+        events += [(T0 + int(i * 1e9 / hz) + hash(sensor) % 5_000_000, sensor, kind, i)
+                   for i in range(int(seconds * hz))]
+    events.sort()
+    counts: dict[str, int] = {}
+    with McapWriter(path, compression="none") as w:
+        for t, sensor, kind, i in events:
+            name = schema[kind]
+            w.write_raw(f"/{sensor}", name, "protobuf", "protobuf", fm.schema_data(name),
+                        data[kind][i % len(data[kind])], t, t, i + 1)
+            counts[sensor] = counts.get(sensor, 0) + 1
+    return counts
+
+
+# ----- 1. raw zenoh-python -----------------------------------------------------------------------
+
+def _raw_subscriber(port: int, n_expected: int, out: Any) -> None:
+    import zenoh
+
+    from unloc_stream.zenoh_config import ZenohOptions, open_session
+
+    lat: list[float] = []
+    times: list[float] = []
+    done = threading.Event()
+
+    def on(sample: Any) -> None:
+        now = time.time()
+        times.append(now)
+        lat.append((now - sample.timestamp.get_time_as_ntp64().as_secs_f64()) * 1e3)
+        if len(times) >= n_expected:
+            done.set()
+
+    with open_session(ZenohOptions("peer", [], [f"tcp/127.0.0.1:{port}"])) as s:
+        sub = s.declare_subscriber("bench/raw", zenoh.handlers.Callback(on))
+        out.put("ready")
+        done.wait(120)
+        sub.undeclare()
+    out.put((lat, times))
+
+
+def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int) -> dict[str, Any]:
+    """Latency at the sensor's rate, then throughput flat out, in a second (spawned) process."""
+    import zenoh
+
+    from unloc_stream.zenoh_config import ZenohOptions, free_port, open_session
+
+    ctx = mp.get_context("spawn")
+    n_paced = max(5, int(seconds * hz))
+    port = free_port()
+    q = ctx.Queue()
+    proc = ctx.Process(target=_raw_subscriber, args=(port, n_paced + burst, q))
+    proc.start()
+    try:
+        assert q.get(timeout=60) == "ready"
+        with open_session(ZenohOptions("peer", [f"tcp/127.0.0.1:{port}"], ["tcp/127.0.0.1:0"])) as s:
+            pub = s.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
+            deadline = time.monotonic() + 10
+            while not pub.matching_status and time.monotonic() < deadline:
+                time.sleep(0.01)
+            t0 = time.monotonic()
+            for i in range(n_paced):
+                delay = t0 + i / hz - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                pub.put(payload, timestamp=s.new_timestamp())
+            for _ in range(burst):
+                pub.put(payload, timestamp=s.new_timestamp())
+            lat, times = q.get(timeout=120)
+            pub.undeclare()
+    finally:
+        proc.join(timeout=30)
+        if proc.is_alive():
+            proc.kill()
+    paced = np.asarray(lat[:n_paced])
+    flat = times[n_paced:]
+    span = (flat[-1] - times[n_paced - 1]) if len(flat) > 1 else float("nan")
+    return {"bytes": len(payload), "received": len(lat), "sent": n_paced + burst,
+            "p50_ms": float(np.percentile(paced, 50)), "p99_ms": float(np.percentile(paced, 99)),
+            "msgs_per_s": len(flat) / span, "mb_per_s": len(flat) * len(payload) / span / 1e6}
+
+
+# ----- 2./3. through the project's processes -----------------------------------------------------
+
+def unloc(*args: str) -> list[str]:
+    """`unloc ARGS` with this interpreter."""
+    return [sys.executable, "-m", "unloc_stream", *args]
+
+
+def rss_mb(pid: int) -> float:
+    """Resident set size of a process (MB) from /proc."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def tiny_checkpoint(path: Path) -> Path:
+    """A random-weight checkpoint of a very small preset with all six sensors (the bench measures transport)."""
+    import torch
+
+    from unloc_core.checkpoint import save_checkpoint
+    from unloc_core.config import preset
+    from unloc_core.model import UnLoc
+    from unloc_core.normalize import PoseNormalizer
+
+    torch.manual_seed(0)
+    cfg = preset("small", grid_size=(16, 12, 8), max_points=1024, image_size=32, radar_size=32, cb_channels=8,
+                 cbd_channels=(8, 8, 8, 8), point_mlp=(8, 8), resnet_width=8, resnet_layers=(1, 1),
+                 ft_channels=((8,), (8,), (8,)), feature_dim=16, num_slots=2, slot_iters=1,
+                 slot_mlp_hidden=16, shared_fc=(16,), head_fc=(16,))
+    save_checkpoint(path, UnLoc(cfg), PoseNormalizer((0.0, 0.0, 0.0), 10.0), list(SENSORS))
+    return path
+
+
+def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_sensors: str, tag: str
+             ) -> dict[str, Any]:
+    """Recorder + worker + replay of `topics` on one loopback peer network; their summaries and RSS samples."""
+    from unloc_stream.zenoh_config import free_port
+
+    port = free_port()
+    prefix = f"bench/{tag}"
+    net = ["--prefix", prefix, "--mode", "peer"]
+    joined = [*net, "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"]
+    sums = {n: tmp / f"{tag}-{n}.json" for n in ("replay", "worker", "recorder")}
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    log = open(tmp / f"{tag}.log", "wb")  # noqa: SIM115 - closed below
+    procs = {
+        "recorder": subprocess.Popen(unloc("record", str(tmp / f"{tag}.mcap"), "--quiet", "--name", "bench",
+                                           "--summary-json", str(sums["recorder"]), *net,
+                                           "--listen", f"tcp/127.0.0.1:{port}"), env=env, stdout=log, stderr=log),
+    }
+    procs["worker"] = subprocess.Popen(unloc("localize", "--model", str(ckpt), "--sensors", worker_sensors,
+                                             "--summary-json", str(sums["worker"]), *joined),
+                                       env=env, stdout=log, stderr=log)
+    rss: list[tuple[float, float]] = []
+    try:
+        tokens = [f"{prefix}/recorder/bench", f"{prefix}/worker/worker"]
+        procs["replay"] = subprocess.Popen(unloc("replay", str(drive), "--quiet", "--topics", *topics,
+                                                 "--wait-for", *tokens, "--wait-subscribers", "60",
+                                                 "--summary-json", str(sums["replay"]), *joined),
+                                           env=env, stdout=log, stderr=log)
+        t0 = time.monotonic()
+        while procs["replay"].poll() is None:
+            rss.append((time.monotonic() - t0, rss_mb(procs["worker"].pid)))
+            time.sleep(0.5)
+        time.sleep(2.0)
+        for name in ("worker", "recorder"):
+            procs[name].send_signal(signal.SIGINT)
+            procs[name].wait(timeout=60)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+        log.close()
+    out = {n: json.loads(p.read_text()) if p.is_file() else None for n, p in sums.items()}
+    out["rss"] = rss
+    return out
+
+
+def main() -> int:
+    """Run the three parts and print (and optionally save) the figures."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="length of the six-sensor run")
+    ap.add_argument("--raw-seconds", type=float, default=3.0, help="paced part of each raw measurement")
+    ap.add_argument("--burst", type=int, default=60, help="messages of each raw throughput burst")
+    ap.add_argument("--json", default=None, help="write all figures here")
+    args = ap.parse_args()
+
+    data = payloads()
+    report: dict[str, Any] = {"raw": {}, "through": {}, "six": {}}
+    kinds = {"lidar": ("velodyne_left", 20.0), "camera": ("mono_left", 11.1), "radar": ("radar", 4.0)}
+    print("1. raw zenoh-python put -> callback (two processes, loopback, BLOCK)")
+    for kind, (_sensor, hz) in kinds.items():
+        r = raw_zenoh(data[kind][0], hz, args.raw_seconds, args.burst)
+        report["raw"][kind] = r
+        print(f"  {kind:7s} {r['bytes'] / 1e6:6.3f} MB at {hz:4.1f} Hz: p50 {r['p50_ms']:6.2f} ms  "
+              f"p99 {r['p99_ms']:6.2f} ms  flat out {r['msgs_per_s']:7.1f} msg/s {r['mb_per_s']:7.1f} MB/s  "
+              f"received {r['received']}/{r['sent']}")
+    with tempfile.TemporaryDirectory(prefix="unloc-bench-") as tmpdir:
+        tmp = Path(tmpdir)
+        ckpt = tiny_checkpoint(tmp / "tiny.pt")
+        drive = tmp / "six.mcap"
+        counts = write_drive(drive, args.seconds, data)
+        print(f"2. through unloc replay -> worker receive / -> recorder write ({args.raw_seconds:g} s per sensor)")
+        short = tmp / "short.mcap"
+        write_drive(short, args.raw_seconds, data)
+        for kind, (sensor, _hz) in kinds.items():
+            other = "mono_rear" if kind != "camera" else "velodyne_right"
+            res = run_live(tmp, short, ckpt, [f"/{sensor}"], other, f"one-{kind}")
+            w = res["worker"]["transport_ms"][sensor]
+            rec = res["recorder"]["latency_ms"]
+            raw = report["raw"][kind]
+            report["through"][kind] = {"worker": w, "recorder": rec}
+            print(f"  {kind:7s} worker receive p50 {w['p50']:6.2f} ms p99 {w['p99']:6.2f} ms "
+                  f"({w['p50'] / raw['p50_ms']:.2f}x / {w['p99'] / raw['p99_ms']:.2f}x raw); "
+                  f"recorder write p50 {rec['p50']:6.2f} ms p99 {rec['p99']:6.2f} ms")
+        print(f"3. all six sensors at their real rates for {args.seconds:g} s (worker predicting with all six)")
+        res = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], ",".join(SENSORS), "six")
+        worker, rec, rep = res["worker"], res["recorder"], res["replay"]
+        six: dict[str, Any] = {"sensors": {}, "estimates": worker["estimates_published"],
+                               "worker_latency_ms": worker["latency_ms"], "recorder_latency_ms": rec["latency_ms"]}
+        for sensor in SENSORS:
+            st, tr = worker["sensors"].get(sensor, {}), worker["transport_ms"].get(sensor, {})
+            sent = rep["per_topic"].get(f"/{sensor}", 0)
+            lost = sent - st.get("frames_in", 0) - tr.get("ring_skipped", 0)
+            recorded = rec["per_topic"].get(f"/{sensor}", 0)
+            six["sensors"][sensor] = {"sent": sent, "received": st.get("frames_in", 0),
+                                      "skipped": tr.get("ring_skipped", 0), "lost": lost,
+                                      "recorded": recorded, "p50_ms": tr.get("p50"), "p99_ms": tr.get("p99")}
+            print(f"  {sensor:15s} sent {sent:4d} worker got {st.get('frames_in', 0):4d} "
+                  f"(ring-skipped {tr.get('ring_skipped', 0):3d}, lost {lost:3d}) recorded {recorded:4d}/{sent}  "
+                  f"receive p50 {tr.get('p50', float('nan')):6.2f} ms p99 {tr.get('p99', float('nan')):7.2f} ms")
+        rss = [m for t, m in res["rss"] if t >= 2.0] or [m for _t, m in res["rss"]]
+        slope = float(np.polyfit(np.arange(len(rss)) * 0.5, rss, 1)[0]) * 60 if len(rss) > 2 else float("nan")
+        six["rss_mb"] = {"first": rss[0], "last": rss[-1], "max": max(rss), "slope_mb_per_min": slope,
+                         "samples": res["rss"]}
+        lat = worker["latency_ms"]
+        print(f"  estimates {worker['estimates_published']}, frame -> estimate latency p50 {lat['p50']:.1f} ms "
+              f"p95 {lat['p95']:.1f} ms; recorder write p50 {rec['latency_ms']['p50']:.2f} ms "
+              f"p99 {rec['latency_ms']['p99']:.2f} ms")
+        print(f"  worker RSS {rss[0]:.0f} -> {rss[-1]:.0f} MB (max {max(rss):.0f}, slope {slope:+.1f} MB/min)")
+        report["six"] = six
+        report["counts"] = counts
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

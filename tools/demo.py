@@ -1,0 +1,214 @@
+"""The unloc demo: a synthetic town, two drives through it, MCAP, training, live localization, scores.
+
+Every step runs the real tools (the generator in tools/synth and the `unloc` CLI) and caches its
+result under --out, so a second run skips what is done. At the end it prints the per-sensor and
+fused error table (batch scoring with the paper's combinations) and the live pipeline's score, with
+the MCAP files to open in Foxglove and the plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tools.synth.drive import DriveSpec  # noqa: E402
+
+EXAMPLES = """examples:
+  python tools/demo.py --out demo_out
+  python tools/demo.py --out demo_out --epochs 8          # train longer (the cached data is reused)
+  python tools/demo.py --out /tmp/demo_tiny --tiny        # seconds-long smoke run of every step
+"""
+
+# The --tiny model: the small preset shrunk so one epoch over a few samples takes seconds.
+TINY_CONFIG = {"image_size": 32, "radar_size": 32, "grid_size": [16, 12, 8], "max_points": 256,
+               "point_mlp": [16, 16], "cb_channels": 8, "cbd_channels": [8, 8, 8, 8], "resnet_width": 8,
+               "resnet_layers": [1, 1], "ft_channels": [[16], [16], [16]], "feature_dim": 32, "num_slots": 4,
+               "slot_iters": 1, "slot_mlp_hidden": 32, "shared_fc": [64], "head_fc": [64, 32]}
+
+
+@dataclass(frozen=True)
+class DemoPlan:
+    """Sizes of one demo run."""
+
+    train: DriveSpec
+    test: DriveSpec
+    epochs: int
+    config: dict[str, object] = field(default_factory=dict)
+    replay_rate: float = 1.0
+
+
+def plan(tiny: bool, epochs: int | None, seed: int) -> DemoPlan:
+    """The demo's drives and training budget (or the scaled-down ones of --tiny)."""
+    if tiny:
+        common = {"seed": seed, "image_width": 32, "image_height": 32, "lidar_columns": 48}
+        return DemoPlan(DriveSpec(drive="demo-train", duration_s=3.0, **common),
+                        DriveSpec(drive="demo-test", duration_s=2.5, start_m=4.0, **common),
+                        epochs or 1, TINY_CONFIG)
+    common = {"seed": seed, "image_width": 128, "image_height": 128, "lidar_columns": 180}
+    return DemoPlan(DriveSpec(drive="demo-train", duration_s=30.0, **common),
+                    DriveSpec(drive="demo-test", duration_s=20.0, start_m=15.0, **common),
+                    epochs or 4)
+
+
+class DemoError(Exception):
+    """A step failed; the message names the step and the command."""
+
+
+class Runner:
+    """Runs the numbered steps, skipping those whose outputs and parameters are already in place."""
+
+    def __init__(self, out: Path, total: int, force: bool) -> None:
+        self.out = out
+        self.total = total
+        self.force = force
+        self.index = 0
+        self.started = time.monotonic()
+        self.stamps = out / ".demo-steps"
+        self.stamps.mkdir(parents=True, exist_ok=True)
+
+    def step(self, key: str, title: str, outputs: list[Path], params: object, cmd: list[str]) -> bool:
+        """Run one step unless cached; returns True when it ran."""
+        self.index += 1
+        stamp = self.stamps / f"{key}.json"
+        want = json.dumps({"params": params, "cmd": cmd}, sort_keys=True, default=str)
+        head = f"[{self.index}/{self.total}] {title}"
+        if not self.force and stamp.exists() and stamp.read_text() == want and all(p.exists() for p in outputs):
+            print(f"{head}: cached ({', '.join(self._rel(p) for p in outputs)})", flush=True)
+            return False
+        print(f"{head} ... (elapsed {self._elapsed()})", flush=True)
+        stamp.unlink(missing_ok=True)
+        t = time.monotonic()
+        res = subprocess.run(cmd, cwd=ROOT)
+        if res.returncode != 0:
+            raise DemoError(f"step {self.index} ({title}) failed with exit code {res.returncode}: "
+                            f"{' '.join(cmd)}")
+        missing = [str(p) for p in outputs if not p.exists()]
+        if missing:
+            raise DemoError(f"step {self.index} ({title}) did not write {', '.join(missing)}")
+        stamp.write_text(want)
+        print(f"{head}: done in {time.monotonic() - t:.0f} s", flush=True)
+        return True
+
+    def _elapsed(self) -> str:
+        s = int(time.monotonic() - self.started)
+        return f"{s // 60}m{s % 60:02d}s"
+
+    def _rel(self, p: Path) -> str:
+        try:
+            return str(p.relative_to(self.out))
+        except ValueError:
+            return str(p)
+
+
+def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int = 1, force: bool = False,
+             workers: int = 2) -> dict[str, Path]:
+    """Run (or resume) the whole demo under `out`; returns the paths it printed."""
+    p = plan(tiny, epochs, seed)
+    out = out.resolve()
+    data = out / "data"
+    unloc = str(Path(sys.executable).with_name("unloc"))
+    py = sys.executable
+    r = Runner(out, 8, force)
+    mcap = {}
+    for role, spec in (("train", p.train), ("test", p.test)):
+        seq = data / spec.sequence_name()
+        cmd = [py, str(ROOT / "tools" / "synth" / "generate.py"), "--out", str(data), "--seed", str(spec.seed),
+               "--drive", spec.drive, "--duration", str(spec.duration_s), "--route", spec.route,
+               "--start-m", str(spec.start_m), "--image-size", f"{spec.image_width}x{spec.image_height}",
+               "--lidar-columns", str(spec.lidar_columns), "--workers", str(workers), "--force"]
+        r.step(f"generate-{role}", f"generate the {role} drive ({spec.duration_s:g} s) -> {seq.name}",
+               [seq], None, cmd)
+        mcap[role] = out / f"{role}.mcap"
+        r.step(f"convert-{role}", f"convert the {role} drive to MCAP", [mcap[role]], spec.sequence_name(),
+               [unloc, "convert", "oxford", str(seq), "-o", str(mcap[role]), "--force"])
+    model = out / "model.pt"
+    train_cmd = [unloc, "train", str(mcap["train"]), "-o", str(model), "--preset", "small",
+                 "--epochs", str(p.epochs), "--cache-dir", str(out / "cache")]
+    if p.config:
+        config = out / "model_config.json"
+        config.write_text(json.dumps(p.config, indent=1) + "\n")
+        train_cmd += ["--config", str(config)]
+    r.step("train", f"train the small preset for {p.epochs} epoch(s) on the train drive", [model],
+           p.config, train_cmd)
+    live = out / "live.mcap"
+    summary = out / "live_summary.json"
+    r.step("pipeline", "run the live pipeline (replay -> Zenoh -> worker -> recorder) on the test drive",
+           [live, summary], model.stat().st_mtime_ns,
+           [unloc, "pipeline", str(mcap["test"]), "--model", str(model), "-o", str(live), "--rate",
+            str(p.replay_rate), "--summary-json", str(summary)])
+    live_report = out / "live_report"
+    r.step("score-live", "score the live poses against the ground truth", [live_report / "report.md"],
+           live.stat().st_mtime_ns,
+           [unloc, "score", str(live), "--truth", str(mcap["test"]), "--report", str(live_report)])
+    scored = out / "scored.mcap"
+    report = out / "report"
+    r.step("score", "score every sensor and the paper's combinations on the test drive",
+           [scored, report / "report.md"], model.stat().st_mtime_ns,
+           [unloc, "score", str(mcap["test"]), "--model", str(model), "-o", str(scored), "--report",
+            str(report), "--ablation"])
+    return {"train": mcap["train"], "test": mcap["test"], "live": live, "scored": scored, "report": report,
+            "live_report": live_report}
+
+
+def _table(report_md: Path) -> str:
+    """The error table(s) of a report.md (its Markdown table lines)."""
+    lines = [ln for ln in report_md.read_text().splitlines() if ln.startswith("|")]
+    return "\n".join(lines) if lines else report_md.read_text()
+
+
+def print_summary(paths: dict[str, Path], elapsed_s: float) -> None:
+    """The closing table and the paths to look at."""
+    print()
+    print("Per-sensor and fused localization error on the held-out test drive (batch scoring):")
+    print(_table(paths["report"] / "report.md"))
+    print()
+    print("Live pipeline (Zenoh replay -> worker -> recorder), scored against the ground truth:")
+    print(_table(paths["live_report"] / "report.md"))
+    print()
+    print("MCAP files (open them in Foxglove or Lichtblick):")
+    for key in ("train", "test", "live", "scored"):
+        print(f"  {key:7s} {paths[key]}")
+    plots = sorted(paths["report"].glob("*.png")) + sorted(paths["live_report"].glob("*.png"))
+    print("Plots:")
+    for plot in plots:
+        print(f"  {plot}")
+    print(f"Reports: {paths['report'] / 'report.md'}, {paths['live_report'] / 'report.md'}")
+    print(f"demo finished in {elapsed_s:.0f} s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line of `make demo`."""
+    ap = argparse.ArgumentParser(prog="demo.py", description=__doc__, epilog=EXAMPLES,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("demo_out"), help="work folder (default demo_out)")
+    ap.add_argument("--tiny", action="store_true", help="tiny drives and model: a smoke run of every step")
+    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default 4; --tiny 1)")
+    ap.add_argument("--seed", type=int, default=1, help="town seed (default 1)")
+    ap.add_argument("--workers", type=int, default=2, help="generator processes (default 2)")
+    ap.add_argument("--force", action="store_true", help="redo every step, ignoring the cache")
+    ap.add_argument("--clean", action="store_true", help="delete --out first")
+    args = ap.parse_args(argv)
+    if args.clean and args.out.exists():
+        shutil.rmtree(args.out)
+    started = time.monotonic()
+    try:
+        paths = run_demo(args.out, tiny=args.tiny, epochs=args.epochs, seed=args.seed, force=args.force,
+                         workers=1 if args.tiny else args.workers)
+    except DemoError as exc:
+        print(f"demo.py: error: {exc}", file=sys.stderr)
+        return 2
+    print_summary(paths, time.monotonic() - started)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,131 @@
+"""Navtech CTS350-X-like polar scans: 2D ray casting per azimuth, multiple returns, speckle and blur.
+
+400 azimuths per scan (encoder 13 + 14k, angle from +x towards +y), 3768 bins of 0.0432 m (bin j at
+(j + 0.5)·0.0432 m), each azimuth cast from the sensor pose at its own (irregular) timestamp. The
+beam is treated as a vertical fan: every object whose footprint the horizontal ray crosses returns
+power, scaled by how much of the beam it fills and by what the objects in front let through.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tools.synth.rig import sensor_poses
+from tools.synth.route import Trajectory
+from tools.synth.town import Town
+
+AZIMUTHS = 400
+BINS = 3768
+BIN_M = 0.0432
+ENCODER_SIZE = 5600
+MAX_RANGE_M = BINS * BIN_M
+SCAN_PERIOD_US = 252_800
+# Per kind (building, car, barrier, pole, trunk, crown): return strength and the share passed on.
+_RCS = np.array([1.0, 0.55, 0.35, 0.6, 0.45, 0.3])
+_PASS = np.array([0.12, 0.45, 0.6, 0.9, 0.8, 0.6])
+# The near-range artefact of the real scans (mean of the first 50 bins, every 5th bin).
+_NEAR = np.array([31.0, 33.0, 40.0, 47.0, 44.0, 44.0, 36.0, 23.0, 20.0, 21.0])
+
+
+def encoder_values() -> np.ndarray:
+    """Encoder ticks of the 400 rows: 13, 27, ..., 5599, as in the real scans."""
+    step = ENCODER_SIZE // AZIMUTHS
+    return (step - 1 + step * np.arange(AZIMUTHS)).astype(np.uint16)
+
+
+def azimuth_times(start_us: int, rng: np.random.Generator) -> np.ndarray:
+    """Irregular per-azimuth stamps like the real host stamping: bursts ~0.1 ms apart with occasional
+    ~7.8 ms gaps, averaging ~630 µs, so one scan spans ~251.6 ms."""
+    gaps = np.where(rng.random(AZIMUTHS - 1) < 0.06, rng.uniform(7000, 8400, AZIMUTHS - 1),
+                    rng.uniform(8, 260, AZIMUTHS - 1))
+    gaps *= rng.uniform(251_000, 252_200) / gaps.sum()
+    return start_us + np.concatenate([[0], np.cumsum(np.maximum(1, np.round(gaps)))]).astype(np.int64)
+
+
+def _entries_2d(town: Town, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Entry distance of every 2D ray into every object footprint (inf: none), with |cos| of incidence
+    and the object ids: shapes (R, M), (R, M), (M,)."""
+    reach = MAX_RANGE_M + 5
+    centre = o.mean(axis=0)
+    nearest = np.clip(centre, town.box_lo[:, :2], town.box_hi[:, :2])
+    boxes = np.nonzero(np.linalg.norm(nearest - centre, axis=1) <= reach)[0]
+    cyls = np.nonzero(np.linalg.norm(town.cyl_xy - centre, axis=1) <= reach)[0]
+    inv = 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)
+    lo = town.box_lo[boxes, :2][None]
+    hi = town.box_hi[boxes, :2][None]
+    t1 = (lo - o[:, None]) * inv[:, None]
+    t2 = (hi - o[:, None]) * inv[:, None]
+    tmin, tmax = np.minimum(t1, t2), np.maximum(t1, t2)
+    tn, tf = tmin.max(axis=2), tmax.min(axis=2)
+    axis = tmin.argmax(axis=2)
+    tb = np.where((tn <= tf) & (tn > 0), tn, np.inf)
+    cos_b = np.abs(np.where(axis == 0, d[:, 0:1], d[:, 1:2]))
+    f = o[:, None] - town.cyl_xy[cyls][None]
+    b = 2 * (f * d[:, None]).sum(axis=2)
+    c = (f ** 2).sum(axis=2) - town.cyl_radius[cyls][None] ** 2
+    disc = b * b - 4 * c
+    tc = (-b - np.sqrt(np.maximum(disc, 0))) / 2
+    tc = np.where((disc >= 0) & (tc > 0), tc, np.inf)
+    # At the entry point n·d = (f·d + t)/r = −√disc / (2r).
+    cos_c = np.clip(np.sqrt(np.maximum(disc, 0)) / np.maximum(2 * town.cyl_radius[cyls][None], 1e-9), 0, 1)
+    ids = np.concatenate([boxes, town.n_boxes + cyls])
+    return np.concatenate([tb, tc], axis=1), np.concatenate([cos_b, cos_c], axis=1), ids
+
+
+def _correlated_exponential(rng: np.random.Generator, cell: int = 4) -> np.ndarray:
+    """(400, 3768) float32 unit-mean noise, correlated over `cell` bins along range as the real range
+    cells are wider than the 0.0432 m bins."""
+    coarse = rng.standard_exponential((AZIMUTHS, BINS // cell + 2), dtype=np.float32)
+    pos = np.arange(BINS, dtype=np.float32) / cell
+    i0 = pos.astype(np.int64)
+    w = pos - i0
+    return coarse[:, i0] * (1 - w) + coarse[:, i0 + 1] * w
+
+
+def scan(town: Town, traj: Trajectory, stamps_us: np.ndarray, t0_us: int,
+         rng: np.random.Generator) -> np.ndarray:
+    """The (400, 3768) uint8 FFT power of one scan whose azimuths carry the given stamps."""
+    t_s = (stamps_us - t0_us) / 1e6
+    rot, pos = sensor_poses(traj, "radar", t_s)
+    alpha = 2 * np.pi * encoder_values().astype(np.float64) / ENCODER_SIZE
+    sub = np.array([-0.0039, 0.0039])                       # two rays across the 0.9° beam
+    a = (alpha[:, None] + sub[None]).reshape(-1)
+    rows = np.repeat(np.arange(AZIMUTHS), len(sub))
+    d_s = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
+    d_w = np.einsum("nij,nj->ni", rot[rows], d_s)[:, :2]
+    d_w /= np.linalg.norm(d_w, axis=1, keepdims=True)
+    o = pos[rows, :2]
+    t, cos_inc, ids = _entries_2d(town, o, d_w)
+    kinds = town.kinds()[ids]
+    fill = np.clip(town.heights()[ids] / 2.2, 0.25, 1.0)
+    order = np.argsort(t, axis=1)
+    ts = np.take_along_axis(t, order, axis=1)
+    k_sorted = kinds[order]
+    passed = np.cumprod(np.where(np.isfinite(ts), _PASS[k_sorted], 1.0), axis=1)
+    before = np.concatenate([np.ones((len(ts), 1)), passed[:, :-1]], axis=1)
+    amp = _RCS[k_sorted] * fill[order] * (0.25 + 0.75 * np.take_along_axis(cos_inc, order, 1)) * before
+    ok = np.isfinite(ts) & (ts < MAX_RANGE_M) & (amp > 1e-3)
+    r_idx = np.broadcast_to(rows[:, None], ts.shape)[ok]
+    b_idx = np.floor(ts[ok] / BIN_M - 0.5).astype(np.int64)
+    amp = amp[ok] / len(sub)
+    # Each return spreads over range: a short Gaussian blur and a tail from the rough surface.
+    offs = np.arange(-6, 40)
+    kernel = np.exp(-0.5 * (offs / 1.6) ** 2) + 0.35 * np.where(offs > 0, np.exp(-offs / 9.0), 0.0)
+    width = BINS + 64
+    flat = (r_idx * width + 8 + b_idx)[:, None] + offs[None]
+    power = np.bincount(flat.reshape(-1), weights=(amp[:, None] * kernel[None]).reshape(-1),
+                        minlength=AZIMUTHS * width).reshape(AZIMUTHS, width)[:, 8:8 + BINS].astype(np.float32)
+    # A little ground clutter near the car.
+    n_clutter = int(rng.binomial(AZIMUTHS * BINS, 0.0015))
+    cr, cb = rng.integers(0, AZIMUTHS, n_clutter), rng.integers(0, BINS, n_clutter)
+    power[cr, cb] += rng.uniform(0, 0.25, n_clutter) * np.exp(-cb * BIN_M / 40.0)
+    power = 0.25 * np.roll(power, 1, axis=0) + 0.5 * power + 0.25 * np.roll(power, -1, axis=0)
+    rng_m = ((np.arange(BINS) + 0.5) * BIN_M).astype(np.float32)
+    gain = 60.0 * (25.0 / np.maximum(rng_m, 12.0)) ** 0.8
+    speckle = _correlated_exponential(rng)
+    floor = _correlated_exponential(rng)
+    signal = 48.0 * np.log10(1.0 + power * gain * (0.4 + 0.6 * speckle))
+    value = signal + floor * (9.0 * (1.15 - 0.35 * rng_m / MAX_RANGE_M))
+    near = np.interp(np.arange(50), np.arange(0, 50, 5), _NEAR)
+    value[:, :50] = np.maximum(value[:, :50], near + rng.normal(0, 3, (AZIMUTHS, 50)))
+    return np.clip(np.round(value), 0, 136).astype(np.uint8)

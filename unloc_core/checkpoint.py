@@ -1,0 +1,115 @@
+"""Checkpoints: format version, model config, weights, pose normaliser, sensor list and free metadata."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from unloc_core.config import ModelConfig
+from unloc_core.model import UnLoc
+from unloc_core.normalize import PoseNormalizer
+from unloc_core.sensors import resolve_sensors
+
+FORMAT = "unloc-checkpoint"
+FORMAT_VERSION = 1
+
+
+def weights_id(state_dict: dict[str, torch.Tensor]) -> str:
+    """'sha256:' + 16 hex digits of the weights (names, shapes, bytes in name order)."""
+    h = hashlib.sha256()
+    for name in sorted(state_dict):
+        t = state_dict[name].detach().cpu().contiguous()
+        h.update(name.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(str(t.dtype).encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return "sha256:" + h.hexdigest()[:16]
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint; build_model() gives the network with its weights."""
+
+    config: ModelConfig
+    state_dict: dict[str, torch.Tensor]
+    normalizer: PoseNormalizer
+    sensors: tuple[str, ...]
+    meta: dict[str, Any] = field(default_factory=dict)
+    version: int = FORMAT_VERSION
+    path: str = ""
+
+    @property
+    def model_id(self) -> str:
+        """Content id of the weights, for PoseEstimate.model_id."""
+        return weights_id(self.state_dict)
+
+    def build_model(self) -> UnLoc:
+        """UnLoc(config) with the stored weights; ValueError when they do not fit the config."""
+        model = UnLoc(self.config)
+        try:
+            model.load_state_dict(self.state_dict, strict=True)
+        except RuntimeError as exc:
+            first = str(exc).strip().splitlines()
+            detail = " ".join(line.strip() for line in first[:2])
+            where = self.path or "checkpoint"
+            raise ValueError(f"{where}: weights do not match its config: {detail[:300]}") from None
+        return model
+
+
+def save_checkpoint(path: str | Path, model: UnLoc, normalizer: PoseNormalizer,
+                    sensors: list[str] | tuple[str, ...], meta: dict[str, Any] | None = None) -> str:
+    """Write the checkpoint atomically (temporary file then rename); returns its model_id."""
+    p = Path(path)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    obj = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "config": model.cfg.to_dict(),
+        "state_dict": state,
+        "normalizer": normalizer.to_dict(),
+        "sensors": list(resolve_sensors(list(sensors))),
+        "meta": dict(meta or {}),
+    }
+    tmp = p.with_name(p.name + ".partial")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, p)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return weights_id(state)
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """Read and check a checkpoint; ValueError naming the file and what is wrong."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such checkpoint file")
+    try:
+        obj = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{p}: not a readable torch checkpoint ({type(exc).__name__})") from None
+    if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+        raise ValueError(f"{p}: not an unloc checkpoint (no format {FORMAT!r})")
+    version = obj.get("version")
+    if version != FORMAT_VERSION:
+        raise ValueError(f"{p}: checkpoint format version {version}, this unloc reads {FORMAT_VERSION}")
+    for key in ("config", "state_dict", "normalizer", "sensors"):
+        if key not in obj:
+            raise ValueError(f"{p}: checkpoint lacks {key!r}")
+    try:
+        cfg = ModelConfig.from_dict(obj["config"])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{p}: bad model config: {exc}") from None
+    try:
+        sensors = resolve_sensors(list(obj["sensors"]))
+        normalizer = PoseNormalizer.from_dict(obj["normalizer"])
+    except ValueError as exc:
+        raise ValueError(f"{p}: {exc}") from None
+    meta = dict(obj.get("meta") or {})
+    return Checkpoint(cfg, obj["state_dict"], normalizer, sensors, meta, version, str(p))

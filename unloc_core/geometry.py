@@ -1,0 +1,200 @@
+"""SE(3) poses, quaternions (x, y, z, w), log-quaternions, interpolation and pose errors.
+
+Conventions: quaternions are (x, y, z, w) at every public function (Foxglove's and scipy's order);
+Euler angles are Oxford's (roll, pitch, yaw) with R = Rz(yaw)·Ry(pitch)·Rx(roll); a pose is either a
+4×4 matrix T (p_parent = T·p_child) or a (position (3,), quaternion (4,)) pair. Every function accepts
+a single value or a leading batch dimension.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+_EPS = 1e-12
+
+
+def _as2d(a: np.ndarray, width: int, name: str) -> tuple[np.ndarray, bool]:
+    """Return (array as (N, width) float64, whether the input was a single row)."""
+    arr = np.asarray(a, dtype=np.float64)
+    single = arr.ndim == 1
+    arr = np.atleast_2d(arr)
+    if arr.shape[-1] != width or arr.ndim != 2:
+        raise ValueError(f"{name}: expected shape ({width},) or (N, {width}), got {np.shape(a)}")
+    return arr, single
+
+
+def _out(arr: np.ndarray, single: bool) -> np.ndarray:
+    return arr[0] if single else arr
+
+
+def euler_to_quat(rpy: np.ndarray) -> np.ndarray:
+    """Oxford (roll, pitch, yaw) in rad, R = Rz·Ry·Rx, to a unit quaternion (x, y, z, w)."""
+    arr, single = _as2d(rpy, 3, "rpy")
+    return _out(Rotation.from_euler("xyz", arr).as_quat(), single)
+
+
+def quat_to_euler(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) to Oxford (roll, pitch, yaw) in rad."""
+    arr, single = _as2d(quat_xyzw, 4, "quaternion")
+    return _out(Rotation.from_quat(arr).as_euler("xyz"), single)
+
+
+def se3_from_xyzrpy(xyzrpy: np.ndarray) -> np.ndarray:
+    """(x, y, z, roll, pitch, yaw) → 4×4 SE(3) matrix, as the Oxford SDK's build_se3_transform."""
+    arr, single = _as2d(xyzrpy, 6, "xyzrpy")
+    out = np.tile(np.eye(4), (arr.shape[0], 1, 1))
+    out[:, :3, :3] = Rotation.from_euler("xyz", arr[:, 3:]).as_matrix()
+    out[:, :3, 3] = arr[:, :3]
+    return out[0] if single else out
+
+
+def xyzrpy_from_se3(T: np.ndarray) -> np.ndarray:
+    """4×4 SE(3) matrix → (x, y, z, roll, pitch, yaw)."""
+    mats = np.asarray(T, dtype=np.float64)
+    single = mats.ndim == 2
+    mats = mats.reshape(-1, 4, 4)
+    rpy = Rotation.from_matrix(mats[:, :3, :3]).as_euler("xyz")
+    out = np.concatenate([mats[:, :3, 3], rpy], axis=1)
+    return _out(out, single)
+
+
+def pose_to_matrix(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
+    """(position, quaternion x y z w) → 4×4 SE(3) matrix (batched if the inputs are)."""
+    pos, single = _as2d(position, 3, "position")
+    q, _ = _as2d(quat_xyzw, 4, "quaternion")
+    if q.shape[0] != pos.shape[0]:
+        raise ValueError(f"position/quaternion batch sizes differ: {pos.shape[0]} vs {q.shape[0]}")
+    out = np.tile(np.eye(4), (pos.shape[0], 1, 1))
+    out[:, :3, :3] = Rotation.from_quat(q).as_matrix()
+    out[:, :3, 3] = pos
+    return out[0] if single else out
+
+
+def matrix_to_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """4×4 SE(3) matrix → (position (3,), quaternion (x, y, z, w) with w ≥ 0)."""
+    mats = np.asarray(T, dtype=np.float64)
+    single = mats.ndim == 2
+    mats = mats.reshape(-1, 4, 4)
+    q = canonical_quat(Rotation.from_matrix(mats[:, :3, :3]).as_quat())
+    return _out(mats[:, :3, 3].copy(), single), _out(q, single)
+
+
+def invert_se3(T: np.ndarray) -> np.ndarray:
+    """Inverse of an SE(3) matrix (or a batch), using Rᵀ rather than a general inverse."""
+    mats = np.asarray(T, dtype=np.float64)
+    R = mats[..., :3, :3]
+    t = mats[..., :3, 3]
+    out = np.zeros_like(mats)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def relative_pose(T_w_a: np.ndarray, T_w_b: np.ndarray) -> np.ndarray:
+    """T_a_b = inv(T_w_a)·T_w_b: the pose of b in the frame of a."""
+    return invert_se3(T_w_a) @ np.asarray(T_w_b, dtype=np.float64)
+
+
+def canonical_quat(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Normalise quaternions and flip them into the w ≥ 0 hemisphere (q and -q are one rotation)."""
+    q, single = _as2d(quat_xyzw, 4, "quaternion")
+    norm = np.linalg.norm(q, axis=1, keepdims=True)
+    if np.any(norm < _EPS) or not np.all(np.isfinite(q)):
+        raise ValueError("quaternion with zero norm or non-finite values")
+    q = q / norm
+    q = np.where(q[:, 3:4] < 0, -q, q)
+    return _out(q, single)
+
+
+def quat_to_logq(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Log-quaternion (MapNet): log q = v/‖v‖ · arccos(w) of the w ≥ 0 unit quaternion; 3 values."""
+    q, single = _as2d(canonical_quat(quat_xyzw), 4, "quaternion")
+    v = q[:, :3]
+    w = np.clip(q[:, 3], -1.0, 1.0)
+    vn = np.linalg.norm(v, axis=1)
+    angle = np.arccos(w)
+    # angle / sin(angle) → 1 as the rotation vanishes; ‖v‖ = sin(angle) for a unit quaternion.
+    scale = np.where(vn > 1e-9, angle / np.maximum(vn, _EPS), 1.0)
+    return _out(v * scale[:, None], single)
+
+
+def logq_to_quat(logq: np.ndarray) -> np.ndarray:
+    """Inverse of quat_to_logq: exp(u) = (sin‖u‖ · u/‖u‖, cos‖u‖) as (x, y, z, w)."""
+    u, single = _as2d(logq, 3, "log-quaternion")
+    n = np.linalg.norm(u, axis=1)
+    sinc = np.where(n > 1e-9, np.sin(n) / np.maximum(n, _EPS), 1.0 - n * n / 6.0)
+    q = np.concatenate([u * sinc[:, None], np.cos(n)[:, None]], axis=1)
+    return _out(q / np.linalg.norm(q, axis=1, keepdims=True), single)
+
+
+def interpolate_poses(
+    times: np.ndarray, positions: np.ndarray, quats_xyzw: np.ndarray, query_times: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses at query_times: linear position, slerp rotation, true (float) division of the time.
+
+    times must be strictly increasing; queries outside [times[0], times[-1]] raise ValueError.
+    Times may be int nanoseconds; they are offset before conversion to float so that no
+    precision is lost at 1e18.
+    """
+    t = np.asarray(times)
+    tq = np.asarray(query_times)
+    single = tq.ndim == 0
+    tq = np.atleast_1d(tq)
+    pos, _ = _as2d(positions, 3, "positions")
+    q, _ = _as2d(quats_xyzw, 4, "quaternions")
+    if t.ndim != 1 or len(t) != len(pos) or len(t) != len(q):
+        raise ValueError(f"times, positions, quaternions lengths differ: {len(t)}, {len(pos)}, {len(q)}")
+    if len(t) < 2:
+        raise ValueError("need at least two poses to interpolate")
+    origin = t[0]
+    tf = (t - origin).astype(np.float64)
+    tqf = (tq - origin).astype(np.float64)
+    if np.any(np.diff(tf) <= 0):
+        bad = int(np.argmax(np.diff(tf) <= 0)) + 1
+        raise ValueError(f"pose times not strictly increasing at index {bad}")
+    if tqf.min() < 0 or tqf.max() > tf[-1]:
+        raise ValueError(
+            f"query time outside the pose range [{t[0]}, {t[-1]}]: {tq.min()}..{tq.max()}"
+        )
+    out_pos = np.stack([np.interp(tqf, tf, pos[:, k]) for k in range(3)], axis=1)
+    out_q = canonical_quat(Slerp(tf, Rotation.from_quat(q))(tqf).as_quat())
+    out_q = np.atleast_2d(out_q)
+    if single:
+        return out_pos[0], out_q[0]
+    return out_pos, out_q
+
+
+def translation_error(p: np.ndarray, p_true: np.ndarray) -> np.ndarray:
+    """Euclidean distance in metres between positions (batched)."""
+    return np.linalg.norm(np.asarray(p, np.float64) - np.asarray(p_true, np.float64), axis=-1)
+
+
+def rotation_error_deg(q: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    """Rotation error in degrees: 2·acos|⟨q, q'⟩| of the normalised quaternions (batched)."""
+    a = np.asarray(q, np.float64)
+    b = np.asarray(q_true, np.float64)
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    dot = np.clip(np.abs(np.sum(a * b, axis=-1)), 0.0, 1.0)
+    return np.degrees(2.0 * np.arccos(dot))
+
+
+def quat_mean(quats_xyzw: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Mean rotation of several quaternions: align them to the first one's hemisphere, average, normalise."""
+    q, _ = _as2d(quats_xyzw, 4, "quaternions")
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    signs = np.where(q @ q[0] < 0, -1.0, 1.0)
+    q = q * signs[:, None]
+    w = np.ones(len(q)) if weights is None else np.asarray(weights, np.float64)
+    mean = (q * w[:, None]).sum(axis=0)
+    return canonical_quat(mean)
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4×4 SE(3) matrix to (N, 3) points: p' = R·p + t."""
+    T = np.asarray(T, np.float64)
+    pts = np.asarray(points, np.float64)
+    return pts @ T[:3, :3].T + T[:3, 3]

@@ -1,0 +1,163 @@
+"""Localizer: a checkpoint's network behind predict(frames) → fused and per-sensor poses."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from unloc_core.checkpoint import Checkpoint, load_checkpoint
+from unloc_core.frames import Frame
+from unloc_core.geometry import logq_to_quat, quat_mean
+from unloc_core.model import UnLoc
+from unloc_core.normalize import PoseNormalizer
+from unloc_core.preprocess import Preprocessor, SensorInput
+from unloc_core.sensors import resolve_sensor, short_name
+
+
+@dataclass(frozen=True)
+class PosePrediction:
+    """A pose (T_world_vehicle), the time it is for and the frames it came from (sensor → frame time)."""
+
+    position: np.ndarray
+    orientation_xyzw: np.ndarray
+    timestamp_ns: int
+    sensors: dict[str, int]
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The fused pose of the selected sensors and one pose per sensor."""
+
+    fused: PosePrediction
+    per_sensor: dict[str, PosePrediction]
+    combination: str
+    model_id: str
+    latency_ms: float = 0.0
+    extra: dict[str, object] = field(default_factory=dict)
+
+
+def combination_name(sensors: Sequence[str]) -> str:
+    """'L1+C1+R': the paper's short names joined in the given order."""
+    return "+".join(short_name(s) for s in sensors)
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """'auto' → cuda when available, else cpu."""
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+class Localizer:
+    """Pose estimates from any non-empty subset of sensor frames."""
+
+    def __init__(self, model: UnLoc, normalizer: PoseNormalizer, sensors: Sequence[str], model_id: str,
+                 device: str | torch.device = "auto") -> None:
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.cfg = model.cfg
+        self.normalizer = normalizer
+        self.sensors = tuple(sensors)
+        self.model_id = model_id
+        self.preprocessor = Preprocessor(self.cfg)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "auto") -> Localizer:
+        """Load a checkpoint file; ValueError naming the file when it does not fit."""
+        ckpt: Checkpoint = load_checkpoint(path)
+        return cls(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
+
+    def load_resnet_weights(self, path: str | Path) -> int:
+        """Load torchvision-named resnet152 weights into the image streams' ResNet prefix."""
+        n = self.model.load_resnet_weights(path)
+        self.model.to(self.device)
+        return n
+
+    def _select(self, frames: Mapping[str, Frame], sensors: Sequence[str] | str | None) -> list[str]:
+        names = {resolve_sensor(k): k for k in frames}
+        if sensors is None:
+            chosen = list(names)
+        else:
+            items = sensors.split(",") if isinstance(sensors, str) else list(sensors)
+            chosen = []
+            for s in items:
+                r = resolve_sensor(s)
+                if r not in names:
+                    raise ValueError(f"{r}: selected but no frame was given for it")
+                if r not in chosen:
+                    chosen.append(r)
+        if not chosen:
+            raise ValueError("empty sensor set: give at least one sensor frame")
+        return chosen
+
+    def prepare(self, frames: Mapping[str, Frame], sensors: Sequence[str] | str | None = None
+                ) -> dict[str, SensorInput]:
+        """Preprocess the selected frames (CPU work; can run apart from the network)."""
+        keys = {resolve_sensor(k): k for k in frames}
+        return {s: self.preprocessor.prepare(s, frames[keys[s]]) for s in self._select(frames, sensors)}
+
+    def predict(self, frames: Mapping[str, Frame], sensors: Sequence[str] | str | None = None,
+                pace: str | None = None) -> Prediction:
+        """Poses from one set of frames; `sensors` picks a subset, `pace` times the fused pose."""
+        return self.predict_batch([frames], sensors, pace)[0]
+
+    def predict_batch(self, frame_sets: Sequence[Mapping[str, Frame]],
+                      sensors: Sequence[str] | str | None = None,
+                      pace: str | None = None) -> list[Prediction]:
+        """Many frame sets at once; same-sensor inputs go through the network as one batch."""
+        import time
+
+        if not frame_sets:
+            return []
+        start = time.perf_counter()
+        prepared = [self.prepare(fs, sensors) for fs in frame_sets]
+        return self.predict_prepared(prepared, pace=pace, _start=start)
+
+    def predict_prepared(self, prepared: Sequence[Mapping[str, SensorInput]], pace: str | None = None,
+                         _start: float | None = None) -> list[Prediction]:
+        """Predict from already preprocessed inputs (the scorer caches them)."""
+        import time
+
+        start = time.perf_counter() if _start is None else _start
+        pace_name = resolve_sensor(pace) if pace is not None else None
+        groups: dict[str, list[int]] = {}
+        for i, inputs in enumerate(prepared):
+            if not inputs:
+                raise ValueError(f"empty sensor set in frame set {i}")
+            if pace_name is not None and pace_name not in inputs:
+                raise ValueError(f"{pace_name}: pacing sensor has no frame in frame set {i}")
+            for s in inputs:
+                groups.setdefault(s, []).append(i)
+        results: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
+        with torch.inference_mode():
+            for s, idxs in groups.items():
+                batch = self.preprocessor.collate(s, [prepared[i][s] for i in idxs]).to(self.device)
+                t_norm, logq = self.model({s: batch})[s]
+                pos = self.normalizer.denormalize(t_norm.double().cpu().numpy())
+                quat = logq_to_quat(logq.double().cpu().numpy())
+                for row, i in enumerate(idxs):
+                    results[(i, s)] = (pos[row], quat[row])
+        latency = (time.perf_counter() - start) * 1000.0 / len(prepared)
+        out = []
+        for i, inputs in enumerate(prepared):
+            per: dict[str, PosePrediction] = {}
+            for s, inp in inputs.items():
+                p, q = results[(i, s)]
+                per[s] = PosePrediction(p, q, inp.timestamp_ns, {s: inp.timestamp_ns})
+            names = list(inputs)
+            newest = max(inp.timestamp_ns for inp in inputs.values())
+            stamp = inputs[pace_name].timestamp_ns if pace_name else newest
+            fused = PosePrediction(
+                np.mean([per[s].position for s in names], axis=0),
+                quat_mean(np.stack([per[s].orientation_xyzw for s in names])),
+                int(stamp),
+                {s: inputs[s].timestamp_ns for s in names},
+            )
+            out.append(Prediction(fused, per, combination_name(names), self.model_id, latency))
+        return out

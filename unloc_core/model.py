@@ -1,0 +1,63 @@
+"""UnLoc: one network with a LiDAR, a camera and a radar stream, modality encodings and a shared regressor."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from unloc_core.config import ModelConfig
+from unloc_core.image_stream import ImageStream
+from unloc_core.lidar_stream import LidarStream
+from unloc_core.preprocess import SensorBatch
+from unloc_core.regression import RegressionModule
+from unloc_core.resnet import load_resnet_prefix, read_resnet_state_dict
+from unloc_core.sensors import Modality
+
+MODALITY_INDEX = {Modality.LIDAR: 0, Modality.CAMERA: 1, Modality.RADAR: 2}
+
+
+class UnLoc(nn.Module):
+    """forward({sensor: SensorBatch}) → {sensor: (t_norm (B, 3), logq (B, 3))}."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.lidar = LidarStream(cfg)
+        self.camera = ImageStream(cfg, 3, cfg.image_size)
+        self.radar = ImageStream(cfg, 1, cfg.radar_size)
+        # Learnable modality encodings (LiDAR, camera, radar), added to each stream's feature.
+        self.modality_encoding = nn.Parameter(torch.randn(3, cfg.feature_dim) * 0.02)
+        self.regression = RegressionModule(cfg.feature_dim, cfg.shared_fc, cfg.head_fc)
+
+    def features(self, batch: SensorBatch) -> torch.Tensor:
+        """(B, D) feature of one sensor's batch, with its modality encoding added."""
+        if batch.modality is Modality.LIDAR:
+            f = self.lidar(batch.tensors["features"], batch.tensors["coords"], batch.size)
+        elif batch.modality is Modality.CAMERA:
+            f = self.camera(batch.tensors["image"])
+        else:
+            f = self.radar(batch.tensors["image"])
+        return f + self.modality_encoding[MODALITY_INDEX[batch.modality]]
+
+    def forward(self, batches: dict[str, SensorBatch]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """Each sensor's batch through its stream and the shared regressor."""
+        if not batches:
+            raise ValueError("empty sensor set: give at least one sensor's batch")
+        return {sensor: self.regression(self.features(b)) for sensor, b in batches.items()}
+
+    def load_resnet_weights(self, path: str | Path, streams: tuple[str, ...] = ("camera", "radar")) -> int:
+        """Load a torchvision-named resnet152 state_dict into the ResNet prefix of the given streams."""
+        state = read_resnet_state_dict(path)
+        count = 0
+        for name in streams:
+            if name not in ("camera", "radar"):
+                raise ValueError(f"unknown image stream {name!r} (camera, radar)")
+            count += load_resnet_prefix(getattr(self, name).resnet, state, str(path))
+        return count
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)

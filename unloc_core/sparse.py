@@ -1,0 +1,332 @@
+"""Sparse 3D convolution in pure PyTorch: a rulebook from sorted voxel keys and `searchsorted`,
+then gather–matmul–scatter per kernel offset; submanifold and strided, behind a backend interface.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import torch
+from torch import nn
+
+
+def voxel_keys(indices: torch.Tensor, spatial_shape: tuple[int, int, int]) -> torch.Tensor:
+    """Linear int64 key of (b, x, y, z) voxel indices; sorting keys sorts by sample, then x, y, z."""
+    X, Y, Z = spatial_shape
+    return ((indices[:, 0] * X + indices[:, 1]) * Y + indices[:, 2]) * Z + indices[:, 3]
+
+
+def keys_to_indices(keys: torch.Tensor, spatial_shape: tuple[int, int, int]) -> torch.Tensor:
+    """Inverse of voxel_keys: (N,) keys → (N, 4) indices."""
+    X, Y, Z = spatial_shape
+    z = keys % Z
+    rest = keys // Z
+    y = rest % Y
+    rest = rest // Y
+    x = rest % X
+    b = rest // X
+    return torch.stack([b, x, y, z], dim=1)
+
+
+@dataclass
+class Rulebook:
+    """Kernel-offset maps between input and output voxels.
+
+    fwd[q, k] is the input row feeding output q through offset k (or N_in where none does);
+    bwd[p, k] is the output row that input p feeds through offset k (or N_out). The backward pass
+    gathers through `bwd`, so neither direction needs a scatter.
+    """
+
+    fwd: torch.Tensor
+    bwd: torch.Tensor
+    out_indices: torch.Tensor
+    out_keys: torch.Tensor
+    out_shape: tuple[int, int, int]
+
+
+@dataclass
+class SparseTensor:
+    """Active voxels: features (N, C) and indices (N, 4) = (sample, x, y, z), sorted by key."""
+
+    features: torch.Tensor
+    indices: torch.Tensor
+    spatial_shape: tuple[int, int, int]
+    batch_size: int
+    keys: torch.Tensor = field(default=None)  # type: ignore[assignment]
+    cache: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.keys is None:
+            self.keys = voxel_keys(self.indices, self.spatial_shape)
+
+    @classmethod
+    def from_unsorted(
+        cls, features: torch.Tensor, indices: torch.Tensor, spatial_shape: tuple[int, int, int],
+        batch_size: int,
+    ) -> SparseTensor:
+        """Build from unique voxels in any order (sorts them by key)."""
+        keys = voxel_keys(indices, spatial_shape)
+        order = torch.argsort(keys)
+        return cls(features[order], indices[order], tuple(spatial_shape), batch_size, keys[order])
+
+    @classmethod
+    def from_dense(cls, dense: torch.Tensor) -> SparseTensor:
+        """(B, C, X, Y, Z) dense tensor → SparseTensor of its sites where any channel is non-zero."""
+        mask = dense.abs().sum(dim=1) != 0
+        idx = mask.nonzero()
+        feats = dense.permute(0, 2, 3, 4, 1)[mask]
+        shape = (int(dense.shape[2]), int(dense.shape[3]), int(dense.shape[4]))
+        return cls(feats, idx, shape, int(dense.shape[0]))
+
+    def replace_features(self, features: torch.Tensor) -> SparseTensor:
+        """Same voxels (and rulebook cache), new features."""
+        return SparseTensor(features, self.indices, self.spatial_shape, self.batch_size, self.keys,
+                            self.cache)
+
+    def dense(self) -> torch.Tensor:
+        """(B, C, X, Y, Z) dense tensor with zeros at inactive sites."""
+        C = self.features.shape[1]
+        out = self.features.new_zeros((self.batch_size, *self.spatial_shape, C))
+        i = self.indices
+        out[i[:, 0], i[:, 1], i[:, 2], i[:, 3]] = self.features
+        return out.permute(0, 4, 1, 2, 3).contiguous()
+
+
+def _offsets(kernel: tuple[int, int, int], device: torch.device) -> torch.Tensor:
+    """All kernel offsets (K, 3) in conv3d weight order (kx slowest, kz fastest)."""
+    grid = list(itertools.product(*(range(k) for k in kernel)))
+    return torch.tensor(grid, dtype=torch.int64, device=device)
+
+
+def _lookup(sorted_keys: torch.Tensor, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Positions of query keys in sorted_keys and whether each was found."""
+    pos = torch.searchsorted(sorted_keys, query)
+    pos_c = pos.clamp(max=max(len(sorted_keys) - 1, 0))
+    found = (pos < len(sorted_keys)) & (sorted_keys[pos_c] == query)
+    return pos_c, found
+
+
+def _transpose_map(fwd: torch.Tensor, n_in: int) -> torch.Tensor:
+    """bwd[p, k] = q where fwd[q, k] = p (each input meets an offset at most once); n_out where none."""
+    n_out, K = fwd.shape
+    bwd = torch.full((n_in + 1, K), n_out, dtype=torch.int64, device=fwd.device)
+    cols = torch.arange(K, device=fwd.device).expand(n_out, K)
+    rows = torch.arange(n_out, device=fwd.device)[:, None].expand(n_out, K)
+    bwd[fwd.reshape(-1), cols.reshape(-1)] = rows.reshape(-1)
+    return bwd[:n_in].contiguous()
+
+
+def build_rulebook(
+    x: SparseTensor,
+    kernel: tuple[int, int, int],
+    stride: tuple[int, int, int],
+    padding: tuple[int, int, int],
+    subm: bool,
+) -> Rulebook:
+    """Connect input and output voxels for every kernel offset (cross-correlation, as conv3d)."""
+    dev = x.indices.device
+    n_in = len(x.keys)
+    offs = _offsets(kernel, dev)
+    pad = torch.tensor(padding, dtype=torch.int64, device=dev)
+    coords = x.indices[:, 1:]
+    batch = x.indices[:, :1]
+    if subm:
+        # Output sites = input sites; the input of offset o for output p sits at p + o - pad.
+        spatial = torch.tensor(x.spatial_shape, dtype=torch.int64, device=dev)
+        nb = coords[:, None, :] + (offs - pad)[None]  # (N, K, 3)
+        inside = ((nb >= 0) & (nb < spatial)).all(dim=2)
+        nb = torch.minimum(nb.clamp(min=0), spatial - 1)
+        nb_idx = torch.cat([batch[:, None, :].expand(-1, len(offs), 1), nb], dim=2).reshape(-1, 4)
+        pos, found = _lookup(x.keys, voxel_keys(nb_idx, x.spatial_shape))
+        found = found.reshape(n_in, -1) & inside
+        fwd = torch.where(found, pos.reshape(n_in, -1), n_in)
+        return Rulebook(fwd, _transpose_map(fwd, n_in), x.indices, x.keys, x.spatial_shape)
+    st = torch.tensor(stride, dtype=torch.int64, device=dev)
+    out_shape = tuple(
+        (s + 2 * p - k) // t + 1 for s, p, k, t in zip(x.spatial_shape, padding, kernel, stride, strict=True)
+    )
+    out_sp = torch.tensor(out_shape, dtype=torch.int64, device=dev)
+    # The output q that input p feeds through offset o: q = (p + pad - o) / stride when exact.
+    num = coords[:, None, :] + pad - offs[None]  # (N, K, 3)
+    q = torch.div(num, st, rounding_mode="floor")
+    ok = ((num - q * st) == 0).all(dim=2) & ((q >= 0) & (q < out_sp)).all(dim=2)
+    q_idx = torch.cat([batch[:, None, :].expand(-1, len(offs), 1), q], dim=2).reshape(-1, 4)
+    q_keys = voxel_keys(q_idx, out_shape).reshape(n_in, -1)
+    out_keys = torch.unique(q_keys[ok])  # sorted
+    n_out = len(out_keys)
+    bwd = torch.where(ok, torch.searchsorted(out_keys, q_keys), n_out)
+    fwd = _transpose_map(bwd, n_out) if n_out else torch.zeros((0, len(offs)), dtype=torch.int64, device=dev)
+    return Rulebook(fwd, bwd, keys_to_indices(out_keys, out_shape), out_keys, out_shape)
+
+
+def _chunk_rows(n: int, width: int, budget: int = 1 << 22) -> int:
+    """Rows per chunk so that a gathered (rows, width) block stays near `budget` elements."""
+    return max(1, min(n, budget // max(width, 1)))
+
+
+def _gather_matmul(src: torch.Tensor, index: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """out[r] = sum_k src_padded[index[r, k]] @ w[k], in row chunks; src_padded has a zero last row."""
+    K, c_in, c_out = w.shape
+    padded = torch.cat([src, src.new_zeros((1, c_in))])
+    wm = w.reshape(K * c_in, c_out)
+    n = len(index)
+    step = _chunk_rows(n, K * c_in)
+    if step >= n:
+        return padded[index].reshape(n, K * c_in) @ wm
+    out = src.new_empty((n, c_out))
+    for i in range(0, n, step):
+        idx = index[i:i + step]
+        out[i:i + step] = padded[idx].reshape(len(idx), K * c_in) @ wm
+    return out
+
+
+class _RulebookConv(torch.autograd.Function):
+    """y = conv(x) through a rulebook; forward and both gradients are gather + matmul."""
+
+    @staticmethod
+    def forward(ctx, feats: torch.Tensor, w: torch.Tensor, fwd: torch.Tensor,  # type: ignore[override]
+                bwd: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(feats, w, fwd, bwd)
+        return _gather_matmul(feats, fwd, w)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
+        feats, w, fwd, bwd = ctx.saved_tensors
+        grad_out = grad_out.contiguous()
+        grad_x = grad_w = None
+        if ctx.needs_input_grad[0]:
+            grad_x = _gather_matmul(grad_out, bwd, w.transpose(1, 2).contiguous())
+        if ctx.needs_input_grad[1]:
+            K, c_in, c_out = w.shape
+            padded = torch.cat([feats, feats.new_zeros((1, c_in))])
+            n = len(fwd)
+            step = _chunk_rows(n, K * c_in)
+            acc = feats.new_zeros((K * c_in, c_out))
+            for i in range(0, n, step):
+                idx = fwd[i:i + step]
+                acc += padded[idx].reshape(len(idx), K * c_in).T @ grad_out[i:i + step]
+            grad_w = acc.reshape(K, c_in, c_out)
+        return grad_x, grad_w, None, None
+
+
+class SparseConvBackend(Protocol):
+    """What a sparse-convolution backend provides: y = conv(x) at the rulebook's output voxels."""
+
+    name: str
+
+    def conv(
+        self,
+        x: SparseTensor,
+        weight: torch.Tensor,
+        bias: torch.Tensor | None,
+        stride: tuple[int, int, int],
+        padding: tuple[int, int, int],
+        subm: bool,
+    ) -> SparseTensor: ...
+
+
+class TorchRulebookBackend:
+    """The default backend: exact, deterministic, any device; rulebooks cached on the input tensor."""
+
+    name = "torch"
+
+    def conv(
+        self,
+        x: SparseTensor,
+        weight: torch.Tensor,
+        bias: torch.Tensor | None,
+        stride: tuple[int, int, int],
+        padding: tuple[int, int, int],
+        subm: bool,
+    ) -> SparseTensor:
+        """weight is (C_out, C_in, kx, ky, kz) as torch.nn.functional.conv3d's."""
+        kernel = (int(weight.shape[2]), int(weight.shape[3]), int(weight.shape[4]))
+        key = (kernel, stride, padding, subm)
+        rb = x.cache.get(key)
+        if rb is None:
+            with torch.no_grad():
+                rb = build_rulebook(x, kernel, stride, padding, subm)
+            x.cache[key] = rb
+        c_in = int(weight.shape[1])
+        w = weight.permute(2, 3, 4, 1, 0).reshape(-1, c_in, int(weight.shape[0]))
+        out = _RulebookConv.apply(x.features, w, rb.fwd, rb.bwd)
+        if bias is not None:
+            out = out + bias
+        if subm:
+            return x.replace_features(out)
+        return SparseTensor(out, rb.out_indices, rb.out_shape, x.batch_size, rb.out_keys)
+
+
+_BACKENDS: dict[str, SparseConvBackend] = {"torch": TorchRulebookBackend()}
+
+
+def get_backend(name: str) -> SparseConvBackend:
+    """The named backend; ValueError when it is unknown or its package is not installed."""
+    if name in _BACKENDS:
+        return _BACKENDS[name]
+    if name == "spconv":
+        try:
+            import spconv.pytorch  # noqa: F401
+        except ImportError:
+            raise ValueError("sparse backend 'spconv': spconv not installed") from None
+        raise ValueError("sparse backend 'spconv': no adapter registered; call register_backend()")
+    raise ValueError(f"unknown sparse backend {name!r} (known: {', '.join(_BACKENDS)})")
+
+
+def register_backend(backend: SparseConvBackend) -> None:
+    """Make another backend (e.g. an spconv adapter) selectable by its name."""
+    _BACKENDS[backend.name] = backend
+
+
+def spconv_available() -> bool:
+    """Whether the spconv package can be imported."""
+    try:
+        import spconv.pytorch  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _triple(v: int | tuple[int, int, int]) -> tuple[int, int, int]:
+    return (v, v, v) if isinstance(v, int) else (int(v[0]), int(v[1]), int(v[2]))
+
+
+class SparseConv3d(nn.Module):
+    """Sparse 3D convolution; `subm=True` keeps the input voxel set (submanifold, stride 1)."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int | tuple[int, int, int],
+        stride: int | tuple[int, int, int] = 1,
+        padding: int | tuple[int, int, int] | None = None,
+        subm: bool = False,
+        bias: bool = False,
+        backend: str = "torch",
+    ) -> None:
+        super().__init__()
+        self.kernel_size = _triple(kernel_size)
+        self.stride = _triple(stride)
+        self.padding = _triple(padding) if padding is not None else tuple(k // 2 for k in self.kernel_size)
+        self.subm = subm
+        if subm and (self.stride != (1, 1, 1) or any(k % 2 == 0 for k in self.kernel_size)):
+            raise ValueError("submanifold convolution needs stride 1 and odd kernel sizes")
+        if subm:
+            self.padding = tuple(k // 2 for k in self.kernel_size)
+        self.backend_name = backend
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, *self.kernel_size))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        """Apply the convolution at the active voxels."""
+        backend = get_backend(self.backend_name)
+        return backend.conv(x, self.weight, self.bias, self.stride, self.padding, self.subm)
+
+    def extra_repr(self) -> str:
+        kind = "subm" if self.subm else f"stride={self.stride}"
+        return f"{self.weight.shape[1]}, {self.weight.shape[0]}, kernel={self.kernel_size}, {kind}"

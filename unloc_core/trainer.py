@@ -1,0 +1,233 @@
+"""The training loop over prepared samples: Adam, seeded order, the per-sensor loss sum, validation per sensor.
+
+No I/O: the caller passes prepared inputs (from `Preprocessor.prepare`) with their ground truth and
+stores `state_dict()` wherever it likes. The defaults are the paper's (Adam, lr 1e-4, weight decay 5e-4,
+batch 6). Each batch sums `PoseLoss` over every sensor present in it (the paper's six-sensor sum, Eq. 4),
+with one learned pair s_t, s_r shared by all sensors (Eq. 3 has one α and one β).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from unloc_core.geometry import logq_to_quat
+from unloc_core.loss import PoseLoss
+from unloc_core.metrics import pose_errors
+from unloc_core.normalize import PoseNormalizer
+from unloc_core.preprocess import Preprocessor, SensorInput
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Optimiser and loop settings; the defaults are the paper's."""
+
+    batch_size: int = 6
+    lr: float = 1e-4
+    weight_decay: float = 5e-4
+    seed: int = 0
+    grad_clip: float | None = None
+
+
+@dataclass
+class TrainSample:
+    """One common-ground-truth group: prepared inputs per sensor and the shared pose (T_world_vehicle)."""
+
+    inputs: dict[str, SensorInput]
+    position: np.ndarray  # (3,)
+    orientation: np.ndarray  # (4,) x, y, z, w
+
+
+@dataclass
+class EpochResult:
+    """What one epoch did: mean training loss, throughput and the validation errors per sensor."""
+
+    epoch: int
+    loss: float
+    samples: int
+    seconds: float
+    validation: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    @property
+    def samples_per_s(self) -> float:
+        """Training samples per second of this epoch."""
+        return self.samples / self.seconds if self.seconds > 0 else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form for the history kept in the checkpoint."""
+        return {"epoch": self.epoch, "loss": self.loss, "samples": self.samples, "seconds": self.seconds,
+                "validation": self.validation}
+
+
+class _Targets:
+    """Normalised translations and log-quaternions of a sample list as tensors, built once."""
+
+    def __init__(self, samples: Sequence[TrainSample], normalizer: PoseNormalizer) -> None:
+        pos = np.stack([s.position for s in samples]).astype(np.float64)
+        quat = np.stack([s.orientation for s in samples]).astype(np.float64)
+        t, logq = normalizer.targets(pos, quat)
+        self.t = torch.from_numpy(np.ascontiguousarray(t))
+        self.logq = torch.from_numpy(np.ascontiguousarray(logq))
+
+
+class Trainer:
+    """Adam over the model and the loss weights; `train_epoch`, `validate`, `state_dict` for resuming."""
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        preprocessor: Preprocessor,
+        normalizer: PoseNormalizer,
+        sensors: Sequence[str],
+        settings: TrainSettings | None = None,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.model = model
+        self.pre = preprocessor
+        self.normalizer = normalizer
+        self.sensors = list(sensors)
+        self.settings = settings or TrainSettings()
+        self.device = torch.device(device)
+        self.loss_fn = PoseLoss()
+        self.model.to(self.device)
+        self.loss_fn.to(self.device)
+        # The learned loss weights s_t, s_r are not decayed towards zero.
+        groups = [
+            {"params": [p for p in self.model.parameters() if p.requires_grad],
+             "weight_decay": self.settings.weight_decay},
+            {"params": list(self.loss_fn.parameters()), "weight_decay": 0.0},
+        ]
+        self.optimizer = torch.optim.Adam(groups, lr=self.settings.lr)
+        self.epoch = 0
+        self.history: list[EpochResult] = []
+        torch.manual_seed(self.settings.seed)
+        self._targets_cache: tuple[int, _Targets] | None = None
+
+    def _targets(self, samples: Sequence[TrainSample]) -> _Targets:
+        if self._targets_cache is None or self._targets_cache[0] != id(samples):
+            self._targets_cache = (id(samples), _Targets(samples, self.normalizer))
+        return self._targets_cache[1]
+
+    def _order(self, n: int, epoch: int) -> torch.Tensor:
+        # The order depends on (seed, epoch) only, so a resumed run sees the batches an unbroken one would.
+        gen = torch.Generator().manual_seed(self.settings.seed * 1_000_003 + epoch)
+        return torch.randperm(n, generator=gen)
+
+    def _batch_inputs(self, samples: Sequence[TrainSample], rows: Sequence[int]) -> dict[str, tuple[Any, list[int]]]:
+        """{sensor: (SensorBatch on the device, positions in `rows` that have the sensor)}."""
+        out: dict[str, tuple[Any, list[int]]] = {}
+        for sensor in self.sensors:
+            have = [k for k, r in enumerate(rows) if sensor in samples[r].inputs]
+            if have:
+                batch = self.pre.collate(sensor, [samples[rows[k]].inputs[sensor] for k in have])
+                out[sensor] = (batch.to(self.device), have)
+        return out
+
+    def train_epoch(
+        self, samples: Sequence[TrainSample], on_batch: Callable[[int, float], None] | None = None
+    ) -> EpochResult:
+        """One pass over the samples in seeded random order; on_batch(samples_done, loss) after each step."""
+        if not samples:
+            raise ValueError("no training samples")
+        targets = self._targets(samples)
+        self.model.train()
+        order = self._order(len(samples), self.epoch).tolist()
+        bs = self.settings.batch_size
+        total, done = 0.0, 0
+        start = time.monotonic()
+        for b0 in range(0, len(order), bs):
+            rows = order[b0:b0 + bs]
+            batches = self._batch_inputs(samples, rows)
+            if not batches:
+                continue
+            out = self.model({s: b for s, (b, _) in batches.items()})
+            rows_t = torch.as_tensor(rows)
+            loss = torch.zeros((), device=self.device)
+            for sensor, (_, have) in batches.items():
+                t_pred, q_pred = out[sensor]
+                idx = rows_t[have]
+                loss = loss + self.loss_fn(t_pred, q_pred, targets.t[idx].to(self.device),
+                                           targets.logq[idx].to(self.device))
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.settings.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.settings.grad_clip)
+            self.optimizer.step()
+            value = float(loss.detach())
+            if not math.isfinite(value):
+                raise ValueError(f"epoch {self.epoch + 1}: loss became {value} (lower the learning rate)")
+            total += value * len(rows)
+            done += len(rows)
+            if on_batch is not None:
+                on_batch(len(rows), value)
+        self.epoch += 1
+        result = EpochResult(self.epoch, total / max(done, 1), done, time.monotonic() - start)
+        self.history.append(result)
+        return result
+
+    @torch.no_grad()
+    def predict(self, samples: Sequence[TrainSample], sensor: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """Positions (N, 3) and quaternions (N, 4) of one sensor for the samples that have it, and their rows."""
+        self.model.eval()
+        rows = [i for i, s in enumerate(samples) if sensor in s.inputs]
+        pos: list[np.ndarray] = []
+        quat: list[np.ndarray] = []
+        bs = max(self.settings.batch_size, 8)
+        for b0 in range(0, len(rows), bs):
+            chunk = rows[b0:b0 + bs]
+            batch = self.pre.collate(sensor, [samples[r].inputs[sensor] for r in chunk]).to(self.device)
+            t_pred, q_pred = self.model({sensor: batch})[sensor]
+            pos.append(self.normalizer.denormalize(t_pred.double().cpu().numpy()))
+            quat.append(logq_to_quat(q_pred.double().cpu().numpy()).reshape(-1, 4))
+        if not rows:
+            return np.zeros((0, 3)), np.zeros((0, 4)), rows
+        return np.concatenate(pos).reshape(-1, 3), np.concatenate(quat), rows
+
+    def validate(self, samples: Sequence[TrainSample]) -> dict[str, dict[str, float]]:
+        """Mean and median translation (m) and rotation (deg) error per sensor on held-out samples."""
+        out: dict[str, dict[str, float]] = {}
+        for sensor in self.sensors:
+            pos, quat, rows = self.predict(samples, sensor)
+            if not rows:
+                continue
+            err = pose_errors(np.stack([samples[r].position for r in rows]),
+                              np.stack([samples[r].orientation for r in rows]), pos, quat)
+            out[sensor] = {
+                "count": float(len(rows)),
+                "t_mean_m": float(np.mean(err.translation_m)),
+                "t_median_m": float(np.median(err.translation_m)),
+                "r_mean_deg": float(np.mean(err.rotation_deg)),
+                "r_median_deg": float(np.median(err.rotation_deg)),
+            }
+        if self.history:
+            self.history[-1].validation = out
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs beyond the model weights: optimiser, loss weights, epoch, RNG."""
+        return {
+            "optimizer": self.optimizer.state_dict(),
+            "loss": self.loss_fn.state_dict(),
+            "epoch": self.epoch,
+            "history": [h.to_dict() for h in self.history],
+            "torch_rng": torch.get_rng_state(),
+            "settings": {"batch_size": self.settings.batch_size, "lr": self.settings.lr,
+                         "weight_decay": self.settings.weight_decay, "seed": self.settings.seed},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a `state_dict()`; the model weights are loaded by the caller."""
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.loss_fn.load_state_dict(state["loss"])
+        self.epoch = int(state["epoch"])
+        self.history = [
+            EpochResult(h["epoch"], h["loss"], h["samples"], h["seconds"], h.get("validation", {}))
+            for h in state.get("history", [])
+        ]
+        torch.set_rng_state(state["torch_rng"])

@@ -1,0 +1,132 @@
+"""Convert a raw dataset folder (Oxford Radar RobotCar, Apollo-SouthBay, KITTI odometry, a PCD folder) into
+one MCAP file with every sensor, the calibration on /tf_static and the common ground truth (a pose per
+sensor frame on /ground_truth/<sensor> and the sample groups on /unloc/samples). Frames are decoded in
+parallel worker processes; the same input gives a byte-identical file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+EXAMPLES = """examples:
+  unloc convert oxford ~/data/2019-01-10-14-36-48-radar-oxford-10k -o drive.mcap
+  unloc convert oxford SEQ -o part.mcap --sensors radar,L1,C1 --start 60 --duration 30 --radar-cartesian
+  unloc convert kitti ~/kitti/dataset/sequences/00 --poses ~/kitti/dataset/poses/00.txt -o kitti00.mcap
+  unloc convert pcd ~/perth/scans --poses poses.txt --pose-format tum -o perth.mcap --skip-bad
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Common options, then each dataset's own group."""
+    from unloc_stream.datasets import registry
+
+    datasets = registry()
+    parser.add_argument("dataset", choices=sorted(datasets), help="layout of the source folder")
+    parser.add_argument(
+        "src", type=Path, help="the dataset folder (an Oxford sequence, an Apollo session, ...)"
+    )
+    parser.add_argument("-o", "--output", type=Path, required=True, help="the MCAP file to write")
+    parser.add_argument("--force", action="store_true", help="replace the output file if it exists")
+    parser.add_argument(
+        "--sensors",
+        default=None,
+        help="comma-separated sensors to convert (names or L1 L2 C1 C2 C3 R); default all",
+    )
+    parser.add_argument(
+        "--start",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="skip the first S seconds (from the first frame of the selected sensors)",
+    )
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="convert only S seconds")
+    parser.add_argument(
+        "--skip-bad",
+        action="store_true",
+        help="skip bad frames or rows (counted in the end summary) instead of stopping",
+    )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=max(1, os.cpu_count() or 1),
+        metavar="N",
+        help="decoder processes (1 decodes in the writing process)",
+    )
+    parser.add_argument(
+        "--compression", choices=("zstd", "lz4", "none"), default="lz4", help="MCAP chunk compression"
+    )
+    parser.add_argument(
+        "--chunk-size",
+        type=int,
+        default=4 * 1024 * 1024,
+        metavar="BYTES",
+        help="MCAP chunk size (chunks close on size only, for byte-identical output)",
+    )
+    parser.add_argument(
+        "--max-gap",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="a sample pairs frames at most S seconds from the anchor frame (0: no limit)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress line and no summary")
+    for cls in datasets.values():
+        cls.add_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Convert args.src with the chosen dataset's converter and print the summary."""
+    from unloc_stream.datasets import get_dataset
+    from unloc_stream.datasets.base import Attachment, ConvertOptions
+    from unloc_stream.datasets.pipeline import convert_listing
+    from unloc_stream.errors import UnlocError
+
+    if args.output.exists() and not args.force:
+        raise UnlocError(f"{args.output}: exists (use --force to replace it)")
+    if args.jobs < 1:
+        raise UnlocError(f"--jobs {args.jobs}: need at least 1")
+    if args.duration is not None and args.duration <= 0:
+        raise UnlocError(f"--duration {args.duration}: must be positive")
+    sensors = None
+    if args.sensors:
+        sensors = tuple(s.strip() for s in args.sensors.split(",") if s.strip())
+    options = ConvertOptions(
+        sensors=sensors,
+        start_s=args.start,
+        duration_s=args.duration,
+        skip_bad=args.skip_bad,
+        extra=vars(args),
+    )
+    dataset = get_dataset(args.dataset)(args.src, options)
+    listing = dataset.list()
+    # Always one attachment: what was converted and how (no wall-clock time, so the bytes stay the same).
+    facts = {
+        "dataset": args.dataset,
+        "source": args.src.resolve().name,
+        "sensors": list(sensors or []),
+        "start_s": args.start,
+        "duration_s": args.duration,
+        "skip_bad": args.skip_bad,
+        "max_gap_s": args.max_gap,
+        "ground_truth": listing.trajectory.source if listing.trajectory else None,
+    }
+    listing.attachments.insert(
+        0, Attachment("unloc/convert.json", json.dumps(facts, sort_keys=True).encode(), "application/json")
+    )
+    summary = convert_listing(
+        listing,
+        args.output,
+        options,
+        jobs=args.jobs,
+        compression=args.compression,
+        chunk_size=args.chunk_size,
+        max_gap_s=args.max_gap,
+        progress=not args.quiet,
+    )
+    if not args.quiet:
+        for line in summary.lines():
+            print(line, file=sys.stderr)
+    return 0

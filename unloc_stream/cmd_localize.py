@@ -1,0 +1,90 @@
+"""Live localization worker: subscribes to every sensor key on Zenoh and localizes with the sensors selected.
+
+It predicts when a new frame of the pacing sensor arrives (--pace, default the fastest selected sensor),
+with the newest fresh frame of every other selected sensor, and publishes a foxglove.PoseInFrame on
+<prefix>/unloc/pose/<name> and an unloc.PoseEstimate on <prefix>/unloc/estimate/<name>, plus its
+unloc.WorkerStatus every second. Queryables: <prefix>/worker/<name>/sensors (get or set the selection)
+and <prefix>/worker/<name>/status. A sensor that dies is left out within a second and taken back when
+it returns; malformed payloads are counted and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+from unloc_stream.errors import UnlocError
+from unloc_stream.zenoh_config import add_zenoh_arguments
+
+EXAMPLES = """examples:
+  unloc localize --model model.pt
+  unloc localize --model model.pt --sensors L1,C1,R --name car1
+  unloc localize --model model.pt --sensors R --pace radar --max-age 0.5
+  unloc localize --model model.pt --mode client --connect tcp/127.0.0.1:7447
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `unloc localize`."""
+    parser.add_argument("--model", required=True, type=Path, metavar="CKPT", help="the UnLoc checkpoint")
+    parser.add_argument("--sensors", default=None,
+                        help="sensors to use: names or short names, comma-separated (default: the model's)")
+    parser.add_argument("--name", default="worker", help="worker name (its topics and queryables)")
+    parser.add_argument("--pace", default=None, help="pacing sensor (default: fastest selected alive)")
+    parser.add_argument("--max-age", type=float, default=None, metavar="S",
+                        help="max age of a sensor's newest frame (default: 5 periods at the sensor's rate, "
+                             "within 0.3-0.8 s)")
+    parser.add_argument("--device", default="cpu", help="torch device of the model")
+    parser.add_argument("--threads", type=int, default=max(1, (os.cpu_count() or 2) // 2),
+                        help="torch CPU threads (few threads keep the latency of one prediction low)")
+    parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final status here")
+    add_zenoh_arguments(parser)
+
+
+def check_name(name: str) -> str:
+    """A worker name is one key chunk: no '/', no wildcards."""
+    if not name or any(ch in name for ch in "/*$?#"):
+        raise UnlocError(f"--name {name!r}: must be one key chunk without / * $ ? #")
+    return name
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until SIGINT/SIGTERM; print the final status."""
+    from unloc_core.sensors import resolve_sensor, resolve_sensors
+    from unloc_stream.live_signals import stop_on_signals, write_summary
+    from unloc_stream.worker import Predictor, Worker, WorkerOptions
+    from unloc_stream.zenoh_config import open_session, options_from_args
+
+    name = check_name(args.name)
+    if not args.model.is_file():
+        raise UnlocError(f"{args.model}: no such checkpoint")
+    try:
+        sensors = resolve_sensors(args.sensors) if args.sensors else None
+        pace = resolve_sensor(args.pace) if args.pace else None
+    except ValueError as exc:
+        raise UnlocError(f"--sensors/--pace: {exc}") from None
+    if args.max_age is not None and args.max_age <= 0:
+        raise UnlocError(f"--max-age {args.max_age}: must be > 0")
+    if args.threads < 1:
+        raise UnlocError(f"--threads {args.threads}: must be >= 1")
+    import torch
+
+    torch.set_num_threads(args.threads)
+    try:
+        predictor = Predictor.from_checkpoint(args.model, device=args.device)
+    except ValueError as exc:
+        raise UnlocError(str(exc)) from None
+    unknown = [s for s in (sensors or ()) if s not in predictor.sensors]
+    if unknown:
+        raise UnlocError(f"--sensors: {args.model} was not trained for {', '.join(unknown)} "
+                         f"(it knows {', '.join(predictor.sensors)})")
+    opts = options_from_args(args)
+    stop = stop_on_signals()
+    with open_session(opts) as session:
+        worker = Worker(session, predictor, WorkerOptions(opts.prefix, name, sensors, pace, args.max_age))
+        final = worker.run(stop)
+    write_summary(args.summary_json, {**final, "transport_ms": worker.transport_summary()})
+    print(json.dumps({"localize": final}))
+    return 0

@@ -1,0 +1,74 @@
+"""Replay + worker + recorder as three processes on one embedded peer network, then a summary.
+
+The recorder listens on a free loopback port, the worker and the replay connect to it (and listen on
+ephemeral loopback ports, so gossip joins them directly). The replay starts once the recorder and the
+worker hold their liveliness tokens; after it ends and a drain, the worker and then the recorder are
+stopped with SIGINT, and the summary (frames, poses, drops, latency) is printed. POSES.mcap holds the
+replayed channels plus the worker's estimates, so `unloc score` can compare them with the ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from unloc_stream.errors import UnlocError
+
+EXAMPLES = """examples:
+  unloc pipeline test.mcap --model model.pt -o poses.mcap
+  unloc pipeline test.mcap --model model.pt -o poses.mcap --sensors L1,R --fast
+  unloc pipeline test.mcap --model model.pt -o poses.mcap --rate 0.5 --summary-json summary.json
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `unloc pipeline`."""
+    parser.add_argument("file", type=Path, metavar="FILE.mcap", help="the MCAP file to replay")
+    parser.add_argument("--model", required=True, type=Path, metavar="CKPT", help="the UnLoc checkpoint")
+    parser.add_argument("-o", "--output", required=True, type=Path, metavar="POSES.mcap",
+                        help="the recording: replayed channels plus the estimates")
+    parser.add_argument("--sensors", default=None, help="sensors the worker uses (default: the model's)")
+    parser.add_argument("--pace", default=None, help="the worker's pacing sensor")
+    parser.add_argument("--max-age", default=None, type=float, metavar="S", help="the worker's --max-age")
+    parser.add_argument("--name", default="worker", help="the worker's name")
+    pace = parser.add_mutually_exclusive_group()
+    pace.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
+    pace.add_argument("--fast", action="store_true", help="replay flat out")
+    parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
+                        help="topics to replay (default: every channel)")
+    parser.add_argument("--drain", type=float, default=2.0, metavar="S",
+                        help="seconds to wait after the replay before stopping worker and recorder")
+    parser.add_argument("--startup-timeout", type=float, default=120.0, metavar="S",
+                        help="how long the worker (model loading) and the recorder may take to come up")
+    parser.add_argument("--prefix", default="unloc/car", help="key prefix of the pipeline's network")
+    parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the summary here")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the three processes; exit 0 only when all three finished cleanly."""
+    import json
+
+    from unloc_stream.live_pipeline import PipelineSpec, run_pipeline, summary_text
+    from unloc_stream.live_signals import write_summary
+    from unloc_stream.recorder import check_output
+    from unloc_stream.zenoh_config import check_prefix
+
+    if not args.file.is_file():
+        raise UnlocError(f"{args.file}: no such file")
+    if not args.model.is_file():
+        raise UnlocError(f"{args.model}: no such checkpoint")
+    check_prefix(args.prefix)
+    out = check_output(args.output)
+    spec = PipelineSpec(file=args.file, model=args.model, output=out, sensors=args.sensors, pace=args.pace,
+                        max_age=args.max_age, name=args.name, rate=args.rate, fast=args.fast,
+                        topics=args.topics, drain_s=args.drain, startup_timeout_s=args.startup_timeout,
+                        prefix=args.prefix.strip("/"))
+    summary = run_pipeline(spec)
+    write_summary(args.summary_json, summary)
+    print(summary_text(summary))
+    print(json.dumps({"pipeline": summary}))
+    failed = [name for name, rc in summary["exit_codes"].items() if rc != 0]
+    if failed:
+        raise UnlocError(f"pipeline: {', '.join(failed)} failed (exit codes {summary['exit_codes']}); "
+                         f"their stderr is above")
+    return 0

@@ -1,0 +1,51 @@
+"""Record what arrives on Zenoh under the prefix to MCAP: payload bytes and times unchanged, with schemas.
+
+The file is written as OUT.mcap.partial and flushed every second, so a crash leaves it readable up to
+its last second; SIGINT or SIGTERM finishes it and renames it to OUT.mcap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from unloc_stream.zenoh_config import add_zenoh_arguments
+
+EXAMPLES = """examples:
+  unloc record poses.mcap
+  unloc record out.mcap --topics /unloc/estimate/worker /unloc/pose/worker /ground_truth/radar
+  unloc record out.mcap --duration 30 --mode client --connect tcp/127.0.0.1:7447
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `unloc record`."""
+    parser.add_argument("out", type=Path, metavar="OUT.mcap", help="the MCAP file to write")
+    parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
+                        help="topics to keep (default: everything under the prefix)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
+    parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
+    add_zenoh_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Record until interrupted (or --duration), then finish the file."""
+    from unloc_stream.live_signals import stop_on_signals, write_summary
+    from unloc_stream.recorder import Recorder, check_output
+    from unloc_stream.zenoh_config import open_session, options_from_args
+
+    out = check_output(args.out)
+    opts = options_from_args(args)
+    stop = stop_on_signals()
+    with open_session(opts) as session:
+        rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,
+                       progress=not args.quiet)
+        stats = rec.run(stop, duration_s=args.duration)
+    summary = stats.as_dict()
+    write_summary(args.summary_json, summary)
+    if not args.quiet:
+        print(json.dumps({"record": summary}))
+    return 0

@@ -1,0 +1,225 @@
+"""Train UnLoc on the common-ground-truth samples (/unloc/samples) of converted MCAP files: every sensor of
+a group adds its loss (the paper's six-sensor sum); Adam with the paper's lr 1e-4, weight decay 5e-4 and
+batch 6 by default. Frames are decoded and preprocessed once, in worker processes, and cached on disk, so
+later epochs and later runs never decode MCAP again. The checkpoint is written after every epoch;
+--resume continues it, --init fine-tunes another checkpoint on other data or fewer sensors."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from unloc_stream.errors import UnlocError
+
+if TYPE_CHECKING:
+    from unloc_core.config import ModelConfig
+
+EXAMPLES = """examples:
+  unloc train train1.mcap train2.mcap -o model.pt --preset small --epochs 20 --val test.mcap
+  unloc train train.mcap -o model.pt --epochs 40 --resume
+  unloc train apollo.mcap -o apollo.pt --init oxford.pt --sensors lidar --epochs 10
+"""
+
+STATE_SUFFIX = ".train-state.pt"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `unloc train`."""
+    parser.add_argument("files", nargs="+", type=Path, metavar="FILE.mcap", help="converted drives to train on")
+    parser.add_argument("-o", "--output", type=Path, required=True, metavar="CKPT", help="checkpoint to write")
+    parser.add_argument("--preset", choices=("small", "paper"), default=None,
+                        help="model size (default small; with --init/--resume the checkpoint's)")
+    parser.add_argument("--config", type=Path, metavar="JSON",
+                        help="a JSON object of ModelConfig fields that override the preset (a custom size)")
+    parser.add_argument("--sensors", metavar="L1,L2,C1,...",
+                        help="sensors to train (names or short names); default: every sensor in the files")
+    parser.add_argument("--epochs", type=int, default=40, help="total epochs (the paper's 40)")
+    parser.add_argument("--val", nargs="+", type=Path, default=[], metavar="FILE",
+                        help="validation drives; error per sensor is printed every epoch")
+    parser.add_argument("--holdout-every", type=int, default=10, metavar="K",
+                        help="without --val, hold out every K-th sample of the training files for validation "
+                             "(0: none)")
+    parser.add_argument("--batch-size", type=int, default=6, help="samples per step (the paper's 6)")
+    parser.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (the paper's 1e-4)")
+    parser.add_argument("--weight-decay", type=float, default=5e-4, help="Adam weight decay (the paper's 5e-4)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the weights and of the sample order")
+    parser.add_argument("--resume", action="store_true", help="continue the run of -o CKPT (weights, optimiser, epoch)")
+    parser.add_argument("--init", type=Path, metavar="CKPT", help="start from this checkpoint's weights (fine-tune)")
+    parser.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads on the CPU (default: all cores)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="decoder processes for the first pass (default: all cores but one)")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="prepared-input cache (default $UNLOC_CACHE or ~/.cache/unloc)")
+    parser.add_argument("--no-cache", action="store_true", help="do not read or write the prepared-input cache")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+
+
+def _fmt_val(val: dict[str, dict[str, float]]) -> str:
+    from unloc_core.sensors import short_name
+
+    return " | ".join(f"{short_name(s)} {v['t_mean_m']:.2f} m {v['r_mean_deg']:.2f}°" for s, v in val.items())
+
+
+def _custom_config(path: Path, base: ModelConfig) -> ModelConfig:
+    """The preset with the fields of a JSON file replaced; UnlocError naming the file on a bad field."""
+    import json
+
+    from unloc_core.config import ModelConfig
+
+    try:
+        changes = json.loads(path.read_text())
+    except OSError as exc:
+        raise UnlocError(f"{path}: cannot read: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise UnlocError(f"{path}: line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    if not isinstance(changes, dict):
+        raise UnlocError(f"{path}: expected a JSON object of ModelConfig fields")
+    data = base.to_dict()
+    unknown = sorted(set(changes) - set(data))
+    if unknown:
+        raise UnlocError(f"{path}: unknown ModelConfig field(s) {', '.join(unknown)}")
+    data.update(changes)
+    data["name"] = str(changes.get("name", f"{base.name}-custom"))
+    try:
+        return ModelConfig.from_dict(data)
+    except (TypeError, ValueError) as exc:
+        raise UnlocError(f"{path}: {exc}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    """Prepare the samples, train, write the checkpoint after every epoch."""
+    import os
+
+    import numpy as np
+    import torch
+
+    from unloc_core.checkpoint import load_checkpoint, save_checkpoint
+    from unloc_core.config import preset
+    from unloc_core.localizer import resolve_device
+    from unloc_core.model import UnLoc
+    from unloc_core.normalize import PoseNormalizer
+    from unloc_core.preprocess import Preprocessor
+    from unloc_core.sensors import resolve_sensors
+    from unloc_core.trainer import Trainer, TrainSample, TrainSettings
+    from unloc_stream.progress import Progress
+    from unloc_stream.samples import available_sensors, default_cache_dir, default_workers, load_prepared, read_samples
+    from unloc_stream.scoring import _PrepareFactory, sensor_order
+
+    if args.epochs < 1 or args.batch_size < 1:
+        raise UnlocError("--epochs and --batch-size must be >= 1")
+    if args.resume and args.init:
+        raise UnlocError("--resume continues -o CKPT; --init starts from another checkpoint: give one of them")
+    state_path = args.output.with_name(args.output.name + STATE_SUFFIX)
+    for f in [*args.files, *args.val]:
+        if not f.is_file():
+            raise UnlocError(f"{f}: no such file")
+
+    base = None
+    if args.resume or args.init:
+        src = args.output if args.resume else args.init
+        if args.resume and not (src.is_file() and state_path.is_file()):
+            raise UnlocError(f"{src}: nothing to resume (need {src} and {state_path.name})")
+        try:
+            base = load_checkpoint(src)
+        except ValueError as exc:
+            raise UnlocError(str(exc)) from None
+        cfg = base.config
+        if args.preset and not cfg.name.startswith(args.preset):
+            raise UnlocError(f"--preset {args.preset} but {src} holds a {cfg.name} model")
+    else:
+        cfg = preset(args.preset or "small")
+    if args.config is not None:
+        if base is not None:
+            raise UnlocError("--config sets the size of a new model; it cannot change that of --init/--resume")
+        cfg = _custom_config(args.config, cfg)
+
+    try:
+        if args.sensors:
+            sensors = list(resolve_sensors(args.sensors))
+        elif args.resume and base is not None:
+            sensors = list(base.sensors)
+        else:
+            found: set[str] = set()
+            for f in args.files:
+                found.update(available_sensors(read_samples(f)))
+            sensors = list(sensor_order(found))
+    except ValueError as exc:
+        raise UnlocError(f"--sensors: {exc}") from None
+
+    device = resolve_device(args.device)
+    torch.set_num_threads(max(1, args.threads or os.cpu_count() or 1))
+    workers = default_workers() if args.workers is None else max(0, args.workers)
+    cache_dir = None if args.no_cache else (args.cache_dir or default_cache_dir())
+    factory = _PrepareFactory(cfg.to_dict())
+    prep_id = repr(sorted(cfg.to_dict().items()))
+
+    def prepare(files: list[Path], label: str) -> list[list[TrainSample]]:
+        out = []
+        for f in files:
+            with Progress(f"{label} {f.name}: decode + preprocess", unit="frames",
+                          enabled=not args.quiet) as bar:
+                groups, inputs, hit = load_prepared(f, sensors, factory, prep_id, cache_dir, workers, bar)
+            if hit and not args.quiet:
+                print(f"{f.name}: {len(groups)} samples from the prepared-input cache")
+            out.append([TrainSample(x, g.position, g.orientation) for g, x in zip(groups, inputs, strict=True)
+                        if x])
+        return out
+
+    train_sets = prepare(list(args.files), "train")
+    val: list[TrainSample] = []
+    if args.val:
+        train = [s for part in train_sets for s in part]
+        val = [s for part in prepare(list(args.val), "val") for s in part]
+    elif args.holdout_every > 1:
+        train, val = [], []
+        for part in train_sets:
+            for i, s in enumerate(part):
+                (val if i % args.holdout_every == args.holdout_every - 1 else train).append(s)
+    else:
+        train = [s for part in train_sets for s in part]
+    if not train:
+        raise UnlocError("no training samples with any of the sensors " + ", ".join(sensors))
+
+    if args.resume and base is not None:
+        normalizer = base.normalizer
+    else:
+        normalizer = PoseNormalizer.fit(np.stack([s.position for s in train]))
+    torch.manual_seed(args.seed)
+    model = base.build_model() if base is not None else UnLoc(cfg)
+    settings = TrainSettings(args.batch_size, args.lr, args.weight_decay, args.seed)
+    trainer = Trainer(model, Preprocessor(cfg), normalizer, sensors, settings, device)
+    if args.resume:
+        try:
+            trainer.load_state_dict(torch.load(state_path, map_location=device, weights_only=False))
+        except Exception as exc:
+            raise UnlocError(f"{state_path}: cannot resume from it ({type(exc).__name__}: {exc})") from None
+        if trainer.epoch >= args.epochs:
+            print(f"{args.output}: already trained for {trainer.epoch} epochs (--epochs {args.epochs})")
+            return 0
+
+    print(f"training {cfg.name} on {len(train)} samples ({len(val)} validation), sensors "
+          f"{', '.join(sensors)}, device {device}, {torch.get_num_threads()} threads")
+    meta_base = {
+        "preset": cfg.name, "train_files": [str(f) for f in args.files], "val_files": [str(f) for f in args.val],
+        "init": str(args.init) if args.init else "", "seed": args.seed,
+    }
+    while trainer.epoch < args.epochs:
+        bar = Progress(f"epoch {trainer.epoch + 1}/{args.epochs}", total=len(train), unit="samples",
+                       enabled=not args.quiet)
+        result = trainer.train_epoch(train, on_batch=lambda n, loss, b=bar: b.update(n, extra=f"loss {loss:.4f}"))
+        bar.close()
+        line = f"epoch {result.epoch}/{args.epochs} loss {result.loss:.4f} {result.samples_per_s:.1f} samples/s"
+        if val:
+            line += " | val " + _fmt_val(trainer.validate(val))
+        print(line, flush=True)
+        meta = {**meta_base, "epochs": trainer.epoch,
+                "history": [h.to_dict() for h in trainer.history]}
+        save_checkpoint(args.output, trainer.model, normalizer, sensors, meta)
+        tmp = state_path.with_name(state_path.name + ".partial")
+        torch.save(trainer.state_dict(), tmp)
+        os.replace(tmp, state_path)
+    print(f"wrote {args.output}")
+    return 0

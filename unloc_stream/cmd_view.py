@@ -1,0 +1,44 @@
+"""Serve the live system to the Foxglove app over its WebSocket protocol, so a user watches the worker live.
+
+Every topic under the prefix is forwarded with the schema its publisher announces: sensor frames,
+ground truth, the worker's poses, estimates and status; for each worker, /unloc/view/error/<name>
+gives the estimate's error against the ground truth of its pacing frame when the replay carries it.
+In Foxglove: Open connection -> Foxglove WebSocket -> ws://127.0.0.1:8765.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from unloc_stream.zenoh_config import add_zenoh_arguments
+
+EXAMPLES = """examples:
+  unloc view
+  unloc view --port 8766 --prefix unloc/car1
+  unloc view --host 0.0.0.0 --mode client --connect tcp/127.0.0.1:7447
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `unloc view`."""
+    parser.add_argument("--port", type=int, default=8765, help="WebSocket port (0: any free port)")
+    parser.add_argument("--host", default="127.0.0.1", help="address to serve on")
+    add_zenoh_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until SIGINT/SIGTERM."""
+    from unloc_stream.errors import UnlocError
+    from unloc_stream.live_signals import stop_on_signals
+    from unloc_stream.live_view import LiveView, log_line
+    from unloc_stream.zenoh_config import open_session, options_from_args
+
+    if not 0 <= args.port <= 65535:
+        raise UnlocError(f"--port {args.port}: not a TCP port")
+    opts = options_from_args(args)
+    stop = stop_on_signals()
+    with open_session(opts) as session:
+        view = LiveView(session, opts.prefix, args.host, args.port)
+        forwarded = view.run(stop, on_ready=lambda: print(log_line(view), flush=True))
+    print(f"view: forwarded {forwarded} messages", flush=True)
+    return 0

@@ -1,0 +1,122 @@
+"""Apollo-SouthBay: a session folder with `pcds/<frame_id>.pcd` and `poses/gt_poses.txt`.
+
+`gt_poses.txt` rows are `frame_id timestamp x y z qx qy qz qw` (seconds; quaternion scalar last), the pose
+of the LiDAR in the world. A route or split folder is searched for the one session below it.
+"""
+
+from __future__ import annotations
+
+from decimal import InvalidOperation
+from pathlib import Path
+
+import numpy as np
+
+from unloc_core import geometry
+from unloc_stream import topics
+from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform
+from unloc_stream.datasets.pcd import seconds_to_ns
+from unloc_stream.errors import UnlocError
+from unloc_stream.groundtruth import Trajectory
+
+DECODER = "unloc_stream.datasets.pcd:decode_pcd"
+
+
+def find_sessions(root: Path) -> list[Path]:
+    """Folders at or below `root` that hold both `pcds/` and `poses/` (as the loaders recurse)."""
+    if (root / "pcds").is_dir() and (root / "poses").is_dir():
+        return [root]
+    out: list[Path] = []
+    for child in sorted(p for p in root.iterdir() if p.is_dir()):
+        out.extend(find_sessions(child))
+    return out
+
+
+def read_gt_poses(path: Path) -> tuple[list[int], list[int], np.ndarray, list[int]]:
+    """frame ids, times ns, (N, 4, 4) T_world_lidar and line numbers of `gt_poses.txt`."""
+    if not path.is_file():
+        raise UnlocError(f"{path}: not found (an Apollo session has poses/gt_poses.txt)")
+    ids, times, mats, lines = [], [], [], []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 9:
+            raise UnlocError(
+                f"{path}: line {lineno}: {len(fields)} values, expected 9 "
+                "(frame_id timestamp x y z qx qy qz qw)"
+            )
+        try:
+            fid = int(fields[0])
+            t = seconds_to_ns(fields[1])
+            v = [float(x) for x in fields[2:]]
+        except (ValueError, InvalidOperation):
+            raise UnlocError(f"{path}: line {lineno}: malformed row {line.strip()!r}") from None
+        if times and t <= times[-1]:
+            raise UnlocError(f"{path}: line {lineno}: timestamp {fields[1]} goes backwards")
+        try:
+            mats.append(geometry.pose_to_matrix(v[:3], geometry.canonical_quat(np.array(v[3:]))))
+        except ValueError as exc:
+            raise UnlocError(f"{path}: line {lineno}: {exc}") from None
+        ids.append(fid)
+        times.append(t)
+        lines.append(lineno)
+    return ids, times, np.array(mats).reshape(-1, 4, 4), lines
+
+
+class ApolloDataset(Dataset):
+    """One Apollo-SouthBay session (MapData, TrainData or TestData)."""
+
+    name = "apollo"
+    layout = "an Apollo-SouthBay session folder with pcds/<frame_id>.pcd and poses/gt_poses.txt"
+
+    def list(self) -> Listing:
+        """Every pose row's scan, in time order, with the pose table as the ground truth."""
+        if not self.root.is_dir():
+            raise UnlocError(f"{self.root}: not a folder (expected {self.layout})")
+        sessions = find_sessions(self.root)
+        if not sessions:
+            raise UnlocError(f"{self.root}: no folder with pcds/ and poses/ inside (expected {self.layout})")
+        if len(sessions) > 1:
+            names = ", ".join(str(s.relative_to(self.root)) for s in sessions[:6])
+            raise UnlocError(f"{self.root}: holds {len(sessions)} sessions ({names}); convert one at a time")
+        session = sessions[0]
+        pose_path = session / "poses" / "gt_poses.txt"
+        ids, times, mats, lines = read_gt_poses(pose_path)
+        if len(ids) < 2:
+            raise UnlocError(f"{pose_path}: needs at least 2 poses, has {len(ids)}")
+        skipped: list[str] = []
+        lo = times[0] + round(self.options.start_s * 1e9)
+        hi = None if self.options.duration_s is None else lo + round(self.options.duration_s * 1e9)
+        frames = []
+        for fid, t, lineno in zip(ids, times, lines, strict=True):
+            scan = session / "pcds" / f"{fid}.pcd"
+            if not scan.is_file():
+                msg = f"{pose_path}: line {lineno}: names a missing file {scan}"
+                if not self.options.skip_bad:
+                    raise UnlocError(msg)
+                skipped.append(msg)
+                continue
+            if lo <= t and (hi is None or t < hi):
+                frames.append(
+                    SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(scan), DECODER, "lidar")
+                )
+        if not frames:
+            raise UnlocError(f"{session}: no scans inside --start/--duration")
+        listing = Listing(
+            frames=frames,
+            skipped=skipped,
+            trajectory=Trajectory.from_matrices(np.array(times, dtype=np.int64), mats, "poses"),
+        )
+        listing.transforms = [
+            StaticTransform(topics.VEHICLE_FRAME, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        ]
+        listing.metadata["dataset"] = {
+            "name": "apollo",
+            "source": str(session.relative_to(self.root.parent)),
+            "vehicle_frame": "the LiDAR frame (gt_poses are T_world_lidar)",
+            "time": "gt_poses.txt timestamps (seconds) × 1e9",
+        }
+        return listing
+
+
+DATASET = ApolloDataset

@@ -1,0 +1,132 @@
+"""Frame decoding in spawn worker processes, with results handed back in the input order.
+
+A decoder is a function `decode_<kind>(SourceFrame) -> DecodeResult` in a dataset module; the worker
+imports it by its `module:function` name, so adding a dataset needs no change here. At most `window`
+frames are in flight, so memory stays bounded however long the drive is.
+"""
+
+from __future__ import annotations
+
+import importlib
+import multiprocessing
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from functools import cache
+from typing import Any
+
+from google.protobuf.message import Message as ProtobufMessage
+
+from unloc_stream.errors import UnlocError
+
+
+@dataclass
+class DecodeResult:
+    """Serialized messages made from one source frame, and how many bytes were read for it."""
+
+    bytes_in: int
+    messages: list[tuple[str, str, bytes, int]] = field(default_factory=list)
+
+    def add(self, topic: str, schema: str, message: ProtobufMessage, log_time_ns: int) -> None:
+        """Append a Foxglove protobuf message, serialized here (in the worker)."""
+        self.messages.append((topic, schema, message.SerializeToString(), int(log_time_ns)))
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """A frame that failed to decode under --skip-bad: the one-line reason."""
+
+    reason: str
+
+
+def read_bytes(path: str) -> bytes:
+    """The whole file; UnlocError naming it when it cannot be read."""
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except OSError as exc:
+        raise UnlocError(f"{path}: cannot read: {exc.strerror or exc}") from None
+
+
+@cache
+def _decoder(name: str) -> Callable[[Any], DecodeResult]:
+    module, _, func = name.partition(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def decode_frame(frame: Any, skip_bad: bool) -> DecodeResult | Skipped:
+    """Run the frame's decoder; under skip_bad a bad frame becomes a Skipped record."""
+    try:
+        return _decoder(frame.decoder)(frame)
+    except UnlocError as exc:
+        if skip_bad:
+            return Skipped(str(exc))
+        raise
+
+
+def _decode_chunk(frames: list[Any], skip_bad: bool) -> list[DecodeResult | Skipped]:
+    return [decode_frame(f, skip_bad) for f in frames]
+
+
+class _OrderedPool:
+    """Results of frames decoded in spawn processes, in input order, at most `window` in flight."""
+
+    def __init__(self, frames: Iterable[Any], jobs: int, skip_bad: bool, window: int, chunk: int) -> None:
+        self._source = iter(frames)
+        self._skip_bad = skip_bad
+        self._chunk = max(1, chunk)
+        self._ready: deque[DecodeResult | Skipped] = deque()
+        self._pending: deque[Future] = deque()
+        self._pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+        try:
+            for _ in range(max(1, window // self._chunk)):
+                if not self._submit():
+                    break
+        except BaseException:
+            self.close()
+            raise
+
+    def _submit(self) -> bool:
+        work = []
+        for f in self._source:
+            work.append(f)
+            if len(work) >= self._chunk:
+                break
+        if work:
+            self._pending.append(self._pool.submit(_decode_chunk, work, self._skip_bad))
+        return bool(work)
+
+    def __iter__(self) -> _OrderedPool:
+        return self
+
+    def __next__(self) -> DecodeResult | Skipped:
+        if not self._ready:
+            if not self._pending:
+                self.close()
+                raise StopIteration
+            try:
+                self._ready.extend(self._pending.popleft().result())
+            except BaseException:
+                self.close()
+                raise
+            self._submit()
+        return self._ready.popleft()
+
+    def close(self) -> None:
+        """Cancel what has not started and wait for the workers to exit."""
+        self._pending.clear()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def decode_ordered(
+    frames: Iterable[Any], jobs: int, skip_bad: bool, window: int = 16, chunk: int = 1
+) -> Iterator[DecodeResult | Skipped]:
+    """Decode frames in `jobs` spawn processes (in this process when jobs <= 1), yielding in order.
+
+    With processes, the workers start and receive the first `window` frames at once, before the caller
+    asks for a result, so their start-up overlaps whatever the caller does next; `close()` stops them.
+    """
+    if jobs <= 1:
+        return (decode_frame(f, skip_bad) for f in frames)
+    return _OrderedPool(frames, jobs, skip_bad, window, chunk)

@@ -1,0 +1,175 @@
+"""KITTI odometry: `sequences/NN/` with `velodyne/NNNNNN.bin` (interleaved x y z r float32), `times.txt`,
+`calib.txt` and the poses `poses/NN.txt` (cam0 frame), turned into LiDAR-frame poses Tr⁻¹ · P · Tr."""
+
+from __future__ import annotations
+
+import argparse
+from decimal import InvalidOperation
+from pathlib import Path
+
+import numpy as np
+
+from unloc_core import geometry
+from unloc_stream import foxglove_msgs as fm
+from unloc_stream import topics
+from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform
+from unloc_stream.datasets.decoding import DecodeResult, read_bytes
+from unloc_stream.datasets.pcd import read_kitti_poses, seconds_to_ns
+from unloc_stream.errors import UnlocError
+from unloc_stream.groundtruth import Trajectory
+from unloc_stream.velodyne import XYZI_DTYPE
+
+
+def read_calib(path: Path) -> dict[str, np.ndarray]:
+    """`calib.txt` lines `KEY: 12 floats` as 3×4 matrices."""
+    if not path.is_file():
+        raise UnlocError(f"{path}: not found (a KITTI sequence has calib.txt)")
+    out: dict[str, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        key, sep, rest = line.partition(":")
+        try:
+            values = [float(v) for v in rest.split()]
+        except ValueError:
+            values = []
+        if not sep or len(values) != 12:
+            raise UnlocError(f"{path}: line {lineno}: expected 'KEY: 12 numbers', got {line.strip()[:40]!r}")
+        out[key.strip()] = np.array(values).reshape(3, 4)
+    return out
+
+
+def read_times(path: Path) -> tuple[list[int], list[int]]:
+    """`times.txt` (seconds from the sequence start, one per line) as ns, with line numbers."""
+    if not path.is_file():
+        raise UnlocError(f"{path}: not found (a KITTI sequence has times.txt)")
+    times, lines = [], []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            t = seconds_to_ns(line.strip())
+        except InvalidOperation:
+            raise UnlocError(f"{path}: line {lineno}: not a time {line.strip()!r}") from None
+        if times and t <= times[-1]:
+            raise UnlocError(f"{path}: line {lineno}: time {line.strip()} goes backwards")
+        times.append(t)
+        lines.append(lineno)
+    return times, lines
+
+
+def homogeneous(m34: np.ndarray) -> np.ndarray:
+    """3×4 [R|t] → 4×4."""
+    out = np.eye(4)
+    out[:3, :] = m34
+    return out
+
+
+def decode_kitti_bin(frame: SourceFrame) -> DecodeResult:
+    """Interleaved N×4 float32 `.bin` → PointCloud x y z intensity (reflectance 0..1)."""
+    data = read_bytes(frame.path)
+    if len(data) % 16:
+        raise UnlocError(f"{frame.path}: byte {len(data)}: size is not a multiple of 16 (N × 4 float32)")
+    points = np.frombuffer(data, dtype=XYZI_DTYPE)
+    out = DecodeResult(len(data))
+    out.add(
+        frame.topic,
+        fm.POINT_CLOUD,
+        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
+        frame.timestamp_ns,
+    )
+    return out
+
+
+class KittiDataset(Dataset):
+    """One KITTI odometry sequence folder."""
+
+    name = "kitti"
+    layout = (
+        "a KITTI odometry sequence folder (sequences/NN) with velodyne/NNNNNN.bin, times.txt and calib.txt"
+    )
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """KITTI's time base (times.txt counts from the sequence start)."""
+        group = parser.add_argument_group("kitti")
+        group.add_argument(
+            "--time-offset",
+            type=float,
+            default=0.0,
+            metavar="S",
+            help="kitti: seconds since the epoch added to times.txt (MCAP times are absolute)",
+        )
+
+    def list(self) -> Listing:
+        """Every times.txt line's scan, with the poses in the LiDAR frame when a pose file is there."""
+        root, extra = self.root, self.options.extra
+        if not root.is_dir() or not (root / "velodyne").is_dir():
+            raise UnlocError(f"{root}: no velodyne/ folder (expected {self.layout})")
+        times, lines = read_times(root / "times.txt")
+        calib = read_calib(root / "calib.txt")
+        offset = seconds_to_ns(repr(float(extra.get("time_offset") or 0.0)))
+        times = [t + offset for t in times]
+        poses_path = extra.get("poses")
+        if poses_path is None:
+            guess = root.parent.parent / "poses" / f"{root.name}.txt"
+            poses_path = guess if guess.is_file() else None
+        trajectory = None
+        if poses_path is not None:
+            poses_path = Path(poses_path)
+            if "Tr" not in calib:
+                raise UnlocError(
+                    f"{root / 'calib.txt'}: no 'Tr:' line (the velodyne→cam0 transform; use the "
+                    "calib.txt of data_odometry_calib.zip)"
+                )
+            cam, _ = read_kitti_poses(poses_path)
+            if len(cam) != len(times):
+                raise UnlocError(f"{poses_path}: {len(cam)} poses but times.txt has {len(times)} lines")
+            tr = homogeneous(calib["Tr"])
+            lidar = geometry.invert_se3(tr)[None] @ cam @ tr[None]
+            trajectory = Trajectory.from_matrices(np.array(times, dtype=np.int64), lidar, "poses")
+        skipped: list[str] = []
+        lo = times[0] + round(self.options.start_s * 1e9)
+        hi = None if self.options.duration_s is None else lo + round(self.options.duration_s * 1e9)
+        frames = []
+        for k, (t, lineno) in enumerate(zip(times, lines, strict=True)):
+            scan = root / "velodyne" / f"{k:06d}.bin"
+            if not scan.is_file():
+                msg = f"{root / 'times.txt'}: line {lineno}: names a missing file {scan}"
+                if not self.options.skip_bad:
+                    raise UnlocError(msg)
+                skipped.append(msg)
+                continue
+            if lo <= t and (hi is None or t < hi):
+                frames.append(
+                    SourceFrame(
+                        "lidar",
+                        topics.sensor_topic("lidar"),
+                        t,
+                        str(scan),
+                        f"{__name__}:decode_kitti_bin",
+                        "lidar",
+                    )
+                )
+        if not frames:
+            raise UnlocError(f"{root}: no scans inside --start/--duration")
+        listing = Listing(frames=frames, skipped=skipped, trajectory=trajectory)
+        listing.transforms = [
+            StaticTransform(topics.VEHICLE_FRAME, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        ]
+        if "Tr" in calib:
+            p, q = geometry.matrix_to_pose(geometry.invert_se3(homogeneous(calib["Tr"])))
+            listing.transforms.append(StaticTransform(topics.VEHICLE_FRAME, "camera_0", tuple(p), tuple(q)))
+        listing.metadata["dataset"] = {
+            "name": "kitti",
+            "source": root.name,
+            "vehicle_frame": "the Velodyne frame (poses are Tr⁻¹ · P · Tr)",
+            "time": "times.txt + --time-offset",
+        }
+        listing.metadata["calibration"] = {
+            k: " ".join(repr(float(v)) for v in m.ravel()) for k, m in calib.items()
+        }
+        return listing
+
+
+DATASET = KittiDataset

@@ -1,0 +1,693 @@
+"""Oxford Radar RobotCar and the original Oxford RobotCar: a sequence folder with every sensor.
+
+Sensors are found by their folder names and `<sensor>.timestamps` files as the SDK finds them;
+`gps/ins.csv` gives the ground truth (INS frame → vehicle = stereo frame through the INS extrinsics),
+`gt/radar_odometry.csv` or `vo/vo.csv` stand in where there is no INS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from unloc_core import geometry
+from unloc_stream import foxglove_msgs as fm
+from unloc_stream import navtech, topics, velodyne
+from unloc_stream.datasets.base import (
+    Attachment,
+    Dataset,
+    Listing,
+    Message,
+    SourceFrame,
+    StaticTransform,
+)
+from unloc_stream.datasets.decoding import DecodeResult, read_bytes
+from unloc_stream.errors import UnlocError
+from unloc_stream.groundtruth import Trajectory, integrate_relative
+
+INS_HEADER = (
+    "timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
+    "velocity_north,velocity_east,velocity_down,roll,pitch,yaw"
+)
+GPS_HEADER = (
+    "timestamp,num_satellites,latitude,longitude,altitude,latitude_sigma,longitude_sigma,altitude_sigma,"
+    "northing,easting,down,utm_zone"
+)
+VO_HEADER = "source_timestamp,destination_timestamp,x,y,z,roll,pitch,yaw"
+RADAR_ODOMETRY_HEADER = VO_HEADER + ",source_radar_timestamp,destination_radar_timestamp"
+
+# sensor name -> (folder under the sequence, timestamps file stem, decoder)
+CAMERAS: dict[str, tuple[str, str, str]] = {
+    "stereo_left": ("stereo/left", "stereo", "bayer_gbrg8"),
+    "stereo_centre": ("stereo/centre", "stereo", "bayer_gbrg8"),
+    "stereo_right": ("stereo/right", "stereo", "bayer_gbrg8"),
+    "mono_left": ("mono_left", "mono_left", "bayer_rggb8"),
+    "mono_right": ("mono_right", "mono_right", "bayer_rggb8"),
+    "mono_rear": ("mono_rear", "mono_rear", "bayer_rggb8"),
+}
+LIDARS = ("velodyne_left", "velodyne_right")
+SICK = ("lms_front", "lms_rear", "ldmrs")
+SENSORS = ("radar", *LIDARS, *CAMERAS, *SICK)
+POSE_CHANNELS = ("ins", "gps", "vo", "radar_odometry")
+# extrinsics file -> the sensor frames it places (stereo.txt places all three stereo cameras)
+EXTRINSIC_FRAMES = {
+    "radar": ("radar",),
+    "velodyne_left": ("velodyne_left",),
+    "velodyne_right": ("velodyne_right",),
+    "ins": ("ins",),
+    "lms_front": ("lms_front",),
+    "lms_rear": ("lms_rear",),
+    "ldmrs": ("ldmrs",),
+    "mono_left": ("mono_left",),
+    "mono_right": ("mono_right",),
+    "mono_rear": ("mono_rear",),
+    "stereo": ("stereo_left", "stereo_centre", "stereo_right"),
+}
+CAMERA_MODELS = {
+    "stereo_centre": "stereo_narrow_left",
+    "stereo_left": "stereo_wide_left",
+    "stereo_right": "stereo_wide_right",
+    "mono_left": "mono_left",
+    "mono_right": "mono_right",
+    "mono_rear": "mono_rear",
+}
+SHORT = {
+    "L1": "velodyne_left",
+    "L2": "velodyne_right",
+    "C1": "mono_left",
+    "C2": "mono_right",
+    "C3": "mono_rear",
+    "R": "radar",
+}
+
+
+def published_extrinsics() -> dict[str, tuple[float, ...]]:
+    """The SDK's published extrinsics shipped with unloc (x, y, z, roll, pitch, yaw)."""
+    text = resources.files("unloc_stream").joinpath("data/oxford_extrinsics.json").read_text()
+    return {k: tuple(float(x) for x in v) for k, v in json.loads(text).items() if not k.startswith("_")}
+
+
+def read_extrinsics_dir(directory: Path) -> dict[str, tuple[float, ...]]:
+    """Read the SDK's `extrinsics/*.txt` (one line `x y z roll pitch yaw` each)."""
+    if not directory.is_dir():
+        raise UnlocError(f"{directory}: extrinsics folder not found")
+    out: dict[str, tuple[float, ...]] = {}
+    for path in sorted(directory.glob("*.txt")):
+        fields = path.read_text().split()
+        try:
+            values = tuple(float(v) for v in fields)
+        except ValueError:
+            raise UnlocError(f"{path}: line 1: expected 6 numbers x y z roll pitch yaw") from None
+        if len(values) != 6:
+            raise UnlocError(f"{path}: line 1: expected 6 numbers x y z roll pitch yaw, got {len(values)}")
+        out[path.stem] = values
+    if not out:
+        raise UnlocError(f"{directory}: no extrinsics/*.txt files")
+    return out
+
+
+def sensor_pose_in_vehicle(name: str, xyzrpy: tuple[float, ...]) -> np.ndarray:
+    """G_vehicle_sensor; the mono files are camera-from-vehicle, so they are inverted."""
+    g = geometry.se3_from_xyzrpy(np.asarray(xyzrpy, dtype=np.float64))
+    return geometry.invert_se3(g) if name.startswith("mono_") else g
+
+
+def read_timestamps(path: Path, skip_bad: bool, skipped: list[str]) -> list[int]:
+    """Frame times (µs) of a `.timestamps` file; strictly increasing, `<µs> <chunk>` per line."""
+    out: list[int] = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        fields = line.split()
+        try:
+            ts = int(fields[0])
+            if len(fields) > 1:
+                int(fields[1])
+        except ValueError:
+            msg = f"{path}: line {lineno}: expected '<timestamp_us> <chunk>', got {line.strip()!r}"
+            if not skip_bad:
+                raise UnlocError(msg) from None
+            skipped.append(msg)
+            continue
+        if out and ts <= out[-1]:
+            msg = f"{path}: line {lineno}: timestamp {ts} goes backwards (previous line has {out[-1]})"
+            if not skip_bad:
+                raise UnlocError(msg)
+            skipped.append(msg)
+            continue
+        out.append(ts)
+    return out
+
+
+def _csv_rows(path: Path, header: str, ncols: int) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of a CSV whose first line must equal `header`."""
+    with path.open() as f:
+        first = f.readline().strip()
+        if first != header:
+            raise UnlocError(f"{path}: line 1: header {first!r} is not the expected {header!r}")
+        rows = []
+        for lineno, line in enumerate(f, start=2):
+            if not line.strip():
+                continue
+            fields = line.strip().split(",")
+            if len(fields) != ncols:
+                raise UnlocError(f"{path}: line {lineno}: {len(fields)} columns, expected {ncols}")
+            rows.append((lineno, fields))
+    return rows
+
+
+@dataclass
+class InsTable:
+    """The rows of `gps/ins.csv` as arrays."""
+
+    t_us: np.ndarray
+    lla: np.ndarray
+    ned: np.ndarray
+    rpy: np.ndarray
+    status: list[str]
+
+
+def read_ins(path: Path, skip_bad: bool, skipped: list[str]) -> InsTable:
+    """Parse `gps/ins.csv`: exact header, 15 columns, times strictly increasing."""
+    t, lla, ned, rpy, status = [], [], [], [], []
+    for lineno, f in _csv_rows(path, INS_HEADER, 15):
+        try:
+            ts = int(f[0])
+            vals = [float(v) for v in f[2:8] + f[12:15]]
+        except ValueError as exc:
+            msg = f"{path}: line {lineno}: malformed row ({exc})"
+            if not skip_bad:
+                raise UnlocError(msg) from None
+            skipped.append(msg)
+            continue
+        if t and ts <= t[-1]:
+            msg = f"{path}: line {lineno}: timestamp {ts} goes backwards (previous row has {t[-1]})"
+            if not skip_bad:
+                raise UnlocError(msg)
+            skipped.append(msg)
+            continue
+        t.append(ts)
+        status.append(f[1])
+        lla.append(vals[0:3])
+        ned.append(vals[3:6])
+        rpy.append(vals[6:9])
+    if len(t) < 2:
+        raise UnlocError(f"{path}: needs at least 2 rows to interpolate, has {len(t)}")
+    return InsTable(np.array(t, dtype=np.int64), np.array(lla), np.array(ned), np.array(rpy), status)
+
+
+def read_relative(
+    path: Path, header: str, ncols: int, skip_bad: bool, skipped: list[str]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Parse `vo.csv` / `radar_odometry.csv`: source µs, destination µs, xyzrpy (N, 6), extra columns."""
+    src, dst, pose, extra = [], [], [], []
+    for lineno, f in _csv_rows(path, header, ncols):
+        try:
+            s, d = int(f[0]), int(f[1])
+            p = [float(v) for v in f[2:8]]
+            e = [int(v) for v in f[8:]]
+        except ValueError as exc:
+            msg = f"{path}: line {lineno}: malformed row ({exc})"
+            if not skip_bad:
+                raise UnlocError(msg) from None
+            skipped.append(msg)
+            continue
+        if src and s <= src[-1]:
+            msg = f"{path}: line {lineno}: source timestamp {s} goes backwards (previous row has {src[-1]})"
+            if not skip_bad:
+                raise UnlocError(msg)
+            skipped.append(msg)
+            continue
+        src.append(s)
+        dst.append(d)
+        pose.append(p)
+        extra.append(e)
+    if not src:
+        raise UnlocError(f"{path}: no rows")
+    return (
+        np.array(src, dtype=np.int64),
+        np.array(dst, dtype=np.int64),
+        np.array(pose, dtype=np.float64),
+        np.array(extra, dtype=np.int64).reshape(len(src), -1),
+    )
+
+
+def _resolve_sensors(names: tuple[str, ...] | None) -> set[str] | None:
+    if names is None:
+        return None
+    out: set[str] = set()
+    for raw in names:
+        name = SHORT.get(raw.upper(), raw)
+        if name == "stereo":
+            out.update(("stereo_left", "stereo_centre", "stereo_right"))
+        elif name in SENSORS or name in POSE_CHANNELS:
+            out.add(name)
+        else:
+            raise UnlocError(
+                f"--sensors: unknown Oxford sensor {raw!r} "
+                f"(known: {', '.join((*SENSORS, 'stereo', *POSE_CHANNELS))}, L1 L2 C1 C2 C3 R)"
+            )
+    return out
+
+
+class OxfordDataset(Dataset):
+    """An Oxford (Radar) RobotCar sequence folder."""
+
+    name = "oxford"
+    layout = (
+        "an Oxford RobotCar sequence folder: radar/, velodyne_left/, velodyne_right/, stereo/left|centre|"
+        "right/, mono_left|right|rear/, lms_front/, lms_rear/, ldmrs/ with <sensor>.timestamps, gps/ins.csv"
+    )
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Oxford options: extrinsics, camera models, the Velodyne source and the radar preview."""
+        group = parser.add_argument_group("oxford")
+        group.add_argument(
+            "--extrinsics",
+            type=Path,
+            metavar="DIR",
+            help="read the SDK's extrinsics/*.txt instead of the published values shipped",
+        )
+        group.add_argument(
+            "--models",
+            type=Path,
+            metavar="DIR",
+            help="the SDK's models/ folder: camera models stored as attachments and metadata",
+        )
+        group.add_argument(
+            "--velodyne",
+            choices=("auto", "png", "bin"),
+            default="auto",
+            help="Velodyne source: raw png (has ring and per-point time), planar bin, or png where present",
+        )
+        group.add_argument(
+            "--radar-cartesian",
+            action="store_true",
+            help="also write a Cartesian preview of each radar scan on /radar/cartesian",
+        )
+        group.add_argument(
+            "--cart-resolution",
+            type=float,
+            default=0.25,
+            metavar="M",
+            help="metres per pixel of the Cartesian preview",
+        )
+        group.add_argument(
+            "--cart-width",
+            type=int,
+            default=501,
+            metavar="PX",
+            help="width and height of the Cartesian preview",
+        )
+
+    def list(self) -> Listing:
+        """Find every sensor's frames, read the pose tables and calibration."""
+        root = self.root
+        opts = self.options
+        extra = opts.extra
+        if not root.is_dir():
+            raise UnlocError(f"{root}: not a folder (expected {self.layout})")
+        wanted = _resolve_sensors(opts.sensors)
+        skipped: list[str] = []
+        per_sensor: dict[str, list[SourceFrame]] = {}
+        for sensor in SENSORS:
+            if wanted is not None and sensor not in wanted:
+                continue
+            frames = self._sensor_frames(sensor, skipped)
+            if frames:
+                per_sensor[sensor] = frames
+        ins_path, gps_path = root / "gps" / "ins.csv", root / "gps" / "gps.csv"
+        vo_path, ro_path = root / "vo" / "vo.csv", root / "gt" / "radar_odometry.csv"
+        if not per_sensor:
+            found = [p.name for p in sorted(root.iterdir())] if any(root.iterdir()) else []
+            what = f"it holds {', '.join(found[:8])}" if found else "it is empty"
+            raise UnlocError(f"{root}: no Oxford sensor data found ({what}); expected {self.layout}")
+
+        t0 = min(f[0].timestamp_ns for f in per_sensor.values())
+        lo = t0 + round(opts.start_s * 1e9)
+        hi = None if opts.duration_s is None else lo + round(opts.duration_s * 1e9)
+
+        def inside(t_ns: int) -> bool:
+            return t_ns >= lo and (hi is None or t_ns < hi)
+
+        frames = [f for fs in per_sensor.values() for f in fs if inside(f.timestamp_ns)]
+        if not frames:
+            raise UnlocError(f"{root}: no frames inside --start {opts.start_s} --duration {opts.duration_s}")
+        frames.sort(key=lambda f: (f.timestamp_ns, SENSORS.index(f.sensor)))
+
+        if extra.get("extrinsics") is not None:
+            ext = read_extrinsics_dir(Path(extra["extrinsics"]))
+            ext_source = str(extra["extrinsics"])
+        else:
+            ext = published_extrinsics()
+            ext_source = "published Oxford RobotCar SDK values (shipped with unloc)"
+        g_vehicle_ins = sensor_pose_in_vehicle("ins", ext["ins"]) if "ins" in ext else None
+
+        listing = Listing(frames=frames, skipped=skipped)
+        listing.transforms = self._transforms(ext, {f.sensor for f in frames})
+        listing.metadata["dataset"] = {
+            "name": "oxford",
+            "source": root.name,
+            "extrinsics": ext_source,
+            "world_frame": "UTM: x northing, y easting, z down",
+            "vehicle_frame": "stereo camera: x forward, y right, z down",
+        }
+
+        def want(channel: str) -> bool:
+            return wanted is None or channel in wanted
+
+        ins = read_ins(ins_path, opts.skip_bad, skipped) if ins_path.is_file() else None
+        if ins is not None:
+            if g_vehicle_ins is None:
+                raise UnlocError(f"{extra.get('extrinsics')}: no ins.txt, needed to place the INS poses")
+            traj = Trajectory(
+                ins.t_us * 1000,
+                ins.ned,
+                geometry.euler_to_quat(ins.rpy),
+                "ins",
+                geometry.invert_se3(g_vehicle_ins),
+            )
+            listing.trajectory = traj
+            listing.metadata["dataset"]["utm_zone"] = self._utm_zone(ins_path)
+            if want("ins"):
+                self._ins_messages(listing, ins, traj, inside)
+        if gps_path.is_file() and want("gps"):
+            self._gps_messages(listing, gps_path, inside, skipped)
+        for path, header, ncols, topic, source in (
+            (ro_path, RADAR_ODOMETRY_HEADER, 10, topics.RADAR_ODOMETRY, "radar_odometry"),
+            (vo_path, VO_HEADER, 8, topics.VO, "vo"),
+        ):
+            if not path.is_file():
+                continue
+            src, dst, xyzrpy, radar_times = read_relative(path, header, ncols, opts.skip_bad, skipped)
+            rel = geometry.se3_from_xyzrpy(xyzrpy).reshape(-1, 4, 4)
+            frame = "radar" if source == "radar_odometry" else topics.VEHICLE_FRAME
+            if want(source):
+                for s, d, r in zip(src, dst, rel, strict=True):
+                    if inside(int(s) * 1000):
+                        p, q = geometry.matrix_to_pose(r)
+                        listing.messages.append(
+                            Message(
+                                topic,
+                                fm.POSE_IN_FRAME,
+                                fm.pose_in_frame(int(s) * 1000, f"{frame}@{int(d)}", p, q),
+                                int(s) * 1000,
+                            )
+                        )
+            if listing.trajectory is None:
+                if source == "radar_odometry":
+                    # Radar odometry moves the radar frame: T_v = G_vr · T_r · inv(G_vr).
+                    # Its rows are matched to scans by the radar file times (columns 8 and 9).
+                    g_vr = sensor_pose_in_vehicle("radar", ext["radar"])
+                    rel = g_vr @ rel @ geometry.invert_se3(g_vr)
+                    src, dst = radar_times[:, 0], radar_times[:, 1]
+                listing.trajectory = integrate_relative(src * 1000, dst * 1000, rel, source)
+        if extra.get("models") is not None:
+            self._camera_models(listing, Path(extra["models"]), {f.sensor for f in frames})
+        listing.messages.sort(key=lambda m: (m.log_time_ns, m.topic))
+        return listing
+
+    # --- sensors ---------------------------------------------------------------------------------
+
+    def _timestamps_file(self, folder: Path, stem: str, camera: bool) -> Path | None:
+        """`<sensor>.timestamps` beside the folder; cameras also one level up (as the SDK looks)."""
+        candidates = [folder.parent / f"{stem}.timestamps"]
+        if camera and folder.parent != self.root:
+            candidates.append(folder.parent.parent / f"{stem}.timestamps")
+        for candidate in candidates:
+            if candidate.is_file():
+                return candidate
+        return None
+
+    def _sensor_frames(self, sensor: str, skipped: list[str]) -> list[SourceFrame]:
+        """The frames of one sensor, one per `.timestamps` line (or per file when there is none)."""
+        sub, stem, encoding = CAMERAS.get(sensor, (sensor, sensor, ""))
+        folder = self.root / sub
+        if not folder.is_dir():
+            return []
+        ts_file = self._timestamps_file(folder, stem, sensor in CAMERAS)
+        if ts_file is not None:
+            stamps = read_timestamps(ts_file, self.options.skip_bad, skipped)
+        else:
+            stamps = sorted({int(p.stem) for p in folder.iterdir() if p.stem.isdigit()})
+        out: list[SourceFrame] = []
+        mode = self.options.extra.get("velodyne", "auto")
+        for ts in stamps:
+            where = f"{ts_file}: timestamp {ts}" if ts_file else str(folder)
+            if sensor == "radar":
+                path, decoder = folder / f"{ts}.png", "radar"
+                params: tuple = (
+                    ("cartesian", bool(self.options.extra.get("radar_cartesian"))),
+                    ("cart_resolution", float(self.options.extra.get("cart_resolution", 0.25))),
+                    ("cart_width", int(self.options.extra.get("cart_width", 501))),
+                )
+            elif sensor in LIDARS:
+                png, binf = folder / f"{ts}.png", folder / f"{ts}.bin"
+                if mode == "bin" or (mode == "auto" and not png.is_file() and binf.is_file()):
+                    path, decoder = binf, "velodyne_bin"
+                else:
+                    path, decoder = png, "velodyne_png"
+                params = ()
+            elif sensor in CAMERAS:
+                path, decoder, params = folder / f"{ts}.png", "bayer", (("encoding", encoding),)
+            else:
+                path, decoder, params = folder / f"{ts}.bin", "sick", (("ldmrs", sensor == "ldmrs"),)
+            if not path.is_file():
+                msg = f"{where}: names a missing file {path}"
+                if not self.options.skip_bad:
+                    raise UnlocError(msg)
+                skipped.append(msg)
+                continue
+            out.append(
+                SourceFrame(
+                    sensor=sensor,
+                    topic=topics.sensor_topic(sensor),
+                    timestamp_ns=ts * 1000,
+                    path=str(path),
+                    decoder=f"{__name__}:decode_{decoder}",
+                    frame_id=sensor,
+                    params=params,
+                )
+            )
+        return out
+
+    # --- calibration -----------------------------------------------------------------------------
+
+    def _transforms(self, ext: dict[str, tuple[float, ...]], sensors: set[str]) -> list[StaticTransform]:
+        out = []
+        for name, values in sorted(ext.items()):
+            for child in EXTRINSIC_FRAMES.get(name, (name,)):
+                if child != "ins" and child not in sensors:
+                    continue
+                p, q = geometry.matrix_to_pose(sensor_pose_in_vehicle(name, values))
+                out.append(
+                    StaticTransform(
+                        topics.VEHICLE_FRAME, child, tuple(float(v) for v in p), tuple(float(v) for v in q)
+                    )
+                )
+        return out
+
+    def _camera_models(self, listing: Listing, models: Path, sensors: set[str]) -> None:
+        if not models.is_dir():
+            raise UnlocError(f"{models}: camera models folder not found")
+        for sensor in sorted(sensors & set(CAMERA_MODELS)):
+            model = CAMERA_MODELS[sensor]
+            txt = models / f"{model}.txt"
+            if not txt.is_file():
+                continue
+            text = txt.read_text()
+            lines = [ln.split() for ln in text.splitlines() if ln.strip()]
+            if len(lines) < 5 or len(lines[0]) != 4:
+                raise UnlocError(f"{txt}: line 1: expected 'fx fy cx cy' and 4 lines of G_camera_image")
+            fx, fy, cx, cy = lines[0]
+            listing.metadata[f"camera_model/{sensor}"] = {
+                "model": model,
+                "fx": fx,
+                "fy": fy,
+                "cx": cx,
+                "cy": cy,
+                "G_camera_image": " ".join(v for row in lines[1:5] for v in row),
+            }
+            listing.attachments.append(Attachment(f"models/{model}.txt", text.encode(), "text/plain"))
+            lut = models / f"{model}_distortion_lut.bin"
+            if lut.is_file():
+                listing.attachments.append(
+                    Attachment(f"models/{lut.name}", lut.read_bytes(), "application/octet-stream")
+                )
+
+    def _utm_zone(self, ins_path: Path) -> str:
+        with ins_path.open() as f:
+            f.readline()
+            row = f.readline().split(",")
+        return row[8] if len(row) > 8 else ""
+
+    # --- pose channels ---------------------------------------------------------------------------
+
+    def _ins_messages(self, listing: Listing, ins: InsTable, traj: Trajectory, inside) -> None:
+        keep = np.array([inside(int(t) * 1000) for t in ins.t_us], dtype=bool)
+        if not keep.any():
+            return
+        t_ns = ins.t_us[keep] * 1000
+        body = geometry.pose_to_matrix(traj.positions[keep], traj.quats_xyzw[keep]) @ traj.body_to_vehicle
+        pos, quat = geometry.matrix_to_pose(body)
+        lla = ins.lla[keep]
+        for k, t in enumerate(t_ns):
+            t = int(t)
+            listing.messages.append(
+                Message(
+                    topics.INS_POSE,
+                    fm.POSE_IN_FRAME,
+                    fm.pose_in_frame(t, topics.WORLD_FRAME, pos[k], quat[k]),
+                    t,
+                )
+            )
+            listing.messages.append(
+                Message(
+                    topics.INS_FIX,
+                    fm.LOCATION_FIX,
+                    fm.location_fix(t, "ins", lla[k, 0], lla[k, 1], lla[k, 2]),
+                    t,
+                )
+            )
+
+    def _gps_messages(self, listing: Listing, path: Path, inside, skipped: list[str]) -> None:
+        last = None
+        for lineno, f in _csv_rows(path, GPS_HEADER, 12):
+            try:
+                t = int(f[0])
+                lat, lon, alt, s_lat, s_lon, s_alt = (float(v) for v in f[2:8])
+            except ValueError as exc:
+                msg = f"{path}: line {lineno}: malformed row ({exc})"
+                if not self.options.skip_bad:
+                    raise UnlocError(msg) from None
+                skipped.append(msg)
+                continue
+            if last is not None and t <= last:
+                msg = f"{path}: line {lineno}: timestamp {t} goes backwards (previous row has {last})"
+                if not self.options.skip_bad:
+                    raise UnlocError(msg)
+                skipped.append(msg)
+                continue
+            last = t
+            if not inside(t * 1000):
+                continue
+            # LocationFix covariance is ENU: east = longitude sigma, north = latitude sigma.
+            cov = np.diag([s_lon**2, s_lat**2, s_alt**2]).ravel()
+            listing.messages.append(
+                Message(
+                    topics.GPS_FIX,
+                    fm.LOCATION_FIX,
+                    fm.location_fix(t * 1000, "gps", lat, lon, alt, cov, covariance_type=2),
+                    t * 1000,
+                )
+            )
+
+
+# --- decoders (run in worker processes) ----------------------------------------------------------
+
+
+def decode_radar(frame: SourceFrame) -> DecodeResult:
+    """The polar PNG unchanged on /radar (validated), and optionally its Cartesian preview."""
+    data = read_bytes(frame.path)
+    scan = navtech.parse_png(data, frame.path)
+    out = DecodeResult(len(data))
+    out.add(
+        frame.topic,
+        fm.COMPRESSED_IMAGE,
+        fm.compressed_image(data, "png", frame.timestamp_ns, frame.frame_id),
+        frame.timestamp_ns,
+    )
+    params = dict(frame.params)
+    if params.get("cartesian"):
+        png = navtech.cartesian_preview_png(scan, params["cart_resolution"], params["cart_width"])
+        out.add(
+            topics.RADAR_CARTESIAN,
+            fm.COMPRESSED_IMAGE,
+            fm.compressed_image(png, "png", frame.timestamp_ns, frame.frame_id),
+            frame.timestamp_ns,
+        )
+    return out
+
+
+def decode_velodyne_png(frame: SourceFrame) -> DecodeResult:
+    """Raw HDL-32E PNG → PointCloud x y z intensity ring time (SDK geometry)."""
+    data = read_bytes(frame.path)
+    scan = velodyne.parse_png(data, frame.path)
+    points = velodyne.raw_to_points(scan, frame.timestamp_ns // 1000)
+    out = DecodeResult(len(data))
+    out.add(
+        frame.topic,
+        fm.POINT_CLOUD,
+        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
+        frame.timestamp_ns,
+    )
+    return out
+
+
+def decode_velodyne_bin(frame: SourceFrame) -> DecodeResult:
+    """Planar `.bin` → PointCloud x y z intensity."""
+    data = read_bytes(frame.path)
+    points = velodyne.parse_bin(data, frame.path)
+    out = DecodeResult(len(data))
+    out.add(
+        frame.topic,
+        fm.POINT_CLOUD,
+        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
+        frame.timestamp_ns,
+    )
+    return out
+
+
+def decode_bayer(frame: SourceFrame) -> DecodeResult:
+    """Bayer PNG → RawImage with the mosaic unchanged (bayer_gbrg8 stereo, bayer_rggb8 mono)."""
+    data = read_bytes(frame.path)
+    image = navtech.decode_png_gray(data, frame.path)
+    if image.shape[0] % 2 or image.shape[1] % 2:
+        raise UnlocError(
+            f"{frame.path}: Bayer image is {image.shape[1]} × {image.shape[0]}, not of even size"
+        )
+    out = DecodeResult(len(data))
+    encoding = dict(frame.params)["encoding"]
+    out.add(
+        frame.topic,
+        fm.RAW_IMAGE,
+        fm.raw_image(image, encoding, frame.timestamp_ns, frame.frame_id),
+        frame.timestamp_ns,
+    )
+    return out
+
+
+SICK_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("intensity", "<f8")])
+LDMRS_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
+
+
+def decode_sick(frame: SourceFrame) -> DecodeResult:
+    """SICK `.bin` (float64 triples) → PointCloud in float64: LMS x y 0 reflectance, LD-MRS x y z."""
+    data = read_bytes(frame.path)
+    if len(data) % 24:
+        raise UnlocError(f"{frame.path}: byte {len(data)}: size is not a multiple of 24 (float64 triples)")
+    triples = np.frombuffer(data, dtype="<f8").reshape(-1, 3)
+    if dict(frame.params).get("ldmrs"):
+        points = np.empty(len(triples), dtype=LDMRS_DTYPE)
+        points["x"], points["y"], points["z"] = triples[:, 0], triples[:, 1], triples[:, 2]
+    else:
+        points = np.empty(len(triples), dtype=SICK_DTYPE)
+        points["x"], points["y"], points["z"] = triples[:, 0], triples[:, 1], 0.0
+        points["intensity"] = triples[:, 2]
+    out = DecodeResult(len(data))
+    out.add(
+        frame.topic,
+        fm.POINT_CLOUD,
+        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
+        frame.timestamp_ns,
+    )
+    return out
+
+
+DATASET = OxfordDataset

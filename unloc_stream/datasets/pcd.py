@@ -1,0 +1,372 @@
+"""Any folder of PCD scans with a pose table (the Perth-WA case): poses in TUM, KITTI or CSV form.
+
+Scans are read with pypcd4 after a header check of our own, so a bad header or a short data block is
+reported with the file and the byte. Frames are paired with poses by order (the n-th scan by name with
+the n-th row) or by time (scan file names are timestamps; poses are interpolated at them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from decimal import Decimal, InvalidOperation
+from pathlib import Path
+
+import numpy as np
+
+from unloc_core import geometry
+from unloc_stream import foxglove_msgs as fm
+from unloc_stream import topics
+from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform
+from unloc_stream.datasets.decoding import DecodeResult, read_bytes
+from unloc_stream.errors import UnlocError
+from unloc_stream.groundtruth import Trajectory
+
+PCD_TYPES = {
+    ("F", 4): "<f4",
+    ("F", 8): "<f8",
+    ("U", 1): "u1",
+    ("U", 2): "<u2",
+    ("U", 4): "<u4",
+    ("I", 1): "i1",
+    ("I", 2): "<i2",
+    ("I", 4): "<i4",
+}
+UNITS_NS = {"s": 10**9, "ms": 10**6, "us": 10**3, "ns": 1}
+
+
+def seconds_to_ns(text: str, unit: str = "s") -> int:
+    """A decimal time string in `unit` as exact integer nanoseconds (no float rounding at 1e9 s)."""
+    return int((Decimal(text) * UNITS_NS[unit]).to_integral_value())
+
+
+def parse_header(data: bytes, source: str) -> tuple[dict[str, list[str]], int]:
+    """The PCD header fields and the byte offset where the data begins; UnlocError on a bad header."""
+    fields: dict[str, list[str]] = {}
+    pos = 0
+    required = ("VERSION", "FIELDS", "SIZE", "TYPE", "WIDTH", "HEIGHT", "POINTS", "DATA")
+    while True:
+        end = data.find(b"\n", pos)
+        if end < 0:
+            raise UnlocError(f"{source}: byte {pos}: PCD header ends before its DATA line")
+        try:
+            line = data[pos:end].decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise UnlocError(f"{source}: byte {pos}: PCD header line is not ASCII") from None
+        start, pos = pos, end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *values = line.split()
+        if key not in (*required, "COUNT", "VIEWPOINT"):
+            raise UnlocError(f"{source}: byte {start}: unknown PCD header line {line[:40]!r}")
+        fields[key] = values
+        if key == "DATA":
+            break
+    missing = [k for k in required if k not in fields]
+    if missing:
+        raise UnlocError(f"{source}: PCD header lacks {', '.join(missing)}")
+    n = len(fields["FIELDS"])
+    fields.setdefault("COUNT", ["1"] * n)
+    for key in ("SIZE", "TYPE", "COUNT"):
+        if len(fields[key]) != n:
+            raise UnlocError(f"{source}: PCD header {key} has {len(fields[key])} entries for {n} FIELDS")
+    try:
+        width, height, points = (int(fields[k][0]) for k in ("WIDTH", "HEIGHT", "POINTS"))
+    except (ValueError, IndexError):
+        raise UnlocError(f"{source}: PCD header WIDTH/HEIGHT/POINTS are not integers") from None
+    if width * height != points:
+        raise UnlocError(f"{source}: PCD header POINTS {points} is not WIDTH × HEIGHT = {width * height}")
+    if fields["DATA"][:1] not in (["ascii"], ["binary"], ["binary_compressed"]):
+        raise UnlocError(
+            f"{source}: PCD header DATA {' '.join(fields['DATA'])!r} is not ascii, binary or "
+            "binary_compressed"
+        )
+    for name, size, typ in zip(fields["FIELDS"], fields["SIZE"], fields["TYPE"], strict=True):
+        if (typ, int(size) if size.isdigit() else -1) not in PCD_TYPES:
+            raise UnlocError(
+                f"{source}: PCD field {name!r} has TYPE {typ} SIZE {size}, which is not supported"
+            )
+    return fields, pos
+
+
+def check_data(data: bytes, header: dict[str, list[str]], offset: int, source: str) -> None:
+    """UnlocError when the data block is shorter than the header says (trailing bytes are allowed)."""
+    points = int(header["POINTS"][0])
+    step = sum(int(s) * int(c) for s, c in zip(header["SIZE"], header["COUNT"], strict=True))
+    kind = header["DATA"][0]
+    have = len(data) - offset
+    if kind == "binary" and have < points * step:
+        raise UnlocError(
+            f"{source}: byte {len(data)}: data block is {have} bytes, expected {points * step} "
+            f"({points} points × {step})"
+        )
+    if kind == "binary_compressed":
+        if have < 8:
+            raise UnlocError(f"{source}: byte {len(data)}: binary_compressed block has no size words")
+        compressed, uncompressed = np.frombuffer(data, dtype="<u4", count=2, offset=offset)
+        if have - 8 < int(compressed):
+            raise UnlocError(
+                f"{source}: byte {len(data)}: compressed block is {have - 8} bytes, the header "
+                f"says {int(compressed)}"
+            )
+        if int(uncompressed) != points * step:
+            raise UnlocError(
+                f"{source}: byte {offset + 4}: uncompressed size {int(uncompressed)} is not "
+                f"{points} points × {step}"
+            )
+
+
+def read_pcd(data: bytes, source: str) -> np.ndarray:
+    """The points of a PCD file as a structured array with the file's own field names and types."""
+    import io
+
+    from pypcd4 import PointCloud
+
+    header, offset = parse_header(data, source)
+    check_data(data, header, offset, source)
+    if any(c != "1" for c in header["COUNT"]):
+        raise UnlocError(f"{source}: PCD fields with COUNT > 1 are not supported")
+    try:
+        cloud = PointCloud.from_fileobj(io.BytesIO(data))
+    except Exception as exc:  # pypcd4 raises several types on damaged data
+        raise UnlocError(f"{source}: PCD data does not decode: {exc}") from None
+    points = cloud.pc_data
+    want = np.dtype(
+        [
+            (n, PCD_TYPES[(t, int(s))])
+            for n, s, t in zip(header["FIELDS"], header["SIZE"], header["TYPE"], strict=True)
+            if n != "_"
+        ]
+    )
+    if points.shape[0] != int(header["POINTS"][0]):
+        raise UnlocError(f"{source}: decoded {points.shape[0]} points, the header says {header['POINTS'][0]}")
+    return np.ascontiguousarray(points.astype(want))
+
+
+def decode_pcd(frame: SourceFrame) -> DecodeResult:
+    """A PCD scan → PointCloud with every field of the file, points exactly as stored (NaNs kept)."""
+    data = read_bytes(frame.path)
+    points = read_pcd(data, frame.path)
+    out = DecodeResult(len(data))
+    out.add(
+        frame.topic,
+        fm.POINT_CLOUD,
+        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
+        frame.timestamp_ns,
+    )
+    return out
+
+
+# --- pose tables ----------------------------------------------------------------------------------
+
+
+def _numbers(path: Path, lineno: int, fields: list[str], n: int) -> list[float]:
+    if len(fields) != n:
+        raise UnlocError(f"{path}: line {lineno}: {len(fields)} values, expected {n}")
+    try:
+        return [float(v) for v in fields]
+    except ValueError:
+        raise UnlocError(f"{path}: line {lineno}: not a number in {' '.join(fields)!r}") from None
+
+
+def _data_lines(path: Path) -> list[tuple[int, str]]:
+    if not path.is_file():
+        raise UnlocError(f"{path}: pose file not found")
+    return [
+        (i, ln.strip())
+        for i, ln in enumerate(path.read_text().splitlines(), start=1)
+        if ln.strip() and not ln.lstrip().startswith("#")
+    ]
+
+
+def read_tum(path: Path) -> tuple[list[int], np.ndarray, list[int]]:
+    """TUM rows `t x y z qx qy qz qw` (t in seconds) → times ns, (N, 4, 4) poses, line numbers."""
+    times, mats, lines = [], [], []
+    for lineno, line in _data_lines(path):
+        fields = line.split()
+        v = _numbers(path, lineno, fields, 8)
+        try:
+            times.append(seconds_to_ns(fields[0]))
+        except InvalidOperation:
+            raise UnlocError(f"{path}: line {lineno}: bad time {fields[0]!r}") from None
+        mats.append(geometry.pose_to_matrix(v[1:4], v[4:8]))
+        lines.append(lineno)
+    return times, np.array(mats).reshape(-1, 4, 4), lines
+
+
+def read_kitti_poses(path: Path) -> tuple[np.ndarray, list[int]]:
+    """KITTI rows of 12 values (row-major 3×4 [R|t]) → (N, 4, 4) poses, line numbers."""
+    mats, lines = [], []
+    for lineno, line in _data_lines(path):
+        v = _numbers(path, lineno, line.split(), 12)
+        m = np.eye(4)
+        m[:3, :] = np.array(v).reshape(3, 4)
+        mats.append(m)
+        lines.append(lineno)
+    return np.array(mats).reshape(-1, 4, 4), lines
+
+
+def read_csv_poses(path: Path, columns: list[str], unit: str) -> tuple[list[int], np.ndarray, list[int]]:
+    """A CSV with a header; `columns` names the t, x, y, z, qx, qy, qz, qw columns in that order."""
+    rows = _data_lines(path)
+    if not rows:
+        raise UnlocError(f"{path}: empty pose file")
+    header = [h.strip() for h in rows[0][1].split(",")]
+    try:
+        idx = [header.index(c) for c in columns]
+    except ValueError:
+        missing = [c for c in columns if c not in header]
+        raise UnlocError(
+            f"{path}: line {rows[0][0]}: header lacks column(s) {', '.join(missing)} "
+            f"(has {', '.join(header)})"
+        ) from None
+    times, mats, lines = [], [], []
+    for lineno, line in rows[1:]:
+        fields = [f.strip() for f in line.split(",")]
+        if len(fields) != len(header):
+            raise UnlocError(f"{path}: line {lineno}: {len(fields)} columns, expected {len(header)}")
+        picked = [fields[i] for i in idx]
+        v = _numbers(path, lineno, picked, 8)
+        try:
+            times.append(seconds_to_ns(picked[0], unit))
+        except InvalidOperation:
+            raise UnlocError(f"{path}: line {lineno}: bad time {picked[0]!r}") from None
+        mats.append(geometry.pose_to_matrix(v[1:4], v[4:8]))
+        lines.append(lineno)
+    return times, np.array(mats).reshape(-1, 4, 4), lines
+
+
+def check_increasing(path: Path, times: list[int], lines: list[int]) -> None:
+    """UnlocError naming the line where pose times go backwards."""
+    for k in range(1, len(times)):
+        if times[k] <= times[k - 1]:
+            raise UnlocError(
+                f"{path}: line {lines[k]}: time goes backwards ({times[k]} ns after {times[k - 1]})"
+            )
+
+
+_NUMBER = re.compile(r"^\d+(\.\d+)?$")
+
+
+class PcdFolderDataset(Dataset):
+    """A folder of `.pcd` scans plus a pose table."""
+
+    name = "pcd"
+    layout = "a folder of *.pcd scans (any PCD v0.7 encoding) and a pose table given with --poses"
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Pose-table options of the generic PCD folder (also used by kitti for --poses)."""
+        group = parser.add_argument_group("pcd (and kitti --poses)")
+        group.add_argument(
+            "--poses",
+            type=Path,
+            metavar="FILE",
+            help="pose table: pcd needs it; kitti defaults to ../../poses/<seq>.txt",
+        )
+        group.add_argument(
+            "--pose-format",
+            choices=("tum", "kitti", "csv"),
+            default="tum",
+            help="pcd: pose rows as TUM 't x y z qx qy qz qw', KITTI 12 values, or CSV",
+        )
+        group.add_argument(
+            "--csv-columns",
+            default="timestamp,x,y,z,qx,qy,qz,qw",
+            metavar="T,X,Y,Z,QX,QY,QZ,QW",
+            help="pcd --pose-format csv: the header names of time, position and quaternion",
+        )
+        group.add_argument(
+            "--time-unit",
+            choices=tuple(UNITS_NS),
+            default="s",
+            help="pcd: unit of csv times and of scan file names with --match time",
+        )
+        group.add_argument(
+            "--match",
+            choices=("order", "time"),
+            default="order",
+            help="pcd: pair scans (sorted by name) with pose rows one to one, or read each scan's "
+            "time from its file name and interpolate the poses there",
+        )
+        group.add_argument(
+            "--rate",
+            type=float,
+            default=10.0,
+            metavar="HZ",
+            help="pcd --pose-format kitti: frame rate that gives the frame times",
+        )
+
+    def list(self) -> Listing:
+        """Pair the scans with the pose table."""
+        root, extra = self.root, self.options.extra
+        if not root.is_dir():
+            raise UnlocError(f"{root}: not a folder (expected {self.layout})")
+        scans = sorted(p for p in root.iterdir() if p.suffix == ".pcd")
+        if not scans:
+            raise UnlocError(f"{root}: no .pcd files (expected {self.layout})")
+        poses_path = extra.get("poses")
+        if poses_path is None:
+            raise UnlocError(f"{root}: the pcd layout needs --poses FILE (and --pose-format tum|kitti|csv)")
+        poses_path = Path(poses_path)
+        fmt = extra.get("pose_format", "tum")
+        unit = extra.get("time_unit", "s")
+        if fmt == "kitti":
+            mats, lines = read_kitti_poses(poses_path)
+            period = 1e9 / float(extra.get("rate", 10.0))
+            times = [round(k * period) for k in range(len(mats))]
+        elif fmt == "csv":
+            times, mats, lines = read_csv_poses(poses_path, str(extra.get("csv_columns")).split(","), unit)
+        else:
+            times, mats, lines = read_tum(poses_path)
+        check_increasing(poses_path, times, lines)
+        if len(mats) < 2:
+            raise UnlocError(f"{poses_path}: needs at least 2 poses, has {len(mats)}")
+        if extra.get("match", "order") == "time":
+            if fmt == "kitti":
+                raise UnlocError(f"{poses_path}: KITTI poses carry no times; use --match order")
+            frame_times = []
+            for p in scans:
+                if not _NUMBER.match(p.stem):
+                    raise UnlocError(f"{p}: --match time needs scan names that are times, got {p.stem!r}")
+                frame_times.append(seconds_to_ns(p.stem, unit))
+            order = np.argsort(frame_times, kind="stable")
+            scans = [scans[i] for i in order]
+            frame_times = [frame_times[i] for i in order]
+        else:
+            if len(scans) != len(mats):
+                raise UnlocError(
+                    f"{root}: {len(scans)} scans but {poses_path} has {len(mats)} poses "
+                    "(--match order pairs them one to one)"
+                )
+            frame_times = list(times)
+        trajectory = Trajectory.from_matrices(np.array(times, dtype=np.int64), mats, "poses")
+        lo, hi = self.window(frame_times[0])
+        frames = [
+            SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(p), f"{__name__}:decode_pcd", "lidar")
+            for p, t in zip(scans, frame_times, strict=True)
+            if lo <= t and (hi is None or t < hi)
+        ]
+        if not frames:
+            raise UnlocError(f"{root}: no scans inside --start/--duration")
+        listing = Listing(frames=frames, trajectory=trajectory)
+        listing.transforms = [
+            StaticTransform(topics.VEHICLE_FRAME, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        ]
+        listing.metadata["dataset"] = {
+            "name": "pcd",
+            "source": root.name,
+            "poses": poses_path.name,
+            "pose_format": fmt,
+            "vehicle_frame": "the LiDAR frame (poses are T_world_lidar)",
+        }
+        return listing
+
+    def window(self, t0: int) -> tuple[int, int | None]:
+        """The [lo, hi) frame-time window of --start/--duration from the first frame time t0."""
+        lo = t0 + round(self.options.start_s * 1e9)
+        hi = None if self.options.duration_s is None else lo + round(self.options.duration_s * 1e9)
+        return lo, hi
+
+
+DATASET = PcdFolderDataset

@@ -1,0 +1,171 @@
+"""The pipeline's process management: start recorder, worker and replay, stop them, sum up their figures."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from unloc_stream.errors import UnlocError
+
+STOP_TIMEOUT_S = 30.0
+
+
+@dataclass
+class PipelineSpec:
+    """What `unloc pipeline` was asked to do."""
+
+    file: Path
+    model: Path
+    output: Path
+    sensors: str | None = None
+    pace: str | None = None
+    max_age: float | None = None
+    name: str = "worker"
+    rate: float = 1.0
+    fast: bool = False
+    topics: list[str] | None = None
+    drain_s: float = 2.0
+    startup_timeout_s: float = 120.0
+    prefix: str = "unloc/car"
+
+
+def _unloc(*args: str) -> list[str]:
+    return [sys.executable, "-m", "unloc_stream", *args]
+
+
+def _stop(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout_s: float = STOP_TIMEOUT_S) -> int:
+    """Ask a child to finish (SIGINT), kill it if it does not within the timeout; its exit code."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+    return int(proc.returncode)
+
+
+def _wait_tokens(session: Any, keys: list[str], procs: dict[str, subprocess.Popen], timeout_s: float) -> None:
+    """Block until every liveliness key is held; UnlocError when a child dies or the time is up."""
+    deadline = time.monotonic() + timeout_s
+    missing = list(keys)
+    while missing:
+        for name, proc in procs.items():
+            if proc.poll() is not None:
+                raise UnlocError(f"pipeline: {name} exited with code {proc.returncode} while starting")
+        for key in list(missing):
+            if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+                missing.remove(key)
+        if missing and time.monotonic() > deadline:
+            raise UnlocError(f"pipeline: {', '.join(missing)} did not come up within {timeout_s:g} s")
+        if missing:
+            time.sleep(0.1)
+
+
+def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
+    """Run the three processes to the end of the replay; the summary of all three."""
+    from unloc_stream.recorder import recorder_token_key
+    from unloc_stream.worker import worker_token_key
+    from unloc_stream.zenoh_config import ZenohOptions, free_port, open_session
+
+    port = free_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    net = ["--prefix", spec.prefix, "--mode", "peer"]
+    joined = [*net, "--connect", hub, "--listen", "tcp/127.0.0.1:0"]
+    procs: dict[str, subprocess.Popen] = {}
+    with tempfile.TemporaryDirectory(prefix="unloc-pipeline-") as tmp:
+        sums = {n: Path(tmp) / f"{n}.json" for n in ("replay", "worker", "recorder")}
+        rec_cmd = _unloc("record", str(spec.output), "--quiet", "--name", "pipeline",
+                         "--summary-json", str(sums["recorder"]), *net, "--listen", hub)
+        work_cmd = _unloc("localize", "--model", str(spec.model), "--name", spec.name,
+                          "--summary-json", str(sums["worker"]), *joined)
+        for flag, value in (("--sensors", spec.sensors), ("--pace", spec.pace), ("--max-age", spec.max_age)):
+            if value is not None:
+                work_cmd += [flag, str(value)]
+        tokens = [recorder_token_key(spec.prefix, "pipeline"), worker_token_key(spec.prefix, spec.name)]
+        rep_cmd = _unloc("replay", str(spec.file), "--quiet", "--wait-subscribers", "10",
+                         "--wait-for", *tokens, "--summary-json", str(sums["replay"]), *joined)
+        rep_cmd += ["--fast"] if spec.fast else ["--rate", str(spec.rate)]
+        if spec.topics:
+            rep_cmd += ["--topics", *spec.topics]
+        codes: dict[str, int] = {}
+        started = time.monotonic()
+        try:
+            procs["recorder"] = subprocess.Popen(rec_cmd, stdout=subprocess.DEVNULL)
+            procs["worker"] = subprocess.Popen(work_cmd, stdout=subprocess.DEVNULL)
+            opts = ZenohOptions("peer", [hub], ["tcp/127.0.0.1:0"], None, spec.prefix)
+            with open_session(opts) as session:
+                _wait_tokens(session, tokens, procs, spec.startup_timeout_s)
+            procs["replay"] = subprocess.Popen(rep_cmd, stdout=subprocess.DEVNULL)
+            while procs["replay"].poll() is None:
+                for name in ("worker", "recorder"):
+                    if procs[name].poll() is not None:
+                        raise UnlocError(f"pipeline: {name} exited with code {procs[name].returncode} "
+                                         f"during the replay")
+                time.sleep(0.1)
+            codes["replay"] = int(procs["replay"].returncode)
+            time.sleep(max(0.0, spec.drain_s))
+            codes["worker"] = _stop(procs["worker"])
+            codes["recorder"] = _stop(procs["recorder"])
+        finally:
+            for name, proc in procs.items():
+                if proc.poll() is None:
+                    codes[name] = _stop(proc, signal.SIGTERM, 10.0)
+        wall = time.monotonic() - started
+        figures = {n: json.loads(p.read_text()) if p.is_file() else None for n, p in sums.items()}
+    return _summary(spec, figures, codes, wall)
+
+
+def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int], wall_s: float
+             ) -> dict[str, Any]:
+    replay = figures.get("replay") or {}
+    worker = figures.get("worker") or {}
+    recorder = figures.get("recorder") or {}
+    sent = replay.get("per_topic", {})
+    transport = worker.get("transport_ms") or {}
+    per_sensor = {}
+    for sensor, st in (worker.get("sensors") or {}).items():
+        n_sent = int(sent.get(f"/{sensor}", 0))
+        skipped = int((transport.get(sensor) or {}).get("ring_skipped", 0))
+        per_sensor[sensor] = {"sent": n_sent, "received": st["frames_in"], "skipped": skipped,
+                              "lost": max(0, n_sent - st["frames_in"] - skipped), "used": st["frames_used"],
+                              "stale": st["dropped_stale"], "bad": st["bad_payloads"],
+                              "transport_ms": transport.get(sensor)}
+    return {
+        "file": str(spec.file), "output": str(spec.output), "wall_s": round(wall_s, 3),
+        "frames_replayed": int(replay.get("messages", 0)),
+        "poses": int(worker.get("estimates_published", 0)),
+        "predictions_skipped": int(worker.get("predictions_skipped", 0)),
+        "latency_ms": worker.get("latency_ms"),
+        "sensors": per_sensor,
+        "recorded": int(recorder.get("messages", 0)),
+        "recorded_estimates": int(recorder.get("per_topic", {}).get(f"/unloc/estimate/{spec.name}", 0)),
+        "exit_codes": codes,
+    }
+
+
+def summary_text(summary: dict[str, Any]) -> str:
+    """The human-readable summary the pipeline prints."""
+    lat = summary.get("latency_ms") or {}
+    p50, p95 = lat.get("p50"), lat.get("p95")
+    lines = [
+        f"pipeline {summary['file']} -> {summary['output']} in {summary['wall_s']:.1f} s",
+        f"  replayed {summary['frames_replayed']} messages; recorded {summary['recorded']}",
+        f"  poses {summary['poses']} (recorded {summary['recorded_estimates']}), "
+        f"pacing frames skipped {summary['predictions_skipped']}",
+        "  latency p50 " + (f"{p50:.1f} ms" if p50 is not None else "-")
+        + ", p95 " + (f"{p95:.1f} ms" if p95 is not None else "-"),
+    ]
+    for sensor, st in summary["sensors"].items():
+        lines.append(f"  {sensor:15s} sent {st['sent']:6d} received {st['received']:6d} "
+                     f"skipped {st['skipped']:4d} lost {st['lost']:4d} used {st['used']:6d} "
+                     f"stale {st['stale']:4d} bad {st['bad']:4d}")
+    lines.append("  exit codes " + ", ".join(f"{k} {v}" for k, v in summary["exit_codes"].items()))
+    return "\n".join(lines)

@@ -1,0 +1,352 @@
+"""McapWriter: crash-safe MCAP output (`X.partial` renamed on success; chunks flushed at least every 1 s)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import stat
+import threading
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from google.protobuf.message import Message as ProtobufMessage
+from mcap.writer import CompressionType, Writer
+
+from unloc_stream import foxglove_msgs, schemas
+from unloc_stream.errors import UnlocError
+
+PARTIAL_SUFFIX = ".partial"
+DEFAULT_CHUNK_SIZE = 4 * 1024 * 1024
+# Bytes of a Message record besides its data: opcode, length, channel id, sequence, log and publish time.
+MESSAGE_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
+COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+LIBRARY = "unloc-0.1.0"
+
+
+def partial_path(path: str | os.PathLike[str]) -> Path:
+    """The file a writer of `path` writes to until it closes: `path` + `.partial`."""
+    p = Path(path)
+    return p.with_name(p.name + PARTIAL_SUFFIX)
+
+
+def check_writable_dir(path: Path) -> None:
+    """UnlocError naming the directory when `path`'s directory is missing, not a directory or read-only."""
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.exists():
+        raise UnlocError(f"{path}: cannot write: directory {parent} does not exist")
+    if not parent.is_dir():
+        raise UnlocError(f"{path}: cannot write: {parent} is not a directory")
+    if path.is_dir():
+        raise UnlocError(f"{path}: cannot write: it is a directory")
+    # A directory without any write bit is read-only by intent, even for root (who bypasses permissions).
+    if not os.access(parent, os.W_OK | os.X_OK) or not parent.stat().st_mode & (
+        stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH
+    ):
+        raise UnlocError(f"{path}: cannot write: directory {parent} is read-only")
+
+
+class McapWriter:
+    """Write typed messages (Foxglove protobuf, the project's JSON) and raw bytes to one MCAP file.
+
+    One channel per topic, created on its first message. A chunk is closed when it holds `chunk_size`
+    bytes or `flush_interval_s` after its first message (also when no further message arrives), and
+    the file is flushed and fsynced then: a killed process leaves a file readable up to that point.
+    Thread-safe: a lock guards every write.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        flush_interval_s: float = 1.0,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        compression: str = "zstd",
+        validate_json: bool = True,
+        profile: str = "",
+    ) -> None:
+        if compression not in COMPRESSIONS:
+            raise UnlocError(f"unknown MCAP compression {compression!r} (use {', '.join(COMPRESSIONS)})")
+        if flush_interval_s <= 0:
+            raise UnlocError(f"flush_interval_s must be > 0, got {flush_interval_s}")
+        self.path = Path(path)
+        self.partial = partial_path(self.path)
+        self.flush_interval_s = float(flush_interval_s)
+        self.chunk_size = int(chunk_size)
+        self.validate_json = validate_json
+        check_writable_dir(self.path)
+        try:
+            self._file = open(self.partial, "wb")  # noqa: SIM115 - kept open for the writer's lifetime
+        except OSError as exc:
+            raise UnlocError(f"{self.partial}: cannot create: {exc.strerror}") from None
+        self._lock = threading.Lock()
+        # The mcap Writer never closes chunks by itself; this class decides when (size or age).
+        self._mcap = Writer(
+            self._file, chunk_size=1 << 62, compression=COMPRESSIONS[compression], use_summary_offsets=False
+        )
+        self._schemas: dict[tuple[str, str, bytes], int] = {}
+        self._channels: dict[str, tuple[int, str, str]] = {}
+        self.counts: dict[str, int] = {}
+        self._chunk_bytes = 0
+        self._chunk_t0: float | None = None
+        self._need_sync = False
+        self._closed = False
+        self._error: BaseException | None = None
+        try:
+            self._mcap.start(profile=profile, library=LIBRARY)
+            self._file.flush()
+        except OSError as exc:
+            self._discard()
+            raise UnlocError(f"{self.partial}: cannot write: {exc.strerror}") from None
+        self._stop = threading.Event()
+        self._flusher = threading.Thread(
+            target=self._flush_loop, name=f"mcap-flush:{self.path.name}", daemon=True
+        )
+        self._flusher.start()
+
+    # -- writing ---------------------------------------------------------------------------------
+
+    def write(
+        self,
+        topic: str,
+        schema_name: str,
+        message: ProtobufMessage | Mapping[str, Any],
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+        sequence: int | None = None,
+    ) -> None:
+        """Write a Foxglove protobuf message, or a JSON message (a dict checked against schemas/<name>.json).
+
+        `publish_time_ns` defaults to the log time, `sequence` to the channel's message counter.
+        """
+        entry = self._channels.get(topic)
+        if isinstance(message, ProtobufMessage):
+            if message.DESCRIPTOR.full_name != schema_name:
+                raise UnlocError(f"{topic}: message is {message.DESCRIPTOR.full_name}, not {schema_name}")
+            data = message.SerializeToString()
+            if entry is None:
+                entry = self._open_channel(
+                    topic,
+                    schema_name,
+                    foxglove_msgs.SCHEMA_ENCODING,
+                    foxglove_msgs.schema_data(schema_name),
+                    foxglove_msgs.MESSAGE_ENCODING,
+                )
+        elif isinstance(message, Mapping):
+            if self.validate_json:
+                schemas.validate(schema_name, message)
+            data = json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+            if entry is None:
+                entry = self._open_channel(
+                    topic,
+                    schema_name,
+                    schemas.SCHEMA_ENCODING,
+                    schemas.schema_bytes(schema_name),
+                    schemas.MESSAGE_ENCODING,
+                )
+        else:
+            raise UnlocError(f"{topic}: cannot write a {type(message).__name__}; use write_raw for bytes")
+        if entry[1] != schema_name:
+            raise UnlocError(f"{topic}: channel has schema {entry[1]}, message has {schema_name}")
+        self._add(entry[0], topic, data, log_time_ns, publish_time_ns, sequence)
+
+    def write_raw(
+        self,
+        topic: str,
+        schema_name: str,
+        message_encoding: str,
+        schema_encoding: str,
+        schema_data: bytes,
+        data: bytes,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+        sequence: int = 0,
+    ) -> None:
+        """Write `data` unchanged on `topic` with the given schema (what a recorder received)."""
+        entry = self._channels.get(topic)
+        if entry is None:
+            entry = self._open_channel(
+                topic, schema_name, schema_encoding, bytes(schema_data), message_encoding
+            )
+        elif entry[1] != schema_name or entry[2] != message_encoding:
+            raise UnlocError(
+                f"{topic}: channel has schema {entry[1]} ({entry[2]}), "
+                f"message has {schema_name} ({message_encoding})"
+            )
+        self._add(entry[0], topic, data, log_time_ns, publish_time_ns, sequence)
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """A metadata record: a name and a string -> string map (dataset facts, camera models)."""
+        bad = [k for k, v in data.items() if not isinstance(k, str) or not isinstance(v, str)]
+        if bad:
+            raise UnlocError(f"metadata {name!r}: keys and values must be strings (bad key {bad[0]!r})")
+        with self._lock:
+            self._check_open()
+            self._guard(self._mcap.add_metadata, name, dict(data))
+
+    def add_attachment(
+        self, name: str, data: bytes, media_type: str, log_time_ns: int = 0, create_time_ns: int | None = None
+    ) -> None:
+        """An attachment record (a file carried inside the MCAP, such as a calibration table)."""
+        with self._lock:
+            self._check_open()
+            self._guard(
+                self._mcap.add_attachment,
+                int(log_time_ns if create_time_ns is None else create_time_ns),
+                int(log_time_ns),
+                name,
+                media_type,
+                bytes(data),
+            )
+
+    def _open_channel(
+        self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes, message_encoding: str
+    ) -> tuple[int, str, str]:
+        if not topic.startswith("/"):
+            raise UnlocError(f"topic {topic!r} must start with '/'")
+        with self._lock:
+            self._check_open()
+            entry = self._channels.get(topic)
+            if entry is not None:
+                return entry
+            key = (schema_name, schema_encoding, schema_data)
+            schema_id = self._schemas.get(key)
+            if schema_id is None:
+                schema_id = self._guard(self._mcap.register_schema, schema_name, schema_encoding, schema_data)
+                self._schemas[key] = schema_id
+            channel_id = self._guard(self._mcap.register_channel, topic, message_encoding, schema_id)
+            entry = (channel_id, schema_name, message_encoding)
+            self._channels[topic] = entry
+            self.counts[topic] = 0
+            return entry
+
+    def _add(
+        self,
+        channel_id: int,
+        topic: str,
+        data: bytes,
+        log_time_ns: int,
+        publish_time_ns: int | None,
+        sequence: int | None,
+    ) -> None:
+        log_time = int(log_time_ns)
+        publish = log_time if publish_time_ns is None else int(publish_time_ns)
+        if log_time < 0 or publish < 0:
+            raise UnlocError(f"{topic}: negative time (log {log_time}, publish {publish})")
+        with self._lock:
+            self._check_open()
+            count = self.counts[topic]
+            self._guard(
+                self._mcap.add_message,
+                channel_id,
+                log_time,
+                data,
+                publish,
+                count if sequence is None else int(sequence),
+            )
+            self.counts[topic] = count + 1
+            now = time.monotonic()
+            if self._chunk_t0 is None:
+                self._chunk_t0 = now
+            self._chunk_bytes += len(data) + MESSAGE_OVERHEAD
+            if self._chunk_bytes >= self.chunk_size or now - self._chunk_t0 >= self.flush_interval_s:
+                self._close_chunk()
+
+    # -- chunks and durability -------------------------------------------------------------------
+
+    def _close_chunk(self) -> None:
+        """Write the open chunk and its message indexes and hand them to the OS (lock held)."""
+        self._guard(self._mcap.flush)
+        self._chunk_bytes = 0
+        self._chunk_t0 = None
+        self._need_sync = True
+
+    def _flush_loop(self) -> None:
+        tick = min(0.25, self.flush_interval_s / 4)
+        while not self._stop.wait(tick):
+            with self._lock:
+                if self._closed or self._error is not None:
+                    return
+                if self._chunk_t0 is not None and time.monotonic() - self._chunk_t0 >= self.flush_interval_s:
+                    try:
+                        self._close_chunk()
+                    except UnlocError:
+                        return
+                sync, self._need_sync = self._need_sync, False
+                fd = self._file.fileno()
+            if sync:
+                try:
+                    os.fsync(fd)
+                except OSError:
+                    return
+
+    def _guard(self, fn: Any, *args: Any) -> Any:
+        """Run an mcap Writer call; an OSError (disk full, I/O error) becomes UnlocError naming the file."""
+        try:
+            return fn(*args)
+        except OSError as exc:
+            self._error = exc
+            raise UnlocError(f"{self.partial}: write failed: {exc.strerror or exc}") from None
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise UnlocError(f"{self.path}: writer is closed")
+        if self._error is not None:
+            raise UnlocError(f"{self.partial}: an earlier write failed: {self._error}")
+
+    # -- finishing -------------------------------------------------------------------------------
+
+    def close(self) -> Path:
+        """Finish the summary, fsync and rename `X.partial` to `X`; on failure remove the partial file."""
+        if self._closed:
+            return self.path
+        self._stop_flusher()
+        with self._lock:
+            try:
+                self._check_open()
+                self._guard(self._mcap.finish)
+                self._file.flush()
+                os.fsync(self._file.fileno())
+                self._file.close()
+                os.replace(self.partial, self.path)
+            except OSError as exc:
+                self._discard()
+                raise UnlocError(f"{self.path}: cannot finish: {exc.strerror or exc}") from None
+            except BaseException:
+                self._discard()
+                raise
+            self._closed = True
+        return self.path
+
+    def abort(self) -> None:
+        """Stop writing and remove the partial file; no output is left behind."""
+        if self._closed:
+            return
+        self._stop_flusher()
+        with self._lock:
+            self._discard()
+
+    def _stop_flusher(self) -> None:
+        self._stop.set()
+        if self._flusher.is_alive() and self._flusher is not threading.current_thread():
+            self._flusher.join()
+
+    def _discard(self) -> None:
+        self._closed = True
+        with contextlib.suppress(OSError):
+            self._file.close()
+        with contextlib.suppress(FileNotFoundError):
+            self.partial.unlink()
+
+    def __enter__(self) -> McapWriter:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()

@@ -1,0 +1,202 @@
+"""Record Zenoh traffic under a prefix to MCAP: the payload bytes and the attachment's times unchanged.
+
+Samples are queued by the Zenoh callback and written by the caller's thread, so the network thread never
+waits on the disk. A topic's schema comes from the publisher's schema queryable the first time the topic
+is seen; messages wait (in order) until it is known.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from collections import defaultdict, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from unloc_stream.errors import UnlocError
+from unloc_stream.progress import Progress
+from unloc_stream.topics import key_to_topic
+from unloc_stream.zenoh_wire import SchemaInfo, WireTimes, fetch_schemas, is_schema_key
+
+SCHEMA_RETRY_S = 1.0
+
+
+def recorder_token_key(prefix: str, name: str) -> str:
+    """The liveliness key a running recorder holds (the pipeline waits for it)."""
+    return f"{prefix.rstrip('/')}/recorder/{name}"
+
+
+@dataclass
+class RecordStats:
+    """What was written, per topic, and what could not be."""
+
+    messages: int = 0
+    nbytes: int = 0
+    per_topic: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    bad_attachments: int = 0
+    no_schema: int = 0
+    rejected: int = 0
+    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-friendly summary (latency: publish -> written, ms)."""
+        lat = np.asarray(self.latency_ms, dtype=float)
+        latency = {"p50": float(np.percentile(lat, 50)) if lat.size else None,
+                   "p99": float(np.percentile(lat, 99)) if lat.size else None, "count": int(lat.size)}
+        return {"latency_ms": latency, "messages": self.messages, "bytes": self.nbytes,
+                "per_topic": dict(self.per_topic),
+                "bad_attachments": self.bad_attachments, "no_schema": self.no_schema,
+                "rejected": self.rejected}
+
+
+@dataclass(frozen=True)
+class _Incoming:
+    key: str
+    data: bytes
+    attachment: bytes | None
+    sent_s: float | None = None
+
+
+class Recorder:
+    """Subscribe to `<prefix>/**` (or the chosen topics); write every sample with `McapWriter.write_raw`."""
+
+    def __init__(self, session: Any, prefix: str, out: Path, topics: list[str] | None = None,
+                 name: str = "recorder", flush_interval_s: float = 1.0, progress: bool = True) -> None:
+        self.session = session
+        self.prefix = prefix.rstrip("/")
+        self.out = Path(out)
+        self.topics = {t if t.startswith("/") else "/" + t for t in topics} if topics else None
+        self.name = name
+        self.flush_interval_s = flush_interval_s
+        self.progress = progress
+        self.stats = RecordStats()
+        self._queue: queue.Queue[_Incoming] = queue.Queue()
+        self._schemas: dict[str, SchemaInfo] = {}
+        self._pending: dict[str, list[tuple[WireTimes, bytes]]] = defaultdict(list)
+        self._last_try: dict[str, float] = {}
+
+    def _on_sample(self, sample: Any) -> None:
+        key = str(sample.key_expr)
+        if is_schema_key(self.prefix, key):
+            self._queue.put(_Incoming(key, sample.payload.to_bytes(), None))
+            return
+        att = sample.attachment
+        data = sample.payload.to_bytes()
+        ts = sample.timestamp
+        sent = ts.get_time_as_ntp64().as_secs_f64() if ts is not None else None
+        self._queue.put(_Incoming(key, data, att.to_bytes() if att is not None else None, sent))
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> RecordStats:
+        """Record until `stop` is set (or `duration_s` passes), then drain and finish the file."""
+        import zenoh
+
+        from unloc_stream.mcap_writer import McapWriter
+
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        bar = Progress(f"record {self.out.name}", unit="msgs", enabled=self.progress)
+        with McapWriter(self.out, flush_interval_s=self.flush_interval_s) as writer:
+            sub = self.session.declare_subscriber(f"{self.prefix}/**",
+                                                  zenoh.handlers.Callback(self._on_sample))
+            token = self.session.liveliness().declare_token(recorder_token_key(self.prefix, self.name))
+            try:
+                while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                    self._drain(writer, bar, block_s=0.1)
+                    self._retry_pending(writer, bar)
+            finally:
+                token.undeclare()
+                sub.undeclare()
+                self._drain(writer, bar, block_s=0.0)
+                self._retry_pending(writer, bar, final=True)
+            bar.close()
+        return self.stats
+
+    def _drain(self, writer: Any, bar: Progress, block_s: float) -> None:
+        try:
+            item = self._queue.get(timeout=block_s) if block_s > 0 else self._queue.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            self._handle(writer, bar, item)
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+
+    def _handle(self, writer: Any, bar: Progress, item: _Incoming) -> None:
+        if is_schema_key(self.prefix, item.key):
+            try:
+                info = SchemaInfo.unpack(item.data)
+            except Exception:
+                return
+            self._schemas.setdefault(info.topic, info)
+            return
+        try:
+            topic = key_to_topic(item.key, self.prefix)
+            times = WireTimes.unpack(item.attachment)
+        except ValueError as exc:
+            self.stats.bad_attachments += 1
+            if self.stats.bad_attachments <= 3:
+                print(f"record: skipped a sample on {item.key}: {exc}", file=sys.stderr)
+            return
+        if self.topics is not None and topic not in self.topics:
+            return
+        if topic not in self._schemas and not self._lookup(topic):
+            self._pending[topic].append((times, item.data))
+            return
+        self._write(writer, bar, topic, times, item.data)
+        if item.sent_s is not None:
+            self.stats.latency_ms.append(max(0.0, (time.time() - item.sent_s) * 1e3))
+
+    def _lookup(self, topic: str, final: bool = False) -> bool:
+        now = time.monotonic()
+        if not final and now - self._last_try.get(topic, -1e9) < SCHEMA_RETRY_S:
+            return False
+        self._last_try[topic] = now
+        found = fetch_schemas(self.session, self.prefix, topic, timeout_s=1.0)
+        if topic in found:
+            self._schemas[topic] = found[topic]
+            return True
+        return False
+
+    def _retry_pending(self, writer: Any, bar: Progress, final: bool = False) -> None:
+        for topic in list(self._pending):
+            if topic in self._schemas or self._lookup(topic, final=final):
+                for times, data in self._pending.pop(topic):
+                    self._write(writer, bar, topic, times, data)
+            elif final:
+                lost = len(self._pending.pop(topic))
+                self.stats.no_schema += lost
+                print(f"record: {lost} message(s) on {topic} not written: no publisher answered "
+                      f"for its schema", file=sys.stderr)
+
+    def _write(self, writer: Any, bar: Progress, topic: str, times: WireTimes, data: bytes) -> None:
+        info = self._schemas[topic]
+        try:
+            writer.write_raw(topic, info.schema_name, info.message_encoding, info.schema_encoding,
+                             info.schema_data, data, times.log_time_ns, times.publish_time_ns, times.sequence)
+        except UnlocError as exc:
+            if "write failed" in str(exc) or "earlier write failed" in str(exc):
+                raise
+            self.stats.rejected += 1
+            if self.stats.rejected <= 3:
+                print(f"record: skipped a message on {topic}: {exc}", file=sys.stderr)
+            return
+        self.stats.messages += 1
+        self.stats.nbytes += len(data)
+        self.stats.per_topic[topic] += 1
+        bar.update(1, len(data))
+
+
+def check_output(out: Path) -> Path:
+    """The output path must be an .mcap file in an existing folder."""
+    out = Path(out)
+    if not out.parent.is_dir():
+        raise UnlocError(f"{out}: folder {out.parent} does not exist")
+    if out.suffix != ".mcap":
+        raise UnlocError(f"{out}: output must end in .mcap")
+    return out

@@ -1,0 +1,150 @@
+"""Replay an MCAP file over Zenoh: every chosen channel through its own publisher, at the recorded pace.
+
+The payload is the message's bytes as read, the attachment carries its log/publish time and sequence,
+each topic holds a liveliness token and its schema is served on `<prefix>/_schema/**`.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from unloc_core.sensors import SENSOR_MODALITY
+from unloc_stream.errors import UnlocError
+from unloc_stream.progress import Progress
+from unloc_stream.topics import sensor_topic
+from unloc_stream.zenoh_wire import SchemaInfo, SchemaServer, TopicPublisher
+
+SENSOR_TOPICS = frozenset(sensor_topic(s) for s in SENSOR_MODALITY)
+
+
+@dataclass
+class ReplayStats:
+    """What a replay sent: messages and bytes per topic, passes over the file, how late it ran."""
+
+    messages: int = 0
+    nbytes: int = 0
+    per_topic: dict[str, int] = field(default_factory=dict)
+    passes: int = 0
+    max_late_ms: float = 0.0
+    wall_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-friendly summary."""
+        return {"messages": self.messages, "bytes": self.nbytes, "per_topic": dict(self.per_topic),
+                "passes": self.passes, "max_late_ms": round(self.max_late_ms, 3),
+                "wall_s": round(self.wall_s, 3)}
+
+
+def choose_topics(path: Path, available: list[str], topics: list[str] | None) -> list[str]:
+    """The topics to replay (all by default); UnlocError for a missing one or for no sensor topic at all."""
+    if topics:
+        wanted = [t if t.startswith("/") else "/" + t for t in topics]
+        missing = [t for t in wanted if t not in available]
+        if missing:
+            raise UnlocError(f"{path}: no channel {missing[0]!r} (channels: {', '.join(sorted(available))})")
+    else:
+        wanted = list(available)
+    if not any(t in SENSOR_TOPICS for t in wanted):
+        raise UnlocError(f"{path}: no sensor topics among {', '.join(sorted(wanted)) or 'no channels'} "
+                         f"(expected one of {', '.join(sorted(SENSOR_TOPICS))})")
+    return wanted
+
+
+def schema_infos(topics: dict[str, Any], chosen: list[str]) -> dict[str, SchemaInfo]:
+    """The schema of each chosen topic, as the file stores it (reader.topics() entries)."""
+    return {t: SchemaInfo(t, topics[t].schema_name, topics[t].message_encoding, topics[t].schema_encoding,
+                          bytes(topics[t].schema_data)) for t in chosen}
+
+
+def wait_for_subscribers(publishers: dict[str, TopicPublisher], timeout_s: float) -> list[str]:
+    """Wait until every topic has a matching subscriber or the time is up; the topics still unmatched."""
+    deadline = time.monotonic() + max(0.0, timeout_s)
+    while True:
+        unmatched = [t for t, p in publishers.items() if not p.matching]
+        if not unmatched or time.monotonic() >= deadline:
+            return unmatched
+        time.sleep(0.01)
+
+
+def wait_for_tokens(session: Any, keys: list[str], timeout_s: float) -> list[str]:
+    """Wait until every liveliness key is visible to this session (so its peer is linked); those missing."""
+    deadline = time.monotonic() + max(0.0, timeout_s)
+    missing = list(keys)
+    while missing:
+        missing = [k for k in missing
+                   if not any(r.ok is not None for r in session.liveliness().get(k, timeout=0.3))]
+        if not missing or time.monotonic() >= deadline:
+            break
+        time.sleep(0.05)
+    return missing
+
+
+def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = None, rate: float = 1.0,
+           fast: bool = False, loop: bool = False, wait_subscribers_s: float = 2.0,
+           stop: threading.Event | None = None, progress: bool = True,
+           wait_tokens: list[str] | None = None) -> ReplayStats:
+    """Publish the file's chosen channels; returns when the file (or the stop event) ends it."""
+    from unloc_stream.mcap_reader import McapReader
+
+    if not fast and rate <= 0:
+        raise UnlocError(f"--rate {rate}: must be > 0 (or use --fast)")
+    stop = stop or threading.Event()
+    stats = ReplayStats()
+    started = time.monotonic()
+    with McapReader(path) as reader:
+        table = reader.topics()
+        chosen = choose_topics(path, list(table), topics)
+        counts = [table[t].count for t in chosen]
+        total = None if any(c is None for c in counts) else sum(counts)
+        infos = schema_infos(table, chosen)
+        with SchemaServer(session, prefix) as schemas:
+            publishers = {t: TopicPublisher(session, prefix, infos[t], schemas, announce=False)
+                          for t in chosen}
+            try:
+                missing = wait_for_tokens(session, list(wait_tokens or []), wait_subscribers_s)
+                if missing:
+                    print(f"replay: starting without {', '.join(missing)} (not seen within "
+                          f"{wait_subscribers_s:g} s)", file=sys.stderr)
+                wait_for_subscribers(publishers, wait_subscribers_s)
+                schemas.announce_all()
+                bar = Progress(f"replay {path.name}", total=None if loop else total, enabled=progress)
+                while not stop.is_set():
+                    _one_pass(reader, chosen, publishers, rate, fast, stop, stats, bar)
+                    stats.passes += 1
+                    if not loop:
+                        break
+                bar.close()
+            finally:
+                for pub in publishers.values():
+                    pub.close()
+    stats.wall_s = time.monotonic() - started
+    return stats
+
+
+def _one_pass(reader: Any, chosen: list[str], publishers: dict[str, TopicPublisher], rate: float,
+              fast: bool, stop: threading.Event, stats: ReplayStats, bar: Progress) -> None:
+    wall0: float | None = None
+    log0 = 0
+    for msg in reader.messages(topics=chosen):
+        if stop.is_set():
+            return
+        if wall0 is None:
+            wall0, log0 = time.monotonic(), msg.log_time_ns
+        if not fast:
+            target = wall0 + (msg.log_time_ns - log0) / 1e9 / rate
+            delay = target - time.monotonic()
+            if delay > 0:
+                if stop.wait(delay):
+                    return
+            else:
+                stats.max_late_ms = max(stats.max_late_ms, -delay * 1e3)
+        publishers[msg.topic].put(msg.data, msg.log_time_ns, msg.publish_time_ns, msg.sequence)
+        stats.messages += 1
+        stats.nbytes += len(msg.data)
+        stats.per_topic[msg.topic] = stats.per_topic.get(msg.topic, 0) + 1
+        bar.update(1, len(msg.data))

@@ -1,0 +1,344 @@
+"""The `/unloc/samples` groups of MCAP files and their sensor frames, for training and scoring.
+
+`read_samples` reads the small JSON groups. `iter_sample_inputs` streams the referenced sensor frames in
+log-time order, decodes them (and optionally runs the model's preprocessing) in spawn worker processes with
+a bounded window of work in flight, and yields each group with its inputs in sample order: memory holds only
+the frames of groups that are not complete yet. `load_prepared` wraps this with an on-disk cache so that a
+second run (or a resumed training) never decodes MCAP again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pickle
+import tempfile
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from unloc_core.sensors import SENSOR_MODALITY, short_name
+from unloc_stream import topics
+from unloc_stream.errors import UnlocError
+from unloc_stream.progress import Progress
+
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """One sensor frame of a group: the topic and log time of its MCAP message."""
+
+    topic: str
+    timestamp_ns: int
+
+
+@dataclass(frozen=True)
+class SampleGroup:
+    """A common-ground-truth group: the shared pose (T_world_vehicle) and one frame per sensor."""
+
+    index: int
+    timestamp_ns: int
+    position: np.ndarray  # (3,)
+    orientation: np.ndarray  # (4,) x, y, z, w
+    frames: dict[str, FrameRef]
+    frame_id: str = topics.WORLD_FRAME
+    anchor: str = ""
+    source: str = ""
+    raw: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+
+def _open_reader(path: Path) -> Any:
+    from unloc_stream.mcap_reader import McapReader
+
+    if not Path(path).is_file():
+        raise UnlocError(f"{path}: no such file")
+    return McapReader(path)
+
+
+def _sample_from_json(path: Path, obj: dict[str, Any], log_time_ns: int) -> SampleGroup:
+    try:
+        pos = obj["pose"]["position"]
+        ori = obj["pose"]["orientation"]
+        frames = {
+            sensor: FrameRef(str(ref["topic"]), int(ref["timestamp_ns"]))
+            for sensor, ref in obj["frames"].items()
+        }
+        return SampleGroup(
+            index=int(obj["index"]),
+            timestamp_ns=int(obj["timestamp_ns"]),
+            position=np.array([pos["x"], pos["y"], pos["z"]], dtype=np.float64),
+            orientation=np.array([ori["x"], ori["y"], ori["z"], ori["w"]], dtype=np.float64),
+            frames=frames,
+            frame_id=str(obj.get("frame_id", topics.WORLD_FRAME)),
+            anchor=str(obj.get("anchor", "")),
+            source=str(obj.get("source", "")),
+            raw=obj,
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UnlocError(
+            f"{path}: {topics.SAMPLES} message at log time {log_time_ns}: malformed unloc.Sample ({exc!r})"
+        ) from exc
+
+
+def read_samples(path: Path) -> list[SampleGroup]:
+    """All groups of one file sorted by index; UnlocError when the file has no `/unloc/samples`."""
+    from unloc_stream.mcap_reader import decode
+
+    path = Path(path)
+    with _open_reader(path) as reader:
+        names = {c.topic for c in reader.channels()}
+        if topics.SAMPLES not in names:
+            raise UnlocError(
+                f"{path}: no {topics.SAMPLES} topic (the common-ground-truth samples); "
+                "convert the dataset with `unloc convert` to add them"
+            )
+        out = [_sample_from_json(path, decode(m), m.log_time_ns) for m in reader.messages(topics=[topics.SAMPLES])]
+    if not out:
+        raise UnlocError(f"{path}: {topics.SAMPLES} has no messages")
+    out.sort(key=lambda s: s.index)
+    return out
+
+
+def available_sensors(samples: Iterable[SampleGroup]) -> list[str]:
+    """Sensors that appear in at least one group, in the order of unloc_core.sensors."""
+    seen: set[str] = set()
+    for s in samples:
+        seen.update(s.frames)
+    return [s for s in SENSOR_MODALITY if s in seen] + sorted(seen - set(SENSOR_MODALITY))
+
+
+def check_sensors(path: Path, samples: list[SampleGroup], wanted: Iterable[str]) -> None:
+    """UnlocError naming the file when a wanted sensor has no frames in any group."""
+    have = available_sensors(samples)
+    missing = [s for s in wanted if s not in have]
+    if missing:
+        names = ", ".join(f"{s} ({short_name(s)})" for s in missing)
+        raise UnlocError(f"{path}: the samples have no frames of {names}; the file has {', '.join(have) or 'none'}")
+
+
+# --- decoding, in worker processes ---------------------------------------------------------------
+
+_PREPARE: Callable[[str, Any], Any] | None = None
+
+
+def _set_prepare(prepare_factory: Callable[[], Callable[[str, Any], Any]] | None) -> None:
+    """Build the preprocessing callable of this process once."""
+    global _PREPARE
+    _PREPARE = prepare_factory() if prepare_factory is not None else None
+
+
+def _worker_init(prepare_factory: Callable[[], Callable[[str, Any], Any]] | None) -> None:
+    """Spawned worker: one torch thread (the main process owns the cores for the network)."""
+    import torch
+
+    torch.set_num_threads(1)
+    _set_prepare(prepare_factory)
+
+
+def _decode_job(sensor: str, raw: Any, where: str) -> Any:
+    from unloc_stream.mcap_reader import decode
+    from unloc_stream.sensor_frames import to_frame
+
+    try:
+        frame = to_frame(sensor, decode(raw))
+        return _PREPARE(sensor, frame) if _PREPARE is not None else frame
+    except UnlocError as exc:
+        raise UnlocError(f"{where}: {exc}") from None
+    except ValueError as exc:
+        raise UnlocError(f"{where}: {exc}") from None
+
+
+def _decode_job_pickled(sensor: str, raw: Any, where: str) -> bytes:
+    # Plain pickle bytes: torch's shared-memory reductions would open one fd per tensor.
+    return pickle.dumps(_decode_job(sensor, raw, where), protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def default_workers() -> int:
+    """Decoder processes: all cores but one for inference (at least one)."""
+    return max(1, (os.cpu_count() or 2) - 1)
+
+
+def iter_sample_inputs(
+    path: Path,
+    samples: list[SampleGroup],
+    sensors: Iterable[str],
+    prepare_factory: Callable[[], Callable[[str, Any], Any]] | None = None,
+    workers: int = 0,
+    window: int | None = None,
+    progress: Progress | None = None,
+) -> Iterator[tuple[SampleGroup, dict[str, Any]]]:
+    """Yield (group, {sensor: frame or prepared input}) in sample order, streaming the file once.
+
+    Only the given sensors are read; a group that lacks a sensor just has no entry for it. With
+    workers > 0 decoding runs in that many spawn processes, at most `window` messages in flight.
+    """
+    path = Path(path)
+    sensors = list(sensors)
+    order = sorted(samples, key=lambda s: s.index)
+    # (topic, time) -> sensor, and how many groups still need that frame
+    needed: dict[tuple[str, int], str] = {}
+    refcount: dict[tuple[str, int], int] = {}
+    per_topic: dict[str, list[int]] = {}
+    for s in order:
+        for sensor in sensors:
+            ref = s.frames.get(sensor)
+            if ref is None:
+                continue
+            key = (ref.topic, ref.timestamp_ns)
+            if key not in needed:
+                needed[key] = sensor
+                per_topic.setdefault(ref.topic, []).append(ref.timestamp_ns)
+            refcount[key] = refcount.get(key, 0) + 1
+    for times in per_topic.values():
+        times.sort()
+    cursor = dict.fromkeys(per_topic, 0)
+
+    ready: dict[tuple[str, int], Any] = {}
+    next_sample = 0
+
+    def emit() -> Iterator[tuple[SampleGroup, dict[str, Any]]]:
+        nonlocal next_sample
+        while next_sample < len(order):
+            s = order[next_sample]
+            keys = {sensor: (s.frames[sensor].topic, s.frames[sensor].timestamp_ns)
+                    for sensor in sensors if sensor in s.frames}
+            if not all(k in ready for k in keys.values()):
+                return
+            inputs = {sensor: ready[k] for sensor, k in keys.items()}
+            for k in keys.values():
+                refcount[k] -= 1
+                if refcount[k] == 0:
+                    del ready[k]
+            next_sample += 1
+            yield s, inputs
+
+    executor: ProcessPoolExecutor | None = None
+    if workers > 0:
+        import multiprocessing
+
+        executor = ProcessPoolExecutor(
+            max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init, initargs=(prepare_factory,),
+        )
+    else:
+        _set_prepare(prepare_factory)
+    window = window or max(4, 4 * workers)
+    inflight: deque[tuple[tuple[str, int], Future[bytes]]] = deque()
+
+    def collect(limit: int) -> None:
+        """Take finished work from the head; block while more than `limit` jobs are in flight."""
+        while inflight and (len(inflight) > limit or inflight[0][1].done()):
+            key, fut = inflight.popleft()
+            ready[key] = pickle.loads(fut.result())
+
+    try:
+        with _open_reader(path) as reader:
+            for msg in reader.messages(topics=sorted(per_topic)):
+                topic, t = msg.topic, int(msg.log_time_ns)
+                times = per_topic[topic]
+                i = cursor[topic]
+                if i < len(times) and times[i] < t:
+                    raise UnlocError(
+                        f"{path}: a sample references {topic} at log time {times[i]} but the file has no "
+                        f"message of {topic} at that time"
+                    )
+                if i >= len(times) or times[i] != t:
+                    continue
+                cursor[topic] = i + 1
+                key = (topic, t)
+                where = f"{path}: {topic} message at log time {t}"
+                if executor is None:
+                    ready[key] = _decode_job(needed[key], msg, where)
+                else:
+                    inflight.append((key, executor.submit(_decode_job_pickled, needed[key], msg, where)))
+                    collect(window - 1)
+                if progress is not None:
+                    progress.update(1, len(getattr(msg, "data", b"")))
+                yield from emit()
+            collect(0)
+            yield from emit()
+    finally:
+        if executor is not None:
+            for _, fut in inflight:
+                fut.cancel()
+            executor.shutdown(wait=True, cancel_futures=True)
+    for topic, times in per_topic.items():
+        if cursor[topic] < len(times):
+            raise UnlocError(
+                f"{path}: a sample references {topic} at log time {times[cursor[topic]]} but the file has no "
+                f"message of {topic} at that time"
+            )
+    if next_sample < len(order):  # pragma: no cover - every frame was found, so every group completed
+        raise UnlocError(f"{path}: sample {order[next_sample].index} could not be completed")
+
+
+# --- the preprocess cache --------------------------------------------------------------------------
+
+
+def default_cache_dir() -> Path:
+    """`$UNLOC_CACHE`, else `$XDG_CACHE_HOME/unloc`, else `~/.cache/unloc`."""
+    if os.environ.get("UNLOC_CACHE"):
+        return Path(os.environ["UNLOC_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "unloc"
+
+
+def cache_key(path: Path, sensors: Iterable[str], prep_id: str) -> str:
+    """Key of one file's prepared inputs: the file (path, size, mtime), the sensors, the preprocessing."""
+    st = Path(path).stat()
+    text = "|".join([str(CACHE_VERSION), str(Path(path).resolve()), str(st.st_size), str(st.st_mtime_ns),
+                     ",".join(sensors), prep_id])
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def load_prepared(
+    path: Path,
+    sensors: list[str],
+    prepare_factory: Callable[[], Callable[[str, Any], Any]],
+    prep_id: str,
+    cache_dir: Path | None,
+    workers: int = 0,
+    progress: Progress | None = None,
+) -> tuple[list[SampleGroup], list[dict[str, Any]], bool]:
+    """Every group of a file with its prepared inputs, from the cache when present; returns (groups, inputs, hit).
+
+    The cache holds the prepared inputs of the given sensors (torch.save of plain tensors), written
+    atomically; cache_dir None disables it.
+    """
+    import torch
+
+    path = Path(path)
+    samples = read_samples(path)
+    check_sensors(path, samples, sensors)
+    cache_file = None
+    if cache_dir is not None:
+        cache_file = Path(cache_dir) / f"{path.stem}-{cache_key(path, sensors, prep_id)}.pt"
+        if cache_file.is_file():
+            try:
+                blob = torch.load(cache_file, weights_only=False)
+                if blob.get("version") == CACHE_VERSION and len(blob["inputs"]) == len(samples):
+                    return samples, blob["inputs"], True
+            except Exception:  # a damaged cache is rebuilt, never trusted
+                cache_file.unlink(missing_ok=True)
+    inputs: list[dict[str, Any]] = []
+    groups: list[SampleGroup] = []
+    for group, x in iter_sample_inputs(path, samples, sensors, prepare_factory, workers, progress=progress):
+        groups.append(group)
+        inputs.append(x)
+    if cache_file is not None:
+        cache_file.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=cache_file.name, suffix=".partial", dir=cache_file.parent)
+        os.close(fd)
+        try:
+            torch.save({"version": CACHE_VERSION, "inputs": inputs}, tmp)
+            os.replace(tmp, cache_file)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    return groups, inputs, False

@@ -1,0 +1,387 @@
+"""Offline batch scoring: a model over every sample of an MCAP file, estimates back to MCAP, tracks for the report.
+
+With a model, every group's frames are decoded and preprocessed in worker processes while the main
+process runs the network on batches; each sensor goes through the network once per sample and every
+combination is fused from those per-sensor poses exactly as the Localizer fuses (mean translation,
+hemisphere-aligned quaternion mean). Without a model, the `unloc.PoseEstimate` channels already in a
+file (say, recorded from the live pipeline) are scored against the ground truth interpolated at each
+estimate's time.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from unloc_core.geometry import quat_mean
+from unloc_core.metrics import interpolate_poses
+from unloc_core.sensors import PAPER_SENSORS, SENSOR_MODALITY, resolve_sensors, short_name
+from unloc_stream import foxglove_msgs as fm
+from unloc_stream import topics
+from unloc_stream.errors import UnlocError
+from unloc_stream.progress import Progress
+from unloc_stream.report import Track
+from unloc_stream.samples import SampleGroup, available_sensors, iter_sample_inputs, read_samples
+
+TABLE_II: tuple[str, ...] = ("L1", "L2", "C1", "R", "L1+C1+R", "L2+C2+R", "L1+L2+R", "all")
+"""The sensor combinations of the paper's ablation (Table II)."""
+
+ESTIMATE_PREFIX = "/unloc/estimate/"
+TRUTH_POSE_TOPIC = topics.ground_truth_topic("sample")
+
+
+@dataclass(frozen=True)
+class Combination:
+    """A named sensor set whose per-sensor poses are fused into one estimate."""
+
+    name: str
+    sensors: tuple[str, ...]
+
+
+def sensor_order(sensors: Iterable[str]) -> tuple[str, ...]:
+    """Sensors in the canonical order (L1 L2 C1 C2 C3 R, then the rest as known to unloc_core.sensors)."""
+    order = {s: i for i, s in enumerate([*PAPER_SENSORS, *SENSOR_MODALITY])}
+    return tuple(sorted(set(sensors), key=lambda s: (order.get(s, len(order)), s)))
+
+
+def combination_name(sensors: Iterable[str]) -> str:
+    """'L1+C1+R': the paper's short names joined by '+' in canonical order."""
+    return "+".join(short_name(s) for s in sensor_order(sensors))
+
+
+def ablation_combinations(available: Sequence[str]) -> tuple[list[Combination], list[str]]:
+    """The Table II combinations that the available sensors allow, and the names of those skipped."""
+    have = set(available)
+    out: list[Combination] = []
+    skipped: list[str] = []
+    for name in TABLE_II:
+        sensors = sensor_order(have) if name == "all" else resolve_sensors(name.split("+"))
+        if set(sensors) <= have and sensors:
+            out.append(Combination(name, sensor_order(sensors)))
+        else:
+            skipped.append(name)
+    return out, skipped
+
+
+def selected_combinations(sensors: Sequence[str]) -> list[Combination]:
+    """`fused` over the selected sensors, then each sensor alone under its short name."""
+    ordered = sensor_order(sensors)
+    out = [Combination("fused", ordered)]
+    out += [Combination(short_name(s), (s,)) for s in ordered]
+    return out
+
+
+def _pose_dict(position: np.ndarray, quat: np.ndarray) -> dict[str, dict[str, float]]:
+    return {"position": {"x": float(position[0]), "y": float(position[1]), "z": float(position[2])},
+            "orientation": {"x": float(quat[0]), "y": float(quat[1]), "z": float(quat[2]), "w": float(quat[3])}}
+
+
+@dataclass
+class _TrackBuilder:
+    """Rows of one combination, gathered as the batches are scored."""
+
+    name: str
+    stamps: list[int] = field(default_factory=list)
+    index: list[int] = field(default_factory=list)
+    t_true: list[np.ndarray] = field(default_factory=list)
+    q_true: list[np.ndarray] = field(default_factory=list)
+    t_est: list[np.ndarray] = field(default_factory=list)
+    q_est: list[np.ndarray] = field(default_factory=list)
+
+    def add(self, stamp: int, index: int, tt: np.ndarray, qt: np.ndarray, te: np.ndarray, qe: np.ndarray) -> None:
+        self.stamps.append(stamp)
+        self.index.append(index)
+        self.t_true.append(tt)
+        self.q_true.append(qt)
+        self.t_est.append(te)
+        self.q_est.append(qe)
+
+    def build(self) -> Track:
+        n = len(self.stamps)
+
+        def stack(rows: list[np.ndarray], width: int) -> np.ndarray:
+            return np.stack(rows).astype(np.float64) if rows else np.zeros((0, width))
+
+        return Track(self.name, np.asarray(self.stamps, dtype=np.int64).reshape(n),
+                     stack(self.t_true, 3), stack(self.q_true, 4), stack(self.t_est, 3), stack(self.q_est, 4),
+                     np.asarray(self.index, dtype=np.int64).reshape(n))
+
+
+@dataclass
+class ScoreResult:
+    """What a scoring run produced: one track per combination and its timing."""
+
+    tracks: dict[str, Track]
+    samples: int
+    seconds: float
+    inference_seconds: float
+    combinations: list[Combination]
+    skipped: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def samples_per_s(self) -> float:
+        """Samples scored per second of wall time (decoding, inference and writing together)."""
+        return self.samples / self.seconds if self.seconds > 0 else 0.0
+
+
+class _PrepareFactory:
+    """Picklable factory of the preprocessing callable run inside decoder workers."""
+
+    def __init__(self, cfg_dict: dict[str, Any]) -> None:
+        self.cfg_dict = cfg_dict
+
+    def __call__(self) -> Any:
+        from unloc_core.config import ModelConfig
+        from unloc_core.preprocess import Preprocessor
+
+        return Preprocessor(ModelConfig.from_dict(self.cfg_dict)).prepare
+
+
+def plan_sensors(
+    path: Path, samples: list[SampleGroup], model_sensors: Sequence[str], requested: Sequence[str] | None,
+    ablation: bool, model_path: Path,
+) -> tuple[list[Combination], list[str], tuple[str, ...]]:
+    """Combinations to score, skipped Table II names and the sensors to decode; UnlocError on a mismatch."""
+    in_file = available_sensors(samples)
+    usable = [s for s in in_file if s in model_sensors]
+    if not usable:
+        raise UnlocError(
+            f"{model_path}: the model was trained for {', '.join(model_sensors)} but {path} has frames of "
+            f"{', '.join(in_file)} only"
+        )
+    if requested is not None:
+        lacking = [s for s in requested if s not in model_sensors]
+        if lacking:
+            raise UnlocError(f"{model_path}: the model lacks sensor(s) {', '.join(lacking)} "
+                             f"(it has {', '.join(model_sensors)})")
+        absent = [s for s in requested if s not in in_file]
+        if absent:
+            raise UnlocError(f"{path}: no frames of {', '.join(absent)} in the samples "
+                             f"(the file has {', '.join(in_file)})")
+    if ablation:
+        combos, skipped = ablation_combinations(requested if requested is not None else usable)
+        if not combos:
+            raise UnlocError(f"{path}: none of the Table II combinations fits the sensors {', '.join(usable)}")
+    else:
+        combos, skipped = selected_combinations(requested if requested is not None else usable), []
+    needed = sensor_order({s for c in combos for s in c.sensors})
+    return combos, skipped, needed
+
+
+def score_with_model(
+    path: Path,
+    model_path: Path,
+    out_path: Path | None,
+    sensors: Sequence[str] | None = None,
+    ablation: bool = False,
+    batch_size: int = 8,
+    workers: int = 1,
+    device: str = "auto",
+    progress: bool = True,
+    threads: int | None = None,
+) -> ScoreResult:
+    """Run the checkpoint over every sample of `path`; write the estimates to `out_path` when given."""
+    import torch
+
+    from unloc_core.localizer import Localizer
+    from unloc_stream.mcap_writer import McapWriter
+
+    path, model_path = Path(path), Path(model_path)
+    samples = read_samples(path)
+    try:
+        localizer = Localizer.from_checkpoint(model_path, device=device)
+    except ValueError as exc:
+        raise UnlocError(str(exc)) from None
+    requested = list(resolve_sensors(list(sensors))) if sensors else None
+    combos, skipped, needed = plan_sensors(path, samples, localizer.sensors, requested, ablation, model_path)
+    if threads:
+        torch.set_num_threads(threads)
+    elif localizer.device.type == "cpu":
+        import os
+
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) - workers))
+    builders = {c.name: _TrackBuilder(c.name) for c in combos}
+    notes: list[str] = []
+    if skipped:
+        notes.append(f"Table II combinations without the sensors they need, not scored: {', '.join(skipped)}")
+    factory = _PrepareFactory(localizer.cfg.to_dict())
+    start = time.perf_counter()
+    infer_s = 0.0
+    count = 0
+    writer = McapWriter(out_path) if out_path is not None else None
+    try:
+        if writer is not None:
+            writer.add_metadata("unloc.score", {
+                "source": str(path), "model": str(model_path), "model_id": localizer.model_id,
+                "combinations": ",".join(c.name for c in combos),
+            })
+        bar = Progress(f"score {path.name}", total=len(samples), unit="samples", enabled=progress)
+        batch: list[tuple[SampleGroup, dict[str, Any]]] = []
+        window = max(4 * max(workers, 1), 2 * batch_size * len(needed))
+        stream = iter_sample_inputs(path, samples, needed, factory, workers=workers, window=window)
+
+        def flush() -> None:
+            nonlocal infer_s, count
+            if not batch:
+                return
+            t0 = time.perf_counter()
+            preds = localizer.predict_prepared([x for _, x in batch])
+            dt = time.perf_counter() - t0
+            infer_s += dt
+            latency_ms = dt * 1000.0 / len(batch)
+            for (group, inputs), pred in zip(batch, preds, strict=True):
+                _emit(writer, builders, combos, group, inputs, pred.per_sensor, localizer.model_id, latency_ms)
+            count += len(batch)
+            bar.update(len(batch), extra=f"inference {count / max(infer_s, 1e-9):.1f} samples/s")
+            batch.clear()
+
+        for group, inputs in stream:
+            if not inputs:
+                notes.append(f"sample {group.index}: none of the sensors {', '.join(needed)}; not scored")
+                continue
+            batch.append((group, inputs))
+            if len(batch) >= batch_size:
+                flush()
+        flush()
+        bar.close()
+        if writer is not None:
+            writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    seconds = time.perf_counter() - start
+    return ScoreResult({n: b.build() for n, b in builders.items()}, count, seconds, infer_s, combos, skipped, notes)
+
+
+def _emit(
+    writer: Any, builders: dict[str, _TrackBuilder], combos: list[Combination], group: SampleGroup,
+    inputs: dict[str, Any], per_sensor: dict[str, Any], model_id: str, latency_ms: float,
+) -> None:
+    """Fuse every combination from the per-sensor poses of one sample; write and record them."""
+    stamp = int(group.timestamp_ns)
+    if writer is not None:
+        writer.write(topics.SAMPLES, "unloc.Sample", group.raw, stamp)
+        writer.write(TRUTH_POSE_TOPIC, fm.POSE_IN_FRAME,
+                     fm.pose_in_frame(stamp, group.frame_id, group.position.tolist(), group.orientation.tolist()),
+                     stamp)
+    for combo in combos:
+        used = [s for s in combo.sensors if s in per_sensor]
+        if not used:
+            continue
+        pos = np.mean([per_sensor[s].position for s in used], axis=0)
+        quat = quat_mean(np.stack([per_sensor[s].orientation_xyzw for s in used]))
+        builders[combo.name].add(stamp, group.index, group.position, group.orientation, pos, quat)
+        if writer is None:
+            continue
+        estimate = {
+            "timestamp_ns": stamp, "frame_id": group.frame_id, "pose": _pose_dict(pos, quat),
+            "combination": combo.name,
+            "sensors": [{"sensor": s, "timestamp_ns": int(inputs[s].timestamp_ns)} for s in used],
+            "model_id": model_id, "latency_ms": float(latency_ms), "sample_index": int(group.index),
+        }
+        writer.write(topics.estimate_topic(combo.name), "unloc.PoseEstimate", estimate, stamp)
+        writer.write(topics.estimate_pose_topic(combo.name), fm.POSE_IN_FRAME,
+                     fm.pose_in_frame(stamp, group.frame_id, pos.tolist(), quat.tolist()), stamp)
+
+
+# --- scoring estimates already in a file ---------------------------------------------------------
+
+
+def _truth_from(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str] | None:
+    """Dense truth of a file: every `/ground_truth/<sensor>` pose and every sample pose, merged by time."""
+    from unloc_stream.mcap_reader import McapReader, decode
+
+    with McapReader(path) as reader:
+        names = {c.topic: c for c in reader.channels()}
+        gt_topics = sorted(t for t in names if t.startswith("/ground_truth/"))
+        wanted = [*gt_topics, *([topics.SAMPLES] if topics.SAMPLES in names else [])]
+        if not wanted:
+            return None
+        stamps: list[int] = []
+        pos: list[list[float]] = []
+        quat: list[list[float]] = []
+        for msg in reader.messages(topics=wanted):
+            d = decode(msg)
+            if msg.topic == topics.SAMPLES:
+                p, o = d["pose"]["position"], d["pose"]["orientation"]
+                stamps.append(int(d["timestamp_ns"]))
+                pos.append([p["x"], p["y"], p["z"]])
+                quat.append([o["x"], o["y"], o["z"], o["w"]])
+            else:
+                stamps.append(int(d.timestamp_ns))
+                pos.append(list(map(float, d.position)))
+                quat.append(list(map(float, d.orientation)))
+    if not stamps:
+        return None
+    t = np.asarray(stamps, dtype=np.int64)
+    order = np.argsort(t, kind="stable")
+    t = t[order]
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    p_arr = np.asarray(pos, dtype=np.float64)[order][keep]
+    q_arr = np.asarray(quat, dtype=np.float64)[order][keep]
+    return t[keep], p_arr, q_arr, ", ".join(wanted)
+
+
+def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreResult:
+    """Score the `unloc.PoseEstimate` channels of a file against the truth at each estimate's time."""
+    from unloc_stream.mcap_reader import McapReader, decode
+
+    poses_path = Path(poses_path)
+    if not poses_path.is_file():
+        raise UnlocError(f"{poses_path}: no such file")
+    start = time.perf_counter()
+    with McapReader(poses_path) as reader:
+        est_topics = sorted(c.topic for c in reader.channels()
+                            if c.topic.startswith(ESTIMATE_PREFIX) and c.schema_name == "unloc.PoseEstimate")
+        if not est_topics:
+            raise UnlocError(f"{poses_path}: no {ESTIMATE_PREFIX}<combination> topic (unloc.PoseEstimate) to score; "
+                             "give --model to run a model over the samples instead")
+        rows: dict[str, list[tuple[int, int, list[float]]]] = {}
+        for msg in reader.messages(topics=est_topics):
+            d = decode(msg)
+            name = msg.topic[len(ESTIMATE_PREFIX):]
+            try:
+                p, o = d["pose"]["position"], d["pose"]["orientation"]
+                rows.setdefault(name, []).append(
+                    (int(d["timestamp_ns"]), int(d.get("sample_index", -1)),
+                     [p["x"], p["y"], p["z"], o["x"], o["y"], o["z"], o["w"]]))
+            except (KeyError, TypeError) as exc:
+                raise UnlocError(f"{poses_path}: {msg.topic} at log time {msg.log_time_ns}: "
+                                 f"malformed unloc.PoseEstimate ({exc!r})") from None
+    truth_src = Path(truth_path) if truth_path is not None else poses_path
+    if truth_path is not None and not truth_src.is_file():
+        raise UnlocError(f"{truth_src}: no such file")
+    truth = _truth_from(truth_src)
+    if truth is None:
+        raise UnlocError(f"{truth_src}: no ground truth: neither {topics.SAMPLES} nor /ground_truth/<sensor> topics; "
+                         "give --truth SOURCE.mcap (the converted file the poses were made from)")
+    t_times, t_pos, t_quat, truth_topics = truth
+    tracks: dict[str, Track] = {}
+    notes = [f"truth: {truth_src} ({truth_topics}), interpolated at each estimate's time"]
+    count = 0
+    for name, items in rows.items():
+        items.sort(key=lambda r: r[0])
+        stamps = np.asarray([r[0] for r in items], dtype=np.int64)
+        vals = np.asarray([r[2] for r in items], dtype=np.float64)
+        tp, tq, inside = interpolate_poses(t_times, t_pos, t_quat, stamps)
+        if not inside.all():
+            notes.append(f"{name}: {int((~inside).sum())} of {len(stamps)} estimates outside the truth's time "
+                         "range, not scored")
+        if not inside.any():
+            continue
+        idx = np.asarray([r[1] for r in items], dtype=np.int64)
+        tracks[name] = Track(name, stamps[inside], tp[inside], tq[inside], vals[inside, :3], vals[inside, 3:],
+                             idx[inside])
+        count = max(count, int(inside.sum()))
+    if not tracks:
+        raise UnlocError(f"{poses_path}: no estimate lies within the truth's time range "
+                         f"[{int(t_times[0])}, {int(t_times[-1])}] ns of {truth_src}")
+    combos = [Combination(n, ()) for n in tracks]
+    return ScoreResult(tracks, count, time.perf_counter() - start, 0.0, combos, [], notes)

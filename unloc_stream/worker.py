@@ -1,0 +1,477 @@
+"""The live localization worker: on-demand sensors over Zenoh, freshness and liveliness, the control plane.
+
+Each sensor key has a subscriber with a RingChannel(1), so the worker only ever sees a sensor's newest
+frame. A prediction runs when a new frame of the pacing sensor arrives (`pace`, default the fastest
+selected sensor alive) with the newest fresh frame of every other selected sensor; the estimate
+carries the pacing frame's time. A sensor is alive while its publisher's liveliness token exists (when
+it has one) and its newest frame is younger than its max age; it is left out otherwise and taken back
+when it returns. Malformed payloads are counted and skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from unloc_core.sensors import SENSOR_MODALITY, resolve_sensor, short_name
+from unloc_stream.topics import (
+    WORLD_FRAME,
+    estimate_pose_topic,
+    estimate_topic,
+    sensor_topic,
+    topic_to_key,
+    worker_status_topic,
+)
+
+MAX_AGE_CAP_S = 0.8
+MAX_AGE_FLOOR_S = 0.3
+MAX_AGE_PERIODS = 5
+STATUS_PERIOD_S = 1.0
+LATENCY_WINDOW = 2000
+FALLBACK_RATE_HZ = {"lidar": 10.0, "camera": 10.0, "radar": 4.0}
+
+
+def worker_token_key(prefix: str, name: str) -> str:
+    """The liveliness key a running worker holds (the pipeline and `unloc sensors` look for it)."""
+    return f"{prefix.rstrip('/')}/worker/{name}"
+
+
+def sensors_key(prefix: str, name: str) -> str:
+    """The worker's sensors queryable (unloc.SensorsRequest -> unloc.SensorsReply, msgpack)."""
+    return f"{prefix.rstrip('/')}/worker/{name}/sensors"
+
+
+def status_key(prefix: str, name: str) -> str:
+    """The worker's status queryable (unloc.StatusRequest -> unloc.WorkerStatus, msgpack)."""
+    return f"{prefix.rstrip('/')}/worker/{name}/status"
+
+
+def nominal_rates() -> dict[str, float]:
+    """Nominal sensor rates (Hz) from schemas/topics.json; a per-modality fallback for any it lacks."""
+    from unloc_stream.schemas import topic_table
+
+    rates = {s: FALLBACK_RATE_HZ[str(m)] for s, m in SENSOR_MODALITY.items()}
+    for entry in topic_table().get("topics", []):
+        sensor, rate = str(entry.get("topic", "")).lstrip("/"), entry.get("rate_hz")
+        if sensor in rates and isinstance(rate, int | float) and rate > 0:
+            rates[sensor] = float(rate)
+    return rates
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """What a predictor returns for one set of frames: T_world_vehicle."""
+
+    position: np.ndarray
+    orientation_xyzw: np.ndarray
+
+
+class Predictor:
+    """The model behind the worker: a Localizer from a checkpoint (or any object with the same calls)."""
+
+    def __init__(self, localizer: Any, model_id: str, sensors: tuple[str, ...]) -> None:
+        self.localizer = localizer
+        self.model_id = model_id
+        self.sensors = sensors
+
+    @staticmethod
+    def from_checkpoint(path: Path, device: str = "cpu") -> Predictor:
+        """Load a checkpoint with the model engineer's Localizer."""
+        from unloc_core.localizer import Localizer
+
+        loc = Localizer.from_checkpoint(path, device=device)
+        model_id = str(getattr(loc, "model_id", "") or "unknown")
+        sensors = tuple(getattr(loc, "sensors", ()) or SENSOR_MODALITY)
+        return Predictor(loc, model_id, sensors)
+
+    def predict(self, frames: dict[str, Any], pace: str) -> Estimate:
+        """The fused pose from the given frames."""
+        pred = self.localizer.predict(frames, sensors=list(frames), pace=pace)
+        fused = pred.fused
+        return Estimate(np.asarray(fused.position, dtype=float),
+                        np.asarray(fused.orientation_xyzw, dtype=float))
+
+
+@dataclass
+class SensorState:
+    """Everything the worker knows about one sensor."""
+
+    sensor: str
+    nominal_hz: float
+    frames_in: int = 0
+    frames_used: int = 0
+    dropped_stale: int = 0
+    bad_payloads: int = 0
+    skipped: int = 0
+    skipped_total: int = 0
+    last_frame_ns: int | None = None
+    last_arrival: float | None = None
+    last_count: int | None = None
+    token: bool | None = None
+    frame: Any = None
+    frame_ns: int = 0
+    frame_arrival: float = 0.0
+    intervals: deque[float] = field(default_factory=lambda: deque(maxlen=20))
+    transport_ms: deque[float] = field(default_factory=lambda: deque(maxlen=LATENCY_WINDOW))
+
+    def max_age_s(self, override: float | None) -> float:
+        """How old the newest frame may be (wall clock) before the sensor counts as stopped."""
+        if override is not None:
+            return override
+        period = 1.0 / self.nominal_hz
+        if len(self.intervals) >= 3:
+            period = max(period, float(np.median(self.intervals)))
+        return float(np.clip(MAX_AGE_PERIODS * period, MAX_AGE_FLOOR_S, MAX_AGE_CAP_S))
+
+    def alive(self, now: float, override: float | None) -> bool:
+        """Token present (when the publisher has one) and a frame younger than the max age."""
+        if self.token is False or self.last_arrival is None:
+            return False
+        return now - self.last_arrival <= self.max_age_s(override)
+
+
+@dataclass
+class WorkerOptions:
+    """The worker's settings (the command line of `unloc localize`)."""
+
+    prefix: str
+    name: str = "worker"
+    sensors: tuple[str, ...] | None = None
+    pace: str | None = None
+    max_age_s: float | None = None
+    status_period_s: float = STATUS_PERIOD_S
+
+
+def _decode_sample(sensor: str, data: bytes, encoding: str, log_time_ns: int) -> Any:
+    """Payload bytes -> unloc_core frame, through the MCAP layer's decoder and the converter's to_frame."""
+    from unloc_stream.mcap_reader import RawMessage, decode
+    from unloc_stream.sensor_frames import to_frame
+    from unloc_stream.zenoh_wire import parse_encoding
+
+    message_encoding, schema_name = parse_encoding(encoding)
+    msg = RawMessage(sensor_topic(sensor), schema_name, message_encoding, message_encoding, log_time_ns,
+                     log_time_ns, 0, data)
+    return to_frame(sensor, decode(msg))
+
+
+class Worker:
+    """Run with `run(stop)`; `status()` and `handle_sensors_request()` are also its queryables."""
+
+    def __init__(self, session: Any, predictor: Predictor, opts: WorkerOptions,
+                 decode: Callable[[str, bytes, str, int], Any] = _decode_sample) -> None:
+        self.session = session
+        self.predictor = predictor
+        self.opts = opts
+        self.prefix = opts.prefix.rstrip("/")
+        self._decode = decode
+        self._lock = threading.Lock()
+        rates = nominal_rates()
+        self.states = {s: SensorState(s, rates.get(s, 10.0)) for s in SENSOR_MODALITY}
+        known = tuple(s for s in predictor.sensors if s in SENSOR_MODALITY) or tuple(SENSOR_MODALITY)
+        self.model_sensors = known
+        self.selected: tuple[str, ...] = tuple(opts.sensors) if opts.sensors else known
+        self.pace = opts.pace
+        self.estimates = 0
+        self.predictions_skipped = 0
+        self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.started = time.monotonic()
+        self.state = "starting"
+        self.message = "starting"
+        self.last_estimate: dict[str, Any] | None = None
+
+    # ----- control plane -------------------------------------------------------------------------
+
+    def handle_sensors_request(self, request: dict[str, Any] | None) -> dict[str, Any]:
+        """unloc.SensorsRequest -> unloc.SensorsReply; a set with an unknown name changes nothing."""
+        with self._lock:
+            current = list(self.selected)
+        if not request or request.get("op", "get") == "get":
+            return {"ok": True, "sensors": current}
+        if request.get("op") != "set" or not isinstance(request.get("sensors"), list):
+            return {"ok": False, "sensors": current,
+                    "error": "request must be {op: get} or {op: set, sensors: [names]}"}
+        names = [str(n) for n in request["sensors"]]
+        resolved: list[str] = []
+        unknown: list[str] = []
+        for name in names:
+            try:
+                sensor = resolve_sensor(name)
+            except ValueError:
+                unknown.append(name)
+                continue
+            if sensor not in self.model_sensors:
+                unknown.append(name)
+            elif sensor not in resolved:
+                resolved.append(sensor)
+        if unknown:
+            return {"ok": False, "sensors": current, "unknown": unknown,
+                    "error": f"unknown sensor(s) {', '.join(unknown)}; this model knows "
+                             f"{', '.join(self.model_sensors)}"}
+        if not resolved:
+            return {"ok": False, "sensors": current, "error": "empty sensor list"}
+        with self._lock:
+            self.selected = tuple(resolved)
+        return {"ok": True, "sensors": list(resolved)}
+
+    def status(self) -> dict[str, Any]:
+        """The unloc.WorkerStatus map (same content on the status topic and the queryable)."""
+        now = time.monotonic()
+        with self._lock:
+            selected = list(self.selected)
+            per = {}
+            alive = []
+            for s, st in self.states.items():
+                is_alive = st.alive(now, self.opts.max_age_s)
+                if is_alive:
+                    alive.append(s)
+                if st.frames_in or s in selected:
+                    per[s] = {"frames_in": st.frames_in, "frames_used": st.frames_used,
+                              "dropped_stale": st.dropped_stale, "bad_payloads": st.bad_payloads,
+                              "last_frame_ns": st.last_frame_ns, "alive": is_alive}
+            lat = np.asarray(self.latencies, dtype=float)
+            latency = {"p50": float(np.percentile(lat, 50)) if lat.size else None,
+                       "p95": float(np.percentile(lat, 95)) if lat.size else None, "count": int(lat.size)}
+            return {"name": self.opts.name, "model_id": self.predictor.model_id,
+                    "timestamp_ns": time.time_ns(), "uptime_s": round(now - self.started, 3),
+                    "sensors_selected": selected, "sensors_alive": alive, "sensors": per,
+                    "estimates_published": self.estimates, "predictions_skipped": self.predictions_skipped,
+                    "latency_ms": latency, "state": self.state, "message": self.message}
+
+    def transport_summary(self) -> dict[str, dict[str, Any]]:
+        """Per sensor: publish -> worker-receive latency (ms, p50/p99) and frames skipped by the ring."""
+        out = {}
+        with self._lock:
+            for s, st in self.states.items():
+                if not st.frames_in:
+                    continue
+                lat = np.asarray(st.transport_ms, dtype=float)
+                out[s] = {"p50": float(np.percentile(lat, 50)) if lat.size else None,
+                          "p99": float(np.percentile(lat, 99)) if lat.size else None,
+                          "count": int(lat.size), "ring_skipped": st.skipped_total}
+        return out
+
+    def _on_sensors_query(self, query: Any) -> None:
+        try:
+            request = msgpack.unpackb(query.payload.to_bytes(), raw=False) if query.payload else None
+            if request is not None and not isinstance(request, dict):
+                raise ValueError("request is not a msgpack map")
+            reply = self.handle_sensors_request(request)
+        except Exception as exc:
+            reply = {"ok": False, "sensors": list(self.selected), "error": f"bad request: {exc}"}
+        query.reply(sensors_key(self.prefix, self.opts.name), msgpack.packb(reply))
+
+    def _on_status_query(self, query: Any) -> None:
+        query.reply(status_key(self.prefix, self.opts.name), msgpack.packb(self.status()))
+
+    def _on_liveliness(self, sample: Any) -> None:
+        import zenoh
+
+        topic = "/" + str(sample.key_expr)[len(self.prefix) + 1:]
+        sensor = topic.lstrip("/")
+        if sensor in self.states:
+            with self._lock:
+                self.states[sensor].token = sample.kind == zenoh.SampleKind.PUT
+
+    # ----- data plane ----------------------------------------------------------------------------
+
+    def _receive(self, sensor: str, sample: Any, now: float) -> bool:
+        """Account for one arrived sample; True when it is a new decoded frame of a selected sensor."""
+        from unloc_stream.zenoh_wire import WireTimes, sample_age_ms
+
+        st = self.states[sensor]
+        st.frames_in += 1
+        age = sample_age_ms(sample)
+        if age is not None:
+            st.transport_ms.append(age)
+        try:
+            times = WireTimes.unpack(sample.attachment.to_bytes() if sample.attachment is not None else None)
+        except ValueError as exc:
+            self._bad(st, f"attachment: {exc}")
+            return False
+        if times.count is not None:
+            if st.last_count is not None and times.count > st.last_count + 1:
+                st.skipped += times.count - st.last_count - 1
+                st.skipped_total += times.count - st.last_count - 1
+            st.last_count = times.count
+        if st.last_arrival is not None:
+            st.intervals.append(now - st.last_arrival)
+        st.last_arrival = now
+        st.last_frame_ns = times.log_time_ns
+        if sensor not in self.selected:
+            return False
+        try:
+            frame = self._decode(sensor, sample.payload.to_bytes(), str(sample.encoding), times.log_time_ns)
+        except Exception as exc:
+            self._bad(st, str(exc))
+            return False
+        st.frame, st.frame_ns, st.frame_arrival = frame, times.log_time_ns, now
+        return True
+
+    def _bad(self, st: SensorState, why: str) -> None:
+        st.bad_payloads += 1
+        if st.bad_payloads <= 3:
+            print(f"localize: bad payload on /{st.sensor} (#{st.bad_payloads}): {why.splitlines()[0]}",
+                  file=sys.stderr)
+
+    def _pacing_sensor(self, now: float) -> str | None:
+        """The pacing sensor: --pace while it is selected and alive, else the fastest selected alive one."""
+        alive = [s for s in self.selected if self.states[s].alive(now, self.opts.max_age_s)]
+        if self.pace in alive:
+            return self.pace
+        if not alive:
+            return None
+        return max(alive, key=lambda s: (self.states[s].nominal_hz, -self.selected.index(s)))
+
+    def _gather(self, pace: str, now: float) -> dict[str, Any]:
+        """The newest fresh frame of every selected sensor (the pacing one included)."""
+        frames: dict[str, Any] = {}
+        for s in self.selected:
+            st = self.states[s]
+            if st.frame is None or not st.alive(now, self.opts.max_age_s):
+                continue
+            if s != pace and now - st.frame_arrival > st.max_age_s(self.opts.max_age_s):
+                st.dropped_stale += 1
+                continue
+            frames[s] = st.frame
+        return frames
+
+    def _update_state(self, now: float) -> None:
+        alive = [s for s in self.selected if self.states[s].alive(now, self.opts.max_age_s)]
+        if not any(st.frames_in for st in self.states.values()):
+            self.state, self.message = "waiting_for_data", "no sensor frame received yet"
+        elif not alive:
+            self.state = "idle_no_sensors"
+            self.message = f"no selected sensor alive ({', '.join(self.selected)}): publishing nothing"
+        elif len(alive) < len(self.selected):
+            gone = [s for s in self.selected if s not in alive]
+            self.state, self.message = "degraded", f"using {', '.join(alive)}; gone: {', '.join(gone)}"
+        else:
+            self.state, self.message = "running", f"using {', '.join(alive)}"
+
+    def _publish(self, publishers: dict[str, Any], frames: dict[str, Any], pace: str, est: Estimate,
+                 arrival: float) -> None:
+        from unloc_stream.foxglove_msgs import pose_in_frame
+
+        pace_ns = self.states[pace].frame_ns
+        order = list(frames)  # selection order, as gathered (the selection may change meanwhile)
+        latency_ms = (time.monotonic() - arrival) * 1e3
+        pos = [float(v) for v in est.position]
+        quat = [float(v) for v in est.orientation_xyzw]
+        estimate = {
+            "timestamp_ns": int(pace_ns), "frame_id": WORLD_FRAME,
+            "pose": {"position": dict(zip("xyz", pos, strict=True)),
+                     "orientation": dict(zip("xyzw", quat, strict=True))},
+            "combination": "+".join(short_name(s) for s in order),
+            "sensors": [{"sensor": s, "timestamp_ns": int(self.states[s].frame_ns)} for s in order],
+            "model_id": self.predictor.model_id, "latency_ms": round(latency_ms, 3),
+        }
+        pose_pb = pose_in_frame(int(pace_ns), WORLD_FRAME, np.asarray(pos), np.asarray(quat))
+        publishers["pose"].put(pose_pb.SerializeToString(), pace_ns)
+        publishers["estimate"].put(json.dumps(estimate).encode(), pace_ns)
+        with self._lock:
+            self.estimates += 1
+            self.latencies.append(latency_ms)
+            for s in order:
+                self.states[s].frames_used += 1
+            self.last_estimate = estimate
+
+    def _publish_status(self, publishers: dict[str, Any]) -> None:
+        status = self.status()
+        publishers["status"].put(json.dumps(status).encode(), status["timestamp_ns"])
+
+    def run(self, stop: threading.Event) -> dict[str, Any]:
+        """Serve until `stop` is set; returns the final status."""
+        import zenoh
+
+        from unloc_stream.zenoh_wire import SchemaServer, TopicPublisher
+
+        subs: dict[str, Any] = {}
+        decls: list[Any] = []
+        with SchemaServer(self.session, self.prefix) as schemas:
+            name = self.opts.name
+            publishers = {
+                role: TopicPublisher(self.session, self.prefix, _schema_info(topic, schema), schemas)
+                for role, topic, schema in (("pose", estimate_pose_topic(name), "foxglove.PoseInFrame"),
+                                            ("estimate", estimate_topic(name), "unloc.PoseEstimate"),
+                                            ("status", worker_status_topic(name), "unloc.WorkerStatus"))
+            }
+            try:
+                for s in self.states:
+                    subs[s] = self.session.declare_subscriber(
+                        topic_to_key(sensor_topic(s), self.prefix), zenoh.handlers.RingChannel(1))
+                decls.append(self.session.liveliness().declare_subscriber(
+                    f"{self.prefix}/*", zenoh.handlers.Callback(self._on_liveliness), history=True))
+                decls.append(self.session.declare_queryable(
+                    sensors_key(self.prefix, name), zenoh.handlers.Callback(self._on_sensors_query)))
+                decls.append(self.session.declare_queryable(
+                    status_key(self.prefix, name), zenoh.handlers.Callback(self._on_status_query)))
+                decls.append(self.session.liveliness().declare_token(worker_token_key(self.prefix, name)))
+                self._loop(stop, subs, publishers)
+            finally:
+                self.state, self.message = "stopping", "stopping"
+                for d in decls:
+                    d.undeclare()
+                for sub in subs.values():
+                    sub.undeclare()
+                for pub in publishers.values():
+                    pub.close()
+        return self.status()
+
+    def _loop(self, stop: threading.Event, subs: dict[str, Any], publishers: dict[str, Any]) -> None:
+        next_status = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            paced: str | None = None
+            arrival = now
+            got = False
+            with self._lock:
+                pace_now = self._pacing_sensor(now)
+            for s, sub in subs.items():
+                sample = sub.handler.try_recv()
+                if sample is None:
+                    continue
+                got = True
+                with self._lock:
+                    fresh = self._receive(s, sample, now)
+                    pace_now = self._pacing_sensor(now)
+                if fresh and s == pace_now:
+                    paced, arrival = s, now
+            with self._lock:
+                self._update_state(now)
+                if paced is not None and paced != self._pacing_sensor(now):
+                    paced = None
+                frames = self._gather(paced, now) if paced is not None else {}
+            if paced is not None and frames:
+                try:
+                    est = self.predictor.predict(frames, paced)
+                except Exception as exc:
+                    self.predictions_skipped += 1
+                    print(f"localize: prediction failed: {str(exc).splitlines()[0]}", file=sys.stderr)
+                else:
+                    self._publish(publishers, frames, paced, est, arrival)
+            with self._lock:
+                self.predictions_skipped += self.states[paced].skipped if paced else 0
+                if paced:
+                    self.states[paced].skipped = 0
+            if now >= next_status:
+                self._publish_status(publishers)
+                next_status = now + self.opts.status_period_s
+            if not got:
+                stop.wait(0.0005)
+
+
+def _schema_info(topic: str, schema_name: str) -> Any:
+    """The announced schema of a topic the worker publishes."""
+    from unloc_stream.zenoh_wire import local_schema
+
+    return local_schema(topic, schema_name)
