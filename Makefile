@@ -29,6 +29,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check unloc_core unloc_stream tools tests
 
 bench: $(STAMP)
+	$(PY) tools/bench/mcap_io.py
 	$(PY) tools/bench/convert.py
 	$(PY) tools/bench/model.py
 	$(PY) tools/bench/score.py

@@ -89,3 +89,17 @@ def test_router_mode_replay_router_worker_recorder(tmp_path: Path) -> None:
     assert len(msgs["/velodyne_left"]) == 20
     ests = [decode(m) for m in msgs["/unloc/estimate/worker"]]
     assert ests and all(e["combination"] == "L1" for e in ests)
+
+
+def test_pipeline_fails_clearly_when_a_child_fails(tmp_path: Path) -> None:
+    drive = tmp_path / "drive.mcap"
+    write_drive(drive, seconds=0.3, sensors=("velodyne_left",), extra_topics=False)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    out = tmp_path / "poses.mcap"
+    argv = ["pipeline", str(drive), "--model", str(bad), "-o", str(out), "--prefix", "unloc/pf"]
+    res = subprocess.run(unloc(*argv), capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert "bad.pt: not a readable torch checkpoint" in res.stderr
+    assert "pipeline: worker exited with code 2 while starting" in res.stderr.strip().splitlines()[-1]
+    assert not out.exists() and not (tmp_path / "poses.mcap.partial").exists()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -50,7 +51,7 @@ def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path) -> None:
                                           "--connect", f"tcp/127.0.0.1:{port}"))
         assert rep.wait(timeout=30) == 0, procs.stderr("replay")
         time.sleep(1.0)
-        assert procs.stop("record") == 0, procs.stderr("record")
+        assert procs.stop("record", signal.SIGTERM) == 0, procs.stderr("record")
     assert out.is_file() and not (tmp_path / "rec.mcap.partial").exists()
     source, recorded = _messages(src), _messages(out)
     assert {t: len(v) for t, v in source.items()} == counts

@@ -169,23 +169,29 @@ def test_garbage_payload_is_counted_not_fatal(live: Live) -> None:
 
 def test_unloc_sensors_client(live: Live) -> None:
     net = ["--prefix", PREFIX, "--connect", f"tcp/127.0.0.1:{live.port}"]
-    ok = subprocess.run(unloc("sensors", "--name", NAME, "--status", *net), capture_output=True, text=True,
-                        timeout=30)
-    assert ok.returncode == 0, ok.stderr
-    out = json.loads(ok.stdout)
-    assert out["status"]["name"] == NAME and sorted(out["status"]["sensors_selected"]) == sorted(ALL)
-    bad = subprocess.run(unloc("sensors", "--name", NAME, "--set", "L1,Q7", *net), capture_output=True,
-                         text=True, timeout=30)
-    assert bad.returncode == 2 and "Q7" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    runs = {  # four clients at once (each is a process start)
+        "ok": unloc("sensors", "--name", NAME, "--status", *net),
+        "bad": unloc("sensors", "--name", NAME, "--set", "L1,Q7", *net),
+        "gone": unloc("sensors", "--name", "nobody", "--timeout", "1", *net),
+        "wrong": unloc("sensors", "--name", NAME, "--timeout", "1", "--prefix", "unloc/other",
+                       "--connect", f"tcp/127.0.0.1:{live.port}"),
+    }
     t0 = time.monotonic()
-    gone = subprocess.run(unloc("sensors", "--name", "nobody", "--timeout", "1", *net), capture_output=True,
-                          text=True, timeout=30)
-    assert gone.returncode == 2 and "no worker answered within 1 s" in gone.stderr
-    assert time.monotonic() - t0 < 15
-    wrong = subprocess.run(unloc("sensors", "--name", NAME, "--timeout", "1", "--prefix", "unloc/other",
-                                 "--connect", f"tcp/127.0.0.1:{live.port}"), capture_output=True, text=True,
-                           timeout=30)
-    assert wrong.returncode == 2 and "unloc/other/worker/w1/sensors" in wrong.stderr
+    procs = {k: subprocess.Popen(v, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for k, v in runs.items()}
+    res = {k: (p.wait(timeout=30), *p.communicate(timeout=10)) for k, p in procs.items()}
+    assert time.monotonic() - t0 < 30
+    rc, out, err = res["ok"]
+    assert rc == 0, err
+    status = json.loads(out)["status"]
+    assert status["name"] == NAME and sorted(status["sensors_selected"]) == sorted(ALL)
+    rc, out, err = res["bad"]
+    assert rc == 2 and "Q7" in err and len(err.strip().splitlines()) == 1, err
+    rc, out, err = res["gone"]
+    assert rc == 2 and "no worker answered within 1 s" in err, err
+    rc, out, err = res["wrong"]
+    assert rc == 2 and "unloc/other/worker/w1/sensors" in err, err
+    assert query(live.session, sensors_key(PREFIX, NAME), {"op": "get"})["sensors"] == ALL
 
 
 def _ws_messages(port: int, topics: set[str], timeout_s: float) -> tuple[dict[str, dict], dict[str, bytes]]:

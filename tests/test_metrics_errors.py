@@ -22,12 +22,14 @@ def quat(yaw_deg: float = 0.0, roll_deg: float = 0.0, pitch_deg: float = 0.0) ->
     cy, sy = math.cos(math.radians(yaw_deg) / 2), math.sin(math.radians(yaw_deg) / 2)
     cp, sp = math.cos(math.radians(pitch_deg) / 2), math.sin(math.radians(pitch_deg) / 2)
     cr, sr = math.cos(math.radians(roll_deg) / 2), math.sin(math.radians(roll_deg) / 2)
-    return np.array([
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-        cr * cp * cy + sr * sp * sy,
-    ])
+    return np.array(
+        [
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy,
+        ]
+    )
 
 
 def trajectory() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -43,12 +45,15 @@ def test_per_sample_errors_handle_wrap_and_sign_flip() -> None:
     err = pose_errors(t_true, q_true, t_est, q_est, np.array([10, 20, 30, 40]))
     np.testing.assert_allclose(err.translation_m, [5.0, 1.0, 0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(err.rotation_deg, [0.0, 2.0, 0.0, 10.0], atol=1e-6)
-    expected_axis = np.array([
-        [3, 4, 0, 0, 0, 0],
-        [0, 0, 1, 2, 0, 0],
-        [0, 0, 0, 0, 0, 0],
-        [0, 0, 0, 0, 10, 0],
-    ], dtype=float)
+    expected_axis = np.array(
+        [
+            [3, 4, 0, 0, 0, 0],
+            [0, 0, 1, 2, 0, 0],
+            [0, 0, 0, 0, 0, 0],
+            [0, 0, 0, 0, 10, 0],
+        ],
+        dtype=float,
+    )
     np.testing.assert_allclose(err.axis, expected_axis, atol=1e-6)
     assert err.timestamps_ns.tolist() == [10, 20, 30, 40]
 

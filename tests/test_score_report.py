@@ -64,7 +64,8 @@ def test_report_files_and_figures(tmp_path: Path) -> None:
     write_report(out, {"fused": tracks["fused"]}, sequence="drive")
     assert "L1" not in json.loads((out / "report.json").read_text())["combinations"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.tum", "rep"] or sorted(
-        p.name for p in tmp_path.iterdir()) == ["rep"]
+        p.name for p in tmp_path.iterdir()
+    ) == ["rep"]
 
 
 def test_report_refuses_foreign_directory(tmp_path: Path) -> None:

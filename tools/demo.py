@@ -81,7 +81,8 @@ class Runner:
         stamp = self.stamps / f"{key}.json"
         want = json.dumps({"params": params, "cmd": cmd}, sort_keys=True, default=str)
         head = f"[{self.index}/{self.total}] {title}"
-        if not self.force and stamp.exists() and stamp.read_text() == want and all(p.exists() for p in outputs):
+        cached = stamp.exists() and stamp.read_text() == want and all(p.exists() for p in outputs)
+        if cached and not self.force:
             print(f"{head}: cached ({', '.join(self._rel(p) for p in outputs)})", flush=True)
             return False
         print(f"{head} ... (elapsed {self._elapsed()})", flush=True)
@@ -115,54 +116,63 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
     p = plan(tiny, epochs, seed)
     out = out.resolve()
     data = out / "data"
-    unloc = str(Path(sys.executable).with_name("unloc"))
     py = sys.executable
+    script = Path(py).with_name("unloc")
+    unloc_cmd = [str(script)] if script.exists() else [py, "-m", "unloc_stream"]
     r = Runner(out, 8, force)
     mcap = {}
     for role, spec in (("train", p.train), ("test", p.test)):
         seq = data / spec.sequence_name()
-        cmd = [py, str(ROOT / "tools" / "synth" / "generate.py"), "--out", str(data), "--seed", str(spec.seed),
-               "--drive", spec.drive, "--duration", str(spec.duration_s), "--route", spec.route,
+        cmd = [py, str(ROOT / "tools" / "synth" / "generate.py"), "--out", str(data),
+               "--seed", str(spec.seed), "--drive", spec.drive, "--duration", str(spec.duration_s),
+               "--route", spec.route,
                "--start-m", str(spec.start_m), "--image-size", f"{spec.image_width}x{spec.image_height}",
                "--lidar-columns", str(spec.lidar_columns), "--workers", str(workers), "--force"]
         r.step(f"generate-{role}", f"generate the {role} drive ({spec.duration_s:g} s) -> {seq.name}",
                [seq], None, cmd)
         mcap[role] = out / f"{role}.mcap"
-        r.step(f"convert-{role}", f"convert the {role} drive to MCAP", [mcap[role]], spec.sequence_name(),
-               [unloc, "convert", "oxford", str(seq), "-o", str(mcap[role]), "--force"])
+        r.step(f"convert-{role}", f"convert the {role} drive to MCAP", [mcap[role]], seq.stat().st_mtime_ns,
+               [*unloc_cmd, "convert", "oxford", str(seq), "-o", str(mcap[role]), "--force"])
     model = out / "model.pt"
-    train_cmd = [unloc, "train", str(mcap["train"]), "-o", str(model), "--preset", "small",
+    train_cmd = [*unloc_cmd, "train", str(mcap["train"]), "-o", str(model), "--preset", "small",
                  "--epochs", str(p.epochs), "--cache-dir", str(out / "cache")]
     if p.config:
         config = out / "model_config.json"
         config.write_text(json.dumps(p.config, indent=1) + "\n")
         train_cmd += ["--config", str(config)]
     r.step("train", f"train the small preset for {p.epochs} epoch(s) on the train drive", [model],
-           p.config, train_cmd)
+           [p.config, mcap["train"].stat().st_mtime_ns], train_cmd)
     live = out / "live.mcap"
     summary = out / "live_summary.json"
     r.step("pipeline", "run the live pipeline (replay -> Zenoh -> worker -> recorder) on the test drive",
-           [live, summary], model.stat().st_mtime_ns,
-           [unloc, "pipeline", str(mcap["test"]), "--model", str(model), "-o", str(live), "--rate",
+           [live, summary], [model.stat().st_mtime_ns, mcap["test"].stat().st_mtime_ns],
+           [*unloc_cmd, "pipeline", str(mcap["test"]), "--model", str(model), "-o", str(live), "--rate",
             str(p.replay_rate), "--summary-json", str(summary)])
     live_report = out / "live_report"
     r.step("score-live", "score the live poses against the ground truth", [live_report / "report.md"],
            live.stat().st_mtime_ns,
-           [unloc, "score", str(live), "--truth", str(mcap["test"]), "--report", str(live_report)])
+           [*unloc_cmd, "score", str(live), "--truth", str(mcap["test"]), "--report", str(live_report)])
     scored = out / "scored.mcap"
     report = out / "report"
     r.step("score", "score every sensor and the paper's combinations on the test drive",
-           [scored, report / "report.md"], model.stat().st_mtime_ns,
-           [unloc, "score", str(mcap["test"]), "--model", str(model), "-o", str(scored), "--report",
+           [scored, report / "report.md"], [model.stat().st_mtime_ns, mcap["test"].stat().st_mtime_ns],
+           [*unloc_cmd, "score", str(mcap["test"]), "--model", str(model), "-o", str(scored), "--report",
             str(report), "--ablation"])
     return {"train": mcap["train"], "test": mcap["test"], "live": live, "scored": scored, "report": report,
             "live_report": live_report}
 
 
-def _table(report_md: Path) -> str:
-    """The error table(s) of a report.md (its Markdown table lines)."""
-    lines = [ln for ln in report_md.read_text().splitlines() if ln.startswith("|")]
-    return "\n".join(lines) if lines else report_md.read_text()
+def _table(report_md: Path, count: int = 2) -> str:
+    """The first `count` Markdown tables of a report.md."""
+    tables: list[list[str]] = []
+    inside = False
+    for line in report_md.read_text().splitlines():
+        if line.startswith("|"):
+            if not inside:
+                tables.append([])
+            tables[-1].append(line)
+        inside = line.startswith("|")
+    return "\n\n".join("\n".join(t) for t in tables[:count]) if tables else report_md.read_text()
 
 
 def print_summary(paths: dict[str, Path], elapsed_s: float) -> None:

@@ -21,7 +21,7 @@ AXES: tuple[str, ...] = ("x", "y", "z", "yaw", "roll", "pitch")
 
 @dataclass(frozen=True)
 class PoseErrors:
-    """Per-sample errors of one estimate stream: translation (m), rotation (deg) and signed per-axis errors."""
+    """Per-sample errors of one estimate stream: translation (m), rotation (deg), signed per-axis errors."""
 
     timestamps_ns: np.ndarray  # (N,) int64
     translation_m: np.ndarray  # (N,)
@@ -148,7 +148,8 @@ def pose_errors(
     n = tt.shape[0]
     if not (te.shape[0] == qt.shape[0] == qe.shape[0] == n):
         raise ValueError(
-            f"truth and estimate differ in length: {n} / {qt.shape[0]} truth, {te.shape[0]} / {qe.shape[0]} estimate"
+            f"truth and estimate differ in length: {n} / {qt.shape[0]} truth, "
+            f"{te.shape[0]} / {qe.shape[0]} estimate"
         )
     if timestamps_ns is None:
         stamps = np.arange(n, dtype=np.int64)

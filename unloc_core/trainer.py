@@ -1,4 +1,4 @@
-"""The training loop over prepared samples: Adam, seeded order, the per-sensor loss sum, validation per sensor.
+"""The training loop over prepared samples: Adam, seeded order, per-sensor loss sum, validation per sensor.
 
 No I/O: the caller passes prepared inputs (from `Preprocessor.prepare`) with their ground truth and
 stores `state_dict()` wherever it likes. The defaults are the paper's (Adam, lr 1e-4, weight decay 5e-4,
@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -61,8 +61,13 @@ class EpochResult:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form for the history kept in the checkpoint."""
-        return {"epoch": self.epoch, "loss": self.loss, "samples": self.samples, "seconds": self.seconds,
-                "validation": self.validation}
+        return {
+            "epoch": self.epoch,
+            "loss": self.loss,
+            "samples": self.samples,
+            "seconds": self.seconds,
+            "validation": self.validation,
+        }
 
 
 class _Targets:
@@ -99,12 +104,15 @@ class Trainer:
         self.loss_fn.to(self.device)
         # The learned loss weights s_t, s_r are not decayed towards zero.
         groups = [
-            {"params": [p for p in self.model.parameters() if p.requires_grad],
-             "weight_decay": self.settings.weight_decay},
+            {
+                "params": [p for p in self.model.parameters() if p.requires_grad],
+                "weight_decay": self.settings.weight_decay,
+            },
             {"params": list(self.loss_fn.parameters()), "weight_decay": 0.0},
         ]
         self.optimizer = torch.optim.Adam(groups, lr=self.settings.lr)
         self.epoch = 0
+        self.skipped_rows = 0
         self.history: list[EpochResult] = []
         torch.manual_seed(self.settings.seed)
         self._targets_cache: tuple[int, _Targets] | None = None
@@ -119,12 +127,14 @@ class Trainer:
         gen = torch.Generator().manual_seed(self.settings.seed * 1_000_003 + epoch)
         return torch.randperm(n, generator=gen)
 
-    def _batch_inputs(self, samples: Sequence[TrainSample], rows: Sequence[int]) -> dict[str, tuple[Any, list[int]]]:
+    def _batch_inputs(
+        self, samples: Sequence[TrainSample], rows: Sequence[int], min_rows: int = 1
+    ) -> dict[str, tuple[Any, list[int]]]:
         """{sensor: (SensorBatch on the device, positions in `rows` that have the sensor)}."""
         out: dict[str, tuple[Any, list[int]]] = {}
         for sensor in self.sensors:
             have = [k for k, r in enumerate(rows) if sensor in samples[r].inputs]
-            if have:
+            if len(have) >= min_rows:
                 batch = self.pre.collate(sensor, [samples[rows[k]].inputs[sensor] for k in have])
                 out[sensor] = (batch.to(self.device), have)
         return out
@@ -142,9 +152,11 @@ class Trainer:
         total, done = 0.0, 0
         start = time.monotonic()
         for b0 in range(0, len(order), bs):
-            rows = order[b0:b0 + bs]
-            batches = self._batch_inputs(samples, rows)
+            rows = order[b0 : b0 + bs]
+            # Batch normalisation needs two rows: a sensor with one frame in this batch sits the step out.
+            batches = self._batch_inputs(samples, rows, min_rows=2)
             if not batches:
+                self.skipped_rows += len(rows)
                 continue
             out = self.model({s: b for s, (b, _) in batches.items()})
             rows_t = torch.as_tensor(rows)
@@ -152,8 +164,9 @@ class Trainer:
             for sensor, (_, have) in batches.items():
                 t_pred, q_pred = out[sensor]
                 idx = rows_t[have]
-                loss = loss + self.loss_fn(t_pred, q_pred, targets.t[idx].to(self.device),
-                                           targets.logq[idx].to(self.device))
+                loss = loss + self.loss_fn(
+                    t_pred, q_pred, targets.t[idx].to(self.device), targets.logq[idx].to(self.device)
+                )
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if self.settings.grad_clip:
@@ -172,15 +185,17 @@ class Trainer:
         return result
 
     @torch.no_grad()
-    def predict(self, samples: Sequence[TrainSample], sensor: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
-        """Positions (N, 3) and quaternions (N, 4) of one sensor for the samples that have it, and their rows."""
+    def predict(
+        self, samples: Sequence[TrainSample], sensor: str
+    ) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """Positions (N, 3) and quaternions (N, 4) of one sensor where the samples have it; the rows."""
         self.model.eval()
         rows = [i for i, s in enumerate(samples) if sensor in s.inputs]
         pos: list[np.ndarray] = []
         quat: list[np.ndarray] = []
         bs = max(self.settings.batch_size, 8)
         for b0 in range(0, len(rows), bs):
-            chunk = rows[b0:b0 + bs]
+            chunk = rows[b0 : b0 + bs]
             batch = self.pre.collate(sensor, [samples[r].inputs[sensor] for r in chunk]).to(self.device)
             t_pred, q_pred = self.model({sensor: batch})[sensor]
             pos.append(self.normalizer.denormalize(t_pred.double().cpu().numpy()))
@@ -196,8 +211,12 @@ class Trainer:
             pos, quat, rows = self.predict(samples, sensor)
             if not rows:
                 continue
-            err = pose_errors(np.stack([samples[r].position for r in rows]),
-                              np.stack([samples[r].orientation for r in rows]), pos, quat)
+            err = pose_errors(
+                np.stack([samples[r].position for r in rows]),
+                np.stack([samples[r].orientation for r in rows]),
+                pos,
+                quat,
+            )
             out[sensor] = {
                 "count": float(len(rows)),
                 "t_mean_m": float(np.mean(err.translation_m)),
@@ -217,12 +236,19 @@ class Trainer:
             "epoch": self.epoch,
             "history": [h.to_dict() for h in self.history],
             "torch_rng": torch.get_rng_state(),
-            "settings": {"batch_size": self.settings.batch_size, "lr": self.settings.lr,
-                         "weight_decay": self.settings.weight_decay, "seed": self.settings.seed},
+            "settings": {
+                "batch_size": self.settings.batch_size,
+                "lr": self.settings.lr,
+                "weight_decay": self.settings.weight_decay,
+                "seed": self.settings.seed,
+            },
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a `state_dict()`; the model weights are loaded by the caller."""
+        stored = state.get("settings", {})
+        if "seed" in stored:  # the sample order of the remaining epochs follows the original seed
+            self.settings = replace(self.settings, seed=int(stored["seed"]))
         self.optimizer.load_state_dict(state["optimizer"])
         self.loss_fn.load_state_dict(state["loss"])
         self.epoch = int(state["epoch"])

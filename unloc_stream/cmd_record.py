@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                         help="topics to keep (default: everything under the prefix)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
+                        help="chunk compression of the recording")
     parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     with open_session(opts) as session:
         rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,
-                       progress=not args.quiet)
+                       progress=not args.quiet, compression=args.compression)
         stats = rec.run(stop, duration_s=args.duration)
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)

@@ -21,25 +21,54 @@ EXAMPLES = """examples:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `unloc score`."""
-    parser.add_argument("file", type=Path, metavar="FILE.mcap",
-                        help="converted drive (with --model) or a file of recorded estimates (without)")
+    parser.add_argument(
+        "file",
+        type=Path,
+        metavar="FILE.mcap",
+        help="converted drive (with --model) or a file of recorded estimates (without)",
+    )
     parser.add_argument("--model", type=Path, metavar="CKPT", help="checkpoint to run over the samples")
-    parser.add_argument("-o", "--output", type=Path, metavar="SCORED.mcap",
-                        help="write the estimates and the ground truth here (with --model)")
-    parser.add_argument("--report", type=Path, metavar="DIR", help="write report.md, report.json, plots, TUM files")
+    parser.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        metavar="SCORED.mcap",
+        help="write the estimates and the ground truth here (with --model)",
+    )
+    parser.add_argument(
+        "--report", type=Path, metavar="DIR", help="write report.md, report.json, plots, TUM files"
+    )
     group = parser.add_mutually_exclusive_group()
-    group.add_argument("--sensors", metavar="L1,C1,R",
-                       help="sensors to fuse (names or short names); default: every sensor of both model and file")
-    group.add_argument("--ablation", action="store_true",
-                       help="score the paper's Table II combinations (L1, L2, C1, R, L1+C1+R, L2+C2+R, L1+L2+R, all)")
-    parser.add_argument("--truth", type=Path, metavar="SOURCE.mcap",
-                        help="without --model: take the ground truth from this file instead of FILE")
+    group.add_argument(
+        "--sensors",
+        metavar="L1,C1,R",
+        help="sensors to fuse (names or short names); default: every sensor of both model and file",
+    )
+    group.add_argument(
+        "--ablation",
+        action="store_true",
+        help="score the paper's Table II combinations (L1, L2, C1, R, L1+C1+R, L2+C2+R, L1+L2+R, all)",
+    )
+    parser.add_argument(
+        "--truth",
+        type=Path,
+        metavar="SOURCE.mcap",
+        help="without --model: take the ground truth from this file instead of FILE",
+    )
     parser.add_argument("--batch-size", type=int, default=8, help="samples per network batch")
-    parser.add_argument("--workers", type=int, default=None,
-                        help="decoder processes (default: all cores but one; 0 decodes in the main process)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="decoder processes (default: all cores but one; 0 decodes in the main process)",
+    )
     parser.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch threads on the CPU (default: all cores but one per decoder, at least one)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads on the CPU (default: all cores but one per decoder, at least one)",
+    )
     parser.add_argument("--no-plots", action="store_true", help="report without PNG plots")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
 
@@ -55,7 +84,9 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.model is None:
         if args.output is not None:
-            raise UnlocError("-o/--output needs --model (without a model the estimates are already in the file)")
+            raise UnlocError(
+                "-o/--output needs --model (without a model the estimates are already in the file)"
+            )
         if args.sensors or args.ablation:
             raise UnlocError("--sensors/--ablation need --model")
         if args.report is None:
@@ -75,27 +106,42 @@ def run(args: argparse.Namespace) -> int:
             raise UnlocError(f"--sensors: {exc}") from None
         workers = default_workers() if args.workers is None else max(0, args.workers)
         result = scoring.score_with_model(
-            args.file, args.model, args.output, sensors=sensors, ablation=args.ablation,
-            batch_size=args.batch_size, workers=workers, device=args.device, progress=not args.quiet,
+            args.file,
+            args.model,
+            args.output,
+            sensors=sensors,
+            ablation=args.ablation,
+            batch_size=args.batch_size,
+            workers=workers,
+            device=args.device,
+            progress=not args.quiet,
             threads=args.threads,
         )
-        meta = {"source": str(args.file), "model": str(args.model), "samples": result.samples,
-                "scoring samples/s": round(result.samples_per_s, 2),
-                "inference samples/s": round(result.samples / max(result.inference_seconds, 1e-9), 2)}
+        meta = {
+            "source": str(args.file),
+            "model": str(args.model),
+            "samples": result.samples,
+            "scoring samples/s": round(result.samples_per_s, 2),
+            "inference samples/s": round(result.samples / max(result.inference_seconds, 1e-9), 2),
+        }
     for note in result.notes:
         meta.setdefault("notes", [])
         meta["notes"].append(note)  # type: ignore[union-attr]
     from unloc_stream.report import build_report
 
     if args.report is not None:
-        stats = write_report(args.report, result.tracks, sequence=args.file.stem, meta=meta,
-                             plots=not args.no_plots)
+        stats = write_report(
+            args.report, result.tracks, sequence=args.file.stem, meta=meta, plots=not args.no_plots
+        )
     else:
         stats = build_report(result.tracks)
-    print(f"{'combination':<14} {'samples':>7} {'mean t (m)':>10} {'median t':>9} {'mean r (°)':>10} {'median r':>9}")
+    head = ("combination", "samples", "mean t (m)", "median t", "mean r (°)", "median r")
+    print(f"{head[0]:<14} {head[1]:>7} {head[2]:>10} {head[3]:>9} {head[4]:>10} {head[5]:>9}")
     for name, s in stats.items():
-        print(f"{name:<14} {s.count:>7} {s.translation_m.mean:>10.3f} {s.translation_m.median:>9.3f} "
-              f"{s.rotation_deg.mean:>10.3f} {s.rotation_deg.median:>9.3f}")
+        print(
+            f"{name:<14} {s.count:>7} {s.translation_m.mean:>10.3f} {s.translation_m.median:>9.3f} "
+            f"{s.rotation_deg.mean:>10.3f} {s.rotation_deg.median:>9.3f}"
+        )
     for note in result.notes:
         print(f"note: {note}")
     if args.output is not None:

@@ -26,34 +26,76 @@ STATE_SUFFIX = ".train-state.pt"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `unloc train`."""
-    parser.add_argument("files", nargs="+", type=Path, metavar="FILE.mcap", help="converted drives to train on")
-    parser.add_argument("-o", "--output", type=Path, required=True, metavar="CKPT", help="checkpoint to write")
-    parser.add_argument("--preset", choices=("small", "paper"), default=None,
-                        help="model size (default small; with --init/--resume the checkpoint's)")
-    parser.add_argument("--config", type=Path, metavar="JSON",
-                        help="a JSON object of ModelConfig fields that override the preset (a custom size)")
-    parser.add_argument("--sensors", metavar="L1,L2,C1,...",
-                        help="sensors to train (names or short names); default: every sensor in the files")
+    parser.add_argument(
+        "files", nargs="+", type=Path, metavar="FILE.mcap", help="converted drives to train on"
+    )
+    parser.add_argument(
+        "-o", "--output", type=Path, required=True, metavar="CKPT", help="checkpoint to write"
+    )
+    parser.add_argument(
+        "--preset",
+        choices=("small", "paper"),
+        default=None,
+        help="model size (default small; with --init/--resume the checkpoint's)",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        metavar="JSON",
+        help="a JSON object of ModelConfig fields that override the preset (a custom size)",
+    )
+    parser.add_argument(
+        "--sensors",
+        metavar="L1,L2,C1,...",
+        help="sensors to train (names or short names); default: every sensor in the files",
+    )
     parser.add_argument("--epochs", type=int, default=40, help="total epochs (the paper's 40)")
-    parser.add_argument("--val", nargs="+", type=Path, default=[], metavar="FILE",
-                        help="validation drives; error per sensor is printed every epoch")
-    parser.add_argument("--holdout-every", type=int, default=10, metavar="K",
-                        help="without --val, hold out every K-th sample of the training files for validation "
-                             "(0: none)")
+    parser.add_argument(
+        "--val",
+        nargs="+",
+        type=Path,
+        default=[],
+        metavar="FILE",
+        help="validation drives; error per sensor is printed every epoch",
+    )
+    parser.add_argument(
+        "--holdout-every",
+        type=int,
+        default=10,
+        metavar="K",
+        help="without --val, hold out every K-th sample of the training files for validation (0: none)",
+    )
     parser.add_argument("--batch-size", type=int, default=6, help="samples per step (the paper's 6)")
     parser.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (the paper's 1e-4)")
-    parser.add_argument("--weight-decay", type=float, default=5e-4, help="Adam weight decay (the paper's 5e-4)")
+    parser.add_argument(
+        "--weight-decay", type=float, default=5e-4, help="Adam weight decay (the paper's 5e-4)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the weights and of the sample order")
-    parser.add_argument("--resume", action="store_true", help="continue the run of -o CKPT (weights, optimiser, epoch)")
-    parser.add_argument("--init", type=Path, metavar="CKPT", help="start from this checkpoint's weights (fine-tune)")
+    parser.add_argument(
+        "--resume", action="store_true", help="continue the run of -o CKPT (weights, optimiser, epoch)"
+    )
+    parser.add_argument(
+        "--init", type=Path, metavar="CKPT", help="start from this checkpoint's weights (fine-tune)"
+    )
     parser.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch threads on the CPU (default: all cores)")
-    parser.add_argument("--workers", type=int, default=None,
-                        help="decoder processes for the first pass (default: all cores but one)")
-    parser.add_argument("--cache-dir", type=Path, default=None,
-                        help="prepared-input cache (default $UNLOC_CACHE or ~/.cache/unloc)")
-    parser.add_argument("--no-cache", action="store_true", help="do not read or write the prepared-input cache")
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch threads on the CPU (default: all cores)"
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="decoder processes for the first pass (default: all cores but one)",
+    )
+    parser.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help="prepared-input cache (default $UNLOC_CACHE or ~/.cache/unloc)",
+    )
+    parser.add_argument(
+        "--no-cache", action="store_true", help="do not read or write the prepared-input cache"
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
 
 
@@ -105,13 +147,21 @@ def run(args: argparse.Namespace) -> int:
     from unloc_core.sensors import resolve_sensors
     from unloc_core.trainer import Trainer, TrainSample, TrainSettings
     from unloc_stream.progress import Progress
-    from unloc_stream.samples import available_sensors, default_cache_dir, default_workers, load_prepared, read_samples
+    from unloc_stream.samples import (
+        available_sensors,
+        default_cache_dir,
+        default_workers,
+        load_prepared,
+        read_samples,
+    )
     from unloc_stream.scoring import _PrepareFactory, sensor_order
 
     if args.epochs < 1 or args.batch_size < 1:
         raise UnlocError("--epochs and --batch-size must be >= 1")
     if args.resume and args.init:
-        raise UnlocError("--resume continues -o CKPT; --init starts from another checkpoint: give one of them")
+        raise UnlocError(
+            "--resume continues -o CKPT; --init starts from another checkpoint: give one of them"
+        )
     state_path = args.output.with_name(args.output.name + STATE_SUFFIX)
     for f in [*args.files, *args.val]:
         if not f.is_file():
@@ -133,7 +183,9 @@ def run(args: argparse.Namespace) -> int:
         cfg = preset(args.preset or "small")
     if args.config is not None:
         if base is not None:
-            raise UnlocError("--config sets the size of a new model; it cannot change that of --init/--resume")
+            raise UnlocError(
+                "--config sets the size of a new model; it cannot change that of --init/--resume"
+            )
         cfg = _custom_config(args.config, cfg)
 
     try:
@@ -159,13 +211,15 @@ def run(args: argparse.Namespace) -> int:
     def prepare(files: list[Path], label: str) -> list[list[TrainSample]]:
         out = []
         for f in files:
-            with Progress(f"{label} {f.name}: decode + preprocess", unit="frames",
-                          enabled=not args.quiet) as bar:
+            with Progress(
+                f"{label} {f.name}: decode + preprocess", unit="frames", enabled=not args.quiet
+            ) as bar:
                 groups, inputs, hit = load_prepared(f, sensors, factory, prep_id, cache_dir, workers, bar)
-            if hit and not args.quiet:
+            if hit:
                 print(f"{f.name}: {len(groups)} samples from the prepared-input cache")
-            out.append([TrainSample(x, g.position, g.orientation) for g, x in zip(groups, inputs, strict=True)
-                        if x])
+            out.append(
+                [TrainSample(x, g.position, g.orientation) for g, x in zip(groups, inputs, strict=True) if x]
+            )
         return out
 
     train_sets = prepare(list(args.files), "train")
@@ -200,23 +254,35 @@ def run(args: argparse.Namespace) -> int:
             print(f"{args.output}: already trained for {trainer.epoch} epochs (--epochs {args.epochs})")
             return 0
 
-    print(f"training {cfg.name} on {len(train)} samples ({len(val)} validation), sensors "
-          f"{', '.join(sensors)}, device {device}, {torch.get_num_threads()} threads")
+    print(
+        f"training {cfg.name} on {len(train)} samples ({len(val)} validation), sensors "
+        f"{', '.join(sensors)}, device {device}, {torch.get_num_threads()} threads"
+    )
     meta_base = {
-        "preset": cfg.name, "train_files": [str(f) for f in args.files], "val_files": [str(f) for f in args.val],
-        "init": str(args.init) if args.init else "", "seed": args.seed,
+        "preset": cfg.name,
+        "train_files": [str(f) for f in args.files],
+        "val_files": [str(f) for f in args.val],
+        "init": str(args.init) if args.init else "",
+        "seed": args.seed,
     }
     while trainer.epoch < args.epochs:
-        bar = Progress(f"epoch {trainer.epoch + 1}/{args.epochs}", total=len(train), unit="samples",
-                       enabled=not args.quiet)
-        result = trainer.train_epoch(train, on_batch=lambda n, loss, b=bar: b.update(n, extra=f"loss {loss:.4f}"))
+        bar = Progress(
+            f"epoch {trainer.epoch + 1}/{args.epochs}",
+            total=len(train),
+            unit="samples",
+            enabled=not args.quiet,
+        )
+        result = trainer.train_epoch(
+            train, on_batch=lambda n, loss, b=bar: b.update(n, extra=f"loss {loss:.4f}")
+        )
         bar.close()
-        line = f"epoch {result.epoch}/{args.epochs} loss {result.loss:.4f} {result.samples_per_s:.1f} samples/s"
+        line = (
+            f"epoch {result.epoch}/{args.epochs} loss {result.loss:.4f} {result.samples_per_s:.1f} samples/s"
+        )
         if val:
             line += " | val " + _fmt_val(trainer.validate(val))
         print(line, flush=True)
-        meta = {**meta_base, "epochs": trainer.epoch,
-                "history": [h.to_dict() for h in trainer.history]}
+        meta = {**meta_base, "epochs": trainer.epoch, "history": [h.to_dict() for h in trainer.history]}
         save_checkpoint(args.output, trainer.model, normalizer, sensors, meta)
         tmp = state_path.with_name(state_path.name + ".partial")
         torch.save(trainer.state_dict(), tmp)

@@ -97,6 +97,7 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
             rep_cmd += ["--topics", *spec.topics]
         codes: dict[str, int] = {}
         started = time.monotonic()
+        replay_started = False
         try:
             procs["recorder"] = subprocess.Popen(rec_cmd, stdout=subprocess.DEVNULL)
             procs["worker"] = subprocess.Popen(work_cmd, stdout=subprocess.DEVNULL)
@@ -104,6 +105,7 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
             with open_session(opts) as session:
                 _wait_tokens(session, tokens, procs, spec.startup_timeout_s)
             procs["replay"] = subprocess.Popen(rep_cmd, stdout=subprocess.DEVNULL)
+            replay_started = True
             while procs["replay"].poll() is None:
                 for name in ("worker", "recorder"):
                     if procs[name].poll() is not None:
@@ -118,6 +120,10 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
             for name, proc in procs.items():
                 if proc.poll() is None:
                     codes[name] = _stop(proc, signal.SIGTERM, 10.0)
+            if not replay_started:
+                # Nothing was replayed: leave no output behind.
+                for path in (spec.output, spec.output.with_name(spec.output.name + ".partial")):
+                    path.unlink(missing_ok=True)
         wall = time.monotonic() - started
         figures = {n: json.loads(p.read_text()) if p.is_file() else None for n, p in sums.items()}
     return _summary(spec, figures, codes, wall)
@@ -133,7 +139,8 @@ def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int],
     per_sensor = {}
     for sensor, st in (worker.get("sensors") or {}).items():
         n_sent = int(sent.get(f"/{sensor}", 0))
-        skipped = int((transport.get(sensor) or {}).get("ring_skipped", 0))
+        tr = transport.get(sensor) or {}
+        skipped = int(tr.get("ring_skipped", 0)) + int(tr.get("before_first", 0))
         per_sensor[sensor] = {"sent": n_sent, "received": st["frames_in"], "skipped": skipped,
                               "lost": max(0, n_sent - st["frames_in"] - skipped), "used": st["frames_used"],
                               "stale": st["dropped_stale"], "bad": st["bad_payloads"],

@@ -81,6 +81,11 @@ class LiveView:
     def _on_sample(self, sample: Any) -> None:
         key = str(sample.key_expr)
         if is_schema_key(self.prefix, key):
+            try:
+                info = SchemaInfo.unpack(sample.payload.to_bytes())
+            except Exception:
+                return
+            self._schemas.setdefault(info.topic, info)
             return
         try:
             topic = key_to_topic(key, self.prefix)

@@ -66,13 +66,15 @@ class Recorder:
     """Subscribe to `<prefix>/**` (or the chosen topics); write every sample with `McapWriter.write_raw`."""
 
     def __init__(self, session: Any, prefix: str, out: Path, topics: list[str] | None = None,
-                 name: str = "recorder", flush_interval_s: float = 1.0, progress: bool = True) -> None:
+                 name: str = "recorder", flush_interval_s: float = 1.0, progress: bool = True,
+                 compression: str = "zstd") -> None:
         self.session = session
         self.prefix = prefix.rstrip("/")
         self.out = Path(out)
         self.topics = {t if t.startswith("/") else "/" + t for t in topics} if topics else None
         self.name = name
         self.flush_interval_s = flush_interval_s
+        self.compression = compression
         self.progress = progress
         self.stats = RecordStats()
         self._queue: queue.Queue[_Incoming] = queue.Queue()
@@ -99,7 +101,8 @@ class Recorder:
 
         deadline = None if duration_s is None else time.monotonic() + duration_s
         bar = Progress(f"record {self.out.name}", unit="msgs", enabled=self.progress)
-        with McapWriter(self.out, flush_interval_s=self.flush_interval_s) as writer:
+        writer_opts = {"flush_interval_s": self.flush_interval_s, "compression": self.compression}
+        with McapWriter(self.out, **writer_opts) as writer:
             sub = self.session.declare_subscriber(f"{self.prefix}/**",
                                                   zenoh.handlers.Callback(self._on_sample))
             token = self.session.liveliness().declare_token(recorder_token_key(self.prefix, self.name))

@@ -43,7 +43,7 @@ def parse_tum_time(text: str) -> int:
     """TUM seconds (decimal text) to integer nanoseconds without float rounding."""
     s = text.strip()
     if "e" in s.lower():
-        return int(round(float(s) * 1e9))
+        return round(float(s) * 1e9)
     sign = -1 if s.startswith("-") else 1
     s = s.lstrip("+-")
     whole, _, frac = s.partition(".")
@@ -63,7 +63,7 @@ def write_tum(path: Path, timestamps_ns: np.ndarray, positions: np.ndarray, quat
 
 
 def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read a TUM trajectory; returns (timestamps_ns, positions (N,3), quats xyzw (N,4)); UnlocError names the line."""
+    """Read a TUM trajectory: (timestamps_ns, positions (N, 3), quats xyzw (N, 4)); errors name the line."""
     path = Path(path)
     stamps: list[int] = []
     rows: list[list[float]] = []
@@ -96,32 +96,51 @@ def _pair(t: float, r: float) -> str:
 
 
 def markdown(title: str, sequence: str, stats: dict[str, ErrorStats], meta: dict[str, object]) -> str:
-    """report.md: the Tables I/II row (mean), medians, p95, then the Apollo (RMSE) and Perth-WA (MAE) layouts."""
+    """report.md: the Tables I/II row (mean), medians, p95, the Apollo (RMSE) and Perth-WA (MAE) layouts."""
     names = list(stats)
     out = [f"# {title}", ""]
     for key, value in meta.items():
         out.append(f"- {key}: {value}")
-    out += ["", "## Mean translation (m) and rotation (deg) error (layout of the paper's Tables I and II)", ""]
+    out += [
+        "",
+        "## Mean translation (m) and rotation (deg) error (layout of the paper's Tables I and II)",
+        "",
+    ]
     out.append("| Seq | " + " | ".join(names) + " |")
     out.append("|---" * (len(names) + 1) + "|")
-    out.append(f"| {sequence} | " + " | ".join(
-        _pair(stats[n].translation_m.mean, stats[n].rotation_deg.mean) for n in names) + " |")
+    out.append(
+        f"| {sequence} | "
+        + " | ".join(_pair(stats[n].translation_m.mean, stats[n].rotation_deg.mean) for n in names)
+        + " |"
+    )
     out += ["", "## Per combination", ""]
-    out.append("| combination | samples | mean t (m) | median t (m) | p95 t (m) | mean r (°) | median r (°) | "
-               "p95 r (°) | max t (m) | max r (°) |")
+    out.append(
+        "| combination | samples | mean t (m) | median t (m) | p95 t (m) | mean r (°) | median r (°) | "
+        "p95 r (°) | max t (m) | max r (°) |"
+    )
     out.append("|---" * 10 + "|")
     for n in names:
         s = stats[n]
         t, r = s.translation_m, s.rotation_deg
-        out.append(f"| {n} | {s.count} | {_fmt(t.mean, 3)} | {_fmt(t.median, 3)} | {_fmt(t.p95, 3)} | "
-                   f"{_fmt(r.mean, 3)} | {_fmt(r.median, 3)} | {_fmt(r.p95, 3)} | {_fmt(t.max, 3)} | "
-                   f"{_fmt(r.max, 3)} |")
+        out.append(
+            f"| {n} | {s.count} | {_fmt(t.mean, 3)} | {_fmt(t.median, 3)} | {_fmt(t.p95, 3)} | "
+            f"{_fmt(r.mean, 3)} | {_fmt(r.median, 3)} | {_fmt(r.p95, 3)} | {_fmt(t.max, 3)} | "
+            f"{_fmt(r.max, 3)} |"
+        )
     axis_head = "| combination | Yaw | Roll | Pitch | Rot | X | Y | Z | Trans |"
     for label, attr, rot, trans in (
-        ("RMSE per axis (layout of the paper's Apollo-SouthBay table; deg and m)", "rmse_axis",
-         "rmse_rotation", "rmse_translation"),
-        ("Mean absolute error per axis (layout of the paper's Perth-WA table; deg and m)", "mae_axis",
-         "mae_rotation", "mae_translation"),
+        (
+            "RMSE per axis (layout of the paper's Apollo-SouthBay table; deg and m)",
+            "rmse_axis",
+            "rmse_rotation",
+            "rmse_translation",
+        ),
+        (
+            "Mean absolute error per axis (layout of the paper's Perth-WA table; deg and m)",
+            "mae_axis",
+            "mae_rotation",
+            "mae_translation",
+        ),
     ):
         out += ["", f"## {label}", "", axis_head, "|---" * 9 + "|"]
         for n in names:
@@ -130,11 +149,16 @@ def markdown(title: str, sequence: str, stats: dict[str, ErrorStats], meta: dict
             cells = [f"{_fmt(ax[a], 3)}°" for a in AXES[3:]] + [f"{_fmt(getattr(s, rot), 3)}°"]
             cells += [_fmt(ax[a], 3) for a in AXES[:3]] + [_fmt(getattr(s, trans), 3)]
             out.append(f"| {n} | " + " | ".join(cells) + " |")
-    out += ["", "## Files", "",
-            "- `truth.tum`, `estimate_<combination>.tum`: TUM trajectories (`truth_<combination>.tum` where "
-            "a combination has its own times); `evo_ape tum truth.tum estimate_fused.tum` gives the "
-            "translation mean, median and RMSE above.",
-            "- `trajectory_<combination>.png`, `error_time.png`, `error_cdf.png`: plots.", ""]
+    out += [
+        "",
+        "## Files",
+        "",
+        "- `truth.tum`, `estimate_<combination>.tum`: TUM trajectories (`truth_<combination>.tum` where "
+        "a combination has its own times); `evo_ape tum truth.tum estimate_fused.tum` gives the "
+        "translation mean, median and RMSE above.",
+        "- `trajectory_<combination>.png`, `error_time.png`, `error_cdf.png`: plots.",
+        "",
+    ]
     return "\n".join(out)
 
 
@@ -149,8 +173,14 @@ def _plot(out_dir: Path, tracks: dict[str, Track], errors: dict[str, PoseErrors]
     for name, tr in tracks.items():
         fig, ax = plt.subplots(figsize=(7, 6))
         ax.plot(tr.t_true[:, 0], tr.t_true[:, 1], "-", color="0.4", lw=1.5, label="truth")
-        sc = ax.scatter(tr.t_est[:, 0], tr.t_est[:, 1], c=errors[name].translation_m, s=10, cmap="viridis",
-                        label="estimate")
+        sc = ax.scatter(
+            tr.t_est[:, 0],
+            tr.t_est[:, 1],
+            c=errors[name].translation_m,
+            s=10,
+            cmap="viridis",
+            label="estimate",
+        )
         fig.colorbar(sc, ax=ax, label="translation error (m)")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
@@ -215,8 +245,9 @@ def write_report(
     out_dir = Path(out_dir)
     if not tracks:
         raise UnlocError(f"{out_dir}: nothing to report (no estimates)")
-    if out_dir.exists() and (not out_dir.is_dir() or (any(out_dir.iterdir())
-                                                        and not (out_dir / "report.json").exists())):
+    if out_dir.exists() and (
+        not out_dir.is_dir() or (any(out_dir.iterdir()) and not (out_dir / "report.json").exists())
+    ):
         raise UnlocError(f"{out_dir}: exists and is not an unloc report directory; refusing to overwrite")
     meta = dict(meta or {})
     stats = build_report(tracks)
@@ -238,8 +269,10 @@ def write_report(
         doc = {
             "title": title,
             "sequence": sequence,
-            "meta": {k: (v if isinstance(v, int | float | str | bool | list | dict) or v is None else str(v))
-                     for k, v in meta.items()},
+            "meta": {
+                k: (v if isinstance(v, int | float | str | bool | list | dict) or v is None else str(v))
+                for k, v in meta.items()
+            },
             "combinations": {n: s.to_dict() for n, s in stats.items()},
             "files": ["report.md", "report.json", *tum_files, *files],
         }

@@ -98,7 +98,10 @@ def read_samples(path: Path) -> list[SampleGroup]:
                 f"{path}: no {topics.SAMPLES} topic (the common-ground-truth samples); "
                 "convert the dataset with `unloc convert` to add them"
             )
-        out = [_sample_from_json(path, decode(m), m.log_time_ns) for m in reader.messages(topics=[topics.SAMPLES])]
+        out = [
+            _sample_from_json(path, decode(m), m.log_time_ns)
+            for m in reader.messages(topics=[topics.SAMPLES])
+        ]
     if not out:
         raise UnlocError(f"{path}: {topics.SAMPLES} has no messages")
     out.sort(key=lambda s: s.index)
@@ -119,7 +122,9 @@ def check_sensors(path: Path, samples: list[SampleGroup], wanted: Iterable[str])
     missing = [s for s in wanted if s not in have]
     if missing:
         names = ", ".join(f"{s} ({short_name(s)})" for s in missing)
-        raise UnlocError(f"{path}: the samples have no frames of {names}; the file has {', '.join(have) or 'none'}")
+        raise UnlocError(
+            f"{path}: the samples have no frames of {names}; the file has {', '.join(have) or 'none'}"
+        )
 
 
 # --- decoding, in worker processes ---------------------------------------------------------------
@@ -206,8 +211,11 @@ def iter_sample_inputs(
         nonlocal next_sample
         while next_sample < len(order):
             s = order[next_sample]
-            keys = {sensor: (s.frames[sensor].topic, s.frames[sensor].timestamp_ns)
-                    for sensor in sensors if sensor in s.frames}
+            keys = {
+                sensor: (s.frames[sensor].topic, s.frames[sensor].timestamp_ns)
+                for sensor in sensors
+                if sensor in s.frames
+            }
             if not all(k in ready for k in keys.values()):
                 return
             inputs = {sensor: ready[k] for sensor, k in keys.items()}
@@ -223,8 +231,10 @@ def iter_sample_inputs(
         import multiprocessing
 
         executor = ProcessPoolExecutor(
-            max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-            initializer=_worker_init, initargs=(prepare_factory,),
+            max_workers=workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init,
+            initargs=(prepare_factory,),
         )
     else:
         _set_prepare(prepare_factory)
@@ -239,6 +249,12 @@ def iter_sample_inputs(
 
     try:
         with _open_reader(path) as reader:
+            present = {c.topic for c in reader.channels()}
+            absent = sorted(set(per_topic) - present)
+            if absent:
+                raise UnlocError(
+                    f"{path}: no {', '.join(absent)} topic, but the samples reference its frames"
+                )
             for msg in reader.messages(topics=sorted(per_topic)):
                 topic, t = msg.topic, int(msg.log_time_ns)
                 times = per_topic[topic]
@@ -289,11 +305,12 @@ def default_cache_dir() -> Path:
     return Path(base) / "unloc"
 
 
-def cache_key(path: Path, sensors: Iterable[str], prep_id: str) -> str:
-    """Key of one file's prepared inputs: the file (path, size, mtime), the sensors, the preprocessing."""
+def cache_key(path: Path, prep_id: str) -> str:
+    """Key of one file's prepared inputs: the file (path, size, mtime) and the preprocessing."""
     st = Path(path).stat()
-    text = "|".join([str(CACHE_VERSION), str(Path(path).resolve()), str(st.st_size), str(st.st_mtime_ns),
-                     ",".join(sensors), prep_id])
+    text = "|".join(
+        [str(CACHE_VERSION), str(Path(path).resolve()), str(st.st_size), str(st.st_mtime_ns), prep_id]
+    )
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
@@ -306,10 +323,10 @@ def load_prepared(
     workers: int = 0,
     progress: Progress | None = None,
 ) -> tuple[list[SampleGroup], list[dict[str, Any]], bool]:
-    """Every group of a file with its prepared inputs, from the cache when present; returns (groups, inputs, hit).
+    """Every group of a file with its prepared inputs, from the cache when there; (groups, inputs, hit).
 
-    The cache holds the prepared inputs of the given sensors (torch.save of plain tensors), written
-    atomically; cache_dir None disables it.
+    The cache holds the prepared inputs of some sensors (torch.save of plain tensors), written
+    atomically; a request for those sensors or fewer is served from it. cache_dir None disables it.
     """
     import torch
 
@@ -318,12 +335,18 @@ def load_prepared(
     check_sensors(path, samples, sensors)
     cache_file = None
     if cache_dir is not None:
-        cache_file = Path(cache_dir) / f"{path.stem}-{cache_key(path, sensors, prep_id)}.pt"
+        cache_file = Path(cache_dir) / f"{path.stem}-{cache_key(path, prep_id)}.pt"
         if cache_file.is_file():
             try:
                 blob = torch.load(cache_file, weights_only=False)
-                if blob.get("version") == CACHE_VERSION and len(blob["inputs"]) == len(samples):
-                    return samples, blob["inputs"], True
+                if (
+                    blob.get("version") == CACHE_VERSION
+                    and len(blob["inputs"]) == len(samples)
+                    and set(sensors) <= set(blob["sensors"])
+                ):
+                    wanted = set(sensors)
+                    inputs = [{s: x for s, x in row.items() if s in wanted} for row in blob["inputs"]]
+                    return samples, inputs, True
             except Exception:  # a damaged cache is rebuilt, never trusted
                 cache_file.unlink(missing_ok=True)
     inputs: list[dict[str, Any]] = []
@@ -336,7 +359,7 @@ def load_prepared(
         fd, tmp = tempfile.mkstemp(prefix=cache_file.name, suffix=".partial", dir=cache_file.parent)
         os.close(fd)
         try:
-            torch.save({"version": CACHE_VERSION, "inputs": inputs}, tmp)
+            torch.save({"version": CACHE_VERSION, "sensors": list(sensors), "inputs": inputs}, tmp)
             os.replace(tmp, cache_file)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

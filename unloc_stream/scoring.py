@@ -1,4 +1,4 @@
-"""Offline batch scoring: a model over every sample of an MCAP file, estimates back to MCAP, tracks for the report.
+"""Offline batch scoring: a model over every sample of an MCAP file, estimates to MCAP, tracks for the report.
 
 With a model, every group's frames are decoded and preprocessed in worker processes while the main
 process runs the network on batches; each sensor goes through the network once per sample and every
@@ -77,8 +77,10 @@ def selected_combinations(sensors: Sequence[str]) -> list[Combination]:
 
 
 def _pose_dict(position: np.ndarray, quat: np.ndarray) -> dict[str, dict[str, float]]:
-    return {"position": {"x": float(position[0]), "y": float(position[1]), "z": float(position[2])},
-            "orientation": {"x": float(quat[0]), "y": float(quat[1]), "z": float(quat[2]), "w": float(quat[3])}}
+    return {
+        "position": {"x": float(position[0]), "y": float(position[1]), "z": float(position[2])},
+        "orientation": {"x": float(quat[0]), "y": float(quat[1]), "z": float(quat[2]), "w": float(quat[3])},
+    }
 
 
 @dataclass
@@ -93,7 +95,9 @@ class _TrackBuilder:
     t_est: list[np.ndarray] = field(default_factory=list)
     q_est: list[np.ndarray] = field(default_factory=list)
 
-    def add(self, stamp: int, index: int, tt: np.ndarray, qt: np.ndarray, te: np.ndarray, qe: np.ndarray) -> None:
+    def add(
+        self, stamp: int, index: int, tt: np.ndarray, qt: np.ndarray, te: np.ndarray, qe: np.ndarray
+    ) -> None:
         self.stamps.append(stamp)
         self.index.append(index)
         self.t_true.append(tt)
@@ -107,9 +111,15 @@ class _TrackBuilder:
         def stack(rows: list[np.ndarray], width: int) -> np.ndarray:
             return np.stack(rows).astype(np.float64) if rows else np.zeros((0, width))
 
-        return Track(self.name, np.asarray(self.stamps, dtype=np.int64).reshape(n),
-                     stack(self.t_true, 3), stack(self.q_true, 4), stack(self.t_est, 3), stack(self.q_est, 4),
-                     np.asarray(self.index, dtype=np.int64).reshape(n))
+        return Track(
+            self.name,
+            np.asarray(self.stamps, dtype=np.int64).reshape(n),
+            stack(self.t_true, 3),
+            stack(self.q_true, 4),
+            stack(self.t_est, 3),
+            stack(self.q_est, 4),
+            np.asarray(self.index, dtype=np.int64).reshape(n),
+        )
 
 
 @dataclass
@@ -123,11 +133,20 @@ class ScoreResult:
     combinations: list[Combination]
     skipped: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    first_batch: tuple[int, float] = (0, 0.0)  # samples and seconds when the first batch was written
 
     @property
     def samples_per_s(self) -> float:
         """Samples scored per second of wall time (decoding, inference and writing together)."""
         return self.samples / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def steady_samples_per_s(self) -> float:
+        """Samples per second after the first batch: without opening the file and starting the workers."""
+        n0, t0 = self.first_batch
+        if self.samples <= n0 or self.seconds <= t0:
+            return self.samples_per_s
+        return (self.samples - n0) / (self.seconds - t0)
 
 
 class _PrepareFactory:
@@ -144,8 +163,12 @@ class _PrepareFactory:
 
 
 def plan_sensors(
-    path: Path, samples: list[SampleGroup], model_sensors: Sequence[str], requested: Sequence[str] | None,
-    ablation: bool, model_path: Path,
+    path: Path,
+    samples: list[SampleGroup],
+    model_sensors: Sequence[str],
+    requested: Sequence[str] | None,
+    ablation: bool,
+    model_path: Path,
 ) -> tuple[list[Combination], list[str], tuple[str, ...]]:
     """Combinations to score, skipped Table II names and the sensors to decode; UnlocError on a mismatch."""
     in_file = available_sensors(samples)
@@ -158,16 +181,21 @@ def plan_sensors(
     if requested is not None:
         lacking = [s for s in requested if s not in model_sensors]
         if lacking:
-            raise UnlocError(f"{model_path}: the model lacks sensor(s) {', '.join(lacking)} "
-                             f"(it has {', '.join(model_sensors)})")
+            raise UnlocError(
+                f"{model_path}: the model lacks sensor(s) {', '.join(lacking)} "
+                f"(it has {', '.join(model_sensors)})"
+            )
         absent = [s for s in requested if s not in in_file]
         if absent:
-            raise UnlocError(f"{path}: no frames of {', '.join(absent)} in the samples "
-                             f"(the file has {', '.join(in_file)})")
+            raise UnlocError(
+                f"{path}: no frames of {', '.join(absent)} in the samples (the file has {', '.join(in_file)})"
+            )
     if ablation:
         combos, skipped = ablation_combinations(requested if requested is not None else usable)
         if not combos:
-            raise UnlocError(f"{path}: none of the Table II combinations fits the sensors {', '.join(usable)}")
+            raise UnlocError(
+                f"{path}: none of the Table II combinations fits the sensors {', '.join(usable)}"
+            )
     else:
         combos, skipped = selected_combinations(requested if requested is not None else usable), []
     needed = sensor_order({s for c in combos for s in c.sensors})
@@ -214,13 +242,19 @@ def score_with_model(
     start = time.perf_counter()
     infer_s = 0.0
     count = 0
+    first: list[float] = [0, 0.0]
     writer = McapWriter(out_path) if out_path is not None else None
     try:
         if writer is not None:
-            writer.add_metadata("unloc.score", {
-                "source": str(path), "model": str(model_path), "model_id": localizer.model_id,
-                "combinations": ",".join(c.name for c in combos),
-            })
+            writer.add_metadata(
+                "unloc.score",
+                {
+                    "source": str(path),
+                    "model": str(model_path),
+                    "model_id": localizer.model_id,
+                    "combinations": ",".join(c.name for c in combos),
+                },
+            )
         bar = Progress(f"score {path.name}", total=len(samples), unit="samples", enabled=progress)
         batch: list[tuple[SampleGroup, dict[str, Any]]] = []
         window = max(4 * max(workers, 1), 2 * batch_size * len(needed))
@@ -236,8 +270,12 @@ def score_with_model(
             infer_s += dt
             latency_ms = dt * 1000.0 / len(batch)
             for (group, inputs), pred in zip(batch, preds, strict=True):
-                _emit(writer, builders, combos, group, inputs, pred.per_sensor, localizer.model_id, latency_ms)
+                _emit(
+                    writer, builders, combos, group, inputs, pred.per_sensor, localizer.model_id, latency_ms
+                )
             count += len(batch)
+            if first[0] == 0:
+                first[:] = [count, time.perf_counter() - start]
             bar.update(len(batch), extra=f"inference {count / max(infer_s, 1e-9):.1f} samples/s")
             batch.clear()
 
@@ -257,20 +295,32 @@ def score_with_model(
             writer.abort()
         raise
     seconds = time.perf_counter() - start
-    return ScoreResult({n: b.build() for n, b in builders.items()}, count, seconds, infer_s, combos, skipped, notes)
+    return ScoreResult(
+        {n: b.build() for n, b in builders.items()}, count, seconds, infer_s, combos, skipped, notes,
+        (int(first[0]), float(first[1])),
+    )
 
 
 def _emit(
-    writer: Any, builders: dict[str, _TrackBuilder], combos: list[Combination], group: SampleGroup,
-    inputs: dict[str, Any], per_sensor: dict[str, Any], model_id: str, latency_ms: float,
+    writer: Any,
+    builders: dict[str, _TrackBuilder],
+    combos: list[Combination],
+    group: SampleGroup,
+    inputs: dict[str, Any],
+    per_sensor: dict[str, Any],
+    model_id: str,
+    latency_ms: float,
 ) -> None:
     """Fuse every combination from the per-sensor poses of one sample; write and record them."""
     stamp = int(group.timestamp_ns)
     if writer is not None:
         writer.write(topics.SAMPLES, "unloc.Sample", group.raw, stamp)
-        writer.write(TRUTH_POSE_TOPIC, fm.POSE_IN_FRAME,
-                     fm.pose_in_frame(stamp, group.frame_id, group.position.tolist(), group.orientation.tolist()),
-                     stamp)
+        writer.write(
+            TRUTH_POSE_TOPIC,
+            fm.POSE_IN_FRAME,
+            fm.pose_in_frame(stamp, group.frame_id, group.position.tolist(), group.orientation.tolist()),
+            stamp,
+        )
     for combo in combos:
         used = [s for s in combo.sensors if s in per_sensor]
         if not used:
@@ -281,14 +331,22 @@ def _emit(
         if writer is None:
             continue
         estimate = {
-            "timestamp_ns": stamp, "frame_id": group.frame_id, "pose": _pose_dict(pos, quat),
+            "timestamp_ns": stamp,
+            "frame_id": group.frame_id,
+            "pose": _pose_dict(pos, quat),
             "combination": combo.name,
             "sensors": [{"sensor": s, "timestamp_ns": int(inputs[s].timestamp_ns)} for s in used],
-            "model_id": model_id, "latency_ms": float(latency_ms), "sample_index": int(group.index),
+            "model_id": model_id,
+            "latency_ms": float(latency_ms),
+            "sample_index": int(group.index),
         }
         writer.write(topics.estimate_topic(combo.name), "unloc.PoseEstimate", estimate, stamp)
-        writer.write(topics.estimate_pose_topic(combo.name), fm.POSE_IN_FRAME,
-                     fm.pose_in_frame(stamp, group.frame_id, pos.tolist(), quat.tolist()), stamp)
+        writer.write(
+            topics.estimate_pose_topic(combo.name),
+            fm.POSE_IN_FRAME,
+            fm.pose_in_frame(stamp, group.frame_id, pos.tolist(), quat.tolist()),
+            stamp,
+        )
 
 
 # --- scoring estimates already in a file ---------------------------------------------------------
@@ -338,30 +396,43 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
         raise UnlocError(f"{poses_path}: no such file")
     start = time.perf_counter()
     with McapReader(poses_path) as reader:
-        est_topics = sorted(c.topic for c in reader.channels()
-                            if c.topic.startswith(ESTIMATE_PREFIX) and c.schema_name == "unloc.PoseEstimate")
+        est_topics = sorted(
+            c.topic
+            for c in reader.channels()
+            if c.topic.startswith(ESTIMATE_PREFIX) and c.schema_name == "unloc.PoseEstimate"
+        )
         if not est_topics:
-            raise UnlocError(f"{poses_path}: no {ESTIMATE_PREFIX}<combination> topic (unloc.PoseEstimate) to score; "
-                             "give --model to run a model over the samples instead")
+            raise UnlocError(
+                f"{poses_path}: no {ESTIMATE_PREFIX}<combination> topic (unloc.PoseEstimate) to score; "
+                "give --model to run a model over the samples instead"
+            )
         rows: dict[str, list[tuple[int, int, list[float]]]] = {}
         for msg in reader.messages(topics=est_topics):
             d = decode(msg)
-            name = msg.topic[len(ESTIMATE_PREFIX):]
+            name = msg.topic[len(ESTIMATE_PREFIX) :]
             try:
                 p, o = d["pose"]["position"], d["pose"]["orientation"]
                 rows.setdefault(name, []).append(
-                    (int(d["timestamp_ns"]), int(d.get("sample_index", -1)),
-                     [p["x"], p["y"], p["z"], o["x"], o["y"], o["z"], o["w"]]))
+                    (
+                        int(d["timestamp_ns"]),
+                        int(d.get("sample_index", -1)),
+                        [p["x"], p["y"], p["z"], o["x"], o["y"], o["z"], o["w"]],
+                    )
+                )
             except (KeyError, TypeError) as exc:
-                raise UnlocError(f"{poses_path}: {msg.topic} at log time {msg.log_time_ns}: "
-                                 f"malformed unloc.PoseEstimate ({exc!r})") from None
+                raise UnlocError(
+                    f"{poses_path}: {msg.topic} at log time {msg.log_time_ns}: "
+                    f"malformed unloc.PoseEstimate ({exc!r})"
+                ) from None
     truth_src = Path(truth_path) if truth_path is not None else poses_path
     if truth_path is not None and not truth_src.is_file():
         raise UnlocError(f"{truth_src}: no such file")
     truth = _truth_from(truth_src)
     if truth is None:
-        raise UnlocError(f"{truth_src}: no ground truth: neither {topics.SAMPLES} nor /ground_truth/<sensor> topics; "
-                         "give --truth SOURCE.mcap (the converted file the poses were made from)")
+        raise UnlocError(
+            f"{truth_src}: no ground truth: neither {topics.SAMPLES} nor /ground_truth/<sensor> topics; "
+            "give --truth SOURCE.mcap (the converted file the poses were made from)"
+        )
     t_times, t_pos, t_quat, truth_topics = truth
     tracks: dict[str, Track] = {}
     notes = [f"truth: {truth_src} ({truth_topics}), interpolated at each estimate's time"]
@@ -372,16 +443,21 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
         vals = np.asarray([r[2] for r in items], dtype=np.float64)
         tp, tq, inside = interpolate_poses(t_times, t_pos, t_quat, stamps)
         if not inside.all():
-            notes.append(f"{name}: {int((~inside).sum())} of {len(stamps)} estimates outside the truth's time "
-                         "range, not scored")
+            notes.append(
+                f"{name}: {int((~inside).sum())} of {len(stamps)} estimates outside the truth's time "
+                "range, not scored"
+            )
         if not inside.any():
             continue
         idx = np.asarray([r[1] for r in items], dtype=np.int64)
-        tracks[name] = Track(name, stamps[inside], tp[inside], tq[inside], vals[inside, :3], vals[inside, 3:],
-                             idx[inside])
+        tracks[name] = Track(
+            name, stamps[inside], tp[inside], tq[inside], vals[inside, :3], vals[inside, 3:], idx[inside]
+        )
         count = max(count, int(inside.sum()))
     if not tracks:
-        raise UnlocError(f"{poses_path}: no estimate lies within the truth's time range "
-                         f"[{int(t_times[0])}, {int(t_times[-1])}] ns of {truth_src}")
+        raise UnlocError(
+            f"{poses_path}: no estimate lies within the truth's time range "
+            f"[{int(t_times[0])}, {int(t_times[-1])}] ns of {truth_src}"
+        )
     combos = [Combination(n, ()) for n in tracks]
     return ScoreResult(tracks, count, time.perf_counter() - start, 0.0, combos, [], notes)

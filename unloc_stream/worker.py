@@ -1,11 +1,12 @@
 """The live localization worker: on-demand sensors over Zenoh, freshness and liveliness, the control plane.
 
-Each sensor key has a subscriber with a RingChannel(1), so the worker only ever sees a sensor's newest
-frame. A prediction runs when a new frame of the pacing sensor arrives (`pace`, default the fastest
-selected sensor alive) with the newest fresh frame of every other selected sensor; the estimate
-carries the pacing frame's time. A sensor is alive while its publisher's liveliness token exists (when
-it has one) and its newest frame is younger than its max age; it is left out otherwise and taken back
-when it returns. Malformed payloads are counted and skipped.
+Each sensor key has a subscriber with a RingChannel(1), drained by one receiver thread that hands the
+newest sample to the loop at once, so the worker only ever works on a sensor's newest frame. A
+prediction runs when a new frame of the pacing sensor arrives (`pace`, default the fastest selected
+sensor alive) with the newest fresh frame of every other selected sensor; the estimate carries the
+pacing frame's time. A sensor is alive while its publisher's liveliness token exists (when it has
+one) and its newest frame is younger than its max age; it is left out otherwise and taken back when
+it returns. Malformed payloads are counted and skipped.
 """
 
 from __future__ import annotations
@@ -114,6 +115,7 @@ class SensorState:
     bad_payloads: int = 0
     skipped: int = 0
     skipped_total: int = 0
+    first_count: int | None = None
     last_frame_ns: int | None = None
     last_arrival: float | None = None
     last_count: int | None = None
@@ -187,7 +189,6 @@ class Worker:
         self.started = time.monotonic()
         self.state = "starting"
         self.message = "starting"
-        self.last_estimate: dict[str, Any] | None = None
 
     # ----- control plane -------------------------------------------------------------------------
 
@@ -248,7 +249,7 @@ class Worker:
                     "latency_ms": latency, "state": self.state, "message": self.message}
 
     def transport_summary(self) -> dict[str, dict[str, Any]]:
-        """Per sensor: publish -> worker-receive latency (ms, p50/p99) and frames skipped by the ring."""
+        """Per sensor: publish -> receive latency (ms), frames replaced unseen, and those before the first."""
         out = {}
         with self._lock:
             for s, st in self.states.items():
@@ -257,7 +258,8 @@ class Worker:
                 lat = np.asarray(st.transport_ms, dtype=float)
                 out[s] = {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                           "p99": float(np.percentile(lat, 99)) if lat.size else None,
-                          "count": int(lat.size), "ring_skipped": st.skipped_total}
+                          "count": int(lat.size), "ring_skipped": st.skipped_total,
+                          "before_first": (st.first_count or 1) - 1}
         return out
 
     def _on_sensors_query(self, query: Any) -> None:
@@ -284,13 +286,13 @@ class Worker:
 
     # ----- data plane ----------------------------------------------------------------------------
 
-    def _receive(self, sensor: str, sample: Any, now: float) -> bool:
+    def _receive(self, sensor: str, sample: Any, now: float, wall: float) -> bool:
         """Account for one arrived sample; True when it is a new decoded frame of a selected sensor."""
         from unloc_stream.zenoh_wire import WireTimes, sample_age_ms
 
         st = self.states[sensor]
         st.frames_in += 1
-        age = sample_age_ms(sample)
+        age = sample_age_ms(sample, wall)
         if age is not None:
             st.transport_ms.append(age)
         try:
@@ -299,7 +301,10 @@ class Worker:
             self._bad(st, f"attachment: {exc}")
             return False
         if times.count is not None:
-            if st.last_count is not None and times.count > st.last_count + 1:
+            # Samples replaced by newer ones before the worker took them.
+            if st.last_count is None:
+                st.first_count = times.count
+            elif times.count > st.last_count + 1:
                 st.skipped += times.count - st.last_count - 1
                 st.skipped_total += times.count - st.last_count - 1
             st.last_count = times.count
@@ -383,7 +388,6 @@ class Worker:
             self.latencies.append(latency_ms)
             for s in order:
                 self.states[s].frames_used += 1
-            self.last_estimate = estimate
 
     def _publish_status(self, publishers: dict[str, Any]) -> None:
         status = self.status()
@@ -428,25 +432,22 @@ class Worker:
         return self.status()
 
     def _loop(self, stop: threading.Event, subs: dict[str, Any], publishers: dict[str, Any]) -> None:
+        inbox = _Inbox()
+        pumps = [threading.Thread(target=inbox.pump, args=(s, sub), name=f"recv:{s}", daemon=True)
+                 for s, sub in subs.items()]
+        for th in pumps:
+            th.start()
         next_status = time.monotonic()
         while not stop.is_set():
+            arrived = inbox.take(timeout_s=0.05)
             now = time.monotonic()
             paced: str | None = None
             arrival = now
-            got = False
             with self._lock:
-                pace_now = self._pacing_sensor(now)
-            for s, sub in subs.items():
-                sample = sub.handler.try_recv()
-                if sample is None:
-                    continue
-                got = True
-                with self._lock:
-                    fresh = self._receive(s, sample, now)
-                    pace_now = self._pacing_sensor(now)
-                if fresh and s == pace_now:
-                    paced, arrival = s, now
-            with self._lock:
+                for s, (sample, at, wall) in arrived.items():
+                    fresh = self._receive(s, sample, at, wall)
+                    if fresh and s == self._pacing_sensor(now):
+                        paced, arrival = s, at
                 self._update_state(now)
                 if paced is not None and paced != self._pacing_sensor(now):
                     paced = None
@@ -460,14 +461,43 @@ class Worker:
                 else:
                     self._publish(publishers, frames, paced, est, arrival)
             with self._lock:
-                self.predictions_skipped += self.states[paced].skipped if paced else 0
                 if paced:
+                    self.predictions_skipped += self.states[paced].skipped
                     self.states[paced].skipped = 0
             if now >= next_status:
                 self._publish_status(publishers)
                 next_status = now + self.opts.status_period_s
-            if not got:
-                stop.wait(0.0005)
+
+
+class _Inbox:
+    """The newest sample of each sensor: one receiver thread per RingChannel(1) fills it, the loop empties it.
+
+    The threads wake the loop at once (no polling); a sample the loop has not taken yet is replaced by a
+    newer one, so the worker never works on a queue of stale frames.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._slots: dict[str, tuple[Any, float, float]] = {}
+
+    def pump(self, sensor: str, sub: Any) -> None:
+        """Receive until the subscriber is undeclared (recv then raises)."""
+        while True:
+            try:
+                sample = sub.handler.recv()
+            except Exception:
+                return
+            with self._cond:
+                self._slots[sensor] = (sample, time.monotonic(), time.time())
+                self._cond.notify()
+
+    def take(self, timeout_s: float) -> dict[str, tuple[Any, float, float]]:
+        """What arrived since the last call: sample, monotonic and wall arrival time; waits a little."""
+        with self._cond:
+            if not self._slots:
+                self._cond.wait(timeout_s)
+            out, self._slots = self._slots, {}
+        return out
 
 
 def _schema_info(topic: str, schema_name: str) -> Any:

@@ -93,6 +93,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--workdir", type=Path, default=None, help="where to write (default: a temp folder)")
     parser.add_argument("--keep", action="store_true", help="keep the generated folder and the output")
+    parser.add_argument(
+        "--sensors",
+        default=",".join(SENSORS),
+        help="comma-separated Oxford sensors to generate (default: all)",
+    )
     args = parser.parse_args(argv)
 
     work = Path(tempfile.mkdtemp(prefix="unloc-bench-", dir=args.workdir))
@@ -104,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         write_oxford_sequence(
             seq,
             duration_s=args.seconds,
-            sensors=SENSORS,
+            sensors=tuple(args.sensors.split(",")),
             image_size=size,
             mono_size=(64, 64) if args.small else (1024, 1024),
             velodyne_columns=96 if args.small else 1080,
@@ -154,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
             f"(copy time / convert time: {cp_s / conv_s:.2f})"
         )
         print(
-            f"real-time factor: {args.seconds / conv_s:.1f}x   peak RSS (all processes): {peak_kib / 1024:.0f} MiB"
+            f"real-time factor: {args.seconds / conv_s:.1f}x   "
+            f"peak RSS (all processes): {peak_kib / 1024:.0f} MiB"
         )
         if args.keep:
             print(f"kept {work}")

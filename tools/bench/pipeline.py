@@ -165,7 +165,7 @@ def rss_mb(pid: int) -> float:
 
 
 def tiny_checkpoint(path: Path) -> Path:
-    """A random-weight checkpoint of a very small preset with all six sensors (the bench measures transport)."""
+    """A random-weight checkpoint of a very small preset with all six sensors (this bench is transport)."""
     import torch
 
     from unloc_core.checkpoint import save_checkpoint
@@ -178,13 +178,14 @@ def tiny_checkpoint(path: Path) -> Path:
                  cbd_channels=(8, 8, 8, 8), point_mlp=(8, 8), resnet_width=8, resnet_layers=(1, 1),
                  ft_channels=((8,), (8,), (8,)), feature_dim=16, num_slots=2, slot_iters=1,
                  slot_mlp_hidden=16, shared_fc=(16,), head_fc=(16,))
-    save_checkpoint(path, UnLoc(cfg), PoseNormalizer((0.0, 0.0, 0.0), 10.0), list(SENSORS))
+    # `lidar` is never streamed: a worker selecting only it receives without predicting.
+    save_checkpoint(path, UnLoc(cfg), PoseNormalizer((0.0, 0.0, 0.0), 10.0), [*SENSORS, "lidar"])
     return path
 
 
 def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_sensors: str, tag: str
              ) -> dict[str, Any]:
-    """Recorder + worker + replay of `topics` on one loopback peer network; their summaries and RSS samples."""
+    """Recorder + worker + replay of `topics` on one loopback peer network: summaries and RSS samples."""
     from unloc_stream.zenoh_config import free_port
 
     port = free_port()
@@ -194,11 +195,9 @@ def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_senso
     sums = {n: tmp / f"{tag}-{n}.json" for n in ("replay", "worker", "recorder")}
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     log = open(tmp / f"{tag}.log", "wb")  # noqa: SIM115 - closed below
-    procs = {
-        "recorder": subprocess.Popen(unloc("record", str(tmp / f"{tag}.mcap"), "--quiet", "--name", "bench",
-                                           "--summary-json", str(sums["recorder"]), *net,
-                                           "--listen", f"tcp/127.0.0.1:{port}"), env=env, stdout=log, stderr=log),
-    }
+    rec_cmd = unloc("record", str(tmp / f"{tag}.mcap"), "--quiet", "--name", "bench",
+                    "--summary-json", str(sums["recorder"]), *net, "--listen", f"tcp/127.0.0.1:{port}")
+    procs = {"recorder": subprocess.Popen(rec_cmd, env=env, stdout=log, stderr=log)}
     procs["worker"] = subprocess.Popen(unloc("localize", "--model", str(ckpt), "--sensors", worker_sensors,
                                              "--summary-json", str(sums["worker"]), *joined),
                                        env=env, stdout=log, stderr=log)
@@ -222,7 +221,11 @@ def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_senso
             if p.poll() is None:
                 p.kill()
         log.close()
-    out = {n: json.loads(p.read_text()) if p.is_file() else None for n, p in sums.items()}
+    missing = [n for n, p in sums.items() if not p.is_file()]
+    if missing:
+        tail = (tmp / f"{tag}.log").read_text(errors="replace")[-3000:]
+        raise SystemExit(f"bench {tag}: {', '.join(missing)} wrote no summary; log:\n{tail}")
+    out: dict[str, Any] = {n: json.loads(p.read_text()) for n, p in sums.items()}
     out["rss"] = rss
     return out
 
@@ -251,12 +254,11 @@ def main() -> int:
         ckpt = tiny_checkpoint(tmp / "tiny.pt")
         drive = tmp / "six.mcap"
         counts = write_drive(drive, args.seconds, data)
-        print(f"2. through unloc replay -> worker receive / -> recorder write ({args.raw_seconds:g} s per sensor)")
+        print(f"2. through unloc replay -> worker receive / -> recorder write ({args.raw_seconds:g} s each)")
         short = tmp / "short.mcap"
         write_drive(short, args.raw_seconds, data)
         for kind, (sensor, _hz) in kinds.items():
-            other = "mono_rear" if kind != "camera" else "velodyne_right"
-            res = run_live(tmp, short, ckpt, [f"/{sensor}"], other, f"one-{kind}")
+            res = run_live(tmp, short, ckpt, [f"/{sensor}"], "lidar", f"one-{kind}")
             w = res["worker"]["transport_ms"][sensor]
             rec = res["recorder"]["latency_ms"]
             raw = report["raw"][kind]
@@ -264,31 +266,56 @@ def main() -> int:
             print(f"  {kind:7s} worker receive p50 {w['p50']:6.2f} ms p99 {w['p99']:6.2f} ms "
                   f"({w['p50'] / raw['p50_ms']:.2f}x / {w['p99'] / raw['p99_ms']:.2f}x raw); "
                   f"recorder write p50 {rec['p50']:6.2f} ms p99 {rec['p99']:6.2f} ms")
-        print(f"3. all six sensors at their real rates for {args.seconds:g} s (worker predicting with all six)")
+        print(f"3a. all six sensors at their real rates for {args.seconds:g} s, the worker only receiving")
+        quiet = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], "lidar", "six-receive")
+        report["six_receive_only"] = {}
+        for sensor in SENSORS:
+            st = quiet["worker"]["sensors"].get(sensor, {})
+            tr = quiet["worker"]["transport_ms"].get(sensor, {})
+            sent = quiet["replay"]["per_topic"].get(f"/{sensor}", 0)
+            skipped = tr.get("ring_skipped", 0) + tr.get("before_first", 0)
+            report["six_receive_only"][sensor] = {"sent": sent, "received": st.get("frames_in", 0),
+                                                  "skipped": skipped, "p50_ms": tr.get("p50"),
+                                                  "p99_ms": tr.get("p99")}
+            print(f"  {sensor:15s} sent {sent:4d} received {st.get('frames_in', 0):4d} (replaced unseen "
+                  f"{skipped:3d})  receive p50 {tr.get('p50', float('nan')):6.2f} ms "
+                  f"p99 {tr.get('p99', float('nan')):7.2f} ms")
+        qrec = quiet["recorder"]["latency_ms"]
+        print(f"  recorder write p50 {qrec['p50']:.2f} ms p99 {qrec['p99']:.2f} ms, "
+              f"{quiet['recorder']['messages']} messages")
+        print(f"3b. all six sensors at their real rates for {args.seconds:g} s, the worker predicting")
         res = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], ",".join(SENSORS), "six")
         worker, rec, rep = res["worker"], res["recorder"], res["replay"]
         six: dict[str, Any] = {"sensors": {}, "estimates": worker["estimates_published"],
-                               "worker_latency_ms": worker["latency_ms"], "recorder_latency_ms": rec["latency_ms"]}
+                               "worker_latency_ms": worker["latency_ms"],
+                               "recorder_latency_ms": rec["latency_ms"]}
         for sensor in SENSORS:
             st, tr = worker["sensors"].get(sensor, {}), worker["transport_ms"].get(sensor, {})
             sent = rep["per_topic"].get(f"/{sensor}", 0)
-            lost = sent - st.get("frames_in", 0) - tr.get("ring_skipped", 0)
+            skipped = tr.get("ring_skipped", 0) + tr.get("before_first", 0)
+            lost = sent - st.get("frames_in", 0) - skipped
             recorded = rec["per_topic"].get(f"/{sensor}", 0)
             six["sensors"][sensor] = {"sent": sent, "received": st.get("frames_in", 0),
-                                      "skipped": tr.get("ring_skipped", 0), "lost": lost,
+                                      "skipped": skipped, "lost": lost,
                                       "recorded": recorded, "p50_ms": tr.get("p50"), "p99_ms": tr.get("p99")}
+            p50, p99 = tr.get("p50", float("nan")), tr.get("p99", float("nan"))
             print(f"  {sensor:15s} sent {sent:4d} worker got {st.get('frames_in', 0):4d} "
-                  f"(ring-skipped {tr.get('ring_skipped', 0):3d}, lost {lost:3d}) recorded {recorded:4d}/{sent}  "
-                  f"receive p50 {tr.get('p50', float('nan')):6.2f} ms p99 {tr.get('p99', float('nan')):7.2f} ms")
-        rss = [m for t, m in res["rss"] if t >= 2.0] or [m for _t, m in res["rss"]]
-        slope = float(np.polyfit(np.arange(len(rss)) * 0.5, rss, 1)[0]) * 60 if len(rss) > 2 else float("nan")
-        six["rss_mb"] = {"first": rss[0], "last": rss[-1], "max": max(rss), "slope_mb_per_min": slope,
-                         "samples": res["rss"]}
+                  f"(replaced unseen {skipped:3d}, lost {lost:3d}) recorded {recorded:4d}/{sent}  "
+                  f"receive p50 {p50:6.2f} ms p99 {p99:7.2f} ms")
+        # RSS grows while torch warms up on the first full-size frames; judge the second half of the run.
+        rss_all = [m for _t, m in res["rss"]]
+        half = [(t, m) for t, m in res["rss"] if t >= res["rss"][-1][0] / 2] if res["rss"] else []
+        slope = float(np.polyfit([t for t, _ in half], [m for _, m in half], 1)[0]) * 60 if len(half) > 2 \
+            else float("nan")
+        rss = [m for _, m in half] or rss_all
+        six["rss_mb"] = {"first": rss_all[0], "half": rss[0], "last": rss[-1], "max": max(rss_all),
+                         "slope_second_half_mb_per_min": slope, "samples": res["rss"]}
         lat = worker["latency_ms"]
-        print(f"  estimates {worker['estimates_published']}, frame -> estimate latency p50 {lat['p50']:.1f} ms "
+        print(f"  estimates {worker['estimates_published']}, frame -> estimate p50 {lat['p50']:.1f} ms "
               f"p95 {lat['p95']:.1f} ms; recorder write p50 {rec['latency_ms']['p50']:.2f} ms "
               f"p99 {rec['latency_ms']['p99']:.2f} ms")
-        print(f"  worker RSS {rss[0]:.0f} -> {rss[-1]:.0f} MB (max {max(rss):.0f}, slope {slope:+.1f} MB/min)")
+        print(f"  worker RSS {rss_all[0]:.0f} MB at start, {rss[0]:.0f} -> {rss[-1]:.0f} MB over the "
+              f"second half (max {max(rss_all):.0f}, slope {slope:+.1f} MB/min)")
         report["six"] = six
         report["counts"] = counts
     if args.json:

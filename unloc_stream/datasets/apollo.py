@@ -13,7 +13,7 @@ import numpy as np
 
 from unloc_core import geometry
 from unloc_stream import topics
-from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform
+from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, require_sensor
 from unloc_stream.datasets.pcd import seconds_to_ns
 from unloc_stream.errors import UnlocError
 from unloc_stream.groundtruth import Trajectory
@@ -71,6 +71,7 @@ class ApolloDataset(Dataset):
 
     def list(self) -> Listing:
         """Every pose row's scan, in time order, with the pose table as the ground truth."""
+        require_sensor(self.options, "lidar", self.name)
         if not self.root.is_dir():
             raise UnlocError(f"{self.root}: not a folder (expected {self.layout})")
         sessions = find_sessions(self.root)

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from unloc_stream.errors import UnlocError
+
 if TYPE_CHECKING:
     from unloc_stream.groundtruth import Trajectory
 
@@ -101,3 +103,12 @@ class Dataset(ABC):
     @abstractmethod
     def list(self) -> Listing:
         """Scan the source folder; UnlocError naming the file and place on bad input."""
+
+
+def require_sensor(options: ConvertOptions, sensor: str, dataset: str) -> None:
+    """UnlocError when --sensors names something a single-sensor dataset does not have."""
+    if options.sensors is None:
+        return
+    unknown = [s for s in options.sensors if s != sensor]
+    if unknown:
+        raise UnlocError(f"--sensors: {dataset} has only the sensor {sensor!r}, not {', '.join(unknown)}")

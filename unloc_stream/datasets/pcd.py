@@ -17,7 +17,7 @@ import numpy as np
 from unloc_core import geometry
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
-from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform
+from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, require_sensor
 from unloc_stream.datasets.decoding import DecodeResult, read_bytes
 from unloc_stream.errors import UnlocError
 from unloc_stream.groundtruth import Trajectory
@@ -299,6 +299,7 @@ class PcdFolderDataset(Dataset):
 
     def list(self) -> Listing:
         """Pair the scans with the pose table."""
+        require_sensor(self.options, "lidar", self.name)
         root, extra = self.root, self.options.extra
         if not root.is_dir():
             raise UnlocError(f"{root}: not a folder (expected {self.layout})")

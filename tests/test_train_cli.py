@@ -1,0 +1,121 @@
+"""`unloc train` on a small MCAP drive: validation per sensor, cache, resume, seeds, fine-tune, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from tools.fixtures.sample_mcap import TINY_CONFIG, write_drive
+from unloc_core.checkpoint import load_checkpoint
+from unloc_stream import foxglove_msgs as fm
+from unloc_stream import samples as samples_mod
+from unloc_stream.cli import main
+from unloc_stream.mcap_writer import McapWriter
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    d = tmp_path_factory.mktemp("train")
+    path = write_drive(d / "drive.mcap", n_samples=16, sensors=("velodyne_left", "mono_left"))
+    cfg = d / "tiny.json"
+    cfg.write_text(json.dumps(TINY_CONFIG))
+    return path, cfg
+
+
+def _args(drive: tuple[Path, Path], out: Path, cache: Path, *extra: str, new_model: bool = True) -> list[str]:
+    path, cfg = drive
+    size = ["--config", str(cfg)] if new_model else []
+    return [
+        "train",
+        str(path),
+        "-o",
+        str(out),
+        *size,
+        "--batch-size",
+        "4",
+        "--lr",
+        "1e-3",
+        "--threads",
+        "1",
+        "--workers",
+        "0",
+        "--cache-dir",
+        str(cache),
+        "--holdout-every",
+        "4",
+        "-q",
+        *extra,
+    ]
+
+
+def test_train_resume_cache_and_seed(drive, tmp_path: Path, capsys, monkeypatch) -> None:
+    ckpt, cache = tmp_path / "m.pt", tmp_path / "cache"
+    assert main(_args(drive, ckpt, cache, "--epochs", "1")) == 0
+    out = capsys.readouterr().out
+    assert "training small-custom on 12 samples (4 validation)" in out
+    assert "epoch 1/1" in out and "val L1 " in out and " C1 " in out
+    first = load_checkpoint(ckpt)
+    assert first.sensors == ("velodyne_left", "mono_left")
+    assert first.meta["epochs"] == 1
+    val = first.meta["history"][0]["validation"]
+    assert set(val) == {"velodyne_left", "mono_left"} and val["velodyne_left"]["count"] == 4
+    assert len(list(cache.glob("drive-*.pt"))) == 1
+
+    # Resume: the frames come from the cache, the MCAP sensor data is never decoded again.
+    def no_decoding(*args: object, **kwargs: object) -> None:
+        raise AssertionError("decoded MCAP although the prepared inputs are cached")
+
+    monkeypatch.setattr(samples_mod, "iter_sample_inputs", no_decoding)
+    assert main(_args(drive, ckpt, cache, "--epochs", "2", "--resume", new_model=False)) == 0
+    out = capsys.readouterr().out
+    assert "from the prepared-input cache" in out and "epoch 2/2" in out and "epoch 1/2" not in out
+    resumed = load_checkpoint(ckpt)
+    assert resumed.meta["epochs"] == 2 and len(resumed.meta["history"]) == 2
+    assert resumed.model_id != first.model_id
+    assert main(_args(drive, ckpt, cache, "--epochs", "2", "--resume", new_model=False)) == 0
+    assert "already trained for 2 epochs" in capsys.readouterr().out
+
+    # The same seed gives the same weights.
+    again = tmp_path / "again.pt"
+    assert main(_args(drive, again, cache, "--epochs", "1")) == 0
+    assert load_checkpoint(again).model_id == first.model_id
+
+    # Fine-tune the checkpoint on LiDAR alone.
+    tuned = tmp_path / "tuned.pt"
+    assert (
+        main(
+            _args(
+                drive, tuned, cache, "--epochs", "1", "--sensors", "L1", "--init", str(ckpt), new_model=False
+            )
+        )
+        == 0
+    )
+    ft = load_checkpoint(tuned)
+    assert ft.sensors == ("velodyne_left",) and ft.config == resumed.config
+    assert ft.meta["init"] == str(ckpt)
+
+
+def test_bad_input_one_line_and_no_output(drive, tmp_path: Path, capsys) -> None:
+    bare = tmp_path / "bare.mcap"
+    with McapWriter(bare) as w:
+        w.write("/gps/ins", fm.POSE_IN_FRAME, fm.pose_in_frame(1, "world", [0, 0, 0], [0, 0, 0, 1]), 1)
+    out = tmp_path / "m.pt"
+    path, cfg = drive
+    rc = main(["train", str(bare), "-o", str(out), "--config", str(cfg), "-q", "--no-cache"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "bare.mcap" in err and "/unloc/samples" in err
+    rc = main(
+        ["train", str(path), "-o", str(out), "--config", str(cfg), "-q", "--no-cache", "--sensors", "L1,R"]
+    )
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "radar" in err and "drive.mcap" in err
+    bad_cfg = tmp_path / "bad.json"
+    bad_cfg.write_text('{"image_sise": 32}')
+    rc = main(["train", str(path), "-o", str(out), "--config", str(bad_cfg), "-q", "--no-cache"])
+    assert rc == 2 and "image_sise" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json", "bare.mcap"]
+    assert torch.get_num_threads() >= 1
