@@ -47,7 +47,7 @@ def seq(template, tmp_path):
 
 def _fail(capsys, src: Path, *extra: str) -> str:
     out = src.parent / "out.mcap"
-    rc = main(["convert", "oxford", str(src), "-o", str(out), "--jobs", "1", "--quiet", *extra])
+    rc = main(["convert", "oxford", str(src), "-o", str(out), "--jobs", "0", "--quiet", *extra])
     err = capsys.readouterr().err.strip()
     assert rc == 2, err
     assert not out.exists() and not out.with_name("out.mcap.partial").exists()
@@ -193,7 +193,7 @@ def test_skip_bad_counts_and_continues(seq, capsys, tmp_path):
     ox._write_png(bad_lidar, np.zeros((100, 24), np.uint8))
     (root / "mono_left" / f"{stamps['mono_left'][0]}.png").unlink()
     out = tmp_path / "skip.mcap"
-    assert main(["convert", "oxford", str(root), "-o", str(out), "--jobs", "1", "--skip-bad"]) == 0
+    assert main(["convert", "oxford", str(root), "-o", str(out), "--jobs", "0", "--skip-bad"]) == 0
     err = capsys.readouterr().err
     assert "skipped 3 bad input(s)" in err and str(bad_radar) in err and str(bad_lidar) in err
     msgs = read_all(out)

@@ -38,7 +38,7 @@ def _pose(m) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _convert(*args: str) -> int:
-    return main(["convert", *args, "--jobs", "1", "--quiet"])
+    return main(["convert", *args, "--jobs", "0", "--quiet"])
 
 
 def _fail(capsys, *args: str) -> str:
@@ -101,7 +101,7 @@ def test_apollo_skip_bad_scan(tmp_path, capsys):
     info = write_apollo_session(tmp_path / "s", frames=3, points=2000)
     (info.root / "pcds" / "3.pcd").write_bytes(b"# .PCD v0.7\nVERSION 0.7\n")
     out = tmp_path / "o.mcap"
-    assert main(["convert", "apollo", str(info.root), "-o", str(out), "--jobs", "1", "--skip-bad"]) == 0
+    assert main(["convert", "apollo", str(info.root), "-o", str(out), "--jobs", "0", "--skip-bad"]) == 0
     assert "skipped 1 bad input(s)" in capsys.readouterr().err
     assert len(read_all(out)["/lidar"]) == 2
 

@@ -371,7 +371,7 @@ def test_bin_velodyne_sensors_subset_and_window(tmp_path):
 def test_odometry_stands_in_without_ins(tmp_path):
     write_oxford_sequence(tmp_path / "seq", duration_s=1.0, sensors=("radar", "mono_left"), with_ins=False)
     out = tmp_path / "ro.mcap"
-    assert main(["convert", "oxford", str(tmp_path / "seq"), "-o", str(out), "--jobs", "1", "--quiet"]) == 0
+    assert main(["convert", "oxford", str(tmp_path / "seq"), "-o", str(out), "--jobs", "0", "--quiet"]) == 0
     msgs = read_all(out)
     samples = [m.value for m in msgs["/unloc/samples"]]
     assert samples and {s["source"] for s in samples} == {"radar_odometry"}

@@ -30,14 +30,14 @@ def seq(tmp_path_factory):
 
 def test_parallel_decode_is_byte_identical(seq, tmp_path, capsys):
     one, two = tmp_path / "one.mcap", tmp_path / "two.mcap"
-    assert main(["convert", "oxford", str(seq), "-o", str(one), "--jobs", "1", "--quiet"]) == 0
+    assert main(["convert", "oxford", str(seq), "-o", str(one), "--jobs", "0", "--quiet"]) == 0
     assert (
         main(["convert", "oxford", str(seq), "-o", str(two), "--jobs", "2", "--chunk-size", "4194304"]) == 0
     )
     err = capsys.readouterr().err
     assert "frames/s" in err and "MB/s" in err and "wrote" in err
     assert one.read_bytes() == two.read_bytes()
-    assert main(["convert", "oxford", str(seq), "-o", str(two), "--jobs", "1", "--quiet"]) == 2
+    assert main(["convert", "oxford", str(seq), "-o", str(two), "--jobs", "0", "--quiet"]) == 2
     assert "exists (use --force" in capsys.readouterr().err
 
 
@@ -48,7 +48,7 @@ def test_schemas_are_foxglove_and_independent_tools_accept(seq, tmp_path):
     out = tmp_path / "f.mcap"
     assert (
         main(
-            ["convert", "oxford", str(seq), "-o", str(out), "--jobs", "1", "--quiet", "--compression", "zstd"]
+            ["convert", "oxford", str(seq), "-o", str(out), "--jobs", "0", "--quiet", "--compression", "zstd"]
         )
         == 0
     )
@@ -78,7 +78,7 @@ def test_unloc_reader_and_to_frame(seq, tmp_path):
     from unloc_stream.sensor_frames import to_frame
 
     out = tmp_path / "r.mcap"
-    assert main(["convert", "oxford", str(seq), "-o", str(out), "--jobs", "1", "--quiet"]) == 0
+    assert main(["convert", "oxford", str(seq), "-o", str(out), "--jobs", "0", "--quiet"]) == 0
     seen = set()
     with McapReader(out) as r:
         for raw in r.messages(topics=["/radar", "/velodyne_left", "/mono_left", "/stereo_centre"]):
@@ -145,3 +145,20 @@ def test_parallel_failure_leaves_nothing(seq, tmp_path, capsys):
     assert main(["convert", "oxford", str(bad), "-o", str(out), "--jobs", "2", "--quiet"]) == 2
     assert str(victim) in capsys.readouterr().err
     assert not out.exists() and not (tmp_path / "bad.mcap.partial").exists()
+
+
+def test_to_frame_lidar_drops_non_finite_points_and_rejects_unknown_sensors():
+    from unloc_stream.errors import UnlocError
+    from unloc_stream.mcap_decode import PointCloudMsg
+    from unloc_stream.sensor_frames import to_frame
+
+    pts = np.zeros(
+        3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "u1"), ("timestamp", "<f8")]
+    )
+    pts["x"] = [1.0, np.nan, 3.0]
+    pts["intensity"] = [10, 20, 30]
+    frame = to_frame("lidar", PointCloudMsg(timestamp_ns=5, frame_id="lidar", points=pts))
+    np.testing.assert_array_equal(frame.points, [[1, 0, 0, 10], [3, 0, 0, 30]])
+    assert frame.points.dtype == np.float32 and frame.timestamp_ns == 5
+    with pytest.raises(UnlocError, match="unknown sensor"):
+        to_frame("sonar", PointCloudMsg(timestamp_ns=5, frame_id="x", points=pts))

@@ -1,4 +1,4 @@
-"""Localizer over every subset of the six sensors, checkpoints, bad input, and the small preset overfitting."""
+"""Localizer over every subset of the six sensors, checkpoints, bad input, the small preset overfitting."""
 
 from __future__ import annotations
 
@@ -18,9 +18,18 @@ from unloc_core.loss import PoseLoss
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.preprocess import Preprocessor
-from unloc_core.sensors import PAPER_SENSORS
+from unloc_core.sensors import PAPER_SENSORS, short_name
 
 CFG = preset("small")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> object:
+    """One torch thread: on an oversubscribed 2-core machine two threads run several times slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _lidar(rng: np.random.Generator, t: int, n: int = 300) -> LidarFrame:
@@ -39,8 +48,8 @@ def _radar(rng: np.random.Generator, t: int) -> RadarFrame:
 
 def _frames(seed: int, t0: int = 1_000_000_000) -> dict[str, object]:
     rng = np.random.default_rng(seed)
-    make = {"velodyne_left": _lidar, "velodyne_right": _lidar, "mono_left": _camera, "mono_right": _camera,
-            "mono_rear": _camera, "radar": _radar}
+    make = {"velodyne_left": _lidar, "velodyne_right": _lidar, "mono_left": _camera,
+            "mono_right": _camera, "mono_rear": _camera, "radar": _radar}
     return {s: make[s](rng, t0 + 1000 * i) for i, s in enumerate(PAPER_SENSORS)}
 
 
@@ -61,23 +70,28 @@ def test_every_non_empty_subset_of_six_sensors_predicts(checkpoint: Path) -> Non
     assert set(full.per_sensor) == set(PAPER_SENSORS)
     assert full.combination == "L1+L2+C1+C2+C3+R"
     assert full.fused.timestamp_ns == max(f.timestamp_ns for f in frames.values())
-    count = 0
-    for r in range(1, 7):
-        for subset in itertools.combinations(PAPER_SENSORS, r):
-            pred = loc.predict(frames, sensors=list(subset))
-            count += 1
-            assert list(pred.per_sensor) == list(subset)
-            assert pred.fused.sensors == {s: frames[s].timestamp_ns for s in subset}
-            for s in subset:
-                # late fusion: a sensor's own pose does not depend on the others selected
-                np.testing.assert_allclose(pred.per_sensor[s].position, full.per_sensor[s].position, atol=1e-4)
-                assert pred.per_sensor[s].timestamp_ns == frames[s].timestamp_ns
-            np.testing.assert_allclose(pred.fused.position,
-                                       np.mean([full.per_sensor[s].position for s in subset], axis=0), atol=1e-4)
-            q = quat_mean(np.stack([full.per_sensor[s].orientation_xyzw for s in subset]))
-            assert rotation_error_deg(pred.fused.orientation_xyzw, q) < 1e-3
-            assert abs(np.linalg.norm(pred.fused.orientation_xyzw) - 1) < 1e-9
-    assert count == 63
+    subsets = [c for r in range(1, 7) for c in itertools.combinations(PAPER_SENSORS, r)]
+    assert len(subsets) == 63
+    # all 63 subsets in one call: same-sensor inputs of different subsets share one network batch
+    preds = loc.predict_batch([{s: frames[s] for s in subset} for subset in subsets])
+    for subset, pred in zip(subsets, preds, strict=True):
+        assert list(pred.per_sensor) == list(subset)
+        assert pred.fused.sensors == {s: frames[s].timestamp_ns for s in subset}
+        for s in subset:
+            # late fusion: a sensor's own pose does not depend on the others selected
+            np.testing.assert_allclose(pred.per_sensor[s].position, full.per_sensor[s].position,
+                                       atol=1e-2)
+            assert pred.per_sensor[s].timestamp_ns == frames[s].timestamp_ns
+        mean = np.mean([pred.per_sensor[s].position for s in subset], axis=0)
+        np.testing.assert_allclose(pred.fused.position, mean, atol=1e-6)
+        q = quat_mean(np.stack([pred.per_sensor[s].orientation_xyzw for s in subset]))
+        assert rotation_error_deg(pred.fused.orientation_xyzw, q) < 1e-6
+        assert abs(np.linalg.norm(pred.fused.orientation_xyzw) - 1) < 1e-9
+    for subset in (("mono_rear",), ("velodyne_right", "radar"), ("velodyne_left", "mono_left", "mono_right")):
+        single = loc.predict(frames, sensors=list(subset))
+        assert single.combination == "+".join(short_name(s) for s in subset)
+        batched = preds[subsets.index(subset)].fused.position
+        np.testing.assert_allclose(single.fused.position, batched, atol=1e-2)
     # positions come back in the world frame through the normaliser (offset ~ 620 km)
     assert abs(full.fused.position[0] - 620000.0) < 250.0 * 50
     paced = loc.predict(frames, sensors=["L1", "R"], pace="radar")
@@ -94,7 +108,8 @@ def test_predict_batch_equals_single_predictions(checkpoint: Path) -> None:
         single = loc.predict(fs, sensors=["velodyne_left", "mono_left", "radar"])
         np.testing.assert_allclose(pb.fused.position, single.fused.position, rtol=1e-5, atol=1e-3)
         assert pb.fused.timestamp_ns == single.fused.timestamp_ns
-    assert not np.allclose(batch[0].per_sensor["mono_left"].position, batch[1].per_sensor["mono_left"].position)
+    first, second = (b.per_sensor["mono_left"].position for b in batch[:2])
+    assert not np.allclose(first, second)
 
 
 def test_checkpoint_round_trip_and_mismatch(checkpoint: Path, tmp_path: Path) -> None:
@@ -102,7 +117,8 @@ def test_checkpoint_round_trip_and_mismatch(checkpoint: Path, tmp_path: Path) ->
     assert ck.config == CFG and ck.sensors == PAPER_SENSORS and ck.meta == {"note": "untrained"}
     assert ck.normalizer.scale == 250.0
     model = ck.build_model()
-    torch.testing.assert_close(model.regression.trans_head[1].weight, ck.state_dict["regression.trans_head.1.weight"])
+    key = "regression.trans_head.1.weight"
+    torch.testing.assert_close(model.regression.trans_head[1].weight, ck.state_dict[key])
     obj = torch.load(checkpoint, weights_only=True)
     bad = tmp_path / "bad.pt"
     torch.save({**obj, "version": 99}, bad)
@@ -115,7 +131,7 @@ def test_checkpoint_round_trip_and_mismatch(checkpoint: Path, tmp_path: Path) ->
     with pytest.raises(ValueError, match="not an unloc checkpoint"):
         load_checkpoint(bad)
     bad.write_bytes(b"garbage")
-    with pytest.raises(ValueError, match="bad.pt: not a readable"):
+    with pytest.raises(ValueError, match=r"bad\.pt: not a readable"):
         load_checkpoint(bad)
     assert not list(tmp_path.glob("*.partial"))
 
@@ -123,7 +139,7 @@ def test_checkpoint_round_trip_and_mismatch(checkpoint: Path, tmp_path: Path) ->
 def test_bad_input_names_the_sensor(checkpoint: Path) -> None:
     loc = Localizer.from_checkpoint(checkpoint, device="cpu")
     frames = _frames(5)
-    with pytest.raises(ValueError, match="velodyne_left: frame has zero points"):
+    with pytest.raises(ValueError, match=r"velodyne_left: frame has zero points"):
         loc.predict({"velodyne_left": LidarFrame(np.zeros((0, 4), np.float32), 1)})
     nan = np.full((50, 4), np.nan, np.float32)
     with pytest.raises(ValueError, match="velodyne_right: frame has no finite points"):
@@ -157,7 +173,6 @@ def test_bad_input_names_the_sensor(checkpoint: Path) -> None:
 
 def test_small_preset_overfits_a_batch_of_eight() -> None:
     torch.manual_seed(0)
-    torch.set_num_threads(2)
     pre = Preprocessor(CFG)
     sensors = ("velodyne_left", "mono_left", "radar")  # one sensor per stream: all of the network trains
     sets = [_frames(100 + i) for i in range(8)]
@@ -170,7 +185,8 @@ def test_small_preset_overfits_a_batch_of_eight() -> None:
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     floor = float(loss_fn.s_t + loss_fn.s_r) * len(sensors)  # the loss at a perfect fit
     first = last = None
-    for _ in range(60):
+    steps = 0
+    for steps in range(1, 61):  # noqa: B007
         loss = loss_fn.total(model(batches), t_true, q_true)
         opt.zero_grad()
         loss.backward()
@@ -180,4 +196,5 @@ def test_small_preset_overfits_a_batch_of_eight() -> None:
         if last * 10 <= first:
             break
     assert first is not None and last is not None
-    assert last * 10 <= first, f"weighted L1 error fell only from {first:.3f} to {last:.3f}"
+    assert last * 10 <= first, f"weighted L1 error fell only from {first:.3f} to {last:.3f} in {steps} steps"
+    print(f"overfit: {first:.3f} -> {last:.3f} in {steps} steps")

@@ -19,12 +19,22 @@ from unloc_core.resnet import ResNetPrefix
 from unloc_core.slot_attention import SlotAttention
 
 
+@pytest.fixture(autouse=True)
+def _one_thread() -> object:
+    """One torch thread: on an oversubscribed 2-core machine two threads run several times slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def test_paper_lidar_encoder_shape() -> None:
     torch.manual_seed(0)
     assert PAPER.grid_size == (480, 360, 32)
     assert PAPER.lidar_out_shape == (30, 23, 8)
     rng = np.random.default_rng(0)
-    pts = np.c_[rng.uniform(-45, 45, (300, 2)), rng.uniform(-3.5, 1.5, 300), rng.uniform(0, 1, 300)]
+    n = 60  # few points: the cost of the 512-channel blocks grows with the active voxels
+    pts = np.c_[rng.uniform(-45, 45, (n, 2)), rng.uniform(-3.5, 1.5, n), rng.uniform(0, 1, n)]
     pre = Preprocessor(PAPER)
     frames = [LidarFrame(pts.astype(np.float32), 1), LidarFrame(pts[::2].astype(np.float32), 2)]
     batch = pre.collate("velodyne_left", [pre.prepare("velodyne_left", f) for f in frames])

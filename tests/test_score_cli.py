@@ -16,6 +16,7 @@ from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_stream.cli import main
 from unloc_stream.mcap_reader import McapReader, decode
+from unloc_stream.mcap_writer import McapWriter
 from unloc_stream.report import read_tum
 
 N = 10
@@ -156,4 +157,33 @@ def test_bad_input_one_line_no_partial_output(setup, tmp_path: Path, capsys) -> 
     assert rc == 2 and "model.pt" in capsys.readouterr().err
     rc = main(["score", str(setup["drive"]), "--report", str(tmp_path / "r")])
     assert rc == 2 and "/unloc/estimate/" in capsys.readouterr().err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["other.pt"]
+    # samples whose sensor topics are not in the file (a scored file has the groups but no frames)
+    scored = tmp_path / "scored.mcap"
+    assert _score(setup, "-o", str(scored), "--workers", "0", "--sensors", "L1") == 0
+    rc = main(["score", str(scored), "--model", str(setup["model"]), "-o", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "/velodyne_left but the file has no such topic" in err and "scored.mcap" in err
+    # recorded estimates without any ground truth
+    lonely = tmp_path / "lonely.mcap"
+    with McapWriter(lonely) as w:
+        w.write(
+            "/unloc/estimate/w1",
+            "unloc.PoseEstimate",
+            {
+                "timestamp_ns": 5,
+                "frame_id": "world",
+                "combination": "w1",
+                "sensors": [],
+                "model_id": "m",
+                "latency_ms": 1.0,
+                "pose": {
+                    "position": {"x": 0, "y": 0, "z": 0},
+                    "orientation": {"x": 0, "y": 0, "z": 0, "w": 1},
+                },
+            },
+            5,
+        )
+    rc = main(["score", str(lonely), "--report", str(tmp_path / "r")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "no ground truth" in err and "/ground_truth/<sensor>" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lonely.mcap", "other.pt", "scored.mcap"]

@@ -51,9 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--jobs",
         type=int,
-        default=max(1, os.cpu_count() or 1),
+        default=os.cpu_count() or 1,
         metavar="N",
-        help="decoder processes (1 decodes in the writing process)",
+        help="decoder processes (0: decode in the writing process)",
     )
     parser.add_argument(
         "--compression", choices=("zstd", "lz4", "none"), default="lz4", help="MCAP chunk compression"
@@ -86,8 +86,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.output.exists() and not args.force:
         raise UnlocError(f"{args.output}: exists (use --force to replace it)")
-    if args.jobs < 1:
-        raise UnlocError(f"--jobs {args.jobs}: need at least 1")
+    if args.jobs < 0:
+        raise UnlocError(f"--jobs {args.jobs}: must be 0 (decode in the writing process) or more")
     if args.duration is not None and args.duration <= 0:
         raise UnlocError(f"--duration {args.duration}: must be positive")
     sensors = None
@@ -101,7 +101,10 @@ def run(args: argparse.Namespace) -> int:
         extra=vars(args),
     )
     dataset = get_dataset(args.dataset)(args.src, options)
-    listing = dataset.list()
+    try:
+        listing = dataset.list()
+    except ValueError as exc:  # a pose table that breaks the geometry (degenerate rotation, ...)
+        raise UnlocError(f"{args.src}: {exc}") from None
     # Always one attachment: what was converted and how (no wall-clock time, so the bytes stay the same).
     facts = {
         "dataset": args.dataset,

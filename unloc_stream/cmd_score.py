@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     """Score, write the outputs, print the summary table."""
     from unloc_core.sensors import resolve_sensors
     from unloc_stream import scoring
-    from unloc_stream.report import write_report
+    from unloc_stream.report import build_report, write_report
     from unloc_stream.samples import default_workers
 
     if args.batch_size < 1:
@@ -124,11 +124,8 @@ def run(args: argparse.Namespace) -> int:
             "scoring samples/s": round(result.samples_per_s, 2),
             "inference samples/s": round(result.samples / max(result.inference_seconds, 1e-9), 2),
         }
-    for note in result.notes:
-        meta.setdefault("notes", [])
-        meta["notes"].append(note)  # type: ignore[union-attr]
-    from unloc_stream.report import build_report
-
+    if result.notes:
+        meta["notes"] = list(result.notes)
     if args.report is not None:
         stats = write_report(
             args.report, result.tracks, sequence=args.file.stem, meta=meta, plots=not args.no_plots

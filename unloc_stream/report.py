@@ -100,7 +100,8 @@ def markdown(title: str, sequence: str, stats: dict[str, ErrorStats], meta: dict
     names = list(stats)
     out = [f"# {title}", ""]
     for key, value in meta.items():
-        out.append(f"- {key}: {value}")
+        text = "; ".join(map(str, value)) if isinstance(value, list | tuple) else str(value)
+        out.append(f"- {key}: {text}")
     out += [
         "",
         "## Mean translation (m) and rotation (deg) error (layout of the paper's Tables I and II)",

@@ -164,9 +164,34 @@ def _decode_job_pickled(sensor: str, raw: Any, where: str) -> bytes:
     return pickle.dumps(_decode_job(sensor, raw, where), protocol=pickle.HIGHEST_PROTOCOL)
 
 
+def _missing(path: Path, topic: str, time_ns: int) -> str:
+    return f"{path}: a sample references {topic} at log time {time_ns} but the file has no message there"
+
+
 def default_workers() -> int:
     """Decoder processes: all cores but one for inference (at least one)."""
     return max(1, (os.cpu_count() or 2) - 1)
+
+
+def _ready() -> int:
+    return os.getpid()
+
+
+def start_decoders(
+    workers: int, prepare_factory: Callable[[], Callable[[str, Any], Any]] | None
+) -> ProcessPoolExecutor:
+    """A pool of spawn decoder processes, started now so that their start-up overlaps the caller's."""
+    import multiprocessing
+
+    pool = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_worker_init,
+        initargs=(prepare_factory,),
+    )
+    for _ in range(workers):
+        pool.submit(_ready)
+    return pool
 
 
 def iter_sample_inputs(
@@ -177,11 +202,13 @@ def iter_sample_inputs(
     workers: int = 0,
     window: int | None = None,
     progress: Progress | None = None,
+    executor: ProcessPoolExecutor | None = None,
 ) -> Iterator[tuple[SampleGroup, dict[str, Any]]]:
     """Yield (group, {sensor: frame or prepared input}) in sample order, streaming the file once.
 
     Only the given sensors are read; a group that lacks a sensor just has no entry for it. With
-    workers > 0 decoding runs in that many spawn processes, at most `window` messages in flight.
+    workers > 0 decoding runs in that many spawn processes (or in `executor`, a `start_decoders`
+    pool the caller owns and shuts down), at most `window` messages in flight.
     """
     path = Path(path)
     sensors = list(sensors)
@@ -203,6 +230,7 @@ def iter_sample_inputs(
     for times in per_topic.values():
         times.sort()
     cursor = dict.fromkeys(per_topic, 0)
+    seen: set[tuple[str, int]] = set()
 
     ready: dict[tuple[str, int], Any] = {}
     next_sample = 0
@@ -226,17 +254,10 @@ def iter_sample_inputs(
             next_sample += 1
             yield s, inputs
 
-    executor: ProcessPoolExecutor | None = None
-    if workers > 0:
-        import multiprocessing
-
-        executor = ProcessPoolExecutor(
-            max_workers=workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_worker_init,
-            initargs=(prepare_factory,),
-        )
-    else:
+    own_pool = executor is None and workers > 0
+    if own_pool:
+        executor = start_decoders(workers, prepare_factory)
+    elif executor is None:
         _set_prepare(prepare_factory)
     window = window or max(4, 4 * workers)
     inflight: deque[tuple[tuple[str, int], Future[bytes]]] = deque()
@@ -253,20 +274,24 @@ def iter_sample_inputs(
             absent = sorted(set(per_topic) - present)
             if absent:
                 raise UnlocError(
-                    f"{path}: no {', '.join(absent)} topic, but the samples reference its frames"
+                    f"{path}: the samples reference frames of {', '.join(absent)} "
+                    "but the file has no such topic"
                 )
+            # An indexed file streams in log-time order, so a needed time that the topic has passed
+            # is missing for sure; a summary-less file is only per-chunk sorted: check at the end.
+            ordered = bool(getattr(reader, "indexed", False))
             for msg in reader.messages(topics=sorted(per_topic)):
                 topic, t = msg.topic, int(msg.log_time_ns)
                 times = per_topic[topic]
                 i = cursor[topic]
-                if i < len(times) and times[i] < t:
-                    raise UnlocError(
-                        f"{path}: a sample references {topic} at log time {times[i]} but the file has no "
-                        f"message of {topic} at that time"
-                    )
-                if i >= len(times) or times[i] != t:
+                if ordered and i < len(times) and times[i] < t:
+                    raise UnlocError(_missing(path, topic, times[i]))
+                if (topic, t) not in needed or (topic, t) in seen:
                     continue
-                cursor[topic] = i + 1
+                seen.add((topic, t))
+                while i < len(times) and times[i] <= t:
+                    i += 1
+                cursor[topic] = i
                 key = (topic, t)
                 where = f"{path}: {topic} message at log time {t}"
                 if executor is None:
@@ -280,16 +305,13 @@ def iter_sample_inputs(
             collect(0)
             yield from emit()
     finally:
-        if executor is not None:
-            for _, fut in inflight:
-                fut.cancel()
+        for _, fut in inflight:
+            fut.cancel()
+        if own_pool and executor is not None:
             executor.shutdown(wait=True, cancel_futures=True)
-    for topic, times in per_topic.items():
-        if cursor[topic] < len(times):
-            raise UnlocError(
-                f"{path}: a sample references {topic} at log time {times[cursor[topic]]} but the file has no "
-                f"message of {topic} at that time"
-            )
+    for key in needed:
+        if key not in seen:
+            raise UnlocError(_missing(path, *key))
     if next_sample < len(order):  # pragma: no cover - every frame was found, so every group completed
         raise UnlocError(f"{path}: sample {order[next_sample].index} could not be completed")
 

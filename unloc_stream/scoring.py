@@ -26,7 +26,13 @@ from unloc_stream import topics
 from unloc_stream.errors import UnlocError
 from unloc_stream.progress import Progress
 from unloc_stream.report import Track
-from unloc_stream.samples import SampleGroup, available_sensors, iter_sample_inputs, read_samples
+from unloc_stream.samples import (
+    SampleGroup,
+    available_sensors,
+    iter_sample_inputs,
+    read_samples,
+    start_decoders,
+)
 
 TABLE_II: tuple[str, ...] = ("L1", "L2", "C1", "R", "L1+C1+R", "L2+C2+R", "L1+L2+R", "all")
 """The sensor combinations of the paper's ablation (Table II)."""
@@ -215,17 +221,60 @@ def score_with_model(
     threads: int | None = None,
 ) -> ScoreResult:
     """Run the checkpoint over every sample of `path`; write the estimates to `out_path` when given."""
-    import torch
-
+    from unloc_core.checkpoint import load_checkpoint
     from unloc_core.localizer import Localizer
-    from unloc_stream.mcap_writer import McapWriter
 
     path, model_path = Path(path), Path(model_path)
     samples = read_samples(path)
     try:
-        localizer = Localizer.from_checkpoint(model_path, device=device)
+        ckpt = load_checkpoint(model_path)
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
+    # The decoders start (spawn, import torch) while the main process builds the network.
+    pool = start_decoders(workers, _PrepareFactory(ckpt.config.to_dict())) if workers > 0 else None
+    try:
+        try:
+            localizer = Localizer(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
+        except ValueError as exc:
+            raise UnlocError(str(exc)) from None
+        return _score(
+            path,
+            model_path,
+            out_path,
+            samples,
+            localizer,
+            pool,
+            sensors,
+            ablation,
+            batch_size,
+            workers,
+            progress,
+            threads,
+        )
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _score(
+    path: Path,
+    model_path: Path,
+    out_path: Path | None,
+    samples: list[SampleGroup],
+    localizer: Any,
+    pool: Any,
+    sensors: Sequence[str] | None,
+    ablation: bool,
+    batch_size: int,
+    workers: int,
+    progress: bool,
+    threads: int | None,
+) -> ScoreResult:
+    """The scoring loop of `score_with_model` over an open Localizer and decoder pool."""
+    import torch
+
+    from unloc_stream.mcap_writer import McapWriter
+
     requested = list(resolve_sensors(list(sensors))) if sensors else None
     combos, skipped, needed = plan_sensors(path, samples, localizer.sensors, requested, ablation, model_path)
     if threads:
@@ -258,7 +307,9 @@ def score_with_model(
         bar = Progress(f"score {path.name}", total=len(samples), unit="samples", enabled=progress)
         batch: list[tuple[SampleGroup, dict[str, Any]]] = []
         window = max(4 * max(workers, 1), 2 * batch_size * len(needed))
-        stream = iter_sample_inputs(path, samples, needed, factory, workers=workers, window=window)
+        stream = iter_sample_inputs(
+            path, samples, needed, factory, workers=workers, window=window, executor=pool
+        )
 
         def flush() -> None:
             nonlocal infer_s, count
@@ -279,15 +330,18 @@ def score_with_model(
             bar.update(len(batch), extra=f"inference {count / max(infer_s, 1e-9):.1f} samples/s")
             batch.clear()
 
+        empty = 0
         for group, inputs in stream:
             if not inputs:
-                notes.append(f"sample {group.index}: none of the sensors {', '.join(needed)}; not scored")
+                empty += 1
                 continue
             batch.append((group, inputs))
             if len(batch) >= batch_size:
                 flush()
         flush()
         bar.close()
+        if empty:
+            notes.append(f"{empty} samples have none of the sensors {', '.join(needed)}; not scored")
         if writer is not None:
             writer.close()
     except BaseException:
@@ -296,7 +350,13 @@ def score_with_model(
         raise
     seconds = time.perf_counter() - start
     return ScoreResult(
-        {n: b.build() for n, b in builders.items()}, count, seconds, infer_s, combos, skipped, notes,
+        {n: b.build() for n, b in builders.items()},
+        count,
+        seconds,
+        infer_s,
+        combos,
+        skipped,
+        notes,
         (int(first[0]), float(first[1])),
     )
 

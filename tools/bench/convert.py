@@ -5,7 +5,7 @@ radar, 1080-column HDL-32E scans, 1280 × 960 stereo and 1024 × 1024 mono Bayer
 it with `cp -r`, converts it, and prints the output MB/s, the ratio to the copy, the real-time factor and
 the peak resident memory of the converter (all its processes together).
 
-    .venv/bin/python tools/bench/convert.py --seconds 10 --jobs 2
+    .venv/bin/python tools/bench/convert.py --seconds 10 --jobs 0,2
 """
 
 from __future__ import annotations
@@ -86,7 +86,11 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--seconds", type=float, default=10.0, help="length of the generated drive")
-    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="converter decoder processes")
+    parser.add_argument(
+        "--jobs",
+        default=str(os.cpu_count() or 1),
+        help="converter decoder processes; a comma list (0,2) converts once per value",
+    )
     parser.add_argument("--compression", default="lz4", choices=("zstd", "lz4", "none"))
     parser.add_argument(
         "--small", action="store_true", help="64×64 images and 96-column scans (a quick check)"
@@ -126,42 +130,45 @@ def main(argv: list[str] | None = None) -> int:
         cp_s = time.monotonic() - t0
         shutil.rmtree(work / "copy")
 
-        out = work / "drive.mcap"
-        cmd = [
-            sys.executable,
-            "-m",
-            "unloc_stream",
-            "convert",
-            "oxford",
-            str(seq),
-            "-o",
-            str(out),
-            "--jobs",
-            str(args.jobs),
-            "--compression",
-            args.compression,
-            "--quiet",
-        ]
-        conv_s, peak_kib, res = run_with_peak_rss(cmd)
-        if res.returncode != 0:
-            print(res.stderr, file=sys.stderr)
-            return res.returncode
-        out_bytes = out.stat().st_size
-        out_mb_s = out_bytes / 1e6 / conv_s
         cp_mb_s = in_bytes / 1e6 / cp_s
         print(f"cp -r:    {in_bytes / 1e6:.1f} MB in {cp_s:.2f} s = {cp_mb_s:.1f} MB/s")
-        print(
-            f"convert:  {out_bytes / 1e6:.1f} MB in {conv_s:.2f} s = {out_mb_s:.1f} MB/s output "
-            f"({in_bytes / 1e6 / conv_s:.1f} MB/s input), jobs {args.jobs}, {args.compression}"
-        )
-        print(
-            f"ratio to cp -r (output MB/s / copy MB/s): {out_mb_s / cp_mb_s:.2f}   "
-            f"(copy time / convert time: {cp_s / conv_s:.2f})"
-        )
-        print(
-            f"real-time factor: {args.seconds / conv_s:.1f}x   "
-            f"peak RSS (all processes): {peak_kib / 1024:.0f} MiB"
-        )
+        for jobs in args.jobs.split(","):
+            out = work / "drive.mcap"
+            out.unlink(missing_ok=True)
+            cmd = [
+                sys.executable,
+                "-m",
+                "unloc_stream",
+                "convert",
+                "oxford",
+                str(seq),
+                "-o",
+                str(out),
+                "--jobs",
+                jobs,
+                "--compression",
+                args.compression,
+                "--quiet",
+            ]
+            conv_s, peak_kib, res = run_with_peak_rss(cmd)
+            if res.returncode != 0:
+                print(res.stderr, file=sys.stderr)
+                return res.returncode
+            out_bytes = out.stat().st_size
+            out_mb_s = out_bytes / 1e6 / conv_s
+            print(
+                f"convert (jobs {jobs}, {args.compression}): {out_bytes / 1e6:.1f} MB in {conv_s:.2f} s = "
+                f"{out_mb_s:.1f} MB/s output ({in_bytes / 1e6 / conv_s:.1f} MB/s input)"
+            )
+            print(
+                f"  ratio to cp -r (output MB/s / copy MB/s): {out_mb_s / cp_mb_s:.2f}   "
+                f"(copy time / convert time: {cp_s / conv_s:.2f})"
+            )
+            print(
+                f"  real-time factor: {args.seconds / conv_s:.1f}x   "
+                f"peak RSS (all processes): {peak_kib / 1024:.0f} MiB"
+            )
+        print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         if args.keep:
             print(f"kept {work}")
         return 0

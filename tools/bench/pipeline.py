@@ -9,7 +9,7 @@
 
 Payload sizes are the real ones: HDL-32E scans of 34,560 points x 22 bytes, 1024x1024 Bayer mono
 images, the real Navtech PNGs of ../shared/realdata. Run:
-`.venv/bin/python tools/bench/pipeline.py [--seconds 10] [--json out.json]`.
+`.venv/bin/python tools/bench/pipeline.py [--seconds 60] [--json out.json]`.
 """
 
 from __future__ import annotations
@@ -183,8 +183,8 @@ def tiny_checkpoint(path: Path) -> Path:
     return path
 
 
-def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_sensors: str, tag: str
-             ) -> dict[str, Any]:
+def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_sensors: str, tag: str,
+             loop_s: float | None = None) -> dict[str, Any]:
     """Recorder + worker + replay of `topics` on one loopback peer network: summaries and RSS samples."""
     from unloc_stream.zenoh_config import free_port
 
@@ -204,13 +204,16 @@ def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_senso
     rss: list[tuple[float, float]] = []
     try:
         tokens = [f"{prefix}/recorder/bench", f"{prefix}/worker/worker"]
-        procs["replay"] = subprocess.Popen(unloc("replay", str(drive), "--quiet", "--topics", *topics,
-                                                 "--wait-for", *tokens, "--wait-subscribers", "60",
-                                                 "--summary-json", str(sums["replay"]), *joined),
-                                           env=env, stdout=log, stderr=log)
+        rep_cmd = unloc("replay", str(drive), "--quiet", "--topics", *topics, "--wait-for", *tokens,
+                        "--wait-subscribers", "60", "--summary-json", str(sums["replay"]), *joined)
+        procs["replay"] = subprocess.Popen(rep_cmd + (["--loop"] if loop_s else []), env=env, stdout=log,
+                                           stderr=log)
         t0 = time.monotonic()
         while procs["replay"].poll() is None:
             rss.append((time.monotonic() - t0, rss_mb(procs["worker"].pid)))
+            if loop_s and time.monotonic() - t0 > loop_s:
+                procs["replay"].send_signal(signal.SIGINT)
+                procs["replay"].wait(timeout=30)
             time.sleep(0.5)
         time.sleep(2.0)
         for name in ("worker", "recorder"):
@@ -233,7 +236,8 @@ def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_senso
 def main() -> int:
     """Run the three parts and print (and optionally save) the figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=10.0, help="length of the six-sensor run")
+    ap.add_argument("--seconds", type=float, default=60.0,
+                    help="length of each six-sensor run (a 10 s drive, looped)")
     ap.add_argument("--raw-seconds", type=float, default=3.0, help="paced part of each raw measurement")
     ap.add_argument("--burst", type=int, default=60, help="messages of each raw throughput burst")
     ap.add_argument("--json", default=None, help="write all figures here")
@@ -253,7 +257,7 @@ def main() -> int:
         tmp = Path(tmpdir)
         ckpt = tiny_checkpoint(tmp / "tiny.pt")
         drive = tmp / "six.mcap"
-        counts = write_drive(drive, args.seconds, data)
+        counts = write_drive(drive, min(args.seconds, 10.0), data)
         print(f"2. through unloc replay -> worker receive / -> recorder write ({args.raw_seconds:g} s each)")
         short = tmp / "short.mcap"
         write_drive(short, args.raw_seconds, data)
@@ -267,7 +271,7 @@ def main() -> int:
                   f"({w['p50'] / raw['p50_ms']:.2f}x / {w['p99'] / raw['p99_ms']:.2f}x raw); "
                   f"recorder write p50 {rec['p50']:6.2f} ms p99 {rec['p99']:6.2f} ms")
         print(f"3a. all six sensors at their real rates for {args.seconds:g} s, the worker only receiving")
-        quiet = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], "lidar", "six-receive")
+        quiet = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], "lidar", "six-receive", args.seconds)
         report["six_receive_only"] = {}
         for sensor in SENSORS:
             st = quiet["worker"]["sensors"].get(sensor, {})
@@ -284,7 +288,7 @@ def main() -> int:
         print(f"  recorder write p50 {qrec['p50']:.2f} ms p99 {qrec['p99']:.2f} ms, "
               f"{quiet['recorder']['messages']} messages")
         print(f"3b. all six sensors at their real rates for {args.seconds:g} s, the worker predicting")
-        res = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], ",".join(SENSORS), "six")
+        res = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], ",".join(SENSORS), "six", args.seconds)
         worker, rec, rep = res["worker"], res["recorder"], res["replay"]
         six: dict[str, Any] = {"sensors": {}, "estimates": worker["estimates_published"],
                                "worker_latency_ms": worker["latency_ms"],

@@ -45,19 +45,34 @@ def child(args: argparse.Namespace) -> None:
     from unloc_stream.scoring import _PrepareFactory, score_with_model
 
     out = Path(args.out)
-    res = score_with_model(Path(args.file), Path(args.model), out, batch_size=args.batch_size,
-                           workers=args.workers, progress=False, threads=args.threads)
+    res = score_with_model(
+        Path(args.file),
+        Path(args.model),
+        out,
+        batch_size=args.batch_size,
+        workers=args.workers,
+        progress=False,
+        threads=args.threads,
+    )
     own, kids = _peak_rss_mb()
-    report = {"file": args.file, "samples": res.samples, "score_s": res.seconds,
-              "score_samples_per_s": res.samples_per_s, "steady_samples_per_s": res.steady_samples_per_s,
-              "inference_s": res.inference_seconds, "torch_threads": torch.get_num_threads(),
-              "peak_rss_mb": own, "workers_peak_rss_mb": kids,
-              "file_mb": Path(args.file).stat().st_size / 1e6}
+    report = {
+        "file": args.file,
+        "samples": res.samples,
+        "score_s": res.seconds,
+        "score_samples_per_s": res.samples_per_s,
+        "steady_samples_per_s": res.steady_samples_per_s,
+        "inference_s": res.inference_seconds,
+        "torch_threads": torch.get_num_threads(),
+        "peak_rss_mb": own,
+        "workers_peak_rss_mb": kids,
+        "file_mb": Path(args.file).stat().st_size / 1e6,
+    }
     if args.forward:
         loc = Localizer.from_checkpoint(args.model, device="auto")
         sensors = list(loc.sensors)
-        _, inputs, _ = load_prepared(Path(args.file), sensors, _PrepareFactory(loc.cfg.to_dict()), "bench",
-                                     None, workers=0)
+        _, inputs, _ = load_prepared(
+            Path(args.file), sensors, _PrepareFactory(loc.cfg.to_dict()), "bench", None, workers=0
+        )
         inputs = [x for x in inputs if x]
         bs = args.batch_size
         loc.predict_prepared(inputs[:bs])  # warm-up
@@ -65,7 +80,7 @@ def child(args: argparse.Namespace) -> None:
             torch.cuda.synchronize()
         t0 = time.perf_counter()
         for b0 in range(0, len(inputs), bs):
-            loc.predict_prepared(inputs[b0:b0 + bs])
+            loc.predict_prepared(inputs[b0 : b0 + bs])
         if loc.device.type == "cuda":
             torch.cuda.synchronize()
         dt = time.perf_counter() - t0
@@ -76,8 +91,21 @@ def child(args: argparse.Namespace) -> None:
 
 
 def _run_child(file: Path, model: Path, out: Path, args: argparse.Namespace, forward: bool) -> dict:
-    cmd = [sys.executable, __file__, "--child", "--file", str(file), "--model", str(model), "--out", str(out),
-           "--batch-size", str(args.batch_size), "--workers", str(args.workers)]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--child",
+        "--file",
+        str(file),
+        "--model",
+        str(model),
+        "--out",
+        str(out),
+        "--batch-size",
+        str(args.batch_size),
+        "--workers",
+        str(args.workers),
+    ]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     if forward:
@@ -132,18 +160,29 @@ def main() -> int:
             save_checkpoint(model, UnLoc(preset(args.preset)), PoseNormalizer.fit(np.asarray(pos)), sensors)
         r1 = _run_child(one, model, d / "scored_1x.mcap", args, forward=True)
         r4 = _run_child(four, model, d / "scored_4x.mcap", args, forward=False)
-    result = {"preset": args.preset if not args.model else str(args.model), "sensors": list(sensors),
-              "batch_size": args.batch_size, "workers": args.workers, "cpu_count": os.cpu_count(),
-              "cuda": torch.cuda.is_available(), "1x": r1, "4x": r4,
-              "rss_ratio_4x_over_1x": r4["peak_rss_mb"] / r1["peak_rss_mb"]}
+    result = {
+        "preset": args.preset if not args.model else str(args.model),
+        "sensors": list(sensors),
+        "batch_size": args.batch_size,
+        "workers": args.workers,
+        "cpu_count": os.cpu_count(),
+        "cuda": torch.cuda.is_available(),
+        "1x": r1,
+        "4x": r4,
+        "rss_ratio_4x_over_1x": r4["peak_rss_mb"] / r1["peak_rss_mb"],
+    }
     print(json.dumps(result, indent=2))
-    print(f"\nscoring {r1['score_samples_per_s']:.2f} samples/s, forward only "
-          f"{r1['forward_samples_per_s']:.2f} samples/s ({r1['torch_threads']} torch threads both), "
-          f"ratio {r1['ratio']:.2f} (goal >= 0.9); after the first batch "
-          f"{r1['steady_samples_per_s']:.2f} samples/s, ratio {r1['steady_ratio']:.2f}")
-    print(f"peak RSS 1x ({r1['samples']} samples, {r1['file_mb']:.1f} MB): {r1['peak_rss_mb']:.0f} MB; "
-          f"4x ({r4['samples']} samples, {r4['file_mb']:.1f} MB): {r4['peak_rss_mb']:.0f} MB "
-          f"(ratio {result['rss_ratio_4x_over_1x']:.2f}, goal 1.0)")
+    print(
+        f"\nscoring {r1['score_samples_per_s']:.2f} samples/s, forward only "
+        f"{r1['forward_samples_per_s']:.2f} samples/s ({r1['torch_threads']} torch threads both), "
+        f"ratio {r1['ratio']:.2f} (goal >= 0.9); after the first batch "
+        f"{r1['steady_samples_per_s']:.2f} samples/s, ratio {r1['steady_ratio']:.2f}"
+    )
+    print(
+        f"peak RSS 1x ({r1['samples']} samples, {r1['file_mb']:.1f} MB): {r1['peak_rss_mb']:.0f} MB; "
+        f"4x ({r4['samples']} samples, {r4['file_mb']:.1f} MB): {r4['peak_rss_mb']:.0f} MB "
+        f"(ratio {result['rss_ratio_4x_over_1x']:.2f}, goal 1.0)"
+    )
     return 0
 
 

@@ -8,9 +8,7 @@ name and renamed when complete, so a failed run leaves nothing that looks finish
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
@@ -30,6 +28,7 @@ from tools.synth import camera, lidar, navigation, radar
 from tools.synth.rig import CAMERAS, LIDARS
 from tools.synth.route import Trajectory, make_trajectory
 from tools.synth.town import Town, build_town, drive_objects, stable_hash
+from unloc_stream.progress import Progress
 
 SENSOR_CODES = {"radar": 1, "velodyne_left": 2, "velodyne_right": 3, "mono_left": 4, "mono_right": 5,
                 "mono_rear": 6, "ins": 7, "gps": 8, "vo": 9, "light": 10, "motion": 11}
@@ -143,8 +142,8 @@ _SPEC: DriveSpec | None = None
 
 
 def _init_worker(spec: DriveSpec) -> None:
+    """Build the drive's world once in each render process."""
     global _WORLD, _SPEC
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     _SPEC, _WORLD = spec, build_world(spec)
 
 
@@ -192,6 +191,7 @@ def render_frame(spec: DriveSpec, world: World, root: Path, sensor: str, index: 
 
 
 def _render_batch(root: str, items: list[tuple[str, int, int]]) -> list[tuple[str, int, int, int]]:
+    """Render (sensor, index, start µs) items in a worker; returns (sensor, index, file µs, bytes)."""
     assert _SPEC is not None and _WORLD is not None
     out = []
     for sensor, index, start in items:
@@ -201,7 +201,7 @@ def _render_batch(root: str, items: list[tuple[str, int, int]]) -> list[tuple[st
 
 
 def generate(spec: DriveSpec, out_dir: Path, workers: int = 2, force: bool = False,
-             progress: object | None = None) -> Path:
+             progress: Progress | None = None) -> Path:
     """Write the drive's sequence folder under out_dir and return its path."""
     spec.validate()
     final = Path(out_dir) / spec.sequence_name()
@@ -223,7 +223,8 @@ def generate(spec: DriveSpec, out_dir: Path, workers: int = 2, force: bool = Fal
     return final
 
 
-def _write_all(spec: DriveSpec, root: Path, workers: int, progress: object | None) -> None:
+def _write_all(spec: DriveSpec, root: Path, workers: int, progress: Progress | None) -> None:
+    """Navigation files first, then every sensor frame (in time order, in batches), then timestamps."""
     world = build_world(spec)
     times = schedule(spec)
     t0 = spec.start_time_us()
@@ -235,7 +236,6 @@ def _write_all(spec: DriveSpec, root: Path, workers: int, progress: object | Non
     stamps: dict[str, dict[int, int]] = {s: {} for s in spec.sensors}
     batch = 6
     batches = [items[i:i + batch] for i in range(0, len(items), batch)]
-    started = time.monotonic()
 
     def done(results: list[tuple[str, int, int, int]]) -> None:
         for sensor, index, ts, size in results:
@@ -254,4 +254,3 @@ def _write_all(spec: DriveSpec, root: Path, workers: int, progress: object | Non
                 done(results)
     for sensor in spec.sensors:
         write_timestamps(root / f"{sensor}.timestamps", [stamps[sensor][i] for i in sorted(stamps[sensor])])
-    del started

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from tools.synth.raycast import _candidates, _intervals, _pairs
 from tools.synth.rig import sensor_poses
 from tools.synth.route import Trajectory
 from tools.synth.town import Town
@@ -42,44 +43,52 @@ def azimuth_times(start_us: int, rng: np.random.Generator) -> np.ndarray:
     return start_us + np.concatenate([[0], np.cumsum(np.maximum(1, np.round(gaps)))]).astype(np.int64)
 
 
-def _entries_2d(town: Town, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Entry distance of every 2D ray into every object footprint (inf: none), with |cos| of incidence
-    and the object ids: shapes (R, M), (R, M), (M,)."""
-    reach = MAX_RANGE_M + 5
-    centre = o.mean(axis=0)
-    nearest = np.clip(centre, town.box_lo[:, :2], town.box_hi[:, :2])
-    boxes = np.nonzero(np.linalg.norm(nearest - centre, axis=1) <= reach)[0]
-    cyls = np.nonzero(np.linalg.norm(town.cyl_xy - centre, axis=1) <= reach)[0]
-    inv = 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)
-    lo = town.box_lo[boxes, :2][None]
-    hi = town.box_hi[boxes, :2][None]
-    t1 = (lo - o[:, None]) * inv[:, None]
-    t2 = (hi - o[:, None]) * inv[:, None]
+def _entries_2d(town: Town, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Every (ray, object) crossing of the 2D rays with object footprints, nearest first per ray:
+    ray index, entry distance, |cos| of incidence and object id (flat arrays)."""
+    ref = np.array([*o.mean(axis=0), 0.0])
+    margin = float(np.linalg.norm(o - ref[:2], axis=1).max(initial=0.0))
+    boxes, cyls = _candidates(town, ref, MAX_RANGE_M + margin)
+    ids, start, width = _intervals(town, ref, margin, boxes, cyls)
+    ray, k = _pairs(np.arctan2(d[:, 1], d[:, 0]), ids, start, width)
+    oid = ids[k]
+    is_box = oid < town.n_boxes
+    t = np.full(len(ray), np.inf)
+    cos = np.zeros(len(ray))
+    rb, ob = ray[is_box], oid[is_box]
+    inv = 1.0 / np.where(np.abs(d[rb]) < 1e-12, 1e-12, d[rb])
+    t1 = (town.box_lo[ob, :2] - o[rb]) * inv
+    t2 = (town.box_hi[ob, :2] - o[rb]) * inv
     tmin, tmax = np.minimum(t1, t2), np.maximum(t1, t2)
-    tn, tf = tmin.max(axis=2), tmax.min(axis=2)
-    axis = tmin.argmax(axis=2)
-    tb = np.where((tn <= tf) & (tn > 0), tn, np.inf)
-    cos_b = np.abs(np.where(axis == 0, d[:, 0:1], d[:, 1:2]))
-    f = o[:, None] - town.cyl_xy[cyls][None]
-    b = 2 * (f * d[:, None]).sum(axis=2)
-    c = (f ** 2).sum(axis=2) - town.cyl_radius[cyls][None] ** 2
-    disc = b * b - 4 * c
+    tn, tf = tmin.max(axis=1), tmax.min(axis=1)
+    axis = tmin.argmax(axis=1)
+    t[is_box] = np.where((tn <= tf) & (tn > 0), tn, np.inf)
+    cos[is_box] = np.abs(d[rb, :][np.arange(len(rb)), axis])
+    rc, oc = ray[~is_box], oid[~is_box] - town.n_boxes
+    f = o[rc] - town.cyl_xy[oc]
+    b = 2 * (f * d[rc]).sum(axis=1)
+    r = town.cyl_radius[oc]
+    disc = b * b - 4 * ((f ** 2).sum(axis=1) - r ** 2)
     tc = (-b - np.sqrt(np.maximum(disc, 0))) / 2
-    tc = np.where((disc >= 0) & (tc > 0), tc, np.inf)
+    t[~is_box] = np.where((disc >= 0) & (tc > 0), tc, np.inf)
     # At the entry point n·d = (f·d + t)/r = −√disc / (2r).
-    cos_c = np.clip(np.sqrt(np.maximum(disc, 0)) / np.maximum(2 * town.cyl_radius[cyls][None], 1e-9), 0, 1)
-    ids = np.concatenate([boxes, town.n_boxes + cyls])
-    return np.concatenate([tb, tc], axis=1), np.concatenate([cos_b, cos_c], axis=1), ids
+    cos[~is_box] = np.clip(np.sqrt(np.maximum(disc, 0)) / np.maximum(2 * r, 1e-9), 0, 1)
+    hit = np.isfinite(t) & (t < MAX_RANGE_M)
+    ray, t, cos, oid = ray[hit], t[hit], cos[hit], oid[hit]
+    order = np.lexsort((t, ray))
+    return ray[order], t[order], cos[order], oid[order]
 
 
 def _correlated_exponential(rng: np.random.Generator, cell: int = 4) -> np.ndarray:
     """(400, 3768) float32 unit-mean noise, correlated over `cell` bins along range as the real range
     cells are wider than the 0.0432 m bins."""
-    coarse = rng.standard_exponential((AZIMUTHS, BINS // cell + 2), dtype=np.float32)
-    pos = np.arange(BINS, dtype=np.float32) / cell
-    i0 = pos.astype(np.int64)
-    w = pos - i0
-    return coarse[:, i0] * (1 - w) + coarse[:, i0 + 1] * w
+    n = BINS // cell + 1
+    coarse = rng.standard_exponential((AZIMUTHS, n), dtype=np.float32)
+    w = np.tile(np.arange(cell, dtype=np.float32) / cell, n - 1)
+    lo = np.repeat(coarse[:, :-1], cell, axis=1)
+    hi = np.repeat(coarse[:, 1:], cell, axis=1)
+    out = lo + (hi - lo) * w
+    return out[:, :BINS]
 
 
 def scan(town: Town, traj: Trajectory, stamps_us: np.ndarray, t0_us: int,
@@ -95,18 +104,18 @@ def scan(town: Town, traj: Trajectory, stamps_us: np.ndarray, t0_us: int,
     d_w = np.einsum("nij,nj->ni", rot[rows], d_s)[:, :2]
     d_w /= np.linalg.norm(d_w, axis=1, keepdims=True)
     o = pos[rows, :2]
-    t, cos_inc, ids = _entries_2d(town, o, d_w)
-    kinds = town.kinds()[ids]
-    fill = np.clip(town.heights()[ids] / 2.2, 0.25, 1.0)
-    order = np.argsort(t, axis=1)
-    ts = np.take_along_axis(t, order, axis=1)
-    k_sorted = kinds[order]
-    passed = np.cumprod(np.where(np.isfinite(ts), _PASS[k_sorted], 1.0), axis=1)
-    before = np.concatenate([np.ones((len(ts), 1)), passed[:, :-1]], axis=1)
-    amp = _RCS[k_sorted] * fill[order] * (0.25 + 0.75 * np.take_along_axis(cos_inc, order, 1)) * before
-    ok = np.isfinite(ts) & (ts < MAX_RANGE_M) & (amp > 1e-3)
-    r_idx = np.broadcast_to(rows[:, None], ts.shape)[ok]
-    b_idx = np.floor(ts[ok] / BIN_M - 0.5).astype(np.int64)
+    ray, t, cos_inc, oid = _entries_2d(town, o, d_w)
+    kind = town.kinds()[oid]
+    fill = np.clip(town.heights()[oid] / 2.2, 0.25, 1.0)
+    # What the objects in front of each return let through: a running product within each ray.
+    log_pass = np.log(_PASS[kind])
+    cum = np.cumsum(log_pass)
+    first = np.searchsorted(ray, ray)             # index of each ray's nearest crossing
+    before = np.exp(cum - log_pass - (cum[first] - log_pass[first]))
+    amp = _RCS[kind] * fill * (0.25 + 0.75 * cos_inc) * before
+    ok = amp > 1e-3
+    r_idx = rows[ray[ok]]
+    b_idx = np.floor(t[ok] / BIN_M).astype(np.int64)
     amp = amp[ok] / len(sub)
     # Each return spreads over range: a short Gaussian blur and a tail from the rough surface.
     offs = np.arange(-6, 40)
@@ -119,13 +128,24 @@ def scan(town: Town, traj: Trajectory, stamps_us: np.ndarray, t0_us: int,
     n_clutter = int(rng.binomial(AZIMUTHS * BINS, 0.0015))
     cr, cb = rng.integers(0, AZIMUTHS, n_clutter), rng.integers(0, BINS, n_clutter)
     power[cr, cb] += rng.uniform(0, 0.25, n_clutter) * np.exp(-cb * BIN_M / 40.0)
-    power = 0.25 * np.roll(power, 1, axis=0) + 0.5 * power + 0.25 * np.roll(power, -1, axis=0)
+    blur = 0.5 * power
+    blur[1:] += 0.25 * power[:-1]
+    blur[0] += 0.25 * power[-1]
+    blur[:-1] += 0.25 * power[1:]
+    blur[-1] += 0.25 * power[0]
     rng_m = ((np.arange(BINS) + 0.5) * BIN_M).astype(np.float32)
-    gain = 60.0 * (25.0 / np.maximum(rng_m, 12.0)) ** 0.8
-    speckle = _correlated_exponential(rng)
+    gain = (60.0 * (25.0 / np.maximum(rng_m, 12.0)) ** 0.8).astype(np.float32)
+    x = _correlated_exponential(rng)                # speckle
+    x *= 0.6
+    x += 0.4
+    x *= blur
+    x *= gain
+    value = np.log1p(x)
+    value *= np.float32(48.0 / np.log(10.0))        # 48 · log10(1 + power · gain · speckle)
     floor = _correlated_exponential(rng)
-    signal = 48.0 * np.log10(1.0 + power * gain * (0.4 + 0.6 * speckle))
-    value = signal + floor * (9.0 * (1.15 - 0.35 * rng_m / MAX_RANGE_M))
+    floor *= (9.0 * (1.15 - 0.35 * rng_m / MAX_RANGE_M)).astype(np.float32)
+    value += floor
     near = np.interp(np.arange(50), np.arange(0, 50, 5), _NEAR)
     value[:, :50] = np.maximum(value[:, :50], near + rng.normal(0, 3, (AZIMUTHS, 50)))
-    return np.clip(np.round(value), 0, 136).astype(np.uint8)
+    np.round(value, out=value)
+    return np.clip(value, 0, 136).astype(np.uint8)

@@ -122,11 +122,11 @@ class _OrderedPool:
 def decode_ordered(
     frames: Iterable[Any], jobs: int, skip_bad: bool, window: int = 16, chunk: int = 1
 ) -> Iterator[DecodeResult | Skipped]:
-    """Decode frames in `jobs` spawn processes (in this process when jobs <= 1), yielding in order.
+    """Decode frames in `jobs` spawn processes (in this process when jobs is 0), yielding in order.
 
     With processes, the workers start and receive the first `window` frames at once, before the caller
     asks for a result, so their start-up overlaps whatever the caller does next; `close()` stops them.
     """
-    if jobs <= 1:
+    if jobs <= 0:
         return (decode_frame(f, skip_bad) for f in frames)
     return _OrderedPool(frames, jobs, skip_bad, window, chunk)

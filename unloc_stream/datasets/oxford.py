@@ -366,13 +366,16 @@ class OxfordDataset(Dataset):
         if ins is not None:
             if g_vehicle_ins is None:
                 raise UnlocError(f"{extra.get('extrinsics')}: no ins.txt, needed to place the INS poses")
-            traj = Trajectory(
-                ins.t_us * 1000,
-                ins.ned,
-                geometry.euler_to_quat(ins.rpy),
-                "ins",
-                geometry.invert_se3(g_vehicle_ins),
-            )
+            try:
+                traj = Trajectory(
+                    ins.t_us * 1000,
+                    ins.ned,
+                    geometry.euler_to_quat(ins.rpy),
+                    "ins",
+                    geometry.invert_se3(g_vehicle_ins),
+                )
+            except ValueError as exc:
+                raise UnlocError(f"{ins_path}: {exc}") from None
             listing.trajectory = traj
             listing.metadata["dataset"]["utm_zone"] = self._utm_zone(ins_path)
             if want("ins"):
@@ -404,10 +407,15 @@ class OxfordDataset(Dataset):
                 if source == "radar_odometry":
                     # Radar odometry moves the radar frame: T_v = G_vr · T_r · inv(G_vr).
                     # Its rows are matched to scans by the radar file times (columns 8 and 9).
+                    if "radar" not in ext:
+                        raise UnlocError(f"{extra.get('extrinsics')}: no radar.txt, needed to place {path}")
                     g_vr = sensor_pose_in_vehicle("radar", ext["radar"])
                     rel = g_vr @ rel @ geometry.invert_se3(g_vr)
                     src, dst = radar_times[:, 0], radar_times[:, 1]
-                listing.trajectory = integrate_relative(src * 1000, dst * 1000, rel, source)
+                try:
+                    listing.trajectory = integrate_relative(src * 1000, dst * 1000, rel, source)
+                except ValueError as exc:
+                    raise UnlocError(f"{path}: {exc}") from None
         if extra.get("models") is not None:
             self._camera_models(listing, Path(extra["models"]), {f.sensor for f in frames})
         listing.messages.sort(key=lambda m: (m.log_time_ns, m.topic))

@@ -109,7 +109,8 @@ def convert_listing(
     max_gap_s: float | None = 1.0,
     progress: bool = True,
     stream: TextIO | None = None,
-    window: int = 16,
+    window: int = 64,
+    chunk: int = 8,
 ) -> Summary:
     """Write the listing's frames, messages and ground truth to `output`; no file is left on failure."""
     from unloc_stream.mcap_writer import McapWriter
@@ -120,9 +121,12 @@ def convert_listing(
     max_gap_ns = None if max_gap_s is None or max_gap_s <= 0 else round(max_gap_s * 1e9)
     frames = listing.frames
     # Workers start decoding now; the ground truth is computed while they start up.
-    results = decode_ordered(frames, jobs, options.skip_bad, window=window)
+    results = decode_ordered(frames, jobs, options.skip_bad, window=window, chunk=chunk)
     try:
         frame_pose, samples = _gt_and_samples(listing, max_gap_ns)
+    except ValueError as exc:
+        _close(results)
+        raise UnlocError(f"ground truth: {exc}") from None
     except BaseException:
         _close(results)
         raise
