@@ -208,3 +208,13 @@ def test_skip_bad_counts_and_continues(seq, capsys, tmp_path):
         assert m.value["timestamp_ns"] != stamps["radar"][1] * 1000
     assert len(msgs["/unloc/samples"]) == len(stamps["radar"]) - 1
     assert [m.value["index"] for m in msgs["/unloc/samples"]] == list(range(len(stamps["radar"]) - 1))
+
+
+def test_ins_not_text(seq, capsys):
+    root, _ = seq
+    p = root / "gps" / "ins.csv"
+    lines = p.read_bytes().split(b"\n")
+    lines[2] = lines[2][:10] + b"\xff\xfe" + lines[2][10:]
+    p.write_bytes(b"\n".join(lines))
+    err = _fail(capsys, root)
+    assert str(p) in err and "line 3, byte" in err and "not text" in err

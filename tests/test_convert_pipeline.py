@@ -162,3 +162,9 @@ def test_to_frame_lidar_drops_non_finite_points_and_rejects_unknown_sensors():
     assert frame.points.dtype == np.float32 and frame.timestamp_ns == 5
     with pytest.raises(UnlocError, match="unknown sensor"):
         to_frame("sonar", PointCloudMsg(timestamp_ns=5, frame_id="x", points=pts))
+
+
+def test_output_folder_missing(seq, tmp_path, capsys):
+    out = tmp_path / "no" / "such" / "dir.mcap"
+    assert main(["convert", "oxford", str(seq), "-o", str(out), "--jobs", "1", "--quiet"]) == 2
+    assert "does not exist" in capsys.readouterr().err

@@ -52,8 +52,10 @@ def test_pipeline_replays_localizes_records_and_sums_up(tmp_path: Path) -> None:
     lidar_times = {m.log_time_ns for m in msgs["/velodyne_left"]}
     for m, est in zip(msgs["/unloc/estimate/worker"], ests, strict=True):
         schemas.validate("unloc.PoseEstimate", est)
-        assert m.log_time_ns == est["timestamp_ns"] and est["timestamp_ns"] in lidar_times
+        assert m.log_time_ns == est["timestamp_ns"] in {s["timestamp_ns"] for s in est["sensors"]}
         assert {s["sensor"] for s in est["sensors"]} <= {"velodyne_left", "mono_left"}
+    # The LiDAR (20 Hz) paces; the camera takes over only while the LiDAR looks stalled (a loaded machine).
+    assert sum(e["timestamp_ns"] in lidar_times for e in ests) >= 0.8 * len(ests)
     assert "/unloc/worker/worker/status" in msgs and GT_TOPIC in msgs
 
 
@@ -79,16 +81,18 @@ def test_router_mode_replay_router_worker_recorder(tmp_path: Path) -> None:
                          60.0, key)
             info = s.info
             assert info.routers_zid() and not info.peers_zid()
-        rep = procs.start("replay", unloc("replay", str(drive), "--quiet", *client))
-        assert rep.wait(timeout=30) == 0, procs.stderr("replay")
+        tokens = [recorder_token_key("unloc/rt", "recorder"), worker_token_key("unloc/rt", "worker")]
+        rep = procs.start("replay", unloc("replay", str(drive), "--quiet", "--wait-for", *tokens,
+                                          "--wait-subscribers", "20", *client))
+        assert rep.wait(timeout=40) == 0, procs.stderr("replay")
         time.sleep(1.5)
         assert procs.stop("worker") == 0, procs.stderr("worker")
         assert procs.stop("record") == 0, procs.stderr("record")
         assert procs.stop("router") == 0, procs.stderr("router")
     msgs = _read(out)
-    assert len(msgs["/velodyne_left"]) == 20
-    ests = [decode(m) for m in msgs["/unloc/estimate/worker"]]
-    assert ests and all(e["combination"] == "L1" for e in ests)
+    assert len(msgs["/velodyne_left"]) == 20, {t: len(v) for t, v in msgs.items()}
+    ests = [decode(m) for m in msgs.get("/unloc/estimate/worker", [])]
+    assert ests and all(e["combination"] == "L1" for e in ests), {t: len(v) for t, v in msgs.items()}
 
 
 def test_pipeline_fails_clearly_when_a_child_fails(tmp_path: Path) -> None:

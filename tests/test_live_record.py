@@ -48,6 +48,8 @@ def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path) -> None:
         procs.start("record", unloc("record", str(out), "--quiet", *net, "--listen", f"tcp/127.0.0.1:{port}"))
         _token_up(port, recorder_token_key(PREFIX, "recorder"))
         rep = procs.start("replay", unloc("replay", str(src), "--fast", "--quiet", *net,
+                                          "--wait-subscribers", "20",
+                                          "--wait-for", recorder_token_key(PREFIX, "recorder"),
                                           "--connect", f"tcp/127.0.0.1:{port}"))
         assert rep.wait(timeout=30) == 0, procs.stderr("replay")
         time.sleep(1.0)
@@ -131,3 +133,7 @@ def test_record_and_localize_bad_arguments(tmp_path: Path, capsys: pytest.Captur
     assert "unknown sensor 'Z3'" in capsys.readouterr().err
     assert main(["localize", "--model", str(tmp_path / "m.pt"), "--name", "a/b"]) == 2
     assert "one key chunk" in capsys.readouterr().err
+    assert main(["localize", "--model", str(tmp_path / "m.pt"), "--sensors", "L1", "--pace", "R"]) == 2
+    assert "--pace R: not among --sensors L1" in capsys.readouterr().err
+    assert main(["localize", "--model", str(tmp_path / "m.pt")]) == 2
+    assert "m.pt: not a readable torch checkpoint" in capsys.readouterr().err

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 
 import msgpack
 import pytest
 
 from unloc_stream.errors import UnlocError
+from unloc_stream.live_signals import stop_on_signals
 from unloc_stream.zenoh_config import (
     ZenohOptions,
     add_zenoh_arguments,
@@ -109,3 +112,12 @@ def test_bad_config_and_prefix_are_one_line_errors(tmp_path) -> None:
         build_config(_parse(["--zenoh-config", str(tmp_path / "missing.json5")]))
     with pytest.raises(UnlocError, match="wildcard"):
         _parse(["--prefix", "unloc/*"])
+
+
+def test_stop_on_signals_sets_the_event_and_restores_the_handlers() -> None:
+    before = signal.getsignal(signal.SIGTERM)
+    with stop_on_signals() as stop:
+        assert not stop.is_set()
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.wait(5.0)
+    assert signal.getsignal(signal.SIGTERM) is before

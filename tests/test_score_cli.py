@@ -14,6 +14,7 @@ from unloc_core.checkpoint import save_checkpoint
 from unloc_core.config import preset
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
+from unloc_stream import foxglove_msgs as fm
 from unloc_stream.cli import main
 from unloc_stream.mcap_reader import McapReader, decode
 from unloc_stream.mcap_writer import McapWriter
@@ -157,10 +158,11 @@ def test_bad_input_one_line_no_partial_output(setup, tmp_path: Path, capsys) -> 
     assert rc == 2 and "model.pt" in capsys.readouterr().err
     rc = main(["score", str(setup["drive"]), "--report", str(tmp_path / "r")])
     assert rc == 2 and "/unloc/estimate/" in capsys.readouterr().err
+    r_time = _estimates(setup["drive"])["/radar"][3]["log_time_ns"]
     # samples whose sensor topics are not in the file (a scored file has the groups but no frames)
     scored = tmp_path / "scored.mcap"
     assert _score(setup, "-o", str(scored), "--workers", "0", "--sensors", "L1") == 0
-    rc = main(["score", str(scored), "--model", str(setup["model"]), "-o", str(out)])
+    rc = main(["score", str(scored), "--model", str(setup["model"]), "-o", str(out), "--workers", "0"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "/velodyne_left but the file has no such topic" in err and "scored.mcap" in err
     # recorded estimates without any ground truth
@@ -186,4 +188,30 @@ def test_bad_input_one_line_no_partial_output(setup, tmp_path: Path, capsys) -> 
     rc = main(["score", str(lonely), "--report", str(tmp_path / "r")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "no ground truth" in err and "/ground_truth/<sensor>" in err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["lonely.mcap", "other.pt", "scored.mcap"]
+    # a damaged radar scan: the decoder worker's error comes back as one line, the output is removed
+    broken = tmp_path / "broken.mcap"
+    with McapReader(setup["drive"]) as r, McapWriter(broken) as w:
+        for msg in r.messages():
+            data = msg.data
+            if msg.topic == "/radar" and msg.log_time_ns == r_time:
+                data = fm.compressed_image(b"\x89PNG\r\n\x1a\n" + b"x" * 64, "png", r_time, "radar")
+                data = data.SerializeToString()
+            w.write_raw(
+                msg.topic,
+                msg.schema_name,
+                msg.message_encoding,
+                msg.schema_encoding,
+                msg.schema_data,
+                data,
+                msg.log_time_ns,
+            )
+    rc = main(["score", str(broken), "--model", str(setup["model"]), "-o", str(out), "--workers", "1", "-q"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert f"broken.mcap: /radar message at log time {r_time}" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "broken.mcap",
+        "lonely.mcap",
+        "other.pt",
+        "scored.mcap",
+    ]

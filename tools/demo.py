@@ -50,8 +50,8 @@ def plan(tiny: bool, epochs: int | None, seed: int) -> DemoPlan:
     """The demo's drives and training budget (or the scaled-down ones of --tiny)."""
     if tiny:
         common = {"seed": seed, "image_width": 32, "image_height": 32, "lidar_columns": 48}
-        return DemoPlan(DriveSpec(drive="demo-train", duration_s=3.0, **common),
-                        DriveSpec(drive="demo-test", duration_s=2.5, start_m=4.0, **common),
+        return DemoPlan(DriveSpec(drive="demo-train", duration_s=2.5, **common),
+                        DriveSpec(drive="demo-test", duration_s=2.0, start_m=3.0, **common),
                         epochs or 1, TINY_CONFIG)
     common = {"seed": seed, "image_width": 128, "image_height": 128, "lidar_columns": 180}
     return DemoPlan(DriveSpec(drive="demo-train", duration_s=30.0, **common),

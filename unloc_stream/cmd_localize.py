@@ -65,24 +65,25 @@ def run(args: argparse.Namespace) -> int:
         pace = resolve_sensor(args.pace) if args.pace else None
     except ValueError as exc:
         raise UnlocError(f"--sensors/--pace: {exc}") from None
+    if pace and sensors and pace not in sensors:
+        raise UnlocError(f"--pace {args.pace}: not among --sensors {args.sensors}")
     if args.max_age is not None and args.max_age <= 0:
         raise UnlocError(f"--max-age {args.max_age}: must be > 0")
     if args.threads < 1:
         raise UnlocError(f"--threads {args.threads}: must be >= 1")
-    import torch
-
-    torch.set_num_threads(args.threads)
     try:
         predictor = Predictor.from_checkpoint(args.model, device=args.device)
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
+    import torch
+
+    torch.set_num_threads(args.threads)
     unknown = [s for s in (sensors or ()) if s not in predictor.sensors]
     if unknown:
         raise UnlocError(f"--sensors: {args.model} was not trained for {', '.join(unknown)} "
                          f"(it knows {', '.join(predictor.sensors)})")
     opts = options_from_args(args)
-    stop = stop_on_signals()
-    with open_session(opts) as session:
+    with stop_on_signals() as stop, open_session(opts) as session:
         worker = Worker(session, predictor, WorkerOptions(opts.prefix, name, sensors, pace, args.max_age))
         final = worker.run(stop)
     write_summary(args.summary_json, {**final, "transport_ms": worker.transport_summary()})

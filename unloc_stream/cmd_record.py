@@ -41,8 +41,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = check_output(args.out)
     opts = options_from_args(args)
-    stop = stop_on_signals()
-    with open_session(opts) as session:
+    with stop_on_signals() as stop, open_session(opts) as session:
         rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,
                        progress=not args.quiet, compression=args.compression)
         stats = rec.run(stop, duration_s=args.duration)

@@ -49,8 +49,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.file.is_file():
         raise UnlocError(f"{args.file}: no such file")
     opts = options_from_args(args)
-    stop = stop_on_signals()
-    with open_session(opts) as session:
+    with stop_on_signals() as stop, open_session(opts) as session:
         stats = replay(session, args.file, opts.prefix, topics=args.topics, rate=args.rate, fast=args.fast,
                        loop=args.loop, wait_subscribers_s=args.wait_subscribers, stop=stop,
                        progress=not args.quiet, wait_tokens=args.wait_for)

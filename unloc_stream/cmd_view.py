@@ -36,8 +36,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.port <= 65535:
         raise UnlocError(f"--port {args.port}: not a TCP port")
     opts = options_from_args(args)
-    stop = stop_on_signals()
-    with open_session(opts) as session:
+    with stop_on_signals() as stop, open_session(opts) as session:
         view = LiveView(session, opts.prefix, args.host, args.port)
         forwarded = view.run(stop, on_ready=lambda: print(log_line(view), flush=True))
     print(f"view: forwarded {forwarded} messages", flush=True)

@@ -120,13 +120,6 @@ class FramePoses:
     positions: np.ndarray
     quats_xyzw: np.ndarray
 
-    def pose_of(self, index: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """(position, quaternion) of frame `index`, or None outside the pose range."""
-        if not self.covered[index]:
-            return None
-        k = int(np.count_nonzero(self.covered[:index]))
-        return self.positions[k], self.quats_xyzw[k]
-
 
 def frame_poses(trajectory: Trajectory, times_ns: np.ndarray) -> FramePoses:
     """Each frame positioned at its own stamp (frames outside the pose range are left uncovered)."""

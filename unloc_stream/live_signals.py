@@ -2,23 +2,30 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 
-def stop_on_signals() -> threading.Event:
-    """An event that SIGINT or SIGTERM sets (instead of killing the process mid-write)."""
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """An event that SIGINT or SIGTERM sets (instead of killing the process mid-write); the previous
+    handlers come back at the end of the block."""
     stop = threading.Event()
 
     def _handler(signum: int, frame: object) -> None:
         stop.set()
 
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
-    return stop
+    previous = {sig: signal.signal(sig, _handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def write_summary(path: str | None, summary: dict[str, Any]) -> None:

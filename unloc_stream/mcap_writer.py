@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import stat
 import threading
@@ -61,7 +62,7 @@ class McapWriter:
     def __init__(
         self,
         path: str | os.PathLike[str],
-        flush_interval_s: float = 1.0,
+        flush_interval_s: float | None = 1.0,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         compression: str = "zstd",
         validate_json: bool = True,
@@ -69,11 +70,12 @@ class McapWriter:
     ) -> None:
         if compression not in COMPRESSIONS:
             raise UnlocError(f"unknown MCAP compression {compression!r} (use {', '.join(COMPRESSIONS)})")
-        if flush_interval_s <= 0:
-            raise UnlocError(f"flush_interval_s must be > 0, got {flush_interval_s}")
+        if flush_interval_s is not None and flush_interval_s <= 0:
+            raise UnlocError(f"flush_interval_s must be > 0 or None (size-only chunks), got {flush_interval_s}")
         self.path = Path(path)
         self.partial = partial_path(self.path)
-        self.flush_interval_s = float(flush_interval_s)
+        # None: chunks close on size alone, so the output depends on the input only (deterministic).
+        self.flush_interval_s = math.inf if flush_interval_s is None else float(flush_interval_s)
         self.chunk_size = int(chunk_size)
         self.validate_json = validate_json
         check_writable_dir(self.path)
@@ -104,7 +106,8 @@ class McapWriter:
         self._flusher = threading.Thread(
             target=self._flush_loop, name=f"mcap-flush:{self.path.name}", daemon=True
         )
-        self._flusher.start()
+        if flush_interval_s is not None:
+            self._flusher.start()
 
     # -- writing ---------------------------------------------------------------------------------
 

@@ -230,6 +230,8 @@ def score_with_model(
         ckpt = load_checkpoint(model_path)
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
+    requested = list(resolve_sensors(list(sensors))) if sensors else None
+    plan = plan_sensors(path, samples, ckpt.sensors, requested, ablation, model_path)
     # The decoders start (spawn, import torch) while the main process builds the network.
     pool = start_decoders(workers, _PrepareFactory(ckpt.config.to_dict())) if workers > 0 else None
     try:
@@ -244,8 +246,7 @@ def score_with_model(
             samples,
             localizer,
             pool,
-            sensors,
-            ablation,
+            plan,
             batch_size,
             workers,
             progress,
@@ -263,8 +264,7 @@ def _score(
     samples: list[SampleGroup],
     localizer: Any,
     pool: Any,
-    sensors: Sequence[str] | None,
-    ablation: bool,
+    plan: tuple[list[Combination], list[str], tuple[str, ...]],
     batch_size: int,
     workers: int,
     progress: bool,
@@ -275,8 +275,7 @@ def _score(
 
     from unloc_stream.mcap_writer import McapWriter
 
-    requested = list(resolve_sensors(list(sensors))) if sensors else None
-    combos, skipped, needed = plan_sensors(path, samples, localizer.sensors, requested, ablation, model_path)
+    combos, skipped, needed = plan
     if threads:
         torch.set_num_threads(threads)
     elif localizer.device.type == "cpu":

@@ -444,13 +444,12 @@ class Worker:
             paced: str | None = None
             arrival = now
             with self._lock:
-                for s, (sample, at, wall) in arrived.items():
-                    fresh = self._receive(s, sample, at, wall)
-                    if fresh and s == self._pacing_sensor(now):
-                        paced, arrival = s, at
+                fresh = {s for s, (sample, at, wall) in arrived.items() if self._receive(s, sample, at, wall)}
+                # The pace is decided after the whole batch is accounted for (who is alive now).
+                pace = self._pacing_sensor(now)
+                if pace in fresh:
+                    paced, arrival = pace, arrived[pace][1]
                 self._update_state(now)
-                if paced is not None and paced != self._pacing_sensor(now):
-                    paced = None
                 frames = self._gather(paced, now) if paced is not None else {}
             if paced is not None and frames:
                 try:

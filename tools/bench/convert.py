@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=10.0, help="length of the generated drive")
     parser.add_argument(
         "--jobs",
-        default=str(os.cpu_count() or 1),
+        default=str(max(1, (os.cpu_count() or 2) - 1)),
         help="converter decoder processes; a comma list (0,2) converts once per value",
     )
     parser.add_argument("--compression", default="lz4", choices=("zstd", "lz4", "none"))

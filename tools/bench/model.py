@@ -65,11 +65,11 @@ def bench_forward(name: str, repeat: int, points: int) -> dict:
     return out
 
 
-def bench_train_step(name: str, batch: int, repeat: int, points: int) -> float:
-    """One optimiser step with all six sensors at the given batch size, in ms (2 threads)."""
+def bench_train_step(name: str, batch: int, repeat: int, points: int, threads: int) -> float:
+    """One optimiser step with all six sensors at the given batch size, in ms."""
     cfg = preset(name)
     torch.manual_seed(0)
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads)
     model = UnLoc(cfg).train()
     loss_fn = PoseLoss()
     opt = torch.optim.Adam([*model.parameters(), *loss_fn.parameters()], lr=1e-4, weight_decay=5e-4)
@@ -88,7 +88,9 @@ def bench_train_step(name: str, batch: int, repeat: int, points: int) -> float:
         loss.backward()
         opt.step()
 
-    return _time(step, repeat)
+    ms = _time(step, repeat)
+    torch.set_num_threads(2)
+    return ms
 
 
 def bench_sparse(points: int, repeat: int) -> dict:
@@ -124,6 +126,7 @@ def main() -> int:
     """Run the benchmarks and print (and optionally save) the figures."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", default="small,paper")
+    ap.add_argument("--no-sparse", action="store_true", help="skip the paper preset's sparse-stack timing")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--points", type=int, default=20000, help="points in the dummy LiDAR scan")
     ap.add_argument("--train-batch", type=int, default=6)
@@ -136,10 +139,14 @@ def main() -> int:
         if name == "small":
             print(f"[{name}] training step, batch {args.train_batch}, six sensors ...", file=sys.stderr,
                   flush=True)
-            entry["train_step_ms"] = bench_train_step(name, args.train_batch, args.repeat, args.points)
+            entry["train_step_ms"] = {
+                f"{th}_threads": bench_train_step(name, args.train_batch, args.repeat, args.points, th)
+                for th in (2, 1)
+            }
         report["presets"][name] = entry
-    print("[paper] sparse stack at 1 thread ...", file=sys.stderr, flush=True)
-    report["sparse"] = bench_sparse(args.points, 1)
+    if not args.no_sparse:
+        print("[paper] sparse stack at 1 thread ...", file=sys.stderr, flush=True)
+        report["sparse"] = bench_sparse(args.points, 1)
     print(f"torch {report['torch']}, dummy LiDAR scan of {args.points} points, batch 1, median of runs")
     for name, e in report["presets"].items():
         print(f"\npreset {name}: {e['params']['total']:,d} parameters "
@@ -150,12 +157,13 @@ def main() -> int:
         for th, per in e["forward_ms"].items():
             times = ", ".join(f"{k} {v:.1f}" for k, v in per.items())
             print(f"  forward ms ({th.replace('_', ' ')}): {times}")
-        if "train_step_ms" in e:
-            print(f"  training step ms (batch {args.train_batch}, six sensors, 2 threads): "
-                  f"{e['train_step_ms']:.0f}")
-    sp = report["sparse"]
-    print(f"\nsparse stack CB+4xCBD (paper preset, {sp['voxels']} voxels, 1 thread): "
-          f"{sp['torch_rulebook_ms_1_thread']:.0f} ms; {sp['spconv']}")
+        for th, ms in e.get("train_step_ms", {}).items():
+            print(f"  training step ms (batch {args.train_batch}, six sensors, {th.replace('_', ' ')}): "
+                  f"{ms:.0f}")
+    if "sparse" in report:
+        sp = report["sparse"]
+        print(f"\nsparse stack CB+4xCBD (paper preset, {sp['voxels']} voxels, 1 thread): "
+              f"{sp['torch_rulebook_ms_1_thread']:.0f} ms; {sp['spconv']}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2))

@@ -11,12 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from unloc_core import geometry
 from unloc_stream import topics
 from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, require_sensor
 from unloc_stream.datasets.pcd import seconds_to_ns
 from unloc_stream.errors import UnlocError
-from unloc_stream.groundtruth import Trajectory
 
 DECODER = "unloc_stream.datasets.pcd:decode_pcd"
 
@@ -33,6 +31,8 @@ def find_sessions(root: Path) -> list[Path]:
 
 def read_gt_poses(path: Path) -> tuple[list[int], list[int], np.ndarray, list[int]]:
     """frame ids, times ns, (N, 4, 4) T_world_lidar and line numbers of `gt_poses.txt`."""
+    from unloc_core import geometry
+
     if not path.is_file():
         raise UnlocError(f"{path}: not found (an Apollo session has poses/gt_poses.txt)")
     ids, times, mats, lines = [], [], [], []
@@ -71,6 +71,8 @@ class ApolloDataset(Dataset):
 
     def list(self) -> Listing:
         """Every pose row's scan, in time order, with the pose table as the ground truth."""
+        from unloc_stream.groundtruth import Trajectory
+
         require_sensor(self.options, "lidar", self.name)
         if not self.root.is_dir():
             raise UnlocError(f"{self.root}: not a folder (expected {self.layout})")

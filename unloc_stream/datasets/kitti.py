@@ -9,14 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from unloc_core import geometry
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
 from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, require_sensor
 from unloc_stream.datasets.decoding import DecodeResult, read_bytes
 from unloc_stream.datasets.pcd import read_kitti_poses, seconds_to_ns
 from unloc_stream.errors import UnlocError
-from unloc_stream.groundtruth import Trajectory
 from unloc_stream.velodyne import XYZI_DTYPE
 
 
@@ -103,6 +101,9 @@ class KittiDataset(Dataset):
 
     def list(self) -> Listing:
         """Every times.txt line's scan, with the poses in the LiDAR frame when a pose file is there."""
+        from unloc_core import geometry
+        from unloc_stream.groundtruth import Trajectory
+
         require_sensor(self.options, "lidar", self.name)
         root, extra = self.root, self.options.extra
         if not root.is_dir() or not (root / "velodyne").is_dir():

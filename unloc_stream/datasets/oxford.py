@@ -12,10 +12,10 @@ import json
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from unloc_core import geometry
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import navtech, topics, velodyne
 from unloc_stream.datasets.base import (
@@ -28,7 +28,9 @@ from unloc_stream.datasets.base import (
 )
 from unloc_stream.datasets.decoding import DecodeResult, read_bytes
 from unloc_stream.errors import UnlocError
-from unloc_stream.groundtruth import Trajectory, integrate_relative
+
+if TYPE_CHECKING:
+    from unloc_stream.groundtruth import Trajectory
 
 INS_HEADER = (
     "timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
@@ -113,6 +115,8 @@ def read_extrinsics_dir(directory: Path) -> dict[str, tuple[float, ...]]:
 
 def sensor_pose_in_vehicle(name: str, xyzrpy: tuple[float, ...]) -> np.ndarray:
     """G_vehicle_sensor; the mono files are camera-from-vehicle, so they are inverted."""
+    from unloc_core import geometry
+
     g = geometry.se3_from_xyzrpy(np.asarray(xyzrpy, dtype=np.float64))
     return geometry.invert_se3(g) if name.startswith("mono_") else g
 
@@ -120,7 +124,7 @@ def sensor_pose_in_vehicle(name: str, xyzrpy: tuple[float, ...]) -> np.ndarray:
 def read_timestamps(path: Path, skip_bad: bool, skipped: list[str]) -> list[int]:
     """Frame times (µs) of a `.timestamps` file; strictly increasing, `<µs> <chunk>` per line."""
     out: list[int] = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(_read_text(path).splitlines(), start=1):
         if not line.strip():
             continue
         fields = line.split()
@@ -144,20 +148,30 @@ def read_timestamps(path: Path, skip_bad: bool, skipped: list[str]) -> list[int]
     return out
 
 
+def _read_text(path: Path) -> str:
+    """A text file's contents; UnlocError naming the byte where it stops being text."""
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise UnlocError(f"{path}: line {line}, byte {exc.start}: not text") from None
+
+
 def _csv_rows(path: Path, header: str, ncols: int) -> list[tuple[int, list[str]]]:
     """(line number, fields) of a CSV whose first line must equal `header`."""
-    with path.open() as f:
-        first = f.readline().strip()
-        if first != header:
-            raise UnlocError(f"{path}: line 1: header {first!r} is not the expected {header!r}")
-        rows = []
-        for lineno, line in enumerate(f, start=2):
-            if not line.strip():
-                continue
-            fields = line.strip().split(",")
-            if len(fields) != ncols:
-                raise UnlocError(f"{path}: line {lineno}: {len(fields)} columns, expected {ncols}")
-            rows.append((lineno, fields))
+    lines = _read_text(path).splitlines()
+    first = lines[0].strip() if lines else ""
+    if first != header:
+        raise UnlocError(f"{path}: line 1: header {first!r} is not the expected {header!r}")
+    rows = []
+    for lineno, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        fields = line.strip().split(",")
+        if len(fields) != ncols:
+            raise UnlocError(f"{path}: line {lineno}: {len(fields)} columns, expected {ncols}")
+        rows.append((lineno, fields))
     return rows
 
 
@@ -308,6 +322,10 @@ class OxfordDataset(Dataset):
 
     def list(self) -> Listing:
         """Find every sensor's frames, read the pose tables and calibration."""
+        # Imported here, not at the top, so that decoder processes do not load scipy.
+        from unloc_core import geometry
+        from unloc_stream.groundtruth import Trajectory, integrate_relative
+
         root = self.root
         opts = self.options
         extra = opts.extra
@@ -488,6 +506,8 @@ class OxfordDataset(Dataset):
     # --- calibration -----------------------------------------------------------------------------
 
     def _transforms(self, ext: dict[str, tuple[float, ...]], sensors: set[str]) -> list[StaticTransform]:
+        from unloc_core import geometry
+
         out = []
         for name, values in sorted(ext.items()):
             for child in EXTRINSIC_FRAMES.get(name, (name,)):
@@ -538,6 +558,8 @@ class OxfordDataset(Dataset):
     # --- pose channels ---------------------------------------------------------------------------
 
     def _ins_messages(self, listing: Listing, ins: InsTable, traj: Trajectory, inside) -> None:
+        from unloc_core import geometry
+
         keep = np.array([inside(int(t) * 1000) for t in ins.t_us], dtype=bool)
         if not keep.any():
             return

@@ -14,13 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from unloc_core import geometry
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
 from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, require_sensor
 from unloc_stream.datasets.decoding import DecodeResult, read_bytes
 from unloc_stream.errors import UnlocError
-from unloc_stream.groundtruth import Trajectory
 
 PCD_TYPES = {
     ("F", 4): "<f4",
@@ -181,6 +179,8 @@ def _data_lines(path: Path) -> list[tuple[int, str]]:
 
 def read_tum(path: Path) -> tuple[list[int], np.ndarray, list[int]]:
     """TUM rows `t x y z qx qy qz qw` (t in seconds) → times ns, (N, 4, 4) poses, line numbers."""
+    from unloc_core import geometry
+
     times, mats, lines = [], [], []
     for lineno, line in _data_lines(path):
         fields = line.split()
@@ -208,6 +208,8 @@ def read_kitti_poses(path: Path) -> tuple[np.ndarray, list[int]]:
 
 def read_csv_poses(path: Path, columns: list[str], unit: str) -> tuple[list[int], np.ndarray, list[int]]:
     """A CSV with a header; `columns` names the t, x, y, z, qx, qy, qz, qw columns in that order."""
+    from unloc_core import geometry
+
     rows = _data_lines(path)
     if not rows:
         raise UnlocError(f"{path}: empty pose file")
@@ -299,6 +301,8 @@ class PcdFolderDataset(Dataset):
 
     def list(self) -> Listing:
         """Pair the scans with the pose table."""
+        from unloc_stream.groundtruth import Trajectory
+
         require_sensor(self.options, "lidar", self.name)
         root, extra = self.root, self.options.extra
         if not root.is_dir():

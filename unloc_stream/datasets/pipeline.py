@@ -28,7 +28,7 @@ from unloc_stream.progress import Progress
 
 SAMPLE_SCHEMA = "unloc.Sample"
 # Chunks close on size only (a time-based flush would make the bytes depend on the machine's speed).
-NO_TIME_FLUSH_S = 1e12
+NO_TIME_FLUSH_S = None  # size-only chunks: byte-identical output for the same input
 
 
 @dataclass
@@ -160,9 +160,13 @@ def convert_listing(
         sequence[topic] = sequence.get(topic, 0) + 1
         return sequence[topic]
 
-    writer = McapWriter(
-        output, flush_interval_s=NO_TIME_FLUSH_S, chunk_size=chunk_size, compression=compression
-    )
+    try:
+        writer = McapWriter(
+            output, flush_interval_s=NO_TIME_FLUSH_S, chunk_size=chunk_size, compression=compression
+        )
+    except BaseException:
+        _close(results)
+        raise
     bar = Progress("convert", total=len(frames), unit="frames", stream=stream or sys.stderr, enabled=progress)
     try:
         for name, meta in sorted(listing.metadata.items()):
