@@ -57,6 +57,14 @@ def test_pipeline_replays_localizes_records_and_sums_up(tmp_path: Path) -> None:
     # The LiDAR (20 Hz) paces; the camera takes over only while the LiDAR looks stalled (a loaded machine).
     assert sum(e["timestamp_ns"] in lidar_times for e in ests) >= 0.8 * len(ests)
     assert "/unloc/worker/worker/status" in msgs and GT_TOPIC in msgs
+    # `unloc score` compares the recorded estimates with the recorded ground truth.
+    argv = ["score", str(out), "--report", str(tmp_path / "report"), "--no-plots", "-q"]
+    scored = subprocess.run(unloc(*argv), capture_output=True, text=True, timeout=120)
+    assert scored.returncode == 0, scored.stderr[-2000:]
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert report["combinations"]["worker"]["count"] == summary["poses"]
+    # The truth is x = 100 + 5 m/s * t; a random-weight model lands near its normaliser offset (100, 200, 0).
+    assert 0 < report["combinations"]["worker"]["translation_m"]["mean"] < 50
 
 
 def test_router_mode_replay_router_worker_recorder(tmp_path: Path) -> None:

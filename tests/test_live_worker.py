@@ -11,7 +11,7 @@ import signal
 import struct
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -150,20 +150,28 @@ def test_setting_sensors_changes_the_estimates_that_follow(live: Live) -> None:
 
 
 def test_garbage_payload_is_counted_not_fatal(live: Live) -> None:
-    before = live.status()["sensors"]["velodyne_right"]["bad_payloads"]
     key = f"{PREFIX}/velodyne_right"
 
-    def bad_counted() -> bool:
-        # The worker keeps only a sensor's newest sample, so a real frame may hide one: send both kinds again.
-        times = WireTimes(10**18, 10**18, 999_999, "/velodyne_right").pack()
-        live.session.put(key, b"\xff\x00garbage" * 10, encoding="application/protobuf;foxglove.PointCloud",
-                         attachment=times)
-        live.session.put(key, b"no attachment at all")
-        err = live.procs.stderr("worker")
-        return ("bad payload on /velodyne_right" in err and "attachment: sample has no attachment" in err
-                and live.status()["sensors"]["velodyne_right"]["bad_payloads"] >= before + 2)
+    def bad_count() -> int:
+        return live.status()["sensors"]["velodyne_right"]["bad_payloads"]
 
-    wait_for(bad_counted, 10.0, "bad payloads counted", poll_s=0.2)
+    def counted_after(put: Callable[[], None], before: int) -> Callable[[], bool]:
+        def check() -> bool:
+            # The worker keeps only a sensor's newest sample, so a real frame may hide one: send it again.
+            put()
+            return bad_count() > before
+        return check
+
+    before = bad_count()
+    wait_for(counted_after(lambda: live.session.put(key, b"no attachment at all"), before), 10.0,
+             "a payload without attachment counted", poll_s=0.2)
+    assert "bad payload on /velodyne_right" in live.procs.stderr("worker")
+    assert "attachment: sample has no attachment" in live.procs.stderr("worker")
+    times = WireTimes(10**18, 10**18, 1, "/velodyne_right", 1).pack()
+    middle = bad_count()
+    wait_for(counted_after(lambda: live.session.put(
+        key, b"\xff\x00garbage" * 10, encoding="application/protobuf;foxglove.PointCloud", attachment=times),
+        middle), 10.0, "an undecodable payload counted", poll_s=0.2)
     assert live.procs.procs["worker"].poll() is None
     t = time.monotonic()
     live.estimates_after(t, 3, 5.0, "estimates after the garbage")

@@ -91,7 +91,7 @@ def test_slot_attention_is_invariant_to_input_order() -> None:
 def test_loss_is_minimal_at_the_truth() -> None:
     torch.manual_seed(2)
     loss = PoseLoss()
-    assert float(loss.s_t) == 0.0 and float(loss.s_r) == -3.0
+    assert float(loss.s_t.detach()) == 0.0 and float(loss.s_r.detach()) == -3.0
     t = torch.randn(6, 3)
     q = torch.randn(6, 3) * 0.2
     with torch.no_grad():
@@ -115,7 +115,7 @@ def test_loss_is_minimal_at_the_truth() -> None:
         v = torch.exp(-s_t) * err.abs().mean() + s_t
         v.backward()
         opt.step()
-    assert float(s_t) == pytest.approx(np.log(0.5), abs=1e-3)
+    assert float(s_t.detach()) == pytest.approx(np.log(0.5), abs=1e-3)
 
 
 def test_torch_log_quaternion_round_trip_and_hemisphere() -> None:

@@ -119,10 +119,10 @@ PAPER = ModelConfig(name="paper")
 SMALL = ModelConfig(
     name="small",
     grid_size=(48, 36, 16),
-    max_points=2048,
+    max_points=1024,
     point_mlp=(32, 64, 64, 16),
     cb_channels=16,
-    cbd_channels=(16, 32, 48, 64),
+    cbd_channels=(16, 24, 32, 64),
     image_size=96,
     radar_size=96,
     radar_resolution_m=1.0,
@@ -142,7 +142,7 @@ SMALL = ModelConfig(
 PRESETS: dict[str, ModelConfig] = {"paper": PAPER, "small": SMALL}
 
 
-def preset(name: str, **overrides: Any) -> ModelConfig:
+def preset(name: str, /, **overrides: Any) -> ModelConfig:
     """The named preset ('paper' or 'small'), optionally with fields overridden (a custom config)."""
     if name not in PRESETS:
         raise ValueError(f"unknown model preset {name!r} (known: {', '.join(PRESETS)})")

@@ -175,11 +175,11 @@ def _gather_matmul(src: torch.Tensor, index: torch.Tensor, w: torch.Tensor) -> t
     n = len(index)
     step = _chunk_rows(n, K * c_in)
     if step >= n:
-        return padded[index].reshape(n, K * c_in) @ wm
+        return padded.index_select(0, index.reshape(-1)).reshape(n, K * c_in) @ wm
     out = src.new_empty((n, c_out))
     for i in range(0, n, step):
         idx = index[i:i + step]
-        out[i:i + step] = padded[idx].reshape(len(idx), K * c_in) @ wm
+        out[i:i + step] = padded.index_select(0, idx.reshape(-1)).reshape(len(idx), K * c_in) @ wm
     return out
 
 
@@ -207,7 +207,8 @@ class _RulebookConv(torch.autograd.Function):
             acc = feats.new_zeros((K * c_in, c_out))
             for i in range(0, n, step):
                 idx = fwd[i:i + step]
-                acc += padded[idx].reshape(len(idx), K * c_in).T @ grad_out[i:i + step]
+                cols = padded.index_select(0, idx.reshape(-1)).reshape(len(idx), K * c_in)
+                acc += cols.T @ grad_out[i:i + step]
             grad_w = acc.reshape(K, c_in, c_out)
         return grad_x, grad_w, None, None
 

@@ -116,6 +116,8 @@ class SensorState:
     skipped: int = 0
     skipped_total: int = 0
     first_count: int | None = None
+    used_counted_ns: int | None = None
+    stale_counted_ns: int | None = None
     last_frame_ns: int | None = None
     last_arrival: float | None = None
     last_count: int | None = None
@@ -345,7 +347,9 @@ class Worker:
             if st.frame is None or not st.alive(now, self.opts.max_age_s):
                 continue
             if s != pace and now - st.frame_arrival > st.max_age_s(self.opts.max_age_s):
-                st.dropped_stale += 1
+                if st.stale_counted_ns != st.frame_ns:  # each frame counts once
+                    st.dropped_stale += 1
+                    st.stale_counted_ns = st.frame_ns
                 continue
             frames[s] = st.frame
         return frames
@@ -387,7 +391,10 @@ class Worker:
             self.estimates += 1
             self.latencies.append(latency_ms)
             for s in order:
-                self.states[s].frames_used += 1
+                st = self.states[s]
+                if st.used_counted_ns != st.frame_ns:  # a frame used by several estimates counts once
+                    st.frames_used += 1
+                    st.used_counted_ns = st.frame_ns
 
     def _publish_status(self, publishers: dict[str, Any]) -> None:
         status = self.status()
