@@ -115,6 +115,13 @@ def test_predict_batch_equals_single_predictions(checkpoint: Path) -> None:
 def test_checkpoint_round_trip_and_mismatch(checkpoint: Path, tmp_path: Path) -> None:
     ck = load_checkpoint(checkpoint)
     assert ck.config == CFG and ck.sensors == PAPER_SENSORS and ck.meta == {"note": "untrained"}
+    assert Localizer.from_checkpoint(checkpoint, device="cpu").model_id == ck.model_id
+    other = UnLoc(CFG)
+    with torch.no_grad():
+        other.load_state_dict(ck.state_dict)
+        other.modality_encoding[0, 0] += 1.0
+    assert save_checkpoint(tmp_path / "other.pt", other, ck.normalizer, ["L1"]) != ck.model_id
+    assert load_checkpoint(tmp_path / "other.pt").sensors == ("velodyne_left",)
     assert ck.normalizer.scale == 250.0
     model = ck.build_model()
     key = "regression.trans_head.1.weight"

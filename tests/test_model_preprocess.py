@@ -101,3 +101,13 @@ def test_bayer_demosaic_keeps_colour_and_bad_images_fail() -> None:
         pre.prepare("mono_right", ImageFrame(m.astype(np.float32), 1, "bayer_rggb8"))
     with pytest.raises(ValueError, match=r"radar: 3 azimuths for 400 fft rows"):
         pre.prepare("radar", RadarFrame(np.zeros((400, 50), np.float32), np.zeros(3), 1))
+
+
+def test_radar_nan_power_does_not_propagate() -> None:
+    az = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    fft = np.full((400, 1000), 0.5, np.float32)
+    fft[10:20, 100:200] = np.nan
+    fft[200, 300] = np.inf
+    x = Preprocessor(CFG).prepare("radar", RadarFrame(fft, az, 1, 0.0432)).tensors["image"]
+    assert torch.isfinite(x).all()
+    assert float(x.abs().max()) <= (1.0 - 0.5) / 0.25 + 1e-6

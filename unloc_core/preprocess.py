@@ -115,7 +115,10 @@ def radar_to_cartesian(frame: RadarFrame, cart_resolution_m: float, width: int) 
     if step <= 0:
         raise ValueError("azimuths are not increasing")
     u, v = _radar_warp(float(az[0]), step, fft.shape[1], float(frame.resolution_m), cart_resolution_m, width)
-    padded = np.concatenate([fft[-1:], fft, fft[:1]], axis=0).astype(np.float32, copy=False)
+    # Only the range bins the image reaches are copied (a 96 px image at 1 m needs 40 % of them).
+    used = min(fft.shape[1], int(np.ceil(float(u.max()))) + 2)
+    padded = np.concatenate([fft[-1:, :used], fft[:, :used], fft[:1, :used]], axis=0)
+    padded = padded.astype(np.float32, copy=False)
     return cv2.remap(padded, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
 
 
@@ -198,12 +201,12 @@ class Preprocessor:
             raise ValueError(f"{sensor}: {n_az} azimuths for {fft.shape[0]} fft rows")
         if not np.isfinite(az).all():
             raise ValueError(f"{sensor}: azimuths contain NaN/inf")
-        fft = np.nan_to_num(fft.astype(np.float32, copy=False), nan=0.0, posinf=1.0, neginf=0.0)
-        frame = RadarFrame(fft, az, frame.timestamp_ns, frame.resolution_m)
         try:
             cart = radar_to_cartesian(frame, self.cfg.radar_resolution_m, self.cfg.radar_size)
         except ValueError as exc:
             raise ValueError(f"{sensor}: {exc}") from None
+        # NaN/inf power is cleaned on the small output image, not on the whole scan.
+        cart = np.nan_to_num(cart, nan=0.0, posinf=1.0, neginf=0.0)
         # Centre the [0, 1] power around zero, as the camera inputs are.
         return torch.from_numpy(((cart - 0.5) / 0.25)[None].astype(np.float32))
 

@@ -1,5 +1,6 @@
 """Sparse 3D convolution in pure PyTorch: a rulebook from sorted voxel keys and `searchsorted`,
-then gather–matmul–scatter per kernel offset; submanifold and strided, behind a backend interface.
+then gather–matmul, with the scatter done as a gather through the transposed rulebook (so the
+backward pass needs no scatter-add either); submanifold and strided, behind a backend interface.
 """
 
 from __future__ import annotations

@@ -11,15 +11,15 @@ from unloc_stream.errors import UnlocError
 # name -> (module, one-line help). Each module defines `add_arguments(parser)` and `run(args) -> int`.
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("unloc_stream.cmd_info", "describe an MCAP file: channels, rates, times, metadata, damage"),
-    "convert": ("unloc_stream.cmd_convert", "convert a raw dataset folder (oxford, apollo, kitti, pcd) to MCAP"),
-    "model": ("unloc_stream.cmd_model", "print the network's stage shapes and parameter counts for a preset"),
+    "convert": ("unloc_stream.cmd_convert", "convert a dataset folder (oxford, apollo, kitti, pcd) to MCAP"),
+    "model": ("unloc_stream.cmd_model", "print the network's stage shapes and parameter counts"),
     "train": ("unloc_stream.cmd_train", "train UnLoc on the common-ground-truth samples of MCAP files"),
     "score": ("unloc_stream.cmd_score", "run a model over MCAP files in batch; write poses and a report"),
-    "replay": ("unloc_stream.cmd_replay", "publish an MCAP file's channels over Zenoh at their recorded pace"),
-    "localize": ("unloc_stream.cmd_localize", "live worker: localize from the sensors on Zenoh, on demand"),
+    "replay": ("unloc_stream.cmd_replay", "publish an MCAP file's channels over Zenoh at their pace"),
+    "localize": ("unloc_stream.cmd_localize", "live worker: localize from the sensors on Zenoh"),
     "record": ("unloc_stream.cmd_record", "record Zenoh traffic to MCAP, bytes and times unchanged"),
-    "pipeline": ("unloc_stream.cmd_pipeline", "replay + worker + recorder as three processes, then a summary"),
-    "sensors": ("unloc_stream.cmd_sensors", "get or set the sensors a running worker uses, or read its status"),
+    "pipeline": ("unloc_stream.cmd_pipeline", "replay, worker and recorder as three processes; a summary"),
+    "sensors": ("unloc_stream.cmd_sensors", "get or set a running worker's sensors, or read its status"),
     "view": ("unloc_stream.cmd_view", "serve the live system to the Foxglove app over WebSocket"),
 }
 

@@ -71,7 +71,7 @@ class McapWriter:
         if compression not in COMPRESSIONS:
             raise UnlocError(f"unknown MCAP compression {compression!r} (use {', '.join(COMPRESSIONS)})")
         if flush_interval_s is not None and flush_interval_s <= 0:
-            raise UnlocError(f"flush_interval_s must be > 0 or None (size-only chunks), got {flush_interval_s}")
+            raise UnlocError(f"flush_interval_s must be > 0 or None (size-only), got {flush_interval_s}")
         self.path = Path(path)
         self.partial = partial_path(self.path)
         # None: chunks close on size alone, so the output depends on the input only (deterministic).

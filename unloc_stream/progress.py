@@ -91,7 +91,7 @@ class Progress:
 
 def format_seconds(seconds: float) -> str:
     """12.3 -> '12s', 754 -> '12m34s', 7300 -> '2h01m'."""
-    s = int(round(seconds))
+    s = round(seconds)
     if s < 60:
         return f"{s}s"
     if s < 3600:
