@@ -12,7 +12,13 @@ from pathlib import Path
 import numpy as np
 
 from unloc_stream import topics
-from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, require_sensor
+from unloc_stream.datasets.base import (
+    Dataset,
+    Listing,
+    StaticTransform,
+    lidar_frames_in_window,
+    require_sensor,
+)
 from unloc_stream.datasets.pcd import seconds_to_ns
 from unloc_stream.errors import UnlocError
 
@@ -88,21 +94,9 @@ class ApolloDataset(Dataset):
         if len(ids) < 2:
             raise UnlocError(f"{pose_path}: needs at least 2 poses, has {len(ids)}")
         skipped: list[str] = []
-        lo = times[0] + round(self.options.start_s * 1e9)
-        hi = None if self.options.duration_s is None else lo + round(self.options.duration_s * 1e9)
-        frames = []
-        for fid, t, lineno in zip(ids, times, lines, strict=True):
-            scan = session / "pcds" / f"{fid}.pcd"
-            if not scan.is_file():
-                msg = f"{pose_path}: line {lineno}: names a missing file {scan}"
-                if not self.options.skip_bad:
-                    raise UnlocError(msg)
-                skipped.append(msg)
-                continue
-            if lo <= t and (hi is None or t < hi):
-                frames.append(
-                    SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(scan), DECODER, "lidar")
-                )
+        scans = [session / "pcds" / f"{fid}.pcd" for fid in ids]
+        rows = list(zip(times, scans, lines, strict=True))
+        frames = lidar_frames_in_window(self.options, rows, pose_path, DECODER, skipped)
         if not frames:
             raise UnlocError(f"{session}: no scans inside --start/--duration")
         listing = Listing(

@@ -112,3 +112,31 @@ def require_sensor(options: ConvertOptions, sensor: str, dataset: str) -> None:
     unknown = [s for s in options.sensors if s != sensor]
     if unknown:
         raise UnlocError(f"--sensors: {dataset} has only the sensor {sensor!r}, not {', '.join(unknown)}")
+
+
+def lidar_frames_in_window(
+    options: ConvertOptions,
+    rows: list[tuple[int, Path, int]],
+    table: Path,
+    decoder: str,
+    skipped: list[str],
+) -> list[SourceFrame]:
+    """The `lidar` frames of (time_ns, scan path, table line) rows inside --start/--duration.
+
+    A row naming a missing scan is an error naming the table and line, or, with --skip-bad, a skipped entry.
+    """
+    from unloc_stream import topics
+
+    lo = rows[0][0] + round(options.start_s * 1e9)
+    hi = None if options.duration_s is None else lo + round(options.duration_s * 1e9)
+    frames = []
+    for t, scan, lineno in rows:
+        if not scan.is_file():
+            msg = f"{table}: line {lineno}: names a missing file {scan}"
+            if not options.skip_bad:
+                raise UnlocError(msg)
+            skipped.append(msg)
+            continue
+        if lo <= t and (hi is None or t < hi):
+            frames.append(SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(scan), decoder, "lidar"))
+    return frames

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from functools import cache
 from typing import Any
 
+import numpy as np
 from google.protobuf.message import Message as ProtobufMessage
 
 from unloc_stream.errors import UnlocError
@@ -31,6 +32,20 @@ class DecodeResult:
     def add(self, topic: str, schema: str, message: ProtobufMessage, log_time_ns: int) -> None:
         """Append a Foxglove protobuf message, serialized here (in the worker)."""
         self.messages.append((topic, schema, message.SerializeToString(), int(log_time_ns)))
+
+
+def point_cloud_result(frame: Any, points: np.ndarray, bytes_in: int) -> DecodeResult:
+    """The one PointCloud message of a LiDAR source frame (points: a structured array)."""
+    from unloc_stream import foxglove_msgs as fm
+
+    out = DecodeResult(bytes_in)
+    out.add(
+        frame.topic,
+        fm.POINT_CLOUD,
+        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
+        frame.timestamp_ns,
+    )
+    return out
 
 
 @dataclass(frozen=True)

@@ -9,10 +9,16 @@ from pathlib import Path
 
 import numpy as np
 
-from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
-from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, require_sensor
-from unloc_stream.datasets.decoding import DecodeResult, read_bytes
+from unloc_stream.datasets.base import (
+    Dataset,
+    Listing,
+    SourceFrame,
+    StaticTransform,
+    lidar_frames_in_window,
+    require_sensor,
+)
+from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
 from unloc_stream.datasets.pcd import read_kitti_poses, seconds_to_ns
 from unloc_stream.errors import UnlocError
 from unloc_stream.velodyne import XYZI_DTYPE
@@ -69,14 +75,7 @@ def decode_kitti_bin(frame: SourceFrame) -> DecodeResult:
     if len(data) % 16:
         raise UnlocError(f"{frame.path}: byte {len(data)}: size is not a multiple of 16 (N × 4 float32)")
     points = np.frombuffer(data, dtype=XYZI_DTYPE)
-    out = DecodeResult(len(data))
-    out.add(
-        frame.topic,
-        fm.POINT_CLOUD,
-        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
-        frame.timestamp_ns,
-    )
-    return out
+    return point_cloud_result(frame, points, len(data))
 
 
 class KittiDataset(Dataset):
@@ -131,28 +130,13 @@ class KittiDataset(Dataset):
             lidar = geometry.invert_se3(tr)[None] @ cam @ tr[None]
             trajectory = Trajectory.from_matrices(np.array(times, dtype=np.int64), lidar, "poses")
         skipped: list[str] = []
-        lo = times[0] + round(self.options.start_s * 1e9)
-        hi = None if self.options.duration_s is None else lo + round(self.options.duration_s * 1e9)
-        frames = []
-        for k, (t, lineno) in enumerate(zip(times, lines, strict=True)):
-            scan = root / "velodyne" / f"{k:06d}.bin"
-            if not scan.is_file():
-                msg = f"{root / 'times.txt'}: line {lineno}: names a missing file {scan}"
-                if not self.options.skip_bad:
-                    raise UnlocError(msg)
-                skipped.append(msg)
-                continue
-            if lo <= t and (hi is None or t < hi):
-                frames.append(
-                    SourceFrame(
-                        "lidar",
-                        topics.sensor_topic("lidar"),
-                        t,
-                        str(scan),
-                        f"{__name__}:decode_kitti_bin",
-                        "lidar",
-                    )
-                )
+        rows = [
+            (t, root / "velodyne" / f"{k:06d}.bin", ln)
+            for k, (t, ln) in enumerate(zip(times, lines, strict=True))
+        ]
+        frames = lidar_frames_in_window(
+            self.options, rows, root / "times.txt", f"{__name__}:decode_kitti_bin", skipped
+        )
         if not frames:
             raise UnlocError(f"{root}: no scans inside --start/--duration")
         listing = Listing(frames=frames, skipped=skipped, trajectory=trajectory)

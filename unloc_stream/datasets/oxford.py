@@ -26,7 +26,7 @@ from unloc_stream.datasets.base import (
     SourceFrame,
     StaticTransform,
 )
-from unloc_stream.datasets.decoding import DecodeResult, read_bytes
+from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
 from unloc_stream.errors import UnlocError
 
 if TYPE_CHECKING:
@@ -650,28 +650,14 @@ def decode_velodyne_png(frame: SourceFrame) -> DecodeResult:
     data = read_bytes(frame.path)
     scan = velodyne.parse_png(data, frame.path)
     points = velodyne.raw_to_points(scan, frame.timestamp_ns // 1000)
-    out = DecodeResult(len(data))
-    out.add(
-        frame.topic,
-        fm.POINT_CLOUD,
-        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
-        frame.timestamp_ns,
-    )
-    return out
+    return point_cloud_result(frame, points, len(data))
 
 
 def decode_velodyne_bin(frame: SourceFrame) -> DecodeResult:
     """Planar `.bin` → PointCloud x y z intensity."""
     data = read_bytes(frame.path)
     points = velodyne.parse_bin(data, frame.path)
-    out = DecodeResult(len(data))
-    out.add(
-        frame.topic,
-        fm.POINT_CLOUD,
-        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
-        frame.timestamp_ns,
-    )
-    return out
+    return point_cloud_result(frame, points, len(data))
 
 
 def decode_bayer(frame: SourceFrame) -> DecodeResult:
@@ -710,14 +696,7 @@ def decode_sick(frame: SourceFrame) -> DecodeResult:
         points = np.empty(len(triples), dtype=SICK_DTYPE)
         points["x"], points["y"], points["z"] = triples[:, 0], triples[:, 1], 0.0
         points["intensity"] = triples[:, 2]
-    out = DecodeResult(len(data))
-    out.add(
-        frame.topic,
-        fm.POINT_CLOUD,
-        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
-        frame.timestamp_ns,
-    )
-    return out
+    return point_cloud_result(frame, points, len(data))
 
 
 DATASET = OxfordDataset

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
 from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, require_sensor
-from unloc_stream.datasets.decoding import DecodeResult, read_bytes
+from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
 from unloc_stream.errors import UnlocError
 
 PCD_TYPES = {
@@ -145,14 +144,7 @@ def decode_pcd(frame: SourceFrame) -> DecodeResult:
     """A PCD scan → PointCloud with every field of the file, points exactly as stored (NaNs kept)."""
     data = read_bytes(frame.path)
     points = read_pcd(data, frame.path)
-    out = DecodeResult(len(data))
-    out.add(
-        frame.topic,
-        fm.POINT_CLOUD,
-        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
-        frame.timestamp_ns,
-    )
-    return out
+    return point_cloud_result(frame, points, len(data))
 
 
 # --- pose tables ----------------------------------------------------------------------------------
