@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from unloc_core.sensors import SHORT_NAMES
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import navtech, topics, velodyne
 from unloc_stream.datasets.base import (
@@ -77,14 +78,6 @@ CAMERA_MODELS = {
     "mono_left": "mono_left",
     "mono_right": "mono_right",
     "mono_rear": "mono_rear",
-}
-SHORT = {
-    "L1": "velodyne_left",
-    "L2": "velodyne_right",
-    "C1": "mono_left",
-    "C2": "mono_right",
-    "C3": "mono_rear",
-    "R": "radar",
 }
 
 
@@ -256,7 +249,7 @@ def _resolve_sensors(names: tuple[str, ...] | None) -> set[str] | None:
         return None
     out: set[str] = set()
     for raw in names:
-        name = SHORT.get(raw.upper(), raw)
+        name = SHORT_NAMES.get(raw.upper(), raw)
         if name == "stereo":
             out.update(("stereo_left", "stereo_centre", "stereo_right"))
         elif name in SENSORS or name in POSE_CHANNELS:
