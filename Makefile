@@ -23,7 +23,7 @@ demo: $(STAMP)
 	$(PY) tools/demo.py --out $(DEMO_DIR)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -x --durations=15 tests
+	$(PY) -m pytest -q --durations=15 tests
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check unloc_core unloc_stream tools tests

@@ -31,7 +31,8 @@ def test_tiny_demo_runs_every_step_and_caches(tmp_path: Path) -> None:
     assert "| L1 |" in text and "| all |" in text
     plots = sorted((out / "report").glob("*.png"))
     assert plots and str(plots[0]) in text
-    live = json.loads((out / "live_summary.json").read_text())["pipeline"]
+    live = json.loads((out / "live_summary.json").read_text())
+    live = live.get("pipeline", live)   # the summary's top level, or under "pipeline" in older writers
     assert live["poses"] > 0 and live["exit_codes"] == {"replay": 0, "worker": 0, "recorder": 0}
     assert "| worker |" in text
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)

@@ -134,8 +134,8 @@ def test_mono_extrinsics_are_inverted_and_velodynes_face_back() -> None:
 
 def test_converter_accepts_the_drive(tiny_drive: Path, tmp_path: Path) -> None:
     out = tmp_path / "tiny.mcap"
-    res = subprocess.run([str(ROOT / ".venv" / "bin" / "unloc"), "convert", "oxford", str(tiny_drive), "-o",
-                          str(out), "--quiet"], capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-m", "unloc_stream", "convert", "oxford", str(tiny_drive), "-o",
+                          str(out), "--quiet"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert res.returncode == 0, res.stderr
     from unloc_stream.mcap_reader import McapReader
 
