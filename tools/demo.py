@@ -56,7 +56,7 @@ def plan(tiny: bool, epochs: int | None, seed: int) -> DemoPlan:
     common = {"seed": seed, "image_width": 128, "image_height": 128, "lidar_columns": 180}
     return DemoPlan(DriveSpec(drive="demo-train", duration_s=30.0, **common),
                     DriveSpec(drive="demo-test", duration_s=20.0, start_m=15.0, **common),
-                    epochs or 2)
+                    epochs or 4)
 
 
 class DemoError(Exception):
@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("demo_out"), help="work folder (default demo_out)")
     ap.add_argument("--tiny", action="store_true", help="tiny drives and model: a smoke run of every step")
-    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default 2; --tiny 1)")
+    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default 4; --tiny 1)")
     ap.add_argument("--seed", type=int, default=1, help="town seed (default 1)")
     ap.add_argument("--workers", type=int, default=2, help="generator processes (default 2)")
     ap.add_argument("--force", action="store_true", help="redo every step, ignoring the cache")

@@ -33,6 +33,9 @@ class TrainSettings:
     weight_decay: float = 5e-4
     seed: int = 0
     grad_clip: float | None = None
+    # Adam step of the learned loss weights s_t, s_r; None = lr. At lr 1e-3 they move ~1e-3 per step,
+    # far too slowly to leave their start values in a short run (docs/model.md, "Learning on ...").
+    loss_weight_lr: float | None = None
 
 
 @dataclass
@@ -108,7 +111,11 @@ class Trainer:
                 "params": [p for p in self.model.parameters() if p.requires_grad],
                 "weight_decay": self.settings.weight_decay,
             },
-            {"params": list(self.loss_fn.parameters()), "weight_decay": 0.0},
+            {
+                "params": list(self.loss_fn.parameters()),
+                "weight_decay": 0.0,
+                "lr": self.settings.loss_weight_lr or self.settings.lr,
+            },
         ]
         self.optimizer = torch.optim.Adam(groups, lr=self.settings.lr)
         self.epoch = 0
