@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo_out
 
-.PHONY: demo test lint bench setup clean
+.PHONY: demo test lint bench bench-accuracy setup clean
 
 $(STAMP): pyproject.toml requirements.lock
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (Python >= 3.11)"; exit 1; }
@@ -34,6 +34,9 @@ bench: $(STAMP)
 	$(PY) tools/bench/model.py
 	$(PY) tools/bench/score.py
 	$(PY) tools/bench/pipeline.py
+
+bench-accuracy: $(STAMP)
+	$(PY) tools/bench/accuracy.py --out bench_out/accuracy
 
 clean:
 	rm -rf $(VENV) $(DEMO_DIR) .pytest_cache
