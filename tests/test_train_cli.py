@@ -117,5 +117,9 @@ def test_bad_input_one_line_and_no_output(drive, tmp_path: Path, capsys) -> None
     bad_cfg.write_text('{"image_sise": 32}')
     rc = main(["train", str(path), "-o", str(out), "--config", str(bad_cfg), "-q", "--no-cache"])
     assert rc == 2 and "image_sise" in capsys.readouterr().err
+    rc = main(["train", str(path), "-o", str(out), "--config", str(cfg), "-q", "--loss-init", "0"])
+    assert rc == 2 and "--loss-init must be two numbers S_T,S_R, got '0'" in capsys.readouterr().err
+    rc = main(["train", str(path), "-o", str(out), "--config", str(cfg), "-q", "--loss-weight-lr", "-1"])
+    assert rc == 2 and "--loss-weight-lr must be positive" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json", "bare.mcap"]
     assert torch.get_num_threads() >= 1

@@ -87,3 +87,42 @@ def test_seed_repeats_and_resume_matches_unbroken_run(data) -> None:
     other = _trainer(pre, train, seed=4)
     other.train_epoch(train)
     assert other.history[0].loss != a.history[0].loss
+
+
+def test_loss_init_and_loss_weight_lr(data) -> None:
+    pre, train, _ = data
+    norm = PoseNormalizer.fit(np.stack([s.position for s in train]))
+    torch.manual_seed(0)
+    default = Trainer(UnLoc(pre.cfg), pre, norm, SENSORS, TrainSettings(batch_size=2))
+    assert (default.loss_fn.s_t.item(), default.loss_fn.s_r.item()) == (0.0, -3.0)  # DESIGN.md
+    settings = TrainSettings(batch_size=2, lr=1e-4, loss_weight_lr=0.05, loss_init=(0.5, -1.0))
+    trainer = Trainer(UnLoc(pre.cfg), pre, norm, SENSORS, settings)
+    assert (trainer.loss_fn.s_t.item(), trainer.loss_fn.s_r.item()) == (0.5, -1.0)
+    assert [g["lr"] for g in trainer.optimizer.param_groups] == [1e-4, 0.05]
+    trainer.train_epoch(train[:2])  # one step: Adam's first step moves each weight by about its lr
+    assert abs(trainer.loss_fn.s_t.item() - 0.5) == pytest.approx(0.05, rel=1e-3)
+    assert abs(trainer.loss_fn.s_r.item() + 1.0) == pytest.approx(0.05, rel=1e-3)
+    assert trainer.state_dict()["settings"]["loss_init"] == [0.5, -1.0]
+
+
+def test_camera_jitter_changes_only_cameras_and_is_seeded(data) -> None:
+    pre, train, _ = data
+    trainer = _trainer(pre, train)
+    rows = [0, 1, 2, 4]
+    batches = trainer._batch_inputs(train, rows, min_rows=2)
+    cam_batch, have = batches["mono_left"]
+    cam = cam_batch.tensors["image"].clone()
+    lidar = batches["velodyne_left"][0].tensors["features"].clone()
+    trainer._jitter(batches, torch.Generator().manual_seed(3))
+    jittered = batches["mono_left"][0].tensors["image"]
+    assert torch.equal(batches["velodyne_left"][0].tensors["features"], lidar)
+    for k in range(cam.shape[0]):  # per image x * gain + offset: gain in [0.75, 1.25], |offset| <= 0.25
+        a, b = cam[k, 0].flatten().double(), jittered[k, 0].flatten().double()
+        gain = float(((b - b.mean()) @ (a - a.mean())) / ((a - a.mean()) ** 2).sum())
+        offset = float((b - gain * a).mean())
+        assert 0.75 <= gain <= 1.25 and abs(offset) <= 0.25 + 1e-4
+        assert not torch.allclose(a, b)
+    again = trainer._batch_inputs(train, rows, min_rows=2)
+    trainer._jitter(again, torch.Generator().manual_seed(3))
+    assert torch.equal(again["mono_left"][0].tensors["image"], jittered)
+    assert torch.equal(train[rows[have[0]]].inputs["mono_left"].tensors["image"], cam[0])  # inputs kept

@@ -22,6 +22,7 @@ from unloc_core.loss import PoseLoss
 from unloc_core.metrics import pose_errors
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.preprocess import Preprocessor, SensorInput
+from unloc_core.sensors import Modality, modality_of
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,10 @@ class TrainSettings:
     # Adam step of the learned loss weights s_t, s_r; None = lr. At lr 1e-3 they move ~1e-3 per step,
     # far too slowly to leave their start values in a short run (docs/model.md, "Learning on ...").
     loss_weight_lr: float | None = None
+    # Start values of the learned loss weights (s_t, s_r); DESIGN.md's are (0, -3).
+    loss_init: tuple[float, float] = (0.0, -3.0)
+    # Photometric jitter of camera images while training (another day's light on the same street).
+    augment: bool = False
 
 
 @dataclass
@@ -102,7 +107,7 @@ class Trainer:
         self.sensors = list(sensors)
         self.settings = settings or TrainSettings()
         self.device = torch.device(device)
-        self.loss_fn = PoseLoss()
+        self.loss_fn = PoseLoss(*self.settings.loss_init)
         self.model.to(self.device)
         self.loss_fn.to(self.device)
         # The learned loss weights s_t, s_r are not decayed towards zero.
@@ -146,6 +151,18 @@ class Trainer:
                 out[sensor] = (batch.to(self.device), have)
         return out
 
+    def _jitter(self, batches: dict[str, tuple[Any, list[int]]], gen: torch.Generator) -> None:
+        """Per-image gain (0.75–1.25) and offset (±0.25 std) on camera batches, drawn from `gen`."""
+        for sensor, (batch, have) in batches.items():
+            if modality_of(sensor) is not Modality.CAMERA:
+                continue
+            img = batch.tensors["image"]
+            n = img.shape[0]
+            gain = 0.75 + 0.5 * torch.rand(n, 1, 1, 1, generator=gen)
+            offset = 0.5 * torch.rand(n, img.shape[1], 1, 1, generator=gen) - 0.25
+            tensors = {**batch.tensors, "image": img * gain.to(img) + offset.to(img)}
+            batches[sensor] = (replace(batch, tensors=tensors), have)
+
     def train_epoch(
         self, samples: Sequence[TrainSample], on_batch: Callable[[int, float], None] | None = None
     ) -> EpochResult:
@@ -158,6 +175,7 @@ class Trainer:
         bs = self.settings.batch_size
         total, done = 0.0, 0
         start = time.monotonic()
+        aug_gen = torch.Generator().manual_seed(self.settings.seed * 1_000_003 + self.epoch + 500_000)
         for b0 in range(0, len(order), bs):
             rows = order[b0 : b0 + bs]
             # Batch normalisation needs two rows: a sensor with one frame in this batch sits the step out.
@@ -165,6 +183,8 @@ class Trainer:
             if not batches:
                 self.skipped_rows += len(rows)
                 continue
+            if self.settings.augment:
+                self._jitter(batches, aug_gen)
             out = self.model({s: b for s, (b, _) in batches.items()})
             rows_t = torch.as_tensor(rows)
             loss = torch.zeros((), device=self.device)
@@ -248,6 +268,9 @@ class Trainer:
                 "lr": self.settings.lr,
                 "weight_decay": self.settings.weight_decay,
                 "seed": self.settings.seed,
+                "loss_weight_lr": self.settings.loss_weight_lr,
+                "loss_init": list(self.settings.loss_init),
+                "augment": self.settings.augment,
             },
         }
 

@@ -19,6 +19,7 @@ EXAMPLES = """examples:
   unloc train train1.mcap train2.mcap -o model.pt --preset small --epochs 20 --val test.mcap
   unloc train train.mcap -o model.pt --epochs 40 --resume
   unloc train apollo.mcap -o apollo.pt --init oxford.pt --sensors lidar --epochs 10
+  unloc train train.mcap -o model.pt --epochs 12 --lr 3e-4 --weight-decay 0 --loss-init 0,0
 """
 
 STATE_SUFFIX = ".train-state.pt"
@@ -69,6 +70,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (the paper's 1e-4)")
     parser.add_argument(
         "--weight-decay", type=float, default=5e-4, help="Adam weight decay (the paper's 5e-4)"
+    )
+    parser.add_argument(
+        "--loss-init",
+        default="0,-3",
+        metavar="S_T,S_R",
+        help="start values of the learned loss weights (default 0,-3 as DESIGN.md); 0,0 lets a short "
+        "run learn translation (docs/model.md, 'Learning on the synthetic town')",
+    )
+    parser.add_argument(
+        "--augment",
+        action="store_true",
+        help="photometric jitter of the camera images while training (per-image gain and offset)",
+    )
+    parser.add_argument(
+        "--loss-weight-lr",
+        type=float,
+        default=None,
+        metavar="LR",
+        help="Adam learning rate of the learned loss weights s_t, s_r (default: --lr); a larger one "
+        "lets them balance translation and rotation within a short run (docs/model.md)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the weights and of the sample order")
     parser.add_argument(
@@ -133,6 +154,7 @@ def _custom_config(path: Path, base: ModelConfig) -> ModelConfig:
 
 def run(args: argparse.Namespace) -> int:
     """Prepare the samples, train, write the checkpoint after every epoch."""
+    import math
     import os
 
     import numpy as np
@@ -158,6 +180,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.epochs < 1 or args.batch_size < 1:
         raise UnlocError("--epochs and --batch-size must be >= 1")
+    try:
+        loss_init = tuple(float(v) for v in args.loss_init.split(","))
+    except ValueError:
+        loss_init = ()
+    if len(loss_init) != 2 or not all(math.isfinite(v) for v in loss_init):
+        raise UnlocError(f"--loss-init must be two numbers S_T,S_R, got {args.loss_init!r}")
+    if args.loss_weight_lr is not None and not args.loss_weight_lr > 0:
+        raise UnlocError(f"--loss-weight-lr must be positive, got {args.loss_weight_lr}")
     if args.resume and args.init:
         raise UnlocError(
             "--resume continues -o CKPT; --init starts from another checkpoint: give one of them"
@@ -243,7 +273,15 @@ def run(args: argparse.Namespace) -> int:
         normalizer = PoseNormalizer.fit(np.stack([s.position for s in train]))
     torch.manual_seed(args.seed)
     model = base.build_model() if base is not None else UnLoc(cfg)
-    settings = TrainSettings(args.batch_size, args.lr, args.weight_decay, args.seed)
+    settings = TrainSettings(
+        args.batch_size,
+        args.lr,
+        args.weight_decay,
+        args.seed,
+        loss_weight_lr=args.loss_weight_lr,
+        loss_init=(loss_init[0], loss_init[1]),
+        augment=args.augment,
+    )
     trainer = Trainer(model, Preprocessor(cfg), normalizer, sensors, settings, device)
     if args.resume:
         try:
