@@ -22,6 +22,11 @@ sys.path.insert(0, str(ROOT))
 
 from tools.synth.drive import DriveSpec  # noqa: E402
 
+# A short CPU training run learns translation only with these (docs/model.md, "Learning on the synthetic
+# town"): the paper's lr 1e-4 is too slow for a few hundred steps, and DESIGN.md's loss-weight start
+# s_r = -3 weighs rotation ~20x and keeps the translation head at the mean position.
+CPU_TRAIN_RECIPE = ["--lr", "3e-4", "--weight-decay", "0", "--loss-init", "0,0"]
+
 EXAMPLES = """examples:
   python tools/demo.py --out demo_out
   python tools/demo.py --out demo_out --epochs 8          # train longer (the cached data is reused)
@@ -56,7 +61,7 @@ def plan(tiny: bool, epochs: int | None, seed: int) -> DemoPlan:
     common = {"seed": seed, "image_width": 128, "image_height": 128, "lidar_columns": 180}
     return DemoPlan(DriveSpec(drive="demo-train", duration_s=30.0, **common),
                     DriveSpec(drive="demo-test", duration_s=20.0, start_m=15.0, **common),
-                    epochs or 4)
+                    epochs or 12)
 
 
 class DemoError(Exception):
@@ -135,7 +140,7 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
                [*unloc_cmd, "convert", "oxford", str(seq), "-o", str(mcap[role]), "--force"])
     model = out / "model.pt"
     train_cmd = [*unloc_cmd, "train", str(mcap["train"]), "-o", str(model), "--preset", "small",
-                 "--epochs", str(p.epochs), "--cache-dir", str(out / "cache")]
+                 "--epochs", str(p.epochs), "--cache-dir", str(out / "cache"), *CPU_TRAIN_RECIPE]
     if p.config:
         config = out / "model_config.json"
         config.write_text(json.dumps(p.config, indent=1) + "\n")
@@ -201,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("demo_out"), help="work folder (default demo_out)")
     ap.add_argument("--tiny", action="store_true", help="tiny drives and model: a smoke run of every step")
-    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default 4; --tiny 1)")
+    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default 12; --tiny 1)")
     ap.add_argument("--seed", type=int, default=1, help="town seed (default 1)")
     ap.add_argument("--workers", type=int, default=2, help="generator processes (default 2)")
     ap.add_argument("--force", action="store_true", help="redo every step, ignoring the cache")

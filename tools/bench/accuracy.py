@@ -19,7 +19,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from tools.demo import DemoError, Runner  # noqa: E402
+from tools.demo import CPU_TRAIN_RECIPE, DemoError, Runner  # noqa: E402
 from tools.synth.drive import DriveSpec  # noqa: E402
 
 EXAMPLES = """examples:
@@ -127,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         runner.step("train", f"train the small preset for {args.epochs} epochs on {len(mcaps)} drives",
                     [model], [m.stat().st_mtime_ns for m in mcaps],
                     [*unloc, "train", *map(str, mcaps), "-o", str(model), "--preset", "small", "--epochs",
-                     str(args.epochs), "--device", "cpu", "--cache-dir", str(out / "cache")])
+                     str(args.epochs), "--device", "cpu", "--cache-dir", str(out / "cache"),
+                     *CPU_TRAIN_RECIPE])
         timings["train"] = time.monotonic() - t
         report_dir = out / "report"
         runner.step("score", "score the held-out test drive (Table II combinations)",
