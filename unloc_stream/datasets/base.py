@@ -114,6 +114,13 @@ def require_sensor(options: ConvertOptions, sensor: str, dataset: str) -> None:
         raise UnlocError(f"--sensors: {dataset} has only the sensor {sensor!r}, not {', '.join(unknown)}")
 
 
+def reject(msg: str, skip_bad: bool, skipped: list[str]) -> None:
+    """Raise UnlocError(msg); with --skip-bad record it in `skipped` instead (the caller skips the item)."""
+    if not skip_bad:
+        raise UnlocError(msg)
+    skipped.append(msg)
+
+
 def lidar_frames_in_window(
     options: ConvertOptions,
     rows: list[tuple[int, Path, int]],
@@ -133,9 +140,7 @@ def lidar_frames_in_window(
     for t, scan, lineno in rows:
         if not scan.is_file():
             msg = f"{table}: line {lineno}: names a missing file {scan}"
-            if not options.skip_bad:
-                raise UnlocError(msg)
-            skipped.append(msg)
+            reject(msg, options.skip_bad, skipped)
             continue
         if lo <= t and (hi is None or t < hi):
             frames.append(SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(scan), decoder, "lidar"))

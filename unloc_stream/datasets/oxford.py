@@ -26,6 +26,7 @@ from unloc_stream.datasets.base import (
     Message,
     SourceFrame,
     StaticTransform,
+    reject,
 )
 from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
 from unloc_stream.errors import UnlocError
@@ -127,15 +128,11 @@ def read_timestamps(path: Path, skip_bad: bool, skipped: list[str]) -> list[int]
                 int(fields[1])
         except ValueError:
             msg = f"{path}: line {lineno}: expected '<timestamp_us> <chunk>', got {line.strip()!r}"
-            if not skip_bad:
-                raise UnlocError(msg) from None
-            skipped.append(msg)
+            reject(msg, skip_bad, skipped)
             continue
         if out and ts <= out[-1]:
             msg = f"{path}: line {lineno}: timestamp {ts} goes backwards (previous line has {out[-1]})"
-            if not skip_bad:
-                raise UnlocError(msg)
-            skipped.append(msg)
+            reject(msg, skip_bad, skipped)
             continue
         out.append(ts)
     return out
@@ -188,15 +185,11 @@ def read_ins(path: Path, skip_bad: bool, skipped: list[str]) -> InsTable:
             vals = [float(v) for v in f[2:8] + f[12:15]]
         except ValueError as exc:
             msg = f"{path}: line {lineno}: malformed row ({exc})"
-            if not skip_bad:
-                raise UnlocError(msg) from None
-            skipped.append(msg)
+            reject(msg, skip_bad, skipped)
             continue
         if t and ts <= t[-1]:
             msg = f"{path}: line {lineno}: timestamp {ts} goes backwards (previous row has {t[-1]})"
-            if not skip_bad:
-                raise UnlocError(msg)
-            skipped.append(msg)
+            reject(msg, skip_bad, skipped)
             continue
         t.append(ts)
         status.append(f[1])
@@ -220,15 +213,11 @@ def read_relative(
             e = [int(v) for v in f[8:]]
         except ValueError as exc:
             msg = f"{path}: line {lineno}: malformed row ({exc})"
-            if not skip_bad:
-                raise UnlocError(msg) from None
-            skipped.append(msg)
+            reject(msg, skip_bad, skipped)
             continue
         if src and s <= src[-1]:
             msg = f"{path}: line {lineno}: source timestamp {s} goes backwards (previous row has {src[-1]})"
-            if not skip_bad:
-                raise UnlocError(msg)
-            skipped.append(msg)
+            reject(msg, skip_bad, skipped)
             continue
         src.append(s)
         dst.append(d)
@@ -479,9 +468,7 @@ class OxfordDataset(Dataset):
                 path, decoder, params = folder / f"{ts}.bin", "sick", (("ldmrs", sensor == "ldmrs"),)
             if not path.is_file():
                 msg = f"{where}: names a missing file {path}"
-                if not self.options.skip_bad:
-                    raise UnlocError(msg)
-                skipped.append(msg)
+                reject(msg, self.options.skip_bad, skipped)
                 continue
             out.append(
                 SourceFrame(
@@ -587,15 +574,11 @@ class OxfordDataset(Dataset):
                 lat, lon, alt, s_lat, s_lon, s_alt = (float(v) for v in f[2:8])
             except ValueError as exc:
                 msg = f"{path}: line {lineno}: malformed row ({exc})"
-                if not self.options.skip_bad:
-                    raise UnlocError(msg) from None
-                skipped.append(msg)
+                reject(msg, self.options.skip_bad, skipped)
                 continue
             if last is not None and t <= last:
                 msg = f"{path}: line {lineno}: timestamp {t} goes backwards (previous row has {last})"
-                if not self.options.skip_bad:
-                    raise UnlocError(msg)
-                skipped.append(msg)
+                reject(msg, self.options.skip_bad, skipped)
                 continue
             last = t
             if not inside(t * 1000):
