@@ -14,22 +14,9 @@ sys.path.insert(0, str(ROOT))
 
 from tools.fixtures.apollo import write_apollo_session  # noqa: E402
 from tools.fixtures.kitti import write_kitti_sequence  # noqa: E402
-from tools.fixtures.mcap_dump import read_all  # noqa: E402
+from tools.fixtures.mcap_dump import cloud_points, read_all  # noqa: E402
 from tools.fixtures.pcd import drive, scan_points, write_kitti_poses, write_pcd, write_pose_csv, write_tum  # noqa: E402
 from unloc_stream.cli import main  # noqa: E402
-
-
-def _cloud(msg) -> np.ndarray:
-    types = {1: "u1", 3: "<u2", 7: "<f4", 8: "<f8"}
-    dtype = np.dtype(
-        {
-            "names": [f.name for f in msg.fields],
-            "formats": [types[f.type] for f in msg.fields],
-            "offsets": [f.offset for f in msg.fields],
-            "itemsize": msg.point_stride,
-        }
-    )
-    return np.frombuffer(msg.data, dtype=dtype)
 
 
 def _pose(m) -> tuple[np.ndarray, np.ndarray]:
@@ -62,7 +49,7 @@ def test_apollo_exact_points_times_and_poses(tmp_path):
         from pypcd4 import PointCloud
 
         ref = PointCloud.from_path(info.root / "pcds" / f"{fid}.pcd").pc_data
-        pts = _cloud(m.value)
+        pts = cloud_points(m.value)
         assert [f.name for f in m.value.fields] == ["x", "y", "z", "intensity", "timestamp"]
         assert pts.tobytes() == ref.tobytes()  # NaNs included, bit for bit
         assert np.isnan(pts["x"]).any()
@@ -115,7 +102,7 @@ def test_kitti_points_and_lidar_frame_poses(tmp_path):
         1317000000 * 10**9 + round(t * 1e9) for t in [float(f"{t:e}") for t in info.times]
     ]
     for pts_ref, m in zip(info.points, msgs["/lidar"], strict=True):
-        pts = _cloud(m.value)
+        pts = cloud_points(m.value)
         np.testing.assert_array_equal(np.stack([pts[n] for n in ("x", "y", "z", "intensity")], 1), pts_ref)
     for k, m in enumerate(msgs["/ground_truth/lidar"]):
         p, q = _pose(m)

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation, Slerp
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tools.fixtures.mcap_dump import attachments, metadata, read_all  # noqa: E402
+from tools.fixtures.mcap_dump import attachments, cloud_points, metadata, read_all  # noqa: E402
 from tools.fixtures.oxford import OXFORD_EXTRINSICS  # noqa: E402
 from tools.fixtures.oxford_sequence import vehicle_pose, write_oxford_sequence  # noqa: E402
 from unloc_stream.cli import main  # noqa: E402
@@ -127,19 +127,6 @@ def test_radar_and_camera_bytes_unchanged(converted):
             assert m.value.data == mosaic.tobytes()
 
 
-def _cloud(msg) -> np.ndarray:
-    types = {1: "u1", 3: "<u2", 7: "<f4", 8: "<f8"}
-    dtype = np.dtype(
-        {
-            "names": [f.name for f in msg.fields],
-            "formats": [types[f.type] for f in msg.fields],
-            "offsets": [f.offset for f in msg.fields],
-            "itemsize": msg.point_stride,
-        }
-    )
-    return np.frombuffer(msg.data, dtype=dtype)
-
-
 def test_velodyne_png_points_as_the_sdk(converted):
     info, _, msgs = converted
     for ts, m in zip(info.timestamps["velodyne_left"], msgs["/velodyne_left"], strict=True):
@@ -158,7 +145,7 @@ def test_velodyne_png_points_as_the_sdk(converted):
         t_us = sum(img[98 + b].astype(np.int64) << (8 * b) for b in range(8))
         keep = r > 1.0
         e = ELEV[:, None]
-        pts = _cloud(m.value)
+        pts = cloud_points(m.value)
         assert [f.name for f in m.value.fields] == ["x", "y", "z", "intensity", "ring", "time"]
         assert len(pts) == keep.sum() and 0 < len(pts) < 32 * n
         np.testing.assert_allclose(pts["x"], (np.sin(az) * r * np.cos(e))[keep], atol=1e-4)
@@ -175,13 +162,13 @@ def test_sick_points_exact(converted):
     info, _, msgs = converted
     for ts, m in zip(info.timestamps["lms_front"], msgs["/lms_front"], strict=True):
         raw = np.fromfile(info.root / "lms_front" / f"{ts}.bin", dtype="<f8").reshape(-1, 3)
-        pts = _cloud(m.value)
+        pts = cloud_points(m.value)
         np.testing.assert_array_equal(pts["x"], raw[:, 0])
         np.testing.assert_array_equal(pts["intensity"], raw[:, 2])
         assert not pts["z"].any()
     ts = info.timestamps["ldmrs"][0]
     raw = np.fromfile(info.root / "ldmrs" / f"{ts}.bin", dtype="<f8").reshape(-1, 3)
-    np.testing.assert_array_equal(_cloud(msgs["/ldmrs"][0].value)["z"], raw[:, 2])
+    np.testing.assert_array_equal(cloud_points(msgs["/ldmrs"][0].value)["z"], raw[:, 2])
 
 
 def test_ins_gps_and_odometry_channels(converted):
@@ -360,7 +347,7 @@ def test_bin_velodyne_sensors_subset_and_window(tmp_path):
     assert [m.log_time for m in msgs["/velodyne_left"]] == [ts * 1000 for ts in want] and want
     for ts, m in zip(want, msgs["/velodyne_left"], strict=True):
         planar = np.fromfile(tmp_path / "seq" / "velodyne_left" / f"{ts}.bin", dtype="<f4").reshape(4, -1)
-        pts = _cloud(m.value)
+        pts = cloud_points(m.value)
         assert [f.name for f in m.value.fields] == ["x", "y", "z", "intensity"]
         for k, name in enumerate(("x", "y", "z", "intensity")):
             np.testing.assert_array_equal(pts[name], planar[k])
