@@ -6,16 +6,19 @@ so the trainer can cache it); `collate(sensor, inputs)` stacks several into a `S
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import torch
 
 from unloc_core.config import ModelConfig
 from unloc_core.frames import Frame, ImageFrame, LidarFrame, RadarFrame
 from unloc_core.sensors import Modality, modality_of, resolve_sensor
+
+if TYPE_CHECKING:  # torch is imported where tensors are made, so decoder processes can do without it
+    import torch
 
 # ImageNet statistics: the ResNet prefix expects them (a user's torchvision weights were trained so).
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -144,6 +147,14 @@ def image_to_rgb(frame: ImageFrame, sensor: str) -> np.ndarray:
     raise ValueError(f"{sensor}: unsupported image encoding {frame.encoding!r} (known: {known})")
 
 
+def as_tensors(item: SensorInput) -> SensorInput:
+    """The input with its numpy arrays wrapped as torch tensors (no copy); tensors stay as they are."""
+    import torch
+
+    tensors = {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in item.tensors.items()}
+    return replace(item, tensors=tensors)
+
+
 class Preprocessor:
     """Frames of any sensor → SensorInput / SensorBatch with the sizes of one ModelConfig."""
 
@@ -152,6 +163,10 @@ class Preprocessor:
 
     def prepare(self, sensor: str, frame: Frame) -> SensorInput:
         """One frame → CPU tensors; ValueError naming the sensor for unusable input."""
+        return as_tensors(self.prepare_arrays(sensor, frame))
+
+    def prepare_arrays(self, sensor: str, frame: Frame) -> SensorInput:
+        """As `prepare`, with numpy arrays in place of the tensors (no torch: for decoder processes)."""
         name = resolve_sensor(sensor)
         modality = modality_of(name)
         kinds = {Modality.LIDAR: LidarFrame, Modality.CAMERA: ImageFrame, Modality.RADAR: RadarFrame}
@@ -166,7 +181,7 @@ class Preprocessor:
             tensors = {"image": self._radar(name, frame)}
         return SensorInput(name, modality, tensors, int(frame.timestamp_ns))
 
-    def _lidar(self, sensor: str, frame: LidarFrame) -> dict[str, torch.Tensor]:
+    def _lidar(self, sensor: str, frame: LidarFrame) -> dict[str, np.ndarray]:
         pts = np.asarray(frame.points)
         if pts.ndim != 2 or pts.shape[1] < 4:
             raise ValueError(f"{sensor}: points must be (N, 4) x y z intensity, got shape {pts.shape}")
@@ -181,17 +196,17 @@ class Preprocessor:
             # Evenly spaced subset: deterministic, so a cached input equals a fresh one.
             pts = pts[np.linspace(0, len(pts) - 1, limit).astype(np.int64)]
         feats, voxel = cylinder_features(pts, self.cfg)
-        return {"features": torch.from_numpy(feats), "voxels": torch.from_numpy(voxel)}
+        return {"features": feats, "voxels": voxel}
 
-    def _camera(self, sensor: str, frame: ImageFrame) -> torch.Tensor:
+    def _camera(self, sensor: str, frame: ImageFrame) -> np.ndarray:
         rgb = image_to_rgb(frame, sensor)
         size = self.cfg.image_size
         interp = cv2.INTER_AREA if rgb.shape[0] > size else cv2.INTER_LINEAR
         small = cv2.resize(rgb, (size, size), interpolation=interp).astype(np.float32) / 255.0
         small = (small - IMAGENET_MEAN) / IMAGENET_STD
-        return torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1)))
+        return np.ascontiguousarray(small.transpose(2, 0, 1))
 
-    def _radar(self, sensor: str, frame: RadarFrame) -> torch.Tensor:
+    def _radar(self, sensor: str, frame: RadarFrame) -> np.ndarray:
         fft = np.asarray(frame.fft)
         az = np.asarray(frame.azimuths)
         if fft.ndim != 2 or fft.shape[0] < 2:
@@ -208,10 +223,12 @@ class Preprocessor:
         # NaN/inf power is cleaned on the small output image, not on the whole scan.
         cart = np.nan_to_num(cart, nan=0.0, posinf=1.0, neginf=0.0)
         # Centre the [0, 1] power around zero, as the camera inputs are.
-        return torch.from_numpy(((cart - 0.5) / 0.25)[None].astype(np.float32))
+        return ((cart - 0.5) / 0.25)[None].astype(np.float32)
 
     def collate(self, sensor: str, inputs: list[SensorInput]) -> SensorBatch:
         """Stack inputs of one sensor; LiDAR points get their sample index as the first voxel coordinate."""
+        import torch
+
         name = resolve_sensor(sensor)
         if not inputs:
             raise ValueError(f"{name}: cannot collate an empty list of inputs")
@@ -224,8 +241,13 @@ class Preprocessor:
             feats = torch.cat([it.tensors["features"] for it in inputs])
             coords = torch.cat(
                 [
-                    torch.cat([torch.full((len(it.tensors["voxels"]), 1), b, dtype=torch.int64),
-                               it.tensors["voxels"]], dim=1)
+                    torch.cat(
+                        [
+                            torch.full((len(it.tensors["voxels"]), 1), b, dtype=torch.int64),
+                            it.tensors["voxels"],
+                        ],
+                        dim=1,
+                    )
                     for b, it in enumerate(inputs)
                 ]
             )

@@ -170,13 +170,14 @@ def run(args: argparse.Namespace) -> int:
     from unloc_core.trainer import Trainer, TrainSample, TrainSettings
     from unloc_stream.progress import Progress
     from unloc_stream.samples import (
+        PrepareFactory,
         available_sensors,
         default_cache_dir,
         default_workers,
         load_prepared,
         read_samples,
     )
-    from unloc_stream.scoring import _PrepareFactory, sensor_order
+    from unloc_stream.scoring import sensor_order
 
     if args.epochs < 1 or args.batch_size < 1:
         raise UnlocError("--epochs and --batch-size must be >= 1")
@@ -235,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads or os.cpu_count() or 1))
     workers = default_workers() if args.workers is None else max(0, args.workers)
     cache_dir = None if args.no_cache else (args.cache_dir or default_cache_dir())
-    factory = _PrepareFactory(cfg.to_dict())
+    factory = PrepareFactory(cfg.to_dict())
     prep_id = repr(sorted(cfg.to_dict().items()))
 
     def prepare(files: list[Path], label: str) -> list[list[TrainSample]]:

@@ -138,11 +138,24 @@ def _set_prepare(prepare_factory: Callable[[], Callable[[str, Any], Any]] | None
     _PREPARE = prepare_factory() if prepare_factory is not None else None
 
 
-def _worker_init(prepare_factory: Callable[[], Callable[[str, Any], Any]] | None) -> None:
-    """Spawned worker: one torch thread (the main process owns the cores for the network)."""
-    import torch
+class PrepareFactory:
+    """Picklable factory of the preprocessing run in decoder processes: frames → numpy-array inputs."""
 
-    torch.set_num_threads(1)
+    def __init__(self, cfg_dict: dict[str, Any]) -> None:
+        self.cfg_dict = cfg_dict
+
+    def __call__(self) -> Callable[[str, Any], Any]:
+        from unloc_core.config import ModelConfig
+        from unloc_core.preprocess import Preprocessor
+
+        return Preprocessor(ModelConfig.from_dict(self.cfg_dict)).prepare_arrays
+
+
+def _worker_init(prepare_factory: Callable[[], Callable[[str, Any], Any]] | None) -> None:
+    """Spawned worker: one OpenCV thread (the main process owns the other cores); no torch to import."""
+    import cv2
+
+    cv2.setNumThreads(1)
     _set_prepare(prepare_factory)
 
 
@@ -159,9 +172,17 @@ def _decode_job(sensor: str, raw: Any, where: str) -> Any:
         raise UnlocError(f"{where}: {exc}") from None
 
 
-def _decode_job_pickled(sensor: str, raw: Any, where: str) -> bytes:
-    # Plain pickle bytes: torch's shared-memory reductions would open one fd per tensor.
-    return pickle.dumps(_decode_job(sensor, raw, where), protocol=pickle.HIGHEST_PROTOCOL)
+def _decode_jobs_pickled(jobs: list[tuple[str, Any, str]]) -> bytes:
+    # Several frames per job (fewer round trips through the pool), returned as plain pickle bytes
+    # of numpy arrays: cheap to load, and no torch in the worker at all.
+    return pickle.dumps([_decode_job(*job) for job in jobs], protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _received(out: Any) -> Any:
+    """A decoder's result as the caller uses it: prepared inputs get their arrays as tensors."""
+    from unloc_core.preprocess import SensorInput, as_tensors
+
+    return as_tensors(out) if isinstance(out, SensorInput) else out
 
 
 def _missing(path: Path, topic: str, time_ns: int) -> str:
@@ -177,21 +198,30 @@ def _ready() -> int:
     return os.getpid()
 
 
+class DecoderPool(ProcessPoolExecutor):
+    """Spawn decoder processes, started at once so that their start-up overlaps the caller's work."""
+
+    def __init__(self, workers: int, prepare_factory: Callable[[], Callable[[str, Any], Any]] | None) -> None:
+        import multiprocessing
+
+        super().__init__(
+            max_workers=workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init,
+            initargs=(prepare_factory,),
+        )
+        self._warm = [self.submit(_ready) for _ in range(workers)]
+
+    def started(self) -> bool:
+        """True once every worker has finished its start-up."""
+        return all(f.done() for f in self._warm)
+
+
 def start_decoders(
     workers: int, prepare_factory: Callable[[], Callable[[str, Any], Any]] | None
-) -> ProcessPoolExecutor:
-    """A pool of spawn decoder processes, started now so that their start-up overlaps the caller's."""
-    import multiprocessing
-
-    pool = ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=multiprocessing.get_context("spawn"),
-        initializer=_worker_init,
-        initargs=(prepare_factory,),
-    )
-    for _ in range(workers):
-        pool.submit(_ready)
-    return pool
+) -> DecoderPool:
+    """A pool of `workers` spawn decoder processes, starting now."""
+    return DecoderPool(workers, prepare_factory)
 
 
 def iter_sample_inputs(
@@ -257,16 +287,32 @@ def iter_sample_inputs(
     own_pool = executor is None and workers > 0
     if own_pool:
         executor = start_decoders(workers, prepare_factory)
-    elif executor is None:
+
+    def pool_up() -> bool:
+        return executor is not None and (not isinstance(executor, DecoderPool) or executor.started())
+
+    # Until the pool's workers are up, this process decodes (the caller would only wait meanwhile).
+    inline = not pool_up()
+    if inline:
         _set_prepare(prepare_factory)
-    window = window or max(4, 4 * workers)
-    inflight: deque[tuple[tuple[str, int], Future[bytes]]] = deque()
+    per_job = max(1, len(sensors))
+    max_jobs = max(2, (window or 4 * max(workers, 1) * per_job) // per_job)
+    inflight: deque[tuple[list[tuple[str, int]], Future[bytes]]] = deque()
+    pending: list[tuple[tuple[str, int], tuple[str, Any, str]]] = []
 
     def collect(limit: int) -> None:
         """Take finished work from the head; block while more than `limit` jobs are in flight."""
         while inflight and (len(inflight) > limit or inflight[0][1].done()):
-            key, fut = inflight.popleft()
-            ready[key] = pickle.loads(fut.result())
+            keys, fut = inflight.popleft()
+            for key, out in zip(keys, pickle.loads(fut.result()), strict=True):
+                ready[key] = _received(out)
+
+    def submit() -> None:
+        if pending and executor is not None:
+            job = [j for _, j in pending]
+            inflight.append(([k for k, _ in pending], executor.submit(_decode_jobs_pickled, job)))
+            pending.clear()
+            collect(max_jobs - 1)
 
     try:
         with _open_reader(path) as reader:
@@ -294,14 +340,17 @@ def iter_sample_inputs(
                 cursor[topic] = i
                 key = (topic, t)
                 where = f"{path}: {topic} message at log time {t}"
-                if executor is None:
-                    ready[key] = _decode_job(needed[key], msg, where)
+                inline = inline and not pool_up()
+                if inline or executor is None:
+                    ready[key] = _received(_decode_job(needed[key], msg, where))
                 else:
-                    inflight.append((key, executor.submit(_decode_job_pickled, needed[key], msg, where)))
-                    collect(window - 1)
+                    pending.append((key, (needed[key], msg, where)))
+                    if len(pending) >= per_job:
+                        submit()
                 if progress is not None:
                     progress.update(1, len(getattr(msg, "data", b"")))
                 yield from emit()
+            submit()
             collect(0)
             yield from emit()
     finally:

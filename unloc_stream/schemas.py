@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from functools import cache
 from importlib import resources
@@ -61,18 +62,36 @@ def _validator(name: str) -> Any:
     return Draft202012Validator(schema)
 
 
+@cache
+def _fast_check(name: str) -> Any:
+    """The schema compiled to Python by fastjsonschema: ~30x quicker than walking it, for every message."""
+    import fastjsonschema
+
+    return fastjsonschema.compile(copy.deepcopy(load(name)))  # it rewrites the $refs of what it gets
+
+
 def is_known(name: str) -> bool:
     """True when `name` has a schema file."""
     return (schema_dir() / f"{name}.json").is_file()
 
 
 def validate(name: str, obj: Any) -> None:
-    """Raise UnlocError naming the message and the JSON path of the first way `obj` breaks schema `name`."""
+    """Raise UnlocError naming the message and the JSON path of the first way `obj` breaks schema `name`.
+
+    The compiled check passes good messages quickly; jsonschema, the reference, explains a bad one.
+    """
+    from fastjsonschema import JsonSchemaValueException
     from jsonschema.exceptions import best_match
 
+    try:
+        _fast_check(name)(obj)
+        return
+    except JsonSchemaValueException as exc:
+        fast_error = exc
     error = best_match(_validator(name).iter_errors(obj))
     if error is not None:
         raise UnlocError(f"{name}: invalid message at {error.json_path}: {error.message}")
+    raise UnlocError(f"{name}: invalid message at {fast_error.name}: {fast_error.message}")
 
 
 @cache

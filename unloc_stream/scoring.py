@@ -23,10 +23,12 @@ from unloc_core.metrics import interpolate_poses
 from unloc_core.sensors import PAPER_SENSORS, SENSOR_MODALITY, resolve_sensors, short_name
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
+from unloc_stream.background import Drain, Prefetch
 from unloc_stream.errors import UnlocError
 from unloc_stream.progress import Progress
 from unloc_stream.report import Track
 from unloc_stream.samples import (
+    PrepareFactory,
     SampleGroup,
     available_sensors,
     iter_sample_inputs,
@@ -155,19 +157,6 @@ class ScoreResult:
         return (self.samples - n0) / (self.seconds - t0)
 
 
-class _PrepareFactory:
-    """Picklable factory of the preprocessing callable run inside decoder workers."""
-
-    def __init__(self, cfg_dict: dict[str, Any]) -> None:
-        self.cfg_dict = cfg_dict
-
-    def __call__(self) -> Any:
-        from unloc_core.config import ModelConfig
-        from unloc_core.preprocess import Preprocessor
-
-        return Preprocessor(ModelConfig.from_dict(self.cfg_dict)).prepare
-
-
 def plan_sensors(
     path: Path,
     samples: list[SampleGroup],
@@ -233,7 +222,7 @@ def score_with_model(
     requested = list(resolve_sensors(list(sensors))) if sensors else None
     plan = plan_sensors(path, samples, ckpt.sensors, requested, ablation, model_path)
     # The decoders start (spawn, import torch) while the main process builds the network.
-    pool = start_decoders(workers, _PrepareFactory(ckpt.config.to_dict())) if workers > 0 else None
+    pool = start_decoders(workers, PrepareFactory(ckpt.config.to_dict())) if workers > 0 else None
     try:
         try:
             localizer = Localizer(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
@@ -286,7 +275,7 @@ def _score(
     notes: list[str] = []
     if skipped:
         notes.append(f"Table II combinations without the sensors they need, not scored: {', '.join(skipped)}")
-    factory = _PrepareFactory(localizer.cfg.to_dict())
+    factory = PrepareFactory(localizer.cfg.to_dict())
     start = time.perf_counter()
     infer_s = 0.0
     count = 0
@@ -306,38 +295,51 @@ def _score(
         bar = Progress(f"score {path.name}", total=len(samples), unit="samples", enabled=progress)
         batch: list[tuple[SampleGroup, dict[str, Any]]] = []
         window = max(4 * max(workers, 1), 2 * batch_size * len(needed))
-        stream = iter_sample_inputs(
-            path, samples, needed, factory, workers=workers, window=window, executor=pool
+        # Reading and decoding run ahead in one thread, fusing and writing behind in another, so the
+        # main thread spends its time in the network.
+        stream = Prefetch(
+            iter_sample_inputs(path, samples, needed, factory, workers=workers, window=window, executor=pool),
+            depth=2 * batch_size,
+            name="score-read",
         )
 
+        def emit_batch(item: tuple[list[tuple[SampleGroup, dict[str, Any]]], list[Any], float]) -> None:
+            rows, preds, latency_ms = item
+            for (group, inputs), pred in zip(rows, preds, strict=True):
+                _emit(
+                    writer, builders, combos, group, inputs, pred.per_sensor, localizer.model_id, latency_ms
+                )
+            bar.update(len(rows), extra=f"inference {count / max(infer_s, 1e-9):.1f} samples/s")
+
+        sink: Drain[Any] = Drain(emit_batch, depth=2, name="score-write")
+
         def flush() -> None:
-            nonlocal infer_s, count
+            nonlocal infer_s, count, batch
             if not batch:
                 return
             t0 = time.perf_counter()
             preds = localizer.predict_prepared([x for _, x in batch])
             dt = time.perf_counter() - t0
             infer_s += dt
-            latency_ms = dt * 1000.0 / len(batch)
-            for (group, inputs), pred in zip(batch, preds, strict=True):
-                _emit(
-                    writer, builders, combos, group, inputs, pred.per_sensor, localizer.model_id, latency_ms
-                )
             count += len(batch)
             if first[0] == 0:
                 first[:] = [count, time.perf_counter() - start]
-            bar.update(len(batch), extra=f"inference {count / max(infer_s, 1e-9):.1f} samples/s")
-            batch.clear()
+            sink.submit((batch, preds, dt * 1000.0 / len(batch)))
+            batch = []
 
         empty = 0
-        for group, inputs in stream:
-            if not inputs:
-                empty += 1
-                continue
-            batch.append((group, inputs))
-            if len(batch) >= batch_size:
-                flush()
-        flush()
+        try:
+            for group, inputs in stream:
+                if not inputs:
+                    empty += 1
+                    continue
+                batch.append((group, inputs))
+                if len(batch) >= batch_size:
+                    flush()
+            flush()
+        finally:
+            stream.close()
+            sink.finish()
         bar.close()
         if empty:
             notes.append(f"{empty} samples have none of the sensors {', '.join(needed)}; not scored")

@@ -41,8 +41,8 @@ def child(args: argparse.Namespace) -> None:
     import torch
 
     from unloc_core.localizer import Localizer
-    from unloc_stream.samples import load_prepared
-    from unloc_stream.scoring import _PrepareFactory, score_with_model
+    from unloc_stream.samples import PrepareFactory, load_prepared
+    from unloc_stream.scoring import score_with_model
 
     out = Path(args.out)
     res = score_with_model(
@@ -71,7 +71,7 @@ def child(args: argparse.Namespace) -> None:
         loc = Localizer.from_checkpoint(args.model, device="auto")
         sensors = list(loc.sensors)
         _, inputs, _ = load_prepared(
-            Path(args.file), sensors, _PrepareFactory(loc.cfg.to_dict()), "bench", None, workers=0
+            Path(args.file), sensors, PrepareFactory(loc.cfg.to_dict()), "bench", None, workers=0
         )
         inputs = [x for x in inputs if x]
         bs = args.batch_size
@@ -121,7 +121,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--samples", type=int, default=40, help="samples of the 1x file")
+    parser.add_argument("--samples", type=int, default=320, help="samples of the 1x file (80 s of drive at 4 Hz)")
     parser.add_argument("--sensors", default="velodyne_left,mono_left,radar", help="sensors of the drive")
     parser.add_argument("--preset", default="small", help="model preset of the random checkpoint")
     parser.add_argument("--model", help="use this checkpoint instead of a random one")
