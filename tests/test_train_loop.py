@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -126,3 +128,39 @@ def test_camera_jitter_changes_only_cameras_and_is_seeded(data) -> None:
     trainer._jitter(again, torch.Generator().manual_seed(3))
     assert torch.equal(again["mono_left"][0].tensors["image"], jittered)
     assert torch.equal(train[rows[have[0]]].inputs["mono_left"].tensors["image"], cam[0])  # inputs kept
+
+
+def test_cosine_schedule_warms_up_decays_to_zero_and_resumes_exactly(data) -> None:
+    settings = TrainSettings(batch_size=2, lr=1e-3, schedule="cosine", warmup_steps=4, total_steps=12)
+    factors = [settings.lr_factor(k) for k in range(13)]
+    assert factors[:4] == [0.25, 0.5, 0.75, 1.0]
+    assert factors[4] == 1.0 and factors[8] == pytest.approx(0.5) and factors[12] == pytest.approx(0.0)
+    assert all(a >= b for a, b in itertools.pairwise(factors[4:]))
+    assert TrainSettings().lr_factor(1000) == 1.0  # the paper's constant rate
+    with pytest.raises(ValueError, match="unknown learning-rate schedule 'linear'"):
+        TrainSettings(schedule="linear")
+
+    pre, train, _ = data
+    train = train[:8]  # 4 steps per epoch
+
+    def trainer(seed: int) -> Trainer:
+        torch.manual_seed(seed)
+        norm = PoseNormalizer.fit(np.stack([s.position for s in train]))
+        return Trainer(UnLoc(pre.cfg), pre, norm, SENSORS, replace(settings, seed=3))
+
+    seen: list[float] = []
+    a = trainer(3)
+    for _ in range(3):
+        a.train_epoch(train, lambda n, loss: seen.append(a.optimizer.param_groups[0]["lr"]))
+    assert seen == pytest.approx([1e-3 * f for f in factors[:12]])
+    b = trainer(3)
+    b.train_epoch(train)
+    state, weights = b.state_dict(), {k: v.clone() for k, v in b.model.state_dict().items()}
+    c = trainer(99)
+    c.model.load_state_dict(weights)
+    c.load_state_dict(state)
+    assert c.steps == 4
+    c.train_epoch(train)
+    c.train_epoch(train)
+    for (name, wa), wc in zip(a.model.state_dict().items(), c.model.state_dict().values(), strict=True):
+        assert torch.equal(wa, wc), name

@@ -41,6 +41,30 @@ class TrainSettings:
     loss_init: tuple[float, float] = (0.0, -3.0)
     # Photometric jitter of camera images while training (another day's light on the same street).
     augment: bool = False
+    # "constant" (the paper's) or "cosine": linear warm-up over `warmup_steps`, then a half cosine
+    # from lr down to 0 at `total_steps` (short runs end converged instead of at full step noise).
+    schedule: str = "constant"
+    warmup_steps: int = 0
+    total_steps: int = 0
+
+    def __post_init__(self) -> None:
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown learning-rate schedule {self.schedule!r} (use {', '.join(SCHEDULES)})")
+        if self.schedule == "cosine" and self.total_steps < 1:
+            raise ValueError("the cosine schedule needs total_steps >= 1")
+
+    def lr_factor(self, step: int) -> float:
+        """The multiple of lr used for optimiser step `step` (0-based)."""
+        if self.schedule == "constant":
+            return 1.0
+        if step < self.warmup_steps:
+            return (step + 1) / self.warmup_steps
+        span = max(1, self.total_steps - self.warmup_steps)
+        done = min(1.0, (step - self.warmup_steps) / span)
+        return 0.5 * (1.0 + math.cos(math.pi * done))
+
+
+SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -123,7 +147,9 @@ class Trainer:
             },
         ]
         self.optimizer = torch.optim.Adam(groups, lr=self.settings.lr)
+        self._base_lrs = [g["lr"] for g in self.optimizer.param_groups]
         self.epoch = 0
+        self.steps = 0
         self.skipped_rows = 0
         self.history: list[EpochResult] = []
         torch.manual_seed(self.settings.seed)
@@ -198,7 +224,11 @@ class Trainer:
             loss.backward()
             if self.settings.grad_clip:
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.settings.grad_clip)
+            factor = self.settings.lr_factor(self.steps)
+            for group, base in zip(self.optimizer.param_groups, self._base_lrs, strict=True):
+                group["lr"] = base * factor
             self.optimizer.step()
+            self.steps += 1
             value = float(loss.detach())
             if not math.isfinite(value):
                 raise ValueError(f"epoch {self.epoch + 1}: loss became {value} (lower the learning rate)")
@@ -261,6 +291,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "loss": self.loss_fn.state_dict(),
             "epoch": self.epoch,
+            "steps": self.steps,
             "history": [h.to_dict() for h in self.history],
             "torch_rng": torch.get_rng_state(),
             "settings": {
@@ -271,6 +302,9 @@ class Trainer:
                 "loss_weight_lr": self.settings.loss_weight_lr,
                 "loss_init": list(self.settings.loss_init),
                 "augment": self.settings.augment,
+                "schedule": self.settings.schedule,
+                "warmup_steps": self.settings.warmup_steps,
+                "total_steps": self.settings.total_steps,
             },
         }
 
@@ -282,6 +316,7 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.loss_fn.load_state_dict(state["loss"])
         self.epoch = int(state["epoch"])
+        self.steps = int(state.get("steps", 0))
         self.history = [
             EpochResult(h["epoch"], h["loss"], h["samples"], h["seconds"], h.get("validation", {}))
             for h in state.get("history", [])

@@ -20,6 +20,7 @@ EXAMPLES = """examples:
   unloc train train.mcap -o model.pt --epochs 40 --resume
   unloc train apollo.mcap -o apollo.pt --init oxford.pt --sensors lidar --epochs 10
   unloc train train.mcap -o model.pt --epochs 12 --lr 3e-4 --weight-decay 0 --loss-init 0,0
+  unloc train train.mcap -o model.pt --epochs 12 --lr 1e-3 --schedule cosine --warmup-epochs 1
 """
 
 STATE_SUFFIX = ".train-state.pt"
@@ -77,6 +78,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S_T,S_R",
         help="start values of the learned loss weights (default 0,-3 as DESIGN.md); 0,0 lets a short "
         "run learn translation (docs/model.md, 'Learning on the synthetic town')",
+    )
+    parser.add_argument(
+        "--schedule",
+        choices=("constant", "cosine"),
+        default="constant",
+        help="learning rate over the run: constant (the paper's) or cosine (warm-up, then a half "
+        "cosine from --lr to 0 at the last epoch)",
+    )
+    parser.add_argument(
+        "--warmup-epochs",
+        type=float,
+        default=1.0,
+        metavar="E",
+        help="with --schedule cosine, epochs of linear warm-up from 0 to --lr (default 1)",
     )
     parser.add_argument(
         "--augment",
@@ -181,6 +196,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.epochs < 1 or args.batch_size < 1:
         raise UnlocError("--epochs and --batch-size must be >= 1")
+    if not (args.warmup_epochs >= 0 and math.isfinite(args.warmup_epochs)):
+        raise UnlocError(f"--warmup-epochs {args.warmup_epochs}: must be a number >= 0")
     try:
         loss_init = tuple(float(v) for v in args.loss_init.split(","))
     except ValueError:
@@ -274,6 +291,7 @@ def run(args: argparse.Namespace) -> int:
         normalizer = PoseNormalizer.fit(np.stack([s.position for s in train]))
     torch.manual_seed(args.seed)
     model = base.build_model() if base is not None else UnLoc(cfg)
+    steps_per_epoch = math.ceil(len(train) / args.batch_size)
     settings = TrainSettings(
         args.batch_size,
         args.lr,
@@ -282,6 +300,9 @@ def run(args: argparse.Namespace) -> int:
         loss_weight_lr=args.loss_weight_lr,
         loss_init=(loss_init[0], loss_init[1]),
         augment=args.augment,
+        schedule=args.schedule,
+        warmup_steps=round(args.warmup_epochs * steps_per_epoch) if args.schedule == "cosine" else 0,
+        total_steps=args.epochs * steps_per_epoch,
     )
     trainer = Trainer(model, Preprocessor(cfg), normalizer, sensors, settings, device)
     if args.resume:
