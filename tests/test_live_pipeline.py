@@ -115,3 +115,17 @@ def test_pipeline_fails_clearly_when_a_child_fails(tmp_path: Path) -> None:
     assert "bad.pt: not a readable torch checkpoint" in res.stderr
     assert "pipeline: worker exited with code 2 while starting" in res.stderr.strip().splitlines()[-1]
     assert not out.exists() and not (tmp_path / "poses.mcap.partial").exists()
+
+
+def test_summary_says_why_no_pose_was_published() -> None:
+    from unloc_stream.live_pipeline import summary_text
+
+    base = {"file": "a.mcap", "output": "p.mcap", "wall_s": 1.0, "frames_replayed": 40, "recorded": 40,
+            "poses": 0, "recorded_estimates": 0, "predictions_skipped": 0, "latency_ms": None,
+            "sensors": {}, "exit_codes": {"replay": 0, "worker": 0, "recorder": 0}}
+    fast = summary_text({**base, "fast": True}).splitlines()
+    assert fast[-1] == ("  no pose was published: with --fast the replay can end before the worker's "
+                        "first prediction; replay at --rate 1")
+    paced = summary_text({**base, "fast": False}).splitlines()
+    assert paced[-1].startswith("  no pose was published: no pacing-sensor frame arrived fresh")
+    assert "no pose" not in summary_text({**base, "poses": 3, "recorded_estimates": 3})

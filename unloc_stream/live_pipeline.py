@@ -155,6 +155,7 @@ def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int],
         "recorded": int(recorder.get("messages", 0)),
         "recorded_estimates": int(recorder.get("per_topic", {}).get(f"/unloc/estimate/{spec.name}", 0)),
         "exit_codes": codes,
+        "fast": bool(spec.fast),
     }
 
 
@@ -175,4 +176,8 @@ def summary_text(summary: dict[str, Any]) -> str:
                      f"skipped {st['skipped']:4d} lost {st['lost']:4d} used {st['used']:6d} "
                      f"stale {st['stale']:4d} bad {st['bad']:4d}")
     lines.append("  exit codes " + ", ".join(f"{k} {v}" for k, v in summary["exit_codes"].items()))
+    if summary["poses"] == 0:
+        why = ("with --fast the replay can end before the worker's first prediction; replay at --rate 1"
+               if summary.get("fast") else "no pacing-sensor frame arrived fresh while the worker ran")
+        lines.append(f"  no pose was published: {why}")
     return "\n".join(lines)
