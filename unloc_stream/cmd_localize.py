@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 from unloc_stream.errors import UnlocError
@@ -83,6 +84,9 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"--sensors: {args.model} was not trained for {', '.join(unknown)} "
                          f"(it knows {', '.join(predictor.sensors)})")
     opts = options_from_args(args)
+    # The receive threads wait for the GIL while a prediction runs Python code; a 1 ms switch
+    # interval (default 5 ms) lets them take each frame sooner.
+    sys.setswitchinterval(0.001)
     with stop_on_signals() as stop, open_session(opts) as session:
         worker = Worker(session, predictor, WorkerOptions(opts.prefix, name, sensors, pace, args.max_age))
         final = worker.run(stop)

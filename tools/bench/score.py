@@ -121,7 +121,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--samples", type=int, default=320, help="samples of the 1x file (80 s of drive at 4 Hz)")
+    parser.add_argument("--samples", type=int, default=320, help="samples of the 1x file (80 s at 4 Hz)")
     parser.add_argument("--sensors", default="velodyne_left,mono_left,radar", help="sensors of the drive")
     parser.add_argument("--preset", default="small", help="model preset of the random checkpoint")
     parser.add_argument("--model", help="use this checkpoint instead of a random one")
