@@ -63,6 +63,29 @@ def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path) -> None:
     assert _schemas(out) == _schemas(src)
 
 
+def test_a_recorder_started_after_the_replay_still_gets_tf_static_once(tmp_path: Path) -> None:
+    src = tmp_path / "drive.mcap"
+    write_drive(src, seconds=6.0, sensors=("velodyne_left", "velodyne_right"), ground_truth=False)
+    out = tmp_path / "rec.mcap"
+    port = free_port()
+    net = ["--prefix", PREFIX]
+    with processes(tmp_path) as procs:
+        # The replay listens, paces at its recorded rate and publishes /tf_static first, with no one there.
+        rep = procs.start("replay", unloc("replay", str(src), "--quiet", *net, "--wait-subscribers", "0.2",
+                                          "--listen", f"tcp/127.0.0.1:{port}"))
+        time.sleep(2.0)
+        assert rep.poll() is None, procs.stderr("replay")
+        procs.start("record", unloc("record", str(out), "--quiet", *net,
+                                    "--connect", f"tcp/127.0.0.1:{port}"))
+        assert rep.wait(timeout=30) == 0, procs.stderr("replay")
+        time.sleep(1.0)
+        assert procs.stop("record", signal.SIGTERM) == 0, procs.stderr("record")
+    source, recorded = _messages(src), _messages(out)
+    assert sorted(recorded["/tf_static"]) == sorted(source["/tf_static"])  # each once, bytes and times kept
+    # The sensor frames published before the recorder joined are not latched: only the later ones arrive.
+    assert 0 < len(recorded["/velodyne_left"]) < len(source["/velodyne_left"])
+
+
 def test_sigkill_of_recorder_leaves_file_readable_to_its_last_second(tmp_path: Path) -> None:
     src = tmp_path / "drive.mcap"
     write_drive(src, seconds=4.0, sensors=("velodyne_left",), extra_topics=False)

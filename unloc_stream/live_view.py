@@ -22,7 +22,13 @@ import numpy as np
 
 from unloc_stream.errors import UnlocError
 from unloc_stream.topics import key_to_topic
-from unloc_stream.zenoh_wire import SchemaInfo, WireTimes, fetch_schemas, is_schema_key
+from unloc_stream.zenoh_wire import (
+    SchemaInfo,
+    WireTimes,
+    declare_history_subscriber,
+    fetch_schemas,
+    is_schema_key,
+)
 
 GT_PREFIX = "/ground_truth/"
 ESTIMATE_PREFIX = "/unloc/estimate/"
@@ -101,7 +107,6 @@ class LiveView:
     def run(self, stop: threading.Event, on_ready: Callable[[], None] | None = None) -> int:
         """Serve until stopped; the number of messages forwarded."""
         import foxglove
-        import zenoh
 
         self._context = foxglove.Context()
         try:
@@ -110,7 +115,8 @@ class LiveView:
         except Exception as exc:
             why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise UnlocError(f"view: cannot serve on {self.host}:{self.port}: {why}") from exc
-        sub = self.session.declare_subscriber(f"{self.prefix}/**", zenoh.handlers.Callback(self._on_sample))
+        # A history subscriber: a view opened after the replay started still gets /tf_static.
+        sub = declare_history_subscriber(self.session, f"{self.prefix}/**", self._on_sample)
         if on_ready is not None:
             on_ready()
         try:

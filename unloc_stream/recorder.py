@@ -21,7 +21,13 @@ import numpy as np
 from unloc_stream.errors import UnlocError
 from unloc_stream.progress import Progress
 from unloc_stream.topics import key_to_topic
-from unloc_stream.zenoh_wire import SchemaInfo, WireTimes, fetch_schemas, is_schema_key
+from unloc_stream.zenoh_wire import (
+    SchemaInfo,
+    WireTimes,
+    declare_history_subscriber,
+    fetch_schemas,
+    is_schema_key,
+)
 
 SCHEMA_RETRY_S = 1.0
 
@@ -95,7 +101,6 @@ class Recorder:
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> RecordStats:
         """Record until `stop` is set (or `duration_s` passes), then drain and finish the file."""
-        import zenoh
 
         from unloc_stream.mcap_writer import McapWriter
 
@@ -103,8 +108,8 @@ class Recorder:
         bar = Progress(f"record {self.out.name}", unit="msgs", enabled=self.progress)
         writer_opts = {"flush_interval_s": self.flush_interval_s, "compression": self.compression}
         with McapWriter(self.out, **writer_opts) as writer:
-            sub = self.session.declare_subscriber(f"{self.prefix}/**",
-                                                  zenoh.handlers.Callback(self._on_sample))
+            # A history subscriber: a recorder started after the replay still gets /tf_static.
+            sub = declare_history_subscriber(self.session, f"{self.prefix}/**", self._on_sample)
             token = self.session.liveliness().declare_token(recorder_token_key(self.prefix, self.name))
             try:
                 while not stop.is_set() and (deadline is None or time.monotonic() < deadline):

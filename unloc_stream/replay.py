@@ -16,7 +16,7 @@ from typing import Any
 from unloc_core.sensors import SENSOR_MODALITY
 from unloc_stream.errors import UnlocError
 from unloc_stream.progress import Progress
-from unloc_stream.topics import sensor_topic
+from unloc_stream.topics import TF_STATIC, sensor_topic
 from unloc_stream.zenoh_wire import SchemaInfo, SchemaServer, TopicPublisher
 
 SENSOR_TOPICS = frozenset(sensor_topic(s) for s in SENSOR_MODALITY)
@@ -84,6 +84,18 @@ def wait_for_tokens(session: Any, keys: list[str], timeout_s: float) -> list[str
     return missing
 
 
+LATCHED_TOPICS = frozenset({TF_STATIC})
+"""One-off topics kept by their publisher for subscribers that join later (a recorder, the live view)."""
+MAX_LATCHED = 1024
+
+
+def latched_depth(topic: str, count: int | None) -> int:
+    """How many messages of `topic` its publisher keeps for late subscribers: all of a latched topic."""
+    if topic not in LATCHED_TOPICS:
+        return 0
+    return max(1, min(MAX_LATCHED, count or MAX_LATCHED))
+
+
 def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = None, rate: float = 1.0,
            fast: bool = False, loop: bool = False, wait_subscribers_s: float = 2.0,
            stop: threading.Event | None = None, progress: bool = True,
@@ -103,7 +115,8 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
         total = None if any(c is None for c in counts) else sum(counts)
         infos = schema_infos(table, chosen)
         with SchemaServer(session, prefix) as schemas:
-            publishers = {t: TopicPublisher(session, prefix, infos[t], schemas, announce=False)
+            publishers = {t: TopicPublisher(session, prefix, infos[t], schemas, announce=False,
+                                            latched=latched_depth(t, table[t].count))
                           for t in chosen}
             try:
                 missing = wait_for_tokens(session, list(wait_tokens or []), wait_subscribers_s)

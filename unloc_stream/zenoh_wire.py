@@ -194,10 +194,15 @@ def fetch_schemas(session: Any, prefix: str, topic: str | None = None, timeout_s
 
 
 class TopicPublisher:
-    """One topic's publisher: BLOCK congestion control, a liveliness token, its schema announced."""
+    """One topic's publisher: BLOCK congestion control, a liveliness token, its schema announced.
+
+    With `latched` > 0 it is a Zenoh advanced publisher that keeps its last `latched` messages, so a
+    subscriber that joins later (see `declare_history_subscriber`) still gets one-off messages such
+    as /tf_static.
+    """
 
     def __init__(self, session: Any, prefix: str, info: SchemaInfo, schemas: SchemaServer,
-                 express: bool = False, announce: bool = True) -> None:
+                 express: bool = False, announce: bool = True, latched: int = 0) -> None:
         import zenoh
 
         from unloc_stream.topics import topic_to_key
@@ -205,18 +210,26 @@ class TopicPublisher:
         self.info = info
         self.key = topic_to_key(info.topic, prefix)
         self.encoding = zenoh_encoding(info.message_encoding, info.schema_name)
+        self.latched = int(latched)
         schemas.add(info, announce=announce)
-        self._publisher = session.declare_publisher(
-            self.key, encoding=zenoh.Encoding(self.encoding),
-            congestion_control=zenoh.CongestionControl.BLOCK, express=express)
+        options = {"encoding": zenoh.Encoding(self.encoding),
+                   "congestion_control": zenoh.CongestionControl.BLOCK, "express": express}
+        if self.latched > 0:
+            import zenoh.ext
+
+            self._publisher = zenoh.ext.declare_advanced_publisher(
+                session, self.key, cache=zenoh.ext.CacheConfig(self.latched), publisher_detection=True,
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(), **options)
+        else:
+            self._publisher = session.declare_publisher(self.key, **options)
         self._token = session.liveliness().declare_token(self.key)
         self._session = session
         self._count = 0
 
     @property
     def matching(self) -> bool:
-        """True when a subscriber somewhere matches this topic."""
-        return bool(self._publisher.matching_status)
+        """True when a subscriber matches this topic; always for a latched one (late ones catch up)."""
+        return self.latched > 0 or bool(self._publisher.matching_status)
 
     def put(self, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
             sequence: int | None = None) -> None:
@@ -231,6 +244,17 @@ class TopicPublisher:
         """Withdraw the token and the publisher."""
         self._token.undeclare()
         self._publisher.undeclare()
+
+
+def declare_history_subscriber(session: Any, key: str, callback: Any) -> Any:
+    """A subscriber on `key` that also fetches what latched publishers (`TopicPublisher(latched=N)`)
+    hold, now and whenever one appears later; each message arrives once."""
+    import zenoh
+    import zenoh.ext
+
+    return zenoh.ext.declare_advanced_subscriber(
+        session, key, zenoh.handlers.Callback(callback),
+        history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
 
 
 def local_schema(topic: str, schema_name: str) -> SchemaInfo:
