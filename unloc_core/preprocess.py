@@ -34,11 +34,14 @@ _BAYER_CODES = {
 
 @dataclass
 class SensorInput:
-    """One preprocessed frame: tensors keyed by name ('features', 'voxels' for LiDAR; 'image')."""
+    """One preprocessed frame: tensors keyed by name ('features', 'voxels' for LiDAR; 'image').
+
+    `Preprocessor.prepare_arrays` fills `tensors` with the numpy arrays instead; `as_tensors` converts.
+    """
 
     sensor: str
     modality: Modality
-    tensors: dict[str, torch.Tensor]
+    tensors: dict[str, torch.Tensor | np.ndarray]
     timestamp_ns: int
 
 
@@ -241,13 +244,8 @@ class Preprocessor:
             feats = torch.cat([it.tensors["features"] for it in inputs])
             coords = torch.cat(
                 [
-                    torch.cat(
-                        [
-                            torch.full((len(it.tensors["voxels"]), 1), b, dtype=torch.int64),
-                            it.tensors["voxels"],
-                        ],
-                        dim=1,
-                    )
+                    torch.cat([torch.full((len(it.tensors["voxels"]), 1), b, dtype=torch.int64),
+                               it.tensors["voxels"]], dim=1)
                     for b, it in enumerate(inputs)
                 ]
             )

@@ -217,13 +217,6 @@ class DecoderPool(ProcessPoolExecutor):
         return all(f.done() for f in self._warm)
 
 
-def start_decoders(
-    workers: int, prepare_factory: Callable[[], Callable[[str, Any], Any]] | None
-) -> DecoderPool:
-    """A pool of `workers` spawn decoder processes, starting now."""
-    return DecoderPool(workers, prepare_factory)
-
-
 def iter_sample_inputs(
     path: Path,
     samples: list[SampleGroup],
@@ -237,8 +230,9 @@ def iter_sample_inputs(
     """Yield (group, {sensor: frame or prepared input}) in sample order, streaming the file once.
 
     Only the given sensors are read; a group that lacks a sensor just has no entry for it. With
-    workers > 0 decoding runs in that many spawn processes (or in `executor`, a `start_decoders`
-    pool the caller owns and shuts down), at most `window` messages in flight.
+    workers > 0 decoding runs in that many spawn processes (or in `executor`, a `DecoderPool`
+    the caller owns and shuts down), at most `window` messages in flight; until the pool is up, this
+    process decodes itself.
     """
     path = Path(path)
     sensors = list(sensors)
@@ -286,7 +280,7 @@ def iter_sample_inputs(
 
     own_pool = executor is None and workers > 0
     if own_pool:
-        executor = start_decoders(workers, prepare_factory)
+        executor = DecoderPool(workers, prepare_factory)
 
     def pool_up() -> bool:
         return executor is not None and (not isinstance(executor, DecoderPool) or executor.started())
@@ -341,7 +335,7 @@ def iter_sample_inputs(
                 key = (topic, t)
                 where = f"{path}: {topic} message at log time {t}"
                 inline = inline and not pool_up()
-                if inline or executor is None:
+                if inline:
                     ready[key] = _received(_decode_job(needed[key], msg, where))
                 else:
                     pending.append((key, (needed[key], msg, where)))

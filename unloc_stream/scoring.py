@@ -28,12 +28,12 @@ from unloc_stream.errors import UnlocError
 from unloc_stream.progress import Progress
 from unloc_stream.report import Track
 from unloc_stream.samples import (
+    DecoderPool,
     PrepareFactory,
     SampleGroup,
     available_sensors,
     iter_sample_inputs,
     read_samples,
-    start_decoders,
 )
 
 TABLE_II: tuple[str, ...] = ("L1", "L2", "C1", "R", "L1+C1+R", "L2+C2+R", "L1+L2+R", "all")
@@ -221,8 +221,8 @@ def score_with_model(
         raise UnlocError(str(exc)) from None
     requested = list(resolve_sensors(list(sensors))) if sensors else None
     plan = plan_sensors(path, samples, ckpt.sensors, requested, ablation, model_path)
-    # The decoders start (spawn, import torch) while the main process builds the network.
-    pool = start_decoders(workers, PrepareFactory(ckpt.config.to_dict())) if workers > 0 else None
+    # The decoders start (spawn; numpy and OpenCV, no torch) while the main process builds the network.
+    pool = DecoderPool(workers, PrepareFactory(ckpt.config.to_dict())) if workers > 0 else None
     try:
         try:
             localizer = Localizer(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
