@@ -6,8 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
-from tools.fixtures.sample_mcap import lidar_points, write_drive
+from tools.fixtures.sample_mcap import TINY_CONFIG, lidar_points, write_drive
+from unloc_core.config import preset
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import samples as samples_mod
 from unloc_stream.errors import UnlocError
@@ -39,8 +41,8 @@ def test_groups_stream_in_order_before_the_end(tmp_path: Path, monkeypatch) -> N
     assert lidar.points.shape[1] == 4 and np.isfinite(lidar.points).all()
 
 
-def test_missing_frame_is_named(tmp_path: Path) -> None:
-    path = tmp_path / "m.mcap"
+def _one_frame_file(path: Path) -> Path:
+    """Two samples, the second referencing a LiDAR frame the file lacks."""
     pts = lidar_points(np.zeros(3), 0.0, np.array([[5.0, 0.0, 0.0]]))
     pose = {
         "position": {"x": 0.0, "y": 0.0, "z": 0.0},
@@ -64,8 +66,46 @@ def test_missing_frame_is_named(tmp_path: Path) -> None:
                 },
                 t,
             )
+    return path
+
+
+def test_missing_frame_is_named(tmp_path: Path) -> None:
+    path = _one_frame_file(tmp_path / "m.mcap")
     groups = samples_mod.read_samples(path)
     stream = samples_mod.iter_sample_inputs(path, groups, ["velodyne_left"])
     assert next(stream)[0].index == 0
     with pytest.raises(UnlocError, match=r"m\.mcap: a sample references /velodyne_left at log time 2000"):
         next(stream)
+
+
+def test_feeder_process_gives_what_decoding_here_gives_and_its_errors(tmp_path: Path) -> None:
+    factory = samples_mod.PrepareFactory(preset("small", **TINY_CONFIG).to_dict())
+    sensors = ["velodyne_left", "mono_left", "radar"]
+    path = write_drive(tmp_path / "d.mcap", n_samples=10, sensors=tuple(sensors))
+    groups = samples_mod.read_samples(path)
+    here = list(samples_mod.iter_sample_inputs(path, groups, sensors, factory))
+    for workers in (1, 2):  # the feeder decoding itself, and handing decoding on to one more process
+        feeder = samples_mod.SampleFeeder(path, groups, sensors, factory, workers=workers)
+        try:
+            there = list(feeder)
+        finally:
+            feeder.close()
+        assert [g.index for g, _ in there] == [g.index for g, _ in here] == list(range(10))
+        for (_, a), (_, b) in zip(here, there, strict=True):
+            assert set(a) == set(b) == set(sensors)
+            for s in sensors:
+                assert a[s].timestamp_ns == b[s].timestamp_ns
+                for k, v in a[s].tensors.items():
+                    assert torch.equal(v, b[s].tensors[k]), (s, k)
+    bad = _one_frame_file(tmp_path / "m.mcap")
+    feeder = samples_mod.SampleFeeder(bad, samples_mod.read_samples(bad), ["velodyne_left"], factory)
+    try:
+        it = iter(feeder)
+        assert next(it)[0].index == 0
+        with pytest.raises(UnlocError, match=r"m\.mcap: a sample references /velodyne_left at log time 2000"):
+            next(it)
+    finally:
+        feeder.close()
+    feeder = samples_mod.SampleFeeder(path, groups, sensors, factory)
+    feeder.close()  # while it is still working: its process stops
+    assert not feeder._proc.is_alive()

@@ -185,6 +185,10 @@ def _received(out: Any) -> Any:
     return as_tensors(out) if isinstance(out, SensorInput) else out
 
 
+def _as_is(out: Any) -> Any:
+    return out
+
+
 def _missing(path: Path, topic: str, time_ns: int) -> str:
     return f"{path}: a sample references {topic} at log time {time_ns} but the file has no message there"
 
@@ -226,14 +230,16 @@ def iter_sample_inputs(
     window: int | None = None,
     progress: Progress | None = None,
     executor: ProcessPoolExecutor | None = None,
+    tensors: bool = True,
 ) -> Iterator[tuple[SampleGroup, dict[str, Any]]]:
     """Yield (group, {sensor: frame or prepared input}) in sample order, streaming the file once.
 
     Only the given sensors are read; a group that lacks a sensor just has no entry for it. With
     workers > 0 decoding runs in that many spawn processes (or in `executor`, a `DecoderPool`
     the caller owns and shuts down), at most `window` messages in flight; until the pool is up, this
-    process decodes itself.
+    process decodes itself. Prepared inputs hold torch tensors, or numpy arrays with tensors=False.
     """
+    received = _received if tensors else _as_is
     path = Path(path)
     sensors = list(sensors)
     order = sorted(samples, key=lambda s: s.index)
@@ -299,7 +305,7 @@ def iter_sample_inputs(
         while inflight and (len(inflight) > limit or inflight[0][1].done()):
             keys, fut = inflight.popleft()
             for key, out in zip(keys, pickle.loads(fut.result()), strict=True):
-                ready[key] = _received(out)
+                ready[key] = received(out)
 
     def submit() -> None:
         if pending and executor is not None:
@@ -336,7 +342,7 @@ def iter_sample_inputs(
                 where = f"{path}: {topic} message at log time {t}"
                 inline = inline and not pool_up()
                 if inline:
-                    ready[key] = _received(_decode_job(needed[key], msg, where))
+                    ready[key] = received(_decode_job(needed[key], msg, where))
                 else:
                     pending.append((key, (needed[key], msg, where)))
                     if len(pending) >= per_job:
@@ -357,6 +363,83 @@ def iter_sample_inputs(
             raise UnlocError(_missing(path, *key))
     if next_sample < len(order):  # pragma: no cover - every frame was found, so every group completed
         raise UnlocError(f"{path}: sample {order[next_sample].index} could not be completed")
+
+
+class SampleFeeder:
+    """`iter_sample_inputs` run in a spawned process: reading, decoding and preprocessing all happen
+    there, and this process only receives the finished samples through a pipe (whose buffer bounds
+    what is in flight). It keeps the caller's process, where the network runs, free of that work.
+
+    With workers > 1 the feeder process hands decoding on to `workers - 1` processes of its own.
+    """
+
+    def __init__(self, path: Path, samples: list[SampleGroup], sensors: Iterable[str],
+                 prepare_factory: Callable[[], Callable[[str, Any], Any]] | None, workers: int = 1) -> None:
+        import multiprocessing
+
+        self.path = Path(path)
+        self._groups = {s.index: s for s in samples}
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, send = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(
+            target=_feed, name="unloc-feeder",  # not a daemon: it may have decoder processes of its own
+            args=(self.path, samples, list(sensors), prepare_factory, max(0, workers - 1), send))
+        self._proc.start()
+        send.close()
+
+    def __iter__(self) -> Iterator[tuple[SampleGroup, dict[str, Any]]]:
+        while True:
+            try:
+                data = self._conn.recv_bytes()
+            except EOFError:
+                self._proc.join(timeout=5)
+                raise UnlocError(f"{self.path}: the decoder process ended unexpectedly "
+                                 f"(exit code {self._proc.exitcode})") from None
+            msg = pickle.loads(data)
+            if msg[0] == "sample":
+                yield self._groups[msg[1]], {s: _received(x) for s, x in msg[2].items()}
+            elif msg[0] == "error":
+                raise UnlocError(msg[1])
+            else:
+                return
+
+    def close(self) -> None:
+        """Stop the feeder process: closing the pipe makes its next send fail, and it shuts down its
+        decoders and exits; one that does not within 5 s is terminated."""
+        self._conn.close()
+        self._proc.join(timeout=5)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout=5)
+
+
+def _feed(path: Path, samples: list[SampleGroup], sensors: list[str],
+          prepare_factory: Callable[[], Callable[[str, Any], Any]] | None, workers: int, conn: Any) -> None:
+    """The feeder process: stream the samples' prepared inputs (numpy arrays) into `conn`."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the caller decides when this process stops
+    _worker_init(prepare_factory)
+
+    def send(*msg: Any) -> None:
+        conn.send_bytes(pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
+
+    try:
+        try:
+            for group, inputs in iter_sample_inputs(path, samples, sensors, prepare_factory,
+                                                    workers=workers, tensors=False):
+                send("sample", group.index, inputs)
+            send("done")
+        except UnlocError as exc:
+            send("error", str(exc))
+        except BrokenPipeError:
+            raise
+        except Exception as exc:
+            send("error", f"{path}: decoding failed: {type(exc).__name__}: {str(exc).splitlines()[0]}")
+    except BrokenPipeError:  # the receiver stopped early: nothing more to say
+        pass
+    finally:
+        conn.close()
 
 
 # --- the preprocess cache --------------------------------------------------------------------------

@@ -28,8 +28,8 @@ from unloc_stream.errors import UnlocError
 from unloc_stream.progress import Progress
 from unloc_stream.report import Track
 from unloc_stream.samples import (
-    DecoderPool,
     PrepareFactory,
+    SampleFeeder,
     SampleGroup,
     available_sensors,
     iter_sample_inputs,
@@ -221,8 +221,11 @@ def score_with_model(
         raise UnlocError(str(exc)) from None
     requested = list(resolve_sensors(list(sensors))) if sensors else None
     plan = plan_sensors(path, samples, ckpt.sensors, requested, ablation, model_path)
-    # The decoders start (spawn; numpy and OpenCV, no torch) while the main process builds the network.
-    pool = DecoderPool(workers, PrepareFactory(ckpt.config.to_dict())) if workers > 0 else None
+    # The feeder process (spawn; numpy and OpenCV, no torch) starts reading and decoding while this
+    # process builds the network.
+    needed = plan[2]
+    feeder = (SampleFeeder(path, samples, needed, PrepareFactory(ckpt.config.to_dict()), workers)
+              if workers > 0 else None)
     try:
         try:
             localizer = Localizer(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
@@ -234,7 +237,7 @@ def score_with_model(
             out_path,
             samples,
             localizer,
-            pool,
+            feeder,
             plan,
             batch_size,
             workers,
@@ -242,8 +245,8 @@ def score_with_model(
             threads,
         )
     finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+        if feeder is not None:
+            feeder.close()
 
 
 def _score(
@@ -252,14 +255,14 @@ def _score(
     out_path: Path | None,
     samples: list[SampleGroup],
     localizer: Any,
-    pool: Any,
+    feeder: SampleFeeder | None,
     plan: tuple[list[Combination], list[str], tuple[str, ...]],
     batch_size: int,
     workers: int,
     progress: bool,
     threads: int | None,
 ) -> ScoreResult:
-    """The scoring loop of `score_with_model` over an open Localizer and decoder pool."""
+    """The scoring loop of `score_with_model` over an open Localizer and sample feeder (None: decode here)."""
     import torch
 
     from unloc_stream.mcap_writer import McapWriter
@@ -294,14 +297,10 @@ def _score(
             )
         bar = Progress(f"score {path.name}", total=len(samples), unit="samples", enabled=progress)
         batch: list[tuple[SampleGroup, dict[str, Any]]] = []
-        window = max(4 * max(workers, 1), 2 * batch_size * len(needed))
-        # Reading and decoding run ahead in one thread, fusing and writing behind in another, so the
-        # main thread spends its time in the network.
-        stream = Prefetch(
-            iter_sample_inputs(path, samples, needed, factory, workers=workers, window=window, executor=pool),
-            depth=2 * batch_size,
-            name="score-read",
-        )
+        # Samples arrive ahead in one thread (from the feeder process, or decoded here without one),
+        # fusing and writing run behind in another, so the main thread spends its time in the network.
+        source = feeder if feeder is not None else iter_sample_inputs(path, samples, needed, factory)
+        stream = Prefetch(source, depth=2 * batch_size, name="score-read")
 
         def emit_batch(item: tuple[list[tuple[SampleGroup, dict[str, Any]]], list[Any], float]) -> None:
             rows, preds, latency_ms = item
