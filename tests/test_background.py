@@ -1,4 +1,4 @@
-"""The read-ahead and write-behind threads of the scorer, and its torch-free decoder processes."""
+"""The read-ahead thread of the scorer, and its torch-free decoder processes."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from unloc_stream.background import Drain, Prefetch
+from unloc_stream.background import Prefetch
 from unloc_stream.samples import DecoderPool, PrepareFactory
 
 
@@ -58,28 +58,6 @@ def test_prefetch_close_stops_the_producer_and_closes_the_generator() -> None:
     assert [next(it), next(it)] == [0, 1]
     stream.close()
     assert closed.is_set()
-
-
-def test_drain_calls_the_sink_in_order_and_reraises_its_error() -> None:
-    seen: list[int] = []
-    sink = Drain(seen.append, depth=2)
-    for i in range(20):
-        sink.submit(i)
-    sink.finish()
-    assert seen == list(range(20))
-
-    def bad(x: int) -> None:
-        if x == 3:
-            raise OSError("disk full")
-        seen.append(x)
-
-    seen.clear()
-    failing = Drain(bad, depth=1)
-    with pytest.raises(OSError, match="disk full"):
-        for i in range(100):
-            failing.submit(i)
-        failing.finish()
-    assert seen == [0, 1, 2]
 
 
 def _torch_loaded() -> bool:

@@ -1,7 +1,7 @@
-"""Run a producer or a consumer in a thread beside the caller, so reading and writing overlap inference.
+"""Run a producer in a thread beside the caller, so that receiving samples overlaps inference.
 
-Torch and the decoders release the GIL for their heavy work, so a thread that reads MCAP or encodes
-estimates runs while the main thread is in the network. Errors cross back to the caller unchanged.
+Torch releases the GIL for its heavy work, so a thread that waits on a pipe or reads MCAP runs while
+the main thread is in the network. Errors cross back to the caller unchanged.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import queue
 import threading
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
@@ -74,38 +74,3 @@ class Prefetch(Generic[T]):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class Drain(Generic[T]):
-    """Call `sink` on each submitted item in one thread, in order; `finish` waits and re-raises its error."""
-
-    def __init__(self, sink: Callable[[T], None], depth: int, name: str = "drain") -> None:
-        self._sink = sink
-        self._queue: queue.Queue[object] = queue.Queue(maxsize=max(1, depth))
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is _DONE:
-                return
-            if self._error is None:
-                try:
-                    self._sink(item)  # type: ignore[arg-type]
-                except BaseException as exc:  # re-raised by submit/finish
-                    self._error = exc
-
-    def submit(self, item: T) -> None:
-        """Queue one item (blocks while `depth` are waiting); raises the sink's earlier error at once."""
-        if self._error is not None:
-            raise self._error
-        self._queue.put(item)
-
-    def finish(self) -> None:
-        """Wait until every item went through the sink; re-raise the first error it met."""
-        self._queue.put(_DONE)
-        self._thread.join()
-        if self._error is not None:
-            raise self._error

@@ -18,13 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from unloc_core.geometry import quat_mean
 from unloc_core.metrics import interpolate_poses
 from unloc_core.sensors import PAPER_SENSORS, SENSOR_MODALITY, resolve_sensors, short_name
-from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
-from unloc_stream.background import Drain, Prefetch
+from unloc_stream.background import Prefetch
 from unloc_stream.errors import UnlocError
+from unloc_stream.estimate_sink import Combination, EstimateSink, SinkProcess
 from unloc_stream.progress import Progress
 from unloc_stream.report import Track
 from unloc_stream.samples import (
@@ -40,15 +39,6 @@ TABLE_II: tuple[str, ...] = ("L1", "L2", "C1", "R", "L1+C1+R", "L2+C2+R", "L1+L2
 """The sensor combinations of the paper's ablation (Table II)."""
 
 ESTIMATE_PREFIX = "/unloc/estimate/"
-TRUTH_POSE_TOPIC = topics.ground_truth_topic("sample")
-
-
-@dataclass(frozen=True)
-class Combination:
-    """A named sensor set whose per-sensor poses are fused into one estimate."""
-
-    name: str
-    sensors: tuple[str, ...]
 
 
 def sensor_order(sensors: Iterable[str]) -> tuple[str, ...]:
@@ -82,52 +72,6 @@ def selected_combinations(sensors: Sequence[str]) -> list[Combination]:
     out = [Combination("fused", ordered)]
     out += [Combination(short_name(s), (s,)) for s in ordered]
     return out
-
-
-def _pose_dict(position: np.ndarray, quat: np.ndarray) -> dict[str, dict[str, float]]:
-    return {
-        "position": {"x": float(position[0]), "y": float(position[1]), "z": float(position[2])},
-        "orientation": {"x": float(quat[0]), "y": float(quat[1]), "z": float(quat[2]), "w": float(quat[3])},
-    }
-
-
-@dataclass
-class _TrackBuilder:
-    """Rows of one combination, gathered as the batches are scored."""
-
-    name: str
-    stamps: list[int] = field(default_factory=list)
-    index: list[int] = field(default_factory=list)
-    t_true: list[np.ndarray] = field(default_factory=list)
-    q_true: list[np.ndarray] = field(default_factory=list)
-    t_est: list[np.ndarray] = field(default_factory=list)
-    q_est: list[np.ndarray] = field(default_factory=list)
-
-    def add(
-        self, stamp: int, index: int, tt: np.ndarray, qt: np.ndarray, te: np.ndarray, qe: np.ndarray
-    ) -> None:
-        self.stamps.append(stamp)
-        self.index.append(index)
-        self.t_true.append(tt)
-        self.q_true.append(qt)
-        self.t_est.append(te)
-        self.q_est.append(qe)
-
-    def build(self) -> Track:
-        n = len(self.stamps)
-
-        def stack(rows: list[np.ndarray], width: int) -> np.ndarray:
-            return np.stack(rows).astype(np.float64) if rows else np.zeros((0, width))
-
-        return Track(
-            self.name,
-            np.asarray(self.stamps, dtype=np.int64).reshape(n),
-            stack(self.t_true, 3),
-            stack(self.q_true, 4),
-            stack(self.t_est, 3),
-            stack(self.q_est, 4),
-            np.asarray(self.index, dtype=np.int64).reshape(n),
-        )
 
 
 @dataclass
@@ -223,27 +167,26 @@ def score_with_model(
     plan = plan_sensors(path, samples, ckpt.sensors, requested, ablation, model_path)
     # The feeder process (spawn; numpy and OpenCV, no torch) starts reading and decoding while this
     # process builds the network.
-    needed = plan[2]
+    combos, needed = plan[0], plan[2]
     feeder = (SampleFeeder(path, samples, needed, PrepareFactory(ckpt.config.to_dict()), workers)
               if workers > 0 else None)
+    # With worker processes the fusing and writing run in one more too (no GIL shared with the network).
+    metadata = {"source": str(path), "model": str(model_path), "model_id": ckpt.model_id,
+                "combinations": ",".join(c.name for c in combos)}
+    sink_kind = SinkProcess if feeder is not None else EstimateSink
     try:
+        sink = sink_kind(out_path, combos, samples, metadata, ckpt.model_id)
         try:
-            localizer = Localizer(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
-        except ValueError as exc:
-            raise UnlocError(str(exc)) from None
-        return _score(
-            path,
-            model_path,
-            out_path,
-            samples,
-            localizer,
-            feeder,
-            plan,
-            batch_size,
-            workers,
-            progress,
-            threads,
-        )
+            try:
+                model = ckpt.build_model()
+                localizer = Localizer(model, ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
+            except ValueError as exc:
+                raise UnlocError(str(exc)) from None
+            return _score(path, samples, localizer, feeder, sink, plan, batch_size, workers, progress,
+                          threads)
+        except BaseException:
+            sink.abort()
+            raise
     finally:
         if feeder is not None:
             feeder.close()
@@ -251,21 +194,19 @@ def score_with_model(
 
 def _score(
     path: Path,
-    model_path: Path,
-    out_path: Path | None,
     samples: list[SampleGroup],
     localizer: Any,
     feeder: SampleFeeder | None,
+    sink: EstimateSink | SinkProcess,
     plan: tuple[list[Combination], list[str], tuple[str, ...]],
     batch_size: int,
     workers: int,
     progress: bool,
     threads: int | None,
 ) -> ScoreResult:
-    """The scoring loop of `score_with_model` over an open Localizer and sample feeder (None: decode here)."""
+    """The scoring loop of `score_with_model` over an open Localizer, sample feeder (None: decode here)
+    and estimate sink; the caller aborts the sink when this raises."""
     import torch
-
-    from unloc_stream.mcap_writer import McapWriter
 
     combos, skipped, needed = plan
     if threads:
@@ -274,7 +215,6 @@ def _score(
         import os
 
         torch.set_num_threads(max(1, (os.cpu_count() or 1) - workers))
-    builders = {c.name: _TrackBuilder(c.name) for c in combos}
     notes: list[str] = []
     if skipped:
         notes.append(f"Table II combinations without the sensors they need, not scored: {', '.join(skipped)}")
@@ -283,74 +223,52 @@ def _score(
     infer_s = 0.0
     count = 0
     first: list[float] = [0, 0.0]
-    writer = McapWriter(out_path) if out_path is not None else None
+    bar = Progress(f"score {path.name}", total=len(samples), unit="samples", enabled=progress)
+    batch: list[tuple[SampleGroup, dict[str, Any]]] = []
+    # Samples arrive ahead in one thread (from the feeder process, or decoded here without one).
+    source = feeder if feeder is not None else iter_sample_inputs(path, samples, needed, factory)
+    stream = Prefetch(source, depth=2 * batch_size, name="score-read")
+
+    def flush() -> None:
+        nonlocal infer_s, count, batch
+        if not batch:
+            return
+        t0 = time.perf_counter()
+        preds = localizer.predict_prepared([x for _, x in batch])
+        dt = time.perf_counter() - t0
+        infer_s += dt
+        count += len(batch)
+        if first[0] == 0:
+            first[:] = [count, time.perf_counter() - start]
+        latency_ms = dt * 1000.0 / len(batch)
+        rows = []
+        for (group, inputs), pred in zip(batch, preds, strict=True):
+            poses = {s: (p.position, p.orientation_xyzw, int(inputs[s].timestamp_ns))
+                     for s, p in pred.per_sensor.items()}
+            rows.append((group.index, poses, latency_ms))
+        sink.add_batch(rows)
+        bar.update(len(batch), extra=f"inference {count / max(infer_s, 1e-9):.1f} samples/s")
+        batch = []
+
+    empty = 0
     try:
-        if writer is not None:
-            writer.add_metadata(
-                "unloc.score",
-                {
-                    "source": str(path),
-                    "model": str(model_path),
-                    "model_id": localizer.model_id,
-                    "combinations": ",".join(c.name for c in combos),
-                },
-            )
-        bar = Progress(f"score {path.name}", total=len(samples), unit="samples", enabled=progress)
-        batch: list[tuple[SampleGroup, dict[str, Any]]] = []
-        # Samples arrive ahead in one thread (from the feeder process, or decoded here without one),
-        # fusing and writing run behind in another, so the main thread spends its time in the network.
-        source = feeder if feeder is not None else iter_sample_inputs(path, samples, needed, factory)
-        stream = Prefetch(source, depth=2 * batch_size, name="score-read")
-
-        def emit_batch(item: tuple[list[tuple[SampleGroup, dict[str, Any]]], list[Any], float]) -> None:
-            rows, preds, latency_ms = item
-            for (group, inputs), pred in zip(rows, preds, strict=True):
-                _emit(
-                    writer, builders, combos, group, inputs, pred.per_sensor, localizer.model_id, latency_ms
-                )
-            bar.update(len(rows), extra=f"inference {count / max(infer_s, 1e-9):.1f} samples/s")
-
-        sink: Drain[Any] = Drain(emit_batch, depth=2, name="score-write")
-
-        def flush() -> None:
-            nonlocal infer_s, count, batch
-            if not batch:
-                return
-            t0 = time.perf_counter()
-            preds = localizer.predict_prepared([x for _, x in batch])
-            dt = time.perf_counter() - t0
-            infer_s += dt
-            count += len(batch)
-            if first[0] == 0:
-                first[:] = [count, time.perf_counter() - start]
-            sink.submit((batch, preds, dt * 1000.0 / len(batch)))
-            batch = []
-
-        empty = 0
-        try:
-            for group, inputs in stream:
-                if not inputs:
-                    empty += 1
-                    continue
-                batch.append((group, inputs))
-                if len(batch) >= batch_size:
-                    flush()
-            flush()
-        finally:
-            stream.close()
-            sink.finish()
-        bar.close()
-        if empty:
-            notes.append(f"{empty} samples have none of the sensors {', '.join(needed)}; not scored")
-        if writer is not None:
-            writer.close()
-    except BaseException:
-        if writer is not None:
-            writer.abort()
-        raise
+        for group, inputs in stream:
+            if not inputs:
+                empty += 1
+                continue
+            batch.append((group, inputs))
+            if len(batch) >= batch_size:
+                flush()
+        flush()
+    finally:
+        stream.close()
+    bar.close()
+    if empty:
+        notes.append(f"{empty} samples have none of the sensors {', '.join(needed)}; not scored")
+    tracks = sink.close()
     seconds = time.perf_counter() - start
     return ScoreResult(
-        {n: b.build() for n, b in builders.items()},
+        tracks,
         count,
         seconds,
         infer_s,
@@ -359,54 +277,6 @@ def _score(
         notes,
         (int(first[0]), float(first[1])),
     )
-
-
-def _emit(
-    writer: Any,
-    builders: dict[str, _TrackBuilder],
-    combos: list[Combination],
-    group: SampleGroup,
-    inputs: dict[str, Any],
-    per_sensor: dict[str, Any],
-    model_id: str,
-    latency_ms: float,
-) -> None:
-    """Fuse every combination from the per-sensor poses of one sample; write and record them."""
-    stamp = int(group.timestamp_ns)
-    if writer is not None:
-        writer.write(topics.SAMPLES, "unloc.Sample", group.raw, stamp)
-        writer.write(
-            TRUTH_POSE_TOPIC,
-            fm.POSE_IN_FRAME,
-            fm.pose_in_frame(stamp, group.frame_id, group.position.tolist(), group.orientation.tolist()),
-            stamp,
-        )
-    for combo in combos:
-        used = [s for s in combo.sensors if s in per_sensor]
-        if not used:
-            continue
-        pos = np.mean([per_sensor[s].position for s in used], axis=0)
-        quat = quat_mean(np.stack([per_sensor[s].orientation_xyzw for s in used]))
-        builders[combo.name].add(stamp, group.index, group.position, group.orientation, pos, quat)
-        if writer is None:
-            continue
-        estimate = {
-            "timestamp_ns": stamp,
-            "frame_id": group.frame_id,
-            "pose": _pose_dict(pos, quat),
-            "combination": combo.name,
-            "sensors": [{"sensor": s, "timestamp_ns": int(inputs[s].timestamp_ns)} for s in used],
-            "model_id": model_id,
-            "latency_ms": float(latency_ms),
-            "sample_index": int(group.index),
-        }
-        writer.write(topics.estimate_topic(combo.name), "unloc.PoseEstimate", estimate, stamp)
-        writer.write(
-            topics.estimate_pose_topic(combo.name),
-            fm.POSE_IN_FRAME,
-            fm.pose_in_frame(stamp, group.frame_id, pos.tolist(), quat.tolist()),
-            stamp,
-        )
 
 
 # --- scoring estimates already in a file ---------------------------------------------------------
