@@ -154,6 +154,9 @@ def test_bad_input_one_line_no_partial_output(setup, tmp_path: Path, capsys) -> 
     rc = _score(setup, "-o", str(out), "--sensors", "L2")
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "lacks sensor(s) velodyne_right" in err
+    rc = _score(setup, "-o", str(tmp_path / "missing" / "s.mcap"))  # before any work, with worker processes
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.endswith(f"cannot write: directory {tmp_path / 'missing'} does not exist")
     rc = main(["score", str(setup["model"]), "--model", str(setup["model"]), "-o", str(out)])
     assert rc == 2 and "model.pt" in capsys.readouterr().err
     rc = main(["score", str(setup["drive"]), "--report", str(tmp_path / "r")])

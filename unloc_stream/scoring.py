@@ -154,6 +154,10 @@ def score_with_model(
     threads: int | None = None,
 ) -> ScoreResult:
     """Run the checkpoint over every sample of `path`; write the estimates to `out_path` when given."""
+    from unloc_stream.mcap_writer import check_writable_dir
+
+    if out_path is not None:  # said at once, not after the first batch in the sink process
+        check_writable_dir(Path(out_path))
     from unloc_core.checkpoint import load_checkpoint
     from unloc_core.localizer import Localizer
 
