@@ -23,13 +23,7 @@ from unloc_core.sensors import PAPER_SENSORS, short_name
 CFG = preset("small")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> object:
-    """One torch thread: on an oversubscribed 2-core machine two threads run several times slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _lidar(rng: np.random.Generator, t: int, n: int = 300) -> LidarFrame:

@@ -18,14 +18,7 @@ from unloc_core.preprocess import Preprocessor
 from unloc_core.resnet import ResNetPrefix
 from unloc_core.slot_attention import SlotAttention
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> object:
-    """One torch thread: on an oversubscribed 2-core machine two threads run several times slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_paper_lidar_encoder_shape() -> None:
