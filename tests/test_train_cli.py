@@ -82,6 +82,12 @@ def test_train_resume_cache_and_seed(drive, tmp_path: Path, capsys, monkeypatch)
     again = tmp_path / "again.pt"
     assert main(_args(drive, again, cache, "--epochs", "1")) == 0
     assert load_checkpoint(again).model_id == first.model_id
+    # Point jitter moves the LiDAR inputs, so the weights differ; the setting is kept for a resume.
+    jittered = tmp_path / "jittered.pt"
+    assert main(_args(drive, jittered, cache, "--epochs", "1", "--point-jitter", "0.05")) == 0
+    assert load_checkpoint(jittered).model_id != first.model_id
+    state = torch.load(jittered.with_name("jittered.pt.train-state.pt"), weights_only=False)
+    assert state["settings"]["point_jitter_m"] == 0.05
 
     # Fine-tune the checkpoint on LiDAR alone.
     tuned = tmp_path / "tuned.pt"
@@ -121,5 +127,7 @@ def test_bad_input_one_line_and_no_output(drive, tmp_path: Path, capsys) -> None
     assert rc == 2 and "--loss-init must be two numbers S_T,S_R, got '0'" in capsys.readouterr().err
     rc = main(["train", str(path), "-o", str(out), "--config", str(cfg), "-q", "--loss-weight-lr", "-1"])
     assert rc == 2 and "--loss-weight-lr must be positive" in capsys.readouterr().err
+    rc = main(["train", str(path), "-o", str(out), "--config", str(cfg), "-q", "--point-jitter", "-0.1"])
+    assert rc == 2 and "--point-jitter must be a distance >= 0 m, got -0.1" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json", "bare.mcap"]
     assert torch.get_num_threads() >= 1

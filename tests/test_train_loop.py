@@ -16,7 +16,7 @@ from unloc_core.config import preset
 from unloc_core.frames import ImageFrame, LidarFrame
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
-from unloc_core.preprocess import Preprocessor
+from unloc_core.preprocess import Preprocessor, cylinder_features, point_rows
 from unloc_core.trainer import Trainer, TrainSample, TrainSettings
 
 SENSORS = ["velodyne_left", "mono_left"]
@@ -128,6 +128,34 @@ def test_camera_jitter_changes_only_cameras_and_is_seeded(data) -> None:
     trainer._jitter(again, torch.Generator().manual_seed(3))
     assert torch.equal(again["mono_left"][0].tensors["image"], jittered)
     assert torch.equal(train[rows[have[0]]].inputs["mono_left"].tensors["image"], cam[0])  # inputs kept
+
+
+def test_point_jitter_moves_lidar_points_by_sigma_and_is_seeded(data) -> None:
+    pre, train, _ = data
+    trainer = Trainer(UnLoc(pre.cfg), pre, PoseNormalizer.fit(np.stack([s.position for s in train])),
+                      SENSORS, TrainSettings(batch_size=2, point_jitter_m=0.05))
+    rows = [0, 1, 2, 4]
+    batches = trainer._batch_inputs(train, rows, min_rows=2)
+    before = {k: v.clone() for k, v in batches["velodyne_left"][0].tensors.items()}
+    cam = batches["mono_left"][0].tensors["image"].clone()
+    trainer._jitter_points(batches, torch.Generator().manual_seed(5))
+    after = batches["velodyne_left"][0].tensors
+    assert torch.equal(batches["mono_left"][0].tensors["image"], cam)  # cameras untouched
+    moved = point_rows(after["features"].numpy()) - point_rows(before["features"].numpy())
+    assert moved[:, :3].std() == pytest.approx(0.05, rel=0.1)
+    assert np.abs(moved[:, 3]).max() == 0.0  # intensity kept
+    assert torch.equal(after["coords"][:, 0], before["coords"][:, 0])  # each point stays in its sample
+    feats, voxels = cylinder_features(point_rows(after["features"].numpy()), pre.cfg)
+    assert np.allclose(feats, after["features"].numpy(), atol=1e-4)  # features and voxels re-partitioned
+    assert np.array_equal(voxels, after["coords"][:, 1:].numpy())
+    assert not torch.equal(after["coords"], before["coords"])
+    again = trainer._batch_inputs(train, rows, min_rows=2)
+    trainer._jitter_points(again, torch.Generator().manual_seed(5))
+    assert torch.equal(again["velodyne_left"][0].tensors["features"], after["features"])
+    assert torch.equal(train[0].inputs["velodyne_left"].tensors["features"],
+                       before["features"][: len(train[0].inputs["velodyne_left"].tensors["features"])])
+    with pytest.raises(ValueError, match="point jitter"):
+        TrainSettings(point_jitter_m=-0.1)
 
 
 def test_cosine_schedule_warms_up_decays_to_zero_and_resumes_exactly(data) -> None:

@@ -25,8 +25,10 @@ from tools.synth.drive import DriveSpec  # noqa: E402
 # A short CPU training run learns translation only with these (docs/model.md, "Learning on the synthetic
 # town"): the paper's lr 1e-4 is too slow for a few hundred steps, and DESIGN.md's loss-weight start
 # s_r = -3 weighs rotation ~20x and keeps the translation head at the mean position; a cosine decay
-# of the rate to 0 ends the run converged (rotation 1.4-2.5 deg against 2.9-14 deg on the demo drives).
-CPU_TRAIN_RECIPE = ["--lr", "3e-4", "--weight-decay", "0", "--loss-init", "0,0", "--schedule", "cosine"]
+# of the rate to 0 ends the run converged (rotation 1.4-2.5 deg against 2.9-14 deg on the demo drives);
+# 5 cm of point jitter keeps the LiDAR stream from memorising its scans ("Third round").
+CPU_TRAIN_RECIPE = ["--lr", "3e-4", "--weight-decay", "0", "--loss-init", "0,0", "--schedule", "cosine",
+                    "--point-jitter", "0.05"]
 
 EXAMPLES = """examples:
   python tools/demo.py --out demo_out

@@ -94,6 +94,11 @@ def cylinder_features(points: np.ndarray, cfg: ModelConfig) -> tuple[np.ndarray,
     return feats.astype(np.float32, copy=False), voxel
 
 
+def point_rows(features: np.ndarray) -> np.ndarray:
+    """The (N, 4) x y z intensity points back from their `cylinder_features` rows."""
+    return np.stack([features[:, 6], features[:, 7], features[:, 5], features[:, 8]], axis=1)
+
+
 @lru_cache(maxsize=16)
 def _radar_warp(
     az0: float, az_step: float, bins: int, res: float, cart_res: float, width: int

@@ -21,7 +21,7 @@ from unloc_core.geometry import logq_to_quat
 from unloc_core.loss import PoseLoss
 from unloc_core.metrics import pose_errors
 from unloc_core.normalize import PoseNormalizer
-from unloc_core.preprocess import Preprocessor, SensorInput
+from unloc_core.preprocess import Preprocessor, SensorInput, cylinder_features, point_rows
 from unloc_core.sensors import Modality, modality_of
 
 
@@ -41,6 +41,9 @@ class TrainSettings:
     loss_init: tuple[float, float] = (0.0, -3.0)
     # Photometric jitter of camera images while training (another day's light on the same street).
     augment: bool = False
+    # Gaussian σ (m) added to every LiDAR point's x, y, z while training, the voxels recomputed: without
+    # it the LiDAR stream memorises which voxel each point fell in (docs/model.md, "Third round").
+    point_jitter_m: float = 0.0
     # "constant" (the paper's) or "cosine": linear warm-up over `warmup_steps`, then a half cosine
     # from lr down to 0 at `total_steps` (short runs end converged instead of at full step noise).
     schedule: str = "constant"
@@ -52,6 +55,8 @@ class TrainSettings:
             raise ValueError(f"unknown learning-rate schedule {self.schedule!r} (use {', '.join(SCHEDULES)})")
         if self.schedule == "cosine" and self.total_steps < 1:
             raise ValueError("the cosine schedule needs total_steps >= 1")
+        if not (self.point_jitter_m >= 0 and math.isfinite(self.point_jitter_m)):
+            raise ValueError(f"point jitter must be a distance >= 0 m, got {self.point_jitter_m}")
 
     def lr_factor(self, step: int) -> float:
         """The multiple of lr used for optimiser step `step` (0-based)."""
@@ -189,6 +194,23 @@ class Trainer:
             tensors = {**batch.tensors, "image": img * gain.to(img) + offset.to(img)}
             batches[sensor] = (replace(batch, tensors=tensors), have)
 
+    def _jitter_points(self, batches: dict[str, tuple[Any, list[int]]], gen: torch.Generator) -> None:
+        """Move every LiDAR point by N(0, σ²) per axis, drawn from `gen`, and re-partition the points."""
+        sigma = self.settings.point_jitter_m
+        for sensor, (batch, have) in batches.items():
+            if modality_of(sensor) is not Modality.LIDAR:
+                continue
+            feats = batch.tensors["features"].cpu()
+            noise = torch.randn(feats.shape[0], 3, generator=gen, dtype=torch.float64) * sigma
+            points = point_rows(feats.numpy()).astype(np.float64)
+            points[:, :3] += noise.numpy()
+            new_feats, voxels = cylinder_features(points.astype(np.float32), self.pre.cfg)
+            coords = batch.tensors["coords"].clone()
+            coords[:, 1:] = torch.from_numpy(voxels).to(coords)
+            features = torch.from_numpy(new_feats).to(self.device)
+            tensors = {**batch.tensors, "features": features, "coords": coords}
+            batches[sensor] = (replace(batch, tensors=tensors), have)
+
     def train_epoch(
         self, samples: Sequence[TrainSample], on_batch: Callable[[int, float], None] | None = None
     ) -> EpochResult:
@@ -211,6 +233,8 @@ class Trainer:
                 continue
             if self.settings.augment:
                 self._jitter(batches, aug_gen)
+            if self.settings.point_jitter_m > 0:
+                self._jitter_points(batches, aug_gen)
             out = self.model({s: b for s, (b, _) in batches.items()})
             rows_t = torch.as_tensor(rows)
             loss = torch.zeros((), device=self.device)
@@ -302,6 +326,7 @@ class Trainer:
                 "loss_weight_lr": self.settings.loss_weight_lr,
                 "loss_init": list(self.settings.loss_init),
                 "augment": self.settings.augment,
+                "point_jitter_m": self.settings.point_jitter_m,
                 "schedule": self.settings.schedule,
                 "warmup_steps": self.settings.warmup_steps,
                 "total_steps": self.settings.total_steps,

@@ -21,6 +21,7 @@ EXAMPLES = """examples:
   unloc train apollo.mcap -o apollo.pt --init oxford.pt --sensors lidar --epochs 10
   unloc train train.mcap -o model.pt --epochs 12 --lr 3e-4 --weight-decay 0 --loss-init 0,0
   unloc train train.mcap -o model.pt --epochs 12 --lr 1e-3 --schedule cosine --warmup-epochs 1
+  unloc train train.mcap -o model.pt --epochs 12 --lr 3e-4 --loss-init 0,0 --point-jitter 0.05
 """
 
 STATE_SUFFIX = ".train-state.pt"
@@ -97,6 +98,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--augment",
         action="store_true",
         help="photometric jitter of the camera images while training (per-image gain and offset)",
+    )
+    parser.add_argument(
+        "--point-jitter",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="Gaussian σ in metres added to every LiDAR point while training (0: off); 0.05 keeps the "
+        "LiDAR stream from memorising its scans (docs/model.md)",
     )
     parser.add_argument(
         "--loss-weight-lr",
@@ -206,6 +215,8 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"--loss-init must be two numbers S_T,S_R, got {args.loss_init!r}")
     if args.loss_weight_lr is not None and not args.loss_weight_lr > 0:
         raise UnlocError(f"--loss-weight-lr must be positive, got {args.loss_weight_lr}")
+    if not (args.point_jitter >= 0 and math.isfinite(args.point_jitter)):
+        raise UnlocError(f"--point-jitter must be a distance >= 0 m, got {args.point_jitter}")
     if args.resume and args.init:
         raise UnlocError(
             "--resume continues -o CKPT; --init starts from another checkpoint: give one of them"
@@ -300,6 +311,7 @@ def run(args: argparse.Namespace) -> int:
         loss_weight_lr=args.loss_weight_lr,
         loss_init=(loss_init[0], loss_init[1]),
         augment=args.augment,
+        point_jitter_m=args.point_jitter,
         schedule=args.schedule,
         warmup_steps=round(args.warmup_epochs * steps_per_epoch) if args.schedule == "cosine" else 0,
         total_steps=args.epochs * steps_per_epoch,
