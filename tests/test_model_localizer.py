@@ -79,7 +79,7 @@ def test_every_non_empty_subset_of_six_sensors_predicts(checkpoint: Path) -> Non
         mean = np.mean([pred.per_sensor[s].position for s in subset], axis=0)
         np.testing.assert_allclose(pred.fused.position, mean, atol=1e-6)
         q = quat_mean(np.stack([pred.per_sensor[s].orientation_xyzw for s in subset]))
-        assert rotation_error_deg(pred.fused.orientation_xyzw, q) < 1e-6
+        assert rotation_error_deg(pred.fused.orientation_xyzw, q) < 1e-5  # acos floor: ~2e-6° for q, q
         assert abs(np.linalg.norm(pred.fused.orientation_xyzw) - 1) < 1e-9
     for subset in (("mono_rear",), ("velodyne_right", "radar"), ("velodyne_left", "mono_left", "mono_right")):
         single = loc.predict(frames, sensors=list(subset))

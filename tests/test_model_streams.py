@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from unloc_core.config import PAPER, ModelConfig, preset
-from unloc_core.frames import LidarFrame
+from unloc_core.frames import ImageFrame, LidarFrame
 from unloc_core.image_stream import ImageStream
 from unloc_core.lidar_stream import LidarStream
 from unloc_core.loss import PoseLoss, logq_to_quat_torch, quat_to_logq_torch
@@ -133,6 +133,32 @@ def test_small_preset_is_a_smaller_config_of_the_same_model() -> None:
         ModelConfig.from_dict({**small.to_dict(), "bogus": 1})
 
 
+def test_cameras_with_own_streams_go_through_them_and_the_others_share_one() -> None:
+    cfg = preset("small", image_size=32, camera_streams=("mono_left", "mono_rear"))
+    assert ModelConfig.from_dict(cfg.to_dict()).camera_streams == ("mono_left", "mono_rear")
+    assert PAPER.camera_streams == ()  # the paper: one stream for every camera
+    torch.manual_seed(0)
+    model = UnLoc(cfg).eval()
+    assert sorted(model.cameras) == ["mono_left", "mono_rear"]
+    assert model.image_stream("mono_left") is model.cameras["mono_left"]
+    assert model.image_stream("mono_right") is model.camera and model.image_stream("radar") is model.radar
+    pre = Preprocessor(cfg)
+    img = np.random.default_rng(0).integers(0, 256, (32, 32), dtype=np.uint8)
+    batches = {s: pre.collate(s, [pre.prepare(s, ImageFrame(img, 0, "bayer_rggb8"))])
+               for s in ("mono_left", "mono_right", "mono_rear", "stereo_left")}
+    with torch.no_grad():
+        before = model(batches)
+        assert not torch.allclose(before["mono_left"][0], before["mono_rear"][0])  # same image, own streams
+        torch.testing.assert_close(before["mono_right"][0], before["stereo_left"][0])  # both shared
+        model.cameras["mono_left"].head.norm.bias.add_(1.0)
+        after = model(batches)
+    assert not torch.allclose(after["mono_left"][0], before["mono_left"][0])
+    for s in ("mono_right", "mono_rear", "stereo_left"):
+        torch.testing.assert_close(after[s][0], before[s][0])
+    with pytest.raises(ValueError, match="camera_streams names 'radar', not a camera"):
+        preset("small", camera_streams=("radar",))
+
+
 def test_resnet_weights_load_by_torchvision_names(tmp_path: Path) -> None:
     cfg = preset("small")
     torch.manual_seed(3)
@@ -149,9 +175,10 @@ def test_resnet_weights_load_by_torchvision_names(tmp_path: Path) -> None:
     dst = UnLoc(cfg)
     assert not torch.equal(dst.camera.resnet.conv1.weight, src.camera.resnet.conv1.weight)
     n = dst.load_resnet_weights(path)
-    assert n == 2 * len(state)
-    for name in ("camera", "radar"):
-        torch.testing.assert_close(getattr(dst, name).resnet.layer2[0].downsample[0].weight,
+    streams = [*dst.camera_stream_modules(), dst.radar]  # small: shared, mono_left/right/rear, radar
+    assert len(streams) == 5 and n == len(streams) * len(state)
+    for stream in streams:
+        torch.testing.assert_close(stream.resnet.layer2[0].downsample[0].weight,
                                    src.camera.resnet.layer2[0].downsample[0].weight)
     del full["layer1.0.conv2.weight"]
     torch.save(full, path)

@@ -56,7 +56,7 @@ def test_short_training_lowers_validation_error(data) -> None:
     trainer = _trainer(pre, train)
     before = trainer.validate(val)
     first = trainer.train_epoch(train)
-    for _ in range(7):
+    for _ in range(15):  # 16 epochs: translation falls below 0.9x for seeds 0-2 (8 was marginal)
         last = trainer.train_epoch(train)
     after = trainer.validate(val)
     assert first.samples == len(train) == 24

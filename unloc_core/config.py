@@ -6,6 +6,8 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from unloc_core.sensors import SENSOR_MODALITY, Modality
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -25,6 +27,9 @@ class ModelConfig:
     sparse_backend: str = "torch"
     # Cameras: square input after demosaic and resize; radar: Cartesian image width and m/pixel.
     image_size: int = 512
+    # Camera sensors with a stream of their own; every other camera shares the `camera` stream (the
+    # paper's one stream for all cameras is the default, ()).
+    camera_streams: tuple[str, ...] = ()
     radar_size: int = 512
     radar_resolution_m: float = 0.25
     # ResNet prefix (conv1 .. layer2): base width and blocks per layer (ResNet-152: 64, (3, 8)).
@@ -66,6 +71,13 @@ class ModelConfig:
             raise ValueError(f"config {self.name}: num_slots and slot_iters must be >= 1")
         if self.max_points is not None and self.max_points < 1:
             raise ValueError(f"config {self.name}: max_points must be positive or None")
+        cameras = [n for n, m in SENSOR_MODALITY.items() if m is Modality.CAMERA]
+        for name in self.camera_streams:
+            if name not in cameras:
+                raise ValueError(f"config {self.name}: camera_streams names {name!r}, not a camera "
+                                 f"(cameras: {', '.join(cameras)})")
+        if len(set(self.camera_streams)) != len(self.camera_streams):
+            raise ValueError(f"config {self.name}: camera_streams names a camera twice")
         if self.sparse_backend not in ("torch", "spconv"):
             raise ValueError(f"config {self.name}: sparse_backend must be 'torch' or 'spconv'")
 
@@ -124,6 +136,7 @@ SMALL = ModelConfig(
     cb_channels=16,
     cbd_channels=(16, 24, 32, 64),
     image_size=96,
+    camera_streams=("mono_left", "mono_right", "mono_rear"),
     radar_size=96,
     radar_resolution_m=1.0,
     resnet_width=16,

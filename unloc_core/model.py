@@ -13,7 +13,7 @@ from unloc_core.lidar_stream import LidarStream
 from unloc_core.preprocess import SensorBatch
 from unloc_core.regression import RegressionModule
 from unloc_core.resnet import load_resnet_prefix, read_resnet_state_dict
-from unloc_core.sensors import Modality
+from unloc_core.sensors import Modality, modality_of
 
 MODALITY_INDEX = {Modality.LIDAR: 0, Modality.CAMERA: 1, Modality.RADAR: 2}
 
@@ -30,16 +30,31 @@ class UnLoc(nn.Module):
         # Learnable modality encodings (LiDAR, camera, radar), added to each stream's feature.
         self.modality_encoding = nn.Parameter(torch.randn(3, cfg.feature_dim) * 0.02)
         self.regression = RegressionModule(cfg.feature_dim, cfg.shared_fc, cfg.head_fc)
+        # Cameras named in cfg.camera_streams get a stream of their own (docs/model.md, "Third round").
+        # Built last, so the other modules start from the same weights as with one shared stream.
+        self.cameras = nn.ModuleDict(
+            {name: ImageStream(cfg, 3, cfg.image_size) for name in cfg.camera_streams}
+        )
 
     def features(self, batch: SensorBatch) -> torch.Tensor:
         """(B, D) feature of one sensor's batch, with its modality encoding added."""
         if batch.modality is Modality.LIDAR:
             f = self.lidar(batch.tensors["features"], batch.tensors["coords"], batch.size)
-        elif batch.modality is Modality.CAMERA:
-            f = self.camera(batch.tensors["image"])
         else:
-            f = self.radar(batch.tensors["image"])
+            f = self.image_stream(batch.sensor)(batch.tensors["image"])
         return f + self.modality_encoding[MODALITY_INDEX[batch.modality]]
+
+    def image_stream(self, sensor: str) -> ImageStream:
+        """The image stream that a camera or the radar goes through."""
+        if modality_of(sensor) is Modality.RADAR:
+            return self.radar
+        if sensor in self.cameras:  # a ModuleDict has no .get
+            return self.cameras[sensor]
+        return self.camera
+
+    def camera_stream_modules(self) -> list[ImageStream]:
+        """The shared camera stream, then the cameras' own streams."""
+        return [self.camera, *self.cameras.values()]
 
     def forward(self, batches: dict[str, SensorBatch]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
         """Each sensor's batch through its stream and the shared regressor."""
@@ -54,7 +69,9 @@ class UnLoc(nn.Module):
         for name in streams:
             if name not in ("camera", "radar"):
                 raise ValueError(f"unknown image stream {name!r} (camera, radar)")
-            count += load_resnet_prefix(getattr(self, name).resnet, state, str(path))
+            targets = self.camera_stream_modules() if name == "camera" else [self.radar]
+            for stream in targets:
+                count += load_resnet_prefix(stream.resnet, state, str(path))
         return count
 
 

@@ -49,8 +49,8 @@ def _stages(model: UnLoc) -> dict[str, list[tuple[str, nn.Module]]]:
                   ("CB", lidar.cb), *[(f"CBD{i + 1}", b) for i, b in enumerate(lidar.cbd)],
                   ("feature", lidar)],
     }
-    for name in ("camera", "radar"):
-        s = getattr(model, name)
+    for name, sensor in (("camera", "mono_left"), ("radar", "radar")):
+        s = model.image_stream(sensor)  # the stream the dummy frame of that modality goes through
         items: list[tuple[str, nn.Module]] = []
         if s.radar_conv is not None:
             items.append(("conv 3x3 1->3", s.radar_conv))
@@ -94,7 +94,8 @@ def describe(cfg: ModelConfig, points: int = 20000) -> dict[str, Any]:
                   "radar": [1, cfg.radar_size, cfg.radar_size]},
         "streams": records,
         "params": {
-            "lidar": count_parameters(model.lidar), "camera": count_parameters(model.camera),
+            "lidar": count_parameters(model.lidar),
+            "camera": sum(count_parameters(m) for m in model.camera_stream_modules()),
             "radar": count_parameters(model.radar), "modality_encoding": model.modality_encoding.numel(),
             "regression": count_parameters(model.regression), "total": count_parameters(model),
         },

@@ -30,7 +30,9 @@ EXAMPLES = """examples:
 """
 
 TABLE_II = ("L1", "L2", "C1", "R", "L1+C1+R", "L2+C2+R", "L1+L2+R", "all")
-SINGLES = ("L1", "L2", "C1", "R")
+# Every single sensor: Table II shows C1 only (the paper's cameras were alike); with a stream per camera
+# (the small preset) C2 and C3 differ from C1, so the goal is checked against all six.
+SINGLES = ("L1", "L2", "C1", "C2", "C3", "R")
 GOAL_T_M, GOAL_R_DEG = 1.0, 0.5
 
 
@@ -60,19 +62,34 @@ def table(report: dict, title: str) -> str:
     return "\n".join(lines)
 
 
-def goals(report: dict) -> list[tuple[str, bool, str]]:
-    """The benchmark's goals: (name, met, measured)."""
+def singles_table(report: dict, title: str) -> str:
+    """Every single sensor and the fused estimate of the per-sensor scoring."""
+    lines = [title, f"{'sensor':12s} {'samples':>7s} {'mean t (m)':>10s} {'median t':>9s} "
+             f"{'mean r (°)':>10s} {'median r':>9s}"]
+    combos = report["combinations"]
+    for name in (*SINGLES, "fused"):
+        if name in combos:
+            c = combos[name]
+            lines.append(f"{name:12s} {c['count']:7d} {c['translation_m']['mean']:10.3f} "
+                         f"{c['translation_m']['median']:9.3f} {c['rotation_deg']['mean']:10.3f} "
+                         f"{c['rotation_deg']['median']:9.3f}")
+    return "\n".join(lines)
+
+
+def goals(report: dict, singles_report: dict) -> list[tuple[str, bool, str]]:
+    """The benchmark's goals: (name, met, measured); the singles come from the per-sensor scoring."""
     combos = report["combinations"]
     fused = combos["all"]
     t, r = fused["translation_m"]["mean"], fused["rotation_deg"]["mean"]
-    singles = {s: combos[s]["translation_m"]["mean"] for s in SINGLES if s in combos}
+    per = singles_report["combinations"]
+    singles = {s: per[s]["translation_m"]["mean"] for s in SINGLES if s in per}
     best = min(singles, key=singles.get)
     return [
         ("all-sensor fusion better than every single sensor (mean translation)",
          all(t < v for v in singles.values()), f"all {t:.3f} m vs best single {best} {singles[best]:.3f} m"),
         ("all-sensor fusion better than every single sensor (mean rotation)",
-         all(r < combos[s]["rotation_deg"]["mean"] for s in singles),
-         f"all {r:.3f}° vs " + ", ".join(f"{s} {combos[s]['rotation_deg']['mean']:.3f}°" for s in singles)),
+         all(r < per[s]["rotation_deg"]["mean"] for s in singles),
+         f"all {r:.3f}° vs " + ", ".join(f"{s} {per[s]['rotation_deg']['mean']:.3f}°" for s in singles)),
         (f"mean error <= {GOAL_T_M} m / {GOAL_R_DEG}°", t <= GOAL_T_M and r <= GOAL_R_DEG,
          f"{t:.3f} m / {r:.3f}°"),
     ]
@@ -101,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     script = Path(py).with_name("unloc")
     unloc = [str(script)] if script.exists() else [py, "-m", "unloc_stream"]
     train, test = drives(args)
-    runner = Runner(out, 2 * (len(train) + 1) + 2, args.force)
+    runner = Runner(out, 2 * (len(train) + 1) + 3, args.force)
     started = time.monotonic()
     timings: dict[str, float] = {}
     mcaps: list[Path] = []
@@ -135,20 +152,30 @@ def main(argv: list[str] | None = None) -> int:
                     [report_dir / "report.json"], [model.stat().st_mtime_ns, test_mcap.stat().st_mtime_ns],
                     [*unloc, "score", str(test_mcap), "--model", str(model), "-o", str(out / "scored.mcap"),
                      "--report", str(report_dir), "--ablation", "--device", "cpu"])
+        singles_dir = out / "report_singles"
+        runner.step("score-singles", "score every single sensor on the test drive",
+                    [singles_dir / "report.json"], [model.stat().st_mtime_ns, test_mcap.stat().st_mtime_ns],
+                    [*unloc, "score", str(test_mcap), "--model", str(model), "-o",
+                     str(out / "scored_singles.mcap"), "--report", str(singles_dir), "--device", "cpu"])
     except DemoError as exc:
         print(f"accuracy.py: error: {exc}", file=sys.stderr)
         return 2
     report = json.loads((report_dir / "report.json").read_text())
+    singles_report = json.loads((singles_dir / "report.json").read_text())
     print()
     print(table(report, f"Accuracy on the held-out synthetic drive (seed {args.seed}, {len(train)} train "
                         f"drives x {args.train_duration:g} s, {args.epochs} epochs, small preset, CPU)"))
     print()
-    results = goals(report)
+    print(singles_table(singles_report, "Every single sensor (fused: all of them, as 'all' above)"))
+    print()
+    results = goals(report, singles_report)
     for name, met, measured in results:
         print(f"  [{'met' if met else 'NOT met'}] {name}: {measured}")
     summary = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                "timings_s": timings, "elapsed_s": time.monotonic() - started,
                "table": {n: report["combinations"][n] for n in TABLE_II if n in report["combinations"]},
+               "singles": {n: singles_report["combinations"][n] for n in SINGLES
+                           if n in singles_report["combinations"]},
                "goals": [{"goal": n, "met": m, "measured": s} for n, m, s in results]}
     (out / "accuracy.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(f"wrote {out / 'accuracy.json'}")

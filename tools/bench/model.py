@@ -47,7 +47,8 @@ def bench_forward(name: str, repeat: int, points: int) -> dict:
     pre = Preprocessor(cfg)
     frames = dummy_frames(cfg, points)
     out: dict = {"params": {"total": count_parameters(model), "lidar": count_parameters(model.lidar),
-                            "camera": count_parameters(model.camera), "radar": count_parameters(model.radar),
+                            "camera": sum(count_parameters(m) for m in model.camera_stream_modules()),
+                            "radar": count_parameters(model.radar),
                             "regression": count_parameters(model.regression)}, "forward_ms": {}}
     prep_ms = {}
     for sensor, frame in frames.items():
