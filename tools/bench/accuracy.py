@@ -47,32 +47,18 @@ def drives(args: argparse.Namespace) -> tuple[list[DriveSpec], DriveSpec]:
     return train, test
 
 
-def table(report: dict, title: str) -> str:
-    """The Table II layout: one row per combination, mean and median translation/rotation error."""
-    lines = [title, f"{'combination':12s} {'samples':>7s} {'mean t (m)':>10s} {'median t':>9s} "
+def table(report: dict, title: str, names: tuple[str, ...] = TABLE_II, label: str = "combination") -> str:
+    """One row per combination in `names` (default the Table II layout): mean and median errors."""
+    lines = [title, f"{label:12s} {'samples':>7s} {'mean t (m)':>10s} {'median t':>9s} "
              f"{'mean r (°)':>10s} {'median r':>9s}"]
     combos = report["combinations"]
-    for name in TABLE_II:
+    for name in names:
         if name not in combos:
             continue
         c = combos[name]
         lines.append(f"{name:12s} {c['count']:7d} {c['translation_m']['mean']:10.3f} "
                      f"{c['translation_m']['median']:9.3f} {c['rotation_deg']['mean']:10.3f} "
                      f"{c['rotation_deg']['median']:9.3f}")
-    return "\n".join(lines)
-
-
-def singles_table(report: dict, title: str) -> str:
-    """Every single sensor and the fused estimate of the per-sensor scoring."""
-    lines = [title, f"{'sensor':12s} {'samples':>7s} {'mean t (m)':>10s} {'median t':>9s} "
-             f"{'mean r (°)':>10s} {'median r':>9s}"]
-    combos = report["combinations"]
-    for name in (*SINGLES, "fused"):
-        if name in combos:
-            c = combos[name]
-            lines.append(f"{name:12s} {c['count']:7d} {c['translation_m']['mean']:10.3f} "
-                         f"{c['translation_m']['median']:9.3f} {c['rotation_deg']['mean']:10.3f} "
-                         f"{c['rotation_deg']['median']:9.3f}")
     return "\n".join(lines)
 
 
@@ -166,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     print(table(report, f"Accuracy on the held-out synthetic drive (seed {args.seed}, {len(train)} train "
                         f"drives x {args.train_duration:g} s, {args.epochs} epochs, small preset, CPU)"))
     print()
-    print(singles_table(singles_report, "Every single sensor (fused: all of them, as 'all' above)"))
+    print(table(singles_report, "Every single sensor (fused: all of them, as 'all' above)",
+                (*SINGLES, "fused"), "sensor"))
     print()
     results = goals(report, singles_report)
     for name, met, measured in results:
