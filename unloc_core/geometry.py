@@ -193,6 +193,11 @@ def quat_mean(quats_xyzw: np.ndarray, weights: np.ndarray | None = None) -> np.n
     return canonical_quat(mean)
 
 
+def fuse_poses(positions: np.ndarray, quats_xyzw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Late fusion of several sensors' poses (DESIGN.md): mean position, aligned quaternion mean."""
+    return np.mean(np.asarray(positions, np.float64), axis=0), quat_mean(quats_xyzw)
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4×4 SE(3) matrix to (N, 3) points: p' = R·p + t."""
     T = np.asarray(T, np.float64)

@@ -11,7 +11,7 @@ import torch
 
 from unloc_core.checkpoint import Checkpoint, load_checkpoint
 from unloc_core.frames import Frame
-from unloc_core.geometry import logq_to_quat, quat_mean
+from unloc_core.geometry import fuse_poses, logq_to_quat
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.preprocess import Preprocessor, SensorInput
@@ -153,11 +153,8 @@ class Localizer:
             names = list(inputs)
             newest = max(inp.timestamp_ns for inp in inputs.values())
             stamp = inputs[pace_name].timestamp_ns if pace_name else newest
-            fused = PosePrediction(
-                np.mean([per[s].position for s in names], axis=0),
-                quat_mean(np.stack([per[s].orientation_xyzw for s in names])),
-                int(stamp),
-                {s: inputs[s].timestamp_ns for s in names},
-            )
+            position, quat = fuse_poses(np.stack([per[s].position for s in names]),
+                                        np.stack([per[s].orientation_xyzw for s in names]))
+            fused = PosePrediction(position, quat, int(stamp), {s: inputs[s].timestamp_ns for s in names})
             out.append(Prediction(fused, per, combination_name(names), self.model_id, latency))
         return out

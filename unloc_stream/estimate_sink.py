@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from unloc_core.geometry import quat_mean
+from unloc_core.geometry import fuse_poses
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
 from unloc_stream.errors import UnlocError
@@ -114,8 +114,8 @@ class EstimateSink:
             used = [s for s in combo.sensors if s in poses]
             if not used:
                 continue
-            pos = np.mean([poses[s][0] for s in used], axis=0)
-            quat = quat_mean(np.stack([poses[s][1] for s in used]))
+            pos, quat = fuse_poses(np.stack([poses[s][0] for s in used]),
+                                   np.stack([poses[s][1] for s in used]))
             self._builders[combo.name].add(stamp, group.index, group.position, group.orientation, pos, quat)
             if writer is None:
                 continue
