@@ -29,6 +29,7 @@ def test_tiny_demo_runs_every_step_and_caches(tmp_path: Path) -> None:
     for c in combos.values():
         assert 0.0 <= c["translation_m"]["mean"] < 1000 and 0.0 <= c["rotation_deg"]["mean"] <= 180
     assert "| L1 |" in text and "| all |" in text
+    assert f"fusion: {report['meta']['fusion']}\n" in text  # the rule the table was fused with
     plots = sorted((out / "report").glob("*.png"))
     assert plots and str(plots[0]) in text
     live = json.loads((out / "live_summary.json").read_text())

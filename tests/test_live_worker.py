@@ -115,6 +115,7 @@ def test_estimates_use_every_selected_sensor_with_the_pacing_time(live: Live) ->
     status = live.status()
     schemas.validate("unloc.WorkerStatus", status)
     assert status["state"] == "running" and sorted(status["sensors_alive"]) == sorted(ALL)
+    assert status["fusion"] == "mean (equal weights)"  # the tiny checkpoint has no held-out errors
     assert status["estimates_published"] >= len(full)
     lat = status["latency_ms"]
     assert lat["count"] > 0 and lat["p95"] >= lat["p50"] > 0

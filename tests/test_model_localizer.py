@@ -93,6 +93,31 @@ def test_every_non_empty_subset_of_six_sensors_predicts(checkpoint: Path) -> Non
     assert paced.combination == "L1+R"
 
 
+def test_checkpoint_held_out_errors_weight_the_fused_pose(checkpoint: Path, tmp_path: Path) -> None:
+    ckpt = load_checkpoint(checkpoint)
+    errors = {s: {"t_mean_m": 1.0 + 10 * i, "r_mean_deg": 1.0 + i, "count": 5.0}
+              for i, s in enumerate(PAPER_SENSORS)}
+    weighted_path = tmp_path / "weighted.pt"
+    save_checkpoint(weighted_path, ckpt.build_model(), ckpt.normalizer, list(PAPER_SENSORS),
+                    {"history": [{"epoch": 1, "validation": errors}]})
+    frames = _frames(5)
+    weighted = Localizer.from_checkpoint(weighted_path, device="cpu")
+    assert weighted.fusion.mode == "weighted"
+    pred = weighted.predict(frames)
+    names = list(pred.per_sensor)
+    want_p, want_q = weighted.fusion.fuse(names, np.stack([pred.per_sensor[s].position for s in names]),
+                                          np.stack([pred.per_sensor[s].orientation_xyzw for s in names]))
+    np.testing.assert_allclose(pred.fused.position, want_p, atol=1e-9)
+    assert rotation_error_deg(pred.fused.orientation_xyzw, want_q) < 1e-5
+    mean = Localizer.from_checkpoint(weighted_path, device="cpu", fusion="mean").predict(frames)
+    np.testing.assert_allclose(mean.fused.position, np.mean([pred.per_sensor[s].position for s in names], 0),
+                               atol=1e-6)
+    assert np.linalg.norm(mean.fused.position - pred.fused.position) > 1e-3
+    assert Localizer.from_checkpoint(checkpoint, device="cpu").fusion.mode == "mean"  # no held-out errors
+    with pytest.raises(ValueError, match="weighted fusion needs"):
+        Localizer.from_checkpoint(checkpoint, device="cpu", fusion="weighted")
+
+
 def test_predict_batch_equals_single_predictions(checkpoint: Path) -> None:
     loc = Localizer.from_checkpoint(checkpoint, device="auto")
     sets = [_frames(s, t0=10_000 * s) for s in (2, 3, 4)]

@@ -188,6 +188,8 @@ def print_summary(paths: dict[str, Path], elapsed_s: float) -> None:
     print()
     print("Per-sensor and fused localization error on the held-out test drive (batch scoring):")
     print(_table(paths["report"] / "report.md"))
+    meta = json.loads((paths["report"] / "report.json").read_text()).get("meta", {})
+    print(f"fusion: {meta.get('fusion', 'mean (equal weights)')}")
     print()
     print("Live pipeline (Zenoh replay -> worker -> recorder), scored against the ground truth:")
     print(_table(paths["live_report"] / "report.md"))

@@ -183,19 +183,25 @@ def rotation_error_deg(q: np.ndarray, q_true: np.ndarray) -> np.ndarray:
 
 
 def quat_mean(quats_xyzw: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Mean rotation of several quaternions: align them to the first one's hemisphere, average, normalise."""
+    """Mean rotation of several quaternions: align them to the hemisphere of the first (or the most
+    weighted) one, average, normalise."""
     q, _ = _as2d(quats_xyzw, 4, "quaternions")
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    signs = np.where(q @ q[0] < 0, -1.0, 1.0)
-    q = q * signs[:, None]
     w = np.ones(len(q)) if weights is None else np.asarray(weights, np.float64)
+    signs = np.where(q @ q[int(np.argmax(w))] < 0, -1.0, 1.0)
+    q = q * signs[:, None]
     mean = (q * w[:, None]).sum(axis=0)
     return canonical_quat(mean)
 
 
-def fuse_poses(positions: np.ndarray, quats_xyzw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Late fusion of several sensors' poses (DESIGN.md): mean position, aligned quaternion mean."""
-    return np.mean(np.asarray(positions, np.float64), axis=0), quat_mean(quats_xyzw)
+def fuse_poses(positions: np.ndarray, quats_xyzw: np.ndarray, t_weights: np.ndarray | None = None,
+               r_weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Late fusion of several sensors' poses: (weighted) mean position, aligned (weighted) quaternion mean.
+
+    Without weights it is DESIGN.md's equal average; weights need not sum to one.
+    """
+    pos = np.average(np.asarray(positions, np.float64), axis=0, weights=t_weights)
+    return pos, quat_mean(quats_xyzw, r_weights)
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:

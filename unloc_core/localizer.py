@@ -11,7 +11,8 @@ import torch
 
 from unloc_core.checkpoint import Checkpoint, load_checkpoint
 from unloc_core.frames import Frame
-from unloc_core.geometry import fuse_poses, logq_to_quat
+from unloc_core.fusion import Fusion, choose_fusion
+from unloc_core.geometry import logq_to_quat
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.preprocess import Preprocessor, SensorInput
@@ -58,8 +59,9 @@ class Localizer:
     """Pose estimates from any non-empty subset of sensor frames."""
 
     def __init__(self, model: UnLoc, normalizer: PoseNormalizer, sensors: Sequence[str], model_id: str,
-                 device: str | torch.device = "auto") -> None:
+                 device: str | torch.device = "auto", fusion: Fusion | None = None) -> None:
         self.device = resolve_device(device)
+        self.fusion = fusion or Fusion()
         self.model = model.to(self.device).eval()
         self.cfg = model.cfg
         self.normalizer = normalizer
@@ -68,10 +70,13 @@ class Localizer:
         self.preprocessor = Preprocessor(self.cfg)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "auto") -> Localizer:
-        """Load a checkpoint file; ValueError naming the file when it does not fit."""
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "auto", fusion: str = "auto"
+                        ) -> Localizer:
+        """Load a checkpoint file; ValueError naming the file when it does not fit. `fusion`: 'auto'
+        (weighted by the checkpoint's held-out errors when it has them), 'mean' or 'weighted'."""
         ckpt: Checkpoint = load_checkpoint(path)
-        return cls(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
+        chosen = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(path))
+        return cls(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device, chosen)
 
     def load_resnet_weights(self, path: str | Path) -> int:
         """Load torchvision-named resnet152 weights into the image streams' ResNet prefix."""
@@ -153,8 +158,8 @@ class Localizer:
             names = list(inputs)
             newest = max(inp.timestamp_ns for inp in inputs.values())
             stamp = inputs[pace_name].timestamp_ns if pace_name else newest
-            position, quat = fuse_poses(np.stack([per[s].position for s in names]),
-                                        np.stack([per[s].orientation_xyzw for s in names]))
+            position, quat = self.fusion.fuse(names, np.stack([per[s].position for s in names]),
+                                              np.stack([per[s].orientation_xyzw for s in names]))
             fused = PosePrediction(position, quat, int(stamp), {s: inputs[s].timestamp_ns for s in names})
             out.append(Prediction(fused, per, combination_name(names), self.model_id, latency))
         return out

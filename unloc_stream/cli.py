@@ -33,6 +33,14 @@ EPILOG = """examples:
 """
 
 
+def add_fusion_argument(parser: argparse.ArgumentParser) -> None:
+    """--fusion, the same for every command that fuses several sensors' poses (unloc_core.fusion)."""
+    parser.add_argument("--fusion", choices=("auto", "mean", "weighted"), default="auto",
+                        help="how the sensors' poses become one: weighted by each sensor's held-out error "
+                             "stored in the checkpoint (inverse variance), mean (equal weights, DESIGN.md), "
+                             "or auto (weighted when the checkpoint has the errors)")
+
+
 class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
     pass
 

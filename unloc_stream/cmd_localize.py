@@ -16,6 +16,7 @@ import os
 import sys
 from pathlib import Path
 
+from unloc_stream.cli import add_fusion_argument
 from unloc_stream.errors import UnlocError
 from unloc_stream.zenoh_config import add_zenoh_arguments
 
@@ -23,6 +24,7 @@ EXAMPLES = """examples:
   unloc localize --model model.pt
   unloc localize --model model.pt --sensors L1,C1,R --name car1
   unloc localize --model model.pt --sensors R --pace radar --max-age 0.5
+  unloc localize --model model.pt --fusion mean      # equal weights instead of the held-out ones
   unloc localize --model model.pt --mode client --connect tcp/127.0.0.1:7447
 """
 
@@ -40,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device of the model")
     parser.add_argument("--threads", type=int, default=max(1, (os.cpu_count() or 2) // 2),
                         help="torch CPU threads (few threads keep the latency of one prediction low)")
+    add_fusion_argument(parser)
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final status here")
     add_zenoh_arguments(parser)
 
@@ -73,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     if args.threads < 1:
         raise UnlocError(f"--threads {args.threads}: must be >= 1")
     try:
-        predictor = Predictor.from_checkpoint(args.model, device=args.device)
+        predictor = Predictor.from_checkpoint(args.model, device=args.device, fusion=args.fusion)
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     import torch

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from unloc_stream.cli import add_fusion_argument
 from unloc_stream.errors import UnlocError
 
 EXAMPLES = """examples:
@@ -31,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pace", default=None, help="the worker's pacing sensor")
     parser.add_argument("--max-age", default=None, type=float, metavar="S", help="the worker's --max-age")
     parser.add_argument("--name", default="worker", help="the worker's name")
+    add_fusion_argument(parser)
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
     pace.add_argument("--fast", action="store_true", help="replay flat out")
@@ -62,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     spec = PipelineSpec(file=args.file, model=args.model, output=out, sensors=args.sensors, pace=args.pace,
                         max_age=args.max_age, name=args.name, rate=args.rate, fast=args.fast,
                         topics=args.topics, drain_s=args.drain, startup_timeout_s=args.startup_timeout,
-                        prefix=args.prefix.strip("/"))
+                        prefix=args.prefix.strip("/"), fusion=args.fusion)
     summary = run_pipeline(spec)
     write_summary(args.summary_json, summary)
     print(summary_text(summary))

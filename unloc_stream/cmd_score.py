@@ -9,12 +9,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from unloc_stream.cli import add_fusion_argument
 from unloc_stream.errors import UnlocError
 
 EXAMPLES = """examples:
   unloc score test.mcap --model model.pt -o scored.mcap --report report/
   unloc score test.mcap --model model.pt -o scored.mcap --sensors L1,C1,R
   unloc score test.mcap --model model.pt --report ablation/ --ablation
+  unloc score test.mcap --model model.pt --report equal/ --fusion mean
   unloc score poses.mcap --truth test.mcap --report live_report/
 """
 
@@ -69,6 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="torch threads on the CPU (default: all cores but one per decoder, at least one)",
     )
+    add_fusion_argument(parser)
     parser.add_argument("--no-plots", action="store_true", help="report without PNG plots")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
 
@@ -87,8 +90,8 @@ def run(args: argparse.Namespace) -> int:
             raise UnlocError(
                 "-o/--output needs --model (without a model the estimates are already in the file)"
             )
-        if args.sensors or args.ablation:
-            raise UnlocError("--sensors/--ablation need --model")
+        if args.sensors or args.ablation or args.fusion != "auto":
+            raise UnlocError("--sensors/--ablation/--fusion need --model")
         if args.report is None:
             raise UnlocError("without --model give --report DIR")
         result = scoring.score_recorded(args.file, args.truth)
@@ -116,11 +119,13 @@ def run(args: argparse.Namespace) -> int:
             device=args.device,
             progress=not args.quiet,
             threads=args.threads,
+            fusion=args.fusion,
         )
         meta = {
             "source": str(args.file),
             "model": str(args.model),
             "samples": result.samples,
+            "fusion": result.fusion,
             "scoring samples/s": round(result.samples_per_s, 2),
             "inference samples/s": round(result.samples / max(result.inference_seconds, 1e-9), 2),
         }

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from unloc_core.geometry import fuse_poses
+from unloc_core.fusion import Fusion
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
 from unloc_stream.errors import UnlocError
@@ -85,13 +85,14 @@ class _TrackBuilder:
 
 
 class EstimateSink:
-    """Fuse each sample's per-sensor poses into every combination (mean translation, hemisphere-aligned
-    quaternion mean, as the Localizer fuses); write them beside the truth when `out_path` is given."""
+    """Fuse each sample's per-sensor poses into every combination with the Localizer's `Fusion`; write
+    them beside the truth when `out_path` is given."""
 
     def __init__(self, out_path: Path | None, combos: Sequence[Combination], groups: Sequence[SampleGroup],
-                 metadata: dict[str, str], model_id: str) -> None:
+                 metadata: dict[str, str], model_id: str, fusion: Fusion | None = None) -> None:
         from unloc_stream.mcap_writer import McapWriter
 
+        self.fusion = fusion or Fusion()
         self.combos = list(combos)
         self.model_id = model_id
         self._groups = {g.index: g for g in groups}
@@ -114,8 +115,8 @@ class EstimateSink:
             used = [s for s in combo.sensors if s in poses]
             if not used:
                 continue
-            pos, quat = fuse_poses(np.stack([poses[s][0] for s in used]),
-                                   np.stack([poses[s][1] for s in used]))
+            pos, quat = self.fusion.fuse(used, np.stack([poses[s][0] for s in used]),
+                                         np.stack([poses[s][1] for s in used]))
             self._builders[combo.name].add(stamp, group.index, group.position, group.orientation, pos, quat)
             if writer is None:
                 continue
@@ -155,13 +156,14 @@ class SinkProcess:
     tracks; an error there (a full disk, say) is raised here at the next `add` or at `close`."""
 
     def __init__(self, out_path: Path | None, combos: Sequence[Combination], groups: Sequence[SampleGroup],
-                 metadata: dict[str, str], model_id: str) -> None:
+                 metadata: dict[str, str], model_id: str, fusion: Fusion | None = None) -> None:
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_serve, name="unloc-sink", daemon=True,
-                                 args=(child, out_path, list(combos), list(groups), metadata, model_id))
+                                 args=(child, out_path, list(combos), list(groups), metadata, model_id,
+                                       fusion))
         self._proc.start()
         child.close()
         self._closed = False
@@ -214,14 +216,14 @@ class SinkProcess:
 
 
 def _serve(conn: Any, out_path: Path | None, combos: list[Combination], groups: list[SampleGroup],
-           metadata: dict[str, str], model_id: str) -> None:
+           metadata: dict[str, str], model_id: str, fusion: Fusion | None) -> None:
     """The sink process: apply what arrives until `close` or `abort`."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the scorer decides when this process stops
     sink: EstimateSink | None = None
     try:
-        sink = EstimateSink(out_path, combos, groups, metadata, model_id)
+        sink = EstimateSink(out_path, combos, groups, metadata, model_id, fusion)
         while True:
             try:
                 msg = pickle.loads(conn.recv_bytes())

@@ -34,6 +34,7 @@ class PipelineSpec:
     drain_s: float = 2.0
     startup_timeout_s: float = 120.0
     prefix: str = "unloc/car"
+    fusion: str = "auto"
 
 
 def _unloc(*args: str) -> list[str]:
@@ -84,8 +85,8 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
         sums = {n: Path(tmp) / f"{n}.json" for n in ("replay", "worker", "recorder")}
         rec_cmd = _unloc("record", str(spec.output), "--quiet", "--name", "pipeline",
                          "--summary-json", str(sums["recorder"]), *net, "--listen", hub)
-        work_cmd = _unloc("localize", "--model", str(spec.model), "--name", spec.name,
-                          "--summary-json", str(sums["worker"]), *joined)
+        work_cmd = _unloc("localize", "--model", str(spec.model), "--name", spec.name, "--fusion",
+                          spec.fusion, "--summary-json", str(sums["worker"]), *joined)
         for flag, value in (("--sensors", spec.sensors), ("--pace", spec.pace), ("--max-age", spec.max_age)):
             if value is not None:
                 work_cmd += [flag, str(value)]

@@ -2,10 +2,10 @@
 
 With a model, every group's frames are decoded and preprocessed in worker processes while the main
 process runs the network on batches; each sensor goes through the network once per sample and every
-combination is fused from those per-sensor poses exactly as the Localizer fuses (mean translation,
-hemisphere-aligned quaternion mean). Without a model, the `unloc.PoseEstimate` channels already in a
-file (say, recorded from the live pipeline) are scored against the ground truth interpolated at each
-estimate's time.
+combination is fused from those per-sensor poses exactly as the Localizer fuses (`unloc_core.fusion`:
+weighted by the checkpoint's held-out errors, or the equal mean). Without a model, the
+`unloc.PoseEstimate` channels already in a file (say, recorded from the live pipeline) are scored
+against the ground truth interpolated at each estimate's time.
 """
 
 from __future__ import annotations
@@ -86,6 +86,7 @@ class ScoreResult:
     skipped: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     first_batch: tuple[int, float] = (0, 0.0)  # samples and seconds when the first batch was written
+    fusion: str = ""  # how the combinations were fused (Fusion.describe)
 
     @property
     def samples_per_s(self) -> float:
@@ -152,19 +153,26 @@ def score_with_model(
     device: str = "auto",
     progress: bool = True,
     threads: int | None = None,
+    fusion: str = "auto",
 ) -> ScoreResult:
-    """Run the checkpoint over every sample of `path`; write the estimates to `out_path` when given."""
+    """Run the checkpoint over every sample of `path`; write the estimates to `out_path` when given.
+    `fusion` (auto, mean, weighted) is how each combination's poses become one (unloc_core.fusion)."""
     from unloc_stream.mcap_writer import check_writable_dir
 
     if out_path is not None:  # said at once, not after the first batch in the sink process
         check_writable_dir(Path(out_path))
     from unloc_core.checkpoint import load_checkpoint
+    from unloc_core.fusion import choose_fusion
     from unloc_core.localizer import Localizer
 
     path, model_path = Path(path), Path(model_path)
     samples = read_samples(path)
     try:
         ckpt = load_checkpoint(model_path)
+    except ValueError as exc:
+        raise UnlocError(str(exc)) from None
+    try:
+        fuser = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(model_path))
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     requested = list(resolve_sensors(list(sensors))) if sensors else None
@@ -176,14 +184,14 @@ def score_with_model(
               if workers > 0 else None)
     # With worker processes the fusing and writing run in one more too (no GIL shared with the network).
     metadata = {"source": str(path), "model": str(model_path), "model_id": ckpt.model_id,
-                "combinations": ",".join(c.name for c in combos)}
+                "combinations": ",".join(c.name for c in combos), "fusion": fuser.describe()}
     sink_kind = SinkProcess if feeder is not None else EstimateSink
     try:
-        sink = sink_kind(out_path, combos, samples, metadata, ckpt.model_id)
+        sink = sink_kind(out_path, combos, samples, metadata, ckpt.model_id, fuser)
         try:
             try:
                 model = ckpt.build_model()
-                localizer = Localizer(model, ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
+                localizer = Localizer(model, ckpt.normalizer, ckpt.sensors, ckpt.model_id, device, fuser)
             except ValueError as exc:
                 raise UnlocError(str(exc)) from None
             return _score(path, samples, localizer, feeder, sink, plan, batch_size, workers, progress,
@@ -280,6 +288,7 @@ def _score(
         skipped,
         notes,
         (int(first[0]), float(first[1])),
+        localizer.fusion.describe(plan[2]),
     )
 
 

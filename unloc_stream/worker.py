@@ -80,20 +80,21 @@ class Estimate:
 class Predictor:
     """The model behind the worker: a Localizer from a checkpoint (or any object with the same calls)."""
 
-    def __init__(self, localizer: Any, model_id: str, sensors: tuple[str, ...]) -> None:
+    def __init__(self, localizer: Any, model_id: str, sensors: tuple[str, ...], fusion: str = "") -> None:
         self.localizer = localizer
         self.model_id = model_id
         self.sensors = sensors
+        self.fusion = fusion
 
     @staticmethod
-    def from_checkpoint(path: Path, device: str = "cpu") -> Predictor:
-        """Load a checkpoint with the model engineer's Localizer."""
+    def from_checkpoint(path: Path, device: str = "cpu", fusion: str = "auto") -> Predictor:
+        """Load a checkpoint with the model engineer's Localizer (`fusion`: unloc_core.fusion's modes)."""
         from unloc_core.localizer import Localizer
 
-        loc = Localizer.from_checkpoint(path, device=device)
+        loc = Localizer.from_checkpoint(path, device=device, fusion=fusion)
         model_id = str(getattr(loc, "model_id", "") or "unknown")
         sensors = tuple(getattr(loc, "sensors", ()) or SENSOR_MODALITY)
-        return Predictor(loc, model_id, sensors)
+        return Predictor(loc, model_id, sensors, loc.fusion.describe())
 
     def predict(self, frames: dict[str, Any], pace: str) -> Estimate:
         """The fused pose from the given frames."""
@@ -244,7 +245,8 @@ class Worker:
             lat = np.asarray(self.latencies, dtype=float)
             latency = {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                        "p95": float(np.percentile(lat, 95)) if lat.size else None, "count": int(lat.size)}
-            return {"name": self.opts.name, "model_id": self.predictor.model_id,
+            extra = {"fusion": self.predictor.fusion} if getattr(self.predictor, "fusion", "") else {}
+            return {"name": self.opts.name, "model_id": self.predictor.model_id, **extra,
                     "timestamp_ns": time.time_ns(), "uptime_s": round(now - self.started, 3),
                     "sensors_selected": selected, "sensors_alive": alive, "sensors": per,
                     "estimates_published": self.estimates, "predictions_skipped": self.predictions_skipped,

@@ -3,7 +3,9 @@ preset trained for a fixed number of epochs on CPU, and the paper's Table II lay
 
 The drives all follow the town's outer loop on different days (other parked cars, road works,
 light, speed, lane position, sensor timing); the test drive starts inside the stretch the train
-drives cover, so it overlaps them in place but not in time. Every step is cached under --out.
+drives cover, so it overlaps them in place but not in time. A validation drive (one more day) gives
+each sensor's held-out error, which the fusion weights by (unloc_core.fusion); the equal mean of
+DESIGN.md is scored beside it. Every step is cached under --out.
 Goals reported against: all-sensor fusion better than every single sensor, and a mean error of at
 most 1.0 m / 0.5° (the paper: 1.40 m / 0.48° on real Oxford data with all sensors).
 """
@@ -36,15 +38,16 @@ SINGLES = ("L1", "L2", "C1", "C2", "C3", "R")
 GOAL_T_M, GOAL_R_DEG = 1.0, 0.5
 
 
-def drives(args: argparse.Namespace) -> tuple[list[DriveSpec], DriveSpec]:
-    """The benchmark's fixed train drives and its held-out test drive."""
+def drives(args: argparse.Namespace) -> tuple[list[DriveSpec], DriveSpec, DriveSpec]:
+    """The benchmark's fixed train drives, its validation drive and its held-out test drive."""
     common = {"seed": args.seed, "image_width": args.image_size, "image_height": args.image_size,
               "lidar_columns": args.lidar_columns, "route": "outer"}
     train = [DriveSpec(drive=f"accuracy-train-{k + 1}", duration_s=args.train_duration, start_m=0.0,
                        **common) for k in range(args.train_drives)]
+    val = DriveSpec(drive="accuracy-val", duration_s=args.val_duration, start_m=0.0, **common)
     test = DriveSpec(drive="accuracy-test", duration_s=args.test_duration, start_m=args.test_start_m,
                      **common)
-    return train, test
+    return train, val, test
 
 
 def table(report: dict, title: str, names: tuple[str, ...] = TABLE_II, label: str = "combination") -> str:
@@ -90,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-drives", type=int, default=4, help="train drives (default 4)")
     ap.add_argument("--train-duration", type=float, default=60.0,
                     help="seconds per train drive (default 60)")
+    ap.add_argument("--val-duration", type=float, default=40.0,
+                    help="seconds of the validation drive (default 40)")
     ap.add_argument("--test-duration", type=float, default=40.0,
                     help="seconds of the test drive (default 40)")
     ap.add_argument("--test-start-m", type=float, default=20.0, help="test start along the loop (default 20)")
@@ -103,13 +108,13 @@ def main(argv: list[str] | None = None) -> int:
     py = sys.executable
     script = Path(py).with_name("unloc")
     unloc = [str(script)] if script.exists() else [py, "-m", "unloc_stream"]
-    train, test = drives(args)
-    runner = Runner(out, 2 * (len(train) + 1) + 3, args.force)
+    train, val, test = drives(args)
+    runner = Runner(out, 2 * (len(train) + 2) + 4, args.force)
     started = time.monotonic()
     timings: dict[str, float] = {}
     mcaps: list[Path] = []
     try:
-        for role, spec in [*(("train", s) for s in train), ("test", test)]:
+        for role, spec in [*(("train", s) for s in train), ("val", val), ("test", test)]:
             seq = out / "data" / spec.sequence_name()
             t = time.monotonic()
             runner.step(f"generate-{spec.drive}", f"generate {spec.drive} ({spec.duration_s:g} s)", [seq],
@@ -124,20 +129,25 @@ def main(argv: list[str] | None = None) -> int:
                         [*unloc, "convert", "oxford", str(seq), "-o", str(mcap), "--force"])
             if role == "train":
                 mcaps.append(mcap)
-        test_mcap = out / f"{test.drive}.mcap"
+        test_mcap, val_mcap = out / f"{test.drive}.mcap", out / f"{val.drive}.mcap"
         model = out / "model.pt"
         t = time.monotonic()
         runner.step("train", f"train the small preset for {args.epochs} epochs on {len(mcaps)} drives",
-                    [model], [m.stat().st_mtime_ns for m in mcaps],
-                    [*unloc, "train", *map(str, mcaps), "-o", str(model), "--preset", "small", "--epochs",
-                     str(args.epochs), "--device", "cpu", "--cache-dir", str(out / "cache"),
-                     *CPU_TRAIN_RECIPE])
+                    [model], [m.stat().st_mtime_ns for m in (*mcaps, val_mcap)],
+                    [*unloc, "train", *map(str, mcaps), "--val", str(val_mcap), "-o", str(model), "--preset",
+                     "small", "--epochs", str(args.epochs), "--device", "cpu", "--cache-dir",
+                     str(out / "cache"), *CPU_TRAIN_RECIPE])
         timings["train"] = time.monotonic() - t
         report_dir = out / "report"
         runner.step("score", "score the held-out test drive (Table II combinations)",
                     [report_dir / "report.json"], [model.stat().st_mtime_ns, test_mcap.stat().st_mtime_ns],
                     [*unloc, "score", str(test_mcap), "--model", str(model), "-o", str(out / "scored.mcap"),
                      "--report", str(report_dir), "--ablation", "--device", "cpu"])
+        mean_dir = out / "report_mean"
+        runner.step("score-mean", "score the same combinations fused with equal weights (DESIGN.md)",
+                    [mean_dir / "report.json"], [model.stat().st_mtime_ns, test_mcap.stat().st_mtime_ns],
+                    [*unloc, "score", str(test_mcap), "--model", str(model), "--report", str(mean_dir),
+                     "--ablation", "--fusion", "mean", "--device", "cpu"])
         singles_dir = out / "report_singles"
         runner.step("score-singles", "score every single sensor on the test drive",
                     [singles_dir / "report.json"], [model.stat().st_mtime_ns, test_mcap.stat().st_mtime_ns],
@@ -147,10 +157,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"accuracy.py: error: {exc}", file=sys.stderr)
         return 2
     report = json.loads((report_dir / "report.json").read_text())
+    mean_report = json.loads((mean_dir / "report.json").read_text())
     singles_report = json.loads((singles_dir / "report.json").read_text())
     print()
     print(table(report, f"Accuracy on the held-out synthetic drive (seed {args.seed}, {len(train)} train "
                         f"drives x {args.train_duration:g} s, {args.epochs} epochs, small preset, CPU)"))
+    print(f"fusion: {report['meta'].get('fusion', '?')}")
+    print()
+    print(table(mean_report, "The same, fused with equal weights (DESIGN.md's mean)"))
     print()
     print(table(singles_report, "Every single sensor (fused: all of them, as 'all' above)",
                 (*SINGLES, "fused"), "sensor"))
@@ -161,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                "timings_s": timings, "elapsed_s": time.monotonic() - started,
                "table": {n: report["combinations"][n] for n in TABLE_II if n in report["combinations"]},
+               "table_mean_fusion": {n: mean_report["combinations"][n] for n in TABLE_II
+                                     if n in mean_report["combinations"]},
+               "fusion": report["meta"].get("fusion"),
                "singles": {n: singles_report["combinations"][n] for n in SINGLES
                            if n in singles_report["combinations"]},
                "goals": [{"goal": n, "met": m, "measured": s} for n, m, s in results]}

@@ -1,7 +1,9 @@
 """Benchmark the live path: raw Zenoh against replay -> worker and replay -> recorder, then all six sensors.
 
 1. Raw zenoh-python, for each sensor's payload size: put -> callback latency (paced at the sensor's
-   rate) and throughput (flat out), publisher and subscriber in two processes.
+   rate) and throughput (flat out), publisher and subscriber in two processes; then the same latency
+   with the worker's handler (a RingChannel(1) drained by a receiver thread) instead of a callback,
+   which tells the cost of that hand-off apart from the project's code.
 2. The same payloads through the project: `unloc replay` -> `unloc localize` (the worker's receive
    time; the worker selects another sensor so it only receives) and -> `unloc record` (written).
 3. All six sensor streams at their real rates for --seconds: frames lost (sent - received - skipped
@@ -84,7 +86,7 @@ def write_drive(path: Path, seconds: float, data: dict[str, list[bytes]]) -> dic
 
 # ----- 1. raw zenoh-python -----------------------------------------------------------------------
 
-def _raw_subscriber(port: int, n_expected: int, out: Any) -> None:
+def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False) -> None:
     import zenoh
 
     from unloc_stream.zenoh_config import ZenohOptions, open_session
@@ -100,16 +102,28 @@ def _raw_subscriber(port: int, n_expected: int, out: Any) -> None:
         if len(times) >= n_expected:
             done.set()
 
+    def drain(sub: Any) -> None:
+        while not done.is_set():
+            try:
+                on(sub.handler.recv())
+            except Exception:  # undeclared
+                return
+
     with open_session(ZenohOptions("peer", [], [f"tcp/127.0.0.1:{port}"])) as s:
-        sub = s.declare_subscriber("bench/raw", zenoh.handlers.Callback(on))
+        handler = zenoh.handlers.RingChannel(1) if ring else zenoh.handlers.Callback(on)
+        sub = s.declare_subscriber("bench/raw", handler)
+        th = threading.Thread(target=drain, args=(sub,), daemon=True) if ring else None
+        if th is not None:
+            th.start()
         out.put("ready")
         done.wait(120)
         sub.undeclare()
     out.put((lat, times))
 
 
-def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int) -> dict[str, Any]:
-    """Latency at the sensor's rate, then throughput flat out, in a second (spawned) process."""
+def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int, ring: bool = False) -> dict[str, Any]:
+    """Latency at the sensor's rate, then throughput flat out, in a second (spawned) process; `ring`:
+    the subscriber takes the samples from a RingChannel(1) in a thread (as the worker does), paced only."""
     import zenoh
 
     from unloc_stream.zenoh_config import ZenohOptions, free_port, open_session
@@ -118,7 +132,8 @@ def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int) -> dict[str
     n_paced = max(5, int(seconds * hz))
     port = free_port()
     q = ctx.Queue()
-    proc = ctx.Process(target=_raw_subscriber, args=(port, n_paced + burst, q))
+    burst = 0 if ring else burst  # a ring of one drops samples flat out: latency only
+    proc = ctx.Process(target=_raw_subscriber, args=(port, n_paced + burst, q, ring))
     proc.start()
     try:
         assert q.get(timeout=60) == "ready"
@@ -144,6 +159,9 @@ def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int) -> dict[str
     paced = np.asarray(lat[:n_paced])
     flat = times[n_paced:]
     span = (flat[-1] - times[n_paced - 1]) if len(flat) > 1 else float("nan")
+    if not flat:
+        return {"bytes": len(payload), "received": len(lat), "sent": n_paced,
+                "p50_ms": float(np.percentile(paced, 50)), "p99_ms": float(np.percentile(paced, 99))}
     return {"bytes": len(payload), "received": len(lat), "sent": n_paced + burst,
             "p50_ms": float(np.percentile(paced, 50)), "p99_ms": float(np.percentile(paced, 99)),
             "msgs_per_s": len(flat) / span, "mb_per_s": len(flat) * len(payload) / span / 1e6}
@@ -252,6 +270,15 @@ def main() -> int:
         report["raw"][kind] = r
         print(f"  {kind:7s} {r['bytes'] / 1e6:6.3f} MB at {hz:4.1f} Hz: p50 {r['p50_ms']:6.2f} ms  "
               f"p99 {r['p99_ms']:6.2f} ms  flat out {r['msgs_per_s']:7.1f} msg/s {r['mb_per_s']:7.1f} MB/s  "
+              f"received {r['received']}/{r['sent']}")
+    print("1b. raw zenoh-python put -> RingChannel(1) -> receiver thread (the worker's hand-off)")
+    report["raw_ring"] = {}
+    for kind, (_sensor, hz) in kinds.items():
+        r = raw_zenoh(data[kind][0], hz, args.raw_seconds, 0, ring=True)
+        report["raw_ring"][kind] = r
+        raw = report["raw"][kind]
+        print(f"  {kind:7s} {r['bytes'] / 1e6:6.3f} MB at {hz:4.1f} Hz: p50 {r['p50_ms']:6.2f} ms  "
+              f"p99 {r['p99_ms']:6.2f} ms  ({r['p50_ms'] / raw['p50_ms']:.2f}x callback p50)  "
               f"received {r['received']}/{r['sent']}")
     with tempfile.TemporaryDirectory(prefix="unloc-bench-") as tmpdir:
         tmp = Path(tmpdir)

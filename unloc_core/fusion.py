@@ -1,0 +1,119 @@
+"""How the selected sensors' poses become one: DESIGN.md's equal average, or a robust average weighted by
+each sensor's held-out error, so that a sensor that localises badly (or fails on this frame) counts little.
+
+The weighted fusion starts from inverse-variance weights 1/e² (e: the sensor's mean held-out error) and
+then down-weights, Huber-style, each pose lying more than `HUBER_C` held-out errors from the fused one,
+re-fusing until the weights settle (iteratively reweighted least squares).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from unloc_core.geometry import fuse_poses, rotation_error_deg
+from unloc_core.sensors import short_name
+
+FUSION_MODES = ("auto", "mean", "weighted")
+HUBER_C = 2.0  # residuals beyond this many held-out errors lose weight
+IRLS_STEPS = 10
+# Held-out errors below these count as these: a weight stays finite for a perfect validation.
+_FLOOR_M, _FLOOR_DEG = 0.01, 0.01
+
+
+@dataclass(frozen=True)
+class Fusion:
+    """Equal weights (no errors given) or a robust fusion from each sensor's held-out mean translation (m)
+    and rotation (deg) error."""
+
+    t_error_m: Mapping[str, float] = field(default_factory=dict)
+    r_error_deg: Mapping[str, float] = field(default_factory=dict)
+    source: str = ""
+
+    @property
+    def mode(self) -> str:
+        """'mean' or 'weighted'."""
+        return "weighted" if self.t_error_m else "mean"
+
+    @classmethod
+    def from_errors(cls, errors: Mapping[str, Mapping[str, float]], source: str = "") -> Fusion:
+        """From the trainer's validation entries (t_mean_m, r_mean_deg per sensor)."""
+        return cls({s: max(float(e["t_mean_m"]), _FLOOR_M) for s, e in errors.items()},
+                   {s: max(float(e["r_mean_deg"]), _FLOOR_DEG) for s, e in errors.items()}, source)
+
+    def fuse(self, names: Sequence[str], positions: np.ndarray, quats_xyzw: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """One pose from the poses of `names` (rows of `positions` and `quats_xyzw`, in that order)."""
+        if not self.t_error_m:
+            return fuse_poses(positions, quats_xyzw)
+        missing = [s for s in names if s not in self.t_error_m]
+        if missing:
+            raise ValueError(f"no held-out error for {', '.join(missing)}: cannot weight its pose")
+        pos = np.asarray(positions, np.float64)
+        quats = np.asarray(quats_xyzw, np.float64)
+        et = np.array([self.t_error_m[s] for s in names])
+        er = np.array([self.r_error_deg[s] for s in names])
+        wt, wr = 1.0 / et**2, 1.0 / er**2
+        p, q = fuse_poses(pos, quats, wt, wr)
+        for _ in range(IRLS_STEPS):
+            dt = np.linalg.norm(pos - p, axis=1) / et
+            dr = rotation_error_deg(quats, q) / er
+            p_new, q_new = fuse_poses(pos, quats, wt * _huber(dt), wr * _huber(dr))
+            done = np.linalg.norm(p_new - p) < 1e-6 and abs(float(np.dot(q_new, q))) > 1.0 - 1e-12
+            p, q = p_new, q_new
+            if done:
+                break
+        return p, q
+
+    def describe(self, sensors: Sequence[str] | None = None) -> str:
+        """One line for reports and status: the mode and each sensor's share of the translation."""
+        if not self.t_error_m:
+            return "mean (equal weights)"
+        names = [s for s in (sensors or self.t_error_m) if s in self.t_error_m]
+        w = {s: 1.0 / self.t_error_m[s] ** 2 for s in names}
+        total = sum(w.values()) or 1.0
+        shares = ", ".join(f"{short_name(s)} {w[s] / total:.3f}" for s in names)
+        return f"weighted by held-out error{f' ({self.source})' if self.source else ''}: {shares}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form."""
+        return {"mode": self.mode, "source": self.source, "t_error_m": dict(self.t_error_m),
+                "r_error_deg": dict(self.r_error_deg)}
+
+
+def _huber(residual: np.ndarray) -> np.ndarray:
+    """Huber weights of residuals in units of the held-out error: 1 inside HUBER_C, then HUBER_C/r."""
+    return np.minimum(1.0, HUBER_C / np.maximum(residual, 1e-12))
+
+
+def held_out_errors(meta: Mapping[str, Any]) -> tuple[dict[str, dict[str, float]], str] | None:
+    """The per-sensor validation errors of a checkpoint's last validated epoch, and where they came from."""
+    for entry in reversed(list(meta.get("history") or [])):
+        validation = entry.get("validation") or {}
+        if validation:
+            where = "validation drives" if meta.get("val_files") else "held-out training samples"
+            return dict(validation), f"{where}, epoch {entry.get('epoch', '?')}"
+    return None
+
+
+def choose_fusion(mode: str, meta: Mapping[str, Any], sensors: Sequence[str], where: str = "checkpoint"
+                  ) -> Fusion:
+    """The fusion for `mode`: 'mean'; 'weighted' (ValueError naming `where` without held-out errors of
+    every sensor); 'auto': weighted when the checkpoint has them, else mean."""
+    if mode not in FUSION_MODES:
+        raise ValueError(f"unknown fusion {mode!r}; expected one of {', '.join(FUSION_MODES)}")
+    if mode == "mean":
+        return Fusion()
+    found = held_out_errors(meta)
+    missing = list(sensors) if found is None else [s for s in sensors if s not in found[0]]
+    if missing:
+        if mode == "auto":
+            return Fusion()
+        raise ValueError(f"{where}: weighted fusion needs the held-out error of every sensor; none for "
+                         f"{', '.join(missing)} (train with --val or --holdout-every)")
+    assert found is not None
+    errors, source = found
+    return Fusion.from_errors({s: errors[s] for s in sensors}, source)
