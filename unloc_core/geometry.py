@@ -9,7 +9,7 @@ a single value or a leading batch dimension.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 _EPS = 1e-12
 
@@ -130,14 +130,46 @@ def logq_to_quat(logq: np.ndarray) -> np.ndarray:
     return _out(q / np.linalg.norm(q, axis=1, keepdims=True), single)
 
 
+def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Spherical interpolation of (N, 4) unit quaternion pairs at fractions alpha (N,), the shorter arc."""
+    a = np.asarray(q0, np.float64)
+    b = np.asarray(q1, np.float64)
+    u = np.asarray(alpha, np.float64)[:, None]
+    dot = np.sum(a * b, axis=1, keepdims=True)
+    b = np.where(dot < 0.0, -b, b)
+    theta = np.arccos(np.clip(np.abs(dot), -1.0, 1.0))
+    sin = np.sin(theta)
+    near = sin < 1e-9
+    safe = np.where(near, 1.0, sin)
+    wa = np.where(near, 1.0 - u, np.sin((1.0 - u) * theta) / safe)
+    wb = np.where(near, u, np.sin(u * theta) / safe)
+    out = wa * a + wb * b
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def interpolate_sorted(times: np.ndarray, positions: np.ndarray, quats_xyzw: np.ndarray,
+                       query_times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear position and slerp rotation at query times (N,) between sorted poses (≥ 2), queries
+    clamped to the ends. The fraction comes from integer differences, so int64 nanoseconds keep their
+    precision."""
+    t = np.asarray(times)
+    tq = np.asarray(query_times)
+    hi = np.clip(np.searchsorted(t, tq, side="right"), 1, t.size - 1)
+    lo = hi - 1
+    span = (t[hi] - t[lo]).astype(np.float64)
+    alpha = np.where(span > 0, (tq - t[lo]).astype(np.float64) / np.where(span > 0, span, 1.0), 0.0)
+    alpha = np.clip(alpha, 0.0, 1.0)
+    p = np.asarray(positions, np.float64)
+    q = np.asarray(quats_xyzw, np.float64)
+    return p[lo] + alpha[:, None] * (p[hi] - p[lo]), slerp(q[lo], q[hi], alpha)
+
+
 def interpolate_poses(
     times: np.ndarray, positions: np.ndarray, quats_xyzw: np.ndarray, query_times: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Poses at query_times: linear position, slerp rotation, true (float) division of the time.
+    """Poses at query_times: linear position, slerp rotation (w ≥ 0).
 
     times must be strictly increasing; queries outside [times[0], times[-1]] raise ValueError.
-    Times may be int nanoseconds; they are offset before conversion to float so that no
-    precision is lost at 1e18.
     """
     t = np.asarray(times)
     tq = np.asarray(query_times)
@@ -149,19 +181,16 @@ def interpolate_poses(
         raise ValueError(f"times, positions, quaternions lengths differ: {len(t)}, {len(pos)}, {len(q)}")
     if len(t) < 2:
         raise ValueError("need at least two poses to interpolate")
-    origin = t[0]
-    tf = (t - origin).astype(np.float64)
-    tqf = (tq - origin).astype(np.float64)
-    if np.any(np.diff(tf) <= 0):
-        bad = int(np.argmax(np.diff(tf) <= 0)) + 1
+    if np.any(np.diff(t) <= 0):
+        bad = int(np.argmax(np.diff(t) <= 0)) + 1
         raise ValueError(f"pose times not strictly increasing at index {bad}")
-    if tqf.min() < 0 or tqf.max() > tf[-1]:
+    if tq.min() < t[0] or tq.max() > t[-1]:
         raise ValueError(
             f"query time outside the pose range [{t[0]}, {t[-1]}]: {tq.min()}..{tq.max()}"
         )
-    out_pos = np.stack([np.interp(tqf, tf, pos[:, k]) for k in range(3)], axis=1)
-    out_q = canonical_quat(Slerp(tf, Rotation.from_quat(q))(tqf).as_quat())
-    out_q = np.atleast_2d(out_q)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    out_pos, out_q = interpolate_sorted(t, pos, q, tq)
+    out_q = canonical_quat(out_q)
     if single:
         return out_pos[0], out_q[0]
     return out_pos, out_q

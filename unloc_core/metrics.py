@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from unloc_core import geometry
+
 AXES: tuple[str, ...] = ("x", "y", "z", "yaw", "roll", "pitch")
 """Per-axis error columns in the order of the paper's Apollo-SouthBay and Perth-WA tables."""
 
@@ -126,11 +128,9 @@ def euler_zyx_deg(q_xyzw: np.ndarray) -> np.ndarray:
 
 
 def rotation_error_deg(q_true: np.ndarray, q_est: np.ndarray) -> np.ndarray:
-    """Angle of the rotation between two orientations (deg), the same for q and -q."""
-    a = _as_quats(q_true, "truth quaternions")
-    b = _as_quats(q_est, "estimate quaternions")
-    dot = np.abs(np.sum(a * b, axis=1))
-    return np.degrees(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+    """Angle of the rotation between two orientations (deg), the same for q and -q; checks the input."""
+    return geometry.rotation_error_deg(_as_quats(q_est, "estimate quaternions"),
+                                       _as_quats(q_true, "truth quaternions"))
 
 
 def pose_errors(
@@ -197,24 +197,6 @@ def error_stats(errors: PoseErrors) -> ErrorStats:
     )
 
 
-def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Spherical interpolation of (N, 4) quaternion pairs at fractions alpha (N,), along the shorter arc."""
-    a = _as_quats(q0, "q0")
-    b = _as_quats(q1, "q1")
-    u = np.asarray(alpha, dtype=np.float64)[:, None]
-    dot = np.sum(a * b, axis=1, keepdims=True)
-    b = np.where(dot < 0.0, -b, b)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin = np.sin(theta)
-    near = sin < 1e-9
-    safe = np.where(near, 1.0, sin)
-    wa = np.where(near, 1.0 - u, np.sin((1.0 - u) * theta) / safe)
-    wb = np.where(near, u, np.sin(u * theta) / safe)
-    out = wa * a + wb * b
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
-
-
 def interpolate_poses(
     times_ns: np.ndarray, positions: np.ndarray, quats_xyzw: np.ndarray, query_ns: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -234,10 +216,5 @@ def interpolate_poses(
     inside = (qn >= t[0]) & (qn <= t[-1])
     if t.size == 1:
         return np.repeat(p, qn.size, axis=0), np.repeat(q, qn.size, axis=0), inside
-    hi = np.clip(np.searchsorted(t, qn, side="right"), 1, t.size - 1)
-    lo = hi - 1
-    span = (t[hi] - t[lo]).astype(np.float64)
-    alpha = np.where(span > 0, (qn - t[lo]).astype(np.float64) / np.where(span > 0, span, 1.0), 0.0)
-    alpha = np.clip(alpha, 0.0, 1.0)
-    pos = p[lo] + alpha[:, None] * (p[hi] - p[lo])
-    return pos, slerp(q[lo], q[hi], alpha), inside
+    pos, quat = geometry.interpolate_sorted(t, p, q, qn)
+    return pos, quat, inside
