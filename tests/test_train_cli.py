@@ -82,6 +82,18 @@ def test_train_resume_cache_and_seed(drive, tmp_path: Path, capsys, monkeypatch)
     again = tmp_path / "again.pt"
     assert main(_args(drive, again, cache, "--epochs", "1")) == 0
     assert load_checkpoint(again).model_id == first.model_id
+    # Another network on the same preprocessing (here: wider point MLP) reuses the cached inputs
+    # (decoding is still forbidden); another preprocessing (image size) is a new cache file.
+    wider = tmp_path / "wider.json"
+    wider.write_text(json.dumps({**TINY_CONFIG, "point_mlp": [16, 32, 24]}))
+    assert main(_args((drive[0], wider), tmp_path / "wider.pt", cache, "--epochs", "1")) == 0
+    assert load_checkpoint(tmp_path / "wider.pt").config.point_mlp == (16, 32, 24)
+    assert len(list(cache.glob("drive-*.pt"))) == 1
+    monkeypatch.undo()
+    bigger = tmp_path / "bigger.json"
+    bigger.write_text(json.dumps({**TINY_CONFIG, "image_size": 48}))
+    assert main(_args((drive[0], bigger), tmp_path / "bigger.pt", cache, "--epochs", "1")) == 0
+    assert len(list(cache.glob("drive-*.pt"))) == 2
     # Point jitter moves the LiDAR inputs, so the weights differ; the setting is kept for a resume.
     jittered = tmp_path / "jittered.pt"
     assert main(_args(drive, jittered, cache, "--epochs", "1", "--point-jitter", "0.05")) == 0

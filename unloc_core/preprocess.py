@@ -163,6 +163,17 @@ def as_tensors(item: SensorInput) -> SensorInput:
     return replace(item, tensors=tensors)
 
 
+# The ModelConfig fields preprocessing reads; a change of any other field (the network's sizes,
+# camera_streams) leaves the prepared inputs valid.
+PREPROCESS_FIELDS = ("grid_size", "image_size", "max_points", "radar_resolution_m", "radar_size",
+                     "rho_range", "theta_range", "z_range")
+
+
+def preprocess_id(cfg: ModelConfig) -> str:
+    """What the prepared inputs of `cfg` depend on, as text (part of the prepared-input cache key)."""
+    return repr(sorted((f, getattr(cfg, f)) for f in PREPROCESS_FIELDS))
+
+
 class Preprocessor:
     """Frames of any sensor → SensorInput / SensorBatch with the sizes of one ModelConfig."""
 

@@ -189,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_core.localizer import resolve_device
     from unloc_core.model import UnLoc
     from unloc_core.normalize import PoseNormalizer
-    from unloc_core.preprocess import Preprocessor
+    from unloc_core.preprocess import Preprocessor, preprocess_id
     from unloc_core.sensors import resolve_sensors
     from unloc_core.trainer import Trainer, TrainSample, TrainSettings
     from unloc_stream.progress import Progress
@@ -265,7 +265,7 @@ def run(args: argparse.Namespace) -> int:
     workers = default_workers() if args.workers is None else max(0, args.workers)
     cache_dir = None if args.no_cache else (args.cache_dir or default_cache_dir())
     factory = PrepareFactory(cfg.to_dict())
-    prep_id = repr(sorted(cfg.to_dict().items()))
+    prep_id = preprocess_id(cfg)
 
     def prepare(files: list[Path], label: str) -> list[list[TrainSample]]:
         out = []
