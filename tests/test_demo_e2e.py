@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -39,3 +40,10 @@ def test_tiny_demo_runs_every_step_and_caches(tmp_path: Path) -> None:
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert again.returncode == 0
     assert again.stdout.count(": cached") == 8
+    # A copied work folder (times kept) is still cached: the step stamps hold no absolute paths.
+    moved = tmp_path / "moved"
+    shutil.copytree(out, moved)
+    copied = subprocess.run([*cmd[:-2], str(moved), "--tiny"], capture_output=True, text=True, timeout=120,
+                            cwd=ROOT)
+    assert copied.returncode == 0 and copied.stdout.count(": cached") == 8, copied.stdout[-2000:]
+    assert str(moved / "scored.mcap") in copied.stdout

@@ -87,7 +87,9 @@ class Runner:
         """Run one step unless cached; returns True when it ran."""
         self.index += 1
         stamp = self.stamps / f"{key}.json"
-        want = json.dumps({"params": params, "cmd": cmd}, sort_keys=True, default=str)
+        # Paths relative to the work folder and the checkout, so a moved or copied folder stays cached.
+        want = (json.dumps({"params": params, "cmd": cmd}, sort_keys=True, default=str)
+                .replace(str(self.out), "$OUT").replace(str(ROOT), "$ROOT"))
         head = f"[{self.index}/{self.total}] {title}"
         cached = stamp.exists() and stamp.read_text() == want and all(p.exists() for p in outputs)
         if cached and not self.force:
