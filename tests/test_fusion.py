@@ -54,7 +54,7 @@ def test_weighted_is_inverse_variance_when_the_poses_agree() -> None:
     p2, _ = fusion.fuse([B, A], pos[::-1], np.stack([_yaw(2), _yaw(0)]))
     np.testing.assert_allclose(p2, p, atol=1e-12)
     assert fusion.describe([A, B]) == "weighted by held-out error (test): L1 0.900, C1 0.100"
-    assert fusion.to_dict()["t_error_m"] == {A: 1.0, B: 3.0}
+    assert fusion.t_error_m == {A: 1.0, B: 3.0} and fusion.mode == "weighted"
 
 
 def test_weighted_discounts_a_sensor_that_fails_on_this_frame() -> None:

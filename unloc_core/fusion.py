@@ -78,11 +78,6 @@ class Fusion:
         shares = ", ".join(f"{short_name(s)} {w[s] / total:.3f}" for s in names)
         return f"weighted by held-out error{f' ({self.source})' if self.source else ''}: {shares}"
 
-    def to_dict(self) -> dict[str, Any]:
-        """JSON form."""
-        return {"mode": self.mode, "source": self.source, "t_error_m": dict(self.t_error_m),
-                "r_error_deg": dict(self.r_error_deg)}
-
 
 def _huber(residual: np.ndarray) -> np.ndarray:
     """Huber weights of residuals in units of the held-out error: 1 inside HUBER_C, then HUBER_C/r."""

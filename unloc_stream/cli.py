@@ -35,6 +35,7 @@ EPILOG = """examples:
 
 def add_fusion_argument(parser: argparse.ArgumentParser) -> None:
     """--fusion, the same for every command that fuses several sensors' poses (unloc_core.fusion)."""
+    # unloc_core.fusion.FUSION_MODES, not imported here: it loads numpy and scipy for every command.
     parser.add_argument("--fusion", choices=("auto", "mean", "weighted"), default="auto",
                         help="how the sensors' poses become one: weighted by each sensor's held-out error "
                              "stored in the checkpoint (inverse variance), mean (equal weights, DESIGN.md), "

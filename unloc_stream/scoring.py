@@ -184,18 +184,21 @@ def score_with_model(
               if workers > 0 else None)
     # With worker processes the fusing and writing run in one more too (no GIL shared with the network).
     metadata = {"source": str(path), "model": str(model_path), "model_id": ckpt.model_id,
-                "combinations": ",".join(c.name for c in combos), "fusion": fuser.describe()}
+                "combinations": ",".join(c.name for c in combos), "fusion": fuser.describe(needed)}
     sink_kind = SinkProcess if feeder is not None else EstimateSink
     try:
         sink = sink_kind(out_path, combos, samples, metadata, ckpt.model_id, fuser)
         try:
             try:
                 model = ckpt.build_model()
-                localizer = Localizer(model, ckpt.normalizer, ckpt.sensors, ckpt.model_id, device, fuser)
+                # Only the per-sensor poses are used here; the sink fuses every combination.
+                localizer = Localizer(model, ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
             except ValueError as exc:
                 raise UnlocError(str(exc)) from None
-            return _score(path, samples, localizer, feeder, sink, plan, batch_size, workers, progress,
-                          threads)
+            result = _score(path, samples, localizer, feeder, sink, plan, batch_size, workers, progress,
+                            threads)
+            result.fusion = metadata["fusion"]
+            return result
         except BaseException:
             sink.abort()
             raise
@@ -288,7 +291,6 @@ def _score(
         skipped,
         notes,
         (int(first[0]), float(first[1])),
-        localizer.fusion.describe(plan[2]),
     )
 
 

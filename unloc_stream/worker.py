@@ -245,7 +245,7 @@ class Worker:
             lat = np.asarray(self.latencies, dtype=float)
             latency = {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                        "p95": float(np.percentile(lat, 95)) if lat.size else None, "count": int(lat.size)}
-            extra = {"fusion": self.predictor.fusion} if getattr(self.predictor, "fusion", "") else {}
+            extra = {"fusion": self.predictor.fusion} if self.predictor.fusion else {}
             return {"name": self.opts.name, "model_id": self.predictor.model_id, **extra,
                     "timestamp_ns": time.time_ns(), "uptime_s": round(now - self.started, 3),
                     "sensors_selected": selected, "sensors_alive": alive, "sensors": per,
