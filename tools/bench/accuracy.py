@@ -27,6 +27,7 @@ from tools.synth.drive import DriveSpec  # noqa: E402
 EXAMPLES = """examples:
   python tools/bench/accuracy.py --out bench_out/accuracy
   python tools/bench/accuracy.py --out bench_out/accuracy --epochs 20 --train-drives 6
+  python tools/bench/accuracy.py --out bench_out/accuracy_s1 --train-seed 1   # another training run
   python tools/bench/accuracy.py --out /tmp/acc_quick --train-drives 2 --train-duration 20 \\
       --test-duration 15 --epochs 2
 """
@@ -90,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("bench_out/accuracy"), help="work folder")
     ap.add_argument("--seed", type=int, default=7, help="town seed (default 7)")
+    ap.add_argument("--train-seed", type=int, default=0,
+                    help="seed of the weights and the sample order (default 0): the spread between runs")
     ap.add_argument("--train-drives", type=int, default=4, help="train drives (default 4)")
     ap.add_argument("--train-duration", type=float, default=60.0,
                     help="seconds per train drive (default 60)")
@@ -136,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
                     [model], [m.stat().st_mtime_ns for m in (*mcaps, val_mcap)],
                     [*unloc, "train", *map(str, mcaps), "--val", str(val_mcap), "-o", str(model), "--preset",
                      "small", "--epochs", str(args.epochs), "--device", "cpu", "--cache-dir",
-                     str(out / "cache"), *CPU_TRAIN_RECIPE])
+                     str(out / "cache"), "--seed", str(args.train_seed), *CPU_TRAIN_RECIPE])
         timings["train"] = time.monotonic() - t
         report_dir = out / "report"
         runner.step("score", "score the held-out test drive (Table II combinations)",
