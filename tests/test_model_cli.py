@@ -1,13 +1,17 @@
-"""`unloc model`: stage shapes and parameter counts of a preset, as a table and as JSON."""
+"""`unloc model`: stage shapes and parameter counts of a preset or a checkpoint, as a table and as JSON."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
+from tools.fixtures.sample_mcap import TINY_CONFIG
+from unloc_core.checkpoint import save_checkpoint
 from unloc_core.config import preset
 from unloc_core.model import UnLoc, count_parameters
+from unloc_core.normalize import PoseNormalizer
 from unloc_stream.cli import main
 
 
@@ -36,3 +40,26 @@ def test_unloc_model_table_and_bad_points(capsys: pytest.CaptureFixture[str]) ->
     assert "CBD4" in out and "slot_attention" in out and "total" in out
     assert main(["model", "--points", "0"]) == 2
     assert "--points must be positive" in capsys.readouterr().err
+
+
+def test_unloc_model_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = preset("small", **TINY_CONFIG)
+    errors = {"velodyne_left": {"t_mean_m": 4.0, "r_mean_deg": 2.0, "count": 9.0},
+              "radar": {"t_mean_m": 12.0, "r_mean_deg": 6.0, "count": 9.0}}
+    meta = {"preset": "small", "epochs": 3, "train_files": ["a.mcap"], "val_files": ["v.mcap"],
+            "history": [{"epoch": 3, "validation": errors}]}
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, UnLoc(cfg), PoseNormalizer((0.0, 0.0, 0.0), 1.0), ["velodyne_left", "radar"], meta)
+    assert main(["model", "--checkpoint", str(path), "--points", "500"]) == 0
+    out = capsys.readouterr().out
+    assert "3 epochs" in out and "trained on a.mcap; validated on v.mcap" in out
+    assert "L1  velodyne_left        4.000 m    2.000 deg (9 samples)" in out
+    # weights 1/16 and 1/144: shares 0.9 and 0.1
+    assert "fusion: weighted by held-out error (validation drives, epoch 3): L1 0.900, R 0.100" in out
+    assert main(["model", "--checkpoint", str(path), "--points", "500", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["checkpoint"]["held_out"]["radar"]["t_mean_m"] == 12.0
+    assert info["params"]["total"] == count_parameters(UnLoc(cfg))
+    assert main(["model", "--checkpoint", str(tmp_path / "missing.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "missing.pt" in err
