@@ -136,6 +136,49 @@ def test_interpolation_uses_true_division_and_drops_outside_anchors():
     assert "mono_left" not in gapped[1]["frames"]
 
 
+def test_groups_match_brute_force_nearest_with_the_time_gap():
+    """The batched KD-tree query picks what a brute-force search of the same rule picks.
+
+    Six laps of one circle put frames of other laps among the nearest by position, and a 3 s hole in
+    the camera leaves some anchors with no frame in the time window, so every branch of the rule runs.
+    """
+    rng = np.random.default_rng(7)
+    t = np.linspace(0, 60e9, 3001).astype(np.int64)
+    angle = 2 * np.pi * 6 * t / 60e9
+    circle = np.stack([20 * np.cos(angle), 20 * np.sin(angle), rng.normal(0, 0.05, t.size)], axis=1)
+    traj = Trajectory(t, circle, np.tile([0, 0, 0, 1.0], (t.size, 1)), "ins")
+    radar = frame_poses(traj, np.linspace(t[0], t[-1], 240).astype(np.int64))
+    cam_t = np.sort(rng.integers(t[0], t[-1], 400))
+    cam = frame_poses(traj, cam_t[(cam_t < 30e9) | (cam_t > 33e9)])
+    gap = 250_000_000
+    samples = build_samples(
+        traj, {"radar": radar, "cam": cam}, {"radar": "/radar", "cam": "/cam"}, "radar", max_gap_ns=gap
+    )
+    assert len(samples) == 240
+    branches = {"nearest": 0, "later": 0, "window": 0, "none": 0}
+    for s, p, ta in zip(samples, radar.positions, radar.times_ns, strict=True):
+        d = np.linalg.norm(cam.positions - p, axis=1)
+        order = np.argsort(d, kind="stable")[:8]
+        near = [j for j in order if abs(int(cam.times_ns[j]) - int(ta)) <= gap]
+        window = np.flatnonzero(np.abs(cam.times_ns - ta) <= gap)
+        if near:
+            want = near[0]
+            branches["nearest" if want == order[0] else "later"] += 1
+        elif window.size:
+            want = window[np.argmin(d[window])]
+            branches["window"] += 1
+        else:
+            want = None
+            branches["none"] += 1
+        got = s["frames"].get("cam")
+        if want is None:
+            assert got is None
+        else:
+            assert got["timestamp_ns"] == int(cam.times_ns[want])
+            assert got["distance_m"] == pytest.approx(d[want], abs=1e-9)
+    assert min(branches.values()) > 0, branches
+
+
 def test_parallel_failure_leaves_nothing(seq, tmp_path, capsys):
     bad = tmp_path / "seq"
     shutil.copytree(seq, bad)

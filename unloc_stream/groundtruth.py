@@ -4,21 +4,18 @@ A `Trajectory` holds the pose source (INS, integrated VO / radar odometry, or a 
 and a constant offset that turns the source's body frame into the vehicle frame. Poses are
 interpolated with true division (linear position, slerp rotation) at each frame's timestamp; for each
 anchor frame (radar, else LiDAR) the nearest frame of every other sensor by position is found with a
-scikit-learn KD-tree, and the group shares the anchor's pose.
+KD-tree (scipy's cKDTree), and the group shares the anchor's pose.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from unloc_core import geometry
-
-if TYPE_CHECKING:
-    from sklearn.neighbors import KDTree
 
 ANCHOR_PREFERENCE = (
     "radar",
@@ -160,25 +157,26 @@ def build_samples(
     pass over the same place does not pair frames seconds apart); a sensor with no such frame is left out
     of that group. Anchors outside the pose range are dropped.
     """
-    from sklearn.neighbors import KDTree  # slow to import; only conversion needs it
-
     if anchor not in poses:
         raise ValueError(f"anchor sensor {anchor!r} has no frames")
-    trees: dict[str, tuple[KDTree, np.ndarray, np.ndarray]] = {}
-    for sensor, fp in poses.items():
-        if sensor == anchor or fp.positions.shape[0] == 0:
-            continue
-        times = fp.times_ns[fp.covered]
-        trees[sensor] = (KDTree(fp.positions), times, fp.positions)
     a = poses[anchor]
     a_times = a.times_ns[a.covered]
+    # One batched KD-tree query per sensor: the k nearest frames of every anchor at once.
+    candidates: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+    for sensor, fp in poses.items():
+        n = fp.positions.shape[0]
+        if sensor == anchor or n == 0:
+            continue
+        nearest = 1 if max_gap_ns is None else min(n, 8)
+        dist, idx = cKDTree(fp.positions).query(a.positions, k=list(range(1, nearest + 1)))
+        candidates[sensor] = (dist, idx, fp.times_ns[fp.covered], fp.positions)
     samples: list[dict] = []
     for k in range(a_times.shape[0]):
         t_a = int(a_times[k])
         p_a = a.positions[k]
         frames = {anchor: {"topic": sensor_topics[anchor], "timestamp_ns": t_a, "distance_m": 0.0}}
-        for sensor, (tree, times, positions) in trees.items():
-            hit = _nearest(tree, times, positions, p_a, t_a, max_gap_ns)
+        for sensor, (dist, idx, times, positions) in candidates.items():
+            hit = _nearest(dist[k], idx[k], times, positions, p_a, t_a, max_gap_ns)
             if hit is not None:
                 j, dist = hit
                 frames[sensor] = {
@@ -201,15 +199,21 @@ def build_samples(
 
 
 def _nearest(
-    tree: KDTree, times: np.ndarray, positions: np.ndarray, p: np.ndarray, t: int, max_gap_ns: int | None
+    dist: np.ndarray,
+    idx: np.ndarray,
+    times: np.ndarray,
+    positions: np.ndarray,
+    p: np.ndarray,
+    t: int,
+    max_gap_ns: int | None,
 ) -> tuple[int, float] | None:
-    """Index and distance of the nearest frame by position (within the time gap when one is set)."""
-    n = positions.shape[0]
-    k = 1 if max_gap_ns is None else min(n, 8)
-    dist, idx = tree.query(p[None, :], k=k)
+    """Index and distance of the nearest frame by position (within the time gap when one is set).
+
+    `dist` and `idx` are the KD-tree's nearest frames of this anchor, nearest first.
+    """
     if max_gap_ns is None:
-        return int(idx[0, 0]), float(dist[0, 0])
-    for d, j in zip(dist[0], idx[0], strict=True):
+        return int(idx[0]), float(dist[0])
+    for d, j in zip(dist, idx, strict=True):
         if abs(int(times[j]) - t) <= max_gap_ns:
             return int(j), float(d)
     lo = int(np.searchsorted(times, t - max_gap_ns, side="left"))

@@ -55,7 +55,8 @@ class McapWriter:
 
     One channel per topic, created on its first message. A chunk is closed when it holds `chunk_size`
     bytes or `flush_interval_s` after its first message (also when no further message arrives), and
-    the file is flushed and fsynced then: a killed process leaves a file readable up to that point.
+    the file is flushed then: a killed process leaves a file readable up to that point. A background
+    thread fsyncs after each closed chunk, also in size-only mode, so the disk writes overlap the work.
     Thread-safe: a lock guards every write.
     """
 
@@ -106,8 +107,9 @@ class McapWriter:
         self._flusher = threading.Thread(
             target=self._flush_loop, name=f"mcap-flush:{self.path.name}", daemon=True
         )
-        if flush_interval_s is not None:
-            self._flusher.start()
+        # Also in size-only mode: syncing each closed chunk in the background spreads the disk writes
+        # over the run instead of leaving them all to the final fsync.
+        self._flusher.start()
 
     # -- writing ---------------------------------------------------------------------------------
 
