@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import zlib
 from pathlib import Path
 
 import cv2
@@ -125,6 +126,46 @@ def test_radar_and_camera_bytes_unchanged(converted):
             assert m.value.encoding == encoding
             assert (m.value.width, m.value.height, m.value.step) == (64, 64, 64)
             assert m.value.data == mosaic.tobytes()
+
+
+def _png_filters(path: Path) -> set[int]:
+    """The filter type of every row of an 8-bit grayscale PNG (read with zlib, not an image library)."""
+    data, pos, idat, width = path.read_bytes(), 8, b"", 0
+    while pos < len(data):
+        n, kind = int.from_bytes(data[pos : pos + 4], "big"), data[pos + 4 : pos + 8]
+        if kind == b"IHDR":
+            width = int.from_bytes(data[pos + 8 : pos + 12], "big")
+        elif kind == b"IDAT":
+            idat += data[pos + 8 : pos + 8 + n]
+        pos += 12 + n
+    raw = zlib.decompress(idat)
+    return set(raw[:: width + 1])
+
+
+def test_filtered_camera_pngs_decode_exactly(tmp_path):
+    """Photograph-like mosaics compress (real Huffman-coded data, filtered rows); the RawImage still
+    holds the mosaic exactly, checked against Pillow's independent decoder."""
+    from PIL import Image
+
+    info = write_oxford_sequence(
+        tmp_path / "seq", duration_s=0.3, sensors=("stereo", "mono_left"), image_size=(96, 128),
+        camera_texture="scene",
+    )
+    out = tmp_path / "o.mcap"
+    assert main(["convert", "oxford", str(info.root), "-o", str(out), "--jobs", "1", "--quiet"]) == 0
+    msgs = read_all(out)
+    filters: set[int] = set()
+    for sensor in ("stereo_left", "stereo_centre", "stereo_right", "mono_left"):
+        stamps = info.timestamps["stereo" if sensor.startswith("stereo") else sensor]
+        assert len(msgs[f"/{sensor}"]) == len(stamps) > 0
+        for ts, m in zip(stamps, msgs[f"/{sensor}"], strict=True):
+            png = info.root / CAMERA_DIRS[sensor] / f"{ts}.png"
+            filters |= _png_filters(png)
+            assert (m.value.width, m.value.height) == (128, 96)
+            assert m.value.data == np.asarray(Image.open(png)).tobytes()
+    assert filters - {0}, filters
+    centre = sorted((info.root / "stereo" / "centre").glob("*.png"))
+    assert sum(p.stat().st_size for p in centre) < 0.9 * 96 * 128 * len(centre)  # it compresses
 
 
 def test_velodyne_png_points_as_the_sdk(converted):

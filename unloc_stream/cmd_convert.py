@@ -51,9 +51,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--jobs",
         type=int,
-        default=max(1, (os.cpu_count() or 2) - 1),
+        default=max(1, os.cpu_count() or 1),
         metavar="N",
-        help="decoder processes besides the writing one (0: decode in the writing process)",
+        help="decoder processes besides the writing one (default: one per core, as the writer needs "
+        "under half a core; 0: decode in the writing process)",
     )
     parser.add_argument(
         "--compression", choices=("zstd", "lz4", "none"), default="lz4", help="MCAP chunk compression"

@@ -3,9 +3,13 @@
 Writes a sequence of the given length in the Oxford Radar RobotCar layout (realistic frame sizes: 400 × 3779
 radar, 1080-column HDL-32E scans, 1280 × 960 stereo and 1024 × 1024 mono Bayer images, 50 Hz INS), copies
 it with `cp -r`, converts it, and prints the output MB/s, the ratio to the copy, the real-time factor and
-the peak resident memory of the converter (all its processes together).
+the peak resident memory of the converter (all its processes together). The camera images have
+natural-image statistics by default (`--camera-texture scene`): their PNGs decode as slowly as real
+photographs do, 2-3x slower than the barely compressible gratings of the test fixtures. `--source`
+benchmarks an existing sequence folder instead (your own download).
 
     .venv/bin/python tools/bench/convert.py --seconds 10 --jobs 0,2
+    .venv/bin/python tools/bench/convert.py --source ~/data/2019-01-10-14-36-48-radar-oxford-10k --jobs 1
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from tools.fixtures.oxford_sequence import write_oxford_sequence  # noqa: E402
+from tools.fixtures.oxford_sequence import CAMERA_TEXTURES, write_oxford_sequence  # noqa: E402
 
 SENSORS = (
     "radar",
@@ -41,6 +45,15 @@ SENSORS = (
 def folder_bytes(path: Path) -> int:
     """Total size of the files under `path`."""
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def drive_seconds(path: Path) -> float:
+    """The drive's length: the span of the message times in the converted file's statistics."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        stats = make_reader(f).get_summary().statistics
+    return (stats.message_end_time - stats.message_start_time) / 1e9
 
 
 def _tree_rss_kib(pid: int) -> int:
@@ -88,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=10.0, help="length of the generated drive")
     parser.add_argument(
         "--jobs",
-        default=str(max(1, (os.cpu_count() or 2) - 1)),
+        default=str(max(1, os.cpu_count() or 1)),
         help="converter decoder processes; a comma list (0,2) converts once per value",
     )
     parser.add_argument("--compression", default="lz4", choices=("zstd", "lz4", "none"))
@@ -102,26 +115,44 @@ def main(argv: list[str] | None = None) -> int:
         default=",".join(SENSORS),
         help="comma-separated Oxford sensors to generate (default: all)",
     )
+    parser.add_argument(
+        "--camera-texture",
+        default="scene",
+        choices=CAMERA_TEXTURES,
+        help="camera images: a scene with natural-image statistics (default) or the fixtures' gratings",
+    )
+    parser.add_argument(
+        "--source", type=Path, default=None, help="convert this Oxford sequence folder, not a generated one"
+    )
     args = parser.parse_args(argv)
 
     work = Path(tempfile.mkdtemp(prefix="unloc-bench-", dir=args.workdir))
     try:
-        seq = work / "2019-01-10-14-36-48-radar-oxford-10k"
-        t0 = time.monotonic()
-        size = (64, 64) if args.small else (960, 1280)
-        # Bumblebee XB3 stereo 1280 × 960, Grasshopper2 mono 1024 × 1024.
-        write_oxford_sequence(
-            seq,
-            duration_s=args.seconds,
-            sensors=tuple(args.sensors.split(",")),
-            image_size=size,
-            mono_size=(64, 64) if args.small else (1024, 1024),
-            velodyne_columns=96 if args.small else 1080,
-            lms_points=541,
-        )
-        gen_s = time.monotonic() - t0
-        in_bytes = folder_bytes(seq)
-        print(f"generated {args.seconds:g} s drive: {in_bytes / 1e6:.1f} MB in {gen_s:.1f} s ({seq})")
+        if args.source is not None:
+            seq = args.source.resolve()
+            in_bytes = folder_bytes(seq)
+            print(f"source: {in_bytes / 1e6:.1f} MB ({seq})")
+        else:
+            seq = work / "2019-01-10-14-36-48-radar-oxford-10k"
+            t0 = time.monotonic()
+            size = (64, 64) if args.small else (960, 1280)
+            # Bumblebee XB3 stereo 1280 × 960, Grasshopper2 mono 1024 × 1024.
+            write_oxford_sequence(
+                seq,
+                duration_s=args.seconds,
+                sensors=tuple(args.sensors.split(",")),
+                image_size=size,
+                mono_size=(64, 64) if args.small else (1024, 1024),
+                velodyne_columns=96 if args.small else 1080,
+                lms_points=541,
+                camera_texture=args.camera_texture,
+            )
+            gen_s = time.monotonic() - t0
+            in_bytes = folder_bytes(seq)
+            print(
+                f"generated {args.seconds:g} s drive ({args.camera_texture} camera images): "
+                f"{in_bytes / 1e6:.1f} MB in {gen_s:.1f} s ({seq})"
+            )
 
         subprocess.run(["sync"], check=False)
         t0 = time.monotonic()
@@ -155,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(res.stderr, file=sys.stderr)
                 return res.returncode
             out_bytes = out.stat().st_size
+            seconds = args.seconds if args.source is None else drive_seconds(out)
             out_mb_s = out_bytes / 1e6 / conv_s
             print(
                 f"convert (jobs {jobs}, {args.compression}): {out_bytes / 1e6:.1f} MB in {conv_s:.2f} s = "
@@ -165,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"(copy time / convert time: {cp_s / conv_s:.2f})"
             )
             print(
-                f"  real-time factor: {args.seconds / conv_s:.1f}x   "
+                f"  real-time factor: {seconds / conv_s:.1f}x ({seconds:.1f} s of drive)   "
                 f"peak RSS (all processes): {peak_kib / 1024:.0f} MiB"
             )
         print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
