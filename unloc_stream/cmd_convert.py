@@ -53,11 +53,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=max(1, os.cpu_count() or 1),
         metavar="N",
-        help="decoder processes besides the writing one (default: one per core, as the writer needs "
-        "under half a core; 0: decode in the writing process)",
+        help="decoder processes besides the writing one: one per core, as the writer needs under half "
+        "a core (0: decode in the writing process)",
     )
     parser.add_argument(
-        "--compression", choices=("zstd", "lz4", "none"), default="lz4", help="MCAP chunk compression"
+        "--compression",
+        choices=("zstd", "lz4", "none"),
+        default="none",
+        help="MCAP chunk compression: sensor payloads barely compress, and lz4 cost 2.5x the writer's "
+        "time for 3-12%% smaller files; zstd gives the smallest",
     )
     parser.add_argument(
         "--chunk-size",

@@ -104,7 +104,9 @@ def main(argv: list[str] | None = None) -> int:
         default=str(max(1, os.cpu_count() or 1)),
         help="converter decoder processes; a comma list (0,2) converts once per value",
     )
-    parser.add_argument("--compression", default="lz4", choices=("zstd", "lz4", "none"))
+    parser.add_argument(
+        "--compression", default="none", choices=("zstd", "lz4", "none"), help="as in unloc convert"
+    )
     parser.add_argument(
         "--small", action="store_true", help="64×64 images and 96-column scans (a quick check)"
     )

@@ -3,6 +3,12 @@
 Point clouds are the two real Apollo-SouthBay scans (alternating, so no two neighbours in a chunk are
 equal), radar frames the five real Navtech PNGs, camera frames a synthetic 1280x960 Bayer mosaic
 (no real camera image is available). Run: `.venv/bin/python tools/bench/mcap_io.py [--frames N]`.
+
+`--rewrite FILE` instead writes every message of a converted drive through the converter's writer
+(size-only chunks) with each codec: the writer's MB/s and CPU per second of drive, which bound how
+fast `unloc convert` can go however many decoder processes it has.
+
+    .venv/bin/python tools/bench/mcap_io.py --rewrite drive.mcap
 """
 
 from __future__ import annotations
@@ -96,13 +102,48 @@ def bench_small(path: Path, n: int) -> float:
     return n / (time.perf_counter() - start)
 
 
+def bench_rewrite(src: Path, codecs: tuple[str, ...] = ("lz4", "none", "zstd")) -> None:
+    """The converter's writer alone on a converted drive's messages, held in memory."""
+    import os
+
+    with McapReader(src) as r:
+        msgs = list(r.messages())
+    if not msgs:
+        raise SystemExit(f"{src}: no messages")
+    total = sum(len(m.data) for m in msgs)
+    span = (max(m.log_time_ns for m in msgs) - min(m.log_time_ns for m in msgs)) / 1e9
+    print(f"{src}: {len(msgs)} messages, {total / 1e6:.0f} MB, {span:.1f} s of drive")
+    with tempfile.TemporaryDirectory() as tmp:
+        for codec in codecs:
+            out = Path(tmp) / f"rewrite-{codec}.mcap"
+            t0, c0 = time.perf_counter(), os.times()
+            with McapWriter(out, flush_interval_s=None, compression=codec) as w:
+                for m in msgs:
+                    w.write_raw(
+                        m.topic, m.schema_name, m.message_encoding, m.schema_encoding, m.schema_data,
+                        m.data, m.log_time_ns, m.publish_time_ns, m.sequence,
+                    )
+            wall, c1 = time.perf_counter() - t0, os.times()
+            cpu = (c1.user - c0.user) + (c1.system - c0.system)
+            print(
+                f"{codec:5} {out.stat().st_size / 1e6:7.0f} MB  {wall:6.2f} s wall  {cpu:6.2f} s CPU  "
+                f"{total / 1e6 / wall:5.0f} MB/s  writer CPU per drive second {cpu / span:.2f} "
+                f"(at most {span / cpu:.1f}x real time)"
+            )
+            out.unlink()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--frames", type=int, default=40, help="messages per kind and codec")
     parser.add_argument("--small", type=int, default=50_000, help="small messages for the overhead figure")
+    parser.add_argument("--rewrite", type=Path, help="time the converter's writer on this drive's messages")
     args = parser.parse_args()
+    if args.rewrite is not None:
+        bench_rewrite(args.rewrite)
+        return
     payloads = {"lidar": apollo_clouds(), "camera": bayer_frames(4), "radar": radar_pngs()}
     print(f"{'kind':8} {'codec':6} {'MB in':>8} {'ratio':>6} {'write MB/s':>10} {'read+decode MB/s':>16}")
     with tempfile.TemporaryDirectory() as tmp:
