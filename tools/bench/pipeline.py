@@ -202,7 +202,7 @@ def tiny_checkpoint(path: Path) -> Path:
 
 
 def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_sensors: str, tag: str,
-             loop_s: float | None = None) -> dict[str, Any]:
+             loop_s: float | None = None, record_compression: str | None = None) -> dict[str, Any]:
     """Recorder + worker + replay of `topics` on one loopback peer network: summaries and RSS samples."""
     from unloc_stream.zenoh_config import free_port
 
@@ -214,7 +214,8 @@ def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_senso
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     log = open(tmp / f"{tag}.log", "wb")  # noqa: SIM115 - closed below
     rec_cmd = unloc("record", str(tmp / f"{tag}.mcap"), "--quiet", "--name", "bench",
-                    "--summary-json", str(sums["recorder"]), *net, "--listen", f"tcp/127.0.0.1:{port}")
+                    "--summary-json", str(sums["recorder"]), *net, "--listen", f"tcp/127.0.0.1:{port}",
+                    *(["--compression", record_compression] if record_compression else []))
     procs = {"recorder": subprocess.Popen(rec_cmd, env=env, stdout=log, stderr=log)}
     procs["worker"] = subprocess.Popen(unloc("localize", "--model", str(ckpt), "--sensors", worker_sensors,
                                              "--summary-json", str(sums["worker"]), *joined),
@@ -259,6 +260,8 @@ def main() -> int:
     ap.add_argument("--raw-seconds", type=float, default=3.0, help="paced part of each raw measurement")
     ap.add_argument("--burst", type=int, default=60, help="messages of each raw throughput burst")
     ap.add_argument("--json", default=None, help="write all figures here")
+    ap.add_argument("--record-compression", choices=("zstd", "lz4", "none"), default=None,
+                    help="the recorder's chunk compression (default: unloc record's)")
     args = ap.parse_args()
 
     data = payloads()
@@ -289,7 +292,8 @@ def main() -> int:
         short = tmp / "short.mcap"
         write_drive(short, args.raw_seconds, data)
         for kind, (sensor, _hz) in kinds.items():
-            res = run_live(tmp, short, ckpt, [f"/{sensor}"], "lidar", f"one-{kind}")
+            res = run_live(tmp, short, ckpt, [f"/{sensor}"], "lidar", f"one-{kind}",
+                           record_compression=args.record_compression)
             w = res["worker"]["transport_ms"][sensor]
             rec = res["recorder"]["latency_ms"]
             raw = report["raw"][kind]
@@ -298,7 +302,8 @@ def main() -> int:
                   f"({w['p50'] / raw['p50_ms']:.2f}x / {w['p99'] / raw['p99_ms']:.2f}x raw); "
                   f"recorder write p50 {rec['p50']:6.2f} ms p99 {rec['p99']:6.2f} ms")
         print(f"3a. all six sensors at their real rates for {args.seconds:g} s, the worker only receiving")
-        quiet = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], "lidar", "six-receive", args.seconds)
+        quiet = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], "lidar", "six-receive", args.seconds,
+                         record_compression=args.record_compression)
         report["six_receive_only"] = {}
         for sensor in SENSORS:
             st = quiet["worker"]["sensors"].get(sensor, {})
@@ -315,7 +320,8 @@ def main() -> int:
         print(f"  recorder write p50 {qrec['p50']:.2f} ms p99 {qrec['p99']:.2f} ms, "
               f"{quiet['recorder']['messages']} messages")
         print(f"3b. all six sensors at their real rates for {args.seconds:g} s, the worker predicting")
-        res = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], ",".join(SENSORS), "six", args.seconds)
+        res = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], ",".join(SENSORS), "six", args.seconds,
+                       record_compression=args.record_compression)
         worker, rec, rep = res["worker"], res["recorder"], res["replay"]
         six: dict[str, Any] = {"sensors": {}, "estimates": worker["estimates_published"],
                                "worker_latency_ms": worker["latency_ms"],
