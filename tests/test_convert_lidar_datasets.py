@@ -113,6 +113,21 @@ def test_kitti_points_and_lidar_frame_poses(tmp_path):
     assert cams == {"lidar", "camera_0"}
 
 
+def test_default_jobs_follow_the_dataset(tmp_path, capsys):
+    """KITTI scans are decoded in the writing process by default; Apollo's in one process per core."""
+    import os
+
+    kitti = write_kitti_sequence(tmp_path / "dataset", frames=3)
+    assert main(["convert", "kitti", str(kitti.root), "-o", str(tmp_path / "k.mcap")]) == 0
+    assert "decoded here)" in capsys.readouterr().err
+    apollo = write_apollo_session(tmp_path / "apollo", frames=3, points=200)
+    assert main(["convert", "apollo", str(apollo.root), "-o", str(tmp_path / "a.mcap")]) == 0
+    cores = len(os.sched_getaffinity(0))
+    assert f"{cores} decoder process{'es' if cores > 1 else ''})" in capsys.readouterr().err
+    assert main(["convert", "kitti", str(kitti.root), "-o", str(tmp_path / "k2.mcap"), "--jobs", "1"]) == 0
+    assert "1 decoder process)" in capsys.readouterr().err
+
+
 def test_kitti_bad_input(tmp_path, capsys):
     info = write_kitti_sequence(tmp_path / "d", frames=3, points=20)
     scan = info.root / "velodyne" / "000001.bin"

@@ -19,6 +19,14 @@ EXAMPLES = """examples:
 """
 
 
+def default_jobs() -> int:
+    """Decoder processes by default: one per core this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Common options, then each dataset's own group."""
     from unloc_stream.datasets import registry
@@ -51,10 +59,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--jobs",
         type=int,
-        default=max(1, os.cpu_count() or 1),
+        default=argparse.SUPPRESS,  # resolved per dataset in run()
         metavar="N",
-        help="decoder processes besides the writing one: one per core, as the writer needs under half "
-        "a core (0: decode in the writing process)",
+        help="decoder processes besides the writing one (0: decode in the writing process). Default: "
+        f"one per core ({default_jobs()} here), as the writer needs under half a core; 0 for kitti, whose "
+        "scans need no decoding",
     )
     parser.add_argument(
         "--compression",
@@ -91,8 +100,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.output.exists() and not args.force:
         raise UnlocError(f"{args.output}: exists (use --force to replace it)")
-    if args.jobs < 0:
-        raise UnlocError(f"--jobs {args.jobs}: must be 0 (decode in the writing process) or more")
+    requested_jobs = getattr(args, "jobs", None)
+    if requested_jobs is not None and requested_jobs < 0:
+        raise UnlocError(f"--jobs {requested_jobs}: must be 0 (decode in the writing process) or more")
     if args.duration is not None and args.duration <= 0:
         raise UnlocError(f"--duration {args.duration}: must be positive")
     sensors = None
@@ -105,7 +115,9 @@ def run(args: argparse.Namespace) -> int:
         skip_bad=args.skip_bad,
         extra=vars(args),
     )
-    dataset = get_dataset(args.dataset)(args.src, options)
+    cls = get_dataset(args.dataset)
+    jobs = requested_jobs if requested_jobs is not None else (default_jobs() if cls.decode_in_workers else 0)
+    dataset = cls(args.src, options)
     try:
         listing = dataset.list()
     except ValueError as exc:  # a pose table that breaks the geometry (degenerate rotation, ...)
@@ -128,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
         listing,
         args.output,
         options,
-        jobs=args.jobs,
+        jobs=jobs,
         compression=args.compression,
         chunk_size=args.chunk_size,
         max_gap_s=args.max_gap,

@@ -1,15 +1,17 @@
-"""Benchmark `unloc convert oxford` against `cp -r` of the same input folder, in one run.
+"""Benchmark `unloc convert` against `cp -r` of the same input folder, in one run.
 
 Writes a sequence of the given length in the Oxford Radar RobotCar layout (realistic frame sizes: 400 × 3779
 radar, 1080-column HDL-32E scans, 1280 × 960 stereo and 1024 × 1024 mono Bayer images, 50 Hz INS), copies
 it with `cp -r`, converts it, and prints the output MB/s, the ratio to the copy, the real-time factor and
 the peak resident memory of the converter (all its processes together). The camera images have
 natural-image statistics by default (`--camera-texture scene`): their PNGs decode as slowly as real
-photographs do, 2-3x slower than the barely compressible gratings of the test fixtures. `--source`
-benchmarks an existing sequence folder instead (your own download).
+photographs do, 2-3x slower than the barely compressible gratings of the test fixtures.
+`--dataset kitti|apollo` writes 120,000-point HDL-64 scans at 10 Hz in that layout instead, and
+`--source` benchmarks an existing folder of `--dataset`'s layout (your own download).
 
     .venv/bin/python tools/bench/convert.py --seconds 10 --jobs 0,2
-    .venv/bin/python tools/bench/convert.py --source ~/data/2019-01-10-14-36-48-radar-oxford-10k --jobs 1
+    .venv/bin/python tools/bench/convert.py --dataset kitti --seconds 50     # HDL-64 scans at 10 Hz
+    .venv/bin/python tools/bench/convert.py --source ~/data/2019-01-10-14-36-48-radar-oxford-10k --jobs auto,1
 """
 
 from __future__ import annotations
@@ -45,6 +47,22 @@ SENSORS = (
 def folder_bytes(path: Path) -> int:
     """Total size of the files under `path`."""
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+HDL64_POINTS = 120_000
+"""Points of one KITTI or Apollo HDL-64 scan (KITTI's average is about 120k)."""
+
+
+def generate_lidar(work: Path, dataset: str, seconds: float, points: int) -> Path:
+    """A KITTI sequence or an Apollo session of 10 Hz scans; the folder to convert."""
+    frames = max(2, round(seconds * 10))
+    if dataset == "kitti":
+        from tools.fixtures.kitti import write_kitti_sequence
+
+        return write_kitti_sequence(work / "kitti", frames=frames, points=points).root
+    from tools.fixtures.apollo import write_apollo_session
+
+    return write_apollo_session(work / "apollo", frames=frames, points=points).root
 
 
 def drive_seconds(path: Path) -> float:
@@ -100,9 +118,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--seconds", type=float, default=10.0, help="length of the generated drive")
     parser.add_argument(
+        "--dataset",
+        default="oxford",
+        choices=("oxford", "kitti", "apollo"),
+        help="layout to generate: Oxford (every sensor), or KITTI / Apollo HDL-64 scans at 10 Hz",
+    )
+    parser.add_argument(
         "--jobs",
-        default=str(max(1, os.cpu_count() or 1)),
-        help="converter decoder processes; a comma list (0,2) converts once per value",
+        default="auto",
+        help="converter decoder processes; a comma list (0,2) converts once per value; "
+        "auto: the converter's default for the dataset",
     )
     parser.add_argument(
         "--compression", default="none", choices=("zstd", "lz4", "none"), help="as in unloc convert"
@@ -124,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         help="camera images: a scene with natural-image statistics (default) or the fixtures' gratings",
     )
     parser.add_argument(
-        "--source", type=Path, default=None, help="convert this Oxford sequence folder, not a generated one"
+        "--source", type=Path, default=None, help="convert this sequence folder, not a generated one"
     )
     args = parser.parse_args(argv)
 
@@ -134,6 +159,14 @@ def main(argv: list[str] | None = None) -> int:
             seq = args.source.resolve()
             in_bytes = folder_bytes(seq)
             print(f"source: {in_bytes / 1e6:.1f} MB ({seq})")
+        elif args.dataset != "oxford":
+            t0 = time.monotonic()
+            seq = generate_lidar(work, args.dataset, args.seconds, 500 if args.small else HDL64_POINTS)
+            in_bytes = folder_bytes(seq)
+            print(
+                f"generated {args.seconds:g} s {args.dataset} drive: {in_bytes / 1e6:.1f} MB in "
+                f"{time.monotonic() - t0:.1f} s ({seq})"
+            )
         else:
             seq = work / "2019-01-10-14-36-48-radar-oxford-10k"
             t0 = time.monotonic()
@@ -173,12 +206,11 @@ def main(argv: list[str] | None = None) -> int:
                 "-m",
                 "unloc_stream",
                 "convert",
-                "oxford",
+                args.dataset,
                 str(seq),
                 "-o",
                 str(out),
-                "--jobs",
-                jobs,
+                *([] if jobs == "auto" else ["--jobs", jobs]),
                 "--compression",
                 args.compression,
                 "--quiet",
@@ -188,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(res.stderr, file=sys.stderr)
                 return res.returncode
             out_bytes = out.stat().st_size
-            seconds = args.seconds if args.source is None else drive_seconds(out)
+            generated_oxford = args.source is None and args.dataset == "oxford"
+            seconds = args.seconds if generated_oxford else drive_seconds(out)
             out_mb_s = out_bytes / 1e6 / conv_s
             print(
                 f"convert (jobs {jobs}, {args.compression}): {out_bytes / 1e6:.1f} MB in {conv_s:.2f} s = "

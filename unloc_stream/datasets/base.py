@@ -90,6 +90,9 @@ class Dataset(ABC):
 
     name: ClassVar[str]
     layout: ClassVar[str]
+    decode_in_workers: ClassVar[bool] = True
+    """Whether decoding is worth decoder processes by default; False where a frame is nearly a copy
+    (shipping it between processes would cost more than decoding it)."""
 
     def __init__(self, root: Path, options: ConvertOptions) -> None:
         self.root = Path(root)

@@ -81,6 +81,7 @@ def decode_kitti_bin(frame: SourceFrame) -> DecodeResult:
 class KittiDataset(Dataset):
     """One KITTI odometry sequence folder."""
 
+    decode_in_workers = False  # a scan is float32 x y z i as stored: decoding is a copy
     name = "kitti"
     layout = (
         "a KITTI odometry sequence folder (sequences/NN) with velodyne/NNNNNN.bin, times.txt and calib.txt"

@@ -137,7 +137,9 @@ def read_pcd(data: bytes, source: str) -> np.ndarray:
     )
     if points.shape[0] != int(header["POINTS"][0]):
         raise UnlocError(f"{source}: decoded {points.shape[0]} points, the header says {header['POINTS'][0]}")
-    return np.ascontiguousarray(points.astype(want))
+    if points.dtype != want:  # pypcd4 usually returns the file's own layout; converting copies
+        points = points.astype(want)
+    return np.ascontiguousarray(points)
 
 
 def decode_pcd(frame: SourceFrame) -> DecodeResult:

@@ -45,15 +45,17 @@ class Summary:
     seconds: float = 0.0
     span_s: float = 0.0
     gt_source: str = "none"
+    jobs: int = 0
 
     def lines(self) -> list[str]:
         """Human-readable end summary."""
         mb_s = self.bytes_out / 1e6 / max(self.seconds, 1e-9)
         rtf = self.span_s / max(self.seconds, 1e-9)
+        where = f"{self.jobs} decoder process{'es' if self.jobs > 1 else ''}" if self.jobs else "decoded here"
         out = [
             f"wrote {self.output}: {self.bytes_out / 1e6:.1f} MB, {self.frames} frames, "
             f"{self.samples} samples (ground truth: {self.gt_source}) in {self.seconds:.1f} s "
-            f"({mb_s:.1f} MB/s, {rtf:.1f}x real time)"
+            f"({mb_s:.1f} MB/s, {rtf:.1f}x real time; {where})"
         ]
         out += [f"  {topic}: {n}" for topic, n in sorted(self.counts.items())]
         if self.skipped:
@@ -117,7 +119,7 @@ def convert_listing(
 
     t_start = time.monotonic()
     output = Path(output)
-    summary = Summary(output=output, skipped=list(listing.skipped))
+    summary = Summary(output=output, skipped=list(listing.skipped), jobs=max(0, jobs))
     max_gap_ns = None if max_gap_s is None or max_gap_s <= 0 else round(max_gap_s * 1e9)
     frames = listing.frames
     # Workers start decoding now; the ground truth is computed while they start up.
