@@ -178,11 +178,11 @@ def build_samples(
         for sensor, (dist, idx, times, positions) in candidates.items():
             hit = _nearest(dist[k], idx[k], times, positions, p_a, t_a, max_gap_ns)
             if hit is not None:
-                j, dist = hit
+                j, distance = hit
                 frames[sensor] = {
                     "topic": sensor_topics[sensor],
                     "timestamp_ns": int(times[j]),
-                    "distance_m": float(dist),
+                    "distance_m": float(distance),
                 }
         samples.append(
             {
