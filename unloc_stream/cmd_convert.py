@@ -16,6 +16,7 @@ EXAMPLES = """examples:
   unloc convert oxford SEQ -o part.mcap --sensors radar,L1,C1 --start 60 --duration 30 --radar-cartesian
   unloc convert kitti ~/kitti/dataset/sequences/00 --poses ~/kitti/dataset/poses/00.txt -o kitti00.mcap
   unloc convert pcd ~/perth/scans --poses poses.txt --pose-format tum -o perth.mcap --skip-bad
+  unloc convert apollo ~/apollo/SunnyvaleBigloop/2018-10-03 -o apollo.mcap --compression zstd  # smallest
 """
 
 
