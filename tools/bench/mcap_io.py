@@ -14,6 +14,7 @@ fast `unloc convert` can go however many decoder processes it has.
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -104,8 +105,6 @@ def bench_small(path: Path, n: int) -> float:
 
 def bench_rewrite(src: Path, codecs: tuple[str, ...] = ("lz4", "none", "zstd")) -> None:
     """The converter's writer alone on a converted drive's messages, held in memory."""
-    import os
-
     with McapReader(src) as r:
         msgs = list(r.messages())
     if not msgs:
