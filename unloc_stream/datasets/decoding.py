@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import multiprocessing
+import shutil
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 from google.protobuf.message import Message as ProtobufMessage
 
+from unloc_stream.datasets import spool
 from unloc_stream.errors import UnlocError
 
 
@@ -80,19 +82,23 @@ def decode_frame(frame: Any, skip_bad: bool) -> DecodeResult | Skipped:
         raise
 
 
-def _decode_chunk(frames: list[Any], skip_bad: bool) -> list[DecodeResult | Skipped]:
-    return [decode_frame(f, skip_bad) for f in frames]
+def _decode_chunk(frames: list[Any], skip_bad: bool, spool_dir: str | None) -> Any:
+    results = [decode_frame(f, skip_bad) for f in frames]
+    return results if spool_dir is None else spool.spool(results, spool_dir)
 
 
 class _OrderedPool:
     """Results of frames decoded in spawn processes, in input order, at most `window` in flight."""
 
-    def __init__(self, frames: Iterable[Any], jobs: int, skip_bad: bool, window: int, chunk: int) -> None:
+    def __init__(
+        self, frames: Iterable[Any], jobs: int, skip_bad: bool, window: int, chunk: int, use_spool: bool
+    ) -> None:
         self._source = iter(frames)
         self._skip_bad = skip_bad
         self._chunk = max(1, chunk)
         self._ready: deque[DecodeResult | Skipped] = deque()
         self._pending: deque[Future] = deque()
+        self._spool_dir = spool.make_spool_dir() if use_spool else None
         self._pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
         try:
             for _ in range(max(1, window // self._chunk)):
@@ -109,7 +115,8 @@ class _OrderedPool:
             if len(work) >= self._chunk:
                 break
         if work:
-            self._pending.append(self._pool.submit(_decode_chunk, work, self._skip_bad))
+            where = None if self._spool_dir is None else str(self._spool_dir)
+            self._pending.append(self._pool.submit(_decode_chunk, work, self._skip_bad, where))
         return bool(work)
 
     def __iter__(self) -> _OrderedPool:
@@ -121,7 +128,7 @@ class _OrderedPool:
                 self.close()
                 raise StopIteration
             try:
-                self._ready.extend(self._pending.popleft().result())
+                self._ready.extend(spool.unspool(self._pending.popleft().result()))
             except BaseException:
                 self.close()
                 raise
@@ -129,19 +136,22 @@ class _OrderedPool:
         return self._ready.popleft()
 
     def close(self) -> None:
-        """Cancel what has not started and wait for the workers to exit."""
+        """Cancel what has not started, wait for the workers to exit and remove the spool folder."""
         self._pending.clear()
         self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._spool_dir is not None:
+            shutil.rmtree(self._spool_dir, ignore_errors=True)
 
 
 def decode_ordered(
-    frames: Iterable[Any], jobs: int, skip_bad: bool, window: int = 16, chunk: int = 1
+    frames: Iterable[Any], jobs: int, skip_bad: bool, window: int = 16, chunk: int = 1, use_spool: bool = True
 ) -> Iterator[DecodeResult | Skipped]:
     """Decode frames in `jobs` spawn processes (in this process when jobs is 0), yielding in order.
 
     With processes, the workers start and receive the first `window` frames at once, before the caller
     asks for a result, so their start-up overlaps whatever the caller does next; `close()` stops them.
+    With `use_spool` the messages' bytes come back through files in /dev/shm (`spool.py`), not the pipe.
     """
     if jobs <= 0:
         return (decode_frame(f, skip_bad) for f in frames)
-    return _OrderedPool(frames, jobs, skip_bad, window, chunk)
+    return _OrderedPool(frames, jobs, skip_bad, window, chunk, use_spool)

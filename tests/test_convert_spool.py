@@ -1,0 +1,76 @@
+"""The decoded frames' hand-off through /dev/shm: same bytes as the pipe, nothing left behind."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tools.fixtures.oxford_sequence import write_oxford_sequence  # noqa: E402
+from unloc_stream.cli import main  # noqa: E402
+from unloc_stream.datasets import spool  # noqa: E402
+from unloc_stream.datasets.base import ConvertOptions  # noqa: E402
+from unloc_stream.datasets.decoding import DecodeResult, Skipped, decode_ordered  # noqa: E402
+from unloc_stream.datasets.oxford import OxfordDataset  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not spool.SHM_ROOT.is_dir(), reason="no /dev/shm")
+
+
+def _ours() -> set[str]:
+    return {p.name for p in spool.SHM_ROOT.glob(f"{spool.PREFIX}{os.getpid()}-*")}
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    root = tmp_path_factory.mktemp("spool") / "seq"
+    write_oxford_sequence(
+        root, duration_s=0.6, sensors=("radar", "velodyne_left", "mono_left"), with_gps=False
+    )
+    return root
+
+
+def test_spooled_results_equal_the_piped_ones_and_leave_no_files(seq):
+    frames = OxfordDataset(seq, ConvertOptions()).list().frames
+    piped = list(decode_ordered(frames, 2, False, window=16, chunk=4, use_spool=False))
+    spooled = list(decode_ordered(frames, 2, False, window=16, chunk=4, use_spool=True))
+    assert len(piped) == len(spooled) == len(frames)
+    for a, b in zip(piped, spooled, strict=True):
+        assert [(t, s, bytes(d), lt) for t, s, d, lt in a.messages] == [
+            (t, s, bytes(d), lt) for t, s, d, lt in b.messages
+        ]
+        assert any(isinstance(d, memoryview) for _, _, d, _ in b.messages)
+    assert _ours() == set()
+
+
+def test_spool_falls_back_to_the_results_and_unspool_removes_the_file(tmp_path):
+    results = [DecodeResult(3, [("/a", "s", b"abc", 1)]), Skipped("bad"), DecodeResult(0, [])]
+    assert spool.spool(results, str(tmp_path / "missing")) is results  # cannot create: the pipe instead
+    item = spool.spool(results, str(tmp_path))
+    assert isinstance(item, spool.Spooled) and Path(item.path).stat().st_size == 3
+    back = spool.unspool(item)
+    assert not Path(item.path).exists()
+    assert bytes(back[0].messages[0][2]) == b"abc" and back[1] == Skipped("bad") and back[2].messages == []
+
+
+def test_failed_and_killed_converters_leave_no_spool(seq, tmp_path):
+    code = "import os; print(os.getpid())"
+    dead = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    stale = spool.SHM_ROOT / f"{spool.PREFIX}{int(dead.stdout)}-test"
+    stale.mkdir()
+    (stale / "1-0").write_bytes(b"x" * 100)
+    bad = tmp_path / "seq"
+    subprocess.run(["cp", "-r", str(seq), str(bad)], check=True)
+    victim = sorted((bad / "mono_left").glob("*.png"))[-1]
+    victim.write_bytes(victim.read_bytes()[:100])
+    jobs = ["--jobs", "2", "--quiet"]
+    assert main(["convert", "oxford", str(bad), "-o", str(tmp_path / "o.mcap"), *jobs]) == 2
+    assert not stale.exists()  # swept: its converter is gone
+    assert _ours() == set()
+    assert main(["convert", "oxford", str(seq), "-o", str(tmp_path / "ok.mcap"), *jobs]) == 0
+    assert _ours() == set()

@@ -1,0 +1,116 @@
+"""Decoded frames handed from the decoder processes to the writer through files in shared memory.
+
+Sending megabytes of message bytes through the process pool's pipe costs the writing process a
+kernel copy, a pickle copy and many wake-ups per frame; a file in `/dev/shm` costs the decoder one
+write and the writer a mapping. The writer unlinks each file as soon as it has mapped it, removes its
+spool folder when it stops, and sweeps the folders of converters that died; where there is no
+writable `/dev/shm`, or a write fails (a full tmpfs), results go through the pipe as before.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import mmap
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+SHM_ROOT = Path("/dev/shm")
+PREFIX = "unloc-convert-"
+_names = itertools.count()
+
+
+@dataclass(frozen=True)
+class Spooled:
+    """A task's results with every message's bytes replaced by (offset, length) in one spool file."""
+
+    path: str
+    results: list[Any]
+
+
+def make_spool_dir() -> Path | None:
+    """A fresh spool folder for this converter, after sweeping those of dead ones; None without /dev/shm."""
+    if not (SHM_ROOT.is_dir() and os.access(SHM_ROOT, os.W_OK)):
+        return None
+    sweep_stale(SHM_ROOT)
+    try:
+        return Path(tempfile.mkdtemp(prefix=f"{PREFIX}{os.getpid()}-", dir=SHM_ROOT))
+    except OSError:
+        return None
+
+
+def sweep_stale(root: Path) -> None:
+    """Remove the spool folders whose converter process no longer runs (killed before cleaning up)."""
+    for d in root.glob(f"{PREFIX}*-*"):
+        pid = d.name[len(PREFIX) :].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def spool(results: list[Any], spool_dir: str) -> Spooled | list[Any]:
+    """In a decoder: write the messages' bytes to one file; the results unchanged if that fails."""
+    path = os.path.join(spool_dir, f"{os.getpid()}-{next(_names)}")
+    out, offset = [], 0
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+    except OSError:
+        return results
+    try:
+        with os.fdopen(fd, "wb", buffering=0) as f:
+            for res in results:
+                msgs = getattr(res, "messages", None)
+                if msgs is None:  # a Skipped frame
+                    out.append(res)
+                    continue
+                refs = []
+                for topic, schema, data, log_time in msgs:
+                    view = memoryview(data)
+                    while view:
+                        view = view[f.write(view) :]
+                    refs.append((topic, schema, (offset, len(data)), log_time))
+                    offset += len(data)
+                out.append(replace(res, messages=refs))
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+        return results
+    return Spooled(path, out)
+
+
+def unspool(item: Spooled | list[Any]) -> list[Any]:
+    """In the writer: the results with each message's bytes as a view into the mapped spool file."""
+    if not isinstance(item, Spooled):
+        return item
+    try:
+        with open(item.path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)  # one fault-in, not one per page
+            mapped = mmap.mmap(f.fileno(), size, flags=flags, prot=mmap.PROT_READ) if size else b""
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(item.path)  # the mapping keeps the pages until the views are dropped
+    view = memoryview(mapped)
+    out = []
+    for res in item.results:
+        msgs = getattr(res, "messages", None)
+        if msgs is None:
+            out.append(res)
+            continue
+        out.append(
+            replace(res, messages=[(t, s, view[o : o + n], lt) for t, s, (o, n), lt in msgs])
+        )
+    return out
