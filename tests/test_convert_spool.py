@@ -74,3 +74,20 @@ def test_failed_and_killed_converters_leave_no_spool(seq, tmp_path):
     assert _ours() == set()
     assert main(["convert", "oxford", str(seq), "-o", str(tmp_path / "ok.mcap"), *jobs]) == 0
     assert _ours() == set()
+
+
+def test_a_write_that_fails_midway_falls_back_and_leaves_no_file(tmp_path):
+    """A full tmpfs, imitated by a file-size limit: the results come back unchanged, no file is left."""
+    code = f"""
+import resource, signal, sys
+sys.path.insert(0, {str(ROOT)!r})
+from unloc_stream.datasets import spool
+from unloc_stream.datasets.decoding import DecodeResult
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (1000, 1000))
+results = [DecodeResult(1, [("/a", "s", bytes(600), 1)]), DecodeResult(1, [("/b", "s", bytes(600), 2)])]
+print(spool.spool(results, {str(tmp_path)!r}) is results)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "True"
+    assert list(tmp_path.iterdir()) == []
