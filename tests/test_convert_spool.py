@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -62,15 +64,24 @@ def test_failed_and_killed_converters_leave_no_spool(seq, tmp_path):
     code = "import os; print(os.getpid())"
     dead = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     stale = spool.SHM_ROOT / f"{spool.PREFIX}{int(dead.stdout)}-test"
-    stale.mkdir()
-    (stale / "1-0").write_bytes(b"x" * 100)
-    bad = tmp_path / "seq"
-    subprocess.run(["cp", "-r", str(seq), str(bad)], check=True)
-    victim = sorted((bad / "mono_left").glob("*.png"))[-1]
-    victim.write_bytes(victim.read_bytes()[:100])
-    jobs = ["--jobs", "2", "--quiet"]
-    assert main(["convert", "oxford", str(bad), "-o", str(tmp_path / "o.mcap"), *jobs]) == 2
-    assert not stale.exists()  # swept: its converter is gone
+    recent = spool.SHM_ROOT / f"{spool.PREFIX}{int(dead.stdout)}-recent"
+    for d in (stale, recent):
+        d.mkdir()
+        (d / "1-0").write_bytes(b"x" * 100)
+    old = time.time() - spool.STALE_S - 60
+    os.utime(stale, (old, old))
+    try:
+        bad = tmp_path / "seq"
+        subprocess.run(["cp", "-r", str(seq), str(bad)], check=True)
+        victim = sorted((bad / "mono_left").glob("*.png"))[-1]
+        victim.write_bytes(victim.read_bytes()[:100])
+        jobs = ["--jobs", "2", "--quiet"]
+        assert main(["convert", "oxford", str(bad), "-o", str(tmp_path / "o.mcap"), *jobs]) == 2
+        assert not stale.exists()  # swept: its converter is gone and it was untouched for long
+        assert recent.exists()  # kept: its process may live in another PID namespace
+    finally:
+        shutil.rmtree(stale, ignore_errors=True)
+        shutil.rmtree(recent, ignore_errors=True)
     assert _ours() == set()
     assert main(["convert", "oxford", str(seq), "-o", str(tmp_path / "ok.mcap"), *jobs]) == 0
     assert _ours() == set()

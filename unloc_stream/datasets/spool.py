@@ -15,12 +15,16 @@ import mmap
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 SHM_ROOT = Path("/dev/shm")
 PREFIX = "unloc-convert-"
+STALE_S = 600.0
+"""A dead converter's folder is swept once untouched this long: a live one changes it every few ms, and
+its process may just be invisible from here (another PID namespace sharing /dev/shm)."""
 _names = itertools.count()
 
 
@@ -44,10 +48,18 @@ def make_spool_dir() -> Path | None:
 
 
 def sweep_stale(root: Path) -> None:
-    """Remove the spool folders whose converter process no longer runs (killed before cleaning up)."""
+    """Remove the spool folders of converters that were killed before cleaning up.
+
+    A folder goes when its process no longer runs and nothing has changed in it for STALE_S.
+    """
+    now = time.time()
     for d in root.glob(f"{PREFIX}*-*"):
         pid = d.name[len(PREFIX) :].split("-", 1)[0]
-        if pid.isdigit() and not _alive(int(pid)):
+        try:
+            idle = now - d.stat().st_mtime
+        except OSError:
+            continue
+        if pid.isdigit() and idle > STALE_S and not _alive(int(pid)):
             shutil.rmtree(d, ignore_errors=True)
 
 
