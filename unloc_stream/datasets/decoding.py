@@ -115,8 +115,7 @@ class _OrderedPool:
             if len(work) >= self._chunk:
                 break
         if work:
-            where = None if self._spool_dir is None else str(self._spool_dir)
-            self._pending.append(self._pool.submit(_decode_chunk, work, self._skip_bad, where))
+            self._pending.append(self._pool.submit(_decode_chunk, work, self._skip_bad, self._spool_dir))
         return bool(work)
 
     def __iter__(self) -> _OrderedPool:

@@ -16,6 +16,7 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -36,13 +37,13 @@ class Spooled:
     results: list[Any]
 
 
-def make_spool_dir() -> Path | None:
+def make_spool_dir() -> str | None:
     """A fresh spool folder for this converter, after sweeping those of dead ones; None without /dev/shm."""
     if not (SHM_ROOT.is_dir() and os.access(SHM_ROOT, os.W_OK)):
         return None
     sweep_stale(SHM_ROOT)
     try:
-        return Path(tempfile.mkdtemp(prefix=f"{PREFIX}{os.getpid()}-", dir=SHM_ROOT))
+        return tempfile.mkdtemp(prefix=f"{PREFIX}{os.getpid()}-", dir=SHM_ROOT)
     except OSError:
         return None
 
@@ -68,39 +69,46 @@ def _alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
-        return True
+    except PermissionError:  # another user's process
+        pass
     return True
+
+
+def _map_data(results: list[Any], fn: Callable[[Any], Any]) -> list[Any]:
+    """The results with `fn` applied to each message's data, in order; Skipped frames (no messages) as
+    they are."""
+    out = []
+    for res in results:
+        msgs = getattr(res, "messages", None)
+        if msgs is not None:
+            res = replace(res, messages=[(t, s, fn(d), lt) for t, s, d, lt in msgs])
+        out.append(res)
+    return out
 
 
 def spool(results: list[Any], spool_dir: str) -> Spooled | list[Any]:
     """In a decoder: write the messages' bytes to one file; the results unchanged if that fails."""
     path = os.path.join(spool_dir, f"{os.getpid()}-{next(_names)}")
-    out, offset = [], 0
     try:
         fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
     except OSError:
         return results
     try:
         with os.fdopen(fd, "wb", buffering=0) as f:
-            for res in results:
-                msgs = getattr(res, "messages", None)
-                if msgs is None:  # a Skipped frame
-                    out.append(res)
-                    continue
-                refs = []
-                for topic, schema, data, log_time in msgs:
-                    view = memoryview(data)
-                    while view:
-                        view = view[f.write(view) :]
-                    refs.append((topic, schema, (offset, len(data)), log_time))
-                    offset += len(data)
-                out.append(replace(res, messages=refs))
+
+            def write(data: Any) -> tuple[int, int]:
+                start = f.tell()
+                view = memoryview(data)
+                while view:
+                    view = view[f.write(view) :]
+                return start, len(data)
+
+            refs = _map_data(results, write)
     except OSError:
         with contextlib.suppress(OSError):
             os.unlink(path)
         return results
-    return Spooled(path, out)
+    return Spooled(path, refs)
 
 
 def unspool(item: Spooled | list[Any]) -> list[Any]:
@@ -116,13 +124,4 @@ def unspool(item: Spooled | list[Any]) -> list[Any]:
         with contextlib.suppress(OSError):
             os.unlink(item.path)  # the mapping keeps the pages until the views are dropped
     view = memoryview(mapped)
-    out = []
-    for res in item.results:
-        msgs = getattr(res, "messages", None)
-        if msgs is None:
-            out.append(res)
-            continue
-        out.append(
-            replace(res, messages=[(t, s, view[o : o + n], lt) for t, s, (o, n), lt in msgs])
-        )
-    return out
+    return _map_data(item.results, lambda ref: view[ref[0] : ref[0] + ref[1]])
