@@ -12,13 +12,13 @@ import cv2
 import numpy as np
 
 from unloc_stream.errors import UnlocError
+from unloc_stream.png_gray import decode_png_gray
 
 AZIMUTHS = 400
 RANGE_BINS = 3768
 COLUMNS = 11 + RANGE_BINS
 ENCODER_SIZE = 5600
 RESOLUTION_M = 0.0432
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 @dataclass(frozen=True)
@@ -39,22 +39,6 @@ class NavtechScan:
 def encoder_to_rad(encoder: np.ndarray) -> np.ndarray:
     """Convert encoder ticks (0..5599) to radians as float64."""
     return np.asarray(encoder, dtype=np.float64) * (2.0 * np.pi / ENCODER_SIZE)
-
-
-def decode_png_gray(data: bytes, source: str) -> np.ndarray:
-    """Decode an 8-bit single-channel PNG; UnlocError naming `source` if it is not one or is damaged."""
-    if len(data) < len(PNG_SIGNATURE) or not data.startswith(PNG_SIGNATURE):
-        raise UnlocError(f"{source}: byte 0: not a PNG file (signature missing)")
-    if b"IEND" not in data[-16:]:
-        raise UnlocError(f"{source}: byte {len(data)}: truncated PNG (no IEND chunk at the end)")
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise UnlocError(f"{source}: damaged PNG (the image data does not decode)")
-    if image.dtype != np.uint8 or image.ndim != 2:
-        raise UnlocError(
-            f"{source}: expected an 8-bit single-channel PNG, got dtype {image.dtype} shape {image.shape}"
-        )
-    return image
 
 
 def parse_image(image: np.ndarray, source: str) -> NavtechScan:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from unloc_stream.errors import UnlocError
-from unloc_stream.navtech import decode_png_gray
+from unloc_stream.png_gray import decode_png_gray
 
 ROWS = 106
 LASERS = 32

@@ -30,6 +30,7 @@ from unloc_stream.datasets.base import (
 )
 from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
 from unloc_stream.errors import UnlocError
+from unloc_stream.png_gray import decode_png_gray
 
 if TYPE_CHECKING:
     from unloc_stream.groundtruth import Trajectory
@@ -639,7 +640,7 @@ def decode_velodyne_bin(frame: SourceFrame) -> DecodeResult:
 def decode_bayer(frame: SourceFrame) -> DecodeResult:
     """Bayer PNG → RawImage with the mosaic unchanged (bayer_gbrg8 stereo, bayer_rggb8 mono)."""
     data = read_bytes(frame.path)
-    image = navtech.decode_png_gray(data, frame.path)
+    image = decode_png_gray(data, frame.path)
     if image.shape[0] % 2 or image.shape[1] % 2:
         raise UnlocError(
             f"{frame.path}: Bayer image is {image.shape[1]} × {image.shape[0]}, not of even size"

@@ -1,0 +1,137 @@
+"""The grey PNG decoder: the fast path against Pillow on OpenCV-written and real files, the libpng fallback,
+and damaged files."""
+
+from __future__ import annotations
+
+import io
+import struct
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from unloc_stream.errors import UnlocError
+from unloc_stream.png_gray import PNG_SIGNATURE, _decode_sub_filtered, decode_png_gray
+
+REAL_RADAR = sorted((Path(__file__).parents[2] / "shared" / "realdata" / "oxford-radar").glob("*.png"))
+
+
+def pillow(data: bytes) -> np.ndarray:
+    """Pillow's decoding, independent of both of ours."""
+    return np.asarray(Image.open(io.BytesIO(data)))
+
+
+def chunk(kind: bytes, body: bytes) -> bytes:
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+
+def png_from_rows(filtered: np.ndarray, width: int, height: int, idat_size: int = 1000) -> bytes:
+    """A grey 8-bit PNG from already filtered rows (filter byte first), its IDAT split into pieces."""
+    stream = zlib.compress(filtered.tobytes(), 1)
+    pieces = [stream[i : i + idat_size] for i in range(0, len(stream), idat_size)]
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    idat = b"".join(chunk(b"IDAT", p) for p in pieces)
+    return PNG_SIGNATURE + chunk(b"IHDR", ihdr) + idat + chunk(b"IEND", b"")
+
+
+def opencv_png(pixels: np.ndarray) -> bytes:
+    """The PNG OpenCV writes (as Oxford's files were): every row Sub-filtered, zlib level 1."""
+    ok, buf = cv2.imencode(".png", pixels)
+    assert ok
+    return buf.tobytes()
+
+
+def fix_crc(data: bytearray, body: int) -> None:
+    """Recompute the CRC of the chunk whose body starts at `body`."""
+    (length,) = struct.unpack(">I", bytes(data[body - 8 : body - 4]))
+    end = body + length
+    data[end : end + 4] = struct.pack(">I", zlib.crc32(bytes(data[body - 4 : end])))
+
+
+def image(height: int, width: int, seed: int = 0) -> np.ndarray:
+    """Noise on a gradient: rows that compress a little, like a Bayer mosaic."""
+    rng = np.random.default_rng(seed)
+    ramp = np.add.outer(np.arange(height), np.arange(width)) % 256
+    return ((ramp + rng.integers(0, 40, (height, width))) % 256).astype(np.uint8)
+
+
+SHAPES = [(1, 1), (3, 1), (1, 7), (5, 8), (7, 9), (64, 255), (960, 1280), (400, 3779)]
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_opencv_written_images_take_the_fast_path_and_match_pillow(shape):
+    data = opencv_png(image(*shape))
+    fast = _decode_sub_filtered(data)
+    assert fast is not None
+    expected = pillow(data)
+    assert fast.shape == shape and fast.dtype == np.uint8 and fast.flags.c_contiguous
+    np.testing.assert_array_equal(fast, expected)
+    np.testing.assert_array_equal(decode_png_gray(data, "x.png"), expected)
+
+
+@pytest.mark.skipif(not REAL_RADAR, reason="../shared/realdata not present")
+def test_real_oxford_radar_scans_take_the_fast_path():
+    for path in REAL_RADAR:
+        data = path.read_bytes()
+        fast = _decode_sub_filtered(data)
+        assert fast is not None, path
+        np.testing.assert_array_equal(fast, pillow(data))
+
+
+def test_rows_without_filter_between_sub_rows():
+    pixels = image(6, 10, seed=3)
+    filtered = np.zeros((6, 11), dtype=np.uint8)
+    for r in range(6):
+        if r % 3 == 1:
+            filtered[r, 1:] = pixels[r]
+        else:
+            filtered[r, 0] = 1
+            filtered[r, 1:] = np.diff(pixels[r], prepend=np.uint8(0))
+    data = png_from_rows(filtered, 10, 6, idat_size=7)
+    np.testing.assert_array_equal(pillow(data), pixels)
+    np.testing.assert_array_equal(_decode_sub_filtered(data), pixels)
+
+
+def test_other_filters_are_left_to_libpng():
+    pixels = image(40, 50, seed=5)
+    buf = io.BytesIO()
+    Image.fromarray(pixels).save(buf, format="PNG")
+    data = buf.getvalue()
+    assert _decode_sub_filtered(data) is None
+    np.testing.assert_array_equal(decode_png_gray(data, "x.png"), pixels)
+    up = np.zeros((40, 51), dtype=np.uint8)
+    up[:, 0] = 2
+    up[:, 1:] = np.diff(pixels, axis=0, prepend=np.zeros((1, 50), np.uint8))
+    data = png_from_rows(up, 50, 40)
+    assert _decode_sub_filtered(data) is None
+    np.testing.assert_array_equal(decode_png_gray(data, "x.png"), pixels)
+
+
+def test_colour_and_16_bit_images_are_refused():
+    for pixels in (np.zeros((4, 6, 3), np.uint8), np.zeros((4, 6), np.uint16)):
+        with pytest.raises(UnlocError, match=r"^x\.png: expected an 8-bit single-channel PNG"):
+            decode_png_gray(opencv_png(pixels), "x.png")
+
+
+def test_damaged_files_are_errors_naming_the_file():
+    good = bytearray(opencv_png(image(30, 40)))
+    start = good.index(b"IDAT") + 4
+    flipped_crc = bytearray(good)
+    flipped_crc[start + 10] ^= 0x40  # payload changed, CRC left stale
+    recrc = bytearray(flipped_crc)  # the same with a matching CRC: only zlib's Adler-32 sees it
+    fix_crc(recrc, start)
+    tall = bytearray(good)
+    ihdr = good.index(b"IHDR") + 4
+    tall[ihdr + 4 : ihdr + 8] = struct.pack(">I", 31)  # one row more than the data holds
+    fix_crc(tall, ihdr)
+    for damaged in (flipped_crc, recrc, tall):
+        assert _decode_sub_filtered(bytes(damaged)) is None
+        with pytest.raises(UnlocError, match=r"^cam/1\.png: damaged PNG"):
+            decode_png_gray(bytes(damaged), "cam/1.png")
+    cut = bytes(good[: start + 20]) + chunk(b"IEND", b"")
+    assert _decode_sub_filtered(cut) is None
+    with pytest.raises(UnlocError, match=r"^cam/1\.png: damaged PNG"):
+        decode_png_gray(cut, "cam/1.png")

@@ -1,0 +1,117 @@
+"""8-bit single-channel PNG decoding, fast for the files Oxford's sensors ship.
+
+Oxford's radar, Velodyne and camera PNGs are written as OpenCV writes them: every row Sub-filtered,
+zlib level 1. For those, libdeflate inflates (about 2× zlib) and numpy undoes the Sub filter, which
+halves the cost of a camera image against libpng. Every other file (Up, Average or Paeth rows,
+interlacing, other bit depths or colour types, anything odd) goes to libpng through OpenCV, which
+also gives the error for a damaged one.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import cv2
+import deflate
+import numpy as np
+
+from unloc_stream.errors import UnlocError
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_CHUNK_HEAD = struct.Struct(">I4s")
+_IHDR = struct.Struct(">IIBBBBB")
+_FILTER_NONE, _FILTER_SUB = 0, 1
+
+
+def decode_png_gray(data: bytes, source: str) -> np.ndarray:
+    """Decode an 8-bit single-channel PNG; UnlocError naming `source` if it is not one or is damaged."""
+    if len(data) < len(PNG_SIGNATURE) or not data.startswith(PNG_SIGNATURE):
+        raise UnlocError(f"{source}: byte 0: not a PNG file (signature missing)")
+    if b"IEND" not in data[-16:]:
+        raise UnlocError(f"{source}: byte {len(data)}: truncated PNG (no IEND chunk at the end)")
+    image = _decode_sub_filtered(data)
+    if image is not None:
+        return image
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise UnlocError(f"{source}: damaged PNG (the image data does not decode)")
+    if image.dtype != np.uint8 or image.ndim != 2:
+        raise UnlocError(
+            f"{source}: expected an 8-bit single-channel PNG, got dtype {image.dtype} shape {image.shape}"
+        )
+    return image
+
+
+def _decode_sub_filtered(data: bytes) -> np.ndarray | None:
+    """The image of a well-formed 8-bit grey PNG whose rows use only the None and Sub filters, else None.
+
+    None means "let libpng decide": it decodes what this path leaves out and reports what is damaged.
+    """
+    ihdr, idat = _image_chunks(data)
+    if ihdr is None or not idat:
+        return None
+    width, height, depth, colour, compression, filtering, interlace = ihdr
+    if (depth, colour, compression, filtering, interlace) != (8, 0, 0, 0, 0) or not width or not height:
+        return None
+    stride = width + 1
+    try:
+        raw = deflate.zlib_decompress(b"".join(idat), stride * height)
+    except deflate.DeflateError:
+        return None
+    if len(raw) != stride * height:
+        return None
+    rows = np.frombuffer(raw, dtype=np.uint8).reshape(height, stride)
+    filters = rows[:, 0]
+    if not np.all(filters <= _FILTER_SUB):
+        return None
+    image = _undo_sub(rows[:, 1:])
+    plain = filters == _FILTER_NONE
+    if plain.any():
+        image[plain] = rows[plain, 1:]
+    return image
+
+
+def _image_chunks(data: bytes) -> tuple[tuple[int, ...] | None, list[memoryview]]:
+    """IHDR's fields and the IDAT payloads, each chunk's CRC checked; (None, []) if the layout is off."""
+    view = memoryview(data)
+    pos, ihdr, idat = len(PNG_SIGNATURE), None, []
+    while pos + 12 <= len(data):
+        length, kind = _CHUNK_HEAD.unpack_from(data, pos)
+        end = pos + 8 + length
+        if end + 4 > len(data):
+            return None, []
+        if kind in (b"IHDR", b"IDAT"):
+            (crc,) = struct.unpack_from(">I", data, end)
+            if deflate.crc32(view[pos + 4 : end]) != crc:
+                return None, []
+            if kind == b"IHDR":
+                if ihdr is not None or length != _IHDR.size:
+                    return None, []
+                ihdr = _IHDR.unpack_from(data, pos + 8)
+            else:
+                idat.append(view[pos + 8 : end])
+        elif kind == b"IEND":
+            return ihdr, idat
+        elif ihdr is None:
+            return None, []
+        pos = end + 4
+    return None, []
+
+
+def _undo_sub(diffs: np.ndarray) -> np.ndarray:
+    """Undo the Sub filter for one byte per pixel: each row's running sum mod 256.
+
+    The running sum is built by doubling: after the pass with step k every byte holds the sum of
+    the 2k bytes ending at it. Each pass adds the whole image as one flat array (fast, vectorised)
+    and then restores the first k bytes of every row, which took bytes from the row above.
+    """
+    height, width = diffs.shape
+    src = np.array(diffs, dtype=np.uint8, order="C").reshape(-1)
+    dst = np.empty_like(src)
+    step = 1
+    while step < width:
+        np.add(src[step:], src[:-step], out=dst[step:])
+        dst.reshape(height, width)[:, :step] = src.reshape(height, width)[:, :step]
+        src, dst = dst, src
+        step *= 2
+    return src.reshape(height, width)
