@@ -94,6 +94,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Convert args.src with the chosen dataset's converter and print the summary."""
+    from unloc_stream import heap
     from unloc_stream.datasets import get_dataset
     from unloc_stream.datasets.base import Attachment, ConvertOptions
     from unloc_stream.datasets.pipeline import convert_listing
@@ -116,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
         skip_bad=args.skip_bad,
         extra=vars(args),
     )
+    heap.retain_freed_memory()  # the frames decoded or written here reuse their pages
     cls = get_dataset(args.dataset)
     jobs = requested_jobs if requested_jobs is not None else (default_jobs() if cls.decode_in_workers else 0)
     dataset = cls(args.src, options)

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from google.protobuf.message import Message as ProtobufMessage
 
+from unloc_stream import heap
 from unloc_stream.datasets import spool
 from unloc_stream.errors import UnlocError
 
@@ -99,7 +100,11 @@ class _OrderedPool:
         self._ready: deque[DecodeResult | Skipped] = deque()
         self._pending: deque[Future] = deque()
         self._spool_dir = spool.make_spool_dir() if use_spool else None
-        self._pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+        self._pool = ProcessPoolExecutor(
+            max_workers=jobs,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=heap.retain_freed_memory,
+        )
         try:
             for _ in range(max(1, window // self._chunk)):
                 if not self._submit():
