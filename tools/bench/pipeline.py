@@ -3,11 +3,13 @@
 1. Raw zenoh-python, for each sensor's payload size: put -> callback latency (paced at the sensor's
    rate) and throughput (flat out), publisher and subscriber in two processes; then the same latency
    with the worker's handler (a RingChannel(1) drained by a receiver thread) instead of a callback,
-   which tells the cost of that hand-off apart from the project's code.
+   which tells the cost of that hand-off apart from the project's code. 1c: the six streams at their
+   real rates through raw zenoh-python in the pipeline's topology (a measuring and an idle subscriber),
+   the baseline for part 3 under the same load.
 2. The same payloads through the project: `unloc replay` -> `unloc localize` (the worker's receive
    time; the worker selects another sensor so it only receives) and -> `unloc record` (written).
 3. All six sensor streams at their real rates for --seconds: frames lost (sent - received - skipped
-   by the worker's newest-only ring), latency p50/p99 against raw, the worker's RSS over time.
+   by the worker's newest-only ring), latency p50/p99 against 1c, the worker's RSS over time.
 
 Payload sizes are the real ones: HDL-32E scans of 34,560 points x 22 bytes, 1024x1024 Bayer mono
 images, the real Navtech PNGs of ../shared/realdata. Run:
@@ -63,17 +65,21 @@ def payloads() -> dict[str, list[bytes]]:
     return out
 
 
+def drive_events(seconds: float) -> list[tuple[int, str, str, int]]:
+    """(time ns, sensor, kind, index) of every frame of the six streams at their real rates, in order."""
+    events = []
+    for k, (sensor, (hz, kind)) in enumerate(SENSORS.items()):
+        events += [(T0 + int(i * 1e9 / hz) + k * 731_000, sensor, kind, i) for i in range(int(seconds * hz))]
+    return sorted(events)
+
+
 def write_drive(path: Path, seconds: float, data: dict[str, list[bytes]]) -> dict[str, int]:
     """An MCAP with the six sensor streams at their real rates (payloads written with write_raw)."""
     from unloc_stream import foxglove_msgs as fm
     from unloc_stream.mcap_writer import McapWriter
 
     schema = {"lidar": fm.POINT_CLOUD, "camera": fm.RAW_IMAGE, "radar": fm.COMPRESSED_IMAGE}
-    events = []
-    for sensor, (hz, kind) in SENSORS.items():
-        events += [(T0 + int(i * 1e9 / hz) + hash(sensor) % 5_000_000, sensor, kind, i)
-                   for i in range(int(seconds * hz))]
-    events.sort()
+    events = drive_events(seconds)
     counts: dict[str, int] = {}
     with McapWriter(path, compression="none") as w:
         for t, sensor, kind, i in events:
@@ -86,20 +92,23 @@ def write_drive(path: Path, seconds: float, data: dict[str, list[bytes]]) -> dic
 
 # ----- 1. raw zenoh-python -----------------------------------------------------------------------
 
-def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False) -> None:
+def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False, key: str = "bench/raw",
+                    connect: int | None = None) -> None:
+    """Receive n_expected samples on `key`; put (latency ms, arrival time, last key chunk) of each.
+
+    It listens on `port`, or with `connect` joins the peer listening there (a second subscriber)."""
     import zenoh
 
     from unloc_stream.zenoh_config import ZenohOptions, open_session
 
-    lat: list[float] = []
-    times: list[float] = []
+    got: list[tuple[float, float, str]] = []
     done = threading.Event()
 
     def on(sample: Any) -> None:
         now = time.time()
-        times.append(now)
-        lat.append((now - sample.timestamp.get_time_as_ntp64().as_secs_f64()) * 1e3)
-        if len(times) >= n_expected:
+        lat = (now - sample.timestamp.get_time_as_ntp64().as_secs_f64()) * 1e3
+        got.append((lat, now, str(sample.key_expr).rsplit("/", 1)[-1]))
+        if len(got) >= n_expected:
             done.set()
 
     def drain(sub: Any) -> None:
@@ -109,16 +118,18 @@ def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False) ->
             except Exception:  # undeclared
                 return
 
-    with open_session(ZenohOptions("peer", [], [f"tcp/127.0.0.1:{port}"])) as s:
+    net = ZenohOptions("peer", [], [f"tcp/127.0.0.1:{port}"]) if connect is None else \
+        ZenohOptions("peer", [f"tcp/127.0.0.1:{connect}"], ["tcp/127.0.0.1:0"])
+    with open_session(net) as s:
         handler = zenoh.handlers.RingChannel(1) if ring else zenoh.handlers.Callback(on)
-        sub = s.declare_subscriber("bench/raw", handler)
+        sub = s.declare_subscriber(key, handler)
         th = threading.Thread(target=drain, args=(sub,), daemon=True) if ring else None
         if th is not None:
             th.start()
         out.put("ready")
         done.wait(120)
         sub.undeclare()
-    out.put((lat, times))
+    out.put(got)
 
 
 def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int, ring: bool = False) -> dict[str, Any]:
@@ -150,12 +161,14 @@ def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int, ring: bool 
                 pub.put(payload, timestamp=s.new_timestamp())
             for _ in range(burst):
                 pub.put(payload, timestamp=s.new_timestamp())
-            lat, times = q.get(timeout=120)
+            got = q.get(timeout=120)
             pub.undeclare()
     finally:
         proc.join(timeout=30)
         if proc.is_alive():
             proc.kill()
+    lat = [g[0] for g in got]
+    times = [g[1] for g in got]
     paced = np.asarray(lat[:n_paced])
     flat = times[n_paced:]
     span = (flat[-1] - times[n_paced - 1]) if len(flat) > 1 else float("nan")
@@ -165,6 +178,56 @@ def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int, ring: bool 
     return {"bytes": len(payload), "received": len(lat), "sent": n_paced + burst,
             "p50_ms": float(np.percentile(paced, 50)), "p99_ms": float(np.percentile(paced, 99)),
             "msgs_per_s": len(flat) / span, "mb_per_s": len(flat) * len(payload) / span / 1e6}
+
+
+def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
+    """The six streams at their real rates through raw zenoh-python, in the pipeline's topology: one
+    publishing process (a publisher per sensor), a measuring callback subscriber that the others
+    connect to (as the recorder is the hub) and a second, idle subscriber (the recorder's place)."""
+    import zenoh
+
+    from unloc_stream.zenoh_config import ZenohOptions, free_port, open_session
+
+    ctx = mp.get_context("spawn")
+    events = drive_events(seconds)
+    port = free_port()
+    queues = [ctx.Queue(), ctx.Queue()]
+    procs = [ctx.Process(target=_raw_subscriber, args=(port, len(events), queues[0], False, "bench/six/*")),
+             ctx.Process(target=_raw_subscriber,
+                         args=(port, len(events), queues[1], False, "bench/six/*", port))]
+    procs[0].start()
+    try:
+        assert queues[0].get(timeout=60) == "ready"
+        procs[1].start()
+        assert queues[1].get(timeout=60) == "ready"
+        with open_session(ZenohOptions("peer", [f"tcp/127.0.0.1:{port}"], ["tcp/127.0.0.1:0"])) as s:
+            pubs = {sensor: s.declare_publisher(f"bench/six/{sensor}",
+                                                congestion_control=zenoh.CongestionControl.BLOCK)
+                    for sensor in SENSORS}
+            deadline = time.monotonic() + 10
+            while not all(p.matching_status for p in pubs.values()) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(1.0)  # gossip links the publisher to the second subscriber directly
+            t0 = time.monotonic()
+            for t, sensor, kind, i in events:
+                delay = t0 + (t - T0) / 1e9 - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                pubs[sensor].put(data[kind][i % len(data[kind])], timestamp=s.new_timestamp())
+            got = [q.get(timeout=120) for q in queues]
+            for p in pubs.values():
+                p.undeclare()
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+    out: dict[str, Any] = {"sent": len(events), "received": len(got[0]), "idle_received": len(got[1])}
+    for sensor in SENSORS:
+        lat = np.asarray([g[0] for g in got[0] if g[2] == sensor])
+        p50, p99 = (float(np.percentile(lat, q)) for q in (50, 99)) if lat.size else (None, None)
+        out[sensor] = {"received": int(lat.size), "p50_ms": p50, "p99_ms": p99}
+    return out
 
 
 # ----- 2./3. through the project's processes -----------------------------------------------------
@@ -252,12 +315,21 @@ def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_senso
     return out
 
 
+def against(through: dict[str, Any], raw: dict[str, Any]) -> str:
+    """`(p50 / p99 as multiples of the raw six-stream figures)`."""
+    if not through.get("p50") or not raw.get("p50_ms"):
+        return ""
+    return f"({through['p50'] / raw['p50_ms']:.2f}x / {through['p99'] / raw['p99_ms']:.2f}x raw 1c)"
+
+
 def main() -> int:
     """Run the three parts and print (and optionally save) the figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0,
                     help="length of each six-sensor run (a 10 s drive, looped)")
     ap.add_argument("--raw-seconds", type=float, default=3.0, help="paced part of each raw measurement")
+    ap.add_argument("--raw-six-seconds", type=float, default=10.0,
+                    help="length of the raw six-stream run (1c)")
     ap.add_argument("--burst", type=int, default=60, help="messages of each raw throughput burst")
     ap.add_argument("--json", default=None, help="write all figures here")
     ap.add_argument("--record-compression", choices=("zstd", "lz4", "none"), default=None,
@@ -283,6 +355,15 @@ def main() -> int:
         print(f"  {kind:7s} {r['bytes'] / 1e6:6.3f} MB at {hz:4.1f} Hz: p50 {r['p50_ms']:6.2f} ms  "
               f"p99 {r['p99_ms']:6.2f} ms  ({r['p50_ms'] / raw['p50_ms']:.2f}x callback p50)  "
               f"received {r['received']}/{r['sent']}")
+    print(f"1c. raw zenoh-python, the six streams at their real rates for {args.raw_six_seconds:g} s "
+          "(one publishing process, a measuring and an idle subscriber)")
+    six_raw = raw_six(data, args.raw_six_seconds)
+    report["raw_six"] = six_raw
+    for sensor in SENSORS:
+        r = six_raw[sensor]
+        print(f"  {sensor:15s} received {r['received']:4d}  p50 {r['p50_ms']:6.2f} ms  "
+              f"p99 {r['p99_ms']:7.2f} ms")
+    print(f"  received {six_raw['received']}/{six_raw['sent']} (idle subscriber {six_raw['idle_received']})")
     with tempfile.TemporaryDirectory(prefix="unloc-bench-") as tmpdir:
         tmp = Path(tmpdir)
         ckpt = tiny_checkpoint(tmp / "tiny.pt")
@@ -315,7 +396,7 @@ def main() -> int:
                                                   "p99_ms": tr.get("p99")}
             print(f"  {sensor:15s} sent {sent:4d} received {st.get('frames_in', 0):4d} (replaced unseen "
                   f"{skipped:3d})  receive p50 {tr.get('p50', float('nan')):6.2f} ms "
-                  f"p99 {tr.get('p99', float('nan')):7.2f} ms")
+                  f"p99 {tr.get('p99', float('nan')):7.2f} ms  {against(tr, six_raw[sensor])}")
         qrec = quiet["recorder"]["latency_ms"]
         print(f"  recorder write p50 {qrec['p50']:.2f} ms p99 {qrec['p99']:.2f} ms, "
               f"{quiet['recorder']['messages']} messages")
@@ -338,7 +419,7 @@ def main() -> int:
             p50, p99 = tr.get("p50", float("nan")), tr.get("p99", float("nan"))
             print(f"  {sensor:15s} sent {sent:4d} worker got {st.get('frames_in', 0):4d} "
                   f"(replaced unseen {skipped:3d}, lost {lost:3d}) recorded {recorded:4d}/{sent}  "
-                  f"receive p50 {p50:6.2f} ms p99 {p99:7.2f} ms")
+                  f"receive p50 {p50:6.2f} ms p99 {p99:7.2f} ms  {against(tr, six_raw[sensor])}")
         # RSS grows while torch warms up on the first full-size frames; judge the second half of the run.
         rss_all = [m for _t, m in res["rss"]]
         half = [(t, m) for t, m in res["rss"] if t >= res["rss"][-1][0] / 2] if res["rss"] else []
