@@ -50,14 +50,40 @@ def test_spooled_results_equal_the_piped_ones_and_leave_no_files(seq):
     assert _ours() == set()
 
 
-def test_spool_falls_back_to_the_results_and_unspool_removes_the_file(tmp_path):
+def test_spool_falls_back_to_the_results_when_it_cannot_write(tmp_path):
     results = [DecodeResult(3, [("/a", "s", b"abc", 1)]), Skipped("bad"), DecodeResult(0, [])]
     assert spool.spool(results, str(tmp_path / "missing")) is results  # cannot create: the pipe instead
+    (tmp_path / spool.FREE).mkdir()
     item = spool.spool(results, str(tmp_path))
-    assert isinstance(item, spool.Spooled) and Path(item.path).stat().st_size == 3
-    back = spool.unspool(item)
-    assert not Path(item.path).exists()
+    assert isinstance(item, spool.Spooled) and item.size == 3 and Path(item.path).stat().st_size == 3
+    back = spool.Unspooler().take(item)
     assert bytes(back[0].messages[0][2]) == b"abc" and back[1] == Skipped("bad") and back[2].messages == []
+
+
+def test_files_are_reused_only_once_no_message_refers_to_them(tmp_path):
+    folder = str(tmp_path)
+    (tmp_path / spool.FREE).mkdir()
+    unspooler = spool.Unspooler()
+    big = [DecodeResult(1, [("/a", "s", bytes([7]) * 5000, 1), ("/b", "s", b"xyz", 2)])]
+    first = spool.spool(big, folder)
+    kept = unspooler.take(first)[0].messages[0][2]  # a view still in use: its file must not be reused
+    second = spool.spool([DecodeResult(1, [("/c", "s", b"second", 3)])], folder)
+    assert second.path != first.path
+    got = unspooler.take(second)
+    assert bytes(got[0].messages[0][2]) == b"second"
+    del got
+    unspooler.recycle()
+    assert os.listdir(tmp_path / spool.FREE) == [Path(second.path).name]
+    third = spool.spool([DecodeResult(1, [("/d", "s", b"3rd", 4)])], folder)
+    assert third.path == second.path and third.size == 3  # overwritten in place
+    assert bytes(unspooler.take(third)[0].messages[0][2]) == b"3rd"
+    assert bytes(kept) == bytes([7]) * 5000
+    del kept
+    unspooler.recycle()
+    fourth = spool.spool([DecodeResult(1, [("/e", "s", b"ab", 5), ("/f", "s", b"cd", 6)])], folder)
+    assert fourth.path in (first.path, third.path) and fourth.size == 4
+    msgs = unspooler.take(fourth)[0].messages
+    assert [bytes(d) for _, _, d, _ in msgs] == [b"ab", b"cd"]
 
 
 def test_failed_and_killed_converters_leave_no_spool(seq, tmp_path):

@@ -100,6 +100,7 @@ class _OrderedPool:
         self._ready: deque[DecodeResult | Skipped] = deque()
         self._pending: deque[Future] = deque()
         self._spool_dir = spool.make_spool_dir() if use_spool else None
+        self._unspooler = spool.Unspooler()
         self._pool = ProcessPoolExecutor(
             max_workers=jobs,
             mp_context=multiprocessing.get_context("spawn"),
@@ -132,7 +133,7 @@ class _OrderedPool:
                 self.close()
                 raise StopIteration
             try:
-                self._ready.extend(spool.unspool(self._pending.popleft().result()))
+                self._ready.extend(self._unspooler.take(self._pending.popleft().result()))
             except BaseException:
                 self.close()
                 raise

@@ -2,9 +2,11 @@
 
 Sending megabytes of message bytes through the process pool's pipe costs the writing process a
 kernel copy, a pickle copy and many wake-ups per frame; a file in `/dev/shm` costs the decoder one
-write and the writer a mapping. The writer unlinks each file as soon as it has mapped it, removes its
-spool folder when it stops, and sweeps the folders of converters that died; where there is no
-writable `/dev/shm`, or a write fails (a full tmpfs), results go through the pipe as before.
+write and the writer a mapping. Files are reused: once the writer has dropped every view into a
+file's mapping it moves the file to `free/`, and a decoder overwrites it in place, which costs a
+third of writing a fresh one (tmpfs allocates no pages). The writer removes its spool folder when it
+stops and sweeps the folders of converters that died; where there is no writable `/dev/shm`, or a
+write fails (a full tmpfs), results go through the pipe as before.
 """
 
 from __future__ import annotations
@@ -23,6 +25,9 @@ from typing import Any
 
 SHM_ROOT = Path("/dev/shm")
 PREFIX = "unloc-convert-"
+FREE = "free"
+"""The subfolder of files the writer has finished with, for decoders to overwrite."""
+MAX_FREE = 16
 STALE_S = 600.0
 """A dead converter's folder is swept once untouched this long: a live one changes it every few ms, and
 its process may just be invisible from here (another PID namespace sharing /dev/shm)."""
@@ -31,9 +36,11 @@ _names = itertools.count()
 
 @dataclass(frozen=True)
 class Spooled:
-    """A task's results with every message's bytes replaced by (offset, length) in one spool file."""
+    """A task's results with every message's bytes replaced by (offset, length) in the first `size`
+    bytes of one spool file (a reused file may be longer)."""
 
     path: str
+    size: int
     results: list[Any]
 
 
@@ -43,9 +50,11 @@ def make_spool_dir() -> str | None:
         return None
     sweep_stale(SHM_ROOT)
     try:
-        return tempfile.mkdtemp(prefix=f"{PREFIX}{os.getpid()}-", dir=SHM_ROOT)
+        folder = tempfile.mkdtemp(prefix=f"{PREFIX}{os.getpid()}-", dir=SHM_ROOT)
+        os.mkdir(os.path.join(folder, FREE))
     except OSError:
         return None
+    return folder
 
 
 def sweep_stale(root: Path) -> None:
@@ -86,11 +95,25 @@ def _map_data(results: list[Any], fn: Callable[[Any], Any]) -> list[Any]:
     return out
 
 
+def _claim(spool_dir: str) -> tuple[int, str]:
+    """A free file taken back into use (the rename is atomic: one decoder wins it), else a new one."""
+    free = os.path.join(spool_dir, FREE)
+    with contextlib.suppress(OSError):
+        for name in os.listdir(free):
+            path = os.path.join(spool_dir, name)
+            try:
+                os.rename(os.path.join(free, name), path)
+                return os.open(path, os.O_WRONLY), path
+            except OSError:
+                continue
+    path = os.path.join(spool_dir, f"{os.getpid()}-{next(_names)}")
+    return os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600), path
+
+
 def spool(results: list[Any], spool_dir: str) -> Spooled | list[Any]:
     """In a decoder: write the messages' bytes to one file; the results unchanged if that fails."""
-    path = os.path.join(spool_dir, f"{os.getpid()}-{next(_names)}")
     try:
-        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+        fd, path = _claim(spool_dir)
     except OSError:
         return results
     try:
@@ -104,24 +127,62 @@ def spool(results: list[Any], spool_dir: str) -> Spooled | list[Any]:
                 return start, len(data)
 
             refs = _map_data(results, write)
+            size = f.tell()
     except OSError:
         with contextlib.suppress(OSError):
             os.unlink(path)
         return results
-    return Spooled(path, refs)
+    return Spooled(path, size, refs)
 
 
-def unspool(item: Spooled | list[Any]) -> list[Any]:
-    """In the writer: the results with each message's bytes as a view into the mapped spool file."""
-    if not isinstance(item, Spooled):
-        return item
-    try:
-        with open(item.path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)  # one fault-in, not one per page
-            mapped = mmap.mmap(f.fileno(), size, flags=flags, prot=mmap.PROT_READ) if size else b""
-    finally:
+class Unspooler:
+    """In the writer: results with each message's bytes as a view into the mapped spool file; files
+    whose views are all gone go to `free/` for the decoders to reuse."""
+
+    def __init__(self) -> None:
+        self._held: list[tuple[str, mmap.mmap]] = []
+
+    def take(self, item: Spooled | list[Any]) -> list[Any]:
+        """The results of one task (those that came through the pipe as they are)."""
+        self.recycle()
+        if not isinstance(item, Spooled):
+            return item
+        if not item.size:
+            self._release(item.path)
+            return item.results
+        try:
+            with open(item.path, "rb") as f:
+                flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)  # one fault-in, not one per page
+                mapped = mmap.mmap(f.fileno(), item.size, flags=flags, prot=mmap.PROT_READ)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(item.path)
+            raise
+        self._held.append((item.path, mapped))
+        view = memoryview(mapped)
+        return _map_data(item.results, lambda ref: view[ref[0] : ref[0] + ref[1]])
+
+    def recycle(self) -> None:
+        """Free the files no message refers to any more (closing a mapping with views alive fails)."""
+        held = []
+        for path, mapped in self._held:
+            try:
+                mapped.close()
+            except BufferError:
+                held.append((path, mapped))
+                continue
+            self._release(path)
+        self._held = held
+
+    @staticmethod
+    def _release(path: str) -> None:
+        folder, name = os.path.split(path)
+        free = os.path.join(folder, FREE)
+        try:
+            if len(os.listdir(free)) < MAX_FREE:
+                os.rename(path, os.path.join(free, name))
+                return
+        except OSError:
+            pass
         with contextlib.suppress(OSError):
-            os.unlink(item.path)  # the mapping keeps the pages until the views are dropped
-    view = memoryview(mapped)
-    return _map_data(item.results, lambda ref: view[ref[0] : ref[0] + ref[1]])
+            os.unlink(path)
