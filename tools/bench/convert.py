@@ -10,6 +10,7 @@ photographs do, 2-3x slower than the barely compressible gratings of the test fi
 `--source` benchmarks an existing folder of `--dataset`'s layout (your own download).
 
     .venv/bin/python tools/bench/convert.py --seconds 10 --jobs 0,2
+    .venv/bin/python tools/bench/convert.py --seconds 10 --rounds 3        # median and range of 3 rounds
     .venv/bin/python tools/bench/convert.py --dataset kitti --seconds 50     # HDL-64 scans at 10 Hz
     .venv/bin/python tools/bench/convert.py --source ~/data/2019-01-10-14-36-48-radar-oxford-10k --jobs auto,1
 """
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -72,6 +74,23 @@ def drive_seconds(path: Path) -> float:
     with open(path, "rb") as f:
         stats = make_reader(f).get_summary().statistics
     return (stats.message_end_time - stats.message_start_time) / 1e9
+
+
+def copy_time(seq: Path, dest: Path) -> float:
+    """Seconds to `cp -r` the folder (synced before and after); the copy is removed again."""
+    subprocess.run(["sync"], check=False)
+    t0 = time.monotonic()
+    subprocess.run(["cp", "-r", str(seq), str(dest)], check=True)
+    subprocess.run(["sync"], check=False)
+    elapsed = time.monotonic() - t0
+    shutil.rmtree(dest)
+    return elapsed
+
+
+def spread(values: tuple[float, ...], unit: str) -> str:
+    """`median [low-high]` of a few figures."""
+    ordered = sorted(values)
+    return f"{statistics.median(ordered):.2f}{unit} [{ordered[0]:.2f}-{ordered[-1]:.2f}]"
 
 
 def _tree_rss_kib(pid: int) -> int:
@@ -151,6 +170,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--source", type=Path, default=None, help="convert this sequence folder, not a generated one"
     )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="copy and convert this many times, alternating, and print the median and range "
+        "(the figures of a shared machine move between runs)",
+    )
     args = parser.parse_args(argv)
 
     work = Path(tempfile.mkdtemp(prefix="unloc-bench-", dir=args.workdir))
@@ -189,52 +215,59 @@ def main(argv: list[str] | None = None) -> int:
                 f"{in_bytes / 1e6:.1f} MB in {gen_s:.1f} s ({seq})"
             )
 
-        subprocess.run(["sync"], check=False)
-        t0 = time.monotonic()
-        subprocess.run(["cp", "-r", str(seq), str(work / "copy")], check=True)
-        subprocess.run(["sync"], check=False)
-        cp_s = time.monotonic() - t0
-        shutil.rmtree(work / "copy")
-
-        cp_mb_s = in_bytes / 1e6 / cp_s
-        print(f"cp -r:    {in_bytes / 1e6:.1f} MB in {cp_s:.2f} s = {cp_mb_s:.1f} MB/s")
-        for jobs in args.jobs.split(","):
-            out = work / "drive.mcap"
-            out.unlink(missing_ok=True)
-            cmd = [
-                sys.executable,
-                "-m",
-                "unloc_stream",
-                "convert",
-                args.dataset,
-                str(seq),
-                "-o",
-                str(out),
-                *([] if jobs == "auto" else ["--jobs", jobs]),
-                "--compression",
-                args.compression,
-                "--quiet",
-            ]
-            conv_s, peak_kib, res = run_with_peak_rss(cmd)
-            if res.returncode != 0:
-                print(res.stderr, file=sys.stderr)
-                return res.returncode
-            out_bytes = out.stat().st_size
-            generated_oxford = args.source is None and args.dataset == "oxford"
-            seconds = args.seconds if generated_oxford else drive_seconds(out)
-            out_mb_s = out_bytes / 1e6 / conv_s
-            print(
-                f"convert (jobs {jobs}, {args.compression}): {out_bytes / 1e6:.1f} MB in {conv_s:.2f} s = "
-                f"{out_mb_s:.1f} MB/s output ({in_bytes / 1e6 / conv_s:.1f} MB/s input)"
-            )
-            print(
-                f"  ratio to cp -r (output MB/s / copy MB/s): {out_mb_s / cp_mb_s:.2f}   "
-                f"(copy time / convert time: {cp_s / conv_s:.2f})"
-            )
-            print(
-                f"  real-time factor: {seconds / conv_s:.1f}x ({seconds:.1f} s of drive)   "
-                f"peak RSS (all processes): {peak_kib / 1024:.0f} MiB"
-            )
+        generated_oxford = args.source is None and args.dataset == "oxford"
+        runs: dict[str, list[tuple[float, float, float, int]]] = {}
+        for rnd in range(1, args.rounds + 1):
+            if args.rounds > 1:
+                print(f"round {rnd} of {args.rounds}")
+            cp_s = copy_time(seq, work / "copy")
+            cp_mb_s = in_bytes / 1e6 / cp_s
+            print(f"cp -r:    {in_bytes / 1e6:.1f} MB in {cp_s:.2f} s = {cp_mb_s:.1f} MB/s")
+            for jobs in args.jobs.split(","):
+                out = work / "drive.mcap"
+                out.unlink(missing_ok=True)
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    "unloc_stream",
+                    "convert",
+                    args.dataset,
+                    str(seq),
+                    "-o",
+                    str(out),
+                    *([] if jobs == "auto" else ["--jobs", jobs]),
+                    "--compression",
+                    args.compression,
+                    "--quiet",
+                ]
+                conv_s, peak_kib, res = run_with_peak_rss(cmd)
+                if res.returncode != 0:
+                    print(res.stderr, file=sys.stderr)
+                    return res.returncode
+                out_bytes = out.stat().st_size
+                seconds = args.seconds if generated_oxford else drive_seconds(out)
+                out_mb_s = out_bytes / 1e6 / conv_s
+                print(
+                    f"convert (jobs {jobs}, {args.compression}): {out_bytes / 1e6:.1f} MB in "
+                    f"{conv_s:.2f} s = {out_mb_s:.1f} MB/s output ({in_bytes / 1e6 / conv_s:.1f} MB/s input)"
+                )
+                print(
+                    f"  ratio to cp -r (output MB/s / copy MB/s): {out_mb_s / cp_mb_s:.2f}   "
+                    f"(copy time / convert time: {cp_s / conv_s:.2f})"
+                )
+                print(
+                    f"  real-time factor: {seconds / conv_s:.1f}x ({seconds:.1f} s of drive)   "
+                    f"peak RSS (all processes): {peak_kib / 1024:.0f} MiB"
+                )
+                runs.setdefault(jobs, []).append((conv_s, out_mb_s / cp_mb_s, seconds / conv_s, peak_kib))
+        if args.rounds > 1:
+            print(f"over {args.rounds} rounds (each ratio against the copy of its own round): median [range]")
+            for jobs, rows in runs.items():
+                walls, ratios, rts, peaks = zip(*rows, strict=True)
+                print(
+                    f"  jobs {jobs}: convert {spread(walls, 's')}  ratio to cp -r {spread(ratios, '')}  "
+                    f"real time {spread(rts, 'x')}  peak RSS {max(peaks) / 1024:.0f} MiB"
+                )
         print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         if args.keep:
             print(f"kept {work}")
