@@ -135,3 +135,13 @@ def test_damaged_files_are_errors_naming_the_file():
     assert _decode_sub_filtered(cut) is None
     with pytest.raises(UnlocError, match=r"^cam/1\.png: damaged PNG"):
         decode_png_gray(cut, "cam/1.png")
+
+
+def test_a_header_claiming_a_huge_image_is_an_error_not_an_allocation():
+    stream = zlib.compress(b"\x01" + bytes(100), 1)
+    for width, height in ((60000, 20000), (20000, 20000)):
+        ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+        data = PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", stream) + chunk(b"IEND", b"")
+        assert _decode_sub_filtered(data) is None
+        with pytest.raises(UnlocError, match=r"^big\.png: (damaged PNG|PNG cannot be decoded)"):
+            decode_png_gray(data, "big.png")

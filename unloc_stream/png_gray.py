@@ -21,6 +21,8 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _CHUNK_HEAD = struct.Struct(">I4s")
 _IHDR = struct.Struct(">IIBBBBB")
 _FILTER_NONE, _FILTER_SUB = 0, 1
+_MAX_INFLATE_RATIO = 1032
+"""Deflate's largest expansion: a 258-byte match costs at least two bits."""
 
 
 def decode_png_gray(data: bytes, source: str) -> np.ndarray:
@@ -32,7 +34,11 @@ def decode_png_gray(data: bytes, source: str) -> np.ndarray:
     image = _decode_sub_filtered(data)
     if image is not None:
         return image
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # e.g. a header claiming more pixels than OpenCV accepts
+        reason = (getattr(exc, "err", "") or str(exc)).strip()
+        raise UnlocError(f"{source}: PNG cannot be decoded (OpenCV: {reason})") from None
     if image is None:
         raise UnlocError(f"{source}: damaged PNG (the image data does not decode)")
     if image.dtype != np.uint8 or image.ndim != 2:
@@ -54,8 +60,11 @@ def _decode_sub_filtered(data: bytes) -> np.ndarray | None:
     if (depth, colour, compression, filtering, interlace) != (8, 0, 0, 0, 0) or not width or not height:
         return None
     stride = width + 1
+    stream = b"".join(idat)
+    if stride * height > _MAX_INFLATE_RATIO * len(stream):
+        return None  # more than deflate can encode in these bytes: not a buffer worth allocating
     try:
-        raw = deflate.zlib_decompress(b"".join(idat), stride * height)
+        raw = deflate.zlib_decompress(stream, stride * height)
     except deflate.DeflateError:
         return None
     if len(raw) != stride * height:
