@@ -3,8 +3,8 @@
 Sending megabytes of message bytes through the process pool's pipe costs the writing process a
 kernel copy, a pickle copy and many wake-ups per frame; a file in `/dev/shm` costs the decoder one
 write and the writer a mapping. Files are reused: once the writer has dropped every view into a
-file's mapping it moves the file to `free/`, and a decoder overwrites it in place, which costs a
-third of writing a fresh one (tmpfs allocates no pages). The writer removes its spool folder when it
+file's mapping it moves the file to `free/`, and a decoder overwrites it in place, which costs
+less than writing a fresh one (tmpfs allocates no pages). The writer removes its spool folder when it
 stops and sweeps the folders of converters that died; where there is no writable `/dev/shm`, or a
 write fails (a full tmpfs), results go through the pipe as before.
 """
