@@ -58,6 +58,9 @@ def test_spool_falls_back_to_the_results_when_it_cannot_write(tmp_path):
     assert isinstance(item, spool.Spooled) and item.size == 3 and Path(item.path).stat().st_size == 3
     back = spool.Unspooler().take(item)
     assert bytes(back[0].messages[0][2]) == b"abc" and back[1] == Skipped("bad") and back[2].messages == []
+    empty = spool.spool([DecodeResult(1, [("/e", "s", b"", 1)]), Skipped("bad")], str(tmp_path))
+    assert empty.size == 0
+    assert spool.Unspooler().take(empty) == [DecodeResult(1, [("/e", "s", b"", 1)]), Skipped("bad")]
 
 
 def test_files_are_reused_only_once_no_message_refers_to_them(tmp_path):

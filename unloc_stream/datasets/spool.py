@@ -147,9 +147,9 @@ class Unspooler:
         self.recycle()
         if not isinstance(item, Spooled):
             return item
-        if not item.size:
+        if not item.size:  # nothing to map: every message of the task is empty
             self._release(item.path)
-            return item.results
+            return _map_data(item.results, lambda ref: b"")
         try:
             with open(item.path, "rb") as f:
                 flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)  # one fault-in, not one per page
