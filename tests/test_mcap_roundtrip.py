@@ -387,3 +387,28 @@ def test_writer_rejects_mismatched_schema_and_keeps_nothing(tmp_path: Path) -> N
             w.write("/p", fm.POSE_IN_FRAME, pose, T0)
             w.write("/q", fm.POINT_CLOUD, pose, T0)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("compression", ["none", "lz4", "zstd"])
+def test_message_data_is_plain_bytes_for_every_codec(tmp_path: Path, compression: str) -> None:
+    # Uncompressed chunks are parsed in place: each message must still come out as bytes of its own,
+    # through the index and when a file without a summary is streamed.
+    path = tmp_path / f"{compression}.mcap"
+    rng = np.random.default_rng(7)  # incompressible, so every codec writes several chunks
+    messages = [fm.compressed_image(rng.bytes(1000 + i), "png", T0 + i, "radar") for i in range(30)]
+    with McapWriter(path, chunk_size=4000, compression=compression) as w:
+        for i, msg in enumerate(messages):
+            w.write("/radar", fm.COMPRESSED_IMAGE, msg, T0 + i)
+    expected = [msg.SerializeToString() for msg in messages]
+    cut = tmp_path / f"{compression}-cut.mcap"
+    cut.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.7)])
+    with McapReader(path) as r:
+        indexed = list(r.messages())
+    with McapReader(cut, tolerate_damage=True) as r:
+        assert not r.indexed
+        streamed = list(r.messages())
+    assert [type(m.data) for m in indexed] == [bytes] * len(expected)
+    assert [m.data for m in indexed] == expected
+    assert 0 < len(streamed) < len(expected)
+    assert [type(m.data) for m in streamed] == [bytes] * len(streamed)
+    assert [m.data for m in streamed] == expected[: len(streamed)]

@@ -13,12 +13,13 @@ from __future__ import annotations
 import heapq
 import os
 import struct
-import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Any
+
+from deflate import crc32
 
 from unloc_stream import mcap_records as rec
 from unloc_stream.errors import UnlocError
@@ -159,7 +160,7 @@ class _Pass:
 
     def __init__(self, verify: bool) -> None:
         self.verify = verify
-        self.crc = zlib.crc32(rec.MAGIC) if verify else 0
+        self.crc = crc32(rec.MAGIC) if verify else 0
         self.metadata: list[MetadataInfo] = []
         self.attachments: list[AttachmentInfo] = []
         self.profile = ""
@@ -257,7 +258,7 @@ class McapReader:
                 )
             summary = self._read_at(footer.summary_start, footer_at - footer.summary_start)
             if footer.summary_crc:
-                crc = zlib.crc32(raw[: rec.FOOTER_SIZE - 4], zlib.crc32(summary))
+                crc = crc32(raw[: rec.FOOTER_SIZE - 4], crc32(summary))
                 if crc != footer.summary_crc:
                     return (
                         f"summary CRC mismatch (Footer at byte {footer_at} stores "
@@ -483,7 +484,7 @@ class McapReader:
 
     def _load_indexed_chunk(
         self, index: rec.ChunkIndexRecord, ids: set[int] | None, start: int, end: int
-    ) -> tuple[list[tuple[int, ...]], bytes] | None:
+    ) -> tuple[list[tuple[int, ...]], bytes | memoryview] | None:
         at = index.chunk_start_offset
         try:
             raw = self._read_at(at, index.chunk_length)
@@ -501,13 +502,14 @@ class McapReader:
                 raise UnlocError(self.damage) from None
             return None
 
-    def _raw(self, item: tuple[int, ...], data: bytes) -> RawMessage:
+    def _raw(self, item: tuple[int, ...], data: bytes | memoryview) -> RawMessage:
         log_time, _, channel_id, publish, sequence, a, b = item
         ch = self._channels[channel_id]
         schema = self._schemas.get(ch.schema_id)
         if schema is None:
             return RawMessage(
-                ch.topic, "", "", ch.message_encoding, log_time, publish, sequence, data[a:b], channel_id
+                ch.topic, "", "", ch.message_encoding, log_time, publish, sequence, bytes(data[a:b]),
+                channel_id,
             )
         return RawMessage(
             ch.topic,
@@ -517,7 +519,7 @@ class McapReader:
             log_time,
             publish,
             sequence,
-            data[a:b],
+            bytes(data[a:b]),
             channel_id,
             schema.data,
         )
@@ -531,7 +533,7 @@ class McapReader:
         start: int,
         end: int,
         state: _Pass,
-    ) -> tuple[list[tuple[int, ...]], bytes]:
+    ) -> tuple[list[tuple[int, ...]], bytes | memoryview]:
         """Decompress and check one Chunk record; its wanted messages sorted by log time, and the data."""
         try:
             head = rec.parse_chunk_header(body)
@@ -543,7 +545,7 @@ class McapReader:
         )
         data = _decompress(head, body[head.records_at : head.records_at + head.records_size], at)
         if head.uncompressed_crc:
-            crc = zlib.crc32(data)
+            crc = crc32(data)
             if crc != head.uncompressed_crc:
                 raise _Damage(
                     f"CRC mismatch in Chunk record at byte {at} "
@@ -643,7 +645,7 @@ class McapReader:
                                 f"data section CRC mismatch (DataEnd at byte {at} stores "
                                 f"0x{stored:08x}, computed 0x{state.crc:08x})"
                             )
-                    state.crc = zlib.crc32(body, zlib.crc32(head, state.crc))
+                    state.crc = crc32(body, crc32(head, state.crc))
                 try:
                     if opcode == rec.CHUNK:
                         items, data = self._chunk_messages(
@@ -713,7 +715,7 @@ class McapReader:
             raise _Damage(f"no closing magic after the Footer record at byte {at}")
         if state.verify and footer.summary_crc:
             start = footer.summary_start or at
-            crc = zlib.crc32((head + body)[: rec.FOOTER_SIZE - 4], zlib.crc32(self._pread(start, at - start)))
+            crc = crc32((head + body)[: rec.FOOTER_SIZE - 4], crc32(self._pread(start, at - start)))
             if crc != footer.summary_crc:
                 raise _Damage(
                     f"summary CRC mismatch (Footer at byte {at} stores 0x{footer.summary_crc:08x}, "
@@ -803,11 +805,16 @@ class McapReader:
         self.close()
 
 
-def _decompress(head: rec.ChunkHeader, data: memoryview, at: int) -> bytes:
-    """The records of a chunk, uncompressed; _Damage naming the chunk's offset when that fails."""
+def _decompress(head: rec.ChunkHeader, data: memoryview, at: int) -> bytes | memoryview:
+    """The records of a chunk, uncompressed; _Damage naming the chunk's offset when that fails.
+
+    An uncompressed chunk comes back as the view it was given: each message's bytes are copied once,
+    when they are handed out, not the whole chunk first.
+    """
     try:
+        out: bytes | memoryview
         if head.compression == "":
-            out = bytes(data)
+            out = data
         elif head.compression == "zstd":
             import zstandard
 

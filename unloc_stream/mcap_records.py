@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import struct
-import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+from deflate import crc32
 
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_HEAD = struct.Struct("<BQ")
@@ -248,7 +248,7 @@ def parse_attachment(body: bytes | memoryview) -> AttachmentRecord:
     crc_at = c.pos
     crc = c.u32()
     return AttachmentRecord(
-        log_time, create_time, name, media_type, size, at, crc, zlib.crc32(body[:crc_at]) if crc else 0
+        log_time, create_time, name, media_type, size, at, crc, crc32(body[:crc_at]) if crc else 0
     )
 
 

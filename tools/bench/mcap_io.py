@@ -6,9 +6,11 @@ equal), radar frames the five real Navtech PNGs, camera frames a synthetic 1280x
 
 `--rewrite FILE` instead writes every message of a converted drive through the converter's writer
 (size-only chunks) with each codec: the writer's MB/s and CPU per second of drive, which bound how
-fast `unloc convert` can go however many decoder processes it has.
+fast `unloc convert` can go however many decoder processes it has. `--read FILE` reads every
+message of a file through `McapReader` (each chunk's CRC checked) and prints MB/s and CPU.
 
     .venv/bin/python tools/bench/mcap_io.py --rewrite drive.mcap
+    .venv/bin/python tools/bench/mcap_io.py --read drive.mcap --rounds 3
 """
 
 from __future__ import annotations
@@ -132,6 +134,21 @@ def bench_rewrite(src: Path, codecs: tuple[str, ...] = ("lz4", "none", "zstd")) 
             out.unlink()
 
 
+def bench_read_file(src: Path, rounds: int) -> None:
+    """Every message of `src` through the reader (the index, each chunk's CRC, the message bytes)."""
+    for i in range(rounds):
+        t0, c0 = time.perf_counter(), os.times()
+        count = nbytes = 0
+        with McapReader(src) as r:
+            for m in r.messages():
+                count += 1
+                nbytes += len(m.data)
+        wall, c1 = time.perf_counter() - t0, os.times()
+        cpu = (c1.user - c0.user) + (c1.system - c0.system)
+        print(f"round {i + 1}: {count} messages, {nbytes / 1e6:.0f} MB in {wall:.2f} s wall, "
+              f"{cpu:.2f} s CPU: {nbytes / 1e6 / wall:.0f} MB/s")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -139,7 +156,12 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=40, help="messages per kind and codec")
     parser.add_argument("--small", type=int, default=50_000, help="small messages for the overhead figure")
     parser.add_argument("--rewrite", type=Path, help="time the converter's writer on this drive's messages")
+    parser.add_argument("--read", type=Path, help="time reading every message of this file")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of --read")
     args = parser.parse_args()
+    if args.read is not None:
+        bench_read_file(args.read, args.rounds)
+        return
     if args.rewrite is not None:
         bench_rewrite(args.rewrite)
         return
