@@ -4,12 +4,14 @@
    rate) and throughput (flat out), publisher and subscriber in two processes; then the same latency
    with the worker's handler (a RingChannel(1) drained by a receiver thread) instead of a callback,
    which tells the cost of that hand-off apart from the project's code. 1c: the six streams at their
-   real rates through raw zenoh-python in the pipeline's topology (a measuring and an idle subscriber),
-   the baseline for part 3 under the same load.
+   real rates through raw zenoh-python in the pipeline's topology (an idle subscriber as the hub, in
+   the recorder's place, and a measuring one that joins it, in the worker's), the baseline for part 3.
 2. The same payloads through the project: `unloc replay` -> `unloc localize` (the worker's receive
    time; the worker selects another sensor so it only receives) and -> `unloc record` (written).
 3. All six sensor streams at their real rates for --seconds: frames lost (sent - received - skipped
-   by the worker's newest-only ring), latency p50/p99 against 1c, the worker's RSS over time.
+   by the worker's newest-only ring), latency p50/p99 against 1c, the worker's RSS over time, and
+   the cores each process kept busy. 3a: the worker only receiving; 3c: a raw callback subscriber in
+   its place beside the same replay and recorder (their share of 3a); 3b: the worker predicting.
 
 Payload sizes are the real ones: HDL-32E scans of 34,560 points x 22 bytes, 1024x1024 Bayer mono
 images, the real Navtech PNGs of ../shared/realdata. Run:
@@ -93,8 +95,9 @@ def write_drive(path: Path, seconds: float, data: dict[str, list[bytes]]) -> dic
 # ----- 1. raw zenoh-python -----------------------------------------------------------------------
 
 def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False, key: str = "bench/raw",
-                    connect: int | None = None) -> None:
-    """Receive n_expected samples on `key`; put (latency ms, arrival time, last key chunk) of each.
+                    connect: int | None = None, idle_s: float | None = None) -> None:
+    """Receive n_expected samples on `key` (or, with `idle_s`, until none came for that long); put
+    (latency ms, arrival time, last key chunk) of each.
 
     It listens on `port`, or with `connect` joins the peer listening there (a second subscriber)."""
     import zenoh
@@ -127,7 +130,10 @@ def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False, ke
         if th is not None:
             th.start()
         out.put("ready")
-        done.wait(120)
+        deadline = time.monotonic() + 120
+        while not done.wait(0.1) and time.monotonic() < deadline:
+            if idle_s is not None and got and time.time() - got[-1][1] > idle_s:
+                break
         sub.undeclare()
     out.put(got)
 
@@ -182,8 +188,9 @@ def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int, ring: bool 
 
 def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
     """The six streams at their real rates through raw zenoh-python, in the pipeline's topology: one
-    publishing process (a publisher per sensor), a measuring callback subscriber that the others
-    connect to (as the recorder is the hub) and a second, idle subscriber (the recorder's place)."""
+    publishing process (a publisher per sensor, the replay's place), an idle subscriber that the
+    others connect to (the recorder's place: the pipeline's hub) and a measuring callback subscriber
+    that joins it (the worker's place)."""
     import zenoh
 
     from unloc_stream.zenoh_config import ZenohOptions, free_port, open_session
@@ -192,14 +199,15 @@ def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
     events = drive_events(seconds)
     port = free_port()
     queues = [ctx.Queue(), ctx.Queue()]
-    procs = [ctx.Process(target=_raw_subscriber, args=(port, len(events), queues[0], False, "bench/six/*")),
-             ctx.Process(target=_raw_subscriber,
-                         args=(port, len(events), queues[1], False, "bench/six/*", port))]
-    procs[0].start()
+    # [0] measures, in the worker's place; [1] is the idle hub, in the recorder's place.
+    procs = [ctx.Process(target=_raw_subscriber,
+                         args=(port, len(events), queues[0], False, "bench/six/*", port)),
+             ctx.Process(target=_raw_subscriber, args=(port, len(events), queues[1], False, "bench/six/*"))]
+    procs[1].start()
     try:
-        assert queues[0].get(timeout=60) == "ready"
-        procs[1].start()
         assert queues[1].get(timeout=60) == "ready"
+        procs[0].start()
+        assert queues[0].get(timeout=60) == "ready"
         with open_session(ZenohOptions("peer", [f"tcp/127.0.0.1:{port}"], ["tcp/127.0.0.1:0"])) as s:
             pubs = {sensor: s.declare_publisher(f"bench/six/{sensor}",
                                                 congestion_control=zenoh.CongestionControl.BLOCK)
@@ -207,7 +215,7 @@ def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
             deadline = time.monotonic() + 10
             while not all(p.matching_status for p in pubs.values()) and time.monotonic() < deadline:
                 time.sleep(0.01)
-            time.sleep(1.0)  # gossip links the publisher to the second subscriber directly
+            time.sleep(1.0)  # gossip links the publisher to the measuring subscriber directly
             t0 = time.monotonic()
             for t, sensor, kind, i in events:
                 delay = t0 + (t - T0) / 1e9 - time.monotonic()
@@ -245,6 +253,34 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds a process (all its threads) has used so far, from /proc; None once gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cores_used(samples: list[tuple[float, dict[str, float]]]) -> dict[str, float]:
+    """Per process, the cores it kept busy over the second half of a run (start-up left out)."""
+    if not samples:
+        return {}
+    half = samples[-1][0] / 2
+    out = {}
+    for name in ("replay", "worker", "measurer", "recorder"):
+        mine = [(t, c[name]) for t, c in samples if name in c and t >= half]
+        if len(mine) > 1 and mine[-1][0] > mine[0][0]:
+            out[name] = (mine[-1][1] - mine[0][1]) / (mine[-1][0] - mine[0][0])
+    return out
+
+
+def cores_line(cores: dict[str, float]) -> str:
+    """`cores busy: replay 0.05, worker ...`: where the machine's cores went during a run."""
+    parts = ", ".join(f"{name} {used:.2f}" for name, used in cores.items())
+    return f"cores busy over the second half: {parts} (of {os.cpu_count()}; /proc, sampled every 0.5 s)"
+
+
 def tiny_checkpoint(path: Path) -> Path:
     """A random-weight checkpoint of a very small preset with all six sensors (this bench is transport)."""
     import torch
@@ -264,47 +300,77 @@ def tiny_checkpoint(path: Path) -> Path:
     return path
 
 
-def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_sensors: str, tag: str,
+def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worker_sensors: str, tag: str,
              loop_s: float | None = None, record_compression: str | None = None) -> dict[str, Any]:
-    """Recorder + worker + replay of `topics` on one loopback peer network: summaries and RSS samples."""
-    from unloc_stream.zenoh_config import free_port
+    """Recorder + worker + replay of `topics` on one loopback peer network: summaries and RSS samples.
+
+    With `ckpt` None a raw callback subscriber takes the worker's place (part 3c): the same replay and
+    recorder, so what it measures is their share of the worker's latency."""
+    from unloc_stream.zenoh_config import DEFAULT_HOST, free_port, port_is_free
 
     port = free_port()
     prefix = f"bench/{tag}"
     net = ["--prefix", prefix, "--mode", "peer"]
     joined = [*net, "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"]
-    sums = {n: tmp / f"{tag}-{n}.json" for n in ("replay", "worker", "recorder")}
+    names = ("replay", "recorder") if ckpt is None else ("replay", "worker", "recorder")
+    sums = {n: tmp / f"{tag}-{n}.json" for n in names}
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     log = open(tmp / f"{tag}.log", "wb")  # noqa: SIM115 - closed below
     rec_cmd = unloc("record", str(tmp / f"{tag}.mcap"), "--quiet", "--name", "bench",
                     "--summary-json", str(sums["recorder"]), *net, "--listen", f"tcp/127.0.0.1:{port}",
                     *(["--compression", record_compression] if record_compression else []))
-    procs = {"recorder": subprocess.Popen(rec_cmd, env=env, stdout=log, stderr=log)}
-    procs["worker"] = subprocess.Popen(unloc("localize", "--model", str(ckpt), "--sensors", worker_sensors,
-                                             "--summary-json", str(sums["worker"]), *joined),
-                                       env=env, stdout=log, stderr=log)
+    procs: dict[str, Any] = {"recorder": subprocess.Popen(rec_cmd, env=env, stdout=log, stderr=log)}
+    measurer, queue = None, None
+    tokens = [f"{prefix}/recorder/bench"]
+    if ckpt is None:
+        deadline = time.monotonic() + 60
+        while port_is_free(DEFAULT_HOST, port) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        ctx = mp.get_context("spawn")
+        queue = ctx.Queue()
+        measurer = ctx.Process(target=_raw_subscriber,
+                               args=(port, 10**9, queue, False, f"{prefix}/*", port, 3.0))
+        measurer.start()
+        assert queue.get(timeout=60) == "ready"
+    else:
+        worker_cmd = unloc("localize", "--model", str(ckpt), "--sensors", worker_sensors,
+                           "--summary-json", str(sums["worker"]), *joined)
+        procs["worker"] = subprocess.Popen(worker_cmd, env=env, stdout=log, stderr=log)
+        tokens.append(f"{prefix}/worker/worker")
+    watched = procs["worker"].pid if ckpt is not None else measurer.pid  # type: ignore[union-attr]
     rss: list[tuple[float, float]] = []
+    cpu: list[tuple[float, dict[str, float]]] = []
+    got: list[tuple[float, float, str]] = []
     try:
-        tokens = [f"{prefix}/recorder/bench", f"{prefix}/worker/worker"]
         rep_cmd = unloc("replay", str(drive), "--quiet", "--topics", *topics, "--wait-for", *tokens,
                         "--wait-subscribers", "60", "--summary-json", str(sums["replay"]), *joined)
         procs["replay"] = subprocess.Popen(rep_cmd + (["--loop"] if loop_s else []), env=env, stdout=log,
                                            stderr=log)
+        pids = {**{name: proc.pid for name, proc in procs.items()},
+                **({"measurer": measurer.pid} if measurer is not None else {})}
         t0 = time.monotonic()
         while procs["replay"].poll() is None:
-            rss.append((time.monotonic() - t0, rss_mb(procs["worker"].pid)))
+            rss.append((time.monotonic() - t0, rss_mb(watched)))
+            used = {name: cpu_s(pid) for name, pid in pids.items()}
+            cpu.append((time.monotonic() - t0, {name: c for name, c in used.items() if c is not None}))
             if loop_s and time.monotonic() - t0 > loop_s:
                 procs["replay"].send_signal(signal.SIGINT)
                 procs["replay"].wait(timeout=30)
             time.sleep(0.5)
         time.sleep(2.0)
-        for name in ("worker", "recorder"):
+        if queue is not None:
+            got = queue.get(timeout=60)
+        for name in names[1:]:
             procs[name].send_signal(signal.SIGINT)
             procs[name].wait(timeout=60)
     finally:
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
+        if measurer is not None:
+            measurer.join(timeout=30)
+            if measurer.is_alive():
+                measurer.kill()
         log.close()
     missing = [n for n, p in sums.items() if not p.is_file()]
     if missing:
@@ -312,6 +378,14 @@ def run_live(tmp: Path, drive: Path, ckpt: Path, topics: list[str], worker_senso
         raise SystemExit(f"bench {tag}: {', '.join(missing)} wrote no summary; log:\n{tail}")
     out: dict[str, Any] = {n: json.loads(p.read_text()) for n, p in sums.items()}
     out["rss"] = rss
+    out["cores"] = cores_used(cpu)
+    if ckpt is None:
+        out["measured"] = {}
+        for sensor in SENSORS:
+            lat = np.asarray([g[0] for g in got if g[2] == sensor])
+            out["measured"][sensor] = {"received": int(lat.size),
+                                       "p50": float(np.percentile(lat, 50)) if lat.size else None,
+                                       "p99": float(np.percentile(lat, 99)) if lat.size else None}
     return out
 
 
@@ -356,7 +430,7 @@ def main() -> int:
               f"p99 {r['p99_ms']:6.2f} ms  ({r['p50_ms'] / raw['p50_ms']:.2f}x callback p50)  "
               f"received {r['received']}/{r['sent']}")
     print(f"1c. raw zenoh-python, the six streams at their real rates for {args.raw_six_seconds:g} s "
-          "(one publishing process, a measuring and an idle subscriber)")
+          "(one publishing process, an idle subscriber as the hub, a measuring one that joins it)")
     six_raw = raw_six(data, args.raw_six_seconds)
     report["raw_six"] = six_raw
     for sensor in SENSORS:
@@ -400,6 +474,21 @@ def main() -> int:
         qrec = quiet["recorder"]["latency_ms"]
         print(f"  recorder write p50 {qrec['p50']:.2f} ms p99 {qrec['p99']:.2f} ms, "
               f"{quiet['recorder']['messages']} messages")
+        print(f"  {cores_line(quiet['cores'])}")
+        report["six_receive_only_cores"] = quiet["cores"]
+        print(f"3c. the same replay and recorder for {args.seconds:g} s, a raw callback subscriber in the "
+              "worker's place (their share of 3a)")
+        stand_in = run_live(tmp, drive, None, [f"/{s}" for s in SENSORS], "", "six-raw", args.seconds,
+                            record_compression=args.record_compression)
+        report["six_raw_subscriber"] = stand_in["measured"]
+        for sensor in SENSORS:
+            m = stand_in["measured"][sensor]
+            mine = report["six_receive_only"][sensor]
+            worker_share = (f"3a / 3c {mine['p50_ms'] / m['p50']:.2f}x / {mine['p99_ms'] / m['p99']:.2f}x"
+                            if m["p50"] and mine["p50_ms"] else "")
+            print(f"  {sensor:15s} received {m['received']:4d}  p50 {m['p50'] or float('nan'):6.2f} ms "
+                  f"p99 {m['p99'] or float('nan'):7.2f} ms  {against(m, six_raw[sensor])}  {worker_share}")
+        print(f"  {cores_line(stand_in['cores'])}")
         print(f"3b. all six sensors at their real rates for {args.seconds:g} s, the worker predicting")
         res = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], ",".join(SENSORS), "six", args.seconds,
                        record_compression=args.record_compression)
@@ -434,6 +523,8 @@ def main() -> int:
               f"p99 {rec['latency_ms']['p99']:.2f} ms")
         print(f"  worker RSS {rss_all[0]:.0f} MB at start, {rss[0]:.0f} -> {rss[-1]:.0f} MB over the "
               f"second half (max {max(rss_all):.0f}, slope {slope:+.1f} MB/min)")
+        print(f"  {cores_line(res['cores'])}")
+        six["cores"] = res["cores"]
         report["six"] = six
         report["counts"] = counts
     if args.json:
