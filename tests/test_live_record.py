@@ -11,6 +11,7 @@ import pytest
 from live_helpers import T0, processes, session, unloc, wait_for, write_drive, write_no_sensor_file
 
 from unloc_stream.cli import main
+from unloc_stream.errors import UnlocError
 from unloc_stream.mcap_reader import McapReader
 from unloc_stream.recorder import recorder_token_key
 from unloc_stream.zenoh_config import free_port
@@ -38,7 +39,8 @@ def _token_up(port: int, key: str) -> bool:
                         15.0, f"liveliness token {key}")
 
 
-def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path) -> None:
+@pytest.mark.parametrize("preload", [False, True], ids=["streamed", "preloaded"])
+def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path, preload: bool) -> None:
     src = tmp_path / "drive.mcap"
     counts = write_drive(src, seconds=1.0)
     out = tmp_path / "rec.mcap"
@@ -48,6 +50,7 @@ def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path) -> None:
         procs.start("record", unloc("record", str(out), "--quiet", *net, "--listen", f"tcp/127.0.0.1:{port}"))
         _token_up(port, recorder_token_key(PREFIX, "recorder"))
         rep = procs.start("replay", unloc("replay", str(src), "--fast", "--quiet", *net,
+                                          *(["--preload"] if preload else []),
                                           "--wait-subscribers", "20",
                                           "--wait-for", recorder_token_key(PREFIX, "recorder"),
                                           "--connect", f"tcp/127.0.0.1:{port}"))
@@ -160,3 +163,21 @@ def test_record_and_localize_bad_arguments(tmp_path: Path, capsys: pytest.Captur
     assert "--pace R: not among --sensors L1" in capsys.readouterr().err
     assert main(["localize", "--model", str(tmp_path / "m.pt")]) == 2
     assert "m.pt: not a readable torch checkpoint" in capsys.readouterr().err
+
+
+def test_preload_refuses_what_would_not_fit_in_memory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from unloc_stream import replay as replay_mod
+
+    src = tmp_path / "drive.mcap"
+    counts = write_drive(src, seconds=1.0)
+    with McapReader(src) as reader:
+        topics = sorted(reader.topics())
+        held = replay_mod.preload_messages(reader, src, topics)
+        assert len(held) == sum(counts.values())
+        assert [type(m.data) for m in held] == [bytes] * len(held)
+        # The machine's memory cannot be made small for a test: the reading of /proc/meminfo is.
+        monkeypatch.setattr(replay_mod, "available_memory_bytes", lambda: 200_000)
+        with pytest.raises(UnlocError, match=rf"^{src}: --preload: the chosen channels need more than 0 MB"):
+            replay_mod.preload_messages(reader, src, topics)

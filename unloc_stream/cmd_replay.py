@@ -18,6 +18,7 @@ EXAMPLES = """examples:
   unloc replay drive.mcap
   unloc replay drive.mcap --fast --topics /velodyne_left /radar /ground_truth/radar
   unloc replay drive.mcap --rate 0.5 --loop --prefix unloc/car2
+  unloc replay drive.mcap --preload --loop      # read into memory first: no file reading while publishing
   unloc replay drive.mcap --mode client --connect tcp/192.168.1.10:7447
 """
 
@@ -31,6 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                         help="topics to publish (default: every channel)")
     parser.add_argument("--loop", action="store_true", help="start again at the end, until interrupted")
+    parser.add_argument("--preload", action="store_true",
+                        help="read the chosen channels into memory before publishing, so that no file "
+                             "reading runs beside the transport (lower latency for the subscribers, as "
+                             "with live sensors); at most half the available memory")
     parser.add_argument("--wait-subscribers", type=float, default=2.0, metavar="S",
                         help="wait up to S seconds for a subscriber on every topic before starting")
     parser.add_argument("--wait-for", nargs="+", default=None, metavar="KEY",
@@ -52,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     with stop_on_signals() as stop, open_session(opts) as session:
         stats = replay(session, args.file, opts.prefix, topics=args.topics, rate=args.rate, fast=args.fast,
                        loop=args.loop, wait_subscribers_s=args.wait_subscribers, stop=stop,
-                       progress=not args.quiet, wait_tokens=args.wait_for)
+                       progress=not args.quiet, wait_tokens=args.wait_for, preload=args.preload)
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)
     if not args.quiet:

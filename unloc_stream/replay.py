@@ -9,6 +9,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -96,11 +97,45 @@ def latched_depth(topic: str, count: int | None) -> int:
     return max(1, min(MAX_LATCHED, count or MAX_LATCHED))
 
 
+def available_memory_bytes() -> int | None:
+    """What the kernel says can still be allocated without swapping (MemAvailable); None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+PRELOAD_SHARE = 0.5
+"""--preload may take at most this share of the available memory."""
+
+
+def preload_messages(reader: Any, path: Path, chosen: list[str]) -> list[Any]:
+    """Every message of the chosen topics, read before publishing; UnlocError once they would need more
+    than PRELOAD_SHARE of the available memory (nothing has been published then)."""
+    available = available_memory_bytes()
+    limit = None if available is None else int(available * PRELOAD_SHARE)
+    held, total = [], 0
+    for msg in reader.messages(topics=chosen):
+        held.append(msg)
+        total += len(msg.data)
+        if limit is not None and total > limit:
+            raise UnlocError(f"{path}: --preload: the chosen channels need more than {limit / 1e6:.0f} MB "
+                             f"(half the available memory); choose fewer --topics or leave --preload out")
+    return held
+
+
 def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = None, rate: float = 1.0,
            fast: bool = False, loop: bool = False, wait_subscribers_s: float = 2.0,
            stop: threading.Event | None = None, progress: bool = True,
-           wait_tokens: list[str] | None = None) -> ReplayStats:
-    """Publish the file's chosen channels; returns when the file (or the stop event) ends it."""
+           wait_tokens: list[str] | None = None, preload: bool = False) -> ReplayStats:
+    """Publish the file's chosen channels; returns when the file (or the stop event) ends it.
+
+    With `preload` the messages are read into memory first, so no file reading runs beside the
+    transport while publishing (as with live sensors); every pass of `loop` reuses them."""
     from unloc_stream.mcap_reader import McapReader
 
     if not fast and rate <= 0:
@@ -114,6 +149,7 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
         counts = [table[t].count for t in chosen]
         total = None if any(c is None for c in counts) else sum(counts)
         infos = schema_infos(table, chosen)
+        held = preload_messages(reader, path, chosen) if preload else None
         with SchemaServer(session, prefix) as schemas:
             publishers = {t: TopicPublisher(session, prefix, infos[t], schemas, announce=False,
                                             latched=latched_depth(t, table[t].count))
@@ -127,7 +163,8 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
                 schemas.announce_all()
                 bar = Progress(f"replay {path.name}", total=None if loop else total, enabled=progress)
                 while not stop.is_set():
-                    _one_pass(reader, chosen, publishers, rate, fast, stop, stats, bar)
+                    source = held if held is not None else reader.messages(topics=chosen)
+                    _one_pass(source, publishers, rate, fast, stop, stats, bar)
                     stats.passes += 1
                     if not loop:
                         break
@@ -139,11 +176,11 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
     return stats
 
 
-def _one_pass(reader: Any, chosen: list[str], publishers: dict[str, TopicPublisher], rate: float,
+def _one_pass(messages: Iterable[Any], publishers: dict[str, TopicPublisher], rate: float,
               fast: bool, stop: threading.Event, stats: ReplayStats, bar: Progress) -> None:
     wall0: float | None = None
     log0 = 0
-    for msg in reader.messages(topics=chosen):
+    for msg in messages:
         if stop.is_set():
             return
         if wall0 is None:

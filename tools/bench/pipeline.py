@@ -301,7 +301,8 @@ def tiny_checkpoint(path: Path) -> Path:
 
 
 def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worker_sensors: str, tag: str,
-             loop_s: float | None = None, record_compression: str | None = None) -> dict[str, Any]:
+             loop_s: float | None = None, record_compression: str | None = None,
+             preload: bool = False) -> dict[str, Any]:
     """Recorder + worker + replay of `topics` on one loopback peer network: summaries and RSS samples.
 
     With `ckpt` None a raw callback subscriber takes the worker's place (part 3c): the same replay and
@@ -343,9 +344,9 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
     got: list[tuple[float, float, str]] = []
     try:
         rep_cmd = unloc("replay", str(drive), "--quiet", "--topics", *topics, "--wait-for", *tokens,
-                        "--wait-subscribers", "60", "--summary-json", str(sums["replay"]), *joined)
-        procs["replay"] = subprocess.Popen(rep_cmd + (["--loop"] if loop_s else []), env=env, stdout=log,
-                                           stderr=log)
+                        "--wait-subscribers", "60", "--summary-json", str(sums["replay"]), *joined,
+                        *(["--loop"] if loop_s else []), *(["--preload"] if preload else []))
+        procs["replay"] = subprocess.Popen(rep_cmd, env=env, stdout=log, stderr=log)
         pids = {**{name: proc.pid for name, proc in procs.items()},
                 **({"measurer": measurer.pid} if measurer is not None else {})}
         t0 = time.monotonic()
@@ -406,6 +407,8 @@ def main() -> int:
                     help="length of the raw six-stream run (1c)")
     ap.add_argument("--burst", type=int, default=60, help="messages of each raw throughput burst")
     ap.add_argument("--json", default=None, help="write all figures here")
+    ap.add_argument("--replay-preload", action="store_true",
+                    help="parts 3a-3c: the replay reads the drive into memory first (unloc replay --preload)")
     ap.add_argument("--record-compression", choices=("zstd", "lz4", "none"), default=None,
                     help="the recorder's chunk compression (default: unloc record's)")
     args = ap.parse_args()
@@ -458,7 +461,7 @@ def main() -> int:
                   f"recorder write p50 {rec['p50']:6.2f} ms p99 {rec['p99']:6.2f} ms")
         print(f"3a. all six sensors at their real rates for {args.seconds:g} s, the worker only receiving")
         quiet = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], "lidar", "six-receive", args.seconds,
-                         record_compression=args.record_compression)
+                         record_compression=args.record_compression, preload=args.replay_preload)
         report["six_receive_only"] = {}
         for sensor in SENSORS:
             st = quiet["worker"]["sensors"].get(sensor, {})
@@ -479,7 +482,7 @@ def main() -> int:
         print(f"3c. the same replay and recorder for {args.seconds:g} s, a raw callback subscriber in the "
               "worker's place (their share of 3a)")
         stand_in = run_live(tmp, drive, None, [f"/{s}" for s in SENSORS], "", "six-raw", args.seconds,
-                            record_compression=args.record_compression)
+                            record_compression=args.record_compression, preload=args.replay_preload)
         report["six_raw_subscriber"] = stand_in["measured"]
         for sensor in SENSORS:
             m = stand_in["measured"][sensor]
@@ -491,7 +494,7 @@ def main() -> int:
         print(f"  {cores_line(stand_in['cores'])}")
         print(f"3b. all six sensors at their real rates for {args.seconds:g} s, the worker predicting")
         res = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], ",".join(SENSORS), "six", args.seconds,
-                       record_compression=args.record_compression)
+                       record_compression=args.record_compression, preload=args.replay_preload)
         worker, rec, rep = res["worker"], res["recorder"], res["replay"]
         six: dict[str, Any] = {"sensors": {}, "estimates": worker["estimates_published"],
                                "worker_latency_ms": worker["latency_ms"],
