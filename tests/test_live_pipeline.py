@@ -30,12 +30,15 @@ def test_pipeline_replays_localizes_records_and_sums_up(tmp_path: Path) -> None:
     counts = write_drive(drive, seconds=1.5)
     out = tmp_path / "poses.mcap"
     summary_path = tmp_path / "summary.json"
-    argv = ["pipeline", str(drive), "--model", str(ckpt), "-o", str(out), "--sensors", "L1,C1",
+    # The replay publishes from memory here (the demo's end-to-end test streams it from the file).
+    argv = ["pipeline", str(drive), "--model", str(ckpt), "-o", str(out), "--sensors", "L1,C1", "--preload",
             "--drain", "1.5", "--prefix", "unloc/pipe", "--summary-json", str(summary_path)]
     res = subprocess.run(unloc(*argv), capture_output=True, text=True, timeout=150)
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads(summary_path.read_text())
     assert summary["exit_codes"] == {"replay": 0, "worker": 0, "recorder": 0}
+    # What the replay itself reports holding: every message of the drive.
+    assert summary["preloaded_bytes"] == sum(len(m.data) for msgs in _read(drive).values() for m in msgs)
     assert summary["frames_replayed"] == sum(counts.values())
     assert summary["sensors"]["velodyne_left"]["sent"] == counts["/velodyne_left"]
     assert summary["sensors"]["velodyne_left"]["lost"] == 0

@@ -19,6 +19,7 @@ EXAMPLES = """examples:
   unloc pipeline test.mcap --model model.pt -o poses.mcap
   unloc pipeline test.mcap --model model.pt -o poses.mcap --sensors L1,R --fast
   unloc pipeline test.mcap --model model.pt -o poses.mcap --rate 0.5 --summary-json summary.json
+  unloc pipeline test.mcap --model model.pt -o poses.mcap --preload   # the replay publishes from memory
 """
 
 
@@ -38,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pace.add_argument("--fast", action="store_true", help="replay flat out")
     parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                         help="topics to replay (default: every channel)")
+    parser.add_argument("--preload", action="store_true",
+                        help="the replay reads its channels into memory first (unloc replay --preload)")
     parser.add_argument("--drain", type=float, default=2.0, metavar="S",
                         help="seconds to wait after the replay before stopping worker and recorder")
     parser.add_argument("--startup-timeout", type=float, default=120.0, metavar="S",
@@ -63,8 +66,9 @@ def run(args: argparse.Namespace) -> int:
     out = check_output(args.output)
     spec = PipelineSpec(file=args.file, model=args.model, output=out, sensors=args.sensors, pace=args.pace,
                         max_age=args.max_age, name=args.name, rate=args.rate, fast=args.fast,
-                        topics=args.topics, drain_s=args.drain, startup_timeout_s=args.startup_timeout,
-                        prefix=args.prefix.strip("/"), fusion=args.fusion)
+                        preload=args.preload, topics=args.topics, drain_s=args.drain,
+                        startup_timeout_s=args.startup_timeout, prefix=args.prefix.strip("/"),
+                        fusion=args.fusion)
     summary = run_pipeline(spec)
     write_summary(args.summary_json, summary)
     print(summary_text(summary))

@@ -30,6 +30,7 @@ class PipelineSpec:
     name: str = "worker"
     rate: float = 1.0
     fast: bool = False
+    preload: bool = False
     topics: list[str] | None = None
     drain_s: float = 2.0
     startup_timeout_s: float = 120.0
@@ -94,6 +95,7 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
         rep_cmd = _unloc("replay", str(spec.file), "--quiet", "--wait-subscribers", "10",
                          "--wait-for", *tokens, "--summary-json", str(sums["replay"]), *joined)
         rep_cmd += ["--fast"] if spec.fast else ["--rate", str(spec.rate)]
+        rep_cmd += ["--preload"] if spec.preload else []
         if spec.topics:
             rep_cmd += ["--topics", *spec.topics]
         codes: dict[str, int] = {}
@@ -157,6 +159,7 @@ def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int],
         "recorded_estimates": int(recorder.get("per_topic", {}).get(f"/unloc/estimate/{spec.name}", 0)),
         "exit_codes": codes,
         "fast": bool(spec.fast),
+        "preloaded_bytes": replay.get("preloaded_bytes"),
     }
 
 

@@ -33,12 +33,13 @@ class ReplayStats:
     passes: int = 0
     max_late_ms: float = 0.0
     wall_s: float = 0.0
+    preloaded_bytes: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        """A JSON-friendly summary."""
+        """A JSON-friendly summary (`preloaded_bytes`: what --preload held in memory, else None)."""
         return {"messages": self.messages, "bytes": self.nbytes, "per_topic": dict(self.per_topic),
                 "passes": self.passes, "max_late_ms": round(self.max_late_ms, 3),
-                "wall_s": round(self.wall_s, 3)}
+                "wall_s": round(self.wall_s, 3), "preloaded_bytes": self.preloaded_bytes}
 
 
 def choose_topics(path: Path, available: list[str], topics: list[str] | None) -> list[str]:
@@ -150,6 +151,8 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
         total = None if any(c is None for c in counts) else sum(counts)
         infos = schema_infos(table, chosen)
         held = preload_messages(reader, path, chosen) if preload else None
+        if held is not None:
+            stats.preloaded_bytes = sum(len(m.data) for m in held)
         with SchemaServer(session, prefix) as schemas:
             publishers = {t: TopicPublisher(session, prefix, infos[t], schemas, announce=False,
                                             latched=latched_depth(t, table[t].count))
