@@ -7,12 +7,12 @@ import subprocess
 import time
 from pathlib import Path
 
-from live_helpers import GT_TOPIC, processes, session, tiny_checkpoint, unloc, wait_for, write_drive
+from live_helpers import GT_TOPIC, processes, query, session, tiny_checkpoint, unloc, wait_for, write_drive
 
 from unloc_stream import schemas
 from unloc_stream.mcap_reader import McapReader, decode
 from unloc_stream.recorder import recorder_token_key
-from unloc_stream.worker import worker_token_key
+from unloc_stream.worker import status_key, worker_token_key
 from unloc_stream.zenoh_config import free_port
 
 
@@ -96,7 +96,14 @@ def test_router_mode_replay_router_worker_recorder(tmp_path: Path) -> None:
         rep = procs.start("replay", unloc("replay", str(drive), "--quiet", "--wait-for", *tokens,
                                           "--wait-subscribers", "20", *client))
         assert rep.wait(timeout=40) == 0, procs.stderr("replay")
-        time.sleep(1.5)
+        # The router (the live view) may forward the last frames late on a loaded machine: stop only
+        # once the worker has seen all 20, which the router sends to the recorder in the same step.
+        with session(port, mode="client") as s:
+            def frames_in() -> int:
+                status = query(s, status_key("unloc/rt", "worker"), {"op": "status"})
+                return int(status["sensors"].get("velodyne_left", {}).get("frames_in", 0))
+            wait_for(lambda: frames_in() >= 20 or None, 30.0, "the worker's 20th frame")
+        time.sleep(1.0)
         assert procs.stop("worker") == 0, procs.stderr("worker")
         assert procs.stop("record") == 0, procs.stderr("record")
         assert procs.stop("router") == 0, procs.stderr("router")
