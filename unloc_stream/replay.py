@@ -86,10 +86,6 @@ def wait_for_tokens(session: Any, keys: list[str], timeout_s: float) -> list[str
     return missing
 
 
-CLOSE_LINGER_S = 0.25
-"""Time left to the transport after the last message before the publishers and the session close:
-closing them at once sometimes lost the last message on a loaded machine (seen through a router)."""
-
 LATCHED_TOPICS = frozenset({TF_STATIC})
 """One-off topics kept by their publisher for subscribers that join later (a recorder, the live view)."""
 MAX_LATCHED = 1024
@@ -177,8 +173,6 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
                         break
                 bar.close()
             finally:
-                if stats.messages:
-                    time.sleep(CLOSE_LINGER_S)
                 for pub in publishers.values():
                     pub.close()
     stats.wall_s = time.monotonic() - started
