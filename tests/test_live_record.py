@@ -174,8 +174,8 @@ def test_preload_refuses_what_would_not_fit_in_memory(
     counts = write_drive(src, seconds=1.0)
     with McapReader(src) as reader:
         topics = sorted(reader.topics())
-        held = replay_mod.preload_messages(reader, src, topics)
-        assert len(held) == sum(counts.values())
+        held, nbytes = replay_mod.preload_messages(reader, src, topics)
+        assert len(held) == sum(counts.values()) and nbytes == sum(len(m.data) for m in held)
         assert [type(m.data) for m in held] == [bytes] * len(held)
         # The machine's memory cannot be made small for a test: the reading of /proc/meminfo is.
         monkeypatch.setattr(replay_mod, "available_memory_bytes", lambda: 200_000)

@@ -114,9 +114,9 @@ PRELOAD_SHARE = 0.5
 """--preload may take at most this share of the available memory."""
 
 
-def preload_messages(reader: Any, path: Path, chosen: list[str]) -> list[Any]:
-    """Every message of the chosen topics, read before publishing; UnlocError once they would need more
-    than PRELOAD_SHARE of the available memory (nothing has been published then)."""
+def preload_messages(reader: Any, path: Path, chosen: list[str]) -> tuple[list[Any], int]:
+    """Every message of the chosen topics and their bytes in all, read before publishing; UnlocError once
+    they would need more than PRELOAD_SHARE of the available memory (nothing has been published then)."""
     available = available_memory_bytes()
     limit = None if available is None else int(available * PRELOAD_SHARE)
     held, total = [], 0
@@ -126,7 +126,7 @@ def preload_messages(reader: Any, path: Path, chosen: list[str]) -> list[Any]:
         if limit is not None and total > limit:
             raise UnlocError(f"{path}: --preload: the chosen channels need more than {limit / 1e6:.0f} MB "
                              f"(half the available memory); choose fewer --topics or leave --preload out")
-    return held
+    return held, total
 
 
 def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = None, rate: float = 1.0,
@@ -150,9 +150,9 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
         counts = [table[t].count for t in chosen]
         total = None if any(c is None for c in counts) else sum(counts)
         infos = schema_infos(table, chosen)
-        held = preload_messages(reader, path, chosen) if preload else None
-        if held is not None:
-            stats.preloaded_bytes = sum(len(m.data) for m in held)
+        held = None
+        if preload:
+            held, stats.preloaded_bytes = preload_messages(reader, path, chosen)
         with SchemaServer(session, prefix) as schemas:
             publishers = {t: TopicPublisher(session, prefix, infos[t], schemas, announce=False,
                                             latched=latched_depth(t, table[t].count))

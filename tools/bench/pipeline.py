@@ -231,10 +231,20 @@ def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
             if p.is_alive():
                 p.kill()
     out: dict[str, Any] = {"sent": len(events), "received": len(got[0]), "idle_received": len(got[1])}
+    for sensor, (count, p50, p99) in sensor_latencies(got[0]).items():
+        out[sensor] = {"received": count, "p50_ms": p50, "p99_ms": p99}
+    return out
+
+
+def sensor_latencies(
+    got: list[tuple[float, float, str]],
+) -> dict[str, tuple[int, float | None, float | None]]:
+    """Per sensor, from a raw subscriber's (latency ms, arrival, key) samples: count, p50 and p99."""
+    out = {}
     for sensor in SENSORS:
-        lat = np.asarray([g[0] for g in got[0] if g[2] == sensor])
+        lat = np.asarray([g[0] for g in got if g[2] == sensor])
         p50, p99 = (float(np.percentile(lat, q)) for q in (50, 99)) if lat.size else (None, None)
-        out[sensor] = {"received": int(lat.size), "p50_ms": p50, "p99_ms": p99}
+        out[sensor] = (int(lat.size), p50, p99)
     return out
 
 
@@ -338,7 +348,7 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
                            "--summary-json", str(sums["worker"]), *joined)
         procs["worker"] = subprocess.Popen(worker_cmd, env=env, stdout=log, stderr=log)
         tokens.append(f"{prefix}/worker/worker")
-    watched = procs["worker"].pid if ckpt is not None else measurer.pid  # type: ignore[union-attr]
+    watched = measurer.pid if measurer is not None else procs["worker"].pid
     rss: list[tuple[float, float]] = []
     cpu: list[tuple[float, dict[str, float]]] = []
     got: list[tuple[float, float, str]] = []
@@ -381,12 +391,8 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
     out["rss"] = rss
     out["cores"] = cores_used(cpu)
     if ckpt is None:
-        out["measured"] = {}
-        for sensor in SENSORS:
-            lat = np.asarray([g[0] for g in got if g[2] == sensor])
-            out["measured"][sensor] = {"received": int(lat.size),
-                                       "p50": float(np.percentile(lat, 50)) if lat.size else None,
-                                       "p99": float(np.percentile(lat, 99)) if lat.size else None}
+        out["measured"] = {sensor: {"received": count, "p50": p50, "p99": p99}
+                           for sensor, (count, p50, p99) in sensor_latencies(got).items()}
     return out
 
 
