@@ -63,6 +63,17 @@ def test_spool_falls_back_to_the_results_when_it_cannot_write(tmp_path):
     assert spool.Unspooler().take(empty) == [DecodeResult(1, [("/e", "s", b"", 1)]), Skipped("bad")]
 
 
+def test_a_message_in_parts_is_spooled_as_one_and_joined_for_the_pipe(tmp_path):
+    parts = (b"head", memoryview(bytes(range(200))), b"")
+    whole = b"head" + bytes(range(200))
+    item = spool.spool([DecodeResult(1, [("/a", "s", parts, 1), ("/b", "s", b"xy", 2)])], str(tmp_path))
+    assert isinstance(item, spool.Spooled) and item.size == len(whole) + 2
+    taken = spool.Unspooler().take(item)
+    assert [(t, bytes(d)) for t, _, d, _ in taken[0].messages] == [("/a", whole), ("/b", b"xy")]
+    joined = DecodeResult(1, [("/a", "s", parts, 1)]).joined()
+    assert joined.messages == [("/a", "s", whole, 1)]
+
+
 def test_files_are_reused_only_once_no_message_refers_to_them(tmp_path):
     folder = str(tmp_path)
     (tmp_path / spool.FREE).mkdir()

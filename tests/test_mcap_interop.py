@@ -287,3 +287,14 @@ def test_protobuf_schemas_are_self_contained_file_descriptor_sets(tmp_path: Path
         fm.POSE_IN_FRAME,
         fm.LOCATION_FIX,
     }
+
+
+def test_the_writer_checksums_with_libdeflate_giving_zlibs_values() -> None:
+    import zlib
+
+    import mcap.writer
+
+    data = os.urandom(1 << 20)
+    assert mcap.writer.zlib.crc32(data) == zlib.crc32(data)
+    assert mcap.writer.zlib.crc32(data[7:], mcap.writer.zlib.crc32(data[:7])) == zlib.crc32(data)
+    assert mcap.writer.zlib.crc32(b"") == 0

@@ -279,6 +279,29 @@ def test_raw_image_honours_step_and_channels() -> None:
         fm.raw_image(np.zeros((2, 2, 3), np.uint8), "bayer_rggb8", T0, "cam")
 
 
+def test_serialized_parts_concatenate_to_the_whole_message() -> None:
+    """The decoders hand a frame's large field apart from the rest of its message: same bytes."""
+    pts = lidar_points(3000, seed=5)
+    img = np.random.default_rng(1).integers(0, 256, (40, 64), dtype=np.uint8)
+    png = bytes(range(256)) * 300  # 76,800 bytes: a three-byte length
+    cases = [
+        (fm.point_cloud_split(pts, T0, "velodyne_left", (1.5, -2.0, 0.25), (0.0, 0.0, 0.6, 0.8)),
+         fm.point_cloud(pts, T0, "velodyne_left", (1.5, -2.0, 0.25), (0.0, 0.0, 0.6, 0.8))),
+        (fm.raw_image_split(img, "bayer_gbrg8", T0 + 7, "stereo_centre"),
+         fm.raw_image(img, "bayer_gbrg8", T0 + 7, "stereo_centre")),  # frame_id (7) comes after data (6)
+        ((fm.compressed_image(b"", "png", T0, "radar"), png), fm.compressed_image(png, "png", T0, "radar")),
+        ((fm.compressed_image(b"", "png", T0, "radar"), b""), fm.compressed_image(b"", "png", T0, "radar")),
+        ((fm.raw_image_split(img[:, :0], "mono8", T0, "cam")), fm.raw_image(img[:, :0], "mono8", T0, "cam")),
+    ]
+    for (msg, data), whole in cases:
+        head, view, tail = fm.serialized_parts(msg, data)
+        assert head + bytes(view) + tail == whole.SerializeToString(), whole.DESCRIPTOR.full_name
+    _, view, tail = fm.serialized_parts(*cases[0][0])
+    assert np.shares_memory(np.frombuffer(view, np.uint8), cases[0][0][1]) and tail == b""
+    with pytest.raises(UnlocError, match="data is already set"):
+        fm.serialized_parts(cases[2][1], png)
+
+
 def test_reader_filters_topics_and_time_and_merges_chunks_in_log_time_order(tmp_path: Path) -> None:
     path = tmp_path / "order.mcap"
     # Tiny chunks, topics written one after the other: the reader must merge overlapping chunks.

@@ -136,6 +136,19 @@ def point_cloud(
     quat_xyzw: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
 ) -> PointCloud:
     """A PointCloud whose fields are the structured array's fields (little-endian), one point per row."""
+    msg, data = point_cloud_split(points, timestamp_ns, frame_id, position, quat_xyzw)
+    msg.data = data.tobytes()
+    return msg
+
+
+def point_cloud_split(
+    points: np.ndarray,
+    timestamp_ns: int,
+    frame_id: str,
+    position: Sequence[float] = (0.0, 0.0, 0.0),
+    quat_xyzw: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
+) -> tuple[PointCloud, np.ndarray]:
+    """`point_cloud` with `data` left empty, and the contiguous array whose bytes belong there."""
     if points.dtype.names is None or points.ndim != 1:
         raise UnlocError(
             f"point_cloud needs a 1-D structured array, got shape {points.shape} dtype {points.dtype}"
@@ -161,16 +174,24 @@ def point_cloud(
             "itemsize": points.dtype.itemsize,
         }
     )
-    data = points if points.dtype == target else points.astype(target)
-    msg.data = np.ascontiguousarray(data).tobytes()
+    data = np.ascontiguousarray(points if points.dtype == target else points.astype(target))
     msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in position)
     q = msg.pose.orientation
     q.x, q.y, q.z, q.w = (float(v) for v in quat_xyzw)
-    return msg
+    return msg, data
 
 
 def raw_image(image: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str) -> RawImage:
     """A RawImage of an (H, W) or (H, W, C) array whose channels and type match `encoding`."""
+    msg, data = raw_image_split(image, encoding, timestamp_ns, frame_id)
+    msg.data = data.tobytes()
+    return msg
+
+
+def raw_image_split(
+    image: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str
+) -> tuple[RawImage, np.ndarray]:
+    """`raw_image` with `data` left empty, and the contiguous array whose bytes belong there."""
     if encoding not in IMAGE_ENCODINGS:
         raise UnlocError(f"raw_image: unknown encoding {encoding!r} (known: {', '.join(IMAGE_ENCODINGS)})")
     channels, vtype = IMAGE_ENCODINGS[encoding]
@@ -188,10 +209,9 @@ def raw_image(image: np.ndarray, encoding: str, timestamp_ns: int, frame_id: str
         height=height,
         encoding=encoding,
         step=width * channels * data.dtype.itemsize,
-        data=data.tobytes(),
     )
     _stamp(msg, timestamp_ns)
-    return msg
+    return msg, data
 
 
 def compressed_image(data: bytes, fmt: str, timestamp_ns: int, frame_id: str) -> CompressedImage:
@@ -253,3 +273,38 @@ def location_fix(
             raise UnlocError(f"location_fix: covariance needs 9 values, got {len(cov)}")
         msg.position_covariance.extend(cov)
     return msg
+
+
+def serialized_parts(msg: Message, data: Any) -> tuple[bytes, memoryview, bytes]:
+    """The serialization of `msg` with its bytes field `data` set to `data`, in three parts whose
+    concatenation it is: the bytes before the field's value, the value itself (a view of `data`, not
+    copied) and the bytes after.
+
+    The parts are `msg`'s fields numbered below `data`'s, then `data`'s key and length, then those
+    numbered above: the protobuf encoder writes fields in number order, so the bytes are exactly those
+    of the whole message (tested), at the cost of three small serializations instead of two megabyte
+    copies (into the message and out of it).
+    """
+    field = msg.DESCRIPTOR.fields_by_name["data"]
+    if msg.data:
+        raise UnlocError(f"serialized_parts: {msg.DESCRIPTOR.full_name}.data is already set")
+    head, tail = type(msg)(), type(msg)()
+    head.CopyFrom(msg)
+    tail.CopyFrom(msg)
+    for f, _ in msg.ListFields():
+        (tail if f.number < field.number else head).ClearField(f.name)
+    if isinstance(data, np.ndarray):  # any dtype, structured included: its bytes in memory order
+        view = memoryview(np.ascontiguousarray(data).reshape(-1).view(np.uint8))
+    else:
+        view = memoryview(data).cast("B")
+    key = _varint(field.number << 3 | 2) + _varint(view.nbytes) if view.nbytes else b""
+    return head.SerializeToString() + key, view, tail.SerializeToString()
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while value > 0x7F:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)

@@ -11,9 +11,11 @@ import threading
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from types import TracebackType
+from types import SimpleNamespace, TracebackType
 from typing import Any
 
+import mcap.writer
+from deflate import crc32
 from google.protobuf.message import Message as ProtobufMessage
 from mcap.writer import CompressionType, Writer
 
@@ -26,6 +28,11 @@ DEFAULT_CHUNK_SIZE = 4 * 1024 * 1024
 MESSAGE_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 LIBRARY = "unloc-0.1.0"
+
+# The mcap Writer checksums every chunk with `zlib.crc32`, which it looks up as a module global, at
+# about 1.4 GB/s here: 0.9 s of the writing process's CPU for a 10 s Oxford drive. libdeflate's CRC-32
+# gives the same values at 7 GB/s, so the Writer is handed a `zlib` whose crc32 is libdeflate's.
+mcap.writer.zlib = SimpleNamespace(crc32=crc32)  # type: ignore[attr-defined]
 
 
 def partial_path(path: str | os.PathLike[str]) -> Path:

@@ -20,9 +20,13 @@ from typing import Any
 import numpy as np
 from google.protobuf.message import Message as ProtobufMessage
 
+from unloc_stream import foxglove_msgs as fm
 from unloc_stream import heap
 from unloc_stream.datasets import spool
 from unloc_stream.errors import UnlocError
+
+Data = bytes | tuple[bytes | memoryview, ...]
+"""A serialized message: its bytes, or parts whose concatenation they are (`fm.serialized_parts`)."""
 
 
 @dataclass
@@ -30,24 +34,32 @@ class DecodeResult:
     """Serialized messages made from one source frame, and how many bytes were read for it."""
 
     bytes_in: int
-    messages: list[tuple[str, str, bytes, int]] = field(default_factory=list)
+    messages: list[tuple[str, str, Data, int]] = field(default_factory=list)
 
     def add(self, topic: str, schema: str, message: ProtobufMessage, log_time_ns: int) -> None:
         """Append a Foxglove protobuf message, serialized here (in the worker)."""
         self.messages.append((topic, schema, message.SerializeToString(), int(log_time_ns)))
 
+    def add_with_data(
+        self, topic: str, schema: str, message: ProtobufMessage, data: Any, log_time_ns: int
+    ) -> None:
+        """Append a message whose large `data` field is given apart and kept as serialized parts, so
+        the bytes are copied only where they go (the spool file), not into and out of the message."""
+        self.messages.append((topic, schema, fm.serialized_parts(message, data), int(log_time_ns)))
+
+    def joined(self) -> DecodeResult:
+        """The same result with every message as one `bytes` (to pickle it or hand it to a writer)."""
+        self.messages = [
+            (t, s, d if isinstance(d, bytes) else b"".join(d), lt) for t, s, d, lt in self.messages
+        ]
+        return self
+
 
 def point_cloud_result(frame: Any, points: np.ndarray, bytes_in: int) -> DecodeResult:
     """The one PointCloud message of a LiDAR source frame (points: a structured array)."""
-    from unloc_stream import foxglove_msgs as fm
-
     out = DecodeResult(bytes_in)
-    out.add(
-        frame.topic,
-        fm.POINT_CLOUD,
-        fm.point_cloud(points, frame.timestamp_ns, frame.frame_id),
-        frame.timestamp_ns,
-    )
+    msg, data = fm.point_cloud_split(points, frame.timestamp_ns, frame.frame_id)
+    out.add_with_data(frame.topic, fm.POINT_CLOUD, msg, data, frame.timestamp_ns)
     return out
 
 
@@ -83,9 +95,14 @@ def decode_frame(frame: Any, skip_bad: bool) -> DecodeResult | Skipped:
         raise
 
 
+def _joined(result: DecodeResult | Skipped) -> DecodeResult | Skipped:
+    return result.joined() if isinstance(result, DecodeResult) else result
+
+
 def _decode_chunk(frames: list[Any], skip_bad: bool, spool_dir: str | None) -> Any:
     results = [decode_frame(f, skip_bad) for f in frames]
-    return results if spool_dir is None else spool.spool(results, spool_dir)
+    spooled = None if spool_dir is None else spool.spool(results, spool_dir)
+    return spooled if isinstance(spooled, spool.Spooled) else [_joined(r) for r in results]
 
 
 class _OrderedPool:
@@ -158,5 +175,5 @@ def decode_ordered(
     With `use_spool` the messages' bytes come back through files in /dev/shm (`spool.py`), not the pipe.
     """
     if jobs <= 0:
-        return (decode_frame(f, skip_bad) for f in frames)
+        return (_joined(decode_frame(f, skip_bad)) for f in frames)
     return _OrderedPool(frames, jobs, skip_bad, window, chunk, use_spool)

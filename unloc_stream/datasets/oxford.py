@@ -604,12 +604,8 @@ def decode_radar(frame: SourceFrame) -> DecodeResult:
     data = read_bytes(frame.path)
     scan = navtech.parse_png(data, frame.path)
     out = DecodeResult(len(data))
-    out.add(
-        frame.topic,
-        fm.COMPRESSED_IMAGE,
-        fm.compressed_image(data, "png", frame.timestamp_ns, frame.frame_id),
-        frame.timestamp_ns,
-    )
+    msg = fm.compressed_image(b"", "png", frame.timestamp_ns, frame.frame_id)
+    out.add_with_data(frame.topic, fm.COMPRESSED_IMAGE, msg, data, frame.timestamp_ns)
     params = dict(frame.params)
     if params.get("cartesian"):
         png = navtech.cartesian_preview_png(scan, params["cart_resolution"], params["cart_width"])
@@ -647,12 +643,8 @@ def decode_bayer(frame: SourceFrame) -> DecodeResult:
         )
     out = DecodeResult(len(data))
     encoding = dict(frame.params)["encoding"]
-    out.add(
-        frame.topic,
-        fm.RAW_IMAGE,
-        fm.raw_image(image, encoding, frame.timestamp_ns, frame.frame_id),
-        frame.timestamp_ns,
-    )
+    msg, pixels = fm.raw_image_split(image, encoding, frame.timestamp_ns, frame.frame_id)
+    out.add_with_data(frame.topic, fm.RAW_IMAGE, msg, pixels, frame.timestamp_ns)
     return out
 
 

@@ -121,10 +121,11 @@ def spool(results: list[Any], spool_dir: str) -> Spooled | list[Any]:
 
             def write(data: Any) -> tuple[int, int]:
                 start = f.tell()
-                view = memoryview(data)
-                while view:
-                    view = view[f.write(view) :]
-                return start, len(data)
+                for part in data if isinstance(data, tuple) else (data,):
+                    view = memoryview(part).cast("B")
+                    while view:
+                        view = view[f.write(view) :]
+                return start, f.tell() - start
 
             refs = _map_data(results, write)
             size = f.tell()
