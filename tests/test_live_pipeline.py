@@ -96,8 +96,7 @@ def test_router_mode_replay_router_worker_recorder(tmp_path: Path) -> None:
         rep = procs.start("replay", unloc("replay", str(drive), "--quiet", "--wait-for", *tokens,
                                           "--wait-subscribers", "20", *client))
         assert rep.wait(timeout=40) == 0, procs.stderr("replay")
-        # Stop once the worker has every frame the router will deliver (it sends the recorder's copy in
-        # the same step): all 20, or 19 when the replay's last one is lost (docs/live.md, Known limits).
+        # Stop once the worker has every frame (the router sends the recorder's copy in the same step).
         with session(port, mode="client") as s:
             def frames_in() -> int:
                 status = query(s, status_key("unloc/rt", "worker"), {"op": "status"})
@@ -114,7 +113,7 @@ def test_router_mode_replay_router_worker_recorder(tmp_path: Path) -> None:
     msgs = _read(out)
     sent = [m.log_time_ns for m in _read(drive)["/velodyne_left"]]
     got = sorted(m.log_time_ns for m in msgs["/velodyne_left"])
-    assert got in (sent, sent[:-1]), ({t: len(v) for t, v in msgs.items()}, seen[-3:])
+    assert got == sent, ({t: len(v) for t, v in msgs.items()}, seen[-3:])
     ests = [decode(m) for m in msgs.get("/unloc/estimate/worker", [])]
     assert ests and all(e["combination"] == "L1" for e in ests), {t: len(v) for t, v in msgs.items()}
 

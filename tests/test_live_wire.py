@@ -101,6 +101,25 @@ def test_config_file_is_read_and_overridden(tmp_path) -> None:
     cfg = build_config(_parse(argv))
     assert json.loads(cfg.get_json("mode")) == "peer"
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:9101"]
+    # A file that lists no endpoints: Zenoh reports its per-mode defaults as a map, not a list.
+    bare = tmp_path / "bare.json5"
+    bare.write_text('{ mode: "router" }')
+    cfg = build_config(_parse(["--zenoh-config", str(bare)]))
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+
+
+def test_shared_memory_transport_is_zenohs_default_and_no_shm_turns_it_off(tmp_path) -> None:
+    from unloc_stream.zenoh_config import child_arguments
+
+    def shm(argv: list[str]) -> bool:
+        return json.loads(build_config(_parse(argv)).get_json("transport/shared_memory/enabled"))
+
+    off = tmp_path / "off.json5"
+    off.write_text('{ mode: "router", transport: { shared_memory: { enabled: false } } }')
+    assert shm([]) is True and shm(["--no-shm"]) is False
+    assert shm(["--zenoh-config", str(off)]) is False  # the file's own setting stands
+    assert "--no-shm" in child_arguments(_parse(["--no-shm"]))
+    assert "--no-shm" not in child_arguments(_parse([]))
 
 
 def test_bad_config_and_prefix_are_one_line_errors(tmp_path) -> None:

@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Replay the file; exit 0 when it was sent completely (or interrupted by a signal)."""
     from unloc_stream.live_signals import stop_on_signals, write_summary
-    from unloc_stream.replay import replay
+    from unloc_stream.replay import SHM_LINGER_S, replay
     from unloc_stream.zenoh_config import open_session, options_from_args
 
     if not args.file.is_file():
@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     with stop_on_signals() as stop, open_session(opts) as session:
         stats = replay(session, args.file, opts.prefix, topics=args.topics, rate=args.rate, fast=args.fast,
                        loop=args.loop, wait_subscribers_s=args.wait_subscribers, stop=stop,
-                       progress=not args.quiet, wait_tokens=args.wait_for, preload=args.preload)
+                       progress=not args.quiet, wait_tokens=args.wait_for, preload=args.preload,
+                       linger_s=SHM_LINGER_S if opts.shm else 0.0)
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)
     if not args.quiet:

@@ -86,6 +86,14 @@ def wait_for_tokens(session: Any, keys: list[str], timeout_s: float) -> list[str
     return missing
 
 
+SHM_LINGER_S = 1.0
+"""How long the replay keeps its session after the last message when Zenoh's shared memory carries it.
+
+A large message travels as a reference into the sender's shared-memory pool, and a subscriber that
+has not yet taken it when the sending session closes loses it: through a router, the last frame was
+missed by some subscriber in 3 of 16 runs on a loaded machine, and in none of 16 with this wait
+(0.25 s was not enough; docs/live.md)."""
+
 LATCHED_TOPICS = frozenset({TF_STATIC})
 """One-off topics kept by their publisher for subscribers that join later (a recorder, the live view)."""
 MAX_LATCHED = 1024
@@ -132,11 +140,12 @@ def preload_messages(reader: Any, path: Path, chosen: list[str]) -> tuple[list[A
 def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = None, rate: float = 1.0,
            fast: bool = False, loop: bool = False, wait_subscribers_s: float = 2.0,
            stop: threading.Event | None = None, progress: bool = True,
-           wait_tokens: list[str] | None = None, preload: bool = False) -> ReplayStats:
+           wait_tokens: list[str] | None = None, preload: bool = False, linger_s: float = 0.0) -> ReplayStats:
     """Publish the file's chosen channels; returns when the file (or the stop event) ends it.
 
     With `preload` the messages are read into memory first, so no file reading runs beside the
-    transport while publishing (as with live sensors); every pass of `loop` reuses them."""
+    transport while publishing (as with live sensors); every pass of `loop` reuses them. After the
+    last message the session stays open `linger_s` (see SHM_LINGER_S)."""
     from unloc_stream.mcap_reader import McapReader
 
     if not fast and rate <= 0:
@@ -173,6 +182,8 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
                         break
                 bar.close()
             finally:
+                if stats.messages and linger_s > 0:
+                    time.sleep(linger_s)
                 for pub in publishers.values():
                     pub.close()
     stats.wall_s = time.monotonic() - started

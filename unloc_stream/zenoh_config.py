@@ -32,6 +32,15 @@ class ZenohOptions:
     listen: list[str] = field(default_factory=list)
     config_file: str | None = None
     prefix: str = DEFAULT_PREFIX
+    shm: bool = True
+    """Zenoh's shared-memory transport for large messages (its default); `--no-shm` turns it off."""
+
+
+NO_SHM_HELP = (
+    "send messages over 3 kB through the socket, not Zenoh's shared memory (which is on by default, as in "
+    "Zenoh, and cut the receive latency of the six sensor streams 2-7x on this project's 2-core machine; "
+    "see docs/live.md)"
+)
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, prefix: bool = True) -> None:
@@ -45,6 +54,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, prefix: bool = True) ->
                        help="endpoint to listen on, e.g. tcp/127.0.0.1:7448 (repeat or comma-separate)")
     group.add_argument("--zenoh-config", default=None, metavar="FILE",
                        help="a Zenoh JSON5 config file; --mode/--connect/--listen override its values")
+    group.add_argument("--no-shm", dest="shm", action="store_false", help=NO_SHM_HELP)
     if prefix:
         group.add_argument("--prefix", default=DEFAULT_PREFIX,
                            help="key prefix: topic /radar is the Zenoh key PREFIX/radar")
@@ -60,6 +70,7 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
         listen=_split(args.listen),
         config_file=args.zenoh_config,
         prefix=prefix.strip("/"),
+        shm=bool(getattr(args, "shm", True)),
     )
 
 
@@ -135,12 +146,12 @@ def build_config(opts: ZenohOptions) -> Any:
             raise UnlocError(f"{path}: not a valid Zenoh config: {str(exc).splitlines()[0]}") from exc
         file_mode = _json_or_none(cfg, "mode")
         mode = opts.mode or file_mode or "peer"
-        file_connect = _json_or_none(cfg, "connect/endpoints") or []
-        file_listen = _json_or_none(cfg, "listen/endpoints") or []
+        file_connect = _endpoint_list(cfg, "connect/endpoints")
+        file_listen = _endpoint_list(cfg, "listen/endpoints")
         scouting_set = _json_or_none(cfg, "scouting/multicast/enabled") is not None
         if file_connect or file_listen:
             opts = ZenohOptions(mode, opts.connect or list(file_connect), opts.listen or list(file_listen),
-                                opts.config_file, opts.prefix)
+                                opts.config_file, opts.prefix, opts.shm)
     else:
         cfg = zenoh.Config()
         mode = opts.mode or "peer"
@@ -151,9 +162,18 @@ def build_config(opts: ZenohOptions) -> Any:
             cfg.insert_json5(key, json.dumps(value))
         if not scouting_set:
             cfg.insert_json5("scouting/multicast/enabled", "false")
+        if not opts.shm:
+            cfg.insert_json5("transport/shared_memory/enabled", "false")
     except Exception as exc:
         raise UnlocError(f"zenoh config: {str(exc).splitlines()[0]}") from exc
     return cfg
+
+
+def _endpoint_list(cfg: Any, key: str) -> list[str]:
+    """The endpoints a config file lists; [] where it lists none (Zenoh then reports its per-mode
+    defaults as a map, {"router": [...], "peer": [...]}, which must not be read as endpoints)."""
+    value = _json_or_none(cfg, key)
+    return [str(v) for v in value] if isinstance(value, list) else []
 
 
 def _json_or_none(cfg: Any, key: str) -> Any:
@@ -186,4 +206,6 @@ def child_arguments(opts: ZenohOptions) -> list[str]:
         out += ["--listen", ep]
     if opts.config_file:
         out += ["--zenoh-config", opts.config_file]
+    if not opts.shm:
+        out.append("--no-shm")
     return out

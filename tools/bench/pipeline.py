@@ -44,6 +44,20 @@ SENSORS = {  # sensor: (rate Hz, kind)
     "radar": (4.0, "radar"),
 }
 LIDAR_POINTS = 32 * 1080
+NO_SHM_ENV = "UNLOC_BENCH_NO_SHM"
+
+
+def _shm() -> bool:
+    """Whether this run uses Zenoh's shared-memory transport (yes unless `--no-shm`; the environment
+    carries the choice to the spawned subscriber processes)."""
+    return os.environ.get(NO_SHM_ENV) != "1"
+
+
+def zopts(mode: str, connect: list[str], listen: list[str]) -> Any:
+    """The benchmark's raw sessions: the project's Zenoh settings, shared memory as `--no-shm` says."""
+    from unloc_stream.zenoh_config import ZenohOptions
+
+    return ZenohOptions(mode, connect, listen, shm=_shm())
 
 
 def payloads() -> dict[str, list[bytes]]:
@@ -102,7 +116,7 @@ def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False, ke
     It listens on `port`, or with `connect` joins the peer listening there (a second subscriber)."""
     import zenoh
 
-    from unloc_stream.zenoh_config import ZenohOptions, open_session
+    from unloc_stream.zenoh_config import open_session
 
     got: list[tuple[float, float, str]] = []
     done = threading.Event()
@@ -121,8 +135,8 @@ def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False, ke
             except Exception:  # undeclared
                 return
 
-    net = ZenohOptions("peer", [], [f"tcp/127.0.0.1:{port}"]) if connect is None else \
-        ZenohOptions("peer", [f"tcp/127.0.0.1:{connect}"], ["tcp/127.0.0.1:0"])
+    net = zopts("peer", [], [f"tcp/127.0.0.1:{port}"]) if connect is None else \
+        zopts("peer", [f"tcp/127.0.0.1:{connect}"], ["tcp/127.0.0.1:0"])
     with open_session(net) as s:
         handler = zenoh.handlers.RingChannel(1) if ring else zenoh.handlers.Callback(on)
         sub = s.declare_subscriber(key, handler)
@@ -143,7 +157,7 @@ def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int, ring: bool 
     the subscriber takes the samples from a RingChannel(1) in a thread (as the worker does), paced only."""
     import zenoh
 
-    from unloc_stream.zenoh_config import ZenohOptions, free_port, open_session
+    from unloc_stream.zenoh_config import free_port, open_session
 
     ctx = mp.get_context("spawn")
     n_paced = max(5, int(seconds * hz))
@@ -154,7 +168,7 @@ def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int, ring: bool 
     proc.start()
     try:
         assert q.get(timeout=60) == "ready"
-        with open_session(ZenohOptions("peer", [f"tcp/127.0.0.1:{port}"], ["tcp/127.0.0.1:0"])) as s:
+        with open_session(zopts("peer", [f"tcp/127.0.0.1:{port}"], ["tcp/127.0.0.1:0"])) as s:
             pub = s.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
             deadline = time.monotonic() + 10
             while not pub.matching_status and time.monotonic() < deadline:
@@ -193,7 +207,7 @@ def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
     that joins it (the worker's place)."""
     import zenoh
 
-    from unloc_stream.zenoh_config import ZenohOptions, free_port, open_session
+    from unloc_stream.zenoh_config import free_port, open_session
 
     ctx = mp.get_context("spawn")
     events = drive_events(seconds)
@@ -208,7 +222,7 @@ def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
         assert queues[1].get(timeout=60) == "ready"
         procs[0].start()
         assert queues[0].get(timeout=60) == "ready"
-        with open_session(ZenohOptions("peer", [f"tcp/127.0.0.1:{port}"], ["tcp/127.0.0.1:0"])) as s:
+        with open_session(zopts("peer", [f"tcp/127.0.0.1:{port}"], ["tcp/127.0.0.1:0"])) as s:
             pubs = {sensor: s.declare_publisher(f"bench/six/{sensor}",
                                                 congestion_control=zenoh.CongestionControl.BLOCK)
                     for sensor in SENSORS}
@@ -251,8 +265,8 @@ def sensor_latencies(
 # ----- 2./3. through the project's processes -----------------------------------------------------
 
 def unloc(*args: str) -> list[str]:
-    """`unloc ARGS` with this interpreter."""
-    return [sys.executable, "-m", "unloc_stream", *args]
+    """`unloc ARGS` with this interpreter (and `--no-shm` when the benchmark runs with it)."""
+    return [sys.executable, "-m", "unloc_stream", *args, *([] if _shm() else ["--no-shm"])]
 
 
 def rss_mb(pid: int) -> float:
@@ -413,11 +427,15 @@ def main() -> int:
                     help="length of the raw six-stream run (1c)")
     ap.add_argument("--burst", type=int, default=60, help="messages of each raw throughput burst")
     ap.add_argument("--json", default=None, help="write all figures here")
+    ap.add_argument("--no-shm", action="store_true",
+                    help="every session (raw and the project's) without Zenoh's shared-memory transport")
     ap.add_argument("--replay-preload", action="store_true",
                     help="parts 3a-3c: the replay reads the drive into memory first (unloc replay --preload)")
     ap.add_argument("--record-compression", choices=("zstd", "lz4", "none"), default=None,
                     help="the recorder's chunk compression (default: unloc record's)")
     args = ap.parse_args()
+    if args.no_shm:
+        os.environ[NO_SHM_ENV] = "1"
 
     data = payloads()
     report: dict[str, Any] = {"raw": {}, "through": {}, "six": {}}
