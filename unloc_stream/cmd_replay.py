@@ -20,6 +20,7 @@ EXAMPLES = """examples:
   unloc replay drive.mcap --rate 0.5 --loop --prefix unloc/car2
   unloc replay drive.mcap --preload --loop      # read into memory first: no file reading while publishing
   unloc replay drive.mcap --mode client --connect tcp/192.168.1.10:7447
+  unloc replay drive.mcap --no-shm       # large frames through the socket, not shared memory
 """
 
 

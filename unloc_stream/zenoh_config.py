@@ -54,7 +54,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, prefix: bool = True) ->
                        help="endpoint to listen on, e.g. tcp/127.0.0.1:7448 (repeat or comma-separate)")
     group.add_argument("--zenoh-config", default=None, metavar="FILE",
                        help="a Zenoh JSON5 config file; --mode/--connect/--listen override its values")
-    group.add_argument("--no-shm", dest="shm", action="store_false", help=NO_SHM_HELP)
+    group.add_argument("--no-shm", dest="shm", action="store_false", default=argparse.SUPPRESS,
+                       help=NO_SHM_HELP)
     if prefix:
         group.add_argument("--prefix", default=DEFAULT_PREFIX,
                            help="key prefix: topic /radar is the Zenoh key PREFIX/radar")
