@@ -37,9 +37,9 @@ class ZenohOptions:
 
 
 NO_SHM_HELP = (
-    "send messages over 3 kB through the socket, not Zenoh's shared memory (which is on by default, as in "
-    "Zenoh, and cut the receive latency of the six sensor streams 2-7x on this project's 2-core machine; "
-    "see docs/live.md)"
+    "send messages over 3 kB through the socket, not Zenoh's shared memory (which is on by default, as "
+    "in Zenoh, and cut the six sensor streams' receive p50 6-8x on this project's 2-core machine; see "
+    "docs/live.md)"
 )
 
 
