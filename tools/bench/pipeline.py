@@ -45,6 +45,8 @@ SENSORS = {  # sensor: (rate Hz, kind)
 }
 LIDAR_POINTS = 32 * 1080
 NO_SHM_ENV = "UNLOC_BENCH_NO_SHM"
+PARTS = ("1", "1b", "1c", "2", "3a", "3c", "3b")
+KINDS = {"lidar": ("velodyne_left", 20.0), "camera": ("mono_left", 11.1), "radar": ("radar", 4.0)}
 
 
 def _shm() -> bool:
@@ -270,8 +272,12 @@ def unloc(*args: str) -> list[str]:
 
 
 def rss_mb(pid: int) -> float:
-    """Resident set size of a process (MB) from /proc."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+    """Resident set size of a process (MB) from /proc; NaN once it is gone."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return float("nan")
+    for line in status.splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
@@ -418,7 +424,7 @@ def against(through: dict[str, Any], raw: dict[str, Any]) -> str:
 
 
 def main() -> int:
-    """Run the three parts and print (and optionally save) the figures."""
+    """Run the chosen parts (all by default) and print (and optionally save) the figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0,
                     help="length of each six-sensor run (a 10 s drive, looped)")
@@ -433,130 +439,183 @@ def main() -> int:
                     help="parts 3a-3c: the replay reads the drive into memory first (unloc replay --preload)")
     ap.add_argument("--record-compression", choices=("zstd", "lz4", "none"), default=None,
                     help="the recorder's chunk compression (default: unloc record's)")
+    ap.add_argument("--parts", default=",".join(PARTS), metavar="LIST",
+                    help=f"the parts to run, comma-separated (default: all of {','.join(PARTS)}; "
+                         "1b and 2 run 1 as well, for their ratios)")
     args = ap.parse_args()
+    parts = set(args.parts.split(","))
+    if not parts <= set(PARTS):
+        unknown = ", ".join(sorted(parts - set(PARTS)))
+        ap.error(f"--parts: unknown part(s) {unknown} (known: {', '.join(PARTS)})")
     if args.no_shm:
         os.environ[NO_SHM_ENV] = "1"
 
     data = payloads()
     report: dict[str, Any] = {"raw": {}, "through": {}, "six": {}}
-    kinds = {"lidar": ("velodyne_left", 20.0), "camera": ("mono_left", 11.1), "radar": ("radar", 4.0)}
+    if parts & {"1", "1b", "2"}:
+        part_1(args, data, report)
+    if "1b" in parts:
+        part_1b(args, data, report)
+    report["raw_six"] = part_1c(args, data) if "1c" in parts else {}
+    if not parts & {"2", "3a", "3c", "3b"}:
+        return _save(args, report)
+    with tempfile.TemporaryDirectory(prefix="unloc-bench-") as tmpdir:
+        tmp = Path(tmpdir)
+        ckpt = tiny_checkpoint(tmp / "tiny.pt")
+        drive = tmp / "six.mcap"
+        report["counts"] = write_drive(drive, min(args.seconds, 10.0), data)
+        if "2" in parts:
+            part_2(args, data, report, tmp, ckpt)
+        topics = [f"/{s}" for s in SENSORS]
+        live = {"loop_s": args.seconds, "record_compression": args.record_compression,
+                "preload": args.replay_preload}
+        if "3a" in parts:
+            part_3a(args, report, run_live(tmp, drive, ckpt, topics, "lidar", "six-receive", **live))
+        if "3c" in parts:
+            part_3c(args, report, run_live(tmp, drive, None, topics, "", "six-raw", **live))
+        if "3b" in parts:
+            part_3b(args, report, run_live(tmp, drive, ckpt, topics, ",".join(SENSORS), "six", **live))
+    return _save(args, report)
+
+
+
+def _save(args: argparse.Namespace, report: dict[str, Any]) -> int:
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1))
+    return 0
+
+
+def part_1(args: argparse.Namespace, data: dict[str, list[bytes]], report: dict[str, Any]) -> None:
+    """Raw put -> callback for each payload size: latency paced, throughput flat out."""
     print("1. raw zenoh-python put -> callback (two processes, loopback, BLOCK)")
-    for kind, (_sensor, hz) in kinds.items():
+    for kind, (_sensor, hz) in KINDS.items():
         r = raw_zenoh(data[kind][0], hz, args.raw_seconds, args.burst)
         report["raw"][kind] = r
         print(f"  {kind:7s} {r['bytes'] / 1e6:6.3f} MB at {hz:4.1f} Hz: p50 {r['p50_ms']:6.2f} ms  "
               f"p99 {r['p99_ms']:6.2f} ms  flat out {r['msgs_per_s']:7.1f} msg/s {r['mb_per_s']:7.1f} MB/s  "
               f"received {r['received']}/{r['sent']}")
+
+
+def part_1b(args: argparse.Namespace, data: dict[str, list[bytes]], report: dict[str, Any]) -> None:
+    """Raw put -> RingChannel(1) -> receiver thread, against part 1's callback."""
     print("1b. raw zenoh-python put -> RingChannel(1) -> receiver thread (the worker's hand-off)")
     report["raw_ring"] = {}
-    for kind, (_sensor, hz) in kinds.items():
+    for kind, (_sensor, hz) in KINDS.items():
         r = raw_zenoh(data[kind][0], hz, args.raw_seconds, 0, ring=True)
         report["raw_ring"][kind] = r
         raw = report["raw"][kind]
         print(f"  {kind:7s} {r['bytes'] / 1e6:6.3f} MB at {hz:4.1f} Hz: p50 {r['p50_ms']:6.2f} ms  "
               f"p99 {r['p99_ms']:6.2f} ms  ({r['p50_ms'] / raw['p50_ms']:.2f}x callback p50)  "
               f"received {r['received']}/{r['sent']}")
+
+
+def part_1c(args: argparse.Namespace, data: dict[str, list[bytes]]) -> dict[str, Any]:
+    """The six streams through raw Zenoh in the pipeline's topology: part 3's baseline."""
     print(f"1c. raw zenoh-python, the six streams at their real rates for {args.raw_six_seconds:g} s "
           "(one publishing process, an idle subscriber as the hub, a measuring one that joins it)")
     six_raw = raw_six(data, args.raw_six_seconds)
-    report["raw_six"] = six_raw
     for sensor in SENSORS:
         r = six_raw[sensor]
         print(f"  {sensor:15s} received {r['received']:4d}  p50 {r['p50_ms']:6.2f} ms  "
               f"p99 {r['p99_ms']:7.2f} ms")
     print(f"  received {six_raw['received']}/{six_raw['sent']} (idle subscriber {six_raw['idle_received']})")
-    with tempfile.TemporaryDirectory(prefix="unloc-bench-") as tmpdir:
-        tmp = Path(tmpdir)
-        ckpt = tiny_checkpoint(tmp / "tiny.pt")
-        drive = tmp / "six.mcap"
-        counts = write_drive(drive, min(args.seconds, 10.0), data)
-        print(f"2. through unloc replay -> worker receive / -> recorder write ({args.raw_seconds:g} s each)")
-        short = tmp / "short.mcap"
-        write_drive(short, args.raw_seconds, data)
-        for kind, (sensor, _hz) in kinds.items():
-            res = run_live(tmp, short, ckpt, [f"/{sensor}"], "lidar", f"one-{kind}",
-                           record_compression=args.record_compression)
-            w = res["worker"]["transport_ms"][sensor]
-            rec = res["recorder"]["latency_ms"]
-            raw = report["raw"][kind]
-            report["through"][kind] = {"worker": w, "recorder": rec}
-            print(f"  {kind:7s} worker receive p50 {w['p50']:6.2f} ms p99 {w['p99']:6.2f} ms "
-                  f"({w['p50'] / raw['p50_ms']:.2f}x / {w['p99'] / raw['p99_ms']:.2f}x raw); "
-                  f"recorder write p50 {rec['p50']:6.2f} ms p99 {rec['p99']:6.2f} ms")
-        print(f"3a. all six sensors at their real rates for {args.seconds:g} s, the worker only receiving")
-        quiet = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], "lidar", "six-receive", args.seconds,
-                         record_compression=args.record_compression, preload=args.replay_preload)
-        report["six_receive_only"] = {}
-        for sensor in SENSORS:
-            st = quiet["worker"]["sensors"].get(sensor, {})
-            tr = quiet["worker"]["transport_ms"].get(sensor, {})
-            sent = quiet["replay"]["per_topic"].get(f"/{sensor}", 0)
-            skipped = tr.get("ring_skipped", 0) + tr.get("before_first", 0)
-            report["six_receive_only"][sensor] = {"sent": sent, "received": st.get("frames_in", 0),
-                                                  "skipped": skipped, "p50_ms": tr.get("p50"),
-                                                  "p99_ms": tr.get("p99")}
-            print(f"  {sensor:15s} sent {sent:4d} received {st.get('frames_in', 0):4d} (replaced unseen "
-                  f"{skipped:3d})  receive p50 {tr.get('p50', float('nan')):6.2f} ms "
-                  f"p99 {tr.get('p99', float('nan')):7.2f} ms  {against(tr, six_raw[sensor])}")
-        qrec = quiet["recorder"]["latency_ms"]
-        print(f"  recorder write p50 {qrec['p50']:.2f} ms p99 {qrec['p99']:.2f} ms, "
-              f"{quiet['recorder']['messages']} messages")
-        print(f"  {cores_line(quiet['cores'])}")
-        report["six_receive_only_cores"] = quiet["cores"]
-        print(f"3c. the same replay and recorder for {args.seconds:g} s, a raw callback subscriber in the "
-              "worker's place (their share of 3a)")
-        stand_in = run_live(tmp, drive, None, [f"/{s}" for s in SENSORS], "", "six-raw", args.seconds,
-                            record_compression=args.record_compression, preload=args.replay_preload)
-        report["six_raw_subscriber"] = stand_in["measured"]
-        for sensor in SENSORS:
-            m = stand_in["measured"][sensor]
-            mine = report["six_receive_only"][sensor]
-            worker_share = (f"3a / 3c {mine['p50_ms'] / m['p50']:.2f}x / {mine['p99_ms'] / m['p99']:.2f}x"
-                            if m["p50"] and mine["p50_ms"] else "")
-            print(f"  {sensor:15s} received {m['received']:4d}  p50 {m['p50'] or float('nan'):6.2f} ms "
-                  f"p99 {m['p99'] or float('nan'):7.2f} ms  {against(m, six_raw[sensor])}  {worker_share}")
-        print(f"  {cores_line(stand_in['cores'])}")
-        print(f"3b. all six sensors at their real rates for {args.seconds:g} s, the worker predicting")
-        res = run_live(tmp, drive, ckpt, [f"/{s}" for s in SENSORS], ",".join(SENSORS), "six", args.seconds,
-                       record_compression=args.record_compression, preload=args.replay_preload)
-        worker, rec, rep = res["worker"], res["recorder"], res["replay"]
-        six: dict[str, Any] = {"sensors": {}, "estimates": worker["estimates_published"],
-                               "worker_latency_ms": worker["latency_ms"],
-                               "recorder_latency_ms": rec["latency_ms"]}
-        for sensor in SENSORS:
-            st, tr = worker["sensors"].get(sensor, {}), worker["transport_ms"].get(sensor, {})
-            sent = rep["per_topic"].get(f"/{sensor}", 0)
-            skipped = tr.get("ring_skipped", 0) + tr.get("before_first", 0)
-            lost = sent - st.get("frames_in", 0) - skipped
-            recorded = rec["per_topic"].get(f"/{sensor}", 0)
-            six["sensors"][sensor] = {"sent": sent, "received": st.get("frames_in", 0),
-                                      "skipped": skipped, "lost": lost,
-                                      "recorded": recorded, "p50_ms": tr.get("p50"), "p99_ms": tr.get("p99")}
-            p50, p99 = tr.get("p50", float("nan")), tr.get("p99", float("nan"))
-            print(f"  {sensor:15s} sent {sent:4d} worker got {st.get('frames_in', 0):4d} "
-                  f"(replaced unseen {skipped:3d}, lost {lost:3d}) recorded {recorded:4d}/{sent}  "
-                  f"receive p50 {p50:6.2f} ms p99 {p99:7.2f} ms  {against(tr, six_raw[sensor])}")
-        # RSS grows while torch warms up on the first full-size frames; judge the second half of the run.
-        rss_all = [m for _t, m in res["rss"]]
-        half = [(t, m) for t, m in res["rss"] if t >= res["rss"][-1][0] / 2] if res["rss"] else []
-        slope = float(np.polyfit([t for t, _ in half], [m for _, m in half], 1)[0]) * 60 if len(half) > 2 \
-            else float("nan")
-        rss = [m for _, m in half] or rss_all
-        six["rss_mb"] = {"first": rss_all[0], "half": rss[0], "last": rss[-1], "max": max(rss_all),
-                         "slope_second_half_mb_per_min": slope, "samples": res["rss"]}
-        lat = worker["latency_ms"]
-        print(f"  estimates {worker['estimates_published']}, frame -> estimate p50 {lat['p50']:.1f} ms "
-              f"p95 {lat['p95']:.1f} ms; recorder write p50 {rec['latency_ms']['p50']:.2f} ms "
-              f"p99 {rec['latency_ms']['p99']:.2f} ms")
-        print(f"  worker RSS {rss_all[0]:.0f} MB at start, {rss[0]:.0f} -> {rss[-1]:.0f} MB over the "
-              f"second half (max {max(rss_all):.0f}, slope {slope:+.1f} MB/min)")
-        print(f"  {cores_line(res['cores'])}")
-        six["cores"] = res["cores"]
-        report["six"] = six
-        report["counts"] = counts
-    if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=1))
-    return 0
+    return six_raw
+
+
+def part_2(args: argparse.Namespace, data: dict[str, list[bytes]], report: dict[str, Any], tmp: Path,
+           ckpt: Path) -> None:
+    """Each payload size alone through replay -> worker receive and -> recorder write."""
+    print(f"2. through unloc replay -> worker receive / -> recorder write ({args.raw_seconds:g} s each)")
+    short = tmp / "short.mcap"
+    write_drive(short, args.raw_seconds, data)
+    for kind, (sensor, _hz) in KINDS.items():
+        res = run_live(tmp, short, ckpt, [f"/{sensor}"], "lidar", f"one-{kind}",
+                       record_compression=args.record_compression)
+        w = res["worker"]["transport_ms"][sensor]
+        rec = res["recorder"]["latency_ms"]
+        raw = report["raw"][kind]
+        report["through"][kind] = {"worker": w, "recorder": rec}
+        print(f"  {kind:7s} worker receive p50 {w['p50']:6.2f} ms p99 {w['p99']:6.2f} ms "
+              f"({w['p50'] / raw['p50_ms']:.2f}x / {w['p99'] / raw['p99_ms']:.2f}x raw); "
+              f"recorder write p50 {rec['p50']:6.2f} ms p99 {rec['p99']:6.2f} ms")
+
+
+def part_3a(args: argparse.Namespace, report: dict[str, Any], quiet: dict[str, Any]) -> None:
+    """The six streams, the worker only receiving."""
+    print(f"3a. all six sensors at their real rates for {args.seconds:g} s, the worker only receiving")
+    report["six_receive_only"] = {}
+    for sensor in SENSORS:
+        st = quiet["worker"]["sensors"].get(sensor, {})
+        tr = quiet["worker"]["transport_ms"].get(sensor, {})
+        sent = quiet["replay"]["per_topic"].get(f"/{sensor}", 0)
+        skipped = tr.get("ring_skipped", 0) + tr.get("before_first", 0)
+        report["six_receive_only"][sensor] = {"sent": sent, "received": st.get("frames_in", 0),
+                                              "skipped": skipped, "p50_ms": tr.get("p50"),
+                                              "p99_ms": tr.get("p99")}
+        print(f"  {sensor:15s} sent {sent:4d} received {st.get('frames_in', 0):4d} (replaced unseen "
+              f"{skipped:3d})  receive p50 {tr.get('p50', float('nan')):6.2f} ms "
+              f"p99 {tr.get('p99', float('nan')):7.2f} ms  {against(tr, report['raw_six'].get(sensor, {}))}")
+    qrec = quiet["recorder"]["latency_ms"]
+    print(f"  recorder write p50 {qrec['p50']:.2f} ms p99 {qrec['p99']:.2f} ms, "
+          f"{quiet['recorder']['messages']} messages")
+    print(f"  {cores_line(quiet['cores'])}")
+    report["six_receive_only_cores"] = quiet["cores"]
+
+
+def part_3c(args: argparse.Namespace, report: dict[str, Any], stand_in: dict[str, Any]) -> None:
+    """The same replay and recorder, a raw callback subscriber in the worker's place."""
+    print(f"3c. the same replay and recorder for {args.seconds:g} s, a raw callback subscriber in the "
+          "worker's place (their share of 3a)")
+    report["six_raw_subscriber"] = stand_in["measured"]
+    for sensor in SENSORS:
+        m = stand_in["measured"][sensor]
+        mine = report.get("six_receive_only", {}).get(sensor, {})
+        worker_share = (f"3a / 3c {mine['p50_ms'] / m['p50']:.2f}x / {mine['p99_ms'] / m['p99']:.2f}x"
+                        if m["p50"] and mine.get("p50_ms") else "")
+        print(f"  {sensor:15s} received {m['received']:4d}  p50 {m['p50'] or float('nan'):6.2f} ms "
+              f"p99 {m['p99'] or float('nan'):7.2f} ms  {against(m, report['raw_six'].get(sensor, {}))}  "
+              f"{worker_share}")
+    print(f"  {cores_line(stand_in['cores'])}")
+
+
+def part_3b(args: argparse.Namespace, report: dict[str, Any], res: dict[str, Any]) -> None:
+    """The six streams, the worker predicting from all of them: losses, latency, RSS over time."""
+    print(f"3b. all six sensors at their real rates for {args.seconds:g} s, the worker predicting")
+    worker, rec, rep = res["worker"], res["recorder"], res["replay"]
+    six: dict[str, Any] = {"sensors": {}, "estimates": worker["estimates_published"],
+                           "worker_latency_ms": worker["latency_ms"],
+                           "recorder_latency_ms": rec["latency_ms"]}
+    for sensor in SENSORS:
+        st, tr = worker["sensors"].get(sensor, {}), worker["transport_ms"].get(sensor, {})
+        sent = rep["per_topic"].get(f"/{sensor}", 0)
+        skipped = tr.get("ring_skipped", 0) + tr.get("before_first", 0)
+        lost = sent - st.get("frames_in", 0) - skipped
+        recorded = rec["per_topic"].get(f"/{sensor}", 0)
+        six["sensors"][sensor] = {"sent": sent, "received": st.get("frames_in", 0),
+                                  "skipped": skipped, "lost": lost,
+                                  "recorded": recorded, "p50_ms": tr.get("p50"), "p99_ms": tr.get("p99")}
+        p50, p99 = tr.get("p50", float("nan")), tr.get("p99", float("nan"))
+        print(f"  {sensor:15s} sent {sent:4d} worker got {st.get('frames_in', 0):4d} "
+              f"(replaced unseen {skipped:3d}, lost {lost:3d}) recorded {recorded:4d}/{sent}  "
+              f"receive p50 {p50:6.2f} ms p99 {p99:7.2f} ms  "
+              f"{against(tr, report['raw_six'].get(sensor, {}))}")
+    # RSS grows while torch warms up on the first full-size frames; judge the second half of the run.
+    rss_all = [m for _t, m in res["rss"]]
+    half = [(t, m) for t, m in res["rss"] if t >= res["rss"][-1][0] / 2] if res["rss"] else []
+    slope = float(np.polyfit([t for t, _ in half], [m for _, m in half], 1)[0]) * 60 if len(half) > 2 \
+        else float("nan")
+    rss = [m for _, m in half] or rss_all
+    six["rss_mb"] = {"first": rss_all[0], "half": rss[0], "last": rss[-1], "max": max(rss_all),
+                     "slope_second_half_mb_per_min": slope, "samples": res["rss"]}
+    lat = worker["latency_ms"]
+    print(f"  estimates {worker['estimates_published']}, frame -> estimate p50 {lat['p50']:.1f} ms "
+          f"p95 {lat['p95']:.1f} ms; recorder write p50 {rec['latency_ms']['p50']:.2f} ms "
+          f"p99 {rec['latency_ms']['p99']:.2f} ms")
+    print(f"  worker RSS {rss_all[0]:.0f} MB at start, {rss[0]:.0f} -> {rss[-1]:.0f} MB over the "
+          f"second half (max {max(rss_all):.0f}, slope {slope:+.1f} MB/min)")
+    print(f"  {cores_line(res['cores'])}")
+    six["cores"] = res["cores"]
+    report["six"] = six
 
 
 if __name__ == "__main__":
