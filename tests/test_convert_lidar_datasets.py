@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap_chunks import chunks, zstd_at
 from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,6 +114,21 @@ def test_kitti_points_and_lidar_frame_poses(tmp_path):
     assert cams == {"lidar", "camera_0"}
 
 
+def test_zstd_level_of_a_conversion(tmp_path):
+    """--compression zstd compresses at zstd's level 3 unless --zstd-level says otherwise; same messages."""
+    info = write_kitti_sequence(tmp_path / "dataset", frames=4)
+    files = {level: tmp_path / f"k{level}.mcap" for level in (3, 1)}
+    zstd = ("--compression", "zstd")
+    assert _convert("kitti", str(info.root), "-o", str(files[3]), *zstd) == 0
+    assert _convert("kitti", str(info.root), "-o", str(files[1]), *zstd, "--zstd-level", "1") == 0
+    for level, path in files.items():
+        found = chunks(path)
+        assert found and all(zstd_at(c, level) for c in found)
+        assert not any(zstd_at(c, 4 - level) for c in found)  # the levels' bytes differ: the check can fail
+    one, three = ({t: [m.data for m in v] for t, v in read_all(files[k]).items()} for k in (1, 3))
+    assert one == three
+
+
 def test_default_jobs_follow_the_dataset(tmp_path, capsys):
     """KITTI scans are decoded in the writing process by default; Apollo's in one process per core."""
     import os
@@ -140,6 +156,8 @@ def test_kitti_bad_input(tmp_path, capsys):
     (info.root / "times.txt").write_text("0.0\n0.2\n0.1\n")
     err = _fail(capsys, "kitti", str(info.root), "-o", str(tmp_path / "o.mcap"))
     assert "times.txt: line 3: time 0.1 goes backwards" in err
+    err = _fail(capsys, "kitti", str(info.root), "-o", str(tmp_path / "o.mcap"), "--zstd-level", "99")
+    assert "--zstd-level 99: must be within -7..22" in err
     no_tr = write_kitti_sequence(tmp_path / "e", frames=2, points=20, with_tr=False)
     err = _fail(capsys, "kitti", str(no_tr.root), "-o", str(tmp_path / "o.mcap"))
     assert "calib.txt: no 'Tr:' line" in err

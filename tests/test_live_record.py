@@ -9,11 +9,12 @@ from pathlib import Path
 
 import pytest
 from live_helpers import T0, processes, session, unloc, wait_for, write_drive, write_no_sensor_file
+from mcap_chunks import chunks, zstd_at
 
 from unloc_stream.cli import main
 from unloc_stream.errors import UnlocError
 from unloc_stream.mcap_reader import McapReader
-from unloc_stream.recorder import recorder_token_key
+from unloc_stream.recorder import RECORD_ZSTD_LEVEL, recorder_token_key
 from unloc_stream.zenoh_config import free_port
 
 PREFIX = "unloc/test"
@@ -64,6 +65,8 @@ def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path, preload:
     for topic, msgs in source.items():
         assert sorted(recorded[topic]) == sorted(msgs), topic
     assert _schemas(out) == _schemas(src)
+    found = chunks(out)
+    assert found and all(zstd_at(c, RECORD_ZSTD_LEVEL) for c in found)
 
 
 def test_a_recorder_started_after_the_replay_still_gets_tf_static_once(tmp_path: Path) -> None:
@@ -152,6 +155,9 @@ def test_record_and_localize_bad_arguments(tmp_path: Path, capsys: pytest.Captur
     assert "does not exist" in capsys.readouterr().err
     assert main(["record", str(tmp_path / "out.txt")]) == 2
     assert "must end in .mcap" in capsys.readouterr().err
+    assert main(["record", str(tmp_path / "out.mcap"), "--zstd-level", "30"]) == 2
+    assert "--zstd-level 30: must be within -7..22" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
     assert main(["localize", "--model", str(tmp_path / "none.pt")]) == 2
     assert "none.pt: no such checkpoint" in capsys.readouterr().err
     (tmp_path / "m.pt").write_bytes(b"x")

@@ -11,9 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.writer import CompressionType, Writer
+from mcap_chunks import chunks, zstd_at
 
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import schemas
+from unloc_stream.errors import UnlocError
 from unloc_stream.mcap_reader import McapReader, PointCloudMsg, PoseMsg, decode
 from unloc_stream.mcap_writer import McapWriter
 
@@ -298,3 +300,57 @@ def test_the_writer_checksums_with_libdeflate_giving_zlibs_values() -> None:
     assert mcap.writer.zlib.crc32(data) == zlib.crc32(data)
     assert mcap.writer.zlib.crc32(data[7:], mcap.writer.zlib.crc32(data[:7])) == zlib.crc32(data)
     assert mcap.writer.zlib.crc32(b"") == 0
+
+
+def _write_compressible(path: Path, level: int | None, frames: int = 12) -> list[bytes]:
+    """Point clouds that compress (a smooth scene), written with zstd at `level` (None: the default)."""
+    rng = np.random.default_rng(5)
+    sent = []
+    extra = {} if level is None else {"zstd_level": level}
+    with McapWriter(path, compression="zstd", flush_interval_s=None, chunk_size=1 << 18, **extra) as w:
+        for i in range(frames):
+            pts = np.zeros(20_000, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
+            pts["x"] = np.round(np.linspace(0, 50, pts.size) + rng.normal(0, 0.01, pts.size), 2)
+            pts["intensity"] = np.arange(pts.size) % 7
+            msg = fm.point_cloud(pts, 1_000 + i, "velodyne_left")
+            sent.append(msg.SerializeToString())
+            w.write("/velodyne_left", fm.POINT_CLOUD, msg, 1_000 + i)
+    return sent
+
+
+@pytest.mark.parametrize("level", [None, 1, 9, -3])
+def test_zstd_chunks_are_zstds_own_bytes_at_the_writers_level(tmp_path: Path, level: int | None) -> None:
+    import zstandard
+
+    path = tmp_path / "z.mcap"
+    sent = _write_compressible(path, level)
+    found = chunks(path)
+    assert len(found) >= 3 and {c.compression for c in found} == {"zstd"}
+    for c in found:
+        plain = zstandard.decompress(c.data)
+        assert len(plain) == c.uncompressed_size
+        # None: what the mcap package itself writes (zstandard.compress, level 3).
+        assert (c.data == zstandard.compress(plain)) if level is None else zstd_at(c, level)
+    with McapReader(path) as r:
+        assert [m.data for m in r.messages()] == sent
+
+
+def test_two_writers_on_two_threads_keep_their_own_zstd_levels(tmp_path: Path) -> None:
+    import threading
+
+    paths = {1: tmp_path / "fast.mcap", 9: tmp_path / "small.mcap"}
+    threads = [threading.Thread(target=_write_compressible, args=(p, lv, 20)) for lv, p in paths.items()]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    for level, path in paths.items():
+        assert all(zstd_at(c, level) for c in chunks(path))
+    assert not any(zstd_at(c, 1) for c in chunks(paths[9]))
+    assert paths[9].stat().st_size < paths[1].stat().st_size
+
+
+def test_a_zstd_level_zstd_lacks_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(UnlocError, match=r"zstd level 23: must be within -7\.\.22"):
+        McapWriter(tmp_path / "x.mcap", zstd_level=23)
+    assert not list(tmp_path.iterdir())

@@ -74,6 +74,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "time for 3-12%% smaller files; zstd gives the smallest",
     )
     parser.add_argument(
+        "--zstd-level",
+        type=int,
+        default=3,
+        metavar="N",
+        help="zstd's level with --compression zstd (default 3, zstd's own; 1 is twice as fast for "
+        "files about 4%% larger, 19 smaller and much slower)",
+    )
+    parser.add_argument(
         "--chunk-size",
         type=int,
         default=4 * 1024 * 1024,
@@ -99,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.datasets.base import Attachment, ConvertOptions
     from unloc_stream.datasets.pipeline import convert_listing
     from unloc_stream.errors import UnlocError
+    from unloc_stream.mcap_writer import check_zstd_level
 
     if args.output.exists() and not args.force:
         raise UnlocError(f"{args.output}: exists (use --force to replace it)")
@@ -107,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"--jobs {requested_jobs}: must be 0 (decode in the writing process) or more")
     if args.duration is not None and args.duration <= 0:
         raise UnlocError(f"--duration {args.duration}: must be positive")
+    check_zstd_level(args.zstd_level, "--zstd-level")
     sensors = None
     if args.sensors:
         sensors = tuple(s.strip() for s in args.sensors.split(",") if s.strip())
@@ -145,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
         options,
         jobs=jobs,
         compression=args.compression,
+        zstd_level=args.zstd_level,
         chunk_size=args.chunk_size,
         max_gap_s=args.max_gap,
         progress=not args.quiet,

@@ -27,6 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
                         help="chunk compression of the recording")
+    parser.add_argument("--zstd-level", type=int, default=None, metavar="N",
+                        help="zstd's level (default 1: twice as fast as level 3 for files about 4%% larger, "
+                             "so that the recorder keeps up; higher is smaller and slower, negative faster)")
     parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
@@ -40,10 +43,14 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.zenoh_config import open_session, options_from_args
 
     out = check_output(args.out)
+    if args.zstd_level is not None:
+        from unloc_stream.mcap_writer import check_zstd_level
+
+        check_zstd_level(args.zstd_level, "--zstd-level")
     opts = options_from_args(args)
     with stop_on_signals() as stop, open_session(opts) as session:
         rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,
-                       progress=not args.quiet, compression=args.compression)
+                       progress=not args.quiet, compression=args.compression, zstd_level=args.zstd_level)
         stats = rec.run(stop, duration_s=args.duration)
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)

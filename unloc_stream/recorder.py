@@ -30,6 +30,9 @@ from unloc_stream.zenoh_wire import (
 )
 
 SCHEMA_RETRY_S = 1.0
+RECORD_ZSTD_LEVEL = 1
+"""A recorder must keep up with the sensors: zstd level 1 compresses twice as fast as level 3 (the
+converter's) for files about 4 % larger (docs/live.md, ninth session)."""
 
 
 def recorder_token_key(prefix: str, name: str) -> str:
@@ -73,7 +76,7 @@ class Recorder:
 
     def __init__(self, session: Any, prefix: str, out: Path, topics: list[str] | None = None,
                  name: str = "recorder", flush_interval_s: float = 1.0, progress: bool = True,
-                 compression: str = "zstd") -> None:
+                 compression: str = "zstd", zstd_level: int | None = None) -> None:
         self.session = session
         self.prefix = prefix.rstrip("/")
         self.out = Path(out)
@@ -81,6 +84,7 @@ class Recorder:
         self.name = name
         self.flush_interval_s = flush_interval_s
         self.compression = compression
+        self.zstd_level = RECORD_ZSTD_LEVEL if zstd_level is None else zstd_level
         self.progress = progress
         self.stats = RecordStats()
         self._queue: queue.Queue[_Incoming] = queue.Queue()
@@ -106,8 +110,8 @@ class Recorder:
 
         deadline = None if duration_s is None else time.monotonic() + duration_s
         bar = Progress(f"record {self.out.name}", unit="msgs", enabled=self.progress)
-        writer_opts = {"flush_interval_s": self.flush_interval_s, "compression": self.compression}
-        with McapWriter(self.out, **writer_opts) as writer:
+        with McapWriter(self.out, flush_interval_s=self.flush_interval_s, compression=self.compression,
+                        zstd_level=self.zstd_level) as writer:
             # A history subscriber: a recorder started after the replay still gets /tf_static.
             sub = declare_history_subscriber(self.session, f"{self.prefix}/**", self._on_sample)
             token = self.session.liveliness().declare_token(recorder_token_key(self.prefix, self.name))

@@ -10,6 +10,7 @@ fast `unloc convert` can go however many decoder processes it has. `--read FILE`
 message of a file through `McapReader` (each chunk's CRC checked) and prints MB/s and CPU.
 
     .venv/bin/python tools/bench/mcap_io.py --rewrite drive.mcap
+    .venv/bin/python tools/bench/mcap_io.py --rewrite drive.mcap --codecs zstd,zstd:1
     .venv/bin/python tools/bench/mcap_io.py --read drive.mcap --rounds 3
 """
 
@@ -106,7 +107,9 @@ def bench_small(path: Path, n: int) -> float:
 
 
 def bench_rewrite(src: Path, codecs: tuple[str, ...] = ("lz4", "none", "zstd")) -> None:
-    """The converter's writer alone on a converted drive's messages, held in memory."""
+    """The converter's writer alone on a converted drive's messages, held in memory.
+
+    A codec `zstd:N` is zstd at level N (plain `zstd`: the writer's default level, 3)."""
     with McapReader(src) as r:
         msgs = list(r.messages())
     if not msgs:
@@ -116,9 +119,11 @@ def bench_rewrite(src: Path, codecs: tuple[str, ...] = ("lz4", "none", "zstd")) 
     print(f"{src}: {len(msgs)} messages, {total / 1e6:.0f} MB, {span:.1f} s of drive")
     with tempfile.TemporaryDirectory() as tmp:
         for codec in codecs:
-            out = Path(tmp) / f"rewrite-{codec}.mcap"
+            name, _, level = codec.partition(":")
+            out = Path(tmp) / f"rewrite-{name}{level}.mcap"
             t0, c0 = time.perf_counter(), os.times()
-            with McapWriter(out, flush_interval_s=None, compression=codec) as w:
+            extra = {"zstd_level": int(level)} if level else {}
+            with McapWriter(out, flush_interval_s=None, compression=name, **extra) as w:
                 for m in msgs:
                     w.write_raw(
                         m.topic, m.schema_name, m.message_encoding, m.schema_encoding, m.schema_data,
@@ -127,7 +132,7 @@ def bench_rewrite(src: Path, codecs: tuple[str, ...] = ("lz4", "none", "zstd")) 
             wall, c1 = time.perf_counter() - t0, os.times()
             cpu = (c1.user - c0.user) + (c1.system - c0.system)
             print(
-                f"{codec:5} {out.stat().st_size / 1e6:7.0f} MB  {wall:6.2f} s wall  {cpu:6.2f} s CPU  "
+                f"{codec:7} {out.stat().st_size / 1e6:7.0f} MB  {wall:6.2f} s wall  {cpu:6.2f} s CPU  "
                 f"{total / 1e6 / wall:5.0f} MB/s  writer CPU per drive second {cpu / span:.2f} "
                 f"(at most {span / cpu:.1f}x real time)"
             )
@@ -158,12 +163,14 @@ def main() -> None:
     parser.add_argument("--rewrite", type=Path, help="time the converter's writer on this drive's messages")
     parser.add_argument("--read", type=Path, help="time reading every message of this file")
     parser.add_argument("--rounds", type=int, default=3, help="rounds of --read")
+    parser.add_argument("--codecs", default="lz4,none,zstd",
+                        help="codecs of --rewrite, comma-separated; zstd:N is zstd at level N")
     args = parser.parse_args()
     if args.read is not None:
         bench_read_file(args.read, args.rounds)
         return
     if args.rewrite is not None:
-        bench_rewrite(args.rewrite)
+        bench_rewrite(args.rewrite, tuple(args.codecs.split(",")))
         return
     payloads = {"lidar": apollo_clouds(), "camera": bayer_frames(4), "radar": radar_pngs()}
     print(f"{'kind':8} {'codec':6} {'MB in':>8} {'ratio':>6} {'write MB/s':>10} {'read+decode MB/s':>16}")

@@ -109,6 +109,7 @@ def convert_listing(
     compression: str = "zstd",
     chunk_size: int = 4 * 1024 * 1024,
     max_gap_s: float | None = 1.0,
+    zstd_level: int = 3,
     progress: bool = True,
     stream: TextIO | None = None,
     window: int = 64,
@@ -164,7 +165,8 @@ def convert_listing(
 
     try:
         writer = McapWriter(
-            output, flush_interval_s=NO_TIME_FLUSH_S, chunk_size=chunk_size, compression=compression
+            output, flush_interval_s=NO_TIME_FLUSH_S, chunk_size=chunk_size, compression=compression,
+            zstd_level=zstd_level,
         )
     except BaseException:
         _close(results)
