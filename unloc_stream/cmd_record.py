@@ -16,6 +16,7 @@ EXAMPLES = """examples:
   unloc record poses.mcap
   unloc record out.mcap --topics /unloc/estimate/worker /unloc/pose/worker /ground_truth/radar
   unloc record out.mcap --duration 30 --mode client --connect tcp/127.0.0.1:7447
+  unloc record out.mcap --compression none     # the least CPU; --zstd-level 3 for smaller files
 """
 
 
