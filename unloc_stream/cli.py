@@ -42,8 +42,22 @@ def add_fusion_argument(parser: argparse.ArgumentParser) -> None:
                              "or auto (weighted when the checkpoint has the errors)")
 
 
-class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    pass
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions and examples as written; "(default: X)" after an option's help where X tells something."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text.lower()  # the help says it in words
+            or default is None
+            or default is argparse.SUPPRESS
+            or isinstance(default, bool)  # flags
+            or default in ("", [], ())
+            or not (action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE))
+        ):
+            return action.help
+        return f"{text} (default: %(default)s)"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -78,8 +78,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=3,
         metavar="N",
-        help="zstd's level with --compression zstd (default 3, zstd's own; 1 is twice as fast for "
-        "files about 4%% larger, 19 smaller and much slower)",
+        help="zstd's level with --compression zstd (default 3, zstd's own; 1 is 2-3x as fast for "
+        "files about 5%% larger, 19 smaller and much slower)",
     )
     parser.add_argument(
         "--chunk-size",

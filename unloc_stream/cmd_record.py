@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
                         help="chunk compression of the recording")
     parser.add_argument("--zstd-level", type=int, default=None, metavar="N",
-                        help="zstd's level (default 1: twice as fast as level 3 for files about 4%% larger, "
+                        help="zstd's level (default 1: 2-3x as fast as level 3 for files about 5%% larger, "
                              "so that the recorder keeps up; higher is smaller and slower, negative faster)")
     parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")

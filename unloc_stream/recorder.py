@@ -31,8 +31,8 @@ from unloc_stream.zenoh_wire import (
 
 SCHEMA_RETRY_S = 1.0
 RECORD_ZSTD_LEVEL = 1
-"""A recorder must keep up with the sensors: zstd level 1 compresses twice as fast as level 3 (the
-converter's) for files about 4 % larger (docs/live.md, ninth session)."""
+"""A recorder must keep up with the sensors: zstd level 1 compresses 2-3x as fast as level 3 (the
+converter's) for files about 5 % larger (docs/live.md, ninth session)."""
 
 
 def recorder_token_key(prefix: str, name: str) -> str:
