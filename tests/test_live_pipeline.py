@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from live_helpers import GT_TOPIC, processes, query, session, tiny_checkpoint, unloc, wait_for, write_drive
+from mcap_chunks import chunks
 
 from unloc_stream import schemas
 from unloc_stream.mcap_reader import McapReader, decode
@@ -32,9 +33,11 @@ def test_pipeline_replays_localizes_records_and_sums_up(tmp_path: Path) -> None:
     summary_path = tmp_path / "summary.json"
     # The replay publishes from memory here (the demo's end-to-end test streams it from the file).
     argv = ["pipeline", str(drive), "--model", str(ckpt), "-o", str(out), "--sensors", "L1,C1", "--preload",
-            "--drain", "1.5", "--prefix", "unloc/pipe", "--summary-json", str(summary_path)]
+            "--drain", "1.5", "--prefix", "unloc/pipe", "--summary-json", str(summary_path),
+            "--compression", "none"]
     res = subprocess.run(unloc(*argv), capture_output=True, text=True, timeout=150)
     assert res.returncode == 0, res.stderr[-3000:]
+    assert {c.compression for c in chunks(out)} == {""}  # the recorder got the pipeline's --compression
     summary = json.loads(summary_path.read_text())
     assert summary["exit_codes"] == {"replay": 0, "worker": 0, "recorder": 0}
     # What the replay itself reports holding: every message of the drive.

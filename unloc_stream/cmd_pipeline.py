@@ -13,6 +13,11 @@ import argparse
 from pathlib import Path
 
 from unloc_stream.cli import add_fusion_argument
+from unloc_stream.cmd_record import (
+    add_compression_arguments,
+    check_compression_arguments,
+    recorder_compression_args,
+)
 from unloc_stream.errors import UnlocError
 
 EXAMPLES = """examples:
@@ -20,6 +25,7 @@ EXAMPLES = """examples:
   unloc pipeline test.mcap --model model.pt -o poses.mcap --sensors L1,R --fast
   unloc pipeline test.mcap --model model.pt -o poses.mcap --rate 0.5 --summary-json summary.json
   unloc pipeline test.mcap --model model.pt -o poses.mcap --preload   # the replay publishes from memory
+  unloc pipeline test.mcap --model model.pt -o poses.mcap --compression none   # the least CPU
 """
 
 
@@ -47,6 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how long the worker (model loading) and the recorder may take to come up")
     parser.add_argument("--prefix", default="unloc/car", help="key prefix of the pipeline's network")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the summary here")
+    add_compression_arguments(parser.add_argument_group("the recording (unloc record's options)"))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,11 +71,12 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"{args.model}: no such checkpoint")
     check_prefix(args.prefix)
     out = check_output(args.output)
+    check_compression_arguments(args)
     spec = PipelineSpec(file=args.file, model=args.model, output=out, sensors=args.sensors, pace=args.pace,
                         max_age=args.max_age, name=args.name, rate=args.rate, fast=args.fast,
                         preload=args.preload, topics=args.topics, drain_s=args.drain,
                         startup_timeout_s=args.startup_timeout, prefix=args.prefix.strip("/"),
-                        fusion=args.fusion)
+                        fusion=args.fusion, record_args=tuple(recorder_compression_args(args)))
     summary = run_pipeline(spec)
     write_summary(args.summary_json, summary)
     print(summary_text(summary))

@@ -26,15 +26,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                         help="topics to keep (default: everything under the prefix)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    add_compression_arguments(parser)
+    parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
+    parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
+    add_zenoh_arguments(parser)
+
+
+def add_compression_arguments(parser: argparse.ArgumentParser) -> None:
+    """--compression and --zstd-level of a recording (`unloc record`, and `unloc pipeline`'s recorder)."""
     parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
                         help="chunk compression of the recording")
     parser.add_argument("--zstd-level", type=int, default=None, metavar="N",
                         help="zstd's level (default 1: 2-3x as fast as level 3 for files about 5%% larger, "
                              "so that the recorder keeps up; higher is smaller and slower, negative faster)")
-    parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
-    parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
-    parser.add_argument("--quiet", action="store_true", help="no progress line")
-    add_zenoh_arguments(parser)
+
+
+def check_compression_arguments(args: argparse.Namespace) -> None:
+    """UnlocError for a --zstd-level zstd does not have, before any session is opened."""
+    if args.zstd_level is not None:
+        from unloc_stream.mcap_writer import check_zstd_level
+
+        check_zstd_level(args.zstd_level, "--zstd-level")
+
+
+def recorder_compression_args(args: argparse.Namespace) -> list[str]:
+    """The `unloc record` options that give a child recorder this command's compression."""
+    return ["--compression", args.compression, *(["--zstd-level", str(args.zstd_level)]
+                                                  if args.zstd_level is not None else [])]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,10 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.zenoh_config import open_session, options_from_args
 
     out = check_output(args.out)
-    if args.zstd_level is not None:
-        from unloc_stream.mcap_writer import check_zstd_level
-
-        check_zstd_level(args.zstd_level, "--zstd-level")
+    check_compression_arguments(args)
     opts = options_from_args(args)
     with stop_on_signals() as stop, open_session(opts) as session:
         rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,

@@ -36,6 +36,8 @@ class PipelineSpec:
     startup_timeout_s: float = 120.0
     prefix: str = "unloc/car"
     fusion: str = "auto"
+    record_args: tuple[str, ...] = ()
+    """Extra options of the recorder (`unloc record`'s --compression, --zstd-level)."""
 
 
 def _unloc(*args: str) -> list[str]:
@@ -85,7 +87,7 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="unloc-pipeline-") as tmp:
         sums = {n: Path(tmp) / f"{n}.json" for n in ("replay", "worker", "recorder")}
         rec_cmd = _unloc("record", str(spec.output), "--quiet", "--name", "pipeline",
-                         "--summary-json", str(sums["recorder"]), *net, "--listen", hub)
+                         "--summary-json", str(sums["recorder"]), *spec.record_args, *net, "--listen", hub)
         work_cmd = _unloc("localize", "--model", str(spec.model), "--name", spec.name, "--fusion",
                           spec.fusion, "--summary-json", str(sums["worker"]), *joined)
         for flag, value in (("--sensors", spec.sensors), ("--pace", spec.pace), ("--max-age", spec.max_age)):
