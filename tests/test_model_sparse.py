@@ -20,7 +20,8 @@ def _random_sparse(batch: int, shape: tuple[int, int, int], c: int, density: flo
 @pytest.mark.parametrize(
     ("kernel", "stride", "subm"),
     [((3, 3, 3), 1, True), ((1, 3, 3), 1, True), ((3, 1, 3), 1, True),
-     ((3, 3, 3), (2, 2, 2), False), ((3, 3, 3), (2, 2, 1), False)],
+     ((3, 3, 3), (2, 2, 2), False), ((3, 3, 3), (2, 2, 1), False),
+     ((3, 3, 3), (3, 2, 1), False), ((3, 3, 3), (4, 1, 2), False)],  # a stride 3 divides, 2 and 4 shift
 )
 def test_sparse_conv_matches_dense_conv3d(kernel: tuple[int, int, int], stride: object, subm: bool) -> None:
     shape = (9, 7, 6)

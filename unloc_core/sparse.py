@@ -38,14 +38,23 @@ class Rulebook:
 
     fwd[q, k] is the input row feeding output q through offset k (or N_in where none does);
     bwd[p, k] is the output row that input p feeds through offset k (or N_out). The backward pass
-    gathers through `bwd`, so neither direction needs a scatter.
+    gathers through `bwd`, so neither direction needs a scatter. A submanifold rulebook makes `bwd`
+    only when a gradient first needs it: inference never does.
     """
 
     fwd: torch.Tensor
-    bwd: torch.Tensor
     out_indices: torch.Tensor
     out_keys: torch.Tensor
     out_shape: tuple[int, int, int]
+    n_in: int
+    _bwd: torch.Tensor | None = None
+
+    @property
+    def bwd(self) -> torch.Tensor:
+        """The transposed map (made on first use)."""
+        if self._bwd is None:
+            self._bwd = _transpose_map(self.fwd, self.n_in)
+        return self._bwd
 
 
 @dataclass
@@ -135,16 +144,20 @@ def build_rulebook(
     coords = x.indices[:, 1:]
     batch = x.indices[:, :1]
     if subm:
-        # Output sites = input sites; the input of offset o for output p sits at p + o - pad.
-        spatial = torch.tensor(x.spatial_shape, dtype=torch.int64, device=dev)
-        nb = coords[:, None, :] + (offs - pad)[None]  # (N, K, 3)
-        inside = ((nb >= 0) & (nb < spatial)).all(dim=2)
-        nb = torch.minimum(nb.clamp(min=0), spatial - 1)
-        nb_idx = torch.cat([batch[:, None, :].expand(-1, len(offs), 1), nb], dim=2).reshape(-1, 4)
-        pos, found = _lookup(x.keys, voxel_keys(nb_idx, x.spatial_shape))
+        # Output sites = input sites; the input of offset o for output p sits at p + o - pad, whose key
+        # is p's key plus the offset's key step wherever p + o - pad stays inside the grid (per axis).
+        _, Y, Z = x.spatial_shape
+        inside = None
+        for axis, (k, p, size) in enumerate(zip(kernel, padding, x.spatial_shape, strict=True)):
+            c = coords[:, axis:axis + 1] + torch.arange(-p, k - p, device=dev)  # (N, k)
+            ok = (c >= 0) & (c < size)
+            inside = ok if inside is None else (inside[:, :, None] & ok[:, None, :]).reshape(n_in, -1)
+        shift = offs - pad
+        steps = (shift[:, 0] * Y + shift[:, 1]) * Z + shift[:, 2]  # (K,), kx slowest as offs
+        pos, found = _lookup(x.keys, (x.keys[:, None] + steps).reshape(-1))
         found = found.reshape(n_in, -1) & inside
         fwd = torch.where(found, pos.reshape(n_in, -1), n_in)
-        return Rulebook(fwd, _transpose_map(fwd, n_in), x.indices, x.keys, x.spatial_shape)
+        return Rulebook(fwd, x.indices, x.keys, x.spatial_shape, n_in)
     st = torch.tensor(stride, dtype=torch.int64, device=dev)
     out_shape = tuple(
         (s + 2 * p - k) // t + 1 for s, p, k, t in zip(x.spatial_shape, padding, kernel, stride, strict=True)
@@ -152,15 +165,21 @@ def build_rulebook(
     out_sp = torch.tensor(out_shape, dtype=torch.int64, device=dev)
     # The output q that input p feeds through offset o: q = (p + pad - o) / stride when exact.
     num = coords[:, None, :] + pad - offs[None]  # (N, K, 3)
-    q = torch.div(num, st, rounding_mode="floor")
-    ok = ((num - q * st) == 0).all(dim=2) & ((q >= 0) & (q < out_sp)).all(dim=2)
+    if all(t & (t - 1) == 0 for t in stride):  # powers of two (the usual 1 and 2): shifts, not divisions
+        shifts = torch.tensor([t.bit_length() - 1 for t in stride], dtype=torch.int64, device=dev)
+        q = num >> shifts  # arithmetic shift: floor division, also below zero
+        exact = (num & (st - 1)) == 0
+    else:
+        q = torch.div(num, st, rounding_mode="floor")
+        exact = (num - q * st) == 0
+    ok = exact.all(dim=2) & ((q >= 0) & (q < out_sp)).all(dim=2)
     q_idx = torch.cat([batch[:, None, :].expand(-1, len(offs), 1), q], dim=2).reshape(-1, 4)
     q_keys = voxel_keys(q_idx, out_shape).reshape(n_in, -1)
     out_keys = torch.unique(q_keys[ok])  # sorted
     n_out = len(out_keys)
     bwd = torch.where(ok, torch.searchsorted(out_keys, q_keys), n_out)
     fwd = _transpose_map(bwd, n_out) if n_out else torch.zeros((0, len(offs)), dtype=torch.int64, device=dev)
-    return Rulebook(fwd, bwd, keys_to_indices(out_keys, out_shape), out_keys, out_shape)
+    return Rulebook(fwd, keys_to_indices(out_keys, out_shape), out_keys, out_shape, n_in, bwd)
 
 
 def _chunk_rows(n: int, width: int, budget: int = 1 << 22) -> int:
@@ -188,18 +207,19 @@ class _RulebookConv(torch.autograd.Function):
     """y = conv(x) through a rulebook; forward and both gradients are gather + matmul."""
 
     @staticmethod
-    def forward(ctx, feats: torch.Tensor, w: torch.Tensor, fwd: torch.Tensor,  # type: ignore[override]
-                bwd: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(feats, w, fwd, bwd)
-        return _gather_matmul(feats, fwd, w)
+    def forward(ctx, feats: torch.Tensor, w: torch.Tensor, rb: Rulebook) -> torch.Tensor:  # type: ignore[override]
+        ctx.save_for_backward(feats, w)
+        ctx.rulebook = rb
+        return _gather_matmul(feats, rb.fwd, w)
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
-        feats, w, fwd, bwd = ctx.saved_tensors
+        feats, w = ctx.saved_tensors
+        fwd = ctx.rulebook.fwd
         grad_out = grad_out.contiguous()
         grad_x = grad_w = None
         if ctx.needs_input_grad[0]:
-            grad_x = _gather_matmul(grad_out, bwd, w.transpose(1, 2).contiguous())
+            grad_x = _gather_matmul(grad_out, ctx.rulebook.bwd, w.transpose(1, 2).contiguous())
         if ctx.needs_input_grad[1]:
             K, c_in, c_out = w.shape
             padded = torch.cat([feats, feats.new_zeros((1, c_in))])
@@ -211,7 +231,7 @@ class _RulebookConv(torch.autograd.Function):
                 cols = padded.index_select(0, idx.reshape(-1)).reshape(len(idx), K * c_in)
                 acc += cols.T @ grad_out[i:i + step]
             grad_w = acc.reshape(K, c_in, c_out)
-        return grad_x, grad_w, None, None
+        return grad_x, grad_w, None
 
 
 class SparseConvBackend(Protocol):
@@ -254,7 +274,7 @@ class TorchRulebookBackend:
             x.cache[key] = rb
         c_in = int(weight.shape[1])
         w = weight.permute(2, 3, 4, 1, 0).reshape(-1, c_in, int(weight.shape[0]))
-        out = _RulebookConv.apply(x.features, w, rb.fwd, rb.bwd)
+        out = _RulebookConv.apply(x.features, w, rb)
         if bias is not None:
             out = out + bias
         if subm:
