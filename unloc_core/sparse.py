@@ -158,23 +158,22 @@ def build_rulebook(
         found = found.reshape(n_in, -1) & inside
         fwd = torch.where(found, pos.reshape(n_in, -1), n_in)
         return Rulebook(fwd, x.indices, x.keys, x.spatial_shape, n_in)
-    st = torch.tensor(stride, dtype=torch.int64, device=dev)
     out_shape = tuple(
         (s + 2 * p - k) // t + 1 for s, p, k, t in zip(x.spatial_shape, padding, kernel, stride, strict=True)
     )
-    out_sp = torch.tensor(out_shape, dtype=torch.int64, device=dev)
-    # The output q that input p feeds through offset o: q = (p + pad - o) / stride when exact.
-    num = coords[:, None, :] + pad - offs[None]  # (N, K, 3)
-    if all(t & (t - 1) == 0 for t in stride):  # powers of two (the usual 1 and 2): shifts, not divisions
-        shifts = torch.tensor([t.bit_length() - 1 for t in stride], dtype=torch.int64, device=dev)
-        q = num >> shifts  # arithmetic shift: floor division, also below zero
-        exact = (num & (st - 1)) == 0
-    else:
-        q = torch.div(num, st, rounding_mode="floor")
-        exact = (num - q * st) == 0
-    ok = exact.all(dim=2) & ((q >= 0) & (q < out_sp)).all(dim=2)
-    q_idx = torch.cat([batch[:, None, :].expand(-1, len(offs), 1), q], dim=2).reshape(-1, 4)
-    q_keys = voxel_keys(q_idx, out_shape).reshape(n_in, -1)
+    # The output q that input p feeds through offset o: q = (p + pad - o) / stride when exact, per
+    # axis on (N, k) tables; the (N, K) keys and validity are their outer combinations (kx slowest).
+    q_keys, ok = batch, None
+    for axis, (k, p, t, size) in enumerate(zip(kernel, padding, stride, out_shape, strict=True)):
+        num = coords[:, axis:axis + 1] + p - torch.arange(k, device=dev)  # (N, k)
+        if t & (t - 1) == 0:  # a power of two (the usual 1 and 2): a shift, floor division below zero too
+            q, exact = num >> (t.bit_length() - 1), (num & (t - 1)) == 0
+        else:
+            q = torch.div(num, t, rounding_mode="floor")
+            exact = num - q * t == 0
+        valid = exact & (q >= 0) & (q < size)
+        q_keys = (q_keys[:, :, None] * size + q[:, None, :]).reshape(n_in, -1)
+        ok = valid if ok is None else (ok[:, :, None] & valid[:, None, :]).reshape(n_in, -1)
     out_keys = torch.unique(q_keys[ok])  # sorted
     n_out = len(out_keys)
     bwd = torch.where(ok, torch.searchsorted(out_keys, q_keys), n_out)
