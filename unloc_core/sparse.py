@@ -174,9 +174,10 @@ def build_rulebook(
         valid = exact & (q >= 0) & (q < size)
         q_keys = (q_keys[:, :, None] * size + q[:, None, :]).reshape(n_in, -1)
         ok = valid if ok is None else (ok[:, :, None] & valid[:, None, :]).reshape(n_in, -1)
-    out_keys = torch.unique(q_keys[ok])  # sorted
+    out_keys, inverse = torch.unique(q_keys[ok], return_inverse=True)  # sorted; each reach's output row
     n_out = len(out_keys)
-    bwd = torch.where(ok, torch.searchsorted(out_keys, q_keys), n_out)
+    bwd = torch.full_like(q_keys, n_out)
+    bwd[ok] = inverse
     fwd = _transpose_map(bwd, n_out) if n_out else torch.zeros((0, len(offs)), dtype=torch.int64, device=dev)
     return Rulebook(fwd, keys_to_indices(out_keys, out_shape), out_keys, out_shape, n_in, bwd)
 
