@@ -5,7 +5,6 @@ backward pass needs no scatter-add either); submanifold and strided, behind a ba
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -105,12 +104,6 @@ class SparseTensor:
         return out.permute(0, 4, 1, 2, 3).contiguous()
 
 
-def _offsets(kernel: tuple[int, int, int], device: torch.device) -> torch.Tensor:
-    """All kernel offsets (K, 3) in conv3d weight order (kx slowest, kz fastest)."""
-    grid = list(itertools.product(*(range(k) for k in kernel)))
-    return torch.tensor(grid, dtype=torch.int64, device=device)
-
-
 def _lookup(sorted_keys: torch.Tensor, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Positions of query keys in sorted_keys and whether each was found."""
     pos = torch.searchsorted(sorted_keys, query)
@@ -129,6 +122,18 @@ def _transpose_map(fwd: torch.Tensor, n_in: int) -> torch.Tensor:
     return bwd[:n_in].contiguous()
 
 
+def _outer_keys(
+    batch: torch.Tensor, per_axis: list[tuple[torch.Tensor, torch.Tensor]], shape: tuple[int, int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, K) voxel keys and validity from per-axis (N, k) target coordinates and their validity,
+    combined by broadcasting in kernel-offset order (kx slowest, as conv3d's weight)."""
+    keys, ok = batch, None
+    for (c, valid), size in zip(per_axis, shape, strict=True):
+        keys = (keys[:, :, None] * size + c[:, None, :]).reshape(len(c), -1)
+        ok = valid if ok is None else (ok[:, :, None] & valid[:, None, :]).reshape(len(c), -1)
+    return keys, ok
+
+
 def build_rulebook(
     x: SparseTensor,
     kernel: tuple[int, int, int],
@@ -139,31 +144,24 @@ def build_rulebook(
     """Connect input and output voxels for every kernel offset (cross-correlation, as conv3d)."""
     dev = x.indices.device
     n_in = len(x.keys)
-    offs = _offsets(kernel, dev)
-    pad = torch.tensor(padding, dtype=torch.int64, device=dev)
     coords = x.indices[:, 1:]
     batch = x.indices[:, :1]
     if subm:
-        # Output sites = input sites; the input of offset o for output p sits at p + o - pad, whose key
-        # is p's key plus the offset's key step wherever p + o - pad stays inside the grid (per axis).
-        _, Y, Z = x.spatial_shape
-        inside = None
+        # Output sites = input sites; the input of offset o for output p sits at p + o - pad.
+        per_axis = []
         for axis, (k, p, size) in enumerate(zip(kernel, padding, x.spatial_shape, strict=True)):
             c = coords[:, axis:axis + 1] + torch.arange(-p, k - p, device=dev)  # (N, k)
-            ok = (c >= 0) & (c < size)
-            inside = ok if inside is None else (inside[:, :, None] & ok[:, None, :]).reshape(n_in, -1)
-        shift = offs - pad
-        steps = (shift[:, 0] * Y + shift[:, 1]) * Z + shift[:, 2]  # (K,), kx slowest as offs
-        pos, found = _lookup(x.keys, (x.keys[:, None] + steps).reshape(-1))
+            per_axis.append((c, (c >= 0) & (c < size)))
+        nb_keys, inside = _outer_keys(batch, per_axis, x.spatial_shape)
+        pos, found = _lookup(x.keys, nb_keys.reshape(-1))
         found = found.reshape(n_in, -1) & inside
         fwd = torch.where(found, pos.reshape(n_in, -1), n_in)
         return Rulebook(fwd, x.indices, x.keys, x.spatial_shape, n_in)
     out_shape = tuple(
         (s + 2 * p - k) // t + 1 for s, p, k, t in zip(x.spatial_shape, padding, kernel, stride, strict=True)
     )
-    # The output q that input p feeds through offset o: q = (p + pad - o) / stride when exact, per
-    # axis on (N, k) tables; the (N, K) keys and validity are their outer combinations (kx slowest).
-    q_keys, ok = batch, None
+    # The output q that input p feeds through offset o: q = (p + pad - o) / stride when exact.
+    per_axis = []
     for axis, (k, p, t, size) in enumerate(zip(kernel, padding, stride, out_shape, strict=True)):
         num = coords[:, axis:axis + 1] + p - torch.arange(k, device=dev)  # (N, k)
         if t & (t - 1) == 0:  # a power of two (the usual 1 and 2): a shift, floor division below zero too
@@ -171,14 +169,14 @@ def build_rulebook(
         else:
             q = torch.div(num, t, rounding_mode="floor")
             exact = num - q * t == 0
-        valid = exact & (q >= 0) & (q < size)
-        q_keys = (q_keys[:, :, None] * size + q[:, None, :]).reshape(n_in, -1)
-        ok = valid if ok is None else (ok[:, :, None] & valid[:, None, :]).reshape(n_in, -1)
+        per_axis.append((q, exact & (q >= 0) & (q < size)))
+    q_keys, ok = _outer_keys(batch, per_axis, out_shape)
     out_keys, inverse = torch.unique(q_keys[ok], return_inverse=True)  # sorted; each reach's output row
     n_out = len(out_keys)
     bwd = torch.full_like(q_keys, n_out)
     bwd[ok] = inverse
-    fwd = _transpose_map(bwd, n_out) if n_out else torch.zeros((0, len(offs)), dtype=torch.int64, device=dev)
+    fwd = _transpose_map(bwd, n_out) if n_out else torch.zeros((0, math.prod(kernel)), dtype=torch.int64,
+                                                               device=dev)
     return Rulebook(fwd, keys_to_indices(out_keys, out_shape), out_keys, out_shape, n_in, bwd)
 
 
