@@ -267,3 +267,18 @@ def test_pcd_folder_kitti_and_csv_poses(tmp_path, capsys):
     assert "bad.csv: line 1: header lacks column(s) timestamp, y, z" in err
     err = _fail(capsys, "pcd", str(folder), "-o", str(tmp_path / "o.mcap"))
     assert "needs --poses FILE" in err
+
+
+def test_conversion_imports_no_slow_libraries(tmp_path):
+    """A LiDAR-only conversion starts without scipy, OpenCV, jsonschema or torch (seconds on a slow host)."""
+    import subprocess
+
+    info = write_kitti_sequence(tmp_path / "dataset", frames=2)
+    args = ["convert", "kitti", str(info.root), "-o", str(tmp_path / "k.mcap"), "--quiet"]
+    code = (
+        f"import sys; from unloc_stream.cli import main; rc = main({args!r}); "
+        "print(rc, sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'cv2', 'jsonschema', 'torch'}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.split() == ["0", "[]"], out.stdout + out.stderr

@@ -103,3 +103,41 @@ def test_errors_and_quat_mean() -> None:
     assert g.rotation_error_deg(m, g.euler_to_quat([0, 0, np.radians(5.0)])) < 1e-6
     with pytest.raises(ValueError, match="zero norm"):
         g.canonical_quat([0, 0, 0, 0.0])
+
+
+def test_rotations_equal_scipys() -> None:
+    """The conversions are the project's own (no scipy import at start-up); scipy is the reference."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    rpy = rng.uniform(-np.pi, np.pi, size=(500, 3)) * [1.0, 0.5, 1.0]
+    ref = Rotation.from_euler("xyz", rpy)
+    np.testing.assert_allclose(g.euler_to_quat(rpy), ref.as_quat(), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(g.se3_from_xyzrpy(np.c_[np.zeros((500, 3)), rpy])[:, :3, :3], ref.as_matrix(),
+                               rtol=0, atol=1e-15)
+    q = rng.normal(size=(500, 4))  # not unit: both normalise first
+    np.testing.assert_allclose(g.pose_to_matrix(np.zeros((500, 3)), q)[:, :3, :3],
+                               Rotation.from_quat(q).as_matrix(), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(g.quat_to_euler(q), Rotation.from_quat(q).as_euler("xyz"), atol=1e-12)
+    mats = Rotation.from_quat(q).as_matrix()
+    # Exact, nearly (KITTI's poses: about 1e-6) and barely orthogonal matrices, and half turns.
+    half_turns = Rotation.from_rotvec(np.r_[np.eye(3), [[1.0, 1.0, 0.0]] / np.sqrt(2)] * np.pi).as_matrix()
+    for R in (mats, mats + rng.normal(scale=1e-6, size=mats.shape),
+              mats + rng.normal(scale=1e-13, size=mats.shape), half_turns):
+        T = np.tile(np.eye(4), (len(R), 1, 1))
+        T[:, :3, :3] = R
+        ref_q = g.canonical_quat(Rotation.from_matrix(R).as_quat())
+        np.testing.assert_allclose(g.matrix_to_pose(T)[1], ref_q, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(g.xyzrpy_from_se3(T)[:, 3:], Rotation.from_matrix(R).as_euler("xyz"),
+                                   atol=1e-9)
+
+
+def test_gimbal_lock_and_reflections() -> None:
+    for pitch in (np.pi / 2, -np.pi / 2):
+        T = g.se3_from_xyzrpy([1.0, 2.0, 3.0, 0.3, pitch, 0.7])
+        xyzrpy = g.xyzrpy_from_se3(T)
+        assert xyzrpy[5] == 0.0  # yaw set to 0, roll takes the whole turn about the one axis left
+        np.testing.assert_allclose(g.se3_from_xyzrpy(xyzrpy), T, atol=1e-12)
+    mirror = np.diag([1.0, 1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match="non-positive determinant"):
+        g.matrix_to_pose(np.stack([np.eye(4), mirror]))

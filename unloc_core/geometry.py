@@ -9,9 +9,10 @@ a single value or a leading batch dimension.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 _EPS = 1e-12
+_GIMBAL = 1e-9
+"""cos(pitch) below which roll and yaw turn about one axis: yaw is then set to 0."""
 
 
 def _as2d(a: np.ndarray, width: int, name: str) -> tuple[np.ndarray, bool]:
@@ -31,20 +32,26 @@ def _out(arr: np.ndarray, single: bool) -> np.ndarray:
 def euler_to_quat(rpy: np.ndarray) -> np.ndarray:
     """Oxford (roll, pitch, yaw) in rad, R = Rz·Ry·Rx, to a unit quaternion (x, y, z, w)."""
     arr, single = _as2d(rpy, 3, "rpy")
-    return _out(Rotation.from_euler("xyz", arr).as_quat(), single)
+    cr, cp, cy = np.cos(arr / 2).T
+    sr, sp, sy = np.sin(arr / 2).T
+    q = np.stack([sr * cp * cy - cr * sp * sy,
+                  cr * sp * cy + sr * cp * sy,
+                  cr * cp * sy - sr * sp * cy,
+                  cr * cp * cy + sr * sp * sy], axis=1)
+    return _out(q, single)
 
 
 def quat_to_euler(quat_xyzw: np.ndarray) -> np.ndarray:
     """Unit quaternion (x, y, z, w) to Oxford (roll, pitch, yaw) in rad."""
     arr, single = _as2d(quat_xyzw, 4, "quaternion")
-    return _out(Rotation.from_quat(arr).as_euler("xyz"), single)
+    return _out(_matrix_to_euler(_quat_to_matrix(arr)), single)
 
 
 def se3_from_xyzrpy(xyzrpy: np.ndarray) -> np.ndarray:
     """(x, y, z, roll, pitch, yaw) → 4×4 SE(3) matrix, as the Oxford SDK's build_se3_transform."""
     arr, single = _as2d(xyzrpy, 6, "xyzrpy")
     out = np.tile(np.eye(4), (arr.shape[0], 1, 1))
-    out[:, :3, :3] = Rotation.from_euler("xyz", arr[:, 3:]).as_matrix()
+    out[:, :3, :3] = _euler_to_matrix(arr[:, 3:])
     out[:, :3, 3] = arr[:, :3]
     return out[0] if single else out
 
@@ -54,8 +61,7 @@ def xyzrpy_from_se3(T: np.ndarray) -> np.ndarray:
     mats = np.asarray(T, dtype=np.float64)
     single = mats.ndim == 2
     mats = mats.reshape(-1, 4, 4)
-    rpy = Rotation.from_matrix(mats[:, :3, :3]).as_euler("xyz")
-    out = np.concatenate([mats[:, :3, 3], rpy], axis=1)
+    out = np.concatenate([mats[:, :3, 3], _matrix_to_euler(mats[:, :3, :3])], axis=1)
     return _out(out, single)
 
 
@@ -66,7 +72,7 @@ def pose_to_matrix(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     if q.shape[0] != pos.shape[0]:
         raise ValueError(f"position/quaternion batch sizes differ: {pos.shape[0]} vs {q.shape[0]}")
     out = np.tile(np.eye(4), (pos.shape[0], 1, 1))
-    out[:, :3, :3] = Rotation.from_quat(q).as_matrix()
+    out[:, :3, :3] = _quat_to_matrix(q)
     out[:, :3, 3] = pos
     return out[0] if single else out
 
@@ -76,8 +82,88 @@ def matrix_to_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     mats = np.asarray(T, dtype=np.float64)
     single = mats.ndim == 2
     mats = mats.reshape(-1, 4, 4)
-    q = canonical_quat(Rotation.from_matrix(mats[:, :3, :3]).as_quat())
+    q = canonical_quat(_matrix_to_quat(mats[:, :3, :3]))
     return _out(mats[:, :3, 3].copy(), single), _out(q, single)
+
+
+def _euler_to_matrix(rpy: np.ndarray) -> np.ndarray:
+    """(N, 3) roll, pitch, yaw → (N, 3, 3) Rz(yaw)·Ry(pitch)·Rx(roll), by way of the quaternion."""
+    return _quat_to_matrix(euler_to_quat(rpy), normalise=False)
+
+
+def _nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) matrices, each whose R·Rᵀ is off the identity by more than 1e-12 replaced by the nearest
+    rotation (U·Vᵀ of its SVD), as scipy does; KITTI's poses, say, are orthogonal to about 1e-6."""
+    det = np.linalg.det(R)
+    if np.any(det <= 0):
+        bad = int(np.flatnonzero(det <= 0)[0])
+        raise ValueError(f"rotation matrix {bad} has a non-positive determinant (a reflection or singular)")
+    off = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)) > 1e-12 + 1e-5 * np.eye(3)
+    skew = off.any(axis=(1, 2))
+    if not skew.any():
+        return R
+    u, _, vt = np.linalg.svd(R[skew])
+    out = R.copy()
+    out[skew] = u @ vt
+    return out
+
+
+def _matrix_to_euler(R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations → (N, 3) roll, pitch, yaw; at pitch ±90° yaw is 0 and roll takes the turn."""
+    R = _nearest_rotation(R)
+    cos_pitch = np.hypot(R[:, 0, 0], R[:, 1, 0])
+    pitch = np.arctan2(-R[:, 2, 0], cos_pitch)
+    lock = cos_pitch < _GIMBAL
+    roll = np.where(lock, np.arctan2(-R[:, 1, 2], R[:, 1, 1]), np.arctan2(R[:, 2, 1], R[:, 2, 2]))
+    yaw = np.where(lock, 0.0, np.arctan2(R[:, 1, 0], R[:, 0, 0]))
+    return np.stack([roll, pitch, yaw], axis=1)
+
+
+def _quat_to_matrix(q: np.ndarray, normalise: bool = True) -> np.ndarray:
+    """(N, 4) quaternions (x, y, z, w) → (N, 3, 3) rotation matrices.
+
+    The terms are grouped as w² + x² − y² − z² (not 1 − 2(y² + z²)) so that the matrices equal, to the
+    bit, those of the scipy releases the project's files were first written with.
+    """
+    if normalise:
+        norm = np.linalg.norm(q, axis=1)
+        if np.any(norm < _EPS) or not np.all(np.isfinite(q)):
+            raise ValueError("quaternion with zero norm or non-finite values")
+        q = q / norm[:, None]
+    x, y, z, w = q.T
+    xx, yy, zz, ww = x * x, y * y, z * z, w * w
+    xy, xz, yz, xw, yw, zw = x * y, x * z, y * z, x * w, y * w, z * w
+    return np.stack([
+        np.stack([xx - yy - zz + ww, 2 * (xy - zw), 2 * (xz + yw)], axis=1),
+        np.stack([2 * (xy + zw), -xx + yy - zz + ww, 2 * (yz - xw)], axis=1),
+        np.stack([2 * (xz - yw), 2 * (yz + xw), -xx - yy + zz + ww], axis=1),
+    ], axis=1)
+
+
+def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations → (N, 4) unit quaternions (x, y, z, w), sign unspecified.
+
+    Each is read from whichever of w, x, y, z is largest (its trace or a diagonal term), so that no
+    precision is lost near 180°; the quaternions equal those of scipy's `from_matrix` to the bit.
+    """
+    R = _nearest_rotation(R)
+    diag = np.stack([R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1)
+    trace = diag.sum(axis=1)
+    pick = np.argmax(np.concatenate([diag, trace[:, None]], axis=1), axis=1)
+    q = np.empty((R.shape[0], 4))
+    w_big = pick == 3
+    Rw = R[w_big]
+    q[w_big] = np.stack([Rw[:, 2, 1] - Rw[:, 1, 2], Rw[:, 0, 2] - Rw[:, 2, 0], Rw[:, 1, 0] - Rw[:, 0, 1],
+                         1 + trace[w_big]], axis=1)
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        rows = pick == i
+        Ri = R[rows]
+        q[rows, i] = 1 - trace[rows] + 2 * Ri[:, i, i]
+        q[rows, j] = Ri[:, j, i] + Ri[:, i, j]
+        q[rows, k] = Ri[:, k, i] + Ri[:, i, k]
+        q[rows, 3] = Ri[:, k, j] - Ri[:, j, k]
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
 def invert_se3(T: np.ndarray) -> np.ndarray:

@@ -13,7 +13,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from unloc_core import geometry
 
@@ -167,6 +166,8 @@ def build_samples(
         n = fp.positions.shape[0]
         if sensor == anchor or n == 0:
             continue
+        from scipy.spatial import cKDTree  # slow to import; a lone sensor needs none
+
         nearest = 1 if max_gap_ns is None else min(n, 8)
         dist, idx = cKDTree(fp.positions).query(a.positions, k=list(range(1, nearest + 1)))
         candidates[sensor] = (dist, idx, fp.times_ns[fp.covered], fp.positions)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from unloc_stream.errors import UnlocError
@@ -100,6 +99,8 @@ def polar_to_cartesian(
         polar = np.concatenate([polar[-1:], polar, polar[:1]], axis=0)
         v = v + 1
     u = np.maximum(u, 0).astype(np.float32)
+    import cv2  # only the Cartesian view needs OpenCV, slow to import
+
     return cv2.remap(polar, u, v.astype(np.float32), cv2.INTER_LINEAR)
 
 
@@ -110,6 +111,8 @@ def cartesian_preview_png(
     cart = polar_to_cartesian(scan.azimuths_rad, scan.fft, RESOLUTION_M, cart_resolution, cart_pixel_width)
     top = float(np.percentile(cart, 99.9)) or 1.0
     image = np.clip(cart * (255.0 / top), 0, 255).astype(np.uint8)
+    import cv2
+
     ok, buf = cv2.imencode(".png", image)
     if not ok:
         raise UnlocError("radar Cartesian preview: PNG encoding failed")

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import struct
 
-import cv2
 import deflate
 import numpy as np
 
@@ -34,6 +33,8 @@ def decode_png_gray(data: bytes, source: str) -> np.ndarray:
     image = _decode_sub_filtered(data)
     if image is not None:
         return image
+    import cv2  # a module-level import would cost every process its half second
+
     try:
         image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     except cv2.error as exc:  # e.g. a header claiming more pixels than OpenCV accepts

@@ -81,13 +81,14 @@ def validate(name: str, obj: Any) -> None:
     The compiled check passes good messages quickly; jsonschema, the reference, explains a bad one.
     """
     from fastjsonschema import JsonSchemaValueException
-    from jsonschema.exceptions import best_match
 
     try:
         _fast_check(name)(obj)
         return
     except JsonSchemaValueException as exc:
         fast_error = exc
+    from jsonschema.exceptions import best_match  # only to explain a bad message
+
     error = best_match(_validator(name).iter_errors(obj))
     if error is not None:
         raise UnlocError(f"{name}: invalid message at {error.json_path}: {error.message}")
