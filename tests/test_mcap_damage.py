@@ -294,7 +294,8 @@ from unloc_stream.mcap_writer import McapWriter
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, resource.RLIM_INFINITY))
 try:
-    with McapWriter(sys.argv[1], chunk_size=50_000) as w:
+    extra = {"flush_interval_s": None, "write_behind": True} if sys.argv[2] == "behind" else {}
+    with McapWriter(sys.argv[1], chunk_size=50_000, **extra) as w:
         for i in range(100):
             msg = fm.compressed_image(os.urandom(10_000), "png", i, "radar")
             w.write("/radar", fm.COMPRESSED_IMAGE, msg, i)
@@ -304,10 +305,12 @@ except UnlocError as exc:
 """
 
 
-def test_writer_failing_half_way_leaves_no_file(tmp_path: Path) -> None:
+@pytest.mark.parametrize("mode", ["direct", "behind"])
+def test_writer_failing_half_way_leaves_no_file(tmp_path: Path, mode: str) -> None:
+    """The file-size limit hits half way; with write_behind the writing thread's error comes back too."""
     path = tmp_path / "full.mcap"
     result = subprocess.run(
-        [sys.executable, "-c", FAILING_CHILD, str(path)], capture_output=True, text=True, timeout=60
+        [sys.executable, "-c", FAILING_CHILD, str(path), mode], capture_output=True, text=True, timeout=60
     )
     assert result.returncode == 2, result.stderr
     assert result.stdout.startswith(f"{path}.partial: write failed: File too large")

@@ -22,6 +22,7 @@ from mcap.writer import CompressionType, Writer
 
 from unloc_stream import foxglove_msgs, schemas
 from unloc_stream.errors import UnlocError
+from unloc_stream.write_behind import WriteBehindFile
 
 PARTIAL_SUFFIX = ".partial"
 DEFAULT_CHUNK_SIZE = 4 * 1024 * 1024
@@ -109,6 +110,8 @@ class McapWriter:
     bytes or `flush_interval_s` after its first message (also when no further message arrives), and
     the file is flushed then: a killed process leaves a file readable up to that point. A background
     thread fsyncs after each closed chunk, also in size-only mode, so the disk writes overlap the work.
+    With `write_behind` (size-only mode only: a closed chunk may still be on its way to the OS) a thread
+    of its own writes the file, so that the next chunk is built while the last is copied out.
     Thread-safe: a lock guards every write.
     """
 
@@ -121,6 +124,7 @@ class McapWriter:
         validate_json: bool = True,
         profile: str = "",
         zstd_level: int = DEFAULT_ZSTD_LEVEL,
+        write_behind: bool = False,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise UnlocError(f"unknown MCAP compression {compression!r} (use {', '.join(COMPRESSIONS)})")
@@ -128,6 +132,8 @@ class McapWriter:
         self.zstd_level = int(zstd_level)
         if flush_interval_s is not None and flush_interval_s <= 0:
             raise UnlocError(f"flush_interval_s must be > 0 or None (size-only), got {flush_interval_s}")
+        if write_behind and flush_interval_s is not None:
+            raise UnlocError("write_behind needs size-only chunks (flush_interval_s=None)")
         self.path = Path(path)
         self.partial = partial_path(self.path)
         # None: chunks close on size alone, so the output depends on the input only (deterministic).
@@ -136,7 +142,9 @@ class McapWriter:
         self.validate_json = validate_json
         check_writable_dir(self.path)
         try:
-            self._file = open(self.partial, "wb")  # noqa: SIM115 - kept open for the writer's lifetime
+            self._file: Any = (  # kept open for the writer's lifetime
+                WriteBehindFile(self.partial) if write_behind else open(self.partial, "wb")  # noqa: SIM115
+            )
         except OSError as exc:
             raise UnlocError(f"{self.partial}: cannot create: {exc.strerror}") from None
         self._lock = threading.Lock()
@@ -369,7 +377,7 @@ class McapWriter:
                 self._check_open()
                 with _ZSTD.level(self.zstd_level):
                     self._guard(self._mcap.finish)
-                self._file.flush()
+                self._guard(self._file.drain if isinstance(self._file, WriteBehindFile) else self._file.flush)
                 os.fsync(self._file.fileno())
                 self._file.close()
                 os.replace(self.partial, self.path)

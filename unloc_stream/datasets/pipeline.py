@@ -166,7 +166,7 @@ def convert_listing(
     try:
         writer = McapWriter(
             output, flush_interval_s=NO_TIME_FLUSH_S, chunk_size=chunk_size, compression=compression,
-            zstd_level=zstd_level,
+            zstd_level=zstd_level, write_behind=True,
         )
     except BaseException:
         _close(results)
