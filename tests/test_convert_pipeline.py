@@ -211,3 +211,24 @@ def test_output_folder_missing(seq, tmp_path, capsys):
     out = tmp_path / "no" / "such" / "dir.mcap"
     assert main(["convert", "oxford", str(seq), "-o", str(out), "--jobs", "1", "--quiet"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_frames_files_are_announced_ahead_of_their_decoding(tmp_path, monkeypatch):
+    """Decoding in the writing process asks the kernel for each file READ_AHEAD_FRAMES frames early."""
+    from types import SimpleNamespace
+
+    from unloc_stream.datasets import decoding
+
+    announced: list[str] = []
+    monkeypatch.setattr(decoding, "read_ahead", announced.append)
+    frames = [SimpleNamespace(path=f"f{i}") for i in range(20)]
+    seen = []
+    for f in decoding._announced(frames, 3):
+        seen.append(f.path)
+        assert len(announced) == min(len(seen) + 3, 20)  # three files ahead of the one handed out
+    assert seen == announced == [f.path for f in frames]
+    monkeypatch.undo()
+    decoding.read_ahead(str(tmp_path / "missing.png"))  # silent: the decoder's read names the file
+    (tmp_path / "a.bin").write_bytes(b"abc")
+    decoding.read_ahead(str(tmp_path / "a.bin"))
+    assert (tmp_path / "a.bin").read_bytes() == b"abc"

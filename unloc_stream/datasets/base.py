@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class SourceFrame:
-    """One sensor frame to decode: `decoder` names a function in unloc_stream.datasets.decoders."""
+    """One sensor frame to decode: `decoder` names its decoding function as "module:function"."""
 
     sensor: str
     topic: str

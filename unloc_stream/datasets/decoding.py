@@ -2,13 +2,16 @@
 
 A decoder is a function `decode_<kind>(SourceFrame) -> DecodeResult` in a dataset module; the worker
 imports it by its `module:function` name, so adding a dataset needs no change here. At most `window`
-frames are in flight, so memory stays bounded however long the drive is.
+frames are in flight, so memory stays bounded however long the drive is. The files of the frames in
+flight are announced to the kernel (`read_ahead`), so that the disk reads them while earlier frames
+decode: from a cold page cache a KITTI conversion otherwise waits for every file in turn.
 """
 
 from __future__ import annotations
 
 import importlib
 import multiprocessing
+import os
 import shutil
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -79,6 +82,35 @@ def read_bytes(path: str) -> bytes:
         raise UnlocError(f"{path}: cannot read: {exc.strerror or exc}") from None
 
 
+READ_AHEAD_FRAMES = 8
+"""Frames whose files are announced ahead of the one decoding when decoding in the writing process."""
+
+
+def read_ahead(path: str) -> None:
+    """Ask the kernel to start reading `path` into the page cache (returns at once; errors come later)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return  # the decoder's own read reports a missing or unreadable file, with its name
+    try:
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _announced(frames: Iterable[Any], ahead: int) -> Iterator[Any]:
+    """`frames` unchanged, each one's file announced `ahead` frames before it is yielded."""
+    queue: deque[Any] = deque()
+    for f in frames:
+        read_ahead(f.path)
+        queue.append(f)
+        if len(queue) > ahead:
+            yield queue.popleft()
+    yield from queue
+
+
 @cache
 def _decoder(name: str) -> Callable[[Any], DecodeResult]:
     module, _, func = name.partition(":")
@@ -137,6 +169,8 @@ class _OrderedPool:
             work.append(f)
             if len(work) >= self._chunk:
                 break
+        for f in work:
+            read_ahead(f.path)
         if work:
             self._pending.append(self._pool.submit(_decode_chunk, work, self._skip_bad, self._spool_dir))
         return bool(work)
@@ -175,5 +209,5 @@ def decode_ordered(
     With `use_spool` the messages' bytes come back through files in /dev/shm (`spool.py`), not the pipe.
     """
     if jobs <= 0:
-        return (_joined(decode_frame(f, skip_bad)) for f in frames)
+        return (_joined(decode_frame(f, skip_bad)) for f in _announced(frames, READ_AHEAD_FRAMES))
     return _OrderedPool(frames, jobs, skip_bad, window, chunk, use_spool)
