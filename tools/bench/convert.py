@@ -7,11 +7,13 @@ the peak resident memory of the converter (all its processes together). The came
 natural-image statistics by default (`--camera-texture scene`): their PNGs decode as slowly as real
 photographs do, 2-3x slower than the barely compressible gratings of the test fixtures.
 `--dataset kitti|apollo` writes 120,000-point HDL-64 scans at 10 Hz in that layout instead, and
-`--source` benchmarks an existing folder of `--dataset`'s layout (your own download).
+`--source` benchmarks an existing folder of `--dataset`'s layout (your own download). `--cold` reads the
+input from disk each time (its pages dropped from the cache), as a fresh download is read.
 
     .venv/bin/python tools/bench/convert.py --seconds 10 --jobs 0,2
     .venv/bin/python tools/bench/convert.py --seconds 10 --rounds 3        # median and range of 3 rounds
     .venv/bin/python tools/bench/convert.py --dataset kitti --seconds 50     # HDL-64 scans at 10 Hz
+    .venv/bin/python tools/bench/convert.py --seconds 10 --cold --rounds 3  # input read from disk
     .venv/bin/python tools/bench/convert.py --source ~/data/2019-01-10-14-36-48-radar-oxford-10k --jobs auto,1
 """
 
@@ -74,6 +76,18 @@ def drive_seconds(path: Path) -> float:
     with open(path, "rb") as f:
         stats = make_reader(f).get_summary().statistics
     return (stats.message_end_time - stats.message_start_time) / 1e9
+
+
+def evict(folder: Path) -> None:
+    """Drop the folder's files from the page cache (synced first), as if read from disk the first time."""
+    subprocess.run(["sync"], check=False)
+    for path in folder.rglob("*"):
+        if path.is_file():
+            fd = os.open(path, os.O_RDONLY)
+            try:
+                os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            finally:
+                os.close(fd)
 
 
 def copy_time(seq: Path, dest: Path) -> float:
@@ -171,6 +185,12 @@ def main(argv: list[str] | None = None) -> int:
         "--source", type=Path, default=None, help="convert this sequence folder, not a generated one"
     )
     parser.add_argument(
+        "--cold",
+        action="store_true",
+        help="drop the input's files from the page cache before the copy and before each conversion: "
+        "both read from disk, as from a fresh download",
+    )
+    parser.add_argument(
         "--rounds",
         type=int,
         default=1,
@@ -220,6 +240,8 @@ def main(argv: list[str] | None = None) -> int:
         for rnd in range(1, args.rounds + 1):
             if args.rounds > 1:
                 print(f"round {rnd} of {args.rounds}")
+            if args.cold:
+                evict(seq)
             cp_s = copy_time(seq, work / "copy")
             cp_mb_s = in_bytes / 1e6 / cp_s
             print(f"cp -r:    {in_bytes / 1e6:.1f} MB in {cp_s:.2f} s = {cp_mb_s:.1f} MB/s")
@@ -240,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
                     args.compression,
                     "--quiet",
                 ]
+                if args.cold:
+                    evict(seq)
                 conv_s, peak_kib, res = run_with_peak_rss(cmd)
                 if res.returncode != 0:
                     print(res.stderr, file=sys.stderr)
