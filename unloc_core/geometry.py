@@ -122,8 +122,8 @@ def _matrix_to_euler(R: np.ndarray) -> np.ndarray:
 def _quat_to_matrix(q: np.ndarray, normalise: bool = True) -> np.ndarray:
     """(N, 4) quaternions (x, y, z, w) → (N, 3, 3) rotation matrices.
 
-    The terms are grouped as w² + x² − y² − z² (not 1 − 2(y² + z²)) so that the matrices equal, to the
-    bit, those of the scipy releases the project's files were first written with.
+    The terms are grouped as w² + x² − y² − z² (not 1 − 2(y² + z²)) so that the matrices equal scipy's
+    `as_matrix` to the bit: files converted before and after the project dropped scipy here are the same.
     """
     if normalise:
         norm = np.linalg.norm(q, axis=1)
