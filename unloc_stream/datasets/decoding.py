@@ -87,7 +87,12 @@ READ_AHEAD_FRAMES = 8
 
 
 def read_ahead(path: str) -> None:
-    """Ask the kernel to start reading `path` into the page cache (returns at once; errors come later)."""
+    """Ask the kernel to start reading `path` into the page cache (returns at once; errors come later).
+
+    A no-op where the system has no `posix_fadvise` (macOS, Windows).
+    """
+    if not hasattr(os, "posix_fadvise"):
+        return
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
