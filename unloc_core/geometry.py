@@ -125,12 +125,7 @@ def _quat_to_matrix(q: np.ndarray, normalise: bool = True) -> np.ndarray:
     The terms are grouped as w² + x² − y² − z² (not 1 − 2(y² + z²)) so that the matrices equal scipy's
     `as_matrix` to the bit: files converted before and after the project dropped scipy here are the same.
     """
-    if normalise:
-        norm = np.linalg.norm(q, axis=1)
-        if np.any(norm < _EPS) or not np.all(np.isfinite(q)):
-            raise ValueError("quaternion with zero norm or non-finite values")
-        q = q / norm[:, None]
-    x, y, z, w = q.T
+    x, y, z, w = (_unit(q) if normalise else q).T
     xx, yy, zz, ww = x * x, y * y, z * z, w * w
     xy, xz, yz, xw, yw, zw = x * y, x * z, y * z, x * w, y * w, z * w
     return np.stack([
@@ -184,13 +179,18 @@ def relative_pose(T_w_a: np.ndarray, T_w_b: np.ndarray) -> np.ndarray:
     return invert_se3(T_w_a) @ np.asarray(T_w_b, dtype=np.float64)
 
 
-def canonical_quat(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Normalise quaternions and flip them into the w ≥ 0 hemisphere (q and -q are one rotation)."""
-    q, single = _as2d(quat_xyzw, 4, "quaternion")
+def _unit(q: np.ndarray) -> np.ndarray:
+    """(N, 4) quaternions divided by their norms; ValueError for a zero or non-finite one."""
     norm = np.linalg.norm(q, axis=1, keepdims=True)
     if np.any(norm < _EPS) or not np.all(np.isfinite(q)):
         raise ValueError("quaternion with zero norm or non-finite values")
-    q = q / norm
+    return q / norm
+
+
+def canonical_quat(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Normalise quaternions and flip them into the w ≥ 0 hemisphere (q and -q are one rotation)."""
+    q, single = _as2d(quat_xyzw, 4, "quaternion")
+    q = _unit(q)
     q = np.where(q[:, 3:4] < 0, -q, q)
     return _out(q, single)
 

@@ -123,7 +123,7 @@ def bench_rewrite(src: Path, codecs: tuple[str, ...] = ("lz4", "none", "zstd")) 
             out = Path(tmp) / f"rewrite-{name}{level}.mcap"
             t0, c0 = time.perf_counter(), os.times()
             extra = {"zstd_level": int(level)} if level else {}
-            with McapWriter(out, flush_interval_s=None, compression=name, **extra) as w:
+            with McapWriter(out, flush_interval_s=None, compression=name, write_behind=True, **extra) as w:
                 for m in msgs:
                     w.write_raw(
                         m.topic, m.schema_name, m.message_encoding, m.schema_encoding, m.schema_data,

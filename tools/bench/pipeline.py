@@ -478,7 +478,6 @@ def main() -> int:
     return _save(args, report)
 
 
-
 def _save(args: argparse.Namespace, report: dict[str, Any]) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))
@@ -540,19 +539,24 @@ def part_2(args: argparse.Namespace, data: dict[str, list[bytes]], report: dict[
               f"recorder write p50 {rec['p50']:6.2f} ms p99 {rec['p99']:6.2f} ms")
 
 
+def _received(res: dict[str, Any], sensor: str) -> tuple[int, int, int, dict[str, Any]]:
+    """Frames the replay sent, the worker received and replaced unseen, and its receive latency figures."""
+    tr = res["worker"]["transport_ms"].get(sensor, {})
+    return (res["replay"]["per_topic"].get(f"/{sensor}", 0),
+            res["worker"]["sensors"].get(sensor, {}).get("frames_in", 0),
+            tr.get("ring_skipped", 0) + tr.get("before_first", 0), tr)
+
+
 def part_3a(args: argparse.Namespace, report: dict[str, Any], quiet: dict[str, Any]) -> None:
     """The six streams, the worker only receiving."""
     print(f"3a. all six sensors at their real rates for {args.seconds:g} s, the worker only receiving")
     report["six_receive_only"] = {}
     for sensor in SENSORS:
-        st = quiet["worker"]["sensors"].get(sensor, {})
-        tr = quiet["worker"]["transport_ms"].get(sensor, {})
-        sent = quiet["replay"]["per_topic"].get(f"/{sensor}", 0)
-        skipped = tr.get("ring_skipped", 0) + tr.get("before_first", 0)
-        report["six_receive_only"][sensor] = {"sent": sent, "received": st.get("frames_in", 0),
+        sent, received, skipped, tr = _received(quiet, sensor)
+        report["six_receive_only"][sensor] = {"sent": sent, "received": received,
                                               "skipped": skipped, "p50_ms": tr.get("p50"),
                                               "p99_ms": tr.get("p99")}
-        print(f"  {sensor:15s} sent {sent:4d} received {st.get('frames_in', 0):4d} (replaced unseen "
+        print(f"  {sensor:15s} sent {sent:4d} received {received:4d} (replaced unseen "
               f"{skipped:3d})  receive p50 {tr.get('p50', float('nan')):6.2f} ms "
               f"p99 {tr.get('p99', float('nan')):7.2f} ms  {against(tr, report['raw_six'].get(sensor, {}))}")
     qrec = quiet["recorder"]["latency_ms"]
@@ -581,21 +585,19 @@ def part_3c(args: argparse.Namespace, report: dict[str, Any], stand_in: dict[str
 def part_3b(args: argparse.Namespace, report: dict[str, Any], res: dict[str, Any]) -> None:
     """The six streams, the worker predicting from all of them: losses, latency, RSS over time."""
     print(f"3b. all six sensors at their real rates for {args.seconds:g} s, the worker predicting")
-    worker, rec, rep = res["worker"], res["recorder"], res["replay"]
+    worker, rec = res["worker"], res["recorder"]
     six: dict[str, Any] = {"sensors": {}, "estimates": worker["estimates_published"],
                            "worker_latency_ms": worker["latency_ms"],
                            "recorder_latency_ms": rec["latency_ms"]}
     for sensor in SENSORS:
-        st, tr = worker["sensors"].get(sensor, {}), worker["transport_ms"].get(sensor, {})
-        sent = rep["per_topic"].get(f"/{sensor}", 0)
-        skipped = tr.get("ring_skipped", 0) + tr.get("before_first", 0)
-        lost = sent - st.get("frames_in", 0) - skipped
+        sent, received, skipped, tr = _received(res, sensor)
+        lost = sent - received - skipped
         recorded = rec["per_topic"].get(f"/{sensor}", 0)
-        six["sensors"][sensor] = {"sent": sent, "received": st.get("frames_in", 0),
+        six["sensors"][sensor] = {"sent": sent, "received": received,
                                   "skipped": skipped, "lost": lost,
                                   "recorded": recorded, "p50_ms": tr.get("p50"), "p99_ms": tr.get("p99")}
         p50, p99 = tr.get("p50", float("nan")), tr.get("p99", float("nan"))
-        print(f"  {sensor:15s} sent {sent:4d} worker got {st.get('frames_in', 0):4d} "
+        print(f"  {sensor:15s} sent {sent:4d} worker got {received:4d} "
               f"(replaced unseen {skipped:3d}, lost {lost:3d}) recorded {recorded:4d}/{sent}  "
               f"receive p50 {p50:6.2f} ms p99 {p99:7.2f} ms  "
               f"{against(tr, report['raw_six'].get(sensor, {}))}")

@@ -174,8 +174,6 @@ class _OrderedPool:
             work.append(f)
             if len(work) >= self._chunk:
                 break
-        for f in work:
-            read_ahead(f.path)
         if work:
             self._pending.append(self._pool.submit(_decode_chunk, work, self._skip_bad, self._spool_dir))
         return bool(work)
@@ -215,4 +213,5 @@ def decode_ordered(
     """
     if jobs <= 0:
         return (_joined(decode_frame(f, skip_bad)) for f in _announced(frames, READ_AHEAD_FRAMES))
-    return _OrderedPool(frames, jobs, skip_bad, window, chunk, use_spool)
+    # The pool's window is the look-ahead there: a file is announced as its frame is handed out.
+    return _OrderedPool(_announced(frames, 0), jobs, skip_bad, window, chunk, use_spool)
