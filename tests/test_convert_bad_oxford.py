@@ -151,6 +151,53 @@ def test_ins_short_row(seq, capsys):
     assert "line 5: 12 columns, expected 15" in err
 
 
+TABLES = {"gps/ins.csv": "/gps/ins", "gps/gps.csv": "/gps/gps", "vo/vo.csv": "/vo",
+          "gt/radar_odometry.csv": "/radar_odometry"}
+
+
+@pytest.fixture(scope="module")
+def tables_template(tmp_path_factory):
+    """A radar and stereo sequence with every pose table, and the times of each table's messages."""
+    root = tmp_path_factory.mktemp("tables") / "seq"
+    write_oxford_sequence(root, duration_s=3.0, sensors=("radar", "stereo"), image_size=(16, 16))
+    out = root.parent / "clean.mcap"
+    assert main(["convert", "oxford", str(root), "-o", str(out), "--jobs", "0", "--quiet"]) == 0
+    msgs = read_all(out)
+    return root, {table: [m.log_time for m in msgs[topic]] for table, topic in TABLES.items()}
+
+
+@pytest.mark.parametrize("table", TABLES)
+@pytest.mark.parametrize("damage", ["malformed", "backwards"])
+def test_pose_table_bad_row(tables_template, tmp_path, capsys, table, damage):
+    template, clean = tables_template
+    root = tmp_path / "seq"
+    shutil.copytree(template, root)
+    p = root / table
+    lines = p.read_text().splitlines()
+    # A row in the middle of the converted window, so that its message is in the clean file.
+    k = next(i for i, line in enumerate(lines) if i > 1 and int(line.split(",")[0]) * 1000 == clean[table][2])
+    if damage == "malformed":
+        f = lines[k].split(",")
+        f[3] = "1.5e"
+        lines[k] = ",".join(f)
+        expected, rejected = f"line {k + 1}: malformed row", k
+    else:
+        lines[k - 1], lines[k] = lines[k], lines[k - 1]
+        expected, rejected = f"line {k + 1}: ", k
+    p.write_text("\n".join(lines) + "\n")
+    err = _fail(capsys, root)
+    assert str(p) in err and expected in err
+    if damage == "backwards":
+        assert "goes backwards (previous row has " in err
+
+    out = tmp_path / "skip.mcap"
+    assert main(["convert", "oxford", str(root), "-o", str(out), "--jobs", "0", "--skip-bad"]) == 0
+    err = capsys.readouterr().err
+    assert "skipped 1 bad input(s)" in err and f"{p}: {expected}" in err
+    gone = int(lines[rejected].split(",")[0]) * 1000
+    assert [m.log_time for m in read_all(out)[TABLES[table]]] == [t for t in clean[table] if t != gone]
+
+
 def test_timestamps_line_names_missing_file(seq, capsys):
     root, stamps = seq
     (root / "mono_left" / f"{stamps['mono_left'][1]}.png").unlink()

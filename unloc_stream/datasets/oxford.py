@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -177,23 +178,36 @@ class InsTable:
     status: list[str]
 
 
+def _ordered_rows(
+    path: Path, header: str, ncols: int, parse: Callable[[list[str]], tuple[int, Any]],
+    skip_bad: bool, skipped: list[str], what: str = "timestamp",
+) -> Iterator[tuple[int, Any]]:
+    """(time, value) of each row that parses and whose time strictly increases; other rows are rejected."""
+    last: int | None = None
+    for lineno, f in _csv_rows(path, header, ncols):
+        try:
+            t, value = parse(f)
+        except ValueError as exc:
+            reject(f"{path}: line {lineno}: malformed row ({exc})", skip_bad, skipped)
+            continue
+        if last is not None and t <= last:
+            msg = f"{path}: line {lineno}: {what} {t} goes backwards (previous row has {last})"
+            reject(msg, skip_bad, skipped)
+            continue
+        last = t
+        yield t, value
+
+
 def read_ins(path: Path, skip_bad: bool, skipped: list[str]) -> InsTable:
     """Parse `gps/ins.csv`: exact header, 15 columns, times strictly increasing."""
     t, lla, ned, rpy, status = [], [], [], [], []
-    for lineno, f in _csv_rows(path, INS_HEADER, 15):
-        try:
-            ts = int(f[0])
-            vals = [float(v) for v in f[2:8] + f[12:15]]
-        except ValueError as exc:
-            msg = f"{path}: line {lineno}: malformed row ({exc})"
-            reject(msg, skip_bad, skipped)
-            continue
-        if t and ts <= t[-1]:
-            msg = f"{path}: line {lineno}: timestamp {ts} goes backwards (previous row has {t[-1]})"
-            reject(msg, skip_bad, skipped)
-            continue
+
+    def parse(f: list[str]) -> tuple[int, tuple[list[float], str]]:
+        return int(f[0]), ([float(v) for v in f[2:8] + f[12:15]], f[1])
+
+    for ts, (vals, state) in _ordered_rows(path, INS_HEADER, 15, parse, skip_bad, skipped):
         t.append(ts)
-        status.append(f[1])
+        status.append(state)
         lla.append(vals[0:3])
         ned.append(vals[3:6])
         rpy.append(vals[6:9])
@@ -207,19 +221,11 @@ def read_relative(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Parse `vo.csv` / `radar_odometry.csv`: source µs, destination µs, xyzrpy (N, 6), extra columns."""
     src, dst, pose, extra = [], [], [], []
-    for lineno, f in _csv_rows(path, header, ncols):
-        try:
-            s, d = int(f[0]), int(f[1])
-            p = [float(v) for v in f[2:8]]
-            e = [int(v) for v in f[8:]]
-        except ValueError as exc:
-            msg = f"{path}: line {lineno}: malformed row ({exc})"
-            reject(msg, skip_bad, skipped)
-            continue
-        if src and s <= src[-1]:
-            msg = f"{path}: line {lineno}: source timestamp {s} goes backwards (previous row has {src[-1]})"
-            reject(msg, skip_bad, skipped)
-            continue
+
+    def parse(f: list[str]) -> tuple[int, tuple[int, list[float], list[int]]]:
+        return int(f[0]), (int(f[1]), [float(v) for v in f[2:8]], [int(v) for v in f[8:]])
+
+    for s, (d, p, e) in _ordered_rows(path, header, ncols, parse, skip_bad, skipped, "source timestamp"):
         src.append(s)
         dst.append(d)
         pose.append(p)
@@ -568,20 +574,11 @@ class OxfordDataset(Dataset):
             )
 
     def _gps_messages(self, listing: Listing, path: Path, inside, skipped: list[str]) -> None:
-        last = None
-        for lineno, f in _csv_rows(path, GPS_HEADER, 12):
-            try:
-                t = int(f[0])
-                lat, lon, alt, s_lat, s_lon, s_alt = (float(v) for v in f[2:8])
-            except ValueError as exc:
-                msg = f"{path}: line {lineno}: malformed row ({exc})"
-                reject(msg, self.options.skip_bad, skipped)
-                continue
-            if last is not None and t <= last:
-                msg = f"{path}: line {lineno}: timestamp {t} goes backwards (previous row has {last})"
-                reject(msg, self.options.skip_bad, skipped)
-                continue
-            last = t
+        def parse(f: list[str]) -> tuple[int, tuple[float, ...]]:
+            return int(f[0]), tuple(float(v) for v in f[2:8])
+
+        rows = _ordered_rows(path, GPS_HEADER, 12, parse, self.options.skip_bad, skipped)
+        for t, (lat, lon, alt, s_lat, s_lon, s_alt) in rows:
             if not inside(t * 1000):
                 continue
             # LocationFix covariance is ENU: east = longitude sigma, north = latitude sigma.
