@@ -302,6 +302,46 @@ def test_serialized_parts_concatenate_to_the_whole_message() -> None:
         fm.serialized_parts(cases[2][1], png)
 
 
+def test_a_file_read_into_its_message_is_the_whole_message(tmp_path: Path, monkeypatch) -> None:
+    """KITTI's scans are read straight into the serialized PointCloud: same bytes as building it."""
+    from unloc_stream.datasets.decoding import read_into_message
+    from unloc_stream.velodyne import XYZI_DTYPE
+
+    pts = np.zeros(5000, XYZI_DTYPE)
+    for i, name in enumerate(XYZI_DTYPE.names):
+        pts[name] = np.random.default_rng(i).normal(size=pts.size)
+    path = tmp_path / "scan.bin"
+    path.write_bytes(pts.tobytes())
+    seen = []
+
+    def message_for(size: int):
+        seen.append(size)
+        if size % 16:
+            raise UnlocError(f"size {size}")
+        return fm.point_cloud_split(np.empty(0, XYZI_DTYPE), T0, "velodyne")[0]
+
+    data, size = read_into_message(str(path), message_for)
+    assert data.dtype == np.uint8 and size == seen[0] == pts.nbytes
+    assert data.tobytes() == fm.point_cloud(pts, T0, "velodyne").SerializeToString()
+    path.write_bytes(b"")
+    data, size = read_into_message(str(path), message_for)
+    assert size == 0 and data.tobytes() == fm.point_cloud(pts[:0], T0, "velodyne").SerializeToString()
+    path.write_bytes(pts.tobytes()[:-4])
+    with pytest.raises(UnlocError, match=f"size {pts.nbytes - 4}"):
+        read_into_message(str(path), message_for)
+    with pytest.raises(UnlocError, match=r"nope\.bin: cannot read"):
+        read_into_message(str(tmp_path / "nope.bin"), message_for)
+    # A file that shrinks between its size and its read (fstat reports 32 bytes more than there are).
+    import os
+
+    path.write_bytes(pts.tobytes())
+    real_fstat = os.fstat
+    grown = pts.nbytes + 32
+    monkeypatch.setattr(os, "fstat", lambda fd: os.stat_result((*real_fstat(fd)[:6], grown, 0, 0, 0)))
+    with pytest.raises(UnlocError, match=rf"scan\.bin: byte {pts.nbytes}: file ended early"):
+        read_into_message(str(path), message_for)
+
+
 def test_reader_filters_topics_and_time_and_merges_chunks_in_log_time_order(tmp_path: Path) -> None:
     path = tmp_path / "order.mcap"
     # Tiny chunks, topics written one after the other: the reader must merge overlapping chunks.

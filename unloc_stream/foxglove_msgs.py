@@ -285,6 +285,17 @@ def serialized_parts(msg: Message, data: Any) -> tuple[bytes, memoryview, bytes]
     of the whole message (tested), at the cost of three small serializations instead of two megabyte
     copies (into the message and out of it).
     """
+    if isinstance(data, np.ndarray):  # any dtype, structured included: its bytes in memory order
+        view = memoryview(np.ascontiguousarray(data).reshape(-1).view(np.uint8))
+    else:
+        view = memoryview(data).cast("B")
+    head, tail = serialized_around(msg, view.nbytes)
+    return head, view, tail
+
+
+def serialized_around(msg: Message, nbytes: int) -> tuple[bytes, bytes]:
+    """The bytes before and after the value of `msg`'s `data` field once it holds `nbytes` bytes
+    (`serialized_parts` without the value: for a caller that puts the value in place itself)."""
     field = msg.DESCRIPTOR.fields_by_name["data"]
     if msg.data:
         raise UnlocError(f"serialized_parts: {msg.DESCRIPTOR.full_name}.data is already set")
@@ -293,12 +304,8 @@ def serialized_parts(msg: Message, data: Any) -> tuple[bytes, memoryview, bytes]
     tail.CopyFrom(msg)
     for f, _ in msg.ListFields():
         (tail if f.number < field.number else head).ClearField(f.name)
-    if isinstance(data, np.ndarray):  # any dtype, structured included: its bytes in memory order
-        view = memoryview(np.ascontiguousarray(data).reshape(-1).view(np.uint8))
-    else:
-        view = memoryview(data).cast("B")
-    key = _varint(field.number << 3 | 2) + _varint(view.nbytes) if view.nbytes else b""
-    return head.SerializeToString() + key, view, tail.SerializeToString()
+    key = _varint(field.number << 3 | 2) + _varint(nbytes) if nbytes else b""
+    return head.SerializeToString() + key, tail.SerializeToString()
 
 
 def _varint(value: int) -> bytes:

@@ -28,8 +28,9 @@ from unloc_stream import heap
 from unloc_stream.datasets import spool
 from unloc_stream.errors import UnlocError
 
-Data = bytes | tuple[bytes | memoryview, ...]
-"""A serialized message: its bytes, or parts whose concatenation they are (`fm.serialized_parts`)."""
+Data = bytes | np.ndarray | tuple[bytes | memoryview, ...]
+"""A serialized message: its bytes (or a uint8 array of them, `read_into_message`), or parts whose
+concatenation they are (`fm.serialized_parts`)."""
 
 
 @dataclass
@@ -51,9 +52,9 @@ class DecodeResult:
         self.messages.append((topic, schema, fm.serialized_parts(message, data), int(log_time_ns)))
 
     def joined(self) -> DecodeResult:
-        """The same result with every message as one `bytes` (to pickle it or hand it to a writer)."""
+        """The same result with every message in one piece (to pickle it or hand it to a writer)."""
         self.messages = [
-            (t, s, d if isinstance(d, bytes) else b"".join(d), lt) for t, s, d, lt in self.messages
+            (t, s, b"".join(d) if isinstance(d, tuple) else d, lt) for t, s, d, lt in self.messages
         ]
         return self
 
@@ -80,6 +81,32 @@ def read_bytes(path: str) -> bytes:
             return f.read()
     except OSError as exc:
         raise UnlocError(f"{path}: cannot read: {exc.strerror or exc}") from None
+
+
+def read_into_message(path: str, message_for: Callable[[int], ProtobufMessage]) -> tuple[np.ndarray, int]:
+    """The serialization of a message whose `data` field is the whole file at `path`, as a uint8 array,
+    the file read straight into its place (no copy of its bytes beyond the read), and the file's size.
+
+    The message is `message_for(file size)`, with `data` empty; it may raise to reject the size."""
+    try:
+        with open(path, "rb", buffering=0) as f:
+            size = os.fstat(f.fileno()).st_size
+            head, tail = fm.serialized_around(message_for(size), size)
+            out = np.empty(len(head) + size + len(tail), dtype=np.uint8)
+            view = memoryview(out)
+            view[: len(head)] = head
+            end = len(head) + size
+            got = len(head)
+            while got < end:
+                n = f.readinto(view[got:end])
+                if not n:
+                    at = got - len(head)
+                    raise UnlocError(f"{path}: byte {at}: file ended early (it had {size} bytes)")
+                got += n
+            view[end:] = tail
+    except OSError as exc:
+        raise UnlocError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return out, size
 
 
 READ_AHEAD_FRAMES = 8

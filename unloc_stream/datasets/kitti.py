@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
 from unloc_stream.datasets.base import (
     Dataset,
@@ -18,7 +19,7 @@ from unloc_stream.datasets.base import (
     lidar_frames_in_window,
     require_sensor,
 )
-from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
+from unloc_stream.datasets.decoding import DecodeResult, read_into_message
 from unloc_stream.datasets.pcd import read_kitti_poses, seconds_to_ns
 from unloc_stream.errors import UnlocError
 from unloc_stream.velodyne import XYZI_DTYPE
@@ -70,12 +71,18 @@ def homogeneous(m34: np.ndarray) -> np.ndarray:
 
 
 def decode_kitti_bin(frame: SourceFrame) -> DecodeResult:
-    """Interleaved N×4 float32 `.bin` → PointCloud x y z intensity (reflectance 0..1)."""
-    data = read_bytes(frame.path)
-    if len(data) % 16:
-        raise UnlocError(f"{frame.path}: byte {len(data)}: size is not a multiple of 16 (N × 4 float32)")
-    points = np.frombuffer(data, dtype=XYZI_DTYPE)
-    return point_cloud_result(frame, points, len(data))
+    """Interleaved N×4 float32 `.bin` → PointCloud x y z intensity (reflectance 0..1): the file's bytes
+    are the cloud's `data` as they are, so they are read straight into the serialized message."""
+
+    def message_for(size: int) -> fm.PointCloud:
+        if size % 16:
+            raise UnlocError(f"{frame.path}: byte {size}: size is not a multiple of 16 (N × 4 float32)")
+        return fm.point_cloud_split(np.empty(0, XYZI_DTYPE), frame.timestamp_ns, frame.frame_id)[0]
+
+    data, size = read_into_message(frame.path, message_for)
+    out = DecodeResult(size)
+    out.messages.append((frame.topic, fm.POINT_CLOUD, data, frame.timestamp_ns))
+    return out
 
 
 class KittiDataset(Dataset):
