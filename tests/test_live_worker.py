@@ -294,3 +294,45 @@ def test_no_sensor_alive_publishes_nothing_and_says_so(live: Live) -> None:
     # The status queryable still answers a request in the schema's form.
     reply = live.session.get(status_key(PREFIX, NAME), payload=msgpack.packb({"op": "status"}), timeout=5)
     assert any(r.ok is not None for r in reply)
+
+
+class _Ring:
+    """Stands in for a RingChannel handler: recv returns the queued samples, then raises as when closed."""
+
+    def __init__(self, samples: list[Any], gap_s: float) -> None:
+        self.samples, self.gap_s = samples, gap_s
+
+    @property
+    def handler(self) -> _Ring:
+        return self
+
+    def recv(self) -> Any:
+        if not self.samples:
+            raise RuntimeError("undeclared")
+        time.sleep(self.gap_s)
+        return self.samples.pop(0)
+
+
+@pytest.mark.parametrize("settle_s", [0.0, 0.5])
+def test_the_loop_takes_frames_arriving_together_in_one_batch(settle_s: float) -> None:
+    """A frame arriving 50 ms after the first one joins its batch when the loop waits to settle."""
+    import threading
+
+    from unloc_stream.worker import _Inbox
+
+    inbox = _Inbox(settle_s=settle_s)
+    first = threading.Thread(target=inbox.pump, args=("mono_left", _Ring(["a"], 0.0)))
+    second = threading.Thread(target=inbox.pump, args=("mono_right", _Ring(["b"], 0.05)))
+    first.start()
+    first.join(timeout=5)
+    second.start()
+    t0 = time.monotonic()
+    batch = inbox.take(timeout_s=5.0)
+    waited = time.monotonic() - t0
+    second.join(timeout=5)
+    if settle_s:
+        assert sorted(batch) == ["mono_left", "mono_right"] and waited >= settle_s - 0.01
+        assert batch["mono_right"][1] - batch["mono_left"][1] >= 0.04  # each stamped on its arrival
+    else:
+        assert sorted(batch) == ["mono_left"] and waited < 0.04
+        assert sorted(inbox.take(timeout_s=5.0)) == ["mono_right"]

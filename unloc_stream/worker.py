@@ -477,6 +477,14 @@ class Worker:
                 next_status = now + self.opts.status_period_s
 
 
+SETTLE_S = 0.001
+"""How long the loop waits, after a first frame, for the frames arriving with it before it decodes them.
+
+Frames stamped at one instant (the three mono cameras, the two Velodynes) arrive one after the other;
+decoding the first holds the GIL for up to milliseconds (a LiDAR scan 1.7 ms, a radar scan 9 ms), and the
+receiver threads of the others waited for it before they could stamp their frames."""
+
+
 class _Inbox:
     """The newest sample of each sensor: one receiver thread per RingChannel(1) fills it, the loop empties it.
 
@@ -484,7 +492,8 @@ class _Inbox:
     newer one, so the worker never works on a queue of stale frames.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, settle_s: float = SETTLE_S) -> None:
+        self.settle_s = settle_s
         self._cond = threading.Condition()
         self._slots: dict[str, tuple[Any, float, float]] = {}
 
@@ -500,10 +509,15 @@ class _Inbox:
                 self._cond.notify()
 
     def take(self, timeout_s: float) -> dict[str, tuple[Any, float, float]]:
-        """What arrived since the last call: sample, monotonic and wall arrival time; waits a little."""
+        """What arrived since the last call: sample, monotonic and wall arrival time. Waits up to
+        `timeout_s` for a first sample, then `settle_s` more for the frames arriving with it."""
         with self._cond:
             if not self._slots:
                 self._cond.wait(timeout_s)
+            if self._slots and self.settle_s > 0:
+                deadline = time.monotonic() + self.settle_s
+                while (left := deadline - time.monotonic()) > 0:
+                    self._cond.wait(left)
             out, self._slots = self._slots, {}
         return out
 
