@@ -2,8 +2,9 @@
 
 Writes a sequence of the given length in the Oxford Radar RobotCar layout (realistic frame sizes: 400 × 3779
 radar, 1080-column HDL-32E scans, 1280 × 960 stereo and 1024 × 1024 mono Bayer images, 50 Hz INS), copies
-it with `cp -r`, converts it, and prints the output MB/s, the ratio to the copy, the real-time factor and
-the peak resident memory of the converter (all its processes together). The camera images have
+it with `cp -r`, converts it, and prints the output MB/s, the ratio to the copy, the real-time factor, the
+peak resident memory of the converter and its CPU time (all its processes together), with the real-time
+factor that CPU time allows at most on this machine's cores however the work is spread. The camera images have
 natural-image statistics by default (`--camera-texture scene`): their PNGs decode as slowly as real
 photographs do, 2-3x slower than the barely compressible gratings of the test fixtures.
 `--dataset kitti|apollo` writes 120,000-point HDL-64 scans at 10 Hz in that layout instead, and
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -123,9 +125,12 @@ def _tree_rss_kib(pid: int) -> int:
     return total
 
 
-def run_with_peak_rss(cmd: list[str]) -> tuple[float, int, subprocess.CompletedProcess]:
-    """Run `cmd`; wall seconds, the peak summed RSS of its process tree (KiB), the result."""
+def run_with_peak_rss(cmd: list[str]) -> tuple[float, int, float, subprocess.CompletedProcess]:
+    """Run `cmd`; wall seconds, the peak summed RSS of its process tree (KiB), the CPU seconds (user +
+    system) of the whole tree (descendants count once reaped, as the converter reaps its decoders), the
+    result."""
     peak = 0
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     done = threading.Event()
@@ -139,9 +144,11 @@ def run_with_peak_rss(cmd: list[str]) -> tuple[float, int, subprocess.CompletedP
     sampler.start()
     out, err = proc.communicate()
     elapsed = time.monotonic() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
     done.set()
     sampler.join()
-    return elapsed, peak, subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+    return elapsed, peak, cpu, subprocess.CompletedProcess(cmd, proc.returncode, out, err)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -238,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             )
 
         generated_oxford = args.source is None and args.dataset == "oxford"
+        cores = os.cpu_count() or 1
         runs: dict[str, list[tuple[float, float, float, int]]] = {}
         for rnd in range(1, args.rounds + 1):
             if args.rounds > 1:
@@ -266,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
                 ]
                 if args.cold:
                     evict(seq)
-                conv_s, peak_kib, res = run_with_peak_rss(cmd)
+                conv_s, peak_kib, cpu_s, res = run_with_peak_rss(cmd)
                 if res.returncode != 0:
                     print(res.stderr, file=sys.stderr)
                     return res.returncode
@@ -285,14 +293,22 @@ def main(argv: list[str] | None = None) -> int:
                     f"  real-time factor: {seconds / conv_s:.1f}x ({seconds:.1f} s of drive)   "
                     f"peak RSS (all processes): {peak_kib / 1024:.0f} MiB"
                 )
-                runs.setdefault(jobs, []).append((conv_s, out_mb_s / cp_mb_s, seconds / conv_s, peak_kib))
+                per_s = cpu_s / seconds
+                print(
+                    f"  CPU (all processes): {cpu_s:.1f} s = {per_s:.2f} core-s per second of drive, "
+                    f"so at most {cores / per_s:.1f}x real time on {cores} cores"
+                )
+                runs.setdefault(jobs, []).append(
+                    (conv_s, out_mb_s / cp_mb_s, seconds / conv_s, peak_kib, per_s)
+                )
         if args.rounds > 1:
             print(f"over {args.rounds} rounds (each ratio against the copy of its own round): median [range]")
             for jobs, rows in runs.items():
-                walls, ratios, rts, peaks = zip(*rows, strict=True)
+                walls, ratios, rts, peaks, per_s = zip(*rows, strict=True)
                 print(
                     f"  jobs {jobs}: convert {spread(walls, 's')}  ratio to cp -r {spread(ratios, '')}  "
-                    f"real time {spread(rts, 'x')}  peak RSS {max(peaks) / 1024:.0f} MiB"
+                    f"real time {spread(rts, 'x')}  peak RSS {max(peaks) / 1024:.0f} MiB  "
+                    f"core-s per second of drive {spread(per_s, '')}"
                 )
         print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         if args.keep:
