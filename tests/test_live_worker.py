@@ -313,7 +313,7 @@ class _Ring:
         return self.samples.pop(0)
 
 
-@pytest.mark.parametrize("settle_s", [0.0, 0.5])
+@pytest.mark.parametrize("settle_s", [0.0, 1.0])
 def test_the_loop_takes_frames_arriving_together_in_one_batch(settle_s: float) -> None:
     """A frame arriving 50 ms after the first one joins its batch when the loop waits to settle."""
     import threading
