@@ -478,11 +478,13 @@ class Worker:
 
 
 SETTLE_S = 0.001
-"""How long the loop waits, after a first frame, for the frames arriving with it before it decodes them.
+"""How long the loop waits, after a first frame, for the frames arriving with it before it handles them.
 
-Frames stamped at one instant (the three mono cameras, the two Velodynes) arrive one after the other;
-decoding the first holds the GIL for up to milliseconds (a LiDAR scan 1.7 ms, a radar scan 9 ms), and the
-receiver threads of the others waited for it before they could stamp their frames."""
+Frames stamped at one instant (the three mono cameras, the two Velodynes) arrive one after the other.
+Handling the first one (its accounting, and for a selected sensor its decoding, which holds the GIL for
+up to milliseconds: a LiDAR scan 1.7 ms, a radar scan 9 ms) took the GIL that the receiver threads of the
+others needed to stamp their frames; waiting on the inbox leaves it to them, and the loop then handles
+the group in one pass."""
 
 
 class _Inbox:
