@@ -158,7 +158,7 @@ def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
         q[rows, j] = Ri[:, j, i] + Ri[:, i, j]
         q[rows, k] = Ri[:, k, i] + Ri[:, i, k]
         q[rows, 3] = Ri[:, k, j] - Ri[:, j, k]
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
+    return _unit(q)
 
 
 def invert_se3(T: np.ndarray) -> np.ndarray:

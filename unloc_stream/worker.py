@@ -516,10 +516,11 @@ class _Inbox:
         with self._cond:
             if not self._slots:
                 self._cond.wait(timeout_s)
-            if self._slots and self.settle_s > 0:
-                deadline = time.monotonic() + self.settle_s
-                while (left := deadline - time.monotonic()) > 0:
-                    self._cond.wait(left)
+            if not self._slots:
+                return {}
+        if self.settle_s > 0:
+            time.sleep(self.settle_s)  # the receivers stamp what arrives meanwhile; nothing wakes the loop
+        with self._cond:
             out, self._slots = self._slots, {}
         return out
 

@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
 
         generated_oxford = args.source is None and args.dataset == "oxford"
         cores = os.cpu_count() or 1
-        runs: dict[str, list[tuple[float, float, float, int]]] = {}
+        runs: dict[str, list[tuple[float, float, float, int, float]]] = {}
         for rnd in range(1, args.rounds + 1):
             if args.rounds > 1:
                 print(f"round {rnd} of {args.rounds}")
@@ -310,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"real time {spread(rts, 'x')}  peak RSS {max(peaks) / 1024:.0f} MiB  "
                     f"core-s per second of drive {spread(per_s, '')}"
                 )
-        print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        print(f"load average: {os.getloadavg()[0]:.1f} on {cores} cores")
         if args.keep:
             print(f"kept {work}")
         return 0
