@@ -483,7 +483,7 @@ SETTLE_S = 0.001
 Frames stamped at one instant (the three mono cameras, the two Velodynes) arrive one after the other.
 Handling the first one (its accounting, and for a selected sensor its decoding, which holds the GIL for
 up to milliseconds: a LiDAR scan 1.7 ms, a radar scan 9 ms) took the GIL that the receiver threads of the
-others needed to stamp their frames; waiting on the inbox leaves it to them, and the loop then handles
+others needed to stamp their frames; sleeping leaves it to them, and the loop then handles
 the group in one pass."""
 
 
