@@ -35,6 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from tools.bench.host import StealMeter, steal_text  # noqa: E402
 from tools.fixtures.oxford_sequence import CAMERA_TEXTURES, write_oxford_sequence  # noqa: E402
 
 SENSORS = (
@@ -274,7 +275,9 @@ def main(argv: list[str] | None = None) -> int:
                 ]
                 if args.cold:
                     evict(seq)
+                steal = StealMeter()
                 conv_s, peak_kib, cpu_s, res = run_with_peak_rss(cmd)
+                stolen = steal.share()
                 if res.returncode != 0:
                     print(res.stderr, file=sys.stderr)
                     return res.returncode
@@ -296,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
                 per_s = cpu_s / seconds
                 print(
                     f"  CPU (all processes): {cpu_s:.1f} s = {per_s:.2f} core-s per second of drive, "
-                    f"so at most {cores / per_s:.1f}x real time on {cores} cores"
+                    f"so at most {cores / per_s:.1f}x real time on {cores} cores; {steal_text(stolen)}"
                 )
                 runs.setdefault(jobs, []).append(
                     (conv_s, out_mb_s / cp_mb_s, seconds / conv_s, peak_kib, per_s)

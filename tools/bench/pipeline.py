@@ -36,6 +36,10 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+from tools.bench.host import StealMeter, steal_text  # noqa: E402
+
 REALDATA = REPO.parent / "shared" / "realdata"
 T0 = 1_547_131_046_353_776_000
 SENSORS = {  # sensor: (rate Hz, kind)
@@ -232,6 +236,7 @@ def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
             while not all(p.matching_status for p in pubs.values()) and time.monotonic() < deadline:
                 time.sleep(0.01)
             time.sleep(1.0)  # gossip links the publisher to the measuring subscriber directly
+            steal = StealMeter()
             t0 = time.monotonic()
             for t, sensor, kind, i in events:
                 delay = t0 + (t - T0) / 1e9 - time.monotonic()
@@ -239,6 +244,7 @@ def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
                     time.sleep(delay)
                 pubs[sensor].put(data[kind][i % len(data[kind])], timestamp=s.new_timestamp())
             got = [q.get(timeout=120) for q in queues]
+            stolen = steal.share()
             for p in pubs.values():
                 p.undeclare()
     finally:
@@ -246,7 +252,8 @@ def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
             p.join(timeout=30)
             if p.is_alive():
                 p.kill()
-    out: dict[str, Any] = {"sent": len(events), "received": len(got[0]), "idle_received": len(got[1])}
+    out: dict[str, Any] = {"sent": len(events), "received": len(got[0]), "idle_received": len(got[1]),
+                           "steal": stolen}
     for sensor, (count, p50, p99) in sensor_latencies(got[0]).items():
         out[sensor] = {"received": count, "p50_ms": p50, "p99_ms": p99}
     return out
@@ -305,10 +312,11 @@ def cores_used(samples: list[tuple[float, dict[str, float]]]) -> dict[str, float
     return out
 
 
-def cores_line(cores: dict[str, float]) -> str:
-    """`cores busy: replay 0.05, worker ...`: where the machine's cores went during a run."""
-    parts = ", ".join(f"{name} {used:.2f}" for name, used in cores.items())
-    return f"cores busy over the second half: {parts} (of {os.cpu_count()}; /proc, sampled every 0.5 s)"
+def cores_line(res: dict[str, Any]) -> str:
+    """`cores busy: replay 0.05, worker ...; host steal 1.0 %`: where the machine's cores went in a run."""
+    parts = ", ".join(f"{name} {used:.2f}" for name, used in res["cores"].items())
+    return (f"cores busy over the second half: {parts} (of {os.cpu_count()}; /proc, sampled every 0.5 s); "
+            f"{steal_text(res.get('steal'))}")
 
 
 def tiny_checkpoint(path: Path) -> Path:
@@ -377,6 +385,7 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
                         "--wait-subscribers", "60", "--summary-json", str(sums["replay"]), *joined,
                         *(["--loop"] if loop_s else []), *(["--preload"] if preload else []))
         procs["replay"] = subprocess.Popen(rep_cmd, env=env, stdout=log, stderr=log)
+        steal = StealMeter()
         pids = {**{name: proc.pid for name, proc in procs.items()},
                 **({"measurer": measurer.pid} if measurer is not None else {})}
         t0 = time.monotonic()
@@ -388,6 +397,7 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
                 procs["replay"].send_signal(signal.SIGINT)
                 procs["replay"].wait(timeout=30)
             time.sleep(0.5)
+        stolen = steal.share()
         time.sleep(2.0)
         if queue is not None:
             got = queue.get(timeout=60)
@@ -410,6 +420,7 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
     out: dict[str, Any] = {n: json.loads(p.read_text()) for n, p in sums.items()}
     out["rss"] = rss
     out["cores"] = cores_used(cpu)
+    out["steal"] = stolen
     if ckpt is None:
         out["measured"] = {sensor: {"received": count, "p50": p50, "p99": p99}
                            for sensor, (count, p50, p99) in sensor_latencies(got).items()}
@@ -517,7 +528,8 @@ def part_1c(args: argparse.Namespace, data: dict[str, list[bytes]]) -> dict[str,
         r = six_raw[sensor]
         print(f"  {sensor:15s} received {r['received']:4d}  p50 {r['p50_ms']:6.2f} ms  "
               f"p99 {r['p99_ms']:7.2f} ms")
-    print(f"  received {six_raw['received']}/{six_raw['sent']} (idle subscriber {six_raw['idle_received']})")
+    print(f"  received {six_raw['received']}/{six_raw['sent']} (idle subscriber {six_raw['idle_received']}); "
+          f"{steal_text(six_raw['steal'])}")
     return six_raw
 
 
@@ -562,15 +574,16 @@ def part_3a(args: argparse.Namespace, report: dict[str, Any], quiet: dict[str, A
     qrec = quiet["recorder"]["latency_ms"]
     print(f"  recorder write p50 {qrec['p50']:.2f} ms p99 {qrec['p99']:.2f} ms, "
           f"{quiet['recorder']['messages']} messages")
-    print(f"  {cores_line(quiet['cores'])}")
+    print(f"  {cores_line(quiet)}")
     report["six_receive_only_cores"] = quiet["cores"]
+    report["six_receive_only_steal"] = quiet["steal"]
 
 
 def part_3c(args: argparse.Namespace, report: dict[str, Any], stand_in: dict[str, Any]) -> None:
     """The same replay and recorder, a raw callback subscriber in the worker's place."""
     print(f"3c. the same replay and recorder for {args.seconds:g} s, a raw callback subscriber in the "
           "worker's place (their share of 3a)")
-    report["six_raw_subscriber"] = stand_in["measured"]
+    report["six_raw_subscriber"] = {**stand_in["measured"], "steal": stand_in["steal"]}
     for sensor in SENSORS:
         m = stand_in["measured"][sensor]
         mine = report.get("six_receive_only", {}).get(sensor, {})
@@ -579,7 +592,7 @@ def part_3c(args: argparse.Namespace, report: dict[str, Any], stand_in: dict[str
         print(f"  {sensor:15s} received {m['received']:4d}  p50 {m['p50'] or float('nan'):6.2f} ms "
               f"p99 {m['p99'] or float('nan'):7.2f} ms  {against(m, report['raw_six'].get(sensor, {}))}  "
               f"{worker_share}")
-    print(f"  {cores_line(stand_in['cores'])}")
+    print(f"  {cores_line(stand_in)}")
 
 
 def part_3b(args: argparse.Namespace, report: dict[str, Any], res: dict[str, Any]) -> None:
@@ -615,8 +628,8 @@ def part_3b(args: argparse.Namespace, report: dict[str, Any], res: dict[str, Any
           f"p99 {rec['latency_ms']['p99']:.2f} ms")
     print(f"  worker RSS {rss_all[0]:.0f} MB at start, {rss[0]:.0f} -> {rss[-1]:.0f} MB over the "
           f"second half (max {max(rss_all):.0f}, slope {slope:+.1f} MB/min)")
-    print(f"  {cores_line(res['cores'])}")
-    six["cores"] = res["cores"]
+    print(f"  {cores_line(res)}")
+    six["cores"], six["steal"] = res["cores"], res["steal"]
     report["six"] = six
 
 
