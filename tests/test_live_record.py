@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import time
@@ -92,6 +93,41 @@ def test_a_recorder_started_after_the_replay_still_gets_tf_static_once(tmp_path:
     assert 0 < len(recorded["/velodyne_left"]) < len(source["/velodyne_left"])
 
 
+def test_the_replay_waits_for_a_subscriber_on_every_topic_and_names_those_without(tmp_path: Path) -> None:
+    src = tmp_path / "drive.mcap"
+    counts = write_drive(src, seconds=1.0, sensors=("velodyne_left", "radar"), ground_truth=False)
+    out = tmp_path / "rec.mcap"
+    port = free_port()
+    net = ["--prefix", PREFIX]
+    with processes(tmp_path) as procs:
+        # Nobody is there when the replay starts; the recorder joins 1.5 s later and still gets everything.
+        rep = procs.start("replay", unloc("replay", str(src), "--quiet", *net, "--wait-subscribers", "30",
+                                          "--listen", f"tcp/127.0.0.1:{port}"))
+        time.sleep(1.5)
+        assert rep.poll() is None, procs.stderr("replay")
+        procs.start("record", unloc("record", str(out), "--quiet", *net,
+                                    "--connect", f"tcp/127.0.0.1:{port}"))
+        assert rep.wait(timeout=60) == 0, procs.stderr("replay")
+        time.sleep(1.0)
+        assert procs.stop("record", signal.SIGTERM) == 0, procs.stderr("record")
+        assert "no subscriber" not in procs.stderr("replay")
+    assert {t: len(v) for t, v in _messages(out).items()} == counts
+    # A subscriber on one topic only: the replay waits its time, then says which topics nobody took.
+    with processes(tmp_path) as procs:
+        with session(port, listen=True) as s:
+            sub = s.declare_subscriber(f"{PREFIX}/radar", lambda _sample: None)
+            started = time.monotonic()
+            rep = procs.start("replay", unloc("replay", str(src), "--fast", "--quiet", *net,
+                                              "--wait-subscribers", "1",
+                                              "--connect", f"tcp/127.0.0.1:{port}"))
+            assert rep.wait(timeout=30) == 0, procs.stderr("replay")
+            sub.undeclare()
+        assert time.monotonic() - started >= 1.0
+        said = [line for line in procs.stderr("replay").splitlines() if "no subscriber for" in line]
+        assert len(said) == 1 and said[0].endswith("within 1 s; publishing anyway")
+        assert "/velodyne_left" in said[0] and "/radar" not in said[0]
+
+
 def test_sigkill_of_recorder_leaves_file_readable_to_its_last_second(tmp_path: Path) -> None:
     src = tmp_path / "drive.mcap"
     write_drive(src, seconds=4.0, sensors=("velodyne_left",), extra_topics=False)
@@ -122,6 +158,15 @@ def test_sigkill_of_recorder_leaves_file_readable_to_its_last_second(tmp_path: P
     assert lidar == source["/velodyne_left"][:len(lidar)]
     assert got["/ground_truth/velodyne_left"] == source["/ground_truth/velodyne_left"][:len(
         got["/ground_truth/velodyne_left"])]
+    # The partial file replays up to its damage, which the replay names in one line.
+    res = subprocess.run(unloc("replay", str(partial), "--fast", *net, "--wait-subscribers", "0",
+                               "--listen", f"tcp/127.0.0.1:{free_port()}"), capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    said = [line for line in res.stderr.splitlines() if "its writer did not finish" in line]
+    assert len(said) == 1 and "rec.mcap.partial" in said[0], res.stderr
+    sent = json.loads(res.stdout.strip().splitlines()[-1])["replay"]["per_topic"]
+    assert sent["/velodyne_left"] == len(lidar)
 
 
 def test_replay_without_sensor_topics_is_one_line_error(tmp_path: Path) -> None:
@@ -157,6 +202,10 @@ def test_record_and_localize_bad_arguments(tmp_path: Path, capsys: pytest.Captur
     assert "must end in .mcap" in capsys.readouterr().err
     assert main(["record", str(tmp_path / "out.mcap"), "--zstd-level", "30"]) == 2
     assert "--zstd-level 30: must be within -7..22" in capsys.readouterr().err
+    assert main(["record", str(tmp_path / "out.mcap"), "--zstd-level", "5", "--compression", "lz4"]) == 2
+    assert "--zstd-level 5 is for --compression zstd, not lz4" in capsys.readouterr().err
+    assert main(["record", str(tmp_path / "out.mcap"), "--duration", "-1"]) == 2
+    assert "--duration -1.0: must be > 0 seconds" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
     assert main(["localize", "--model", str(tmp_path / "none.pt")]) == 2
     assert "none.pt: no such checkpoint" in capsys.readouterr().err
@@ -169,6 +218,8 @@ def test_record_and_localize_bad_arguments(tmp_path: Path, capsys: pytest.Captur
     assert "--pace R: not among --sensors L1" in capsys.readouterr().err
     assert main(["localize", "--model", str(tmp_path / "m.pt")]) == 2
     assert "m.pt: not a readable torch checkpoint" in capsys.readouterr().err
+    assert main(["localize", "--model", str(tmp_path / "m.pt"), "--device", "cuda:99"]) == 2
+    assert "--device cuda:99: " in capsys.readouterr().err
 
 
 def test_preload_refuses_what_would_not_fit_in_memory(

@@ -10,6 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
+from unloc_stream.errors import UnlocError
 from unloc_stream.zenoh_config import add_zenoh_arguments
 
 EXAMPLES = """examples:
@@ -29,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_compression_arguments(parser)
     parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
-    parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument("--quiet", action="store_true", help="no progress line and no summary on stdout")
     add_zenoh_arguments(parser)
 
 
@@ -46,6 +47,10 @@ def check_compression_arguments(args: argparse.Namespace) -> None:
     """UnlocError for a --zstd-level zstd does not have, before any session is opened."""
     if args.zstd_level is not None:
         from unloc_stream.mcap_writer import check_zstd_level
+
+        if args.compression != "zstd":
+            raise UnlocError(f"--zstd-level {args.zstd_level} is for --compression zstd, "
+                             f"not {args.compression}")
 
         check_zstd_level(args.zstd_level, "--zstd-level")
 
@@ -64,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
 
     out = check_output(args.out)
     check_compression_arguments(args)
+    if args.duration is not None and not args.duration > 0:
+        raise UnlocError(f"--duration {args.duration}: must be > 0 seconds")
     opts = options_from_args(args)
     with stop_on_signals() as stop, open_session(opts) as session:
         rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,

@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-for", nargs="+", default=None, metavar="KEY",
                         help="liveliness keys (e.g. PREFIX/worker/NAME) to see before starting")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
-    parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument("--quiet", action="store_true", help="no progress line and no summary on stdout")
     add_zenoh_arguments(parser)
 
 

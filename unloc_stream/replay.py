@@ -44,6 +44,9 @@ class ReplayStats:
 
 def choose_topics(path: Path, available: list[str], topics: list[str] | None) -> list[str]:
     """The topics to replay (all by default); UnlocError for a missing one or for no sensor topic at all."""
+    if not available:
+        raise UnlocError(f"{path}: no channel could be read (an empty or damaged file: `unloc info {path}` "
+                         f"says which)")
     if topics:
         wanted = [t if t.startswith("/") else "/" + t for t in topics]
         missing = [t for t in wanted if t not in available]
@@ -63,26 +66,27 @@ def schema_infos(topics: dict[str, Any], chosen: list[str]) -> dict[str, SchemaI
                           bytes(topics[t].schema_data)) for t in chosen}
 
 
-def wait_for_subscribers(publishers: dict[str, TopicPublisher], timeout_s: float) -> list[str]:
-    """Wait until every topic has a matching subscriber or the time is up; the topics still unmatched."""
+def wait_for_subscribers(publishers: dict[str, TopicPublisher], timeout_s: float,
+                         stop: threading.Event) -> list[str]:
+    """Wait until every topic has a matching subscriber, the time is up or `stop` is set; the topics
+    still unmatched."""
     deadline = time.monotonic() + max(0.0, timeout_s)
     while True:
         unmatched = [t for t, p in publishers.items() if not p.matching]
-        if not unmatched or time.monotonic() >= deadline:
+        if not unmatched or time.monotonic() >= deadline or stop.wait(0.01):
             return unmatched
-        time.sleep(0.01)
 
 
-def wait_for_tokens(session: Any, keys: list[str], timeout_s: float) -> list[str]:
-    """Wait until every liveliness key is visible to this session (so its peer is linked); those missing."""
+def wait_for_tokens(session: Any, keys: list[str], timeout_s: float, stop: threading.Event) -> list[str]:
+    """Wait until every liveliness key is visible to this session (so its peer is linked), the time is
+    up or `stop` is set; those missing."""
     deadline = time.monotonic() + max(0.0, timeout_s)
     missing = list(keys)
     while missing:
         missing = [k for k in missing
                    if not any(r.ok is not None for r in session.liveliness().get(k, timeout=0.3))]
-        if not missing or time.monotonic() >= deadline:
+        if not missing or time.monotonic() >= deadline or stop.wait(0.05):
             break
-        time.sleep(0.05)
     return missing
 
 
@@ -147,13 +151,16 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
     transport while publishing (as with live sensors); every pass of `loop` reuses them. After the
     last message the session stays open `linger_s` (see SHM_LINGER_S)."""
     from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.mcap_writer import PARTIAL_SUFFIX
 
     if not fast and rate <= 0:
         raise UnlocError(f"--rate {rate}: must be > 0 (or use --fast)")
     stop = stop or threading.Event()
     stats = ReplayStats()
     started = time.monotonic()
-    with McapReader(path) as reader:
+    # A file its writer did not finish (the recorder's OUT.mcap.partial) replays up to its damage.
+    unfinished = path.name.endswith(PARTIAL_SUFFIX)
+    with McapReader(path, tolerate_damage=unfinished) as reader:
         table = reader.topics()
         chosen = choose_topics(path, list(table), topics)
         counts = [table[t].count for t in chosen]
@@ -167,11 +174,14 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
                                             latched=latched_depth(t, table[t].count))
                           for t in chosen}
             try:
-                missing = wait_for_tokens(session, list(wait_tokens or []), wait_subscribers_s)
-                if missing:
+                missing = wait_for_tokens(session, list(wait_tokens or []), wait_subscribers_s, stop)
+                if missing and not stop.is_set():
                     print(f"replay: starting without {', '.join(missing)} (not seen within "
                           f"{wait_subscribers_s:g} s)", file=sys.stderr)
-                wait_for_subscribers(publishers, wait_subscribers_s)
+                unmatched = wait_for_subscribers(publishers, wait_subscribers_s, stop)
+                if unmatched and wait_subscribers_s > 0 and not stop.is_set():
+                    print(f"replay: no subscriber for {', '.join(unmatched)} within "
+                          f"{wait_subscribers_s:g} s; publishing anyway", file=sys.stderr)
                 schemas.announce_all()
                 bar = Progress(f"replay {path.name}", total=None if loop else total, enabled=progress)
                 while not stop.is_set():
@@ -181,6 +191,9 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
                     if not loop:
                         break
                 bar.close()
+                if reader.damage:
+                    print(f"replay: {reader.damage} (a file its writer did not finish: replayed up to there)",
+                          file=sys.stderr)
             finally:
                 if stats.messages and linger_s > 0:
                     time.sleep(linger_s)

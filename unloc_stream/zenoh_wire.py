@@ -229,7 +229,7 @@ class TopicPublisher:
     @property
     def matching(self) -> bool:
         """True when a subscriber matches this topic; always for a latched one (late ones catch up)."""
-        return self.latched > 0 or bool(self._publisher.matching_status)
+        return self.latched > 0 or bool(self._publisher.matching_status.matching)
 
     def put(self, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
             sequence: int | None = None) -> None:

@@ -177,7 +177,7 @@ def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int, ring: bool 
         with open_session(zopts("peer", [f"tcp/127.0.0.1:{port}"], ["tcp/127.0.0.1:0"])) as s:
             pub = s.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
             deadline = time.monotonic() + 10
-            while not pub.matching_status and time.monotonic() < deadline:
+            while not pub.matching_status.matching and time.monotonic() < deadline:
                 time.sleep(0.01)
             t0 = time.monotonic()
             for i in range(n_paced):
@@ -233,7 +233,7 @@ def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
                                                 congestion_control=zenoh.CongestionControl.BLOCK)
                     for sensor in SENSORS}
             deadline = time.monotonic() + 10
-            while not all(p.matching_status for p in pubs.values()) and time.monotonic() < deadline:
+            while not all(p.matching_status.matching for p in pubs.values()) and time.monotonic() < deadline:
                 time.sleep(0.01)
             time.sleep(1.0)  # gossip links the publisher to the measuring subscriber directly
             steal = StealMeter()
