@@ -7,7 +7,17 @@ import subprocess
 import time
 from pathlib import Path
 
-from live_helpers import GT_TOPIC, processes, query, session, tiny_checkpoint, unloc, wait_for, write_drive
+from live_helpers import (
+    GT_TOPIC,
+    processes,
+    query,
+    session,
+    tiny_checkpoint,
+    unloc,
+    wait_for,
+    write_drive,
+    write_no_sensor_file,
+)
 from mcap_chunks import chunks
 
 from unloc_stream import schemas
@@ -63,6 +73,10 @@ def test_pipeline_replays_localizes_records_and_sums_up(tmp_path: Path) -> None:
     # The LiDAR (20 Hz) paces; the camera takes over only while the LiDAR looks stalled (a loaded machine).
     assert sum(e["timestamp_ns"] in lidar_times for e in ests) >= 0.8 * len(ests)
     assert "/unloc/worker/worker/status" in msgs and GT_TOPIC in msgs
+    # The worker's status is on the drive's clock, so the recording keeps the drive's timeline.
+    drive_times = [m.log_time_ns for topic in counts for m in msgs[topic]]
+    status_times = [m.log_time_ns for m in msgs["/unloc/worker/worker/status"]]
+    assert min(drive_times) <= min(status_times) and max(status_times) <= max(drive_times) + 30 * 10**9
     # `unloc score` compares the recorded estimates with the recorded ground truth.
     argv = ["score", str(out), "--report", str(tmp_path / "report"), "--no-plots", "-q"]
     scored = subprocess.run(unloc(*argv), capture_output=True, text=True, timeout=120)
@@ -133,6 +147,29 @@ def test_pipeline_fails_clearly_when_a_child_fails(tmp_path: Path) -> None:
     assert "bad.pt: not a readable torch checkpoint" in res.stderr
     assert "pipeline: worker exited with code 2 while starting" in res.stderr.strip().splitlines()[-1]
     assert not out.exists() and not (tmp_path / "poses.mcap.partial").exists()
+
+
+def test_pipeline_checks_its_input_before_starting_anything(tmp_path: Path, capsys) -> None:
+    from unloc_stream.cli import main
+
+    drive = tmp_path / "drive.mcap"
+    write_drive(drive, seconds=0.3, sensors=("velodyne_left",), extra_topics=False)
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file")
+    no_sensors = tmp_path / "gt.mcap"
+    write_no_sensor_file(no_sensors)
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt")
+    out = tmp_path / "poses.mcap"
+    for args, message in (([str(junk)], "junk.mcap: not an MCAP file: bad magic at byte 0"),
+                          ([str(no_sensors)], "gt.mcap: no sensor topics among"),
+                          ([str(drive), "--rate", "0"], "--rate 0.0: must be > 0"),
+                          ([str(drive), "--topics", "/radar"], "drive.mcap: no channel '/radar'")):
+        started = time.monotonic()
+        assert main(["pipeline", *args, "--model", str(ckpt), "-o", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert len(err.splitlines()) == 1 and message in err, err
+        assert time.monotonic() - started < 5.0  # refused before any process (model loading) started
+        assert not out.exists() and not (tmp_path / "poses.mcap.partial").exists()
 
 
 def test_summary_says_why_no_pose_was_published() -> None:

@@ -56,6 +56,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_compression_arguments(parser.add_argument_group("the recording (unloc record's options)"))
 
 
+def _check_replayable(path: Path, topics: list[str] | None, rate: float, fast: bool) -> None:
+    """The replay's own checks (an MCAP file, sensor topics among the chosen ones, the rate), made before
+    any process starts, so a bad input is one line and leaves no output."""
+    from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.replay import choose_topics
+
+    if not fast and not rate > 0:
+        raise UnlocError(f"--rate {rate}: must be > 0 (or use --fast)")
+    with McapReader(path) as reader:
+        choose_topics(path, list(reader.topics()), topics)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the three processes; exit 0 only when all three finished cleanly."""
     import json
@@ -72,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
     check_prefix(args.prefix)
     out = check_output(args.output)
     check_compression_arguments(args)
+    _check_replayable(args.file, args.topics, args.rate, args.fast)
     spec = PipelineSpec(file=args.file, model=args.model, output=out, sensors=args.sensors, pace=args.pace,
                         max_age=args.max_age, name=args.name, rate=args.rate, fast=args.fast,
                         preload=args.preload, topics=args.topics, drain_s=args.drain,

@@ -145,9 +145,10 @@ def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int],
     for sensor, st in (worker.get("sensors") or {}).items():
         n_sent = int(sent.get(f"/{sensor}", 0))
         tr = transport.get(sensor) or {}
-        skipped = int(tr.get("ring_skipped", 0)) + int(tr.get("before_first", 0))
+        skipped, before = int(tr.get("ring_skipped", 0)), int(tr.get("before_first", 0))
+        lost = max(0, n_sent - st["frames_in"] - skipped - before)
         per_sensor[sensor] = {"sent": n_sent, "received": st["frames_in"], "skipped": skipped,
-                              "lost": max(0, n_sent - st["frames_in"] - skipped), "used": st["frames_used"],
+                              "before_first": before, "lost": lost, "used": st["frames_used"],
                               "stale": st["dropped_stale"], "bad": st["bad_payloads"],
                               "transport_ms": transport.get(sensor)}
     return {
@@ -179,7 +180,8 @@ def summary_text(summary: dict[str, Any]) -> str:
     ]
     for sensor, st in summary["sensors"].items():
         lines.append(f"  {sensor:15s} sent {st['sent']:6d} received {st['received']:6d} "
-                     f"skipped {st['skipped']:4d} lost {st['lost']:4d} used {st['used']:6d} "
+                     f"skipped {st['skipped']:4d} before first {st.get('before_first', 0):3d} "
+                     f"lost {st['lost']:4d} used {st['used']:6d} "
                      f"stale {st['stale']:4d} bad {st['bad']:4d}")
     lines.append("  exit codes " + ", ".join(f"{k} {v}" for k, v in summary["exit_codes"].items()))
     if summary["poses"] == 0:

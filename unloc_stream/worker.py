@@ -189,6 +189,7 @@ class Worker:
         self.estimates = 0
         self.predictions_skipped = 0
         self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._clock: tuple[int, float] | None = None  # the newest frame's time (ns) and its arrival
         self.started = time.monotonic()
         self.state = "starting"
         self.message = "starting"
@@ -316,6 +317,7 @@ class Worker:
             st.intervals.append(now - st.last_arrival)
         st.last_arrival = now
         st.last_frame_ns = times.log_time_ns
+        self._clock = (times.log_time_ns, now)
         if sensor not in self.selected:
             return False
         try:
@@ -399,8 +401,16 @@ class Worker:
                     st.used_counted_ns = st.frame_ns
 
     def _publish_status(self, publishers: dict[str, Any]) -> None:
+        """The status on its topic, stamped on the frames' clock (the newest frame's time plus the time
+        since it arrived), so that a recording of a replayed drive keeps one timeline; before the first
+        frame there is no such clock, and only the queryable answers."""
         status = self.status()
-        publishers["status"].put(json.dumps(status).encode(), status["timestamp_ns"])
+        with self._lock:
+            clock = self._clock
+        if clock is None:
+            return
+        log_time_ns = clock[0] + int((time.monotonic() - clock[1]) * 1e9)
+        publishers["status"].put(json.dumps(status).encode(), log_time_ns)
 
     def run(self, stop: threading.Event) -> dict[str, Any]:
         """Serve until `stop` is set; returns the final status."""
