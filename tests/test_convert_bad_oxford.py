@@ -55,6 +55,19 @@ def _fail(capsys, src: Path, *extra: str) -> str:
     return err
 
 
+def test_sensors_named_but_absent(seq, capsys):
+    root, _ = seq
+    err = _fail(capsys, root, "--sensors", "radar,stereo")
+    assert err.endswith("--sensors names stereo_left, stereo_centre, stereo_right, but the folder holds no "
+                        "frames of them (sensors with frames: radar)")
+    err = _fail(capsys, root, "--sensors", "ins")
+    assert "--sensors ins: names no camera, LiDAR or radar" in err
+    err = _fail(capsys, root, "--radar-cartesian", "--cart-width", "0")
+    assert "--cart-width 0: must be at least 2 pixels" in err
+    err = _fail(capsys, root, "--radar-cartesian", "--cart-resolution", "-1")
+    assert "--cart-resolution -1.0: must be > 0 m per pixel" in err
+
+
 def test_truncated_png(seq, capsys):
     root, stamps = seq
     p = root / "radar" / f"{stamps['radar'][1]}.png"

@@ -206,6 +206,23 @@ def test_pcd_folder_tum_by_order_and_by_time(tmp_path):
     np.testing.assert_allclose(_pose(gt[1])[0], (xyz[0] + xyz[2]) / 2, atol=1e-9)
 
 
+def test_poses_that_miss_every_frame_warn_and_bad_numbers_are_refused(tmp_path, capsys):
+    folder, xyz, quat, times = _pcd_folder(tmp_path)
+    write_tum(tmp_path / "far.tum", [t + 1000.0 for t in times], xyz, quat)
+    out = tmp_path / "far.mcap"
+    poses = ["--poses", str(tmp_path / "far.tum")]
+    assert _convert("pcd", str(folder), "-o", str(out), *poses, "--match", "time") == 0
+    assert capsys.readouterr().err.strip() == (
+        f"unloc convert: warning: {out}: 0 samples, so nothing to train or score on: no frame falls "
+        "within the pose table's times (check --time-unit and the table)")
+    for option, value, message in (("--chunk-size", "0", "--chunk-size 0: must be at least 1 byte"),
+                                   ("--max-gap", "-1", "--max-gap -1.0: must be 0 (no limit) or more"),
+                                   ("--start", "-5", "--start -5.0: must be 0 or more seconds"),
+                                   ("--duration", "nan", "--duration nan: must be positive")):
+        err = _fail(capsys, "pcd", str(folder), "-o", str(tmp_path / "o.mcap"), *poses, option, value)
+        assert message in err
+
+
 def test_pcd_folder_kitti_and_csv_poses(tmp_path, capsys):
     folder, xyz, quat, times = _pcd_folder(tmp_path, n=3)
     mats = np.tile(np.eye(4), (3, 1, 1))
@@ -265,6 +282,9 @@ def test_pcd_folder_kitti_and_csv_poses(tmp_path, capsys):
         "csv",
     )
     assert "bad.csv: line 1: header lacks column(s) timestamp, y, z" in err
+    err = _fail(capsys, "pcd", str(folder), "-o", str(tmp_path / "o.mcap"), "--poses",
+                str(tmp_path / "p.csv"), "--pose-format", "csv", "--csv-columns", "time_us,px,py")
+    assert "--csv-columns: 3 name(s) (time_us,px,py), expected 8" in err
     err = _fail(capsys, "pcd", str(folder), "-o", str(tmp_path / "o.mcap"))
     assert "needs --poses FILE" in err
 

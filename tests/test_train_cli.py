@@ -143,3 +143,37 @@ def test_bad_input_one_line_and_no_output(drive, tmp_path: Path, capsys) -> None
     assert rc == 2 and "--point-jitter must be a distance >= 0 m, got -0.1" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json", "bare.mcap"]
     assert torch.get_num_threads() >= 1
+
+
+def test_outputs_devices_and_inputs_are_checked_before_any_work(drive, tmp_path: Path, capsys) -> None:
+    path, _cfg = drive
+    cache = tmp_path / "cache"
+
+    def refused(argv: list[str], message: str) -> None:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert len(err.splitlines()) == 1 and message in err, err
+
+    refused(_args(drive, tmp_path / "nodir" / "m.pt", cache), "nodir/m.pt: cannot write: directory")
+    kept = tmp_path / "kept.pt"
+    kept.write_bytes(b"an earlier checkpoint")
+    refused(_args(drive, kept, cache), "kept.pt: exists (use --force to replace it, or --resume")
+    assert kept.read_bytes() == b"an earlier checkpoint"
+    new = tmp_path / "m.pt"
+    refused([*_args(drive, new, cache), "--val", str(path)], "drive.mcap: given twice")
+    refused([*_args(drive, new, cache), "--device", "cuda:99"], "--device cuda:99: ")
+    refused([*_args(drive, new, cache), "--device", "tpu0"], "--device tpu0: not a torch device")
+    refused(["score", str(path), "--model", str(kept), "-o", str(kept), "--device", "cpu"], "kept.pt: exists")
+    refused(["score", str(path), "--model", str(kept), "-o", str(tmp_path / "s.mcap"), "--device", "foo"],
+            "--device foo: not a torch device")
+    assert not new.exists() and not (tmp_path / "s.mcap").exists() and not cache.exists()
+
+
+def test_a_reader_that_goes_away_ends_the_output_quietly() -> None:
+    import subprocess
+    import sys
+
+    code = ("import os, sys\nr, w = os.pipe()\nos.close(r)\nos.dup2(w, 1)\n"
+            "from unloc_stream.cli import main\nsys.exit(main(['model', '--preset', 'small']))\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 141 and res.stderr == ""

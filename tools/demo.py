@@ -144,7 +144,7 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
         r.step(f"convert-{role}", f"convert the {role} drive to MCAP", [mcap[role]], seq.stat().st_mtime_ns,
                [*unloc_cmd, "convert", "oxford", str(seq), "-o", str(mcap[role]), "--force"])
     model = out / "model.pt"
-    train_cmd = [*unloc_cmd, "train", str(mcap["train"]), "-o", str(model), "--preset", "small",
+    train_cmd = [*unloc_cmd, "train", str(mcap["train"]), "-o", str(model), "--force", "--preset", "small",
                  "--epochs", str(p.epochs), "--cache-dir", str(out / "cache"), *CPU_TRAIN_RECIPE]
     if p.config:
         config = out / "model_config.json"
@@ -166,8 +166,8 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
     report = out / "report"
     r.step("score", "score every sensor and the paper's combinations on the test drive",
            [scored, report / "report.md"], [model.stat().st_mtime_ns, mcap["test"].stat().st_mtime_ns],
-           [*unloc_cmd, "score", str(mcap["test"]), "--model", str(model), "-o", str(scored), "--report",
-            str(report), "--ablation"])
+           [*unloc_cmd, "score", str(mcap["test"]), "--model", str(model), "-o", str(scored), "--force",
+            "--report", str(report), "--ablation"])
     return {"train": mcap["train"], "test": mcap["test"], "live": live, "scored": scored, "report": report,
             "live_report": live_report}
 

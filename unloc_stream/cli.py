@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from unloc_stream.errors import UnlocError
@@ -38,8 +39,28 @@ def add_fusion_argument(parser: argparse.ArgumentParser) -> None:
     # unloc_core.fusion.FUSION_MODES, not imported here: it loads numpy and scipy for every command.
     parser.add_argument("--fusion", choices=("auto", "mean", "weighted"), default="auto",
                         help="how the sensors' poses become one: weighted by each sensor's held-out error "
-                             "stored in the checkpoint (inverse variance), mean (equal weights, DESIGN.md), "
+                             "stored in the checkpoint (inverse variance), mean (equal weights), "
                              "or auto (weighted when the checkpoint has the errors)")
+
+
+def check_device(name: str) -> None:
+    """UnlocError for a --device this torch cannot use, before any work is done."""
+    import torch
+
+    if name == "auto":
+        return
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise UnlocError(f"--device {name}: not a torch device (auto, cpu, cuda or cuda:N)") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UnlocError(f"--device {name}: CUDA is not available here (no GPU, or a CPU-only torch); "
+                             f"use cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise UnlocError(f"--device {name}: there are {torch.cuda.device_count()} CUDA device(s)")
+    elif device.type != "cpu":
+        raise UnlocError(f"--device {name}: only cpu and cuda are supported")
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter):
@@ -101,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("unloc: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of our output went away (`unloc info X | head`): stop quietly, as a shell tool does.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

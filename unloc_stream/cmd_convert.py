@@ -114,8 +114,14 @@ def run(args: argparse.Namespace) -> int:
     requested_jobs = getattr(args, "jobs", None)
     if requested_jobs is not None and requested_jobs < 0:
         raise UnlocError(f"--jobs {requested_jobs}: must be 0 (decode in the writing process) or more")
-    if args.duration is not None and args.duration <= 0:
+    if args.duration is not None and not args.duration > 0:
         raise UnlocError(f"--duration {args.duration}: must be positive")
+    if not args.start >= 0:
+        raise UnlocError(f"--start {args.start}: must be 0 or more seconds")
+    if not args.max_gap >= 0:
+        raise UnlocError(f"--max-gap {args.max_gap}: must be 0 (no limit) or more seconds")
+    if args.chunk_size < 1:
+        raise UnlocError(f"--chunk-size {args.chunk_size}: must be at least 1 byte")
     check_zstd_level(args.zstd_level, "--zstd-level")
     sensors = None
     if args.sensors:
@@ -163,4 +169,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         for line in summary.lines():
             print(line, file=sys.stderr)
+    if summary.samples == 0:
+        why = ("no frame falls within the pose table's times (check --time-unit and the table)"
+               if listing.trajectory is not None else "the source has no ground truth")
+        print(f"unloc convert: warning: {args.output}: 0 samples, so nothing to train or score on: {why}",
+              file=sys.stderr)
     return 0

@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from unloc_stream.cli import add_fusion_argument
+from unloc_stream.cli import add_fusion_argument, check_device
 from unloc_stream.errors import UnlocError
 from unloc_stream.zenoh_config import add_zenoh_arguments
 
@@ -73,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"--pace {args.pace}: not among --sensors {args.sensors}")
     if args.max_age is not None and args.max_age <= 0:
         raise UnlocError(f"--max-age {args.max_age}: must be > 0")
+    check_device(args.device)
     if args.threads < 1:
         raise UnlocError(f"--threads {args.threads}: must be >= 1")
     try:
@@ -85,6 +86,9 @@ def run(args: argparse.Namespace) -> int:
     unknown = [s for s in (sensors or ()) if s not in predictor.sensors]
     if unknown:
         raise UnlocError(f"--sensors: {args.model} was not trained for {', '.join(unknown)} "
+                         f"(it knows {', '.join(predictor.sensors)})")
+    if pace and pace not in predictor.sensors:
+        raise UnlocError(f"--pace {args.pace}: {args.model} was not trained for it "
                          f"(it knows {', '.join(predictor.sensors)})")
     opts = options_from_args(args)
     # The receive threads wait for the GIL while a prediction runs Python code; a 1 ms switch

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from unloc_stream.cli import add_fusion_argument
+from unloc_stream.cli import add_fusion_argument, check_device
 from unloc_stream.errors import UnlocError
 
 EXAMPLES = """examples:
@@ -73,6 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_fusion_argument(parser)
     parser.add_argument("--no-plots", action="store_true", help="report without PNG plots")
+    parser.add_argument("--force", action="store_true", help="replace an existing -o SCORED.mcap")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
 
 
@@ -103,6 +104,9 @@ def run(args: argparse.Namespace) -> int:
             raise UnlocError("give -o SCORED.mcap and/or --report DIR")
         if args.output is not None and args.output.resolve() == args.file.resolve():
             raise UnlocError(f"{args.output}: the output would overwrite the input")
+        if args.output is not None and args.output.exists() and not args.force:
+            raise UnlocError(f"{args.output}: exists (use --force to replace it)")
+        check_device(args.device)
         try:
             sensors = list(resolve_sensors(args.sensors)) if args.sensors else None
         except ValueError as exc:

@@ -44,8 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config",
         type=Path,
-        metavar="JSON",
-        help="a JSON object of ModelConfig fields that override the preset (a custom size)",
+        metavar="FILE.json",
+        help="a JSON file holding an object of ModelConfig fields that override the preset (a custom size)",
     )
     parser.add_argument(
         "--sensors",
@@ -77,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--loss-init",
         default="0,-3",
         metavar="S_T,S_R",
-        help="start values of the learned loss weights (default 0,-3 as DESIGN.md); 0,0 lets a short "
+        help="start values of the learned loss weights (default 0,-3); 0,0 lets a short "
         "run learn translation (docs/model.md, 'Learning on the synthetic town')",
     )
     parser.add_argument(
@@ -141,6 +141,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-cache", action="store_true", help="do not read or write the prepared-input cache"
     )
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing -o CKPT (without it, an existing one is refused unless "
+                             "--resume continues it)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
 
 
@@ -192,6 +195,8 @@ def run(args: argparse.Namespace) -> int:
     from unloc_core.preprocess import Preprocessor, preprocess_id
     from unloc_core.sensors import resolve_sensors
     from unloc_core.trainer import Trainer, TrainSample, TrainSettings
+    from unloc_stream.cli import check_device
+    from unloc_stream.mcap_writer import check_writable_dir
     from unloc_stream.progress import Progress
     from unloc_stream.samples import (
         PrepareFactory,
@@ -225,6 +230,15 @@ def run(args: argparse.Namespace) -> int:
     for f in [*args.files, *args.val]:
         if not f.is_file():
             raise UnlocError(f"{f}: no such file")
+    named = [f.resolve() for f in [*args.files, *args.val]]
+    twice = next((f for i, f in enumerate(named) if f in named[:i]), None)
+    if twice is not None:
+        raise UnlocError(f"{twice}: given twice (its samples would count twice, or be both trained on and "
+                         f"validated against)")
+    check_writable_dir(args.output)
+    if args.output.exists() and not (args.resume or args.force):
+        raise UnlocError(f"{args.output}: exists (use --force to replace it, or --resume to continue it)")
+    check_device(args.device)
 
     base = None
     if args.resume or args.init:

@@ -137,17 +137,17 @@ def main(argv: list[str] | None = None) -> int:
         t = time.monotonic()
         runner.step("train", f"train the small preset for {args.epochs} epochs on {len(mcaps)} drives",
                     [model], [m.stat().st_mtime_ns for m in (*mcaps, val_mcap)],
-                    [*unloc, "train", *map(str, mcaps), "--val", str(val_mcap), "-o", str(model), "--preset",
-                     "small", "--epochs", str(args.epochs), "--device", "cpu", "--cache-dir",
+                    [*unloc, "train", *map(str, mcaps), "--val", str(val_mcap), "-o", str(model), "--force",
+                     "--preset", "small", "--epochs", str(args.epochs), "--device", "cpu", "--cache-dir",
                      str(out / "cache"), "--seed", str(args.train_seed), *CPU_TRAIN_RECIPE])
         timings["train"] = time.monotonic() - t
         report_dir = out / "report"
         runner.step("score", "score the held-out test drive (Table II combinations)",
                     [report_dir / "report.json"], [model.stat().st_mtime_ns, test_mcap.stat().st_mtime_ns],
                     [*unloc, "score", str(test_mcap), "--model", str(model), "-o", str(out / "scored.mcap"),
-                     "--report", str(report_dir), "--ablation", "--device", "cpu"])
+                     "--force", "--report", str(report_dir), "--ablation", "--device", "cpu"])
         mean_dir = out / "report_mean"
-        runner.step("score-mean", "score the same combinations fused with equal weights (DESIGN.md)",
+        runner.step("score-mean", "score the same combinations fused with equal weights",
                     [mean_dir / "report.json"], [model.stat().st_mtime_ns, test_mcap.stat().st_mtime_ns],
                     [*unloc, "score", str(test_mcap), "--model", str(model), "--report", str(mean_dir),
                      "--ablation", "--fusion", "mean", "--device", "cpu"])
@@ -155,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         runner.step("score-singles", "score every single sensor on the test drive",
                     [singles_dir / "report.json"], [model.stat().st_mtime_ns, test_mcap.stat().st_mtime_ns],
                     [*unloc, "score", str(test_mcap), "--model", str(model), "-o",
-                     str(out / "scored_singles.mcap"), "--report", str(singles_dir), "--device", "cpu"])
+                     str(out / "scored_singles.mcap"), "--force", "--report", str(singles_dir),
+                     "--device", "cpu"])
     except DemoError as exc:
         print(f"accuracy.py: error: {exc}", file=sys.stderr)
         return 2

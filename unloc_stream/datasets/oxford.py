@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from importlib import resources
@@ -320,6 +321,12 @@ class OxfordDataset(Dataset):
         extra = opts.extra
         if not root.is_dir():
             raise UnlocError(f"{root}: not a folder (expected {self.layout})")
+        cart_width = int(extra.get("cart_width", 501))
+        cart_resolution = float(extra.get("cart_resolution", 0.25))
+        if cart_width < 2:
+            raise UnlocError(f"--cart-width {cart_width}: must be at least 2 pixels")
+        if not (cart_resolution > 0 and math.isfinite(cart_resolution)):
+            raise UnlocError(f"--cart-resolution {cart_resolution}: must be > 0 m per pixel")
         wanted = _resolve_sensors(opts.sensors)
         skipped: list[str] = []
         per_sensor: dict[str, list[SourceFrame]] = {}
@@ -331,6 +338,15 @@ class OxfordDataset(Dataset):
                 per_sensor[sensor] = frames
         ins_path, gps_path = root / "gps" / "ins.csv", root / "gps" / "gps.csv"
         vo_path, ro_path = root / "vo" / "vo.csv", root / "gt" / "radar_odometry.csv"
+        if wanted is not None:
+            absent = [s for s in SENSORS if s in wanted and s not in per_sensor]
+            if absent:
+                raise UnlocError(f"{root}: --sensors names {', '.join(absent)}, but the folder holds no "
+                                 f"frames of {'it' if len(absent) == 1 else 'them'} (sensors with frames: "
+                                 f"{', '.join(per_sensor) or 'none'})")
+            if not per_sensor:
+                raise UnlocError(f"--sensors {','.join(opts.sensors or ())}: names no camera, LiDAR or "
+                                 f"radar; a conversion needs at least one (the pose tables come with any)")
         if not per_sensor:
             found = [p.name for p in sorted(root.iterdir())] if any(root.iterdir()) else []
             what = f"it holds {', '.join(found[:8])}" if found else "it is empty"

@@ -204,6 +204,9 @@ def read_csv_poses(path: Path, columns: list[str], unit: str) -> tuple[list[int]
     """A CSV with a header; `columns` names the t, x, y, z, qx, qy, qz, qw columns in that order."""
     from unloc_core import geometry
 
+    if len(columns) != 8:
+        raise UnlocError(f"--csv-columns: {len(columns)} name(s) ({','.join(columns)}), expected 8: the "
+                         f"time, x, y, z, qx, qy, qz and qw columns of {path.name}'s header, in that order")
     rows = _data_lines(path)
     if not rows:
         raise UnlocError(f"{path}: empty pose file")
