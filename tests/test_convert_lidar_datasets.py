@@ -94,6 +94,45 @@ def test_apollo_skip_bad_scan(tmp_path, capsys):
     assert len(read_all(out)["/lidar"]) == 2
 
 
+def test_skip_bad_leaves_out_pose_and_time_rows_and_keeps_the_rest_paired(tmp_path, capsys):
+    # KITTI: line 2 of times.txt is bad, so scan 1 goes; scan 2 keeps its own time and pose.
+    kitti = write_kitti_sequence(tmp_path / "k", frames=4)
+    lines = (kitti.root / "times.txt").read_text().splitlines()
+    (kitti.root / "times.txt").write_text("\n".join([lines[0], "abc", *lines[2:]]) + "\n")
+    out = tmp_path / "k.mcap"
+    assert _convert("kitti", str(kitti.root), "-o", str(out), "--skip-bad") == 0
+    msgs = read_all(out)
+    kept = (0, 2, 3)
+    assert [m.log_time for m in msgs["/lidar"]] == [round(float(f"{kitti.times[k]:e}") * 1e9) for k in kept]
+    np.testing.assert_array_equal(cloud_points(msgs["/lidar"][1].value)["x"], kitti.points[2][:, 0])
+    gt = _pose(msgs["/ground_truth/lidar"][1])[0]
+    np.testing.assert_allclose(gt, kitti.lidar_poses[2, :3, 3], atol=1e-5)
+    err = _fail(capsys, "kitti", str(kitti.root), "-o", str(tmp_path / "o.mcap"))
+    assert "times.txt: line 2: not a time 'abc'" in err
+    # Apollo: a malformed gt_poses.txt row takes its scan with it.
+    apollo = write_apollo_session(tmp_path / "a", frames=4, points=500)
+    rows = (apollo.root / "poses" / "gt_poses.txt").read_text().splitlines()
+    rows[1] = rows[1].split()[0] + " abc 0 0 0 0 0 0 1"
+    (apollo.root / "poses" / "gt_poses.txt").write_text("\n".join(rows) + "\n")
+    out = tmp_path / "a.mcap"
+    assert main(["convert", "apollo", str(apollo.root), "-o", str(out), "--jobs", "0", "--skip-bad"]) == 0
+    assert "skipped 1 bad input(s)" in capsys.readouterr().err
+    got = read_all(out)
+    assert [m.log_time for m in got["/lidar"]] == [int(t.replace(".", "")) * 1000
+                                                    for k, t in enumerate(apollo.times) if k != 1]
+    # pcd, paired by order: the scan of the bad TUM row goes, the next scan keeps the next row's pose.
+    folder, xyz, quat, times = _pcd_folder(tmp_path)
+    write_tum(tmp_path / "p.tum", times, xyz, quat)
+    tum = (tmp_path / "p.tum").read_text().splitlines()
+    tum[1] = "1700000000.1 x 0 0 0 0 0 1"
+    (tmp_path / "p.tum").write_text("\n".join(tum) + "\n")
+    out = tmp_path / "p.mcap"
+    assert _convert("pcd", str(folder), "-o", str(out), "--poses", str(tmp_path / "p.tum"), "--skip-bad") == 0
+    gt = read_all(out)["/ground_truth/lidar"]
+    assert len(gt) == 3
+    np.testing.assert_allclose(_pose(gt[1])[0], xyz[2], atol=1e-9)
+
+
 def test_kitti_points_and_lidar_frame_poses(tmp_path):
     info = write_kitti_sequence(tmp_path / "dataset", frames=4)
     out = tmp_path / "k.mcap"
@@ -155,7 +194,7 @@ def test_kitti_bad_input(tmp_path, capsys):
     assert "times.txt: line 2: names a missing file" in err
     (info.root / "times.txt").write_text("0.0\n0.2\n0.1\n")
     err = _fail(capsys, "kitti", str(info.root), "-o", str(tmp_path / "o.mcap"))
-    assert "times.txt: line 3: time 0.1 goes backwards" in err
+    assert "times.txt: line 3: time goes backwards (100000000 ns after 200000000)" in err
     err = _fail(capsys, "kitti", str(info.root), "-o", str(tmp_path / "o.mcap"), "--zstd-level", "99")
     assert "--zstd-level 99: must be within -7..22" in err
     no_tr = write_kitti_sequence(tmp_path / "e", frames=2, points=20, with_tr=False)

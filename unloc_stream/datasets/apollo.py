@@ -17,6 +17,7 @@ from unloc_stream.datasets.base import (
     Listing,
     StaticTransform,
     lidar_frames_in_window,
+    reject,
     require_sensor,
 )
 from unloc_stream.datasets.pcd import seconds_to_ns
@@ -35,38 +36,49 @@ def find_sessions(root: Path) -> list[Path]:
     return out
 
 
-def read_gt_poses(path: Path) -> tuple[list[int], list[int], np.ndarray, list[int]]:
-    """frame ids, times ns, (N, 4, 4) T_world_lidar and line numbers of `gt_poses.txt`."""
-    from unloc_core import geometry
-
+def read_gt_poses(path: Path, skip_bad: bool = False, skipped: list[str] | None = None
+                  ) -> tuple[list[int], list[int], np.ndarray, list[int]]:
+    """frame ids, times ns, (N, 4, 4) T_world_lidar and line numbers of `gt_poses.txt`; with `skip_bad`
+    a bad row is left out (its scan with it) and named in `skipped`."""
     if not path.is_file():
         raise UnlocError(f"{path}: not found (an Apollo session has poses/gt_poses.txt)")
     ids, times, mats, lines = [], [], [], []
     for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        fields = line.split()
-        if not fields:
+        if not line.split():
             continue
-        if len(fields) != 9:
-            raise UnlocError(
-                f"{path}: line {lineno}: {len(fields)} values, expected 9 "
-                "(frame_id timestamp x y z qx qy qz qw)"
-            )
         try:
-            fid = int(fields[0])
-            t = seconds_to_ns(fields[1])
-            v = [float(x) for x in fields[2:]]
-        except (ValueError, InvalidOperation):
-            raise UnlocError(f"{path}: line {lineno}: malformed row {line.strip()!r}") from None
-        if times and t <= times[-1]:
-            raise UnlocError(f"{path}: line {lineno}: timestamp {fields[1]} goes backwards")
-        try:
-            mats.append(geometry.pose_to_matrix(v[:3], geometry.canonical_quat(np.array(v[3:]))))
-        except ValueError as exc:
-            raise UnlocError(f"{path}: line {lineno}: {exc}") from None
+            fid, t, mat = _pose_row(path, lineno, line, times[-1] if times else None)
+        except UnlocError as exc:
+            reject(str(exc), skip_bad, [] if skipped is None else skipped)
+            continue
         ids.append(fid)
         times.append(t)
+        mats.append(mat)
         lines.append(lineno)
     return ids, times, np.array(mats).reshape(-1, 4, 4), lines
+
+
+def _pose_row(path: Path, lineno: int, line: str, previous_ns: int | None) -> tuple[int, int, np.ndarray]:
+    """One `frame_id timestamp x y z qx qy qz qw` row: the frame id, its time (ns) and T_world_lidar."""
+    from unloc_core import geometry
+
+    fields = line.split()
+    if len(fields) != 9:
+        raise UnlocError(
+            f"{path}: line {lineno}: {len(fields)} values, expected 9 (frame_id timestamp x y z qx qy qz qw)"
+        )
+    try:
+        fid = int(fields[0])
+        t = seconds_to_ns(fields[1])
+        v = [float(x) for x in fields[2:]]
+    except (ValueError, InvalidOperation):
+        raise UnlocError(f"{path}: line {lineno}: malformed row {line.strip()!r}") from None
+    if previous_ns is not None and t <= previous_ns:
+        raise UnlocError(f"{path}: line {lineno}: timestamp {fields[1]} goes backwards")
+    try:
+        return fid, t, geometry.pose_to_matrix(v[:3], geometry.canonical_quat(np.array(v[3:])))
+    except ValueError as exc:
+        raise UnlocError(f"{path}: line {lineno}: {exc}") from None
 
 
 class ApolloDataset(Dataset):
@@ -90,10 +102,10 @@ class ApolloDataset(Dataset):
             raise UnlocError(f"{self.root}: holds {len(sessions)} sessions ({names}); convert one at a time")
         session = sessions[0]
         pose_path = session / "poses" / "gt_poses.txt"
-        ids, times, mats, lines = read_gt_poses(pose_path)
+        skipped: list[str] = []
+        ids, times, mats, lines = read_gt_poses(pose_path, self.options.skip_bad, skipped)
         if len(ids) < 2:
             raise UnlocError(f"{pose_path}: needs at least 2 poses, has {len(ids)}")
-        skipped: list[str] = []
         scans = [session / "pcds" / f"{fid}.pcd" for fid in ids]
         rows = list(zip(times, scans, lines, strict=True))
         frames = lidar_frames_in_window(self.options, rows, pose_path, DECODER, skipped)

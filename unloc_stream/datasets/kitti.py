@@ -20,7 +20,14 @@ from unloc_stream.datasets.base import (
     require_sensor,
 )
 from unloc_stream.datasets.decoding import DecodeResult, read_into_message
-from unloc_stream.datasets.pcd import read_kitti_poses, seconds_to_ns
+from unloc_stream.datasets.pcd import (
+    check_increasing,
+    data_lines,
+    parsed_rows,
+    read_kitti_poses,
+    row_ordinals,
+    seconds_to_ns,
+)
 from unloc_stream.errors import UnlocError
 from unloc_stream.velodyne import XYZI_DTYPE
 
@@ -44,23 +51,23 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def read_times(path: Path) -> tuple[list[int], list[int]]:
-    """`times.txt` (seconds from the sequence start, one per line) as ns, with line numbers."""
+def read_times(path: Path, skip_bad: bool = False, skipped: list[str] | None = None
+               ) -> tuple[list[int], list[int]]:
+    """`times.txt` (seconds from the sequence start, one per line) as ns, with line numbers; with
+    `skip_bad` a bad or backwards line is left out and named in `skipped`."""
     if not path.is_file():
         raise UnlocError(f"{path}: not found (a KITTI sequence has times.txt)")
-    times, lines = [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
+
+    def parse(lineno: int, line: str) -> int:
         try:
-            t = seconds_to_ns(line.strip())
+            return seconds_to_ns(line)
         except InvalidOperation:
-            raise UnlocError(f"{path}: line {lineno}: not a time {line.strip()!r}") from None
-        if times and t <= times[-1]:
-            raise UnlocError(f"{path}: line {lineno}: time {line.strip()} goes backwards")
-        times.append(t)
-        lines.append(lineno)
-    return times, lines
+            raise UnlocError(f"{path}: line {lineno}: not a time {line!r}") from None
+
+    rows = parsed_rows(path, data_lines(path), parse, skip_bad, skipped)
+    times, lines = [t for _, t in rows], [n for n, _ in rows]
+    kept = check_increasing(path, times, lines, skip_bad, skipped)
+    return [times[k] for k in kept], [lines[k] for k in kept]
 
 
 def homogeneous(m34: np.ndarray) -> np.ndarray:
@@ -115,7 +122,9 @@ class KittiDataset(Dataset):
         root, extra = self.root, self.options.extra
         if not root.is_dir() or not (root / "velodyne").is_dir():
             raise UnlocError(f"{root}: no velodyne/ folder (expected {self.layout})")
-        times, lines = read_times(root / "times.txt")
+        skipped: list[str] = []
+        times, lines = read_times(root / "times.txt", self.options.skip_bad, skipped)
+        scan_of = row_ordinals(root / "times.txt", lines)  # scan k is line k of times.txt
         calib = read_calib(root / "calib.txt")
         offset = seconds_to_ns(repr(float(extra.get("time_offset") or 0.0)))
         times = [t + offset for t in times]
@@ -131,16 +140,20 @@ class KittiDataset(Dataset):
                     f"{root / 'calib.txt'}: no 'Tr:' line (the velodyne→cam0 transform; use the "
                     "calib.txt of data_odometry_calib.zip)"
                 )
-            cam, _ = read_kitti_poses(poses_path)
-            if len(cam) != len(times):
-                raise UnlocError(f"{poses_path}: {len(cam)} poses but times.txt has {len(times)} lines")
+            cam, pose_lines = read_kitti_poses(poses_path, self.options.skip_bad, skipped)
+            n_poses, n_times = len(data_lines(poses_path)), len(data_lines(root / "times.txt"))
+            if n_poses != n_times:
+                raise UnlocError(f"{poses_path}: {n_poses} poses but times.txt has {n_times} lines")
+            pose_of = dict(zip(row_ordinals(poses_path, pose_lines), cam, strict=True))
+            both = [i for i, k in enumerate(scan_of) if k in pose_of]  # a scan needs its time and its pose
+            times, lines = [times[i] for i in both], [lines[i] for i in both]
+            scan_of = [scan_of[i] for i in both]
             tr = homogeneous(calib["Tr"])
-            lidar = geometry.invert_se3(tr)[None] @ cam @ tr[None]
+            lidar = geometry.invert_se3(tr)[None] @ np.array([pose_of[k] for k in scan_of]) @ tr[None]
             trajectory = Trajectory.from_matrices(np.array(times, dtype=np.int64), lidar, "poses")
-        skipped: list[str] = []
         rows = [
             (t, root / "velodyne" / f"{k:06d}.bin", ln)
-            for k, (t, ln) in enumerate(zip(times, lines, strict=True))
+            for k, t, ln in zip(scan_of, times, lines, strict=True)
         ]
         frames = lidar_frames_in_window(
             self.options, rows, root / "times.txt", f"{__name__}:decode_kitti_bin", skipped

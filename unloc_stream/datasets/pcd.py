@@ -9,15 +9,19 @@ from __future__ import annotations
 
 import argparse
 import re
+from collections.abc import Callable
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
 from unloc_stream import topics
-from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, require_sensor
+from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, reject, require_sensor
 from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
 from unloc_stream.errors import UnlocError
+
+T = TypeVar("T")
 
 PCD_TYPES = {
     ("F", 4): "<f4",
@@ -161,7 +165,7 @@ def _numbers(path: Path, lineno: int, fields: list[str], n: int) -> list[float]:
         raise UnlocError(f"{path}: line {lineno}: not a number in {' '.join(fields)!r}") from None
 
 
-def _data_lines(path: Path) -> list[tuple[int, str]]:
+def data_lines(path: Path) -> list[tuple[int, str]]:
     if not path.is_file():
         raise UnlocError(f"{path}: pose file not found")
     return [
@@ -171,43 +175,67 @@ def _data_lines(path: Path) -> list[tuple[int, str]]:
     ]
 
 
-def read_tum(path: Path) -> tuple[list[int], np.ndarray, list[int]]:
+def parsed_rows(path: Path, rows: list[tuple[int, str]], parse: Callable[[int, str], T], skip_bad: bool,
+                skipped: list[str] | None) -> list[tuple[int, T]]:
+    """(line number, parse(line number, text)) of each row; with `skip_bad` a row whose parse raises
+    UnlocError is left out and named in `skipped`."""
+    out = []
+    for lineno, line in rows:
+        try:
+            out.append((lineno, parse(lineno, line)))
+        except UnlocError as exc:
+            reject(str(exc), skip_bad, [] if skipped is None else skipped)
+    return out
+
+
+def row_ordinals(path: Path, lines: list[int], header: int = 0) -> list[int]:
+    """The position of each of `lines` among the file's data rows (after `header` rows): the frame a
+    table that is paired by order gives that row to."""
+    position = {lineno: k - header for k, (lineno, _) in enumerate(data_lines(path))}
+    return [position[ln] for ln in lines]
+
+
+def read_tum(path: Path, skip_bad: bool = False, skipped: list[str] | None = None
+             ) -> tuple[list[int], np.ndarray, list[int]]:
     """TUM rows `t x y z qx qy qz qw` (t in seconds) → times ns, (N, 4, 4) poses, line numbers."""
     from unloc_core import geometry
 
-    times, mats, lines = [], [], []
-    for lineno, line in _data_lines(path):
+    def parse(lineno: int, line: str) -> tuple[int, np.ndarray]:
         fields = line.split()
         v = _numbers(path, lineno, fields, 8)
         try:
-            times.append(seconds_to_ns(fields[0]))
+            t = seconds_to_ns(fields[0])
         except InvalidOperation:
             raise UnlocError(f"{path}: line {lineno}: bad time {fields[0]!r}") from None
-        mats.append(geometry.pose_to_matrix(v[1:4], v[4:8]))
-        lines.append(lineno)
-    return times, np.array(mats).reshape(-1, 4, 4), lines
+        return t, geometry.pose_to_matrix(v[1:4], v[4:8])
+
+    rows = parsed_rows(path, data_lines(path), parse, skip_bad, skipped)
+    return ([t for _, (t, _) in rows], np.array([m for _, (_, m) in rows]).reshape(-1, 4, 4),
+            [n for n, _ in rows])
 
 
-def read_kitti_poses(path: Path) -> tuple[np.ndarray, list[int]]:
+def read_kitti_poses(path: Path, skip_bad: bool = False, skipped: list[str] | None = None
+                     ) -> tuple[np.ndarray, list[int]]:
     """KITTI rows of 12 values (row-major 3×4 [R|t]) → (N, 4, 4) poses, line numbers."""
-    mats, lines = [], []
-    for lineno, line in _data_lines(path):
-        v = _numbers(path, lineno, line.split(), 12)
+
+    def parse(lineno: int, line: str) -> np.ndarray:
         m = np.eye(4)
-        m[:3, :] = np.array(v).reshape(3, 4)
-        mats.append(m)
-        lines.append(lineno)
-    return np.array(mats).reshape(-1, 4, 4), lines
+        m[:3, :] = np.array(_numbers(path, lineno, line.split(), 12)).reshape(3, 4)
+        return m
+
+    rows = parsed_rows(path, data_lines(path), parse, skip_bad, skipped)
+    return np.array([m for _, m in rows]).reshape(-1, 4, 4), [n for n, _ in rows]
 
 
-def read_csv_poses(path: Path, columns: list[str], unit: str) -> tuple[list[int], np.ndarray, list[int]]:
+def read_csv_poses(path: Path, columns: list[str], unit: str, skip_bad: bool = False,
+                   skipped: list[str] | None = None) -> tuple[list[int], np.ndarray, list[int]]:
     """A CSV with a header; `columns` names the t, x, y, z, qx, qy, qz, qw columns in that order."""
     from unloc_core import geometry
 
     if len(columns) != 8:
         raise UnlocError(f"--csv-columns: {len(columns)} name(s) ({','.join(columns)}), expected 8: the "
                          f"time, x, y, z, qx, qy, qz and qw columns of {path.name}'s header, in that order")
-    rows = _data_lines(path)
+    rows = data_lines(path)
     if not rows:
         raise UnlocError(f"{path}: empty pose file")
     header = [h.strip() for h in rows[0][1].split(",")]
@@ -219,29 +247,36 @@ def read_csv_poses(path: Path, columns: list[str], unit: str) -> tuple[list[int]
             f"{path}: line {rows[0][0]}: header lacks column(s) {', '.join(missing)} "
             f"(has {', '.join(header)})"
         ) from None
-    times, mats, lines = [], [], []
-    for lineno, line in rows[1:]:
+
+    def parse(lineno: int, line: str) -> tuple[int, np.ndarray]:
         fields = [f.strip() for f in line.split(",")]
         if len(fields) != len(header):
             raise UnlocError(f"{path}: line {lineno}: {len(fields)} columns, expected {len(header)}")
         picked = [fields[i] for i in idx]
         v = _numbers(path, lineno, picked, 8)
         try:
-            times.append(seconds_to_ns(picked[0], unit))
+            t = seconds_to_ns(picked[0], unit)
         except InvalidOperation:
             raise UnlocError(f"{path}: line {lineno}: bad time {picked[0]!r}") from None
-        mats.append(geometry.pose_to_matrix(v[1:4], v[4:8]))
-        lines.append(lineno)
-    return times, np.array(mats).reshape(-1, 4, 4), lines
+        return t, geometry.pose_to_matrix(v[1:4], v[4:8])
+
+    parsed = parsed_rows(path, rows[1:], parse, skip_bad, skipped)
+    return ([t for _, (t, _) in parsed], np.array([m for _, (_, m) in parsed]).reshape(-1, 4, 4),
+            [n for n, _ in parsed])
 
 
-def check_increasing(path: Path, times: list[int], lines: list[int]) -> None:
-    """UnlocError naming the line where pose times go backwards."""
-    for k in range(1, len(times)):
-        if times[k] <= times[k - 1]:
-            raise UnlocError(
-                f"{path}: line {lines[k]}: time goes backwards ({times[k]} ns after {times[k - 1]})"
-            )
+def check_increasing(path: Path, times: list[int], lines: list[int], skip_bad: bool = False,
+                     skipped: list[str] | None = None) -> list[int]:
+    """The indexes of the rows whose times increase; UnlocError naming the line where they go backwards
+    (with `skip_bad` that row is left out and named in `skipped`)."""
+    kept: list[int] = []
+    for k in range(len(times)):
+        if kept and times[k] <= times[kept[-1]]:
+            reject(f"{path}: line {lines[k]}: time goes backwards ({times[k]} ns after {times[kept[-1]]})",
+                   skip_bad, [] if skipped is None else skipped)
+            continue
+        kept.append(k)
+    return kept
 
 
 _NUMBER = re.compile(r"^\d+(\.\d+)?$")
@@ -313,15 +348,18 @@ class PcdFolderDataset(Dataset):
         poses_path = Path(poses_path)
         fmt = extra.get("pose_format", "tum")
         unit = extra.get("time_unit", "s")
+        skip_bad, skipped = self.options.skip_bad, []
         if fmt == "kitti":
-            mats, lines = read_kitti_poses(poses_path)
+            mats, lines = read_kitti_poses(poses_path, skip_bad, skipped)
             period = 1e9 / float(extra.get("rate", 10.0))
-            times = [round(k * period) for k in range(len(mats))]
+            times = [round(k * period) for k in row_ordinals(poses_path, lines)]
         elif fmt == "csv":
-            times, mats, lines = read_csv_poses(poses_path, str(extra.get("csv_columns")).split(","), unit)
+            columns = str(extra.get("csv_columns")).split(",")
+            times, mats, lines = read_csv_poses(poses_path, columns, unit, skip_bad, skipped)
         else:
-            times, mats, lines = read_tum(poses_path)
-        check_increasing(poses_path, times, lines)
+            times, mats, lines = read_tum(poses_path, skip_bad, skipped)
+        kept = check_increasing(poses_path, times, lines, skip_bad, skipped)
+        times, mats, lines = [times[k] for k in kept], mats[kept], [lines[k] for k in kept]
         if len(mats) < 2:
             raise UnlocError(f"{poses_path}: needs at least 2 poses, has {len(mats)}")
         if extra.get("match", "order") == "time":
@@ -336,11 +374,15 @@ class PcdFolderDataset(Dataset):
             scans = [scans[i] for i in order]
             frame_times = [frame_times[i] for i in order]
         else:
-            if len(scans) != len(mats):
+            header = 1 if fmt == "csv" else 0
+            rows = len(data_lines(poses_path)) - header
+            if len(scans) != rows:
                 raise UnlocError(
-                    f"{root}: {len(scans)} scans but {poses_path} has {len(mats)} poses "
+                    f"{root}: {len(scans)} scans but {poses_path} has {rows} poses "
                     "(--match order pairs them one to one)"
                 )
+            # A row left out by --skip-bad takes its scan with it.
+            scans = [scans[k] for k in row_ordinals(poses_path, lines, header)]
             frame_times = list(times)
         trajectory = Trajectory.from_matrices(np.array(times, dtype=np.int64), mats, "poses")
         lo, hi = self.window(frame_times[0])
@@ -351,7 +393,7 @@ class PcdFolderDataset(Dataset):
         ]
         if not frames:
             raise UnlocError(f"{root}: no scans inside --start/--duration")
-        listing = Listing(frames=frames, trajectory=trajectory)
+        listing = Listing(frames=frames, skipped=skipped, trajectory=trajectory)
         listing.transforms = [
             StaticTransform(topics.VEHICLE_FRAME, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         ]
