@@ -131,6 +131,10 @@ def test_bad_config_and_prefix_are_one_line_errors(tmp_path) -> None:
         build_config(_parse(["--zenoh-config", str(tmp_path / "missing.json5")]))
     with pytest.raises(UnlocError, match="wildcard"):
         _parse(["--prefix", "unloc/*"])
+    with pytest.raises(UnlocError, match=r"^--listen garbage: Zenoh refuses it \(an endpoint is PROTOCOL/"):
+        build_config(_parse(["--listen", "garbage"]))
+    with pytest.raises(UnlocError, match=r"^--connect tcp/127.0.0.1:1 nonsense: Zenoh refuses it"):
+        build_config(_parse(["--connect", "tcp/127.0.0.1:1", "--connect", "nonsense"]))
 
 
 def test_stop_on_signals_sets_the_event_and_restores_the_handlers() -> None:

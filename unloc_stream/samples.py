@@ -123,7 +123,8 @@ def check_sensors(path: Path, samples: list[SampleGroup], wanted: Iterable[str])
     if missing:
         names = ", ".join(f"{s} ({short_name(s)})" for s in missing)
         raise UnlocError(
-            f"{path}: the samples have no frames of {names}; the file has {', '.join(have) or 'none'}"
+            f"{path}: the samples have no frames of {names}; the file has {', '.join(have) or 'none'} "
+            f"(--sensors chooses the sensors to use; by default every sensor any of the files has)"
         )
 
 

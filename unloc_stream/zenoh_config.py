@@ -158,9 +158,15 @@ def build_config(opts: ZenohOptions) -> Any:
         mode = opts.mode or "peer"
         scouting_set = False
     settings = config_dict(ZenohOptions(mode, opts.connect, opts.listen, None, opts.prefix))
-    try:
-        for key, value in settings.items():
+    options = {"mode": "--mode", "connect/endpoints": "--connect", "listen/endpoints": "--listen"}
+    for key, value in settings.items():
+        try:
             cfg.insert_json5(key, json.dumps(value))
+        except Exception as exc:
+            shown = " ".join(value) if isinstance(value, list) else value
+            raise UnlocError(f"{options[key]} {shown}: Zenoh refuses it (an endpoint is "
+                             f"PROTOCOL/ADDRESS:PORT, e.g. tcp/127.0.0.1:7447)") from exc
+    try:
         if not scouting_set:
             cfg.insert_json5("scouting/multicast/enabled", "false")
         if not opts.shm:
