@@ -250,6 +250,8 @@ def test_flipped_byte_is_a_crc_mismatch_naming_the_chunk(
     code, out, err = run_info(capsys, str(path))
     assert code == 2 and err.count("\n") == 1 and "/radar" in out
     assert err.startswith(f"unloc info: error: {path}: CRC mismatch in Chunk record at byte {at} ")
+    # The summary at the file's end is intact, and info says so (the walk stopped at the chunk).
+    assert f"summary:     present; readable up to byte {at} of {len(data)}" in out
     with McapReader(path) as r:
         assert r.indexed
         with pytest.raises(UnlocError, match=rf"^{path}: CRC mismatch in Chunk record at byte {at} "):

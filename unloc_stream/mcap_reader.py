@@ -771,7 +771,8 @@ class McapReader:
         report.metadata, report.attachments = state.metadata, state.attachments
         report.chunks, report.compression = state.chunks, state.compression
         report.has_footer = state.footer_at is not None
-        report.has_summary = (
+        # The walk stops at damage; a summary that was read from the file's end still counts.
+        report.has_summary = self.summary_note is None or (
             state.summary_start is not None
             and state.footer_at is not None
             and state.footer_at > state.summary_start
