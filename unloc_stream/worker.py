@@ -432,6 +432,10 @@ class Worker:
                 for s in self.states:
                     subs[s] = self.session.declare_subscriber(
                         topic_to_key(sensor_topic(s), self.prefix), zenoh.handlers.RingChannel(1))
+                # The receivers run before the token tells publishers that the worker is there.
+                inbox = _Inbox()
+                for s, sub in subs.items():
+                    threading.Thread(target=inbox.pump, args=(s, sub), name=f"recv:{s}", daemon=True).start()
                 decls.append(self.session.liveliness().declare_subscriber(
                     f"{self.prefix}/*", zenoh.handlers.Callback(self._on_liveliness), history=True))
                 decls.append(self.session.declare_queryable(
@@ -439,7 +443,7 @@ class Worker:
                 decls.append(self.session.declare_queryable(
                     status_key(self.prefix, name), zenoh.handlers.Callback(self._on_status_query)))
                 decls.append(self.session.liveliness().declare_token(worker_token_key(self.prefix, name)))
-                self._loop(stop, subs, publishers)
+                self._loop(stop, inbox, publishers)
             finally:
                 self.state, self.message = "stopping", "stopping"
                 for d in decls:
@@ -450,12 +454,7 @@ class Worker:
                     pub.close()
         return self.status()
 
-    def _loop(self, stop: threading.Event, subs: dict[str, Any], publishers: dict[str, Any]) -> None:
-        inbox = _Inbox()
-        pumps = [threading.Thread(target=inbox.pump, args=(s, sub), name=f"recv:{s}", daemon=True)
-                 for s, sub in subs.items()]
-        for th in pumps:
-            th.start()
+    def _loop(self, stop: threading.Event, inbox: _Inbox, publishers: dict[str, Any]) -> None:
         next_status = time.monotonic()
         while not stop.is_set():
             arrived = inbox.take(timeout_s=0.05)
