@@ -70,23 +70,30 @@ def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path, preload:
     assert found and all(zstd_at(c, RECORD_ZSTD_LEVEL) for c in found)
 
 
+def _record_joining_late(tmp_path: Path, src: Path, out: Path, wait_s: str, join_after_s: float) -> str:
+    """A replay listening with `--wait-subscribers wait_s`, a recorder joining it `join_after_s` later;
+    the replay's stderr once both have finished."""
+    port = free_port()
+    net = ["--prefix", PREFIX]
+    with processes(tmp_path) as procs:
+        rep = procs.start("replay", unloc("replay", str(src), "--quiet", *net, "--wait-subscribers", wait_s,
+                                          "--listen", f"tcp/127.0.0.1:{port}"))
+        time.sleep(join_after_s)
+        assert rep.poll() is None, procs.stderr("replay")
+        procs.start("record", unloc("record", str(out), "--quiet", *net,
+                                    "--connect", f"tcp/127.0.0.1:{port}"))
+        assert rep.wait(timeout=60) == 0, procs.stderr("replay")
+        time.sleep(1.0)
+        assert procs.stop("record", signal.SIGTERM) == 0, procs.stderr("record")
+        return procs.stderr("replay")
+
+
 def test_a_recorder_started_after_the_replay_still_gets_tf_static_once(tmp_path: Path) -> None:
     src = tmp_path / "drive.mcap"
     write_drive(src, seconds=6.0, sensors=("velodyne_left", "velodyne_right"), ground_truth=False)
     out = tmp_path / "rec.mcap"
-    port = free_port()
-    net = ["--prefix", PREFIX]
-    with processes(tmp_path) as procs:
-        # The replay listens, paces at its recorded rate and publishes /tf_static first, with no one there.
-        rep = procs.start("replay", unloc("replay", str(src), "--quiet", *net, "--wait-subscribers", "0.2",
-                                          "--listen", f"tcp/127.0.0.1:{port}"))
-        time.sleep(2.0)
-        assert rep.poll() is None, procs.stderr("replay")
-        procs.start("record", unloc("record", str(out), "--quiet", *net,
-                                    "--connect", f"tcp/127.0.0.1:{port}"))
-        assert rep.wait(timeout=30) == 0, procs.stderr("replay")
-        time.sleep(1.0)
-        assert procs.stop("record", signal.SIGTERM) == 0, procs.stderr("record")
+    # The replay paces at its recorded rate and publishes /tf_static first, with no one there.
+    _record_joining_late(tmp_path, src, out, "0.2", 2.0)
     source, recorded = _messages(src), _messages(out)
     assert sorted(recorded["/tf_static"]) == sorted(source["/tf_static"])  # each once, bytes and times kept
     # The sensor frames published before the recorder joined are not latched: only the later ones arrive.
@@ -97,21 +104,10 @@ def test_the_replay_waits_for_a_subscriber_on_every_topic_and_names_those_withou
     src = tmp_path / "drive.mcap"
     counts = write_drive(src, seconds=1.0, sensors=("velodyne_left", "radar"), ground_truth=False)
     out = tmp_path / "rec.mcap"
-    port = free_port()
-    net = ["--prefix", PREFIX]
-    with processes(tmp_path) as procs:
-        # Nobody is there when the replay starts; the recorder joins 1.5 s later and still gets everything.
-        rep = procs.start("replay", unloc("replay", str(src), "--quiet", *net, "--wait-subscribers", "30",
-                                          "--listen", f"tcp/127.0.0.1:{port}"))
-        time.sleep(1.5)
-        assert rep.poll() is None, procs.stderr("replay")
-        procs.start("record", unloc("record", str(out), "--quiet", *net,
-                                    "--connect", f"tcp/127.0.0.1:{port}"))
-        assert rep.wait(timeout=60) == 0, procs.stderr("replay")
-        time.sleep(1.0)
-        assert procs.stop("record", signal.SIGTERM) == 0, procs.stderr("record")
-        assert "no subscriber" not in procs.stderr("replay")
+    # Nobody is there when the replay starts; the recorder joins 1.5 s later and still gets everything.
+    assert "no subscriber" not in _record_joining_late(tmp_path, src, out, "30", 1.5)
     assert {t: len(v) for t, v in _messages(out).items()} == counts
+    port, net = free_port(), ["--prefix", PREFIX]
     # A subscriber on one topic only: the replay waits its time, then says which topics nobody took.
     with processes(tmp_path) as procs:
         with session(port, listen=True) as s:
