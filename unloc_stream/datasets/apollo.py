@@ -17,10 +17,9 @@ from unloc_stream.datasets.base import (
     Listing,
     StaticTransform,
     lidar_frames_in_window,
-    reject,
     require_sensor,
 )
-from unloc_stream.datasets.pcd import seconds_to_ns
+from unloc_stream.datasets.pcd import check_increasing, data_lines, parsed_rows, seconds_to_ns
 from unloc_stream.errors import UnlocError
 
 DECODER = "unloc_stream.datasets.pcd:decode_pcd"
@@ -42,23 +41,14 @@ def read_gt_poses(path: Path, skip_bad: bool = False, skipped: list[str] | None 
     a bad row is left out (its scan with it) and named in `skipped`."""
     if not path.is_file():
         raise UnlocError(f"{path}: not found (an Apollo session has poses/gt_poses.txt)")
-    ids, times, mats, lines = [], [], [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.split():
-            continue
-        try:
-            fid, t, mat = _pose_row(path, lineno, line, times[-1] if times else None)
-        except UnlocError as exc:
-            reject(str(exc), skip_bad, [] if skipped is None else skipped)
-            continue
-        ids.append(fid)
-        times.append(t)
-        mats.append(mat)
-        lines.append(lineno)
-    return ids, times, np.array(mats).reshape(-1, 4, 4), lines
+    rows = parsed_rows(path, data_lines(path), lambda n, text: _pose_row(path, n, text), skip_bad, skipped)
+    kept = check_increasing(path, [t for _, (_, t, _) in rows], [n for n, _ in rows], skip_bad, skipped)
+    rows = [rows[k] for k in kept]
+    return ([fid for _, (fid, _, _) in rows], [t for _, (_, t, _) in rows],
+            np.array([m for _, (_, _, m) in rows]).reshape(-1, 4, 4), [n for n, _ in rows])
 
 
-def _pose_row(path: Path, lineno: int, line: str, previous_ns: int | None) -> tuple[int, int, np.ndarray]:
+def _pose_row(path: Path, lineno: int, line: str) -> tuple[int, int, np.ndarray]:
     """One `frame_id timestamp x y z qx qy qz qw` row: the frame id, its time (ns) and T_world_lidar."""
     from unloc_core import geometry
 
@@ -73,8 +63,6 @@ def _pose_row(path: Path, lineno: int, line: str, previous_ns: int | None) -> tu
         v = [float(x) for x in fields[2:]]
     except (ValueError, InvalidOperation):
         raise UnlocError(f"{path}: line {lineno}: malformed row {line.strip()!r}") from None
-    if previous_ns is not None and t <= previous_ns:
-        raise UnlocError(f"{path}: line {lineno}: timestamp {fields[1]} goes backwards")
     try:
         return fid, t, geometry.pose_to_matrix(v[:3], geometry.canonical_quat(np.array(v[3:])))
     except ValueError as exc:
