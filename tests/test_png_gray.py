@@ -116,9 +116,10 @@ def test_colour_and_16_bit_images_are_refused():
             decode_png_gray(opencv_png(pixels), "x.png")
 
 
-def test_damaged_files_are_errors_naming_the_file():
+def test_damaged_files_are_errors_naming_the_file_and_the_place(capfd):
     good = bytearray(opencv_png(image(30, 40)))
     start = good.index(b"IDAT") + 4
+    at = start - 8  # where the IDAT chunk begins
     flipped_crc = bytearray(good)
     flipped_crc[start + 10] ^= 0x40  # payload changed, CRC left stale
     recrc = bytearray(flipped_crc)  # the same with a matching CRC: only zlib's Adler-32 sees it
@@ -127,14 +128,19 @@ def test_damaged_files_are_errors_naming_the_file():
     ihdr = good.index(b"IHDR") + 4
     tall[ihdr + 4 : ihdr + 8] = struct.pack(">I", 31)  # one row more than the data holds
     fix_crc(tall, ihdr)
-    for damaged in (flipped_crc, recrc, tall):
-        assert _decode_sub_filtered(bytes(damaged)) is None
-        with pytest.raises(UnlocError, match=r"^cam/1\.png: damaged PNG"):
-            decode_png_gray(bytes(damaged), "cam/1.png")
     cut = bytes(good[: start + 20]) + chunk(b"IEND", b"")
-    assert _decode_sub_filtered(cut) is None
-    with pytest.raises(UnlocError, match=r"^cam/1\.png: damaged PNG"):
-        decode_png_gray(cut, "cam/1.png")
+    filters = b"".join(b"\x07" + bytes(40) for _ in range(30))  # a filter type PNG does not have
+    odd = (PNG_SIGNATURE + chunk(b"IHDR", struct.pack(">IIBBBBB", 40, 30, 8, 0, 0, 0, 0))
+           + chunk(b"IDAT", zlib.compress(filters)) + chunk(b"IEND", b""))
+    for damaged, place in ((flipped_crc, rf"byte {at}: damaged PNG \(CRC mismatch in the IDAT chunk\)"),
+                           (recrc, rf"byte {at}: damaged PNG \(the image data does not inflate: "),
+                           (tall, rf"byte {at}: damaged PNG \(the image data holds 1230 of 1271 bytes\)"),
+                           (cut, rf"byte {at}: damaged PNG \(the IDAT chunk runs past the end of the file\)"),
+                           (odd, r"row 0: damaged PNG \(unknown filter type 7\)")):
+        assert _decode_sub_filtered(bytes(damaged)) is None
+        with pytest.raises(UnlocError, match=rf"^cam/1\.png: {place}"):
+            decode_png_gray(bytes(damaged), "cam/1.png")
+    assert capfd.readouterr().err == ""  # libpng's own complaints are kept off stderr
 
 
 def test_a_header_claiming_a_huge_image_is_an_error_not_an_allocation():
@@ -143,5 +149,5 @@ def test_a_header_claiming_a_huge_image_is_an_error_not_an_allocation():
         ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
         data = PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", stream) + chunk(b"IEND", b"")
         assert _decode_sub_filtered(data) is None
-        with pytest.raises(UnlocError, match=r"^big\.png: (damaged PNG|PNG cannot be decoded)"):
+        with pytest.raises(UnlocError, match=r"^big\.png: (byte \d+: damaged PNG|PNG cannot be decoded)"):
             decode_png_gray(data, "big.png")

@@ -3,13 +3,18 @@
 Oxford's radar, Velodyne and camera PNGs are written as OpenCV writes them: every row Sub-filtered,
 zlib level 1. For those, libdeflate inflates (about 2× zlib) and numpy undoes the Sub filter, which
 halves the cost of a camera image against libpng. Every other file (Up, Average or Paeth rows,
-interlacing, other bit depths or colour types, anything odd) goes to libpng through OpenCV, which
-also gives the error for a damaged one.
+interlacing, other bit depths or colour types, anything odd) goes to libpng through OpenCV; when
+that fails, the file's own structure says where it is damaged (libpng's own complaint on stderr is
+kept out, so the error stays one line).
 """
 
 from __future__ import annotations
 
+import os
 import struct
+import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import deflate
 import numpy as np
@@ -36,17 +41,74 @@ def decode_png_gray(data: bytes, source: str) -> np.ndarray:
     import cv2  # a module-level import would cost every process its half second
 
     try:
-        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        with _stderr_silenced():
+            image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     except cv2.error as exc:  # e.g. a header claiming more pixels than OpenCV accepts
         reason = (getattr(exc, "err", "") or str(exc)).strip()
         raise UnlocError(f"{source}: PNG cannot be decoded (OpenCV: {reason})") from None
     if image is None:
-        raise UnlocError(f"{source}: damaged PNG (the image data does not decode)")
+        raise UnlocError(f"{source}: {where_damaged(data)}")
     if image.dtype != np.uint8 or image.ndim != 2:
         raise UnlocError(
             f"{source}: expected an 8-bit single-channel PNG, got dtype {image.dtype} shape {image.shape}"
         )
     return image
+
+
+@contextmanager
+def _stderr_silenced() -> Iterator[None]:
+    """File descriptor 2 points at /dev/null meanwhile: libpng prints its errors there itself."""
+    saved = os.dup(2)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
+_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # per colour type
+
+
+def where_damaged(data: bytes) -> str:
+    """`byte N: damaged PNG (what)`, or `row R: ...`, for a PNG that does not decode: the first chunk that
+    runs past the end or fails its CRC, image data that does not inflate or is short, or a row whose
+    filter type is unknown."""
+    pos, ihdr, idat, idat_at = len(PNG_SIGNATURE), None, [], None
+    while pos + 12 <= len(data):
+        length, kind = _CHUNK_HEAD.unpack_from(data, pos)
+        name = kind.decode("latin-1")
+        end = pos + 8 + length
+        if end + 4 > len(data):
+            return f"byte {pos}: damaged PNG (the {name} chunk runs past the end of the file)"
+        (crc,) = struct.unpack_from(">I", data, end)
+        if zlib.crc32(data[pos + 4 : end]) != crc:
+            return f"byte {pos}: damaged PNG (CRC mismatch in the {name} chunk)"
+        if kind == b"IHDR" and length == _IHDR.size:
+            ihdr = _IHDR.unpack_from(data, pos + 8)
+        elif kind == b"IDAT":
+            idat_at = pos if idat_at is None else idat_at
+            idat.append(data[pos + 8 : end])
+        elif kind == b"IEND":
+            break
+        pos = end + 4
+    if ihdr is None or idat_at is None:
+        return f"byte {pos}: damaged PNG (no {'IHDR' if ihdr is None else 'IDAT'} chunk)"
+    try:
+        raw = zlib.decompress(b"".join(idat))
+    except zlib.error as exc:
+        return f"byte {idat_at}: damaged PNG (the image data does not inflate: {exc})"
+    width, height, depth, colour, _, _, interlace = ihdr
+    if interlace == 0 and colour in _CHANNELS:
+        stride = 1 + (width * _CHANNELS[colour] * depth + 7) // 8
+        if len(raw) < stride * height:
+            return f"byte {idat_at}: damaged PNG (the image data holds {len(raw)} of {stride * height} bytes)"
+        for row in range(height):
+            if raw[row * stride] > 4:
+                return f"row {row}: damaged PNG (unknown filter type {raw[row * stride]})"
+    return f"byte {idat_at}: damaged PNG (the image data does not decode)"
 
 
 def _decode_sub_filtered(data: bytes) -> np.ndarray | None:
