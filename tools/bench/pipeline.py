@@ -552,11 +552,12 @@ def part_2(args: argparse.Namespace, data: dict[str, list[bytes]], report: dict[
 
 
 def _received(res: dict[str, Any], sensor: str) -> tuple[int, int, int, dict[str, Any]]:
-    """Frames the replay sent, the worker received and replaced unseen, and its receive latency figures."""
+    """Frames the replay sent, the worker received and replaced unseen in its rings, and its receive
+    latency figures. Frames sent before the worker's first one are not among the replaced: the replay
+    starts once the worker is up, so they count as lost."""
     tr = res["worker"]["transport_ms"].get(sensor, {})
     return (res["replay"]["per_topic"].get(f"/{sensor}", 0),
-            res["worker"]["sensors"].get(sensor, {}).get("frames_in", 0),
-            tr.get("ring_skipped", 0) + tr.get("before_first", 0), tr)
+            res["worker"]["sensors"].get(sensor, {}).get("frames_in", 0), tr.get("ring_skipped", 0), tr)
 
 
 def part_3a(args: argparse.Namespace, report: dict[str, Any], quiet: dict[str, Any]) -> None:
