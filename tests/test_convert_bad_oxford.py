@@ -59,7 +59,7 @@ def test_sensors_named_but_absent(seq, capsys):
     root, _ = seq
     err = _fail(capsys, root, "--sensors", "radar,stereo")
     assert err.endswith("--sensors names stereo_left, stereo_centre, stereo_right, but the folder holds no "
-                        "frames of them (sensors with frames: radar)")
+                        "frames of them (its sensor folders: radar, velodyne_left, mono_left)")
     err = _fail(capsys, root, "--sensors", "ins")
     assert "--sensors ins: names no camera, LiDAR or radar" in err
     err = _fail(capsys, root, "--radar-cartesian", "--cart-width", "0")
@@ -180,7 +180,7 @@ def tables_template(tmp_path_factory):
 
 
 @pytest.mark.parametrize("table", TABLES)
-@pytest.mark.parametrize("damage", ["malformed", "backwards"])
+@pytest.mark.parametrize("damage", ["malformed", "backwards", "short"])
 def test_pose_table_bad_row(tables_template, tmp_path, capsys, table, damage):
     template, clean = tables_template
     root = tmp_path / "seq"
@@ -194,6 +194,10 @@ def test_pose_table_bad_row(tables_template, tmp_path, capsys, table, damage):
         f[3] = "1.5e"
         lines[k] = ",".join(f)
         expected, rejected = f"line {k + 1}: malformed row", k
+    elif damage == "short":  # a row cut short, as the last line of an interrupted download
+        ncols = len(lines[k].split(","))
+        lines[k] = ",".join(lines[k].split(",")[:3])
+        expected, rejected = f"line {k + 1}: 3 columns, expected {ncols}", k
     else:
         lines[k - 1], lines[k] = lines[k], lines[k - 1]
         expected, rejected = f"line {k + 1}: ", k

@@ -195,7 +195,8 @@ def test_kitti_bad_input(tmp_path, capsys):
     (info.root / "times.txt").write_text("0.0\n0.2\n0.1\n")
     err = _fail(capsys, "kitti", str(info.root), "-o", str(tmp_path / "o.mcap"))
     assert "times.txt: line 3: time goes backwards (100000000 ns after 200000000)" in err
-    err = _fail(capsys, "kitti", str(info.root), "-o", str(tmp_path / "o.mcap"), "--zstd-level", "99")
+    err = _fail(capsys, "kitti", str(info.root), "-o", str(tmp_path / "o.mcap"), "--compression", "zstd",
+                "--zstd-level", "99")
     assert "--zstd-level 99: must be within -7..22" in err
     no_tr = write_kitti_sequence(tmp_path / "e", frames=2, points=20, with_tr=False)
     err = _fail(capsys, "kitti", str(no_tr.root), "-o", str(tmp_path / "o.mcap"))
@@ -257,7 +258,8 @@ def test_poses_that_miss_every_frame_warn_and_bad_numbers_are_refused(tmp_path, 
     for option, value, message in (("--chunk-size", "0", "--chunk-size 0: must be at least 1 byte"),
                                    ("--max-gap", "-1", "--max-gap -1.0: must be 0 (no limit) or more"),
                                    ("--start", "-5", "--start -5.0: must be 0 or more seconds"),
-                                   ("--duration", "nan", "--duration nan: must be positive")):
+                                   ("--duration", "nan", "--duration nan: must be positive"),
+                                   ("--zstd-level", "5", "--zstd-level 5 is for --compression zstd")):
         err = _fail(capsys, "pcd", str(folder), "-o", str(tmp_path / "o.mcap"), *poses, option, value)
         assert message in err
 

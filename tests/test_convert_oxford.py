@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 import zlib
 from pathlib import Path
@@ -264,6 +265,12 @@ def test_camera_models_and_facts_stored(converted):
     _, out, _ = converted
     att = attachments(out)
     assert "models/stereo_narrow_left.txt" in att and "unloc/convert.json" in att
+    facts = json.loads(att["unloc/convert.json"])
+    assert facts["dataset"] == "oxford" and facts["source"] == "seq" and facts["ground_truth"] == "ins"
+    options = facts["options"]  # what else shaped the file; paths as their names, nothing run-only
+    assert options["compression"] == "none" and options["chunk_size"] == 4 * 1024 * 1024
+    assert options["models"] == "models" and options["velodyne"] == "auto"
+    assert not {"jobs", "quiet", "force", "output", "src"} & set(options)
     meta = metadata(out)
     assert meta["camera_model/stereo_centre"]["fx"] == "964.828979"
     assert meta["dataset"]["utm_zone"] == "30U"

@@ -7,6 +7,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
 from live_helpers import (
     GT_TOPIC,
     processes,
@@ -170,6 +171,12 @@ def test_pipeline_checks_its_input_before_starting_anything(tmp_path: Path, caps
         assert len(err.splitlines()) == 1 and message in err, err
         assert time.monotonic() - started < 5.0  # refused before any process (model loading) started
         assert not out.exists() and not (tmp_path / "poses.mcap.partial").exists()
+    # --no-shm is the pipeline's; an abbreviation never stands for another option (--mode is not --model).
+    assert main(["pipeline", str(junk), "--model", str(ckpt), "-o", str(out), "--no-shm"]) == 2
+    assert "junk.mcap: not an MCAP file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["pipeline", str(drive), "--mode", "client", "-o", str(out)])
+    assert "the following arguments are required: --model" in capsys.readouterr().err
 
 
 def test_summary_says_why_no_pose_was_published() -> None:

@@ -68,7 +68,9 @@ def test_scored_file_report_and_repeatability(setup, capsys) -> None:
     d = setup["dir"]
     assert _score(setup, "-o", str(d / "a.mcap"), "--report", str(d / "rep"), "--workers", "1") == 0
     assert _score(setup, "-o", str(d / "b.mcap"), "--workers", "0", "--batch-size", "8") == 0
-    capsys.readouterr()
+    printed = capsys.readouterr().out.splitlines()
+    fusion = [line for line in printed if line.startswith("fusion: ")]
+    assert len(fusion) == 2 and all(f.startswith("fusion: mean (equal weights)") for f in fusion), printed
     a, b = _estimates(d / "a.mcap"), _estimates(d / "b.mcap")
     sample_times = [m["log_time_ns"] for m in a["/unloc/samples"]]
     assert len(sample_times) == N and len(a["/ground_truth/sample"]) == N

@@ -101,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
         cmd = sub.add_parser(
             name, help=help_text, description=doc, epilog=getattr(module, "EXAMPLES", None),
             formatter_class=_Formatter,
+            allow_abbrev=False,  # `--mode` must not pass for `--model`, nor any prefix for another option
         )
         module.add_arguments(cmd)
         cmd.set_defaults(_run=module.run)

@@ -76,7 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--zstd-level",
         type=int,
-        default=3,
+        default=None,
         metavar="N",
         help="zstd's level with --compression zstd (default 3, zstd's own; 1 is 2-3x as fast for "
         "files about 5%% larger, 19 smaller and much slower)",
@@ -98,6 +98,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress line and no summary")
     for cls in datasets.values():
         cls.add_arguments(parser)
+
+
+NOT_RECORDED = frozenset({"src", "output", "quiet", "force", "jobs", "command", "_run", "dataset", "sensors",
+                          "start", "duration", "skip_bad", "max_gap"})
+"""Options that do not change the file (or are recorded above under their own names)."""
+
+
+def recorded_options(options: dict[str, object]) -> dict[str, object]:
+    """The conversion's other options for `unloc/convert.json`: a path as its file name (the bytes must
+    not depend on where the data lies), the rest as given."""
+    out: dict[str, object] = {}
+    for key, value in sorted(options.items()):
+        if key in NOT_RECORDED or callable(value):
+            continue
+        out[key] = value.name if isinstance(value, Path) else value
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -122,6 +138,9 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"--max-gap {args.max_gap}: must be 0 (no limit) or more seconds")
     if args.chunk_size < 1:
         raise UnlocError(f"--chunk-size {args.chunk_size}: must be at least 1 byte")
+    if args.zstd_level is not None and args.compression != "zstd":
+        raise UnlocError(f"--zstd-level {args.zstd_level} is for --compression zstd, not {args.compression}")
+    args.zstd_level = 3 if args.zstd_level is None else args.zstd_level
     check_zstd_level(args.zstd_level, "--zstd-level")
     sensors = None
     if args.sensors:
@@ -151,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
         "skip_bad": args.skip_bad,
         "max_gap_s": args.max_gap,
         "ground_truth": listing.trajectory.source if listing.trajectory else None,
+        "options": recorded_options(vars(args)),
     }
     listing.attachments.insert(
         0, Attachment("unloc/convert.json", json.dumps(facts, sort_keys=True).encode(), "application/json")

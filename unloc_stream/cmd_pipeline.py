@@ -52,6 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--startup-timeout", type=float, default=120.0, metavar="S",
                         help="how long the worker (model loading) and the recorder may take to come up")
     parser.add_argument("--prefix", default="unloc/car", help="key prefix of the pipeline's network")
+    parser.add_argument("--no-shm", dest="shm", action="store_false",
+                        help="all three processes send without Zenoh's shared memory (through the socket)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the summary here")
     add_compression_arguments(parser.add_argument_group("the recording (unloc record's options)"))
 
@@ -89,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
                         max_age=args.max_age, name=args.name, rate=args.rate, fast=args.fast,
                         preload=args.preload, topics=args.topics, drain_s=args.drain,
                         startup_timeout_s=args.startup_timeout, prefix=args.prefix.strip("/"),
-                        fusion=args.fusion, record_args=tuple(recorder_compression_args(args)))
+                        fusion=args.fusion, record_args=tuple(recorder_compression_args(args)),
+                        shm=args.shm)
     summary = run_pipeline(spec)
     write_summary(args.summary_json, summary)
     print(summary_text(summary))

@@ -148,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
             f"{name:<14} {s.count:>7} {s.translation_m.mean:>10.3f} {s.translation_m.median:>9.3f} "
             f"{s.rotation_deg.mean:>10.3f} {s.rotation_deg.median:>9.3f}"
         )
+    if meta.get("fusion"):
+        print(f"fusion: {meta['fusion']}")
     for note in result.notes:
         print(f"note: {note}")
     if args.output is not None:

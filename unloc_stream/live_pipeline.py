@@ -37,6 +37,7 @@ class PipelineSpec:
     prefix: str = "unloc/car"
     fusion: str = "auto"
     record_args: tuple[str, ...] = ()
+    shm: bool = True
     """Extra options of the recorder (`unloc record`'s --compression, --zstd-level)."""
 
 
@@ -81,7 +82,7 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
 
     port = free_port()
     hub = f"tcp/127.0.0.1:{port}"
-    net = ["--prefix", spec.prefix, "--mode", "peer"]
+    net = ["--prefix", spec.prefix, "--mode", "peer", *([] if spec.shm else ["--no-shm"])]
     joined = [*net, "--connect", hub, "--listen", "tcp/127.0.0.1:0"]
     procs: dict[str, subprocess.Popen] = {}
     with tempfile.TemporaryDirectory(prefix="unloc-pipeline-") as tmp:
@@ -106,7 +107,7 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
         try:
             procs["recorder"] = subprocess.Popen(rec_cmd, stdout=subprocess.DEVNULL)
             procs["worker"] = subprocess.Popen(work_cmd, stdout=subprocess.DEVNULL)
-            opts = ZenohOptions("peer", [hub], ["tcp/127.0.0.1:0"], None, spec.prefix)
+            opts = ZenohOptions("peer", [hub], ["tcp/127.0.0.1:0"], None, spec.prefix, spec.shm)
             with open_session(opts) as session:
                 _wait_tokens(session, tokens, procs, spec.startup_timeout_s)
             procs["replay"] = subprocess.Popen(rep_cmd, stdout=subprocess.DEVNULL)

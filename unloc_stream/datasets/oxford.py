@@ -151,8 +151,10 @@ def _read_text(path: Path) -> str:
         raise UnlocError(f"{path}: line {line}, byte {exc.start}: not text") from None
 
 
-def _csv_rows(path: Path, header: str, ncols: int) -> list[tuple[int, list[str]]]:
-    """(line number, fields) of a CSV whose first line must equal `header`."""
+def _csv_rows(path: Path, header: str, ncols: int, skip_bad: bool, skipped: list[str]
+              ) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of a CSV whose first line must equal `header`; a row with another number of
+    columns is an error, or with `skip_bad` left out and named in `skipped`."""
     lines = _read_text(path).splitlines()
     first = lines[0].strip() if lines else ""
     if first != header:
@@ -163,7 +165,8 @@ def _csv_rows(path: Path, header: str, ncols: int) -> list[tuple[int, list[str]]
             continue
         fields = line.strip().split(",")
         if len(fields) != ncols:
-            raise UnlocError(f"{path}: line {lineno}: {len(fields)} columns, expected {ncols}")
+            reject(f"{path}: line {lineno}: {len(fields)} columns, expected {ncols}", skip_bad, skipped)
+            continue
         rows.append((lineno, fields))
     return rows
 
@@ -185,7 +188,7 @@ def _ordered_rows(
 ) -> Iterator[tuple[int, Any]]:
     """(time, value) of each row that parses and whose time strictly increases; other rows are rejected."""
     last: int | None = None
-    for lineno, f in _csv_rows(path, header, ncols):
+    for lineno, f in _csv_rows(path, header, ncols, skip_bad, skipped):
         try:
             t, value = parse(f)
         except ValueError as exc:
@@ -341,9 +344,10 @@ class OxfordDataset(Dataset):
         if wanted is not None:
             absent = [s for s in SENSORS if s in wanted and s not in per_sensor]
             if absent:
+                held = [s for s in SENSORS if (root / CAMERAS.get(s, (s,))[0]).is_dir()]
                 raise UnlocError(f"{root}: --sensors names {', '.join(absent)}, but the folder holds no "
-                                 f"frames of {'it' if len(absent) == 1 else 'them'} (sensors with frames: "
-                                 f"{', '.join(per_sensor) or 'none'})")
+                                 f"frames of {'it' if len(absent) == 1 else 'them'} (its sensor folders: "
+                                 f"{', '.join(held) or 'none'})")
             if not per_sensor:
                 raise UnlocError(f"--sensors {','.join(opts.sensors or ())}: names no camera, LiDAR or "
                                  f"radar; a conversion needs at least one (the pose tables come with any)")
