@@ -276,6 +276,16 @@ def test_info_on_empty_foreign_and_stub_files(
     assert err.startswith(f"unloc info: error: {path}: {expected}") and err.count("\n") == 1
 
 
+def test_info_refuses_a_pipe_without_waiting_for_a_writer(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                                          ) -> None:
+    fifo = tmp_path / "pipe.mcap"
+    os.mkfifo(fifo)
+    for path in (fifo, Path("/dev/zero")):
+        code, out, err = run_info(capsys, str(path))  # would block on the FIFO, or read zeros forever
+        assert code == 2 and out == "" and err.count("\n") == 1
+        assert err.startswith(f"unloc info: error: {path}: not a regular file")
+
+
 def test_info_command_line_exits_2_with_one_line_and_no_traceback(tmp_path: Path) -> None:
     path = tmp_path / "cut.mcap"
     write_images(path, 2, size=5000)

@@ -63,3 +63,13 @@ def test_unloc_model_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert main(["model", "--checkpoint", str(tmp_path / "missing.pt")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "missing.pt" in err
+    # Weights that do not fit the stored config are refused here as localize and score refuse them.
+    import torch
+
+    raw = torch.load(path, weights_only=False)
+    key = next(iter(raw["state_dict"]))
+    raw["state_dict"][key] = torch.zeros(1)
+    torch.save(raw, tmp_path / "bad.pt")
+    assert main(["model", "--checkpoint", str(tmp_path / "bad.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "bad.pt: weights do not match its config" in err

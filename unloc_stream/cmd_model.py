@@ -75,6 +75,7 @@ def _checkpoint_info(path: str) -> dict:
 
     try:
         ckpt = load_checkpoint(path)
+        ckpt.build_model()  # the weights must fit the config, as they must for localize and score
     except (OSError, ValueError) as exc:
         raise UnlocError(str(exc).splitlines()[0]) from None
     found = held_out_errors(ckpt.meta)

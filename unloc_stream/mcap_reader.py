@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import heapq
 import os
+import stat
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -186,6 +187,13 @@ class McapReader:
         self.path = Path(path)
         self.tolerate_damage = tolerate_damage
         self.damage: str | None = None
+        try:
+            mode = os.stat(self.path).st_mode
+        except OSError:
+            mode = None  # open() below says why
+        if mode is not None and not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+            # Opening a FIFO would wait for a writer; /dev/zero would read as an endless file.
+            raise UnlocError(f"{self.path}: not a regular file (a pipe, device or socket is no MCAP file)")
         try:
             self._file = open(self.path, "rb")  # noqa: SIM115 - closed by close()
         except OSError as exc:
