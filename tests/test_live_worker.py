@@ -32,7 +32,7 @@ from live_helpers import (
 
 from unloc_stream import schemas
 from unloc_stream.worker import sensors_key, status_key
-from unloc_stream.zenoh_config import free_port
+from unloc_stream.zenoh_config import free_port, port_is_free
 from unloc_stream.zenoh_wire import WireTimes
 
 PREFIX = "unloc/wt"
@@ -336,3 +336,22 @@ def test_the_loop_takes_frames_arriving_together_in_one_batch(settle_s: float) -
     else:
         assert sorted(batch) == ["mono_left"] and waited < 0.04
         assert sorted(inbox.take(timeout_s=5.0)) == ["mono_right"]
+
+
+def test_the_view_sends_tf_static_to_a_client_that_subscribes_after_it_went_by(tmp_path: Path) -> None:
+    drive = tmp_path / "drive.mcap"
+    write_drive(drive, seconds=8.0, sensors=("velodyne_left",), ground_truth=False)
+    port, view_port = free_port(), free_port()
+    net = ["--prefix", "unloc/latch"]
+    with processes(tmp_path) as procs:
+        procs.start("view", unloc("view", "--port", str(view_port), *net,
+                                  "--listen", f"tcp/127.0.0.1:{port}"))
+        wait_for(lambda: not port_is_free("127.0.0.1", port), 30.0, "the view's listener")
+        rep = procs.start("replay", unloc("replay", str(drive), "--quiet", *net, "--wait-subscribers", "10",
+                                          "--connect", f"tcp/127.0.0.1:{port}"))
+        time.sleep(3.0)  # /tf_static went out at the start; the client connects well after it
+        assert rep.poll() is None, procs.stderr("replay")
+        started = time.monotonic()
+        _channels, got = _ws_messages(view_port, {"/tf_static", "/velodyne_left"}, 4.0)
+        assert "/tf_static" in got and time.monotonic() - started < 4.0, procs.stderr("view")
+        assert rep.poll() is None  # it came from the view's latch, not from a later pass of the drive

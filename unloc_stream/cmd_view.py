@@ -39,5 +39,6 @@ def run(args: argparse.Namespace) -> int:
     with stop_on_signals() as stop, open_session(opts) as session:
         view = LiveView(session, opts.prefix, args.host, args.port)
         forwarded = view.run(stop, on_ready=lambda: print(log_line(view), flush=True))
-    print(f"view: forwarded {forwarded} messages", flush=True)
+    dropped = f"; dropped {view.dropped} that came faster than they could be sent" if view.dropped else ""
+    print(f"view: forwarded {forwarded} messages{dropped}", flush=True)
     return 0

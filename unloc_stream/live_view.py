@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from unloc_stream.errors import UnlocError
+from unloc_stream.replay import LATCHED_TOPICS, MAX_LATCHED
 from unloc_stream.topics import key_to_topic
 from unloc_stream.zenoh_wire import (
     SchemaInfo,
@@ -66,6 +67,18 @@ def rotation_error_deg(q_a: np.ndarray, q_b: np.ndarray) -> float:
     return float(np.degrees(2.0 * np.arccos(dot)))
 
 
+def _latch_listener(view: LiveView) -> Any:
+    """A foxglove ServerListener that sends a latched topic's messages again when a client subscribes:
+    a Foxglove app opened after /tf_static went by still places the sensor frames."""
+    from foxglove.websocket import ServerListener
+
+    class Latch(ServerListener):
+        def on_subscribe(self, client: Any, channel: Any) -> None:
+            view.resend_latched(str(channel.topic))
+
+    return Latch()
+
+
 class LiveView:
     """Forward Zenoh traffic to a Foxglove WebSocket server until `stop` is set."""
 
@@ -81,6 +94,8 @@ class LiveView:
         self._last_try: dict[str, float] = {}
         self._truth: dict[str, OrderedDict[int, tuple[np.ndarray, np.ndarray]]] = {}
         self._pending: list[tuple[str, dict[str, Any]]] = []
+        self._latched: dict[str, list[tuple[bytes, int]]] = {}  # /tf_static: sent again to each subscriber
+        self._latched_lock = threading.Lock()
         self.dropped = 0
         self.server: Any = None
 
@@ -111,7 +126,7 @@ class LiveView:
         self._context = foxglove.Context()
         try:
             self.server = foxglove.start_server(name="unloc", host=self.host, port=self.port,
-                                                context=self._context)
+                                                context=self._context, server_listener=_latch_listener(self))
         except Exception as exc:
             why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise UnlocError(f"view: cannot serve on {self.host}:{self.port}: {why}") from exc
@@ -130,6 +145,16 @@ class LiveView:
             sub.undeclare()
             self.server.stop()
         return self.forwarded
+
+    def resend_latched(self, topic: str) -> None:
+        """Log the kept messages of a latched topic again (a client just subscribed to it)."""
+        with self._latched_lock:
+            kept = list(self._latched.get(topic, ()))
+        chan = self._channels.get(topic)
+        if chan is None:
+            return
+        for data, log_time in kept:
+            chan.log(data, log_time=log_time)
 
     def _channel(self, topic: str) -> Any:
         import foxglove
@@ -159,6 +184,11 @@ class LiveView:
             return
         chan.log(item.data, log_time=item.times.log_time_ns)
         self.forwarded += 1
+        if item.topic in LATCHED_TOPICS:
+            with self._latched_lock:
+                kept = self._latched.setdefault(item.topic, [])
+                kept.append((item.data, item.times.log_time_ns))
+                del kept[:-MAX_LATCHED]
         if item.topic.startswith(GT_PREFIX):
             self._keep_truth(item)
         elif item.topic.startswith(ESTIMATE_PREFIX):
