@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -256,6 +257,29 @@ def test_flipped_byte_is_a_crc_mismatch_naming_the_chunk(
         assert r.indexed
         with pytest.raises(UnlocError, match=rf"^{path}: CRC mismatch in Chunk record at byte {at} "):
             list(r.messages())
+
+
+def test_a_damaged_message_index_or_a_zeroed_opcode_is_named(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good = tmp_path / "good.mcap"
+    write_images(good, 3)
+    at, _ = chunk_offsets(good)[1]
+    data = good.read_bytes()
+    index_at = at + 9 + struct.unpack_from("<Q", data, at + 1)[0]  # the chunk's first MessageIndex record
+    assert data[index_at] == 0x07
+    flipped = bytearray(data)
+    flipped[index_at + 9 + 5] ^= 0xFF  # the byte length of its records: now runs past the record
+    zeroed = bytearray(data)
+    zeroed[at] = 0x00  # the chunk's opcode
+    cases = (("index.mcap", flipped, f"malformed MessageIndex record at byte {index_at}"),
+             ("zero.mcap", zeroed, f"malformed 0x00 record at byte {at}: opcode 0x00"))
+    for name, damaged, expected in cases:
+        path = tmp_path / name
+        path.write_bytes(bytes(damaged))
+        code, _out, err = run_info(capsys, str(path))
+        assert code == 2 and err.count("\n") == 1
+        assert err.startswith(f"unloc info: error: {path}: {expected}"), err
 
 
 @pytest.mark.parametrize(

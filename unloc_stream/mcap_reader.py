@@ -700,6 +700,10 @@ class McapReader:
                     elif opcode == rec.STATISTICS:
                         state.statistics = rec.parse_statistics(body)
                         state.statistics_at = at
+                    elif opcode == rec.MESSAGE_INDEX:
+                        rec.parse_message_index(body)  # the indexed reader relies on it
+                    elif opcode == 0:
+                        raise rec.RecordError("opcode 0x00 is reserved, not a record (zeroed bytes?)")
                     elif opcode == rec.DATA_END:
                         state.summary_start = pos
                     elif opcode == rec.FOOTER:

@@ -36,8 +36,8 @@ RECORD_NAMES = {
 
 
 def record_name(opcode: int) -> str:
-    """`Chunk` for 0x06; `record 0x42` for an opcode the specification does not define."""
-    return RECORD_NAMES.get(opcode, f"record 0x{opcode:02x}")
+    """`Chunk` for 0x06; `0x42` for an opcode the specification does not define (callers add "record")."""
+    return RECORD_NAMES.get(opcode, f"0x{opcode:02x}")
 
 
 class RecordError(ValueError):
