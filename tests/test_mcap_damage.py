@@ -272,8 +272,11 @@ def test_a_damaged_message_index_or_a_zeroed_opcode_is_named(
     flipped[index_at + 9 + 5] ^= 0xFF  # the byte length of its records: now runs past the record
     zeroed = bytearray(data)
     zeroed[at] = 0x00  # the chunk's opcode
+    long = bytearray(data)
+    struct.pack_into("<Q", long, at + 1, 10**12)  # a length past the end of a file of full length
     cases = (("index.mcap", flipped, f"malformed MessageIndex record at byte {index_at}"),
-             ("zero.mcap", zeroed, f"malformed 0x00 record at byte {at}: opcode 0x00"))
+             ("zero.mcap", zeroed, f"malformed 0x00 record at byte {at}: opcode 0x00"),
+             ("long.mcap", long, f"malformed Chunk record at byte {at}: its length {10**12} runs past"))
     for name, damaged, expected in cases:
         path = tmp_path / name
         path.write_bytes(bytes(damaged))

@@ -635,6 +635,11 @@ class McapReader:
                 opcode, length = rec.RECORD_HEAD.unpack(head)
                 name = rec.record_name(opcode)
                 if length > size - pos - 9:
+                    if self.summary_note is None:  # the footer and summary at the end read fine: full length
+                        raise _Damage(
+                            f"malformed {name} record at byte {pos}: its length {length} runs past the end "
+                            f"of the file ({size} bytes)"
+                        )
                     raise _Damage(
                         f"truncated at byte {size}: {name} record at byte {pos} needs "
                         f"{9 + length} bytes, {size - pos} remain"
