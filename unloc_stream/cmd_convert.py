@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.datasets.base import Attachment, ConvertOptions
     from unloc_stream.datasets.pipeline import convert_listing
     from unloc_stream.errors import UnlocError
-    from unloc_stream.mcap_writer import check_zstd_level
+    from unloc_stream.mcap_writer import DEFAULT_ZSTD_LEVEL, check_zstd_option
 
     if args.output.exists() and not args.force:
         raise UnlocError(f"{args.output}: exists (use --force to replace it)")
@@ -138,10 +138,8 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"--max-gap {args.max_gap}: must be 0 (no limit) or more seconds")
     if args.chunk_size < 1:
         raise UnlocError(f"--chunk-size {args.chunk_size}: must be at least 1 byte")
-    if args.zstd_level is not None and args.compression != "zstd":
-        raise UnlocError(f"--zstd-level {args.zstd_level} is for --compression zstd, not {args.compression}")
-    args.zstd_level = 3 if args.zstd_level is None else args.zstd_level
-    check_zstd_level(args.zstd_level, "--zstd-level")
+    check_zstd_option(args.compression, args.zstd_level)
+    args.zstd_level = DEFAULT_ZSTD_LEVEL if args.zstd_level is None else args.zstd_level
     sensors = None
     if args.sensors:
         sensors = tuple(s.strip() for s in args.sensors.split(",") if s.strip())

@@ -44,15 +44,10 @@ def add_compression_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def check_compression_arguments(args: argparse.Namespace) -> None:
-    """UnlocError for a --zstd-level zstd does not have, before any session is opened."""
-    if args.zstd_level is not None:
-        from unloc_stream.mcap_writer import check_zstd_level
+    """UnlocError for a --zstd-level without zstd or one zstd does not have, before any session is opened."""
+    from unloc_stream.mcap_writer import check_zstd_option
 
-        if args.compression != "zstd":
-            raise UnlocError(f"--zstd-level {args.zstd_level} is for --compression zstd, "
-                             f"not {args.compression}")
-
-        check_zstd_level(args.zstd_level, "--zstd-level")
+    check_zstd_option(args.compression, args.zstd_level)
 
 
 def recorder_compression_args(args: argparse.Namespace) -> list[str]:

@@ -81,6 +81,15 @@ def check_zstd_level(level: int, what: str = "zstd level") -> int:
     return level
 
 
+def check_zstd_option(compression: str, level: int | None) -> None:
+    """UnlocError for a --zstd-level given with another compression, or one zstd does not have."""
+    if level is None:
+        return
+    if compression != "zstd":
+        raise UnlocError(f"--zstd-level {level} is for --compression zstd, not {compression}")
+    check_zstd_level(level, "--zstd-level")
+
+
 def partial_path(path: str | os.PathLike[str]) -> Path:
     """The file a writer of `path` writes to until it closes: `path` + `.partial`."""
     p = Path(path)
