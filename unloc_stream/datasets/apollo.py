@@ -19,7 +19,7 @@ from unloc_stream.datasets.base import (
     lidar_frames_in_window,
     require_sensor,
 )
-from unloc_stream.datasets.pcd import check_increasing, data_lines, parsed_rows, seconds_to_ns
+from unloc_stream.datasets.pcd import data_lines, increasing_rows, seconds_to_ns
 from unloc_stream.errors import UnlocError
 
 DECODER = "unloc_stream.datasets.pcd:decode_pcd"
@@ -41,9 +41,8 @@ def read_gt_poses(path: Path, skip_bad: bool = False, skipped: list[str] | None 
     a bad row is left out (its scan with it) and named in `skipped`."""
     if not path.is_file():
         raise UnlocError(f"{path}: not found (an Apollo session has poses/gt_poses.txt)")
-    rows = parsed_rows(path, data_lines(path), lambda n, text: _pose_row(path, n, text), skip_bad, skipped)
-    kept = check_increasing(path, [t for _, (_, t, _) in rows], [n for n, _ in rows], skip_bad, skipped)
-    rows = [rows[k] for k in kept]
+    rows = increasing_rows(path, data_lines(path), lambda n, text: _pose_row(path, n, text), lambda r: r[1],
+                           skip_bad, skipped)
     return ([fid for _, (fid, _, _) in rows], [t for _, (_, t, _) in rows],
             np.array([m for _, (_, _, m) in rows]).reshape(-1, 4, 4), [n for n, _ in rows])
 

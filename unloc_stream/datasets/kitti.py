@@ -21,9 +21,8 @@ from unloc_stream.datasets.base import (
 )
 from unloc_stream.datasets.decoding import DecodeResult, read_into_message
 from unloc_stream.datasets.pcd import (
-    check_increasing,
     data_lines,
-    parsed_rows,
+    increasing_rows,
     read_kitti_poses,
     row_ordinals,
     seconds_to_ns,
@@ -64,10 +63,8 @@ def read_times(path: Path, skip_bad: bool = False, skipped: list[str] | None = N
         except InvalidOperation:
             raise UnlocError(f"{path}: line {lineno}: not a time {line!r}") from None
 
-    rows = parsed_rows(path, data_lines(path), parse, skip_bad, skipped)
-    times, lines = [t for _, t in rows], [n for n, _ in rows]
-    kept = check_increasing(path, times, lines, skip_bad, skipped)
-    return [times[k] for k in kept], [lines[k] for k in kept]
+    rows = increasing_rows(path, data_lines(path), parse, lambda t: t, skip_bad, skipped)
+    return [t for _, t in rows], [n for n, _ in rows]
 
 
 def homogeneous(m34: np.ndarray) -> np.ndarray:

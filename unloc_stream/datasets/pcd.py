@@ -188,6 +188,22 @@ def parsed_rows(path: Path, rows: list[tuple[int, str]], parse: Callable[[int, s
     return out
 
 
+def increasing_rows(path: Path, rows: list[tuple[int, str]], parse: Callable[[int, str], T],
+                    time_of: Callable[[T], int], skip_bad: bool, skipped: list[str] | None
+                    ) -> list[tuple[int, T]]:
+    """`parsed_rows` whose time (`time_of` the parsed value, ns) strictly increases; a row going backwards
+    is an error naming its line, or with `skip_bad` left out and named in `skipped`."""
+    out: list[tuple[int, T]] = []
+    for lineno, value in parsed_rows(path, rows, parse, skip_bad, skipped):
+        t = time_of(value)
+        if out and t <= (last := time_of(out[-1][1])):
+            reject(f"{path}: line {lineno}: time goes backwards ({t} ns after {last})", skip_bad,
+                   [] if skipped is None else skipped)
+            continue
+        out.append((lineno, value))
+    return out
+
+
 def row_ordinals(path: Path, lines: list[int], header: int = 0) -> list[int]:
     """The position of each of `lines` among the file's data rows (after `header` rows): the frame a
     table that is paired by order gives that row to."""
@@ -209,7 +225,7 @@ def read_tum(path: Path, skip_bad: bool = False, skipped: list[str] | None = Non
             raise UnlocError(f"{path}: line {lineno}: bad time {fields[0]!r}") from None
         return t, geometry.pose_to_matrix(v[1:4], v[4:8])
 
-    rows = parsed_rows(path, data_lines(path), parse, skip_bad, skipped)
+    rows = increasing_rows(path, data_lines(path), parse, lambda v: v[0], skip_bad, skipped)
     return ([t for _, (t, _) in rows], np.array([m for _, (_, m) in rows]).reshape(-1, 4, 4),
             [n for n, _ in rows])
 
@@ -260,23 +276,9 @@ def read_csv_poses(path: Path, columns: list[str], unit: str, skip_bad: bool = F
             raise UnlocError(f"{path}: line {lineno}: bad time {picked[0]!r}") from None
         return t, geometry.pose_to_matrix(v[1:4], v[4:8])
 
-    parsed = parsed_rows(path, rows[1:], parse, skip_bad, skipped)
+    parsed = increasing_rows(path, rows[1:], parse, lambda v: v[0], skip_bad, skipped)
     return ([t for _, (t, _) in parsed], np.array([m for _, (_, m) in parsed]).reshape(-1, 4, 4),
             [n for n, _ in parsed])
-
-
-def check_increasing(path: Path, times: list[int], lines: list[int], skip_bad: bool = False,
-                     skipped: list[str] | None = None) -> list[int]:
-    """The indexes of the rows whose times increase; UnlocError naming the line where they go backwards
-    (with `skip_bad` that row is left out and named in `skipped`)."""
-    kept: list[int] = []
-    for k in range(len(times)):
-        if kept and times[k] <= times[kept[-1]]:
-            reject(f"{path}: line {lines[k]}: time goes backwards ({times[k]} ns after {times[kept[-1]]})",
-                   skip_bad, [] if skipped is None else skipped)
-            continue
-        kept.append(k)
-    return kept
 
 
 _NUMBER = re.compile(r"^\d+(\.\d+)?$")
@@ -358,8 +360,6 @@ class PcdFolderDataset(Dataset):
             times, mats, lines = read_csv_poses(poses_path, columns, unit, skip_bad, skipped)
         else:
             times, mats, lines = read_tum(poses_path, skip_bad, skipped)
-        kept = check_increasing(poses_path, times, lines, skip_bad, skipped)
-        times, mats, lines = [times[k] for k in kept], mats[kept], [lines[k] for k in kept]
         if len(mats) < 2:
             raise UnlocError(f"{poses_path}: needs at least 2 poses, has {len(mats)}")
         if extra.get("match", "order") == "time":
