@@ -76,24 +76,17 @@ def where_damaged(data: bytes) -> str:
     """`byte N: damaged PNG (what)`, or `row R: ...`, for a PNG that does not decode: the first chunk that
     runs past the end or fails its CRC, image data that does not inflate or is short, or a row whose
     filter type is unknown."""
-    pos, ihdr, idat, idat_at = len(PNG_SIGNATURE), None, [], None
-    while pos + 12 <= len(data):
-        length, kind = _CHUNK_HEAD.unpack_from(data, pos)
-        name = kind.decode("latin-1")
-        end = pos + 8 + length
-        if end + 4 > len(data):
-            return f"byte {pos}: damaged PNG (the {name} chunk runs past the end of the file)"
-        (crc,) = struct.unpack_from(">I", data, end)
-        if zlib.crc32(data[pos + 4 : end]) != crc:
-            return f"byte {pos}: damaged PNG (CRC mismatch in the {name} chunk)"
-        if kind == b"IHDR" and length == _IHDR.size:
-            ihdr = _IHDR.unpack_from(data, pos + 8)
-        elif kind == b"IDAT":
-            idat_at = pos if idat_at is None else idat_at
-            idat.append(data[pos + 8 : end])
-        elif kind == b"IEND":
-            break
-        pos = end + 4
+    ihdr, idat, idat_at, pos = None, [], None, len(PNG_SIGNATURE)
+    try:
+        for at, kind, payload in _chunks(data, checked=None):
+            pos = at if kind == b"IEND" else at + 12 + len(payload)  # where the walk stands after it
+            if kind == b"IHDR" and len(payload) == _IHDR.size:
+                ihdr = _IHDR.unpack_from(payload)
+            elif kind == b"IDAT":
+                idat_at = at if idat_at is None else idat_at
+                idat.append(payload)
+    except _BadChunk as exc:
+        return f"byte {exc.pos}: damaged PNG ({exc.what})"
     if ihdr is None or idat_at is None:
         return f"byte {pos}: damaged PNG (no {'IHDR' if ihdr is None else 'IDAT'} chunk)"
     try:
@@ -143,30 +136,55 @@ def _decode_sub_filtered(data: bytes) -> np.ndarray | None:
     return image
 
 
-def _image_chunks(data: bytes) -> tuple[tuple[int, ...] | None, list[memoryview]]:
-    """IHDR's fields and the IDAT payloads, each chunk's CRC checked; (None, []) if the layout is off."""
+class _BadChunk(Exception):
+    """Where and how a PNG's chunk layout breaks."""
+
+    def __init__(self, pos: int, what: str) -> None:
+        super().__init__(what)
+        self.pos, self.what = pos, what
+
+
+_IMAGE_KINDS = frozenset({b"IHDR", b"IDAT"})
+
+
+def _chunks(data: bytes, checked: frozenset[bytes] | None = _IMAGE_KINDS
+            ) -> Iterator[tuple[int, bytes, memoryview]]:
+    """(offset, type, payload) of each chunk up to and with IEND, the CRC checked for the `checked` types
+    (None: all); _BadChunk where a chunk runs past the end or fails its CRC."""
     view = memoryview(data)
-    pos, ihdr, idat = len(PNG_SIGNATURE), None, []
+    pos = len(PNG_SIGNATURE)
     while pos + 12 <= len(data):
         length, kind = _CHUNK_HEAD.unpack_from(data, pos)
         end = pos + 8 + length
         if end + 4 > len(data):
-            return None, []
-        if kind in (b"IHDR", b"IDAT"):
+            raise _BadChunk(pos, f"the {kind.decode('latin-1')} chunk runs past the end of the file")
+        if checked is None or kind in checked:
             (crc,) = struct.unpack_from(">I", data, end)
             if deflate.crc32(view[pos + 4 : end]) != crc:
-                return None, []
-            if kind == b"IHDR":
-                if ihdr is not None or length != _IHDR.size:
-                    return None, []
-                ihdr = _IHDR.unpack_from(data, pos + 8)
-            else:
-                idat.append(view[pos + 8 : end])
-        elif kind == b"IEND":
-            return ihdr, idat
-        elif ihdr is None:
-            return None, []
+                raise _BadChunk(pos, f"CRC mismatch in the {kind.decode('latin-1')} chunk")
+        yield pos, kind, view[pos + 8 : end]
+        if kind == b"IEND":
+            return
         pos = end + 4
+
+
+def _image_chunks(data: bytes) -> tuple[tuple[int, ...] | None, list[memoryview]]:
+    """IHDR's fields and the IDAT payloads, their CRCs checked; (None, []) if the layout is off."""
+    ihdr, idat = None, []
+    try:
+        for _pos, kind, payload in _chunks(data):
+            if kind == b"IHDR":
+                if ihdr is not None or len(payload) != _IHDR.size:
+                    return None, []
+                ihdr = _IHDR.unpack_from(payload)
+            elif kind == b"IDAT":
+                idat.append(payload)
+            elif kind == b"IEND":
+                return ihdr, idat
+            elif ihdr is None:
+                return None, []
+    except _BadChunk:
+        return None, []
     return None, []
 
 
