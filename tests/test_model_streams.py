@@ -81,6 +81,30 @@ def test_slot_attention_is_invariant_to_input_order() -> None:
     torch.testing.assert_close(sa(x, slots=slots), sa(x[:, perm], slots=slots), rtol=1e-5, atol=1e-5)
 
 
+def test_slots_compete_in_eval_mode_too() -> None:
+    """Eval starts from one fixed noise draw: deterministic, the same in every instance, and the slots
+    differ, so the attention is not the uniform mean that K copies of μ would give."""
+    torch.manual_seed(3)
+    sa = SlotAttention(32, 5, iters=3).eval()
+    x = torch.randn(2, 40, 32)
+    with torch.no_grad():
+        a, b = sa(x), sa(x)
+        start = sa.initial_slots(2)
+        uniform = sa(x, slots=sa.slots_mu.expand(2, 5, -1))
+        twin = SlotAttention(32, 5, iters=3)
+        twin.load_state_dict(sa.state_dict())
+        c = twin.eval()(x)
+        alone = sa(x[:1])
+    torch.testing.assert_close(a, b)
+    torch.testing.assert_close(a, c)
+    torch.testing.assert_close(alone, a[:1], rtol=1e-5, atol=1e-5)
+    assert (start[0, 1:] - start[0, :1]).abs().max() > 1e-2  # the K starting slots differ
+    assert (a[0, 1:] - a[0, :1]).abs().max() > 1e-2  # and so do the slots they end as
+    assert (uniform[0, 1:] - uniform[0, :1]).abs().max() < 1e-5  # K copies of mu never separate
+    assert (a - uniform).abs().max() > 1e-2
+    assert "eval_noise" not in sa.state_dict()  # checkpoints stay as they were
+
+
 def test_loss_is_minimal_at_the_truth() -> None:
     torch.manual_seed(2)
     loss = PoseLoss()

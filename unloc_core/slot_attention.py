@@ -9,9 +9,13 @@ from torch import nn
 class SlotAttention(nn.Module):
     """(B, N, D) inputs → (B, K, D) slots.
 
-    Slots start as μ + σ·noise while training and as μ in eval mode, so inference is deterministic.
-    Attention is a softmax over the slots, then a weighted mean over the inputs.
+    Slots start as μ + σ·noise: fresh noise while training, one fixed draw in eval mode, so inference
+    is deterministic and the slots still differ (K copies of μ would get the same queries, hence a
+    uniform softmax: the attention would be a plain mean over the inputs). Attention is a softmax
+    over the slots, then a weighted mean over the inputs.
     """
+
+    EVAL_NOISE_SEED = 0
 
     def __init__(self, dim: int, num_slots: int, iters: int = 3, hidden: int | None = None,
                  eps: float = 1e-8) -> None:
@@ -31,13 +35,14 @@ class SlotAttention(nn.Module):
         self.norm_input = nn.LayerNorm(dim)
         self.norm_slots = nn.LayerNorm(dim)
         self.norm_mlp = nn.LayerNorm(dim)
+        # Drawn from its own seed, not the global generator, and not saved: every instance has the same.
+        fixed = torch.randn(1, num_slots, dim, generator=torch.Generator().manual_seed(self.EVAL_NOISE_SEED))
+        self.register_buffer("eval_noise", fixed, persistent=False)
 
     def initial_slots(self, batch: int) -> torch.Tensor:
         """(B, K, D) starting slots."""
         mu = self.slots_mu.expand(batch, self.num_slots, -1)
-        if not self.training:
-            return mu
-        noise = torch.randn_like(mu)
+        noise = torch.randn_like(mu) if self.training else self.eval_noise.expand(batch, -1, -1)
         return mu + self.slots_log_sigma.exp() * noise
 
     def forward(self, inputs: torch.Tensor, slots: torch.Tensor | None = None) -> torch.Tensor:
