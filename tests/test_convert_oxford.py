@@ -274,6 +274,7 @@ def test_camera_models_and_facts_stored(converted):
     meta = metadata(out)
     assert meta["camera_model/stereo_centre"]["fx"] == "964.828979"
     assert meta["dataset"]["utm_zone"] == "30U"
+    assert meta["dataset"]["world_frame"] == "UTM: x northing, y easting, z down"
 
 
 def _expected_vehicle(root: Path, t_us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -410,6 +411,9 @@ def test_odometry_stands_in_without_ins(tmp_path):
     msgs = read_all(out)
     samples = [m.value for m in msgs["/unloc/samples"]]
     assert samples and {s["source"] for s in samples} == {"radar_odometry"}
+    assert metadata(out)["dataset"]["world_frame"] == (
+        "the vehicle frame at the first radar odometry pose (x forward, y right, z down)")
+    assert "utm_zone" not in metadata(out)["dataset"]
     # Relative to the first radar scan, the radar-odometry vehicle track matches the true one.
     radar = [m.log_time // 1000 for m in msgs["/radar"]]
     xyz, rpy = vehicle_pose(np.array(radar))
@@ -418,6 +422,30 @@ def test_odometry_stands_in_without_ins(tmp_path):
         rel = np.linalg.inv(t0) @ _se3(np.concatenate([xyz[k], rpy[k]]))
         p = m.value.pose.position
         np.testing.assert_allclose([p.x, p.y, p.z], rel[:3, 3], atol=1e-6)
+
+
+def test_world_frame_names_the_ground_truth_used(tmp_path):
+    """Metadata `world_frame` follows the pose source: VO (without INS and radar odometry) starts at the
+    identity like radar odometry, and without any pose table there is no world frame."""
+    for name, tables, source, world in (
+        ("vo", {"with_radar_odometry": False}, "vo",
+         "the vehicle frame at the first VO pose (x forward, y right, z down)"),
+        ("none", {"with_radar_odometry": False, "with_vo": False}, None,
+         "none: no ground truth (no gps/ins.csv, gt/radar_odometry.csv or vo/vo.csv)"),
+    ):
+        write_oxford_sequence(tmp_path / name, duration_s=0.5, sensors=("stereo",), with_ins=False,
+                              with_gps=False, **tables)
+        out = tmp_path / f"{name}.mcap"
+        args = ["convert", "oxford", str(tmp_path / name), "-o", str(out), "--jobs", "0", "--quiet"]
+        assert main(args) == 0
+        assert metadata(out)["dataset"]["world_frame"] == world
+        assert json.loads(attachments(out)["unloc/convert.json"])["ground_truth"] == source
+        gt = read_all(out).get("/ground_truth/stereo_centre", [])
+        if source == "vo":  # the first frame is the first VO pose's destination: the origin
+            p = gt[0].value.pose.position
+            assert (p.x, p.y, p.z) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+        else:
+            assert gt == []
 
 
 def test_extrinsics_dir_and_original_robotcar_layout(tmp_path):

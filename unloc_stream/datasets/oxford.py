@@ -61,6 +61,13 @@ LIDARS = ("velodyne_left", "velodyne_right")
 SICK = ("lms_front", "lms_rear", "ldmrs")
 SENSORS = ("radar", *LIDARS, *CAMERAS, *SICK)
 POSE_CHANNELS = ("ins", "gps", "vo", "radar_odometry")
+# ground-truth source (Trajectory.source) -> the `world` frame its poses are in (metadata `world_frame`)
+WORLD_FRAMES = {
+    "ins": "UTM: x northing, y easting, z down",
+    "radar_odometry": "the vehicle frame at the first radar odometry pose (x forward, y right, z down)",
+    "vo": "the vehicle frame at the first VO pose (x forward, y right, z down)",
+}
+NO_WORLD_FRAME = "none: no ground truth (no gps/ins.csv, gt/radar_odometry.csv or vo/vo.csv)"
 # extrinsics file -> the sensor frames it places (stereo.txt places all three stereo cameras)
 EXTRINSIC_FRAMES = {
     "radar": ("radar",),
@@ -382,7 +389,7 @@ class OxfordDataset(Dataset):
             "name": "oxford",
             "source": root.name,
             "extrinsics": ext_source,
-            "world_frame": "UTM: x northing, y easting, z down",
+            "world_frame": NO_WORLD_FRAME,  # set below from the ground truth used
             "vehicle_frame": "stereo camera: x forward, y right, z down",
         }
 
@@ -443,6 +450,8 @@ class OxfordDataset(Dataset):
                     listing.trajectory = integrate_relative(src * 1000, dst * 1000, rel, source)
                 except ValueError as exc:
                     raise UnlocError(f"{path}: {exc}") from None
+        if listing.trajectory is not None:  # INS poses are UTM; integrated odometry starts at identity
+            listing.metadata["dataset"]["world_frame"] = WORLD_FRAMES[listing.trajectory.source]
         if extra.get("models") is not None:
             self._camera_models(listing, Path(extra["models"]), {f.sensor for f in frames})
         listing.messages.sort(key=lambda m: (m.log_time_ns, m.topic))

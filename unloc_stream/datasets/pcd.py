@@ -1,14 +1,16 @@
 """Any folder of PCD scans with a pose table (the Perth-WA case): poses in TUM, KITTI or CSV form.
 
 Scans are read with pypcd4 after a header check of our own, so a bad header or a short data block is
-reported with the file and the byte. Frames are paired with poses by order (the n-th scan by name with
-the n-th row) or by time (scan file names are timestamps; poses are interpolated at them).
+reported with the file and the byte. Frames are paired with poses by order (the n-th scan by name, or by
+number when every name is an integer, with the n-th row) or by time (scan file names are timestamps;
+poses are interpolated at them).
 """
 
 from __future__ import annotations
 
 import argparse
 import re
+import sys
 from collections.abc import Callable
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -29,11 +31,20 @@ PCD_TYPES = {
     ("U", 1): "u1",
     ("U", 2): "<u2",
     ("U", 4): "<u4",
+    ("U", 8): "<u8",
     ("I", 1): "i1",
     ("I", 2): "<i2",
     ("I", 4): "<i4",
+    ("I", 8): "<i8",
 }
 UNITS_NS = {"s": 10**9, "ms": 10**6, "us": 10**3, "ns": 1}
+PADDING = "_"
+"""The PCD field name of padding bytes: any SIZE, TYPE and COUNT, never decoded."""
+VERSIONS = ("0.7", ".7")
+"""PCD header versions read (PCL writes either spelling)."""
+HEADER_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
+HEADER_READ = 4096
+"""Bytes of a scan read when listing, to see its VIEWPOINT (a longer header is checked when decoded)."""
 
 
 def seconds_to_ns(text: str, unit: str = "s") -> int:
@@ -42,8 +53,9 @@ def seconds_to_ns(text: str, unit: str = "s") -> int:
 
 
 def parse_header(data: bytes, source: str) -> tuple[dict[str, list[str]], int]:
-    """The PCD header fields and the byte offset where the data begins; UnlocError on a bad header."""
+    """The PCD header fields and data offset; UnlocError on a bad header (all pypcd4 relies on is checked)."""
     fields: dict[str, list[str]] = {}
+    at: dict[str, int] = {}
     pos = 0
     required = ("VERSION", "FIELDS", "SIZE", "TYPE", "WIDTH", "HEIGHT", "POINTS", "DATA")
     while True:
@@ -58,16 +70,28 @@ def parse_header(data: bytes, source: str) -> tuple[dict[str, list[str]], int]:
         if not line or line.startswith("#"):
             continue
         key, *values = line.split()
-        if key not in (*required, "COUNT", "VIEWPOINT"):
+        if key not in HEADER_KEYS:
             raise UnlocError(f"{source}: byte {start}: unknown PCD header line {line[:40]!r}")
-        fields[key] = values
+        fields[key], at[key] = values, start
         if key == "DATA":
             break
     missing = [k for k in required if k not in fields]
     if missing:
         raise UnlocError(f"{source}: PCD header lacks {', '.join(missing)}")
-    n = len(fields["FIELDS"])
-    fields.setdefault("COUNT", ["1"] * n)
+    if fields["VERSION"][:1] not in ([v] for v in VERSIONS):
+        raise UnlocError(f"{source}: byte {at['VERSION']}: PCD VERSION {' '.join(fields['VERSION'])} is not "
+                         "supported (0.7 is)")
+    names = fields["FIELDS"]
+    n = len(names)
+    if all(name == PADDING for name in names):
+        raise UnlocError(f"{source}: byte {at['FIELDS']}: PCD FIELDS names no field"
+                         f"{f' but padding ({PADDING})' if n else ''}")
+    seen: set[str] = set()
+    for name in names:
+        if name in seen and name != PADDING:
+            raise UnlocError(f"{source}: byte {at['FIELDS']}: PCD FIELDS names {name!r} twice")
+        seen.add(name)
+    fields.setdefault("COUNT", ["1"] * n)  # PCD v0.7: COUNT defaults to 1 per field
     for key in ("SIZE", "TYPE", "COUNT"):
         if len(fields[key]) != n:
             raise UnlocError(f"{source}: PCD header {key} has {len(fields[key])} entries for {n} FIELDS")
@@ -75,6 +99,8 @@ def parse_header(data: bytes, source: str) -> tuple[dict[str, list[str]], int]:
         width, height, points = (int(fields[k][0]) for k in ("WIDTH", "HEIGHT", "POINTS"))
     except (ValueError, IndexError):
         raise UnlocError(f"{source}: PCD header WIDTH/HEIGHT/POINTS are not integers") from None
+    if min(width, height, points) < 0:
+        raise UnlocError(f"{source}: PCD header WIDTH/HEIGHT/POINTS are negative")
     if width * height != points:
         raise UnlocError(f"{source}: PCD header POINTS {points} is not WIDTH × HEIGHT = {width * height}")
     if fields["DATA"][:1] not in (["ascii"], ["binary"], ["binary_compressed"]):
@@ -82,12 +108,34 @@ def parse_header(data: bytes, source: str) -> tuple[dict[str, list[str]], int]:
             f"{source}: PCD header DATA {' '.join(fields['DATA'])!r} is not ascii, binary or "
             "binary_compressed"
         )
-    for name, size, typ in zip(fields["FIELDS"], fields["SIZE"], fields["TYPE"], strict=True):
+    for name, size, typ, count in zip(names, fields["SIZE"], fields["TYPE"], fields["COUNT"], strict=True):
         if (typ, int(size) if size.isdigit() else -1) not in PCD_TYPES:
             raise UnlocError(
                 f"{source}: PCD field {name!r} has TYPE {typ} SIZE {size}, which is not supported"
             )
+        if not (count.isascii() and count.isdigit() and int(count) > 0):
+            raise UnlocError(f"{source}: byte {at.get('COUNT')}: PCD COUNT {count!r} of field {name!r} is "
+                             "not a positive integer")
+        if name != PADDING and count != "1":  # a COUNT > 1 field would need an array field in PointCloud
+            raise UnlocError(f"{source}: byte {at.get('COUNT')}: PCD field {name!r} has COUNT {count}; only "
+                             f"padding ({PADDING}) may have COUNT > 1")
+    if "VIEWPOINT" in fields:
+        try:
+            ok = len(fields["VIEWPOINT"]) == 7 and all(np.isfinite(float(v)) for v in fields["VIEWPOINT"])
+        except ValueError:
+            ok = False
+        if not ok:
+            raise UnlocError(f"{source}: byte {at['VIEWPOINT']}: PCD VIEWPOINT needs 7 numbers (tx ty tz qw "
+                             f"qx qy qz), got {' '.join(fields['VIEWPOINT'])!r}")
     return fields, pos
+
+
+def moved_viewpoint(header: dict[str, list[str]]) -> str | None:
+    """The header's VIEWPOINT text when it is not the identity (0 0 0 1 0 0 0, or qw = -1), else None."""
+    values = [float(v) for v in header.get("VIEWPOINT", ["0", "0", "0", "1", "0", "0", "0"])]
+    if values[:3] == [0, 0, 0] and values[4:] == [0, 0, 0] and abs(values[3]) == 1:
+        return None
+    return " ".join(header["VIEWPOINT"])
 
 
 def check_data(data: bytes, header: dict[str, list[str]], offset: int, source: str) -> None:
@@ -117,40 +165,147 @@ def check_data(data: bytes, header: dict[str, list[str]], offset: int, source: s
             )
 
 
-def read_pcd(data: bytes, source: str) -> np.ndarray:
-    """The points of a PCD file as a structured array with the file's own field names and types."""
-    import io
+def plain_header(header: dict[str, list[str]]) -> bytes:
+    """The header as pypcd4 is given it: COUNT always present, the fields named f0, f1, ... in file order."""
+    # pypcd4 requires COUNT, names padding at random and cuts names at characters its pattern lacks; with
+    # plain names its columns come back in the file's order and are mapped to the real names by position.
+    n = len(header["FIELDS"])
+    lines = [
+        f"VERSION {header['VERSION'][0]}",
+        "FIELDS " + " ".join(f"f{k}" for k in range(n)),
+        *(f"{key} {' '.join(header[key])}" for key in ("SIZE", "TYPE", "COUNT")),
+        *(f"{key} {header[key][0]}" for key in ("WIDTH", "HEIGHT", "POINTS", "DATA")),
+    ]
+    return ("\n".join(lines) + "\n").encode("ascii")
 
+
+class _PcdStream:
+    """What pypcd4 reads: the lines of `plain_header`, then the file's data block, not copied (for speed)."""
+
+    def __init__(self, header: bytes, data: bytes, offset: int) -> None:
+        import io
+
+        self._lines = header.splitlines(keepends=True)
+        self._data = io.BytesIO(data)  # shares the bytes of `data` until written, which it never is
+        self._data.seek(offset)
+
+    def __iter__(self) -> _PcdStream:
+        return self
+
+    def __next__(self) -> bytes:
+        return self._lines.pop(0) if self._lines else next(self._data)
+
+    def read(self, size: int = -1) -> bytes:
+        return self._data.read(size)
+
+    def seek(self, pos: int, whence: int = 0) -> int:
+        return self._data.seek(pos, whence)
+
+
+def load_pcd(data: bytes, source: str) -> tuple[np.ndarray, dict[str, list[str]]]:
+    """`read_pcd`'s points and the checked header (for its VIEWPOINT)."""
     from pypcd4 import PointCloud
 
     header, offset = parse_header(data, source)
     check_data(data, header, offset, source)
-    if any(c != "1" for c in header["COUNT"]):
-        raise UnlocError(f"{source}: PCD fields with COUNT > 1 are not supported")
+    names, counts = header["FIELDS"], [int(c) for c in header["COUNT"]]
     try:
-        cloud = PointCloud.from_fileobj(io.BytesIO(data))
-    except Exception as exc:  # pypcd4 raises several types on damaged data
-        raise UnlocError(f"{source}: PCD data does not decode: {exc}") from None
-    points = cloud.pc_data
+        cloud = PointCloud.from_fileobj(_PcdStream(plain_header(header), data, offset))
+    except Exception as exc:  # pypcd4 (numpy, lzf) raises several types on damaged data
+        first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), "")
+        raise UnlocError(f"{source}: PCD data does not decode: {type(exc).__name__}"
+                         f"{': ' + first if first else ''}") from None
+    points = np.atleast_1d(cloud.pc_data)  # loadtxt gives a 0-d array for one ascii point
+    if points.shape[0] != int(header["POINTS"][0]):
+        raise UnlocError(f"{source}: decoded {points.shape[0]} points, the header says {header['POINTS'][0]}")
+    # pypcd4 has a column per field, or per element of a COUNT > 1 field; padding is dropped by position.
+    columns = points.dtype.names
+    starts = np.cumsum([0, *counts[:-1]])
+    kept = [columns[int(k)] for k, name in zip(starts, names, strict=True) if name != PADDING]
     want = np.dtype(
         [
             (n, PCD_TYPES[(t, int(s))])
-            for n, s, t in zip(header["FIELDS"], header["SIZE"], header["TYPE"], strict=True)
-            if n != "_"
+            for n, s, t in zip(names, header["SIZE"], header["TYPE"], strict=True)
+            if n != PADDING
         ]
     )
-    if points.shape[0] != int(header["POINTS"][0]):
-        raise UnlocError(f"{source}: decoded {points.shape[0]} points, the header says {header['POINTS'][0]}")
-    if points.dtype != want:  # pypcd4 usually returns the file's own layout; converting copies
-        points = points.astype(want)
-    return np.ascontiguousarray(points)
+    if len(kept) == len(columns) and [points.dtype[c] for c in kept] == [want[k] for k in range(len(kept))]:
+        points = points.view(want)  # the file's own packed layout: only the names change, no copy
+    else:
+        points = points[kept].astype(want)  # structured assignment goes by position
+    return np.ascontiguousarray(points), header
+
+
+def read_pcd(data: bytes, source: str) -> np.ndarray:
+    """The points of a PCD file as a structured array of the file's own field names and types, no padding."""
+    return load_pcd(data, source)[0]
+
+
+def point_cloud_fields(points: np.ndarray, source: str) -> np.ndarray:
+    """64-bit integer fields as float64 (a PointCloud has none); UnlocError at a value float64 cannot hold."""
+    wide = [n for n in points.dtype.names if points.dtype[n].kind in "iu" and points.dtype[n].itemsize == 8]
+    if not wide:
+        return points
+    for name in wide:
+        column = points[name]
+        with np.errstate(invalid="ignore", over="ignore"):
+            lossy = np.flatnonzero(column.astype("<f8").astype(column.dtype) != column)
+        if lossy.size:
+            k = int(lossy[0])
+            kind = "I" if column.dtype.kind == "i" else "U"
+            raise UnlocError(f"{source}: point {k}: PCD field {name!r} ({kind} 8) holds {int(column[k])}, "
+                             "which float64 cannot hold exactly (a PointCloud has no 64-bit integers)")
+    return points.astype([(n, "<f8" if n in wide else points.dtype[n]) for n in points.dtype.names])
+
+
+_viewpoint_warned = False
+"""Whether this process has warned of a VIEWPOINT in the current conversion (`warn_viewpoint`)."""
+
+
+def warn_viewpoint(source: str, viewpoint: str) -> None:
+    """Say once per conversion (on stderr) that a scan's VIEWPOINT is not applied to its points."""
+    global _viewpoint_warned
+    if _viewpoint_warned:
+        return
+    _viewpoint_warned = True
+    print(f"unloc convert: warning: {source}: VIEWPOINT {viewpoint} is not applied: the points are kept as "
+          "stored (as PCL does; the viewpoint is only the acquisition origin)", file=sys.stderr)
 
 
 def decode_pcd(frame: SourceFrame) -> DecodeResult:
     """A PCD scan → PointCloud with every field of the file, points exactly as stored (NaNs kept)."""
+    # The points stay in the frame they are stored in, as in PCL; a VIEWPOINT other than the identity is
+    # warned of once, unless the listing already did (`viewpoint_warned` in the frame's params).
     data = read_bytes(frame.path)
-    points = read_pcd(data, frame.path)
-    return point_cloud_result(frame, points, len(data))
+    points, header = load_pcd(data, frame.path)
+    viewpoint = moved_viewpoint(header)
+    if viewpoint is not None and not dict(frame.params).get("viewpoint_warned"):
+        warn_viewpoint(frame.path, viewpoint)
+    return point_cloud_result(frame, point_cloud_fields(points, frame.path), len(data))
+
+
+def start_viewpoint_warning(first: Path) -> bool:
+    """Re-arm the once-per-conversion VIEWPOINT warning and give it now if the first scan has a viewpoint."""
+    # Warned here, the decoder processes need not (each would, once); a header this cannot read (too
+    # long, damaged) is left to the decoder, which reports it or warns.
+    global _viewpoint_warned
+    _viewpoint_warned = False
+    try:
+        with first.open("rb") as f:
+            head = f.read(HEADER_READ)
+        viewpoint = moved_viewpoint(parse_header(head, str(first))[0])
+    except (OSError, UnlocError):
+        return False
+    if viewpoint is not None:
+        warn_viewpoint(str(first), viewpoint)
+    return viewpoint is not None
+
+
+def scan_order(paths: list[Path]) -> list[Path]:
+    """Scans by name, or by number when every name is an integer (Apollo ids are not zero-padded)."""
+    if paths and all(re.fullmatch("[0-9]+", p.stem) for p in paths):
+        return sorted(paths, key=lambda p: (int(p.stem), p.name))
+    return sorted(paths)
 
 
 # --- pose tables ----------------------------------------------------------------------------------
@@ -322,8 +477,8 @@ class PcdFolderDataset(Dataset):
             "--match",
             choices=("order", "time"),
             default="order",
-            help="pcd: pair scans (sorted by name) with pose rows one to one, or read each scan's "
-            "time from its file name and interpolate the poses there",
+            help="pcd: pair scans (sorted by name, or by number when every name is an integer) with pose "
+            "rows one to one, or read each scan's time from its file name and interpolate the poses there",
         )
         group.add_argument(
             "--rate",
@@ -341,7 +496,7 @@ class PcdFolderDataset(Dataset):
         root, extra = self.root, self.options.extra
         if not root.is_dir():
             raise UnlocError(f"{root}: not a folder (expected {self.layout})")
-        scans = sorted(p for p in root.iterdir() if p.suffix == ".pcd")
+        scans = scan_order([p for p in root.iterdir() if p.suffix == ".pcd"])
         if not scans:
             raise UnlocError(f"{root}: no .pcd files (expected {self.layout})")
         poses_path = extra.get("poses")
@@ -386,13 +541,15 @@ class PcdFolderDataset(Dataset):
             frame_times = list(times)
         trajectory = Trajectory.from_matrices(np.array(times, dtype=np.int64), mats, "poses")
         lo, hi = self.window(frame_times[0])
-        frames = [
-            SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(p), f"{__name__}:decode_pcd", "lidar")
-            for p, t in zip(scans, frame_times, strict=True)
-            if lo <= t and (hi is None or t < hi)
-        ]
-        if not frames:
+        kept = [(p, t) for p, t in zip(scans, frame_times, strict=True) if lo <= t and (hi is None or t < hi)]
+        if not kept:
             raise UnlocError(f"{root}: no scans inside --start/--duration")
+        params = (("viewpoint_warned", True),) if start_viewpoint_warning(kept[0][0]) else ()
+        frames = [
+            SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(p), f"{__name__}:decode_pcd", "lidar",
+                        params)
+            for p, t in kept
+        ]
         listing = Listing(frames=frames, skipped=skipped, trajectory=trajectory)
         listing.transforms = [
             StaticTransform(topics.VEHICLE_FRAME, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
