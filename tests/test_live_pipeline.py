@@ -137,16 +137,25 @@ def test_router_mode_replay_router_worker_recorder(tmp_path: Path) -> None:
 
 
 def test_pipeline_fails_clearly_when_a_child_fails(tmp_path: Path) -> None:
+    """A replay that fails after the processes started (a chunk damaged in a file whose end is intact,
+    which only reading it finds): exit 2, the child's error and one line of the pipeline's, no output."""
     drive = tmp_path / "drive.mcap"
-    write_drive(drive, seconds=0.3, sensors=("velodyne_left",), extra_topics=False)
-    bad = tmp_path / "bad.pt"
-    bad.write_bytes(b"not a checkpoint")
+    write_drive(drive, seconds=1.0, sensors=("velodyne_left",), extra_topics=False)
+    with McapReader(drive) as reader:
+        index = reader._chunk_indexes[0]
+    data = bytearray(drive.read_bytes())
+    data[index.chunk_start_offset + index.chunk_length // 2] ^= 0xFF
+    drive.write_bytes(bytes(data))
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt")
     out = tmp_path / "poses.mcap"
-    argv = ["pipeline", str(drive), "--model", str(bad), "-o", str(out), "--prefix", "unloc/pf"]
+    argv = ["pipeline", str(drive), "--model", str(ckpt), "-o", str(out), "--prefix", "unloc/pf"]
     res = subprocess.run(unloc(*argv), capture_output=True, text=True, timeout=120)
-    assert res.returncode == 2
-    assert "bad.pt: not a readable torch checkpoint" in res.stderr
-    assert "pipeline: worker exited with code 2 while starting" in res.stderr.strip().splitlines()[-1]
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert any("unloc replay: error:" in ln and "drive.mcap" in ln for ln in lines), res.stderr
+    assert lines[-1].startswith("unloc pipeline: error: pipeline: replay failed (exit codes: replay 2, ")
+    assert lines[-1].endswith("no output written")
+    assert res.stdout == ""  # no summary of a run that failed
     assert not out.exists() and not (tmp_path / "poses.mcap.partial").exists()
 
 
@@ -161,16 +170,32 @@ def test_pipeline_checks_its_input_before_starting_anything(tmp_path: Path, caps
     write_no_sensor_file(no_sensors)
     ckpt = tiny_checkpoint(tmp_path / "tiny.pt")
     out = tmp_path / "poses.mcap"
-    for args, message in (([str(junk)], "junk.mcap: not an MCAP file: bad magic at byte 0"),
-                          ([str(no_sensors)], "gt.mcap: no sensor topics among"),
-                          ([str(drive), "--rate", "0"], "--rate 0.0: must be > 0"),
-                          ([str(drive), "--topics", "/radar"], "drive.mcap: no channel '/radar'")):
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(drive.read_bytes()[:-100])
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    taken = tmp_path / "taken.mcap"
+    taken.write_bytes(b"a user's file")
+    model = ["--model", str(ckpt)]
+    for args, message in (([str(junk), *model], "junk.mcap: not an MCAP file: bad magic at byte 0"),
+                          ([str(no_sensors), *model], "gt.mcap: no sensor topics among"),
+                          ([str(drive), "--rate", "0", *model], "--rate 0.0: must be > 0"),
+                          ([str(drive), "--topics", "/radar", *model], "drive.mcap: no channel '/radar'"),
+                          ([str(cut), *model], "cut.mcap: no closing magic: the file was not finished"),
+                          ([str(drive), "--model", str(bad)], "bad.pt: not a readable torch checkpoint"),
+                          ([str(drive), *model, "--sensors", "L1,XX"], "--sensors/--pace: "),
+                          ([str(drive), *model, "--sensors", "R"], "tiny.pt was not trained for radar"),
+                          ([str(drive), *model, "--max-age", "-1"], "--max-age -1.0: must be > 0"),
+                          ([str(drive), *model, "--name", "a/b"], "--name 'a/b': must be one key chunk")):
         started = time.monotonic()
-        assert main(["pipeline", *args, "--model", str(ckpt), "-o", str(out)]) == 2
+        assert main(["pipeline", *args, "-o", str(out)]) == 2
         err = capsys.readouterr().err
         assert len(err.splitlines()) == 1 and message in err, err
         assert time.monotonic() - started < 5.0  # refused before any process (model loading) started
         assert not out.exists() and not (tmp_path / "poses.mcap.partial").exists()
+    assert main(["pipeline", str(drive), "--model", str(ckpt), "-o", str(taken)]) == 2
+    assert "taken.mcap: exists (use --force to replace it)" in capsys.readouterr().err
+    assert taken.read_bytes() == b"a user's file"
     # --no-shm is the pipeline's; an abbreviation never stands for another option (--mode is not --model).
     assert main(["pipeline", str(junk), "--model", str(ckpt), "-o", str(out), "--no-shm"]) == 2
     assert "junk.mcap: not an MCAP file" in capsys.readouterr().err

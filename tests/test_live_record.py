@@ -163,6 +163,18 @@ def test_sigkill_of_recorder_leaves_file_readable_to_its_last_second(tmp_path: P
     assert len(said) == 1 and "rec.mcap.partial" in said[0], res.stderr
     sent = json.loads(res.stdout.strip().splitlines()[-1])["replay"]["per_topic"]
     assert sent["/velodyne_left"] == len(lidar)
+    # The crashed recording is its only copy: a new recorder of the same file does not replace it unasked.
+    kept = partial.read_bytes()
+    again = [*unloc("record", str(out), "--quiet", "--duration", "0.3", *net), "--listen",
+             f"tcp/127.0.0.1:{free_port()}"]
+    res = subprocess.run(again, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "rec.mcap.partial: left by a recording that did not finish" in res.stderr
+    assert partial.read_bytes() == kept and not out.exists()
+    res = subprocess.run([*again, "--force"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert out.is_file() and not partial.exists()
+    res = subprocess.run(again, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "rec.mcap: exists (use --force to replace it)" in res.stderr
 
 
 def test_replay_without_sensor_topics_is_one_line_error(tmp_path: Path) -> None:
@@ -174,6 +186,18 @@ def test_replay_without_sensor_topics_is_one_line_error(tmp_path: Path) -> None:
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "gt_only.mcap: no sensor topics" in lines[0], res.stderr
+
+
+def test_a_truncated_file_is_refused_before_anything_is_published(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    src = tmp_path / "drive.mcap"
+    write_drive(src, seconds=0.2, sensors=("velodyne_left",), extra_topics=False)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(src.read_bytes()[:-30])
+    assert main(["replay", str(cut), "--quiet", "--listen", f"tcp/127.0.0.1:{free_port()}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cut.mcap: no closing magic: the file was not finished" in err[0], err
+    assert "`unloc info" in err[0]
 
 
 @pytest.mark.parametrize("argv, message", [

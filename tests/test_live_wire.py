@@ -17,6 +17,7 @@ from unloc_stream.zenoh_config import (
     add_zenoh_arguments,
     build_config,
     config_dict,
+    open_session,
     options_from_args,
     port_is_free,
 )
@@ -44,6 +45,7 @@ def test_attachment_round_trip_keeps_times() -> None:
 @pytest.mark.parametrize("raw, why", [
     (None, "no attachment"),
     (b"\xc1garbage", "not msgpack"),
+    (b"\xc1", "not msgpack: FormatError$"),  # msgpack's error without a message: its type says it
     (msgpack.packb([1, 2]), "not a msgpack map"),
     (msgpack.packb({"topic": "/radar"}), "missing"),
     (msgpack.packb({"log_time": -5, "topic": "/radar"}), "out of range"),
@@ -124,9 +126,14 @@ def test_shared_memory_transport_is_zenohs_default_and_no_shm_turns_it_off(tmp_p
 
 def test_bad_config_and_prefix_are_one_line_errors(tmp_path) -> None:
     bad = tmp_path / "bad.json5"
-    bad.write_text("{ mode: ")
-    with pytest.raises(UnlocError, match=r"bad\.json5: not a valid Zenoh config"):
+    bad.write_text('{ mode: "peer", listen: { endpoints: [ }')
+    with pytest.raises(UnlocError) as caught:
         build_config(_parse(["--zenoh-config", str(bad)]))
+    # The parser's place and reason, without Zenoh's Rust source path.
+    assert str(caught.value) == (f"{bad}: not a valid Zenoh config: line 1, column 40: expected array, "
+                                 "boolean, null, number, object, or string")
+    with pytest.raises(UnlocError, match="a client needs --connect with the router's endpoint"):
+        open_session(_parse(["--mode", "client", "--listen", "tcp/127.0.0.1:0"]))
     with pytest.raises(UnlocError, match="not found"):
         build_config(_parse(["--zenoh-config", str(tmp_path / "missing.json5")]))
     with pytest.raises(UnlocError, match="wildcard"):
@@ -135,6 +142,24 @@ def test_bad_config_and_prefix_are_one_line_errors(tmp_path) -> None:
         build_config(_parse(["--listen", "garbage"]))
     with pytest.raises(UnlocError, match=r"^--connect tcp/127.0.0.1:1 nonsense: Zenoh refuses it"):
         build_config(_parse(["--connect", "tcp/127.0.0.1:1", "--connect", "nonsense"]))
+
+
+def test_a_session_that_cannot_close_in_time_is_a_warning(monkeypatch, capsys) -> None:
+    """A hung peer can make Zenoh's close time out once the work is done: one line, no traceback."""
+    import zenoh
+
+    from unloc_stream import zenoh_config
+
+    class Hung:
+        def close(self) -> None:
+            raise zenoh.ZError("close operation timed out!")
+
+    monkeypatch.setattr(zenoh_config, "open_session", lambda opts: Hung())
+    with zenoh_config.session_scope(_parse([])) as session:
+        assert isinstance(session, Hung)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["zenoh: closing the session: close operation timed out! (a peer did not answer; "
+                   "exiting anyway)"]
 
 
 def test_stop_on_signals_sets_the_event_and_restores_the_handlers() -> None:

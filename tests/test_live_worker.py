@@ -355,3 +355,29 @@ def test_the_view_sends_tf_static_to_a_client_that_subscribes_after_it_went_by(t
         _channels, got = _ws_messages(view_port, {"/tf_static", "/velodyne_left"}, 4.0)
         assert "/tf_static" in got and time.monotonic() - started < 4.0, procs.stderr("view")
         assert rep.poll() is None  # it came from the view's latch, not from a later pass of the drive
+
+
+def test_a_frame_left_out_for_its_age_counts_once_as_dropped_stale() -> None:
+    """The status's `dropped_stale`: each frame too old for the estimate counts once; a sensor whose
+    publisher left (its token went away) is gone, not stale."""
+    from types import SimpleNamespace
+
+    from unloc_stream.worker import Worker, WorkerOptions
+
+    predictor = SimpleNamespace(sensors=("velodyne_left", "mono_left", "radar"))
+    worker = Worker(None, predictor, WorkerOptions("unloc/x", sensors=predictor.sensors, max_age_s=0.05))
+    for sensor, arrival in (("velodyne_left", 10.00), ("mono_left", 10.10), ("radar", 10.09)):
+        st = worker.states[sensor]
+        st.frame, st.frame_ns = sensor, int(arrival * 1e9)
+        st.frame_arrival = st.last_arrival = arrival
+    assert sorted(worker._gather("mono_left", 10.10)) == ["mono_left", "radar"]
+    assert sorted(worker._gather("mono_left", 10.11)) == ["mono_left", "radar"]  # the same old frame again
+    assert worker.states["velodyne_left"].dropped_stale == 1
+    worker.states["radar"].token = False
+    assert sorted(worker._gather("mono_left", 10.12)) == ["mono_left"]
+    assert worker.states["radar"].dropped_stale == 0
+    lidar = worker.states["velodyne_left"]
+    lidar.frame_ns, lidar.frame_arrival = lidar.frame_ns + 1, 10.12  # a new frame arrives in time
+    assert sorted(worker._gather("mono_left", 10.13)) == ["mono_left", "velodyne_left"]
+    assert worker._gather("mono_left", 10.30) == {"mono_left": "mono_left"}  # and grows old in turn
+    assert lidar.dropped_stale == 2

@@ -104,14 +104,17 @@ def build_parser() -> argparse.ArgumentParser:
             allow_abbrev=False,  # `--mode` must not pass for `--model`, nor any prefix for another option
         )
         module.add_arguments(cmd)
-        cmd.set_defaults(_run=module.run)
+        cmd.set_defaults(_run=module.run, _parser=cmd)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    command_parser = vars(args).pop("_parser", None)
+    if extra:  # said by the command's parser, with its usage, not the top-level one's
+        (command_parser or parser).error(f"unrecognized arguments: {' '.join(extra)}")
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

@@ -123,10 +123,9 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.datasets.base import Attachment, ConvertOptions
     from unloc_stream.datasets.pipeline import convert_listing
     from unloc_stream.errors import UnlocError
-    from unloc_stream.mcap_writer import DEFAULT_ZSTD_LEVEL, check_zstd_option
+    from unloc_stream.mcap_writer import DEFAULT_ZSTD_LEVEL, check_zstd_option, refuse_existing
 
-    if args.output.exists() and not args.force:
-        raise UnlocError(f"{args.output}: exists (use --force to replace it)")
+    refuse_existing(args.output, args.force)
     requested_jobs = getattr(args, "jobs", None)
     if requested_jobs is not None and requested_jobs < 0:
         raise UnlocError(f"--jobs {requested_jobs}: must be 0 (decode in the writing process) or more")

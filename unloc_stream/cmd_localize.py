@@ -54,14 +54,12 @@ def check_name(name: str) -> str:
     return name
 
 
-def run(args: argparse.Namespace) -> int:
-    """Serve until SIGINT/SIGTERM; print the final status."""
+def check_worker_arguments(args: argparse.Namespace) -> tuple[tuple[str, ...] | None, str | None]:
+    """--name, --model, --sensors, --pace and --max-age of a worker (`localize`, and `pipeline` before it
+    starts one); the sensors and the pacing sensor by their full names."""
     from unloc_core.sensors import resolve_sensor, resolve_sensors
-    from unloc_stream.live_signals import stop_on_signals, write_summary
-    from unloc_stream.worker import Predictor, Worker, WorkerOptions
-    from unloc_stream.zenoh_config import open_session, options_from_args
 
-    name = check_name(args.name)
+    check_name(args.name)
     if not args.model.is_file():
         raise UnlocError(f"{args.model}: no such checkpoint")
     try:
@@ -73,6 +71,29 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"--pace {args.pace}: not among --sensors {args.sensors}")
     if args.max_age is not None and args.max_age <= 0:
         raise UnlocError(f"--max-age {args.max_age}: must be > 0")
+    return (tuple(sensors) if sensors else None), pace
+
+
+def check_trained_for(args: argparse.Namespace, known: tuple[str, ...], sensors: tuple[str, ...] | None,
+                      pace: str | None) -> None:
+    """UnlocError when --sensors or --pace names a sensor the checkpoint was not trained for."""
+    unknown = [s for s in (sensors or ()) if s not in known]
+    if unknown:
+        raise UnlocError(f"--sensors: {args.model} was not trained for {', '.join(unknown)} "
+                         f"(it knows {', '.join(known)})")
+    if pace and pace not in known:
+        raise UnlocError(f"--pace {args.pace}: {args.model} was not trained for it "
+                         f"(it knows {', '.join(known)})")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until SIGINT/SIGTERM; print the final status."""
+    from unloc_stream.live_signals import stop_on_signals, write_summary
+    from unloc_stream.worker import Predictor, Worker, WorkerOptions
+    from unloc_stream.zenoh_config import options_from_args, session_scope
+
+    name = args.name
+    sensors, pace = check_worker_arguments(args)
     check_device(args.device)
     if args.threads < 1:
         raise UnlocError(f"--threads {args.threads}: must be >= 1")
@@ -83,20 +104,20 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    unknown = [s for s in (sensors or ()) if s not in predictor.sensors]
-    if unknown:
-        raise UnlocError(f"--sensors: {args.model} was not trained for {', '.join(unknown)} "
-                         f"(it knows {', '.join(predictor.sensors)})")
-    if pace and pace not in predictor.sensors:
-        raise UnlocError(f"--pace {args.pace}: {args.model} was not trained for it "
-                         f"(it knows {', '.join(predictor.sensors)})")
+    check_trained_for(args, tuple(predictor.sensors), sensors, pace)
     opts = options_from_args(args)
     # The receive threads wait for the GIL while a prediction runs Python code; a 1 ms switch
     # interval (default 5 ms) lets them take each frame sooner.
     sys.setswitchinterval(0.001)
-    with stop_on_signals() as stop, open_session(opts) as session:
+    with stop_on_signals() as stop, session_scope(opts) as session:
         worker = Worker(session, predictor, WorkerOptions(opts.prefix, name, sensors, pace, args.max_age))
-        final = worker.run(stop)
+
+        def ready() -> None:
+            print(f"localize: worker {name!r} ready under {opts.prefix}/ (model {predictor.model_id}, "
+                  f"sensors {', '.join(worker.selected)}); `unloc sensors --name {name} --status` shows "
+                  "its status", file=sys.stderr, flush=True)
+
+        final = worker.run(stop, on_ready=ready)
     write_summary(args.summary_json, {**final, "transport_ms": worker.transport_summary()})
     print(json.dumps({"localize": final}))
     return 0

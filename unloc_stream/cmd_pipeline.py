@@ -55,19 +55,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-shm", dest="shm", action="store_false",
                         help="all three processes send without Zenoh's shared memory (through the socket)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the summary here")
+    parser.add_argument("--force", action="store_true", help="replace an existing -o POSES.mcap")
     add_compression_arguments(parser.add_argument_group("the recording (unloc record's options)"))
 
 
 def _check_replayable(path: Path, topics: list[str] | None, rate: float, fast: bool) -> None:
     """The replay's own checks (an MCAP file, sensor topics among the chosen ones, the rate), made before
     any process starts, so a bad input is one line and leaves no output."""
-    from unloc_stream.mcap_reader import McapReader
-    from unloc_stream.replay import choose_topics
+    from unloc_stream.replay import choose_topics, open_replayable
 
     if not fast and not rate > 0:
         raise UnlocError(f"--rate {rate}: must be > 0 (or use --fast)")
-    with McapReader(path) as reader:
+    with open_replayable(path) as reader:
         choose_topics(path, list(reader.topics()), topics)
+
+
+def _check_worker(args: argparse.Namespace) -> None:
+    """The worker's own checks of its options and checkpoint, made before any process starts."""
+    from unloc_core.checkpoint import load_checkpoint
+    from unloc_stream.cmd_localize import check_trained_for, check_worker_arguments
+
+    sensors, pace = check_worker_arguments(args)
+    try:
+        known = tuple(load_checkpoint(args.model).sensors)
+    except ValueError as exc:
+        raise UnlocError(str(exc)) from None
+    check_trained_for(args, known, sensors, pace)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,17 +89,18 @@ def run(args: argparse.Namespace) -> int:
 
     from unloc_stream.live_pipeline import PipelineSpec, run_pipeline, summary_text
     from unloc_stream.live_signals import write_summary
+    from unloc_stream.mcap_writer import check_writable_dir
     from unloc_stream.recorder import check_output
     from unloc_stream.zenoh_config import check_prefix
 
     if not args.file.is_file():
         raise UnlocError(f"{args.file}: no such file")
-    if not args.model.is_file():
-        raise UnlocError(f"{args.model}: no such checkpoint")
     check_prefix(args.prefix)
-    out = check_output(args.output)
+    out = check_output(args.output, args.force)
+    check_writable_dir(out)
     check_compression_arguments(args)
     _check_replayable(args.file, args.topics, args.rate, args.fast)
+    _check_worker(args)
     spec = PipelineSpec(file=args.file, model=args.model, output=out, sensors=args.sensors, pace=args.pace,
                         max_age=args.max_age, name=args.name, rate=args.rate, fast=args.fast,
                         preload=args.preload, topics=args.topics, drain_s=args.drain,
@@ -94,11 +108,12 @@ def run(args: argparse.Namespace) -> int:
                         fusion=args.fusion, record_args=tuple(recorder_compression_args(args)),
                         shm=args.shm)
     summary = run_pipeline(spec)
+    failed = [name for name, rc in summary["exit_codes"].items() if rc != 0]
+    if failed:  # its figures would be partial; the run left no output
+        codes = ", ".join(f"{name} {rc}" for name, rc in summary["exit_codes"].items())
+        raise UnlocError(f"pipeline: {', '.join(failed)} failed (exit codes: {codes}; the error is above); "
+                         f"no output written")
     write_summary(args.summary_json, summary)
     print(summary_text(summary))
     print(json.dumps({"pipeline": summary}))
-    failed = [name for name, rc in summary["exit_codes"].items() if rc != 0]
-    if failed:
-        raise UnlocError(f"pipeline: {', '.join(failed)} failed (exit codes {summary['exit_codes']}); "
-                         f"their stderr is above")
     return 0

@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                         help="topics to keep (default: everything under the prefix)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--force", action="store_true",
+                        help="replace OUT.mcap, or the OUT.mcap.partial of a recording that did not finish")
     add_compression_arguments(parser)
     parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
@@ -60,14 +62,14 @@ def run(args: argparse.Namespace) -> int:
     """Record until interrupted (or --duration), then finish the file."""
     from unloc_stream.live_signals import stop_on_signals, write_summary
     from unloc_stream.recorder import Recorder, check_output
-    from unloc_stream.zenoh_config import open_session, options_from_args
+    from unloc_stream.zenoh_config import options_from_args, session_scope
 
-    out = check_output(args.out)
+    out = check_output(args.out, args.force)
     check_compression_arguments(args)
     if args.duration is not None and not args.duration > 0:
         raise UnlocError(f"--duration {args.duration}: must be > 0 seconds")
     opts = options_from_args(args)
-    with stop_on_signals() as stop, open_session(opts) as session:
+    with stop_on_signals() as stop, session_scope(opts) as session:
         rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,
                        progress=not args.quiet, compression=args.compression, zstd_level=args.zstd_level)
         stats = rec.run(stop, duration_s=args.duration)

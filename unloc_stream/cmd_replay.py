@@ -50,12 +50,12 @@ def run(args: argparse.Namespace) -> int:
     """Replay the file; exit 0 when it was sent completely (or interrupted by a signal)."""
     from unloc_stream.live_signals import stop_on_signals, write_summary
     from unloc_stream.replay import SHM_LINGER_S, replay
-    from unloc_stream.zenoh_config import open_session, options_from_args
+    from unloc_stream.zenoh_config import options_from_args, session_scope
 
     if not args.file.is_file():
         raise UnlocError(f"{args.file}: no such file")
     opts = options_from_args(args)
-    with stop_on_signals() as stop, open_session(opts) as session:
+    with stop_on_signals() as stop, session_scope(opts) as session:
         stats = replay(session, args.file, opts.prefix, topics=args.topics, rate=args.rate, fast=args.fast,
                        loop=args.loop, wait_subscribers_s=args.wait_subscribers, stop=stop,
                        progress=not args.quiet, wait_tokens=args.wait_for, preload=args.preload,

@@ -81,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
     """Score, write the outputs, print the summary table."""
     from unloc_core.sensors import resolve_sensors
     from unloc_stream import scoring
+    from unloc_stream.mcap_writer import refuse_existing
     from unloc_stream.report import build_report, write_report
     from unloc_stream.samples import default_workers
 
@@ -104,8 +105,8 @@ def run(args: argparse.Namespace) -> int:
             raise UnlocError("give -o SCORED.mcap and/or --report DIR")
         if args.output is not None and args.output.resolve() == args.file.resolve():
             raise UnlocError(f"{args.output}: the output would overwrite the input")
-        if args.output is not None and args.output.exists() and not args.force:
-            raise UnlocError(f"{args.output}: exists (use --force to replace it)")
+        if args.output is not None:
+            refuse_existing(args.output, args.force)
         check_device(args.device)
         try:
             sensors = list(resolve_sensors(args.sensors)) if args.sensors else None

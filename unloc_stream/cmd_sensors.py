@@ -54,12 +54,14 @@ def run(args: argparse.Namespace) -> int:
     """Query the worker; exit 2 when it does not answer or refuses the new selection."""
     from unloc_stream.cmd_localize import check_name
     from unloc_stream.worker import sensors_key, status_key
-    from unloc_stream.zenoh_config import open_session, options_from_args
+    from unloc_stream.zenoh_config import options_from_args, session_scope
 
     name = check_name(args.name)
+    if not args.timeout > 0:
+        raise UnlocError(f"--timeout {args.timeout}: must be > 0 seconds")
     opts = options_from_args(args)
     out: dict = {}
-    with open_session(opts) as session:
+    with session_scope(opts) as session:
         if args.set is not None:
             names = [n.strip() for n in args.set.split(",") if n.strip()]
             reply = query_worker(session, sensors_key(opts.prefix, name), {"op": "set", "sensors": names},

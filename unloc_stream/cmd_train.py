@@ -196,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_core.sensors import resolve_sensors
     from unloc_core.trainer import Trainer, TrainSample, TrainSettings
     from unloc_stream.cli import check_device
-    from unloc_stream.mcap_writer import check_writable_dir
+    from unloc_stream.mcap_writer import check_writable_dir, refuse_existing
     from unloc_stream.progress import Progress
     from unloc_stream.samples import (
         PrepareFactory,
@@ -236,8 +236,7 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"{twice}: given twice (its samples would count twice, or be both trained on and "
                          f"validated against)")
     check_writable_dir(args.output)
-    if args.output.exists() and not (args.resume or args.force):
-        raise UnlocError(f"{args.output}: exists (use --force to replace it, or --resume to continue it)")
+    refuse_existing(args.output, args.resume or args.force, ", or --resume to continue it")
     check_device(args.device)
 
     base = None

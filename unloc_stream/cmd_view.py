@@ -31,12 +31,12 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.errors import UnlocError
     from unloc_stream.live_signals import stop_on_signals
     from unloc_stream.live_view import LiveView, log_line
-    from unloc_stream.zenoh_config import open_session, options_from_args
+    from unloc_stream.zenoh_config import options_from_args, session_scope
 
     if not 0 <= args.port <= 65535:
         raise UnlocError(f"--port {args.port}: not a TCP port")
     opts = options_from_args(args)
-    with stop_on_signals() as stop, open_session(opts) as session:
+    with stop_on_signals() as stop, session_scope(opts) as session:
         view = LiveView(session, opts.prefix, args.host, args.port)
         forwarded = view.run(stop, on_ready=lambda: print(log_line(view), flush=True))
     dropped = f"; dropped {view.dropped} that came faster than they could be sent" if view.dropped else ""

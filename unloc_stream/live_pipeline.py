@@ -76,9 +76,10 @@ def _wait_tokens(session: Any, keys: list[str], procs: dict[str, subprocess.Pope
 
 def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
     """Run the three processes to the end of the replay; the summary of all three."""
+    from unloc_stream.mcap_writer import partial_path
     from unloc_stream.recorder import recorder_token_key
     from unloc_stream.worker import worker_token_key
-    from unloc_stream.zenoh_config import ZenohOptions, free_port, open_session
+    from unloc_stream.zenoh_config import ZenohOptions, free_port, session_scope
 
     port = free_port()
     hub = f"tcp/127.0.0.1:{port}"
@@ -87,7 +88,8 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
     procs: dict[str, subprocess.Popen] = {}
     with tempfile.TemporaryDirectory(prefix="unloc-pipeline-") as tmp:
         sums = {n: Path(tmp) / f"{n}.json" for n in ("replay", "worker", "recorder")}
-        rec_cmd = _unloc("record", str(spec.output), "--quiet", "--name", "pipeline",
+        # --force: the pipeline has checked the output already (and --force of its own replaces it).
+        rec_cmd = _unloc("record", str(spec.output), "--quiet", "--force", "--name", "pipeline",
                          "--summary-json", str(sums["recorder"]), *spec.record_args, *net, "--listen", hub)
         work_cmd = _unloc("localize", "--model", str(spec.model), "--name", spec.name, "--fusion",
                           spec.fusion, "--summary-json", str(sums["worker"]), *joined)
@@ -95,7 +97,8 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
             if value is not None:
                 work_cmd += [flag, str(value)]
         tokens = [recorder_token_key(spec.prefix, "pipeline"), worker_token_key(spec.prefix, spec.name)]
-        rep_cmd = _unloc("replay", str(spec.file), "--quiet", "--wait-subscribers", "10",
+        # Not --quiet: the replay's progress line (frames/s, ETA) is the pipeline's.
+        rep_cmd = _unloc("replay", str(spec.file), "--wait-subscribers", "10",
                          "--wait-for", *tokens, "--summary-json", str(sums["replay"]), *joined)
         rep_cmd += ["--fast"] if spec.fast else ["--rate", str(spec.rate)]
         rep_cmd += ["--preload"] if spec.preload else []
@@ -103,15 +106,18 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
             rep_cmd += ["--topics", *spec.topics]
         codes: dict[str, int] = {}
         started = time.monotonic()
-        replay_started = False
+        finished = False
         try:
+            print(f"pipeline: starting the recorder ({spec.output}) and the worker (loading {spec.model})",
+                  file=sys.stderr, flush=True)
             procs["recorder"] = subprocess.Popen(rec_cmd, stdout=subprocess.DEVNULL)
             procs["worker"] = subprocess.Popen(work_cmd, stdout=subprocess.DEVNULL)
             opts = ZenohOptions("peer", [hub], ["tcp/127.0.0.1:0"], None, spec.prefix, spec.shm)
-            with open_session(opts) as session:
+            with session_scope(opts) as session:
                 _wait_tokens(session, tokens, procs, spec.startup_timeout_s)
+            print(f"pipeline: both up after {time.monotonic() - started:.1f} s; replaying {spec.file}",
+                  file=sys.stderr, flush=True)
             procs["replay"] = subprocess.Popen(rep_cmd, stdout=subprocess.DEVNULL)
-            replay_started = True
             while procs["replay"].poll() is None:
                 for name in ("worker", "recorder"):
                     if procs[name].poll() is not None:
@@ -122,13 +128,15 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
             time.sleep(max(0.0, spec.drain_s))
             codes["worker"] = _stop(procs["worker"])
             codes["recorder"] = _stop(procs["recorder"])
+            finished = True
         finally:
             for name, proc in procs.items():
                 if proc.poll() is None:
                     codes[name] = _stop(proc, signal.SIGTERM, 10.0)
-            if not replay_started:
-                # Nothing was replayed: leave no output behind.
-                for path in (spec.output, spec.output.with_name(spec.output.name + ".partial")):
+                codes.setdefault(name, int(proc.returncode))
+            if not finished or any(codes.values()):
+                # A run that failed (a child's error is on stderr) leaves no output behind.
+                for path in (spec.output, partial_path(spec.output)):
                     path.unlink(missing_ok=True)
         wall = time.monotonic() - started
         figures = {n: json.loads(p.read_text()) if p.is_file() else None for n, p in sums.items()}

@@ -211,6 +211,7 @@ class McapReader:
         self._metadata_indexes: list[tuple[int, int, str]] = []
         self._statistics: rec.StatisticsRecord | None = None
         self._scan: ScanReport | None = None
+        self.finished = False  # the file ends in a Footer record and the closing magic
         self.summary_note = self._read_summary()
         self.indexed = self.summary_note is None and bool(self._chunk_indexes)
 
@@ -257,6 +258,7 @@ class McapReader:
             opcode, length = rec.RECORD_HEAD.unpack_from(raw)
             if opcode != rec.FOOTER or length != rec.FOOTER_SIZE - 9:
                 return f"no Footer record at byte {footer_at}"
+            self.finished = True
             footer = rec.parse_footer(raw[9 : rec.FOOTER_SIZE])
             if footer.summary_start == 0:
                 return "no summary section"

@@ -96,6 +96,12 @@ def partial_path(path: str | os.PathLike[str]) -> Path:
     return p.with_name(p.name + PARTIAL_SUFFIX)
 
 
+def refuse_existing(path: Path, force: bool, alternative: str = "") -> None:
+    """UnlocError when `path` exists and --force was not given: no command replaces a file unasked."""
+    if path.exists() and not force:
+        raise UnlocError(f"{path}: exists (use --force to replace it{alternative})")
+
+
 def check_writable_dir(path: Path) -> None:
     """UnlocError naming the directory when `path`'s directory is missing, not a directory or read-only."""
     parent = path.parent if str(path.parent) else Path(".")

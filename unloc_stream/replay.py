@@ -141,6 +141,21 @@ def preload_messages(reader: Any, path: Path, chosen: list[str]) -> tuple[list[A
     return held, total
 
 
+def open_replayable(path: Path) -> Any:
+    """The McapReader a replay reads. A recorder's unfinished `OUT.mcap.partial` replays up to its damage;
+    any other file must be finished: a truncated one is refused before anything is published."""
+    from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.mcap_writer import PARTIAL_SUFFIX
+
+    unfinished = path.name.endswith(PARTIAL_SUFFIX)
+    reader = McapReader(path, tolerate_damage=unfinished)
+    if not unfinished and not reader.finished:
+        reader.close()
+        raise UnlocError(f"{path}: {reader.summary_note} (truncated at byte {reader.size}?); not replayed "
+                         f"(`unloc info {path}` shows how far it reads)")
+    return reader
+
+
 def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = None, rate: float = 1.0,
            fast: bool = False, loop: bool = False, wait_subscribers_s: float = 2.0,
            stop: threading.Event | None = None, progress: bool = True,
@@ -150,17 +165,12 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
     With `preload` the messages are read into memory first, so no file reading runs beside the
     transport while publishing (as with live sensors); every pass of `loop` reuses them. After the
     last message the session stays open `linger_s` (see SHM_LINGER_S)."""
-    from unloc_stream.mcap_reader import McapReader
-    from unloc_stream.mcap_writer import PARTIAL_SUFFIX
-
     if not fast and rate <= 0:
         raise UnlocError(f"--rate {rate}: must be > 0 (or use --fast)")
     stop = stop or threading.Event()
     stats = ReplayStats()
     started = time.monotonic()
-    # A file its writer did not finish (the recorder's OUT.mcap.partial) replays up to its damage.
-    unfinished = path.name.endswith(PARTIAL_SUFFIX)
-    with McapReader(path, tolerate_damage=unfinished) as reader:
+    with open_replayable(path) as reader:
         table = reader.topics()
         chosen = choose_topics(path, list(table), topics)
         counts = [table[t].count for t in chosen]

@@ -274,7 +274,10 @@ class Worker:
                 raise ValueError("request is not a msgpack map")
             reply = self.handle_sensors_request(request)
         except Exception as exc:
-            reply = {"ok": False, "sensors": list(self.selected), "error": f"bad request: {exc}"}
+            from unloc_stream.zenoh_wire import exception_text
+
+            why = exception_text(exc)
+            reply = {"ok": False, "sensors": list(self.selected), "error": f"bad request: {why}"}
         query.reply(sensors_key(self.prefix, self.opts.name), msgpack.packb(reply))
 
     def _on_status_query(self, query: Any) -> None:
@@ -344,11 +347,12 @@ class Worker:
         return max(alive, key=lambda s: (self.states[s].nominal_hz, -self.selected.index(s)))
 
     def _gather(self, pace: str, now: float) -> dict[str, Any]:
-        """The newest fresh frame of every selected sensor (the pacing one included)."""
+        """The newest fresh frame of every selected sensor (the pacing one included); a frame left out
+        for its age counts once as dropped stale."""
         frames: dict[str, Any] = {}
         for s in self.selected:
             st = self.states[s]
-            if st.frame is None or not st.alive(now, self.opts.max_age_s):
+            if st.frame is None or st.token is False:
                 continue
             if s != pace and now - st.frame_arrival > st.max_age_s(self.opts.max_age_s):
                 if st.stale_counted_ns != st.frame_ns:  # each frame counts once
@@ -412,8 +416,8 @@ class Worker:
         log_time_ns = clock[0] + int((time.monotonic() - clock[1]) * 1e9)
         publishers["status"].put(json.dumps(status).encode(), log_time_ns)
 
-    def run(self, stop: threading.Event) -> dict[str, Any]:
-        """Serve until `stop` is set; returns the final status."""
+    def run(self, stop: threading.Event, on_ready: Callable[[], None] | None = None) -> dict[str, Any]:
+        """Serve until `stop` is set (`on_ready` is called once the worker is reachable); the final status."""
         import zenoh
 
         from unloc_stream.zenoh_wire import SchemaServer, TopicPublisher
@@ -443,6 +447,8 @@ class Worker:
                 decls.append(self.session.declare_queryable(
                     status_key(self.prefix, name), zenoh.handlers.Callback(self._on_status_query)))
                 decls.append(self.session.liveliness().declare_token(worker_token_key(self.prefix, name)))
+                if on_ready is not None:
+                    on_ready()
                 self._loop(stop, inbox, publishers)
             finally:
                 self.state, self.message = "stopping", "stopping"

@@ -10,7 +10,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 import socket
+import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -144,7 +147,7 @@ def build_config(opts: ZenohOptions) -> Any:
         try:
             cfg = zenoh.Config.from_file(str(path))
         except Exception as exc:
-            raise UnlocError(f"{path}: not a valid Zenoh config: {str(exc).splitlines()[0]}") from exc
+            raise UnlocError(f"{path}: not a valid Zenoh config: {zenoh_reason(exc)}") from exc
         file_mode = _json_or_none(cfg, "mode")
         mode = opts.mode or file_mode or "peer"
         file_connect = _endpoint_list(cfg, "connect/endpoints")
@@ -172,7 +175,7 @@ def build_config(opts: ZenohOptions) -> Any:
         if not opts.shm:
             cfg.insert_json5("transport/shared_memory/enabled", "false")
     except Exception as exc:
-        raise UnlocError(f"zenoh config: {str(exc).splitlines()[0]}") from exc
+        raise UnlocError(f"zenoh config: {zenoh_reason(exc)}") from exc
     return cfg
 
 
@@ -198,8 +201,36 @@ def open_session(opts: ZenohOptions) -> Any:
         return zenoh.open(cfg)
     except Exception as exc:
         where = ", ".join(opts.connect or opts.listen) or "the default loopback endpoint"
-        raise UnlocError(f"zenoh: cannot open a {opts.mode or 'peer'} session on {where}: "
-                         f"{str(exc).splitlines()[0]}") from exc
+        why = zenoh_reason(exc)
+        if opts.mode == "client" and not opts.connect and "No peer specified" in why:
+            why = "a client needs --connect with the router's endpoint (e.g. tcp/127.0.0.1:7447)"
+        raise UnlocError(f"zenoh: cannot open a {opts.mode or 'peer'} session on {where}: {why}") from exc
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """Zenoh's error text in one line: the JSON5 parser's place and reason, without the Rust source path."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    place = next((m.groups() for ln in lines if (m := re.match(r"-->\s*(\d+):(\d+)", ln))), None)
+    reason = next((ln[1:].strip() for ln in lines if ln.startswith("=")), lines[0] if lines else repr(exc))
+    reason = re.sub(r" at /\S+\.rs:\d+\.?$", "", reason)
+    return f"line {place[0]}, column {place[1]}: {reason}" if place else reason
+
+
+@contextlib.contextmanager
+def session_scope(opts: ZenohOptions) -> Iterator[Any]:
+    """An open session for a command's work, closed at the end. A peer that hangs (stopped, not dead)
+    can make closing time out; the work is done by then, so that is a warning, not a traceback."""
+    import zenoh
+
+    session = open_session(opts)
+    try:
+        yield session
+    finally:
+        try:
+            session.close()
+        except zenoh.ZError as exc:
+            print(f"zenoh: closing the session: {zenoh_reason(exc)} (a peer did not answer; "
+                  "exiting anyway)", file=sys.stderr)
 
 
 def child_arguments(opts: ZenohOptions) -> list[str]:

@@ -45,6 +45,11 @@ def parse_encoding(text: str) -> tuple[str, str]:
     raise ValueError(f"encoding {text!r} is not an MCAP message encoding")
 
 
+def exception_text(exc: BaseException) -> str:
+    """An exception's message, or its type where it has none (msgpack's FormatError says nothing)."""
+    return str(exc) or type(exc).__name__
+
+
 @dataclass(frozen=True)
 class WireTimes:
     """The MCAP times and sequence that travel in a sample's attachment."""
@@ -71,7 +76,7 @@ class WireTimes:
         try:
             obj = msgpack.unpackb(bytes(data), raw=False)
         except Exception as exc:
-            raise ValueError(f"attachment is not msgpack: {exc}") from exc
+            raise ValueError(f"attachment is not msgpack: {exception_text(exc)}") from exc
         if not isinstance(obj, dict):
             raise ValueError("attachment is not a msgpack map")
         try:
