@@ -381,3 +381,35 @@ def test_a_frame_left_out_for_its_age_counts_once_as_dropped_stale() -> None:
     assert sorted(worker._gather("mono_left", 10.13)) == ["mono_left", "velodyne_left"]
     assert worker._gather("mono_left", 10.30) == {"mono_left": "mono_left"}  # and grows old in turn
     assert lidar.dropped_stale == 2
+
+
+def test_frames_the_inbox_replaced_before_the_first_one_taken_count_as_replaced() -> None:
+    """Frames that reached the worker but were replaced by newer ones before its loop took one (its first
+    prediction is slow) are `ring_skipped`, not `before_first`, which is for frames sent before the
+    worker subscribed."""
+    import threading
+    from types import SimpleNamespace
+
+    from unloc_stream.worker import Worker, WorkerOptions, _Inbox
+
+    def sample(count: int) -> SimpleNamespace:
+        times = WireTimes(1_000 + count, 1_000 + count, count, "/velodyne_right", count)
+        return SimpleNamespace(timestamp=None, attachment=SimpleNamespace(to_bytes=times.pack))
+
+    inbox = _Inbox(settle_s=0.0)
+    pump = threading.Thread(target=inbox.pump, args=("velodyne_right", _Ring([sample(1), sample(2)], 0.0)))
+    pump.start()
+    pump.join(timeout=5)
+    batch = inbox.take(timeout_s=1.0)
+    taken, _at, _wall, replaced = batch["velodyne_right"]
+    assert replaced == 1
+    worker = Worker(None, SimpleNamespace(sensors=("velodyne_left",)), WorkerOptions("unloc/x"))
+    assert worker._receive("velodyne_right", taken, 1.0, 1.0, replaced) is False  # not selected: accounted
+    summary = worker.transport_summary()["velodyne_right"]
+    assert (summary["ring_skipped"], summary["before_first"]) == (1, 0)
+    assert worker._receive("velodyne_right", sample(5), 1.1, 1.1, 0) is False  # two replaced in the ring
+    summary = worker.transport_summary()["velodyne_right"]
+    assert (summary["ring_skipped"], summary["before_first"]) == (3, 0)
+    late = Worker(None, SimpleNamespace(sensors=("velodyne_left",)), WorkerOptions("unloc/x"))
+    late._receive("velodyne_right", sample(4), 1.0, 1.0, 0)  # subscribed after three were sent
+    assert late.transport_summary()["velodyne_right"]["before_first"] == 3

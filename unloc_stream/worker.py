@@ -294,8 +294,9 @@ class Worker:
 
     # ----- data plane ----------------------------------------------------------------------------
 
-    def _receive(self, sensor: str, sample: Any, now: float, wall: float) -> bool:
-        """Account for one arrived sample; True when it is a new decoded frame of a selected sensor."""
+    def _receive(self, sensor: str, sample: Any, now: float, wall: float, replaced: int = 0) -> bool:
+        """Account for one arrived sample (`replaced`: samples of the sensor the inbox replaced with newer
+        ones since the loop last took one); True when it is a new decoded frame of a selected sensor."""
         from unloc_stream.zenoh_wire import WireTimes, sample_age_ms
 
         st = self.states[sensor]
@@ -311,7 +312,10 @@ class Worker:
         if times.count is not None:
             # Samples replaced by newer ones before the worker took them.
             if st.last_count is None:
-                st.first_count = times.count
+                # Samples the inbox replaced before the first one taken arrived after the subscription.
+                st.first_count = times.count - replaced
+                st.skipped += replaced
+                st.skipped_total += replaced
             elif times.count > st.last_count + 1:
                 st.skipped += times.count - st.last_count - 1
                 st.skipped_total += times.count - st.last_count - 1
@@ -468,7 +472,8 @@ class Worker:
             paced: str | None = None
             arrival = now
             with self._lock:
-                fresh = {s for s, (sample, at, wall) in arrived.items() if self._receive(s, sample, at, wall)}
+                fresh = {s for s, (sample, at, wall, replaced) in arrived.items()
+                         if self._receive(s, sample, at, wall, replaced)}
                 # The pace is decided after the whole batch is accounted for (who is alive now).
                 pace = self._pacing_sensor(now)
                 if pace in fresh:
@@ -512,7 +517,7 @@ class _Inbox:
     def __init__(self, settle_s: float = SETTLE_S) -> None:
         self.settle_s = settle_s
         self._cond = threading.Condition()
-        self._slots: dict[str, tuple[Any, float, float]] = {}
+        self._slots: dict[str, tuple[Any, float, float, int]] = {}
 
     def pump(self, sensor: str, sub: Any) -> None:
         """Receive until the subscriber is undeclared (recv then raises)."""
@@ -522,12 +527,15 @@ class _Inbox:
             except Exception:
                 return
             with self._cond:
-                self._slots[sensor] = (sample, time.monotonic(), time.time())
+                pending = self._slots.get(sensor)
+                replaced = 0 if pending is None else pending[3] + 1
+                self._slots[sensor] = (sample, time.monotonic(), time.time(), replaced)
                 self._cond.notify()
 
-    def take(self, timeout_s: float) -> dict[str, tuple[Any, float, float]]:
-        """What arrived since the last call: sample, monotonic and wall arrival time. Waits up to
-        `timeout_s` for a first sample, then `settle_s` more for the frames arriving with it."""
+    def take(self, timeout_s: float) -> dict[str, tuple[Any, float, float, int]]:
+        """What arrived since the last call: sample, monotonic and wall arrival time, and how many samples
+        of the sensor it replaced. Waits up to `timeout_s` for a first sample, then `settle_s` more for
+        the frames arriving with it."""
         with self._cond:
             if not self._slots:
                 self._cond.wait(timeout_s)
