@@ -6,10 +6,12 @@
    which tells the cost of that hand-off apart from the project's code. 1c: the six streams at their
    real rates through raw zenoh-python in the pipeline's topology (an idle subscriber as the hub, in
    the recorder's place, and a measuring one that joins it, in the worker's), the baseline for part 3.
+   1d: the same with the hub appending every payload to a file, the least any recorder does: what
+   writing the drive costs the measuring subscriber on this machine, whoever writes it.
 2. The same payloads through the project: `unloc replay` -> `unloc localize` (the worker's receive
    time; the worker selects another sensor so it only receives) and -> `unloc record` (written).
 3. All six sensor streams at their real rates for --seconds: frames lost (sent - received - skipped
-   by the worker's newest-only ring), latency p50/p99 against 1c, the worker's RSS over time, and
+   by the worker's newest-only ring), latency p50/p99 against 1c (and 1d), the worker's RSS over time, and
    the cores each process kept busy. 3a: the worker only receiving; 3c: a raw callback subscriber in
    its place beside the same replay and recorder (their share of 3a); 3b: the worker predicting.
 
@@ -49,7 +51,7 @@ SENSORS = {  # sensor: (rate Hz, kind)
 }
 LIDAR_POINTS = 32 * 1080
 NO_SHM_ENV = "UNLOC_BENCH_NO_SHM"
-PARTS = ("1", "1b", "1c", "2", "3a", "3c", "3b")
+PARTS = ("1", "1b", "1c", "1d", "2", "3a", "3c", "3b")
 KINDS = {"lidar": ("velodyne_left", 20.0), "camera": ("mono_left", 11.1), "radar": ("radar", 4.0)}
 
 
@@ -115,22 +117,39 @@ def write_drive(path: Path, seconds: float, data: dict[str, list[bytes]]) -> dic
 # ----- 1. raw zenoh-python -----------------------------------------------------------------------
 
 def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False, key: str = "bench/raw",
-                    connect: int | None = None, idle_s: float | None = None) -> None:
+                    connect: int | None = None, idle_s: float | None = None,
+                    write_to: str | None = None) -> None:
     """Receive n_expected samples on `key` (or, with `idle_s`, until none came for that long); put
     (latency ms, arrival time, last key chunk) of each.
 
-    It listens on `port`, or with `connect` joins the peer listening there (a second subscriber)."""
+    It listens on `port`, or with `connect` joins the peer listening there (a second subscriber).
+    With `write_to` it copies each payload and a thread appends it to that file (the least any
+    recorder does)."""
+    import queue
+
     import zenoh
 
     from unloc_stream.zenoh_config import open_session
 
     got: list[tuple[float, float, str]] = []
     done = threading.Event()
+    backlog: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
+
+    def write() -> None:
+        with open(write_to, "wb") as f:  # type: ignore[arg-type]
+            while (chunk := backlog.get()) is not None:
+                f.write(chunk)
+
+    writer = threading.Thread(target=write, daemon=True) if write_to else None
+    if writer is not None:
+        writer.start()
 
     def on(sample: Any) -> None:
         now = time.time()
         lat = (now - sample.timestamp.get_time_as_ntp64().as_secs_f64()) * 1e3
         got.append((lat, now, str(sample.key_expr).rsplit("/", 1)[-1]))
+        if writer is not None:
+            backlog.put(sample.payload.to_bytes())
         if len(got) >= n_expected:
             done.set()
 
@@ -155,6 +174,9 @@ def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False, ke
             if idle_s is not None and got and time.time() - got[-1][1] > idle_s:
                 break
         sub.undeclare()
+    if writer is not None:
+        backlog.put(None)
+        writer.join(timeout=60)
     out.put(got)
 
 
@@ -206,11 +228,11 @@ def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int, ring: bool 
             "msgs_per_s": len(flat) / span, "mb_per_s": len(flat) * len(payload) / span / 1e6}
 
 
-def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
+def raw_six(data: dict[str, list[bytes]], seconds: float, hub_writes: Path | None = None) -> dict[str, Any]:
     """The six streams at their real rates through raw zenoh-python, in the pipeline's topology: one
     publishing process (a publisher per sensor, the replay's place), an idle subscriber that the
-    others connect to (the recorder's place: the pipeline's hub) and a measuring callback subscriber
-    that joins it (the worker's place)."""
+    others connect to (the recorder's place: the pipeline's hub; with `hub_writes` it appends every
+    payload to that file) and a measuring callback subscriber that joins it (the worker's place)."""
     import zenoh
 
     from unloc_stream.zenoh_config import free_port, open_session
@@ -222,7 +244,8 @@ def raw_six(data: dict[str, list[bytes]], seconds: float) -> dict[str, Any]:
     # [0] measures, in the worker's place; [1] is the idle hub, in the recorder's place.
     procs = [ctx.Process(target=_raw_subscriber,
                          args=(port, len(events), queues[0], False, "bench/six/*", port)),
-             ctx.Process(target=_raw_subscriber, args=(port, len(events), queues[1], False, "bench/six/*"))]
+             ctx.Process(target=_raw_subscriber, args=(port, len(events), queues[1], False, "bench/six/*"),
+                         kwargs={"write_to": str(hub_writes) if hub_writes else None})]
     procs[1].start()
     try:
         assert queues[1].get(timeout=60) == "ready"
@@ -355,7 +378,7 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
     sums = {n: tmp / f"{tag}-{n}.json" for n in names}
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     log = open(tmp / f"{tag}.log", "wb")  # noqa: SIM115 - closed below
-    rec_cmd = unloc("record", str(tmp / f"{tag}.mcap"), "--quiet", "--name", "bench",
+    rec_cmd = unloc("record", str(tmp / f"recorded-{tag}.mcap"), "--quiet", "--name", "bench",
                     "--summary-json", str(sums["recorder"]), *net, "--listen", f"tcp/127.0.0.1:{port}",
                     *(["--compression", record_compression] if record_compression else []))
     procs: dict[str, Any] = {"recorder": subprocess.Popen(rec_cmd, env=env, stdout=log, stderr=log)}
@@ -427,11 +450,15 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
     return out
 
 
-def against(through: dict[str, Any], raw: dict[str, Any]) -> str:
-    """`(p50 / p99 as multiples of the raw six-stream figures)`."""
-    if not through.get("p50") or not raw.get("p50_ms"):
-        return ""
-    return f"({through['p50'] / raw['p50_ms']:.2f}x / {through['p99'] / raw['p99_ms']:.2f}x raw 1c)"
+def against(through: dict[str, Any], report: dict[str, Any], sensor: str) -> str:
+    """`(p50 / p99 as multiples of the raw six-stream figures)`: of 1c, and of 1d when it ran."""
+    out = []
+    for part, key in (("1c", "raw_six"), ("1d", "raw_six_writing")):
+        raw = report.get(key, {}).get(sensor, {})
+        if through.get("p50") and raw.get("p50_ms"):
+            p50, p99 = through["p50"] / raw["p50_ms"], through["p99"] / raw["p99_ms"]
+            out.append(f"{p50:.2f}x / {p99:.2f}x {part}")
+    return f"({'; '.join(out)})" if out else ""
 
 
 def main() -> int:
@@ -468,6 +495,8 @@ def main() -> int:
     if "1b" in parts:
         part_1b(args, data, report)
     report["raw_six"] = part_1c(args, data) if "1c" in parts else {}
+    if "1d" in parts:
+        report["raw_six_writing"] = part_1d(args, data, report["raw_six"])
     if not parts & {"2", "3a", "3c", "3b"}:
         return _save(args, report)
     with tempfile.TemporaryDirectory(prefix="unloc-bench-") as tmpdir:
@@ -533,6 +562,25 @@ def part_1c(args: argparse.Namespace, data: dict[str, list[bytes]]) -> dict[str,
     return six_raw
 
 
+def part_1d(args: argparse.Namespace, data: dict[str, list[bytes]], quiet: dict[str, Any]) -> dict[str, Any]:
+    """1c with the hub writing every payload to a file: the floor that recording sets on this machine."""
+    print(f"1d. the same for {args.raw_six_seconds:g} s, the hub appending every payload to a file "
+          "(a thread; the least a recorder does)")
+    with tempfile.TemporaryDirectory(prefix="unloc-bench-") as tmpdir:
+        out = Path(tmpdir) / "hub.bin"
+        writing = raw_six(data, args.raw_six_seconds, hub_writes=out)
+    for sensor in SENSORS:
+        r = writing[sensor]
+        base = quiet.get(sensor, {})
+        ratio = (f"({r['p50_ms'] / base['p50_ms']:.2f}x / {r['p99_ms'] / base['p99_ms']:.2f}x 1c)"
+                 if base.get("p50_ms") and r["p50_ms"] else "")
+        print(f"  {sensor:15s} received {r['received']:4d}  p50 {r['p50_ms']:6.2f} ms  "
+              f"p99 {r['p99_ms']:7.2f} ms  {ratio}")
+    print(f"  received {writing['received']}/{writing['sent']} (writing hub {writing['idle_received']}); "
+          f"{steal_text(writing['steal'])}")
+    return writing
+
+
 def part_2(args: argparse.Namespace, data: dict[str, list[bytes]], report: dict[str, Any], tmp: Path,
            ckpt: Path) -> None:
     """Each payload size alone through replay -> worker receive and -> recorder write."""
@@ -571,7 +619,7 @@ def part_3a(args: argparse.Namespace, report: dict[str, Any], quiet: dict[str, A
                                               "p99_ms": tr.get("p99")}
         print(f"  {sensor:15s} sent {sent:4d} received {received:4d} (replaced unseen "
               f"{skipped:3d})  receive p50 {tr.get('p50', float('nan')):6.2f} ms "
-              f"p99 {tr.get('p99', float('nan')):7.2f} ms  {against(tr, report['raw_six'].get(sensor, {}))}")
+              f"p99 {tr.get('p99', float('nan')):7.2f} ms  {against(tr, report, sensor)}")
     qrec = quiet["recorder"]["latency_ms"]
     print(f"  recorder write p50 {qrec['p50']:.2f} ms p99 {qrec['p99']:.2f} ms, "
           f"{quiet['recorder']['messages']} messages")
@@ -591,7 +639,7 @@ def part_3c(args: argparse.Namespace, report: dict[str, Any], stand_in: dict[str
         worker_share = (f"3a / 3c {mine['p50_ms'] / m['p50']:.2f}x / {mine['p99_ms'] / m['p99']:.2f}x"
                         if m["p50"] and mine.get("p50_ms") else "")
         print(f"  {sensor:15s} received {m['received']:4d}  p50 {m['p50'] or float('nan'):6.2f} ms "
-              f"p99 {m['p99'] or float('nan'):7.2f} ms  {against(m, report['raw_six'].get(sensor, {}))}  "
+              f"p99 {m['p99'] or float('nan'):7.2f} ms  {against(m, report, sensor)}  "
               f"{worker_share}")
     print(f"  {cores_line(stand_in)}")
 
@@ -614,7 +662,7 @@ def part_3b(args: argparse.Namespace, report: dict[str, Any], res: dict[str, Any
         print(f"  {sensor:15s} sent {sent:4d} worker got {received:4d} "
               f"(replaced unseen {skipped:3d}, lost {lost:3d}) recorded {recorded:4d}/{sent}  "
               f"receive p50 {p50:6.2f} ms p99 {p99:7.2f} ms  "
-              f"{against(tr, report['raw_six'].get(sensor, {}))}")
+              f"{against(tr, report, sensor)}")
     # RSS grows while torch warms up on the first full-size frames; judge the second half of the run.
     rss_all = [m for _t, m in res["rss"]]
     half = [(t, m) for t, m in res["rss"] if t >= res["rss"][-1][0] / 2] if res["rss"] else []
