@@ -376,3 +376,25 @@ def test_damaged_summary_is_reported_and_the_reader_streams_instead(
     assert err.startswith(
         f"unloc info: error: {path}: summary CRC mismatch (Footer at byte {footer_at} stores "
     )
+
+
+def test_two_writers_of_one_file_never_share_its_partial(tmp_path: Path) -> None:
+    """The second writer is refused (one line naming the .partial) and the first one's file is intact;
+    --force of a command (refuse_existing) clears a killed writer's .partial for the next one."""
+    from unloc_stream.mcap_writer import refuse_existing
+
+    out = tmp_path / "x.mcap"
+    with McapWriter(out) as first:
+        first.write_raw("/a", "s", "json", "jsonschema", b"{}", b"{}", 1, 1, 0)
+        with pytest.raises(UnlocError, match=r"x\.mcap\.partial: exists: another writer of x\.mcap is running"):
+            McapWriter(out)
+    with McapReader(out) as reader:
+        assert [m.data for m in reader.messages()] == [b"{}"]
+    stale = tmp_path / "y.mcap.partial"
+    stale.write_bytes(b"left by a killed writer")
+    with pytest.raises(UnlocError, match="exists: another writer"):
+        McapWriter(tmp_path / "y.mcap")
+    assert stale.read_bytes() == b"left by a killed writer"
+    refuse_existing(tmp_path / "y.mcap", force=True)
+    assert not stale.exists()
+    McapWriter(tmp_path / "y.mcap").close()

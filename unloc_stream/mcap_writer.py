@@ -97,9 +97,12 @@ def partial_path(path: str | os.PathLike[str]) -> Path:
 
 
 def refuse_existing(path: Path, force: bool, alternative: str = "") -> None:
-    """UnlocError when `path` exists and --force was not given: no command replaces a file unasked."""
+    """UnlocError when `path` exists and --force was not given: no command replaces a file unasked.
+    With --force the `.partial` a killed writer of `path` left is removed, so a new writer can start."""
     if path.exists() and not force:
         raise UnlocError(f"{path}: exists (use --force to replace it{alternative})")
+    if force:
+        partial_path(path).unlink(missing_ok=True)
 
 
 def check_writable_dir(path: Path) -> None:
@@ -157,9 +160,13 @@ class McapWriter:
         self.validate_json = validate_json
         check_writable_dir(self.path)
         try:
+            # Created exclusively: two writers of one file must not write into one .partial.
             self._file: Any = (  # kept open for the writer's lifetime
-                WriteBehindFile(self.partial) if write_behind else open(self.partial, "wb")  # noqa: SIM115
+                WriteBehindFile(self.partial) if write_behind else open(self.partial, "xb")  # noqa: SIM115
             )
+        except FileExistsError:
+            raise UnlocError(f"{self.partial}: exists: another writer of {self.path.name} is running, or one "
+                             f"was killed; remove it (or give the command --force)") from None
         except OSError as exc:
             raise UnlocError(f"{self.partial}: cannot create: {exc.strerror}") from None
         self._lock = threading.Lock()

@@ -24,7 +24,7 @@ class WriteBehindFile:
     """
 
     def __init__(self, path: str | os.PathLike[str], max_pending: int = DEFAULT_MAX_PENDING) -> None:
-        self._raw = open(path, "wb", buffering=0)  # noqa: SIM115 - closed by close()
+        self._raw = open(path, "xb", buffering=0)  # noqa: SIM115 - closed by close(); never another's file
         self._max_pending = int(max_pending)
         self._queue: deque[bytes] = deque()
         self._pending = 0
