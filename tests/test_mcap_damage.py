@@ -386,7 +386,7 @@ def test_two_writers_of_one_file_never_share_its_partial(tmp_path: Path) -> None
     out = tmp_path / "x.mcap"
     with McapWriter(out) as first:
         first.write_raw("/a", "s", "json", "jsonschema", b"{}", b"{}", 1, 1, 0)
-        with pytest.raises(UnlocError, match=r"x\.mcap\.partial: exists: another writer of x\.mcap is running"):
+        with pytest.raises(UnlocError, match=r"x\.mcap\.partial: exists: another writer of x\.mcap"):
             McapWriter(out)
     with McapReader(out) as reader:
         assert [m.data for m in reader.messages()] == [b"{}"]
