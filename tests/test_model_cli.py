@@ -55,7 +55,9 @@ def test_unloc_model_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert "3 epochs" in out and "trained on a.mcap; validated on v.mcap" in out
     assert "L1  velodyne_left        4.000 m    2.000 deg (9 samples)" in out
     # weights 1/16 and 1/144: shares 0.9 and 0.1
-    assert "fusion: weighted by held-out error (validation drives, epoch 3): L1 0.900, R 0.100" in out
+    # (4 m, 2 deg) and (12 m, 6 deg): translation and rotation both 1/16 against 1/144
+    assert ("fusion: weighted by held-out error (validation drives, epoch 3): translation L1 0.900, R 0.100; "
+            "rotation L1 0.900, R 0.100") in out
     assert main(["model", "--checkpoint", str(path), "--points", "500", "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["checkpoint"]["held_out"]["radar"]["t_mean_m"] == 12.0

@@ -166,6 +166,12 @@ def test_outputs_devices_and_inputs_are_checked_before_any_work(drive, tmp_path:
     refused(["score", str(path), "--model", str(kept), "-o", str(kept), "--device", "cpu"], "kept.pt: exists")
     refused(["score", str(path), "--model", str(kept), "-o", str(tmp_path / "s.mcap"), "--device", "foo"],
             "--device foo: not a torch device")
+    refused(["score", str(path), "--model", str(kept), "-o", str(tmp_path / "s.mcap"), "--report", "/proc/r"],
+            "/proc/r: cannot write in /proc")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:100])
+    refused(_args((cut, drive[1]), new, cache), "cut.mcap: no /unloc/samples topic in what can be read: the "
+            "file is damaged")
     assert not new.exists() and not (tmp_path / "s.mcap").exists() and not cache.exists()
 
 
@@ -177,3 +183,70 @@ def test_a_reader_that_goes_away_ends_the_output_quietly() -> None:
             "from unloc_stream.cli import main\nsys.exit(main(['model', '--preset', 'small']))\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 141 and res.stderr == ""
+
+
+def test_resume_continues_the_run_with_its_own_options(drive, tmp_path: Path, capsys) -> None:
+    """Options left out take the run's values (the same weights as repeating them); another value, other
+    files, or a checkpoint whose train state is from another epoch are refused."""
+    import shutil
+
+    path, _cfg = drive
+    cache = tmp_path / "cache"
+    full, short = tmp_path / "full.pt", tmp_path / "short.pt"
+    assert main(_args(drive, full, cache, "--epochs", "1", "--weight-decay", "0")) == 0
+    for suffix in ("", ".train-state.pt"):
+        shutil.copy(f"{full}{suffix}", f"{short}{suffix}")
+    assert main(_args(drive, full, cache, "--epochs", "2", "--weight-decay", "0", "--resume",
+                      new_model=False)) == 0
+    bare = ["train", str(path), "-o", str(short), "--epochs", "2", "--resume", "--threads", "1", "--workers",
+            "0", "--cache-dir", str(cache), "-q"]
+    assert main(bare) == 0
+    capsys.readouterr()
+    assert load_checkpoint(short).model_id == load_checkpoint(full).model_id
+    assert load_checkpoint(short).meta["run_options"]["lr"] == 1e-3
+    assert main([*bare[:4], "--epochs", "3", *bare[6:], "--lr", "5e-3"]) == 2
+    err = capsys.readouterr().err
+    assert "--resume: " in err and "--lr 0.005 (the run's: 0.001)" in err and len(err.splitlines()) == 1
+    other = tmp_path / "other.mcap"
+    shutil.copy(path, other)
+    assert main([*bare[:1], str(other), *bare[2:4], "--epochs", "3", *bare[6:]]) == 2
+    assert "training files other.mcap (the run's: drive.mcap)" in capsys.readouterr().err
+    # A train state from another epoch than the checkpoint (a save cut short by SIGKILL).
+    shutil.copy(f"{tmp_path / 'full.pt'}.train-state.pt", tmp_path / "keep.state")
+    assert main(_args(drive, full, cache, "--epochs", "3", "--weight-decay", "0", "--resume",
+                      new_model=False)) == 0
+    shutil.copy(tmp_path / "keep.state", f"{full}.train-state.pt")
+    assert main([*bare[:3], str(full), "--epochs", "4", *bare[6:]]) == 2
+    assert "full.pt: holds epoch 3 but full.pt.train-state.pt epoch 2" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--batch-size", "1"], "--batch-size 1: must be >= 2"),
+    (["--holdout-every", "1"], "--holdout-every 1: must be 0 (no holdout) or >= 2"),
+    (["--lr", "nan"], "--lr nan: must be a finite number > 0"),
+    (["--weight-decay", "-1"], "--weight-decay -1.0: must be a finite number >= 0"),
+    (["--threads", "0"], "--threads 0: must be >= 1"),
+    (["--sensors", ""], "--sensors: empty"),
+])
+def test_bad_training_options_are_refused_before_any_work(drive, tmp_path: Path, capsys, extra: list[str],
+                                                          message: str) -> None:
+    assert main([*_args(drive, tmp_path / "m.pt", tmp_path / "cache"), *extra]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and message in err, err
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_output_never_replaces_an_input_and_a_bad_cache_dir_is_one_line(drive, tmp_path: Path,
+                                                                            capsys) -> None:
+    import shutil
+
+    path, _cfg = drive
+    copy = tmp_path / "drive.mcap"
+    shutil.copy(path, copy)
+    assert main([*_args((copy, drive[1]), copy, tmp_path / "cache"), "--force"]) == 2
+    assert "drive.mcap: the output would overwrite an input" in capsys.readouterr().err
+    assert copy.read_bytes() == path.read_bytes()
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(_args(drive, tmp_path / "m.pt", blocker)) == 2
+    assert f"--cache-dir {blocker}: cannot use it: File exists" in capsys.readouterr().err

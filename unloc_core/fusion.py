@@ -69,14 +69,20 @@ class Fusion:
         return p, q
 
     def describe(self, sensors: Sequence[str] | None = None) -> str:
-        """One line for reports and status: the mode and each sensor's share of the translation."""
+        """One line for reports and status: the mode and each sensor's share of the translation and of
+        the rotation (each weighted by its own held-out error)."""
         if not self.t_error_m:
             return "mean (equal weights)"
         names = [s for s in (sensors or self.t_error_m) if s in self.t_error_m]
-        w = {s: 1.0 / self.t_error_m[s] ** 2 for s in names}
-        total = sum(w.values()) or 1.0
-        shares = ", ".join(f"{short_name(s)} {w[s] / total:.3f}" for s in names)
-        return f"weighted by held-out error{f' ({self.source})' if self.source else ''}: {shares}"
+
+        def shares(errors: Mapping[str, float]) -> str:
+            w = {s: 1.0 / errors[s] ** 2 for s in names}
+            total = sum(w.values()) or 1.0
+            return ", ".join(f"{short_name(s)} {w[s] / total:.3f}" for s in names)
+
+        source = f" ({self.source})" if self.source else ""
+        return (f"weighted by held-out error{source}: translation {shares(self.t_error_m)}; "
+                f"rotation {shares(self.r_error_deg)}")
 
 
 def _huber(residual: np.ndarray) -> np.ndarray:

@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_core.sensors import resolve_sensors
     from unloc_stream import scoring
     from unloc_stream.mcap_writer import refuse_existing
-    from unloc_stream.report import build_report, write_report
+    from unloc_stream.report import build_report, check_report_dir, write_report
     from unloc_stream.samples import default_workers
 
     if args.batch_size < 1:
@@ -96,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
             raise UnlocError("--sensors/--ablation/--fusion need --model")
         if args.report is None:
             raise UnlocError("without --model give --report DIR")
+        check_report_dir(args.report)
         result = scoring.score_recorded(args.file, args.truth)
         meta: dict[str, object] = {"estimates": str(args.file), "truth": str(args.truth or args.file)}
     else:
@@ -103,6 +104,8 @@ def run(args: argparse.Namespace) -> int:
             raise UnlocError("--truth is for scoring recorded estimates without --model")
         if args.output is None and args.report is None:
             raise UnlocError("give -o SCORED.mcap and/or --report DIR")
+        if args.report is not None:
+            check_report_dir(args.report)
         if args.output is not None and args.output.resolve() == args.file.resolve():
             raise UnlocError(f"{args.output}: the output would overwrite the input")
         if args.output is not None:

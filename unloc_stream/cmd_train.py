@@ -147,6 +147,56 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
 
 
+RUN_OPTIONS = ("batch_size", "lr", "weight_decay", "seed", "loss_weight_lr", "loss_init", "schedule",
+               "warmup_epochs", "augment", "point_jitter", "holdout_every")
+"""The options that shape a run: stored in its checkpoint, so that --resume continues the same run."""
+
+
+def run_options(args: argparse.Namespace) -> dict[str, object]:
+    """This run's shaping options and its files (by name), for the checkpoint's meta."""
+    return {**{key: getattr(args, key) for key in RUN_OPTIONS},
+            "files": [f.name for f in args.files], "val": [f.name for f in args.val]}
+
+
+def _adopt_run_options(args: argparse.Namespace, stored: dict[str, object] | None, ckpt: Path) -> None:
+    """--resume continues the run as it was started: an option left at its default takes the run's
+    value; one given with another value, or other files, is refused (one line naming each)."""
+    if not stored:  # a checkpoint from before the options were stored: nothing to hold the run to
+        return
+    defaults = argparse.ArgumentParser()
+    add_arguments(defaults)
+    changed = []
+    for key in RUN_OPTIONS:
+        if key not in stored:
+            continue
+        given, was = getattr(args, key), stored[key]
+        if given == defaults.get_default(key):
+            setattr(args, key, was)
+        elif given != was:
+            changed.append(f"--{key.replace('_', '-')} {given} (the run's: {was})")
+    for key, flag in (("files", "training files"), ("val", "--val files")):
+        now = [f.name for f in getattr(args, key)]
+        if key in stored and now != stored[key]:
+            was = " ".join(stored[key]) or "(none)"  # type: ignore[arg-type]
+            changed.append(f"{flag} {' '.join(now) or '(none)'} (the run's: {was})")
+    if changed:
+        raise UnlocError(f"--resume: {ckpt} continues the run it was started as; it differs in "
+                         f"{'; '.join(changed)}; give the run's options, or train anew with --force")
+
+
+def _loss_init(text: str) -> tuple[float, float]:
+    """--loss-init S_T,S_R as two finite numbers."""
+    import math
+
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 2 or not all(math.isfinite(v) for v in values):
+        raise UnlocError(f"--loss-init must be two numbers S_T,S_R, got {text!r}")
+    return values[0], values[1]
+
+
 def _fmt_val(val: dict[str, dict[str, float]]) -> str:
     from unloc_core.sensors import short_name
 
@@ -183,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
     """Prepare the samples, train, write the checkpoint after every epoch."""
     import math
     import os
+    import signal
 
     import numpy as np
     import torch
@@ -208,16 +259,26 @@ def run(args: argparse.Namespace) -> int:
     )
     from unloc_stream.scoring import sensor_order
 
-    if args.epochs < 1 or args.batch_size < 1:
-        raise UnlocError("--epochs and --batch-size must be >= 1")
+    if args.epochs < 1:
+        raise UnlocError(f"--epochs {args.epochs}: must be >= 1")
+    if args.batch_size < 2:  # batch norm needs two samples: every step of a batch of one is skipped
+        raise UnlocError(f"--batch-size {args.batch_size}: must be >= 2 (the batch norms need two samples)")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise UnlocError(f"--lr {args.lr}: must be a finite number > 0")
+    if not (math.isfinite(args.weight_decay) and args.weight_decay >= 0):
+        raise UnlocError(f"--weight-decay {args.weight_decay}: must be a finite number >= 0")
+    if args.holdout_every < 0 or args.holdout_every == 1:
+        raise UnlocError(f"--holdout-every {args.holdout_every}: must be 0 (no holdout) or >= 2 (every "
+                         "K-th sample; 1 would hold out every sample)")
+    if args.threads is not None and args.threads < 1:
+        raise UnlocError(f"--threads {args.threads}: must be >= 1")
+    if args.workers is not None and args.workers < 0:
+        raise UnlocError(f"--workers {args.workers}: must be >= 0 (0: decode in this process)")
+    if args.sensors is not None and not args.sensors.strip(" ,"):
+        raise UnlocError("--sensors: empty (give sensor names, e.g. L1,C1,R, or leave it out for all)")
     if not (args.warmup_epochs >= 0 and math.isfinite(args.warmup_epochs)):
         raise UnlocError(f"--warmup-epochs {args.warmup_epochs}: must be a number >= 0")
-    try:
-        loss_init = tuple(float(v) for v in args.loss_init.split(","))
-    except ValueError:
-        loss_init = ()
-    if len(loss_init) != 2 or not all(math.isfinite(v) for v in loss_init):
-        raise UnlocError(f"--loss-init must be two numbers S_T,S_R, got {args.loss_init!r}")
+    _loss_init(args.loss_init)
     if args.loss_weight_lr is not None and not args.loss_weight_lr > 0:
         raise UnlocError(f"--loss-weight-lr must be positive, got {args.loss_weight_lr}")
     if not (args.point_jitter >= 0 and math.isfinite(args.point_jitter)):
@@ -235,6 +296,8 @@ def run(args: argparse.Namespace) -> int:
     if twice is not None:
         raise UnlocError(f"{twice}: given twice (its samples would count twice, or be both trained on and "
                          f"validated against)")
+    if args.output.resolve() in named:
+        raise UnlocError(f"{args.output}: the output would overwrite an input")
     check_writable_dir(args.output)
     refuse_existing(args.output, args.resume or args.force, ", or --resume to continue it")
     check_device(args.device)
@@ -251,6 +314,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = base.config
         if args.preset and not cfg.name.startswith(args.preset):
             raise UnlocError(f"--preset {args.preset} but {src} holds a {cfg.name} model")
+        if args.resume:
+            _adopt_run_options(args, base.meta.get("run_options"), src)
     else:
         cfg = preset(args.preset or "small")
     if args.config is not None:
@@ -273,6 +338,13 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UnlocError(f"--sensors: {exc}") from None
 
+    if args.cache_dir is not None and not args.no_cache:
+        try:
+            args.cache_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UnlocError(f"--cache-dir {args.cache_dir}: cannot use it: {exc.strerror}") from None
+        if not os.access(args.cache_dir, os.W_OK | os.X_OK):
+            raise UnlocError(f"--cache-dir {args.cache_dir}: cannot use it: not writable")
     device = resolve_device(args.device)
     torch.set_num_threads(max(1, args.threads or os.cpu_count() or 1))
     workers = default_workers() if args.workers is None else max(0, args.workers)
@@ -322,7 +394,7 @@ def run(args: argparse.Namespace) -> int:
         args.weight_decay,
         args.seed,
         loss_weight_lr=args.loss_weight_lr,
-        loss_init=(loss_init[0], loss_init[1]),
+        loss_init=_loss_init(args.loss_init),
         augment=args.augment,
         point_jitter_m=args.point_jitter,
         schedule=args.schedule,
@@ -335,6 +407,11 @@ def run(args: argparse.Namespace) -> int:
             trainer.load_state_dict(torch.load(state_path, map_location=device, weights_only=False))
         except Exception as exc:
             raise UnlocError(f"{state_path}: cannot resume from it ({type(exc).__name__}: {exc})") from None
+        saved = base.meta.get("epochs") if base is not None else None
+        if saved is not None and int(saved) != trainer.epoch:  # killed between the two saves
+            raise UnlocError(f"{args.output}: holds epoch {saved} but {state_path.name} epoch "
+                             f"{trainer.epoch} (a save was cut short); resume is not possible, train anew "
+                             "with --force")
         if trainer.epoch >= args.epochs:
             print(f"{args.output}: already trained for {trainer.epoch} epochs (--epochs {args.epochs})")
             return 0
@@ -349,6 +426,7 @@ def run(args: argparse.Namespace) -> int:
         "val_files": [str(f) for f in args.val],
         "init": str(args.init) if args.init else "",
         "seed": args.seed,
+        "run_options": run_options(args),
     }
     while trainer.epoch < args.epochs:
         bar = Progress(
@@ -368,9 +446,14 @@ def run(args: argparse.Namespace) -> int:
             line += " | val " + _fmt_val(trainer.validate(val))
         print(line, flush=True)
         meta = {**meta_base, "epochs": trainer.epoch, "history": [h.to_dict() for h in trainer.history]}
-        save_checkpoint(args.output, trainer.model, normalizer, sensors, meta)
-        tmp = state_path.with_name(state_path.name + ".partial")
-        torch.save(trainer.state_dict(), tmp)
-        os.replace(tmp, state_path)
+        # The checkpoint and its train state are one pair: Ctrl-C or SIGTERM waits until both are saved.
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            save_checkpoint(args.output, trainer.model, normalizer, sensors, meta)
+            tmp = state_path.with_name(state_path.name + ".partial")
+            torch.save(trainer.state_dict(), tmp)
+            os.replace(tmp, state_path)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
     print(f"wrote {args.output}")
     return 0

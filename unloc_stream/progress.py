@@ -30,6 +30,7 @@ class Progress:
         self.extra = ""
         self._start = time.monotonic()
         self._last = 0.0
+        self._drawn: tuple[int, int, str] | None = None  # what the last line showed (count, bytes, extra)
         self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
 
     @property
@@ -71,6 +72,10 @@ class Progress:
     def _draw(self, final: bool) -> None:
         if not self.enabled:
             return
+        shown = (self.count, self.nbytes, self.extra)
+        if final and not self._tty and shown == self._drawn:
+            return  # a log already has this line: the final one would only repeat it
+        self._drawn = shown
         text = self.line()
         if self._tty:
             self.stream.write("\r\x1b[2K" + text + ("\n" if final else ""))

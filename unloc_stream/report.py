@@ -234,6 +234,26 @@ def build_report(tracks: dict[str, Track]) -> dict[str, ErrorStats]:
     return out
 
 
+def check_report_dir(out_dir: Path) -> None:
+    """UnlocError unless `out_dir` can take a report: new (in a folder that exists or can be made, and
+    is writable) or an earlier unloc report, which is replaced. Checked before any work."""
+    import os
+
+    if out_dir.exists() and (
+        not out_dir.is_dir() or (any(out_dir.iterdir()) and not (out_dir / "report.json").exists())
+    ):
+        raise UnlocError(f"{out_dir}: exists and is not an unloc report directory; refusing to overwrite")
+    parent = out_dir.parent
+    while not parent.exists() and parent != parent.parent:  # the folders write_report would make
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UnlocError(f"{out_dir}: cannot write: {parent} is not a directory")
+    try:  # a real try: permission bits do not tell (root, /proc, read-only mounts)
+        os.rmdir(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".probe", dir=parent))
+    except OSError as exc:
+        raise UnlocError(f"{out_dir}: cannot write in {parent}: {exc.strerror}") from None
+
+
 def write_report(
     out_dir: Path,
     tracks: dict[str, Track],
@@ -246,10 +266,7 @@ def write_report(
     out_dir = Path(out_dir)
     if not tracks:
         raise UnlocError(f"{out_dir}: nothing to report (no estimates)")
-    if out_dir.exists() and (
-        not out_dir.is_dir() or (any(out_dir.iterdir()) and not (out_dir / "report.json").exists())
-    ):
-        raise UnlocError(f"{out_dir}: exists and is not an unloc report directory; refusing to overwrite")
+    check_report_dir(out_dir)
     meta = dict(meta or {})
     stats = build_report(tracks)
     errors = {n: tr.errors() for n, tr in tracks.items()}

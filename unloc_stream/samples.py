@@ -93,6 +93,9 @@ def read_samples(path: Path) -> list[SampleGroup]:
     path = Path(path)
     with _open_reader(path) as reader:
         names = {c.topic for c in reader.channels()}
+        if topics.SAMPLES not in names and not reader.finished:
+            raise UnlocError(f"{path}: no {topics.SAMPLES} topic in what can be read: the file is damaged "
+                             f"({reader.summary_note}); `unloc info {path}` shows where")
         if topics.SAMPLES not in names:
             raise UnlocError(
                 f"{path}: no {topics.SAMPLES} topic (the common-ground-truth samples); "
