@@ -256,9 +256,12 @@ def test_poses_that_miss_every_frame_warn_and_bad_numbers_are_refused(tmp_path, 
         f"unloc convert: warning: {out}: 0 samples, so nothing to train or score on: no frame falls "
         "within the pose table's times (check --time-unit and the table)")
     for option, value, message in (("--chunk-size", "0", "--chunk-size 0: must be at least 1 byte"),
-                                   ("--max-gap", "-1", "--max-gap -1.0: must be 0 (no limit) or more"),
-                                   ("--start", "-5", "--start -5.0: must be 0 or more seconds"),
-                                   ("--duration", "nan", "--duration nan: must be positive"),
+                                   ("--max-gap", "-1", "--max-gap -1.0: must be a finite number of "
+                                    "seconds, 0 (no limit) or more"),
+                                   ("--start", "-5", "--start -5.0: must be a finite number of seconds, "
+                                    "0 or more"),
+                                   ("--duration", "nan", "--duration nan: must be a finite number of "
+                                    "seconds > 0"),
                                    ("--zstd-level", "5", "--zstd-level 5 is for --compression zstd")):
         err = _fail(capsys, "pcd", str(folder), "-o", str(tmp_path / "o.mcap"), *poses, option, value)
         assert message in err

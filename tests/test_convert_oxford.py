@@ -216,8 +216,9 @@ def test_sick_points_exact(converted):
 def test_ins_gps_and_odometry_channels(converted):
     info, _, msgs = converted
     rows = (info.root / "gps" / "ins.csv").read_text().splitlines()[1:]
+    kept = [r.split(",") for r in rows]  # without --start/--duration every row, also those before a frame
     first_frame = min(s[0] for s in info.timestamps.values())
-    kept = [r.split(",") for r in rows if int(r.split(",")[0]) >= first_frame]
+    assert int(kept[0][0]) < first_frame
     assert [m.log_time for m in msgs["/gps/fix"]] == [int(r[0]) * 1000 for r in kept]
     assert [m.value.latitude for m in msgs["/gps/fix"]] == [float(r[2]) for r in kept]
     xyz, _ = vehicle_pose(np.array([int(r[0]) for r in kept]))
@@ -229,6 +230,8 @@ def test_ins_gps_and_odometry_channels(converted):
     )
     np.testing.assert_allclose(got, xyz, atol=1e-6)
     assert msgs["/gps/gps"] and msgs["/gps/gps"][0].value.position_covariance[0] == pytest.approx(0.25)
+    gps = (info.root / "gps" / "gps.csv").read_text().splitlines()[1:]
+    assert [m.log_time for m in msgs["/gps/gps"]] == [int(r.split(",")[0]) * 1000 for r in gps]
     vo = (info.root / "vo" / "vo.csv").read_text().splitlines()[1:]
     assert len(msgs["/vo"]) == len(vo)
     first = vo[0].split(",")
@@ -480,6 +483,6 @@ def test_extrinsics_dir_and_original_robotcar_layout(tmp_path):
     assert len(msgs["/stereo_centre"]) == len(info.timestamps["stereo"])
     tf = {m.value.child_frame_id: m.value.translation for m in msgs["/tf_static"]}
     assert (tf["ldmrs"].x, tf["ldmrs"].y, tf["ldmrs"].z) == (1.0, 2.0, 3.0)
-    assert metadata(out)["dataset"]["extrinsics"] == str(tmp_path / "ext")
+    assert metadata(out)["dataset"]["extrinsics"] == "ext"  # the folder's name: no bytes depend on the place
     # The groups anchor on a camera when there is neither radar nor LiDAR.
     assert {m.value["anchor"] for m in msgs["/unloc/samples"]} == {"stereo_centre"}

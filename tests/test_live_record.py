@@ -168,7 +168,7 @@ def test_sigkill_of_recorder_leaves_file_readable_to_its_last_second(tmp_path: P
     again = [*unloc("record", str(out), "--quiet", "--duration", "0.3", *net), "--listen",
              f"tcp/127.0.0.1:{free_port()}"]
     res = subprocess.run(again, capture_output=True, text=True, timeout=60)
-    assert res.returncode == 2 and "rec.mcap.partial: left by a recording that did not finish" in res.stderr
+    assert res.returncode == 2 and "rec.mcap.partial: left by a writer that did not finish" in res.stderr
     assert partial.read_bytes() == kept and not out.exists()
     res = subprocess.run([*again, "--force"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr

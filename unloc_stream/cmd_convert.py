@@ -8,8 +8,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from unloc_stream.datasets.base import Listing
 
 EXAMPLES = """examples:
   unloc convert oxford ~/data/2019-01-10-14-36-48-radar-oxford-10k -o drive.mcap
@@ -100,43 +108,118 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         cls.add_arguments(parser)
 
 
-NOT_RECORDED = frozenset({"src", "output", "quiet", "force", "jobs", "command", "_run", "dataset", "sensors",
-                          "start", "duration", "skip_bad", "max_gap"})
-"""Options that do not change the file (or are recorded above under their own names)."""
+FILE_OPTIONS = ("compression", "chunk_size")
+"""Common options that shape the file besides those recorded under their own names (and --zstd-level
+with zstd)."""
 
 
-def recorded_options(options: dict[str, object]) -> dict[str, object]:
-    """The conversion's other options for `unloc/convert.json`: a path as its file name (the bytes must
-    not depend on where the data lies), the rest as given."""
+def dataset_options(cls: type) -> list[str]:
+    """The option names (argparse dests) of a dataset: its own group's and those it shares."""
+    parser = argparse.ArgumentParser(add_help=False)
+    cls.add_arguments(parser)
+    return [a.dest for a in parser._actions] + list(cls.shared_options)
+
+
+def recorded_options(options: dict[str, object], dataset: type | None = None) -> dict[str, object]:
+    """The conversion's other options for `unloc/convert.json`: those that shape the file (compression,
+    chunk size, zstd's level with zstd) and the chosen dataset's own, a path as its folder's or file's
+    name (the bytes must not depend on where the data lies), the rest as given."""
+    from unloc_stream.datasets.base import source_path
+
+    names = list(FILE_OPTIONS)
+    if options.get("compression") == "zstd":
+        names.append("zstd_level")
+    if dataset is not None:
+        names += dataset_options(dataset)
     out: dict[str, object] = {}
-    for key, value in sorted(options.items()):
-        if key in NOT_RECORDED or callable(value):
+    for key in sorted(set(names)):
+        if key not in options:
             continue
-        out[key] = value.name if isinstance(value, Path) else value
+        value = options[key]
+        out[key] = source_path(value).name if isinstance(value, Path) else value
     return out
 
 
-def run(args: argparse.Namespace) -> int:
-    """Convert args.src with the chosen dataset's converter and print the summary."""
-    from unloc_stream import heap
-    from unloc_stream.datasets import get_dataset
-    from unloc_stream.datasets.base import Attachment, ConvertOptions
-    from unloc_stream.datasets.pipeline import convert_listing
-    from unloc_stream.errors import UnlocError
-    from unloc_stream.mcap_writer import DEFAULT_ZSTD_LEVEL, check_zstd_option, refuse_existing
+class Terminated(BaseException):
+    """SIGTERM arrived (`kill`, `timeout`, `docker stop`): unwinds like Ctrl-C, so that the decoder
+    processes stop and no partial file or spool folder is left."""
 
-    refuse_existing(args.output, args.force)
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not break off the clean-up
+    raise Terminated
+
+
+@contextmanager
+def sigterm_unwinds() -> Iterator[None]:
+    """While inside, SIGTERM raises Terminated in the main thread (elsewhere nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+def check_common_options(args: argparse.Namespace) -> None:
+    """UnlocError naming the option and its rule for a common option out of range (NaN and infinities
+    included: they pass argparse's float)."""
+    from unloc_stream.datasets.base import check_seconds
+    from unloc_stream.errors import UnlocError
+
     requested_jobs = getattr(args, "jobs", None)
     if requested_jobs is not None and requested_jobs < 0:
         raise UnlocError(f"--jobs {requested_jobs}: must be 0 (decode in the writing process) or more")
-    if args.duration is not None and not args.duration > 0:
-        raise UnlocError(f"--duration {args.duration}: must be positive")
-    if not args.start >= 0:
-        raise UnlocError(f"--start {args.start}: must be 0 or more seconds")
-    if not args.max_gap >= 0:
-        raise UnlocError(f"--max-gap {args.max_gap}: must be 0 (no limit) or more seconds")
+    if args.duration is not None:
+        check_seconds("--duration", args.duration, "a finite number of seconds > 0", args.duration > 0)
+    check_seconds("--start", args.start, "a finite number of seconds, 0 or more", args.start >= 0)
+    check_seconds("--max-gap", args.max_gap, "a finite number of seconds, 0 (no limit) or more",
+                  args.max_gap >= 0)
     if args.chunk_size < 1:
         raise UnlocError(f"--chunk-size {args.chunk_size}: must be at least 1 byte")
+
+
+def check_times(listing: Listing, dataset: str) -> None:
+    """UnlocError when a frame or message lies outside the times a conversion can write (0..2^63-1 ns);
+    the datasets check their own tables, this catches the rest before anything is written."""
+    from unloc_stream.datasets.base import time_in_range
+    from unloc_stream.errors import UnlocError
+
+    frames, messages = listing.frames, listing.messages  # both in time order
+    for frame in (frames[0], frames[-1]) if frames else ():
+        if not time_in_range(frame.timestamp_ns):
+            raise UnlocError(f"{frame.path}: its time {frame.timestamp_ns} ns is outside the times a "
+                             "conversion can write (0..2^63-1 ns)")
+    for m in (messages[0], messages[-1]) if messages else ():
+        if not time_in_range(m.log_time_ns):
+            raise UnlocError(f"{dataset}: a {m.topic} row at {m.log_time_ns} ns is outside the times a "
+                             "conversion can write (0..2^63-1 ns)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Convert args.src with the chosen dataset's converter and print the summary; SIGTERM stops it as
+    Ctrl-C does (exit 143), leaving nothing behind."""
+    try:
+        with sigterm_unwinds():
+            return _run(args)
+    except Terminated:
+        print("unloc convert: terminated", file=sys.stderr)
+        return 143
+
+
+def _run(args: argparse.Namespace) -> int:
+    from unloc_stream import heap
+    from unloc_stream.datasets import get_dataset
+    from unloc_stream.datasets.base import Attachment, ConvertOptions, source_path
+    from unloc_stream.datasets.pipeline import convert_listing
+    from unloc_stream.errors import UnlocError
+    from unloc_stream.mcap_writer import DEFAULT_ZSTD_LEVEL, check_new_mcap, check_zstd_option
+
+    check_new_mcap(args.output, args.force)
+    check_common_options(args)
+    requested_jobs = getattr(args, "jobs", None)
     check_zstd_option(args.compression, args.zstd_level)
     args.zstd_level = DEFAULT_ZSTD_LEVEL if args.zstd_level is None else args.zstd_level
     sensors = None
@@ -157,17 +240,18 @@ def run(args: argparse.Namespace) -> int:
         listing = dataset.list()
     except ValueError as exc:  # a pose table that breaks the geometry (degenerate rotation, ...)
         raise UnlocError(f"{args.src}: {exc}") from None
+    check_times(listing, args.dataset)
     # Always one attachment: what was converted and how (no wall-clock time, so the bytes stay the same).
     facts = {
         "dataset": args.dataset,
-        "source": args.src.resolve().name,
+        "source": source_path(args.src).name,
         "sensors": list(sensors or []),
         "start_s": args.start,
         "duration_s": args.duration,
         "skip_bad": args.skip_bad,
         "max_gap_s": args.max_gap,
         "ground_truth": listing.trajectory.source if listing.trajectory else None,
-        "options": recorded_options(vars(args)),
+        "options": recorded_options(vars(args), cls),
     }
     listing.attachments.insert(
         0, Attachment("unloc/convert.json", json.dumps(facts, sort_keys=True).encode(), "application/json")

@@ -89,15 +89,13 @@ def run(args: argparse.Namespace) -> int:
 
     from unloc_stream.live_pipeline import PipelineSpec, run_pipeline, summary_text
     from unloc_stream.live_signals import write_summary
-    from unloc_stream.mcap_writer import check_writable_dir
-    from unloc_stream.recorder import check_output
+    from unloc_stream.mcap_writer import check_new_mcap
     from unloc_stream.zenoh_config import check_prefix
 
     if not args.file.is_file():
         raise UnlocError(f"{args.file}: no such file")
     check_prefix(args.prefix)
-    out = check_output(args.output, args.force)
-    check_writable_dir(out)
+    out = check_new_mcap(args.output, args.force)
     check_compression_arguments(args)
     _check_replayable(args.file, args.topics, args.rate, args.fast)
     _check_worker(args)

@@ -61,10 +61,11 @@ def recorder_compression_args(args: argparse.Namespace) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     """Record until interrupted (or --duration), then finish the file."""
     from unloc_stream.live_signals import stop_on_signals, write_summary
-    from unloc_stream.recorder import Recorder, check_output
+    from unloc_stream.mcap_writer import check_new_mcap
+    from unloc_stream.recorder import Recorder
     from unloc_stream.zenoh_config import options_from_args, session_scope
 
-    out = check_output(args.out, args.force)
+    out = check_new_mcap(args.out, args.force)
     check_compression_arguments(args)
     if args.duration is not None and not args.duration > 0:
         raise UnlocError(f"--duration {args.duration}: must be > 0 seconds")

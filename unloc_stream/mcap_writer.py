@@ -105,6 +105,23 @@ def refuse_existing(path: Path, force: bool, alternative: str = "") -> None:
         partial_path(path).unlink(missing_ok=True)
 
 
+def check_new_mcap(path: Path, force: bool) -> Path:
+    """UnlocError unless `path` can take a new MCAP file: it ends in .mcap (so no source file, a
+    `radar.timestamps` say, is replaced by mistake), lies in a writable folder, is not a folder and,
+    unless `force`, neither exists nor has the `.partial` of a writer that did not finish (a killed
+    recorder's is the only copy of its recording) or that still runs."""
+    path = Path(path)
+    if path.suffix != ".mcap":
+        raise UnlocError(f"{path}: output must end in .mcap")
+    check_writable_dir(path)  # a folder of that name: "is a directory", not "exists (use --force)"
+    unfinished = partial_path(path)
+    if unfinished.exists() and not force:
+        raise UnlocError(f"{unfinished}: left by a writer that did not finish, or one still running "
+                         f"(`unloc info` reads it); move it away or use --force to replace it")
+    refuse_existing(path, force)
+    return path
+
+
 def check_writable_dir(path: Path) -> None:
     """UnlocError naming the directory when `path`'s directory is missing, not a directory or read-only."""
     parent = path.parent if str(path.parent) else Path(".")

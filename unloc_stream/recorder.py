@@ -204,20 +204,3 @@ class Recorder:
         bar.update(1, len(data))
 
 
-def check_output(out: Path, force: bool) -> Path:
-    """The output path must be an .mcap file in an existing folder, and new unless `force`: neither
-    a finished recording nor the `.partial` file of one that did not finish (its only copy) is
-    replaced unasked."""
-    from unloc_stream.mcap_writer import partial_path, refuse_existing
-
-    out = Path(out)
-    if not out.parent.is_dir():
-        raise UnlocError(f"{out}: folder {out.parent} does not exist")
-    if out.suffix != ".mcap":
-        raise UnlocError(f"{out}: output must end in .mcap")
-    refuse_existing(out, force)
-    unfinished = partial_path(out)
-    if unfinished.exists() and not force:
-        raise UnlocError(f"{unfinished}: left by a recording that did not finish, or one still running "
-                         f"(`unloc info` reads it); move it away or use --force to replace it")
-    return out

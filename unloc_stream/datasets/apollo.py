@@ -18,6 +18,9 @@ from unloc_stream.datasets.base import (
     StaticTransform,
     lidar_frames_in_window,
     require_sensor,
+    source_path,
+    time_in_range,
+    window_text,
 )
 from unloc_stream.datasets.pcd import data_lines, increasing_rows, seconds_to_ns
 from unloc_stream.errors import UnlocError
@@ -93,11 +96,15 @@ class ApolloDataset(Dataset):
         ids, times, mats, lines = read_gt_poses(pose_path, self.options.skip_bad, skipped)
         if len(ids) < 2:
             raise UnlocError(f"{pose_path}: needs at least 2 poses, has {len(ids)}")
+        outside = next((k for k, t in enumerate(times) if not time_in_range(t)), None)
+        if outside is not None:
+            raise UnlocError(f"{pose_path}: line {lines[outside]}: time {times[outside]} ns is outside the "
+                             "times a conversion can write (0..2^63-1 ns)")
         scans = [session / "pcds" / f"{fid}.pcd" for fid in ids]
         rows = list(zip(times, scans, lines, strict=True))
         frames = lidar_frames_in_window(self.options, rows, pose_path, DECODER, skipped)
         if not frames:
-            raise UnlocError(f"{session}: no scans inside --start/--duration")
+            raise UnlocError(f"{session}: no scans inside {window_text(self.options)}")
         listing = Listing(
             frames=frames,
             skipped=skipped,
@@ -108,7 +115,7 @@ class ApolloDataset(Dataset):
         ]
         listing.metadata["dataset"] = {
             "name": "apollo",
-            "source": str(session.relative_to(self.root.parent)),
+            "source": str(source_path(session).relative_to(self.source.parent)),
             "vehicle_frame": "the LiDAR frame (gt_poses are T_world_lidar)",
             "time": "gt_poses.txt timestamps (seconds) × 1e9",
         }

@@ -8,6 +8,9 @@ pose source of the common ground truth. Decoding the frames and writing the file
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import sys
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +20,10 @@ from unloc_stream.errors import UnlocError
 
 if TYPE_CHECKING:
     from unloc_stream.groundtruth import Trajectory
+
+MAX_TIME_NS = 2**63 - 1
+"""The latest time a conversion takes (the year 2262): MCAP's times are unsigned 64-bit, the ground truth's
+int64, so a time must lie within 0..2^63-1 ns."""
 
 
 @dataclass(frozen=True)
@@ -93,9 +100,14 @@ class Dataset(ABC):
     decode_in_workers: ClassVar[bool] = True
     """Whether decoding is worth decoder processes by default; False where a frame is nearly a copy
     (shipping it between processes would cost more than decoding it)."""
+    shared_options: ClassVar[tuple[str, ...]] = ()
+    """Options of another dataset's group that this one reads too (recorded with its own in convert.json)."""
 
     def __init__(self, root: Path, options: ConvertOptions) -> None:
         self.root = Path(root)
+        """The source folder as given (messages name files under it as the user typed it)."""
+        self.source = source_path(self.root)
+        """The same folder as an absolute path, so that `.` has a name and a parent."""
         self.options = options
 
     @classmethod
@@ -106,6 +118,53 @@ class Dataset(ABC):
     @abstractmethod
     def list(self) -> Listing:
         """Scan the source folder; UnlocError naming the file and place on bad input."""
+
+
+def source_path(path: Path) -> Path:
+    """`path` made absolute without following symlinks: `.` inside sequences/00 is .../sequences/00, so
+    its name and parents are those of the folder (the name is what metadata records)."""
+    return Path(os.path.abspath(path))
+
+
+def check_number(option: str, value: float, rule: str, ok: bool) -> None:
+    """UnlocError "OPTION VALUE: must be RULE" unless `value` is finite and `ok` (the option's own test)."""
+    if not (math.isfinite(value) and ok):
+        raise UnlocError(f"{option} {value}: must be {rule}")
+
+
+def check_seconds(option: str, value: float, rule: str, ok: bool) -> None:
+    """`check_number` for an option in seconds, which must also fit in the nanoseconds of a time."""
+    check_number(option, value, rule, ok)
+    check_number(option, value, f"{rule}, below 2^63 ns (292 years)", abs(value) * 1e9 <= MAX_TIME_NS)
+
+
+def time_in_range(t_ns: int) -> bool:
+    """Whether a time (ns) is one a conversion can write: within 0..MAX_TIME_NS."""
+    return 0 <= t_ns <= MAX_TIME_NS
+
+
+def warn(message: str) -> None:
+    """One warning line on stderr (also with --quiet: it says that something is left out)."""
+    print(f"unloc convert: warning: {message}", file=sys.stderr)
+
+
+def window_text(options: ConvertOptions) -> str:
+    """The --start/--duration window in words, for a message that nothing falls inside it."""
+    end = "to the end" if options.duration_s is None else f"--duration {options.duration_s}"
+    return f"--start {options.start_s} {end}"
+
+
+def windowed(options: ConvertOptions) -> bool:
+    """Whether --start or --duration cut the conversion (else every frame and row is converted)."""
+    return options.start_s > 0 or options.duration_s is not None
+
+
+def window_ns(options: ConvertOptions, t0: int) -> tuple[int, int | None]:
+    """The [lo, hi) frame-time window of --start/--duration from the first frame time t0 (hi None: to the
+    end)."""
+    lo = t0 + round(options.start_s * 1e9)
+    hi = None if options.duration_s is None else lo + round(options.duration_s * 1e9)
+    return lo, hi
 
 
 def require_sensor(options: ConvertOptions, sensor: str, dataset: str) -> None:
@@ -133,18 +192,21 @@ def lidar_frames_in_window(
 ) -> list[SourceFrame]:
     """The `lidar` frames of (time_ns, scan path, table line) rows inside --start/--duration.
 
-    A row naming a missing scan is an error naming the table and line, or, with --skip-bad, a skipped entry.
+    A row inside the window naming a missing scan is an error naming the table and line, or, with
+    --skip-bad, a skipped entry; rows outside the window are not looked at.
     """
     from unloc_stream import topics
 
-    lo = rows[0][0] + round(options.start_s * 1e9)
-    hi = None if options.duration_s is None else lo + round(options.duration_s * 1e9)
+    if not rows:
+        return []
+    lo, hi = window_ns(options, rows[0][0])
     frames = []
     for t, scan, lineno in rows:
+        if t < lo or (hi is not None and t >= hi):
+            continue
         if not scan.is_file():
             msg = f"{table}: line {lineno}: names a missing file {scan}"
             reject(msg, options.skip_bad, skipped)
             continue
-        if lo <= t and (hi is None or t < hi):
-            frames.append(SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(scan), decoder, "lidar"))
+        frames.append(SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(scan), decoder, "lidar"))
     return frames

@@ -9,13 +9,17 @@ decode: from a cold page cache a KITTI conversion otherwise waits for every file
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import multiprocessing
 import os
 import shutil
+import signal
+import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from functools import cache
 from typing import Any
@@ -163,6 +167,30 @@ def _joined(result: DecodeResult | Skipped) -> DecodeResult | Skipped:
     return result.joined() if isinstance(result, DecodeResult) else result
 
 
+def _worker_start() -> None:
+    """A decoder process ignores Ctrl-C, which the terminal sends to every process of the command: the
+    converter reacts and stops its workers (each worker's own KeyboardInterrupt printed a traceback).
+    SIGTERM keeps its default, so the pool can still end its workers (it terminates them when one died)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    heap.retain_freed_memory()
+
+
+@contextlib.contextmanager
+def _children_ignore_sigint() -> Iterator[None]:
+    """Processes started inside ignore SIGINT from their first instruction (an ignored signal stays
+    ignored across exec, and Python then installs no KeyboardInterrupt handler), so that a Ctrl-C while
+    a decoder still imports prints nothing there; the initializer comes too late for that."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        # A Ctrl-C within this submit (well under a millisecond) is lost: the user presses it again.
+        signal.signal(signal.SIGINT, before)
+
+
 def _decode_chunk(frames: list[Any], skip_bad: bool, spool_dir: str | None) -> Any:
     results = [decode_frame(f, skip_bad) for f in frames]
     spooled = None if spool_dir is None else spool.spool(results, spool_dir)
@@ -185,8 +213,9 @@ class _OrderedPool:
         self._pool = ProcessPoolExecutor(
             max_workers=jobs,
             mp_context=multiprocessing.get_context("spawn"),
-            initializer=heap.retain_freed_memory,
+            initializer=_worker_start,
         )
+        self._jobs = jobs
         try:
             for _ in range(max(1, window // self._chunk)):
                 if not self._submit():
@@ -202,7 +231,10 @@ class _OrderedPool:
             if len(work) >= self._chunk:
                 break
         if work:
-            self._pending.append(self._pool.submit(_decode_chunk, work, self._skip_bad, self._spool_dir))
+            # With spawn a submit may start a worker (one at most), until all `jobs` run.
+            starting = len(getattr(self._pool, "_processes", None) or ()) < self._jobs
+            with _children_ignore_sigint() if starting else contextlib.nullcontext():
+                self._pending.append(self._pool.submit(_decode_chunk, work, self._skip_bad, self._spool_dir))
         return bool(work)
 
     def __iter__(self) -> _OrderedPool:
@@ -215,10 +247,14 @@ class _OrderedPool:
                 raise StopIteration
             try:
                 self._ready.extend(self._unspooler.take(self._pending.popleft().result()))
+                self._submit()
+            except BrokenProcessPool:  # a decoder process was killed (out of memory, a signal) or crashed
+                self.close()
+                raise UnlocError("a decoder process died before finishing its frames (killed, out of memory, "
+                                 "or a crash); try --jobs 0 to decode in the writing process") from None
             except BaseException:
                 self.close()
                 raise
-            self._submit()
         return self._ready.popleft()
 
     def close(self) -> None:

@@ -16,8 +16,11 @@ from unloc_stream.datasets.base import (
     Listing,
     SourceFrame,
     StaticTransform,
+    check_number,
     lidar_frames_in_window,
     require_sensor,
+    time_in_range,
+    window_text,
 )
 from unloc_stream.datasets.decoding import DecodeResult, read_into_message
 from unloc_stream.datasets.pcd import (
@@ -93,6 +96,7 @@ class KittiDataset(Dataset):
     """One KITTI odometry sequence folder."""
 
     decode_in_workers = False  # a scan is float32 x y z i as stored: decoding is a copy
+    shared_options = ("poses",)  # the pcd group's --poses
     name = "kitti"
     layout = (
         "a KITTI odometry sequence folder (sequences/NN) with velodyne/NNNNNN.bin, times.txt and calib.txt"
@@ -123,11 +127,18 @@ class KittiDataset(Dataset):
         times, lines = read_times(root / "times.txt", self.options.skip_bad, skipped)
         scan_of = row_ordinals(root / "times.txt", lines)  # scan k is line k of times.txt
         calib = read_calib(root / "calib.txt")
-        offset = seconds_to_ns(repr(float(extra.get("time_offset") or 0.0)))
+        offset_s = float(extra.get("time_offset") or 0.0)
+        check_number("--time-offset", offset_s, "a finite number of seconds", True)
+        offset = seconds_to_ns(repr(offset_s))
         times = [t + offset for t in times]
+        outside = next((k for k, t in enumerate(times) if not time_in_range(t)), None)
+        if outside is not None:
+            raise UnlocError(f"--time-offset {offset_s}: puts the scan of {root / 'times.txt'} line "
+                             f"{lines[outside]} at {times[outside]} ns, outside the times a conversion can "
+                             "write (0..2^63-1 ns)")
         poses_path = extra.get("poses")
-        if poses_path is None:
-            guess = root.parent.parent / "poses" / f"{root.name}.txt"
+        if poses_path is None:  # from the absolute path: `.` inside sequences/00 has a name and parents
+            guess = self.source.parent.parent / "poses" / f"{self.source.name}.txt"
             poses_path = guess if guess.is_file() else None
         trajectory = None
         if poses_path is not None:
@@ -156,7 +167,7 @@ class KittiDataset(Dataset):
             self.options, rows, root / "times.txt", f"{__name__}:decode_kitti_bin", skipped
         )
         if not frames:
-            raise UnlocError(f"{root}: no scans inside --start/--duration")
+            raise UnlocError(f"{root}: no scans inside {window_text(self.options)}")
         listing = Listing(frames=frames, skipped=skipped, trajectory=trajectory)
         listing.transforms = [
             StaticTransform(topics.VEHICLE_FRAME, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
@@ -166,7 +177,7 @@ class KittiDataset(Dataset):
             listing.transforms.append(StaticTransform(topics.VEHICLE_FRAME, "camera_0", tuple(p), tuple(q)))
         listing.metadata["dataset"] = {
             "name": "kitti",
-            "source": root.name,
+            "source": self.source.name,
             "vehicle_frame": "the Velodyne frame (poses are Tr⁻¹ · P · Tr)",
             "time": "times.txt + --time-offset",
         }

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from importlib import resources
@@ -29,6 +30,12 @@ from unloc_stream.datasets.base import (
     SourceFrame,
     StaticTransform,
     reject,
+    source_path,
+    time_in_range,
+    warn,
+    window_ns,
+    window_text,
+    windowed,
 )
 from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
 from unloc_stream.errors import UnlocError
@@ -59,6 +66,8 @@ CAMERAS: dict[str, tuple[str, str, str]] = {
 }
 LIDARS = ("velodyne_left", "velodyne_right")
 SICK = ("lms_front", "lms_rear", "ldmrs")
+SENSOR_SUFFIXES = {**dict.fromkeys(LIDARS, (".png", ".bin")), **dict.fromkeys(SICK, (".bin",))}
+"""The frame files of a sensor's folder, by suffix (.png where not named)."""
 SENSORS = ("radar", *LIDARS, *CAMERAS, *SICK)
 POSE_CHANNELS = ("ins", "gps", "vo", "radar_odometry")
 # ground-truth source (Trajectory.source) -> the `world` frame its poses are in (metadata `world_frame`)
@@ -125,8 +134,11 @@ def sensor_pose_in_vehicle(name: str, xyzrpy: tuple[float, ...]) -> np.ndarray:
     return geometry.invert_se3(g) if name.startswith("mono_") else g
 
 
-def read_timestamps(path: Path, skip_bad: bool, skipped: list[str]) -> list[int]:
-    """Frame times (µs) of a `.timestamps` file; strictly increasing, `<µs> <chunk>` per line."""
+def read_timestamps(
+    path: Path, skip_bad: bool, skipped: list[str], seen: set[int] | None = None
+) -> list[int]:
+    """Frame times (µs) of a `.timestamps` file; strictly increasing, `<µs> <chunk>` per line. `seen`
+    receives every time read, also those of rejected lines (their files are accounted for)."""
     out: list[int] = []
     for lineno, line in enumerate(_read_text(path).splitlines(), start=1):
         if not line.strip():
@@ -139,6 +151,12 @@ def read_timestamps(path: Path, skip_bad: bool, skipped: list[str]) -> list[int]
         except ValueError:
             msg = f"{path}: line {lineno}: expected '<timestamp_us> <chunk>', got {line.strip()!r}"
             reject(msg, skip_bad, skipped)
+            continue
+        if seen is not None:
+            seen.add(ts)
+        if not time_in_range(ts * 1000):
+            reject(f"{path}: line {lineno}: timestamp {ts} µs is outside the times a conversion can write "
+                   "(0..2^63-1 ns)", skip_bad, skipped)
             continue
         if out and ts <= out[-1]:
             msg = f"{path}: line {lineno}: timestamp {ts} goes backwards (previous line has {out[-1]})"
@@ -251,6 +269,36 @@ def read_relative(
     )
 
 
+@dataclass
+class SensorListing:
+    """What the listing of one sensor found: its folder, `.timestamps` file, frame times and file names."""
+
+    folder: Path
+    ts_file: Path | None
+    stamps: list[int]
+    names: set[str]
+
+
+def rows_around(t_ns: np.ndarray, lo: int, hi: int | None, cut: bool) -> np.ndarray:
+    """Which rows of a pose table (times strictly increasing) to write: every row without a --start/
+    --duration cut; with one, the rows inside [lo, hi) and one row on each side, so that every frame in
+    the window lies between two written poses."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    if not cut:
+        return np.ones(len(t), dtype=bool)
+    keep = t >= lo
+    if hi is not None:
+        keep &= t < hi
+    before = int(np.searchsorted(t, lo, side="left")) - 1  # the last row before the window
+    if before >= 0:
+        keep[before] = True
+    if hi is not None:
+        after = int(np.searchsorted(t, hi, side="left"))  # the first row at or after its end
+        if after < len(t):
+            keep[after] = True
+    return keep
+
+
 def _resolve_sensors(names: tuple[str, ...] | None) -> set[str] | None:
     if names is None:
         return None
@@ -339,45 +387,57 @@ class OxfordDataset(Dataset):
             raise UnlocError(f"--cart-resolution {cart_resolution}: must be > 0 m per pixel")
         wanted = _resolve_sensors(opts.sensors)
         skipped: list[str] = []
-        per_sensor: dict[str, list[SourceFrame]] = {}
+        listed: dict[str, SensorListing] = {}
         for sensor in SENSORS:
             if wanted is not None and sensor not in wanted:
                 continue
-            frames = self._sensor_frames(sensor, skipped)
-            if frames:
-                per_sensor[sensor] = frames
+            found = self._sensor_listing(sensor, skipped)
+            if found is not None and found.stamps:
+                listed[sensor] = found
         ins_path, gps_path = root / "gps" / "ins.csv", root / "gps" / "gps.csv"
         vo_path, ro_path = root / "vo" / "vo.csv", root / "gt" / "radar_odometry.csv"
         if wanted is not None:
-            absent = [s for s in SENSORS if s in wanted and s not in per_sensor]
+            absent = [s for s in SENSORS if s in wanted and s not in listed]
             if absent:
                 held = [s for s in SENSORS if (root / CAMERAS.get(s, (s,))[0]).is_dir()]
                 raise UnlocError(f"{root}: --sensors names {', '.join(absent)}, but the folder holds no "
                                  f"frames of {'it' if len(absent) == 1 else 'them'} (its sensor folders: "
                                  f"{', '.join(held) or 'none'})")
-            if not per_sensor:
+            if not listed:
                 raise UnlocError(f"--sensors {','.join(opts.sensors or ())}: names no camera, LiDAR or "
-                                 f"radar; a conversion needs at least one (the pose tables come with any)")
-        if not per_sensor:
+                                 f"radar; a conversion needs at least one (with --sensors a pose channel is "
+                                 f"written only when named beside one, as in --sensors radar,ins)")
+        if not listed:
             found = [p.name for p in sorted(root.iterdir())] if any(root.iterdir()) else []
             what = f"it holds {', '.join(found[:8])}" if found else "it is empty"
             raise UnlocError(f"{root}: no Oxford sensor data found ({what}); expected {self.layout}")
 
-        t0 = min(f[0].timestamp_ns for f in per_sensor.values())
-        lo = t0 + round(opts.start_s * 1e9)
-        hi = None if opts.duration_s is None else lo + round(opts.duration_s * 1e9)
-
-        def inside(t_ns: int) -> bool:
-            return t_ns >= lo and (hi is None or t_ns < hi)
-
-        frames = [f for fs in per_sensor.values() for f in fs if inside(f.timestamp_ns)]
+        # The window counts from the first listed frame; only the frames inside it are looked for.
+        t0 = min(found.stamps[0] for found in listed.values()) * 1000
+        lo, hi = window_ns(opts, t0)
+        cut = windowed(opts)
+        frames = []
+        inside_window = 0
+        for sensor, found in listed.items():
+            sensor_frames, n_inside = self._sensor_frames(sensor, found, lo, hi, skipped)
+            frames += sensor_frames
+            inside_window += n_inside
         if not frames:
-            raise UnlocError(f"{root}: no frames inside --start {opts.start_s} --duration {opts.duration_s}")
+            if inside_window:  # every frame inside names a missing file, skipped with --skip-bad
+                raise UnlocError(f"{root}: every frame inside {window_text(opts)} names a missing file; "
+                                 f"the first: {next(r for r in skipped if 'names a missing file' in r)}")
+            t_end = max(found.stamps[-1] for found in listed.values()) * 1000
+            raise UnlocError(f"{root}: no frames inside {window_text(opts)} (the frames of the sensors "
+                             f"converted span {(t_end - t0) / 1e9:.1f} s)")
         frames.sort(key=lambda f: (f.timestamp_ns, SENSORS.index(f.sensor)))
+
+        def keep_rows(t_ns: np.ndarray) -> np.ndarray:
+            return rows_around(t_ns, lo, hi, cut)
 
         if extra.get("extrinsics") is not None:
             ext = read_extrinsics_dir(Path(extra["extrinsics"]))
-            ext_source = str(extra["extrinsics"])
+            ext_source = source_path(Path(extra["extrinsics"])).name  # a name: no bytes depend on the place
+            self._warn_missing_extrinsics(Path(extra["extrinsics"]), ext, {f.sensor for f in frames})
         else:
             ext = published_extrinsics()
             ext_source = "published Oxford RobotCar SDK values (shipped with unloc)"
@@ -387,7 +447,7 @@ class OxfordDataset(Dataset):
         listing.transforms = self._transforms(ext, {f.sensor for f in frames})
         listing.metadata["dataset"] = {
             "name": "oxford",
-            "source": root.name,
+            "source": self.source.name,
             "extrinsics": ext_source,
             "world_frame": NO_WORLD_FRAME,  # set below from the ground truth used
             "vehicle_frame": "stereo camera: x forward, y right, z down",
@@ -413,9 +473,9 @@ class OxfordDataset(Dataset):
             listing.trajectory = traj
             listing.metadata["dataset"]["utm_zone"] = self._utm_zone(ins_path)
             if want("ins"):
-                self._ins_messages(listing, ins, traj, inside)
+                self._ins_messages(listing, ins, traj, keep_rows)
         if gps_path.is_file() and want("gps"):
-            self._gps_messages(listing, gps_path, inside, skipped)
+            self._gps_messages(listing, gps_path, keep_rows, skipped)
         for path, header, ncols, topic, source in (
             (ro_path, RADAR_ODOMETRY_HEADER, 10, topics.RADAR_ODOMETRY, "radar_odometry"),
             (vo_path, VO_HEADER, 8, topics.VO, "vo"),
@@ -426,8 +486,8 @@ class OxfordDataset(Dataset):
             rel = geometry.se3_from_xyzrpy(xyzrpy).reshape(-1, 4, 4)
             frame = "radar" if source == "radar_odometry" else topics.VEHICLE_FRAME
             if want(source):
-                for s, d, r in zip(src, dst, rel, strict=True):
-                    if inside(int(s) * 1000):
+                for s, d, r, kept in zip(src, dst, rel, keep_rows(src * 1000), strict=True):
+                    if kept:
                         p, q = geometry.matrix_to_pose(r)
                         listing.messages.append(
                             Message(
@@ -469,55 +529,81 @@ class OxfordDataset(Dataset):
                 return candidate
         return None
 
-    def _sensor_frames(self, sensor: str, skipped: list[str]) -> list[SourceFrame]:
-        """The frames of one sensor, one per `.timestamps` line (or per file when there is none)."""
-        sub, stem, encoding = CAMERAS.get(sensor, (sensor, sensor, ""))
+    def _sensor_listing(self, sensor: str, skipped: list[str]) -> SensorListing | None:
+        """One sensor's frame times (one per `.timestamps` line, or per file when there is none) and the
+        names in its folder; None without a folder. What is left out is warned of on stderr."""
+        sub, stem, _ = CAMERAS.get(sensor, (sensor, sensor, ""))
         folder = self.root / sub
-        if not folder.is_dir():
-            return []
         ts_file = self._timestamps_file(folder, stem, sensor in CAMERAS)
-        if ts_file is not None:
-            stamps = read_timestamps(ts_file, self.options.skip_bad, skipped)
+        if not folder.is_dir():
+            if ts_file is not None:
+                n = sum(1 for line in _read_text(ts_file).splitlines() if line.strip())
+                warn(f"{ts_file}: lists {n} frame{'s' if n != 1 else ''} but {folder}/ is missing "
+                     f"({sensor} left out)")
+            return None
+        names = set(os.listdir(folder))  # one listing, no stat per frame: frames are looked up here
+        stems = {n.partition(".")[0] for n in names if n.endswith(SENSOR_SUFFIXES.get(sensor, (".png",)))}
+        stems = {int(x) for x in stems if x.isascii() and x.isdigit()}
+        if ts_file is None:
+            return SensorListing(folder, None, sorted(stems), names)
+        seen: set[int] = set()
+        stamps = read_timestamps(ts_file, self.options.skip_bad, skipped, seen)
+        unlisted = len(stems - seen)
+        if unlisted:
+            warn(f"{folder}/: {unlisted} file{'s' if unlisted != 1 else ''} "
+                 f"{'have' if unlisted != 1 else 'has'} no line in {ts_file.name} (left out)")
+        return SensorListing(folder, ts_file, stamps, names)
+
+    def _sensor_frames(
+        self, sensor: str, found: SensorListing, lo: int, hi: int | None, skipped: list[str]
+    ) -> tuple[list[SourceFrame], int]:
+        """The frames of one sensor inside [lo, hi), and how many of its listed frames fall there; a frame
+        there whose file is missing is an error (or, with --skip-bad, skipped)."""
+        folder, ts_file, names = found.folder, found.ts_file, found.names
+        suffix, decoder, params = ".png", "bayer", ()
+        if sensor == "radar":
+            decoder = "radar"
+            params = (
+                ("cartesian", bool(self.options.extra.get("radar_cartesian"))),
+                ("cart_resolution", float(self.options.extra.get("cart_resolution", 0.25))),
+                ("cart_width", int(self.options.extra.get("cart_width", 501))),
+            )
+        elif sensor in LIDARS:
+            # One source per sensor, so that its clouds all have one set of fields: with auto the raw
+            # PNG when every listed frame has one, else the .bin when every one has that, else the PNG.
+            mode = self.options.extra.get("velodyne", "auto")
+            if mode == "auto":
+                has = {ext: all(f"{ts}{ext}" in names for ts in found.stamps) for ext in (".png", ".bin")}
+                mode = "bin" if has[".bin"] and not has[".png"] else "png"
+            suffix, decoder = f".{mode}", f"velodyne_{mode}"
+        elif sensor in CAMERAS:
+            params = (("encoding", CAMERAS[sensor][2]),)
         else:
-            stamps = sorted({int(p.stem) for p in folder.iterdir() if p.stem.isdigit()})
+            suffix, decoder, params = ".bin", "sick", (("ldmrs", sensor == "ldmrs"),)
         out: list[SourceFrame] = []
-        mode = self.options.extra.get("velodyne", "auto")
-        for ts in stamps:
-            where = f"{ts_file}: timestamp {ts}" if ts_file else str(folder)
-            if sensor == "radar":
-                path, decoder = folder / f"{ts}.png", "radar"
-                params: tuple = (
-                    ("cartesian", bool(self.options.extra.get("radar_cartesian"))),
-                    ("cart_resolution", float(self.options.extra.get("cart_resolution", 0.25))),
-                    ("cart_width", int(self.options.extra.get("cart_width", 501))),
-                )
-            elif sensor in LIDARS:
-                png, binf = folder / f"{ts}.png", folder / f"{ts}.bin"
-                if mode == "bin" or (mode == "auto" and not png.is_file() and binf.is_file()):
-                    path, decoder = binf, "velodyne_bin"
-                else:
-                    path, decoder = png, "velodyne_png"
-                params = ()
-            elif sensor in CAMERAS:
-                path, decoder, params = folder / f"{ts}.png", "bayer", (("encoding", encoding),)
-            else:
-                path, decoder, params = folder / f"{ts}.bin", "sick", (("ldmrs", sensor == "ldmrs"),)
-            if not path.is_file():
-                msg = f"{where}: names a missing file {path}"
-                reject(msg, self.options.skip_bad, skipped)
+        n_inside = 0
+        for ts in found.stamps:
+            t = ts * 1000
+            if t < lo or (hi is not None and t >= hi):
+                continue
+            n_inside += 1
+            path = folder / f"{ts}{suffix}"
+            if path.name not in names:
+                where = f"{ts_file}: timestamp {ts}" if ts_file else str(folder)
+                reject(f"{where}: names a missing file {path}", self.options.skip_bad, skipped)
                 continue
             out.append(
                 SourceFrame(
                     sensor=sensor,
                     topic=topics.sensor_topic(sensor),
-                    timestamp_ns=ts * 1000,
+                    timestamp_ns=t,
                     path=str(path),
                     decoder=f"{__name__}:decode_{decoder}",
                     frame_id=sensor,
                     params=params,
                 )
             )
-        return out
+        return out, n_inside
 
     # --- calibration -----------------------------------------------------------------------------
 
@@ -537,26 +623,54 @@ class OxfordDataset(Dataset):
                 )
         return out
 
+    @staticmethod
+    def _warn_missing_extrinsics(
+        directory: Path, ext: dict[str, tuple[float, ...]], sensors: set[str]
+    ) -> None:
+        """Warn of the converted sensors that --extrinsics DIR has no file for (they get no /tf_static)."""
+        missing: dict[str, list[str]] = {}
+        for sensor in sorted(sensors, key=SENSORS.index):
+            name = next((k for k, frames in EXTRINSIC_FRAMES.items() if sensor in frames), sensor)
+            if name not in ext:
+                missing.setdefault(f"{name}.txt", []).append(sensor)
+        if missing:
+            left = [s for group in missing.values() for s in group]
+            warn(f"{directory}: no {', '.join(missing)}, so {', '.join(left)} "
+                 f"{'get' if len(left) > 1 else 'gets'} no transform on /tf_static")
+
     def _camera_models(self, listing: Listing, models: Path, sensors: set[str]) -> None:
         if not models.is_dir():
             raise UnlocError(f"{models}: camera models folder not found")
-        for sensor in sorted(sensors & set(CAMERA_MODELS)):
+        absent = []
+        for sensor in sorted(sensors & set(CAMERA_MODELS), key=SENSORS.index):
             model = CAMERA_MODELS[sensor]
             txt = models / f"{model}.txt"
             if not txt.is_file():
+                absent.append(f"{txt.name} ({sensor})")
                 continue
-            text = txt.read_text()
-            lines = [ln.split() for ln in text.splitlines() if ln.strip()]
-            if len(lines) < 5 or len(lines[0]) != 4:
-                raise UnlocError(f"{txt}: line 1: expected 'fx fy cx cy' and 4 lines of G_camera_image")
-            fx, fy, cx, cy = lines[0]
+            text = _read_text(txt)
+            lines = [(n, ln.split()) for n, ln in enumerate(text.splitlines(), start=1) if ln.strip()]
+            if len(lines) < 5:
+                raise UnlocError(f"{txt}: line {len(text.splitlines()) + 1}: ends after {len(lines)} "
+                                 "line(s); expected 'fx fy cx cy' and 4 lines of G_camera_image")
+            for k, (lineno, values) in enumerate(lines[:5]):
+                what = "'fx fy cx cy'" if k == 0 else f"row {k} of G_camera_image"
+                try:
+                    ok = len(values) == 4 and all(math.isfinite(float(v)) for v in values)
+                except ValueError:
+                    ok = False
+                if not ok:
+                    got = " ".join(values)
+                    raise UnlocError(f"{txt}: line {lineno}: expected 4 numbers, {what}, got {got!r}")
+            rows = [values for _, values in lines]
+            fx, fy, cx, cy = rows[0]
             listing.metadata[f"camera_model/{sensor}"] = {
                 "model": model,
                 "fx": fx,
                 "fy": fy,
                 "cx": cx,
                 "cy": cy,
-                "G_camera_image": " ".join(v for row in lines[1:5] for v in row),
+                "G_camera_image": " ".join(v for row in rows[1:5] for v in row),
             }
             listing.attachments.append(Attachment(f"models/{model}.txt", text.encode(), "text/plain"))
             lut = models / f"{model}_distortion_lut.bin"
@@ -564,6 +678,8 @@ class OxfordDataset(Dataset):
                 listing.attachments.append(
                     Attachment(f"models/{lut.name}", lut.read_bytes(), "application/octet-stream")
                 )
+        if absent:
+            warn(f"{models}: no camera model {', '.join(absent)} (left out)")
 
     def _utm_zone(self, ins_path: Path) -> str:
         with ins_path.open() as f:
@@ -573,10 +689,12 @@ class OxfordDataset(Dataset):
 
     # --- pose channels ---------------------------------------------------------------------------
 
-    def _ins_messages(self, listing: Listing, ins: InsTable, traj: Trajectory, inside) -> None:
+    def _ins_messages(
+        self, listing: Listing, ins: InsTable, traj: Trajectory, keep_rows: Callable[[np.ndarray], np.ndarray]
+    ) -> None:
         from unloc_core import geometry
 
-        keep = np.array([inside(int(t) * 1000) for t in ins.t_us], dtype=bool)
+        keep = keep_rows(ins.t_us * 1000)
         if not keep.any():
             return
         t_ns = ins.t_us[keep] * 1000
@@ -602,13 +720,16 @@ class OxfordDataset(Dataset):
                 )
             )
 
-    def _gps_messages(self, listing: Listing, path: Path, inside, skipped: list[str]) -> None:
+    def _gps_messages(
+        self, listing: Listing, path: Path, keep_rows: Callable[[np.ndarray], np.ndarray], skipped: list[str]
+    ) -> None:
         def parse(f: list[str]) -> tuple[int, tuple[float, ...]]:
             return int(f[0]), tuple(float(v) for v in f[2:8])
 
-        rows = _ordered_rows(path, GPS_HEADER, 12, parse, self.options.skip_bad, skipped)
-        for t, (lat, lon, alt, s_lat, s_lon, s_alt) in rows:
-            if not inside(t * 1000):
+        rows = list(_ordered_rows(path, GPS_HEADER, 12, parse, self.options.skip_bad, skipped))
+        keep = keep_rows(np.array([t for t, _ in rows], dtype=np.int64) * 1000)
+        for (t, (lat, lon, alt, s_lat, s_lon, s_alt)), kept in zip(rows, keep, strict=True):
+            if not kept:
                 continue
             # LocationFix covariance is ENU: east = longitude sigma, north = latitude sigma.
             cov = np.diag([s_lon**2, s_lat**2, s_alt**2]).ravel()

@@ -19,7 +19,18 @@ from typing import TypeVar
 import numpy as np
 
 from unloc_stream import topics
-from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, reject, require_sensor
+from unloc_stream.datasets.base import (
+    Dataset,
+    Listing,
+    SourceFrame,
+    StaticTransform,
+    check_number,
+    reject,
+    require_sensor,
+    time_in_range,
+    window_ns,
+    window_text,
+)
 from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
 from unloc_stream.errors import UnlocError
 
@@ -506,9 +517,11 @@ class PcdFolderDataset(Dataset):
         fmt = extra.get("pose_format", "tum")
         unit = extra.get("time_unit", "s")
         skip_bad, skipped = self.options.skip_bad, []
+        rate = float(extra.get("rate", 10.0))
+        check_number("--rate", rate, "a finite number > 0 (frames per second)", rate > 0)
         if fmt == "kitti":
             mats, lines = read_kitti_poses(poses_path, skip_bad, skipped)
-            period = 1e9 / float(extra.get("rate", 10.0))
+            period = 1e9 / rate
             times = [round(k * period) for k in row_ordinals(poses_path, lines)]
         elif fmt == "csv":
             columns = str(extra.get("csv_columns")).split(",")
@@ -517,6 +530,11 @@ class PcdFolderDataset(Dataset):
             times, mats, lines = read_tum(poses_path, skip_bad, skipped)
         if len(mats) < 2:
             raise UnlocError(f"{poses_path}: needs at least 2 poses, has {len(mats)}")
+        outside = next((k for k, t in enumerate(times) if not time_in_range(t)), None)
+        if outside is not None:
+            given = f" (from --rate {rate})" if fmt == "kitti" else ""
+            raise UnlocError(f"{poses_path}: line {lines[outside]}: time {times[outside]} ns{given} is "
+                             "outside the times a conversion can write (0..2^63-1 ns)")
         if extra.get("match", "order") == "time":
             if fmt == "kitti":
                 raise UnlocError(f"{poses_path}: KITTI poses carry no times; use --match order")
@@ -528,6 +546,19 @@ class PcdFolderDataset(Dataset):
             order = np.argsort(frame_times, kind="stable")
             scans = [scans[i] for i in order]
             frame_times = [frame_times[i] for i in order]
+            # Two names of one time (`321.2.pcd`, `321.20.pcd`) would give two frames at one time.
+            keep = [0] if scans else []
+            for k in range(1, len(scans)):
+                if frame_times[k] == frame_times[keep[-1]]:
+                    reject(f"{scans[k]}: --match time: its name gives the time of {scans[keep[-1]].name} "
+                           f"({frame_times[k]} ns); one scan per time", skip_bad, skipped)
+                    continue
+                keep.append(k)
+            scans, frame_times = [scans[k] for k in keep], [frame_times[k] for k in keep]
+            if frame_times and not time_in_range(frame_times[-1]):  # sorted: the last is the latest
+                late = next(k for k, t in enumerate(frame_times) if not time_in_range(t))
+                raise UnlocError(f"{scans[late]}: --match time: its name gives {frame_times[late]} ns, later "
+                                 f"than the times a conversion can write (0..2^63-1 ns; check --time-unit)")
         else:
             header = 1 if fmt == "csv" else 0
             rows = len(data_lines(poses_path)) - header
@@ -540,10 +571,10 @@ class PcdFolderDataset(Dataset):
             scans = [scans[k] for k in row_ordinals(poses_path, lines, header)]
             frame_times = list(times)
         trajectory = Trajectory.from_matrices(np.array(times, dtype=np.int64), mats, "poses")
-        lo, hi = self.window(frame_times[0])
+        lo, hi = window_ns(self.options, frame_times[0])
         kept = [(p, t) for p, t in zip(scans, frame_times, strict=True) if lo <= t and (hi is None or t < hi)]
         if not kept:
-            raise UnlocError(f"{root}: no scans inside --start/--duration")
+            raise UnlocError(f"{root}: no scans inside {window_text(self.options)}")
         params = (("viewpoint_warned", True),) if start_viewpoint_warning(kept[0][0]) else ()
         frames = [
             SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(p), f"{__name__}:decode_pcd", "lidar",
@@ -556,18 +587,12 @@ class PcdFolderDataset(Dataset):
         ]
         listing.metadata["dataset"] = {
             "name": "pcd",
-            "source": root.name,
+            "source": self.source.name,
             "poses": poses_path.name,
             "pose_format": fmt,
             "vehicle_frame": "the LiDAR frame (poses are T_world_lidar)",
         }
         return listing
-
-    def window(self, t0: int) -> tuple[int, int | None]:
-        """The [lo, hi) frame-time window of --start/--duration from the first frame time t0."""
-        lo = t0 + round(self.options.start_s * 1e9)
-        hi = None if self.options.duration_s is None else lo + round(self.options.duration_s * 1e9)
-        return lo, hi
 
 
 DATASET = PcdFolderDataset

@@ -52,10 +52,11 @@ class Summary:
         mb_s = self.bytes_out / 1e6 / max(self.seconds, 1e-9)
         rtf = self.span_s / max(self.seconds, 1e-9)
         where = f"{self.jobs} decoder process{'es' if self.jobs > 1 else ''}" if self.jobs else "decoded here"
+        # The progress line's rate is of the input read ("read MB/s"), this one of the file written.
         out = [
             f"wrote {self.output}: {self.bytes_out / 1e6:.1f} MB, {self.frames} frames, "
             f"{self.samples} samples (ground truth: {self.gt_source}) in {self.seconds:.1f} s "
-            f"({mb_s:.1f} MB/s, {rtf:.1f}x real time; {where})"
+            f"({mb_s:.1f} MB/s written, {rtf:.1f}x real time; {where})"
         ]
         out += [f"  {topic}: {n}" for topic, n in sorted(self.counts.items())]
         if self.skipped:
@@ -147,6 +148,7 @@ def convert_listing(
         for g in samples
     )
     failed: set[tuple[str, int]] = set()
+    bad_frames: list[str] = []  # the reasons of the frames skipped while decoding, in order
     t_first = min([f.timestamp_ns for f in frames] + [m.log_time_ns for m in listing.messages[:1]])
     t_last = max([frames[-1].timestamp_ns] + [m.log_time_ns for m in listing.messages[-1:]])
     summary.span_s = (t_last - t_first) / 1e9
@@ -212,6 +214,7 @@ def convert_listing(
                 m_i += 1
             if isinstance(result, Skipped):
                 summary.skipped.append(result.reason)
+                bad_frames.append(result.reason)
                 failed.add((frame.sensor, frame.timestamp_ns))
             else:
                 for topic, schema, data, log_time in result.messages:
@@ -237,8 +240,16 @@ def convert_listing(
                 summary.frames += 1
                 summary.bytes_in += result.bytes_in
             release(i)
-            bar.update(1, result.bytes_in if not isinstance(result, Skipped) else 0)
+            if progress:  # the input's rate, labelled: the summary's MB/s is of the output
+                bar.update(1, extra=f"read {summary.bytes_in / 1e6 / max(bar.elapsed, 1e-9):.1f} MB/s")
         release(len(frames))
+        if summary.frames == 0:
+            # Decided before the writer closes: closing would rename the partial file over an existing
+            # output (with --force), which must stay as it was. The writer's abort below removes the partial.
+            more = f" (and {len(bad_frames) - 1} more)" if len(bad_frames) > 1 else ""
+            kept = " and the existing one is kept" if output.exists() else ""
+            raise UnlocError(f"{output}: every frame was bad ({len(bad_frames)} of {len(frames)}), so no "
+                             f"file was written{kept}; the first: {bad_frames[0]}{more}")
         for m in messages[m_i:]:
             writer.write(m.topic, m.schema, m.payload, m.log_time_ns, sequence=seq(m.topic))
         summary.samples = n_samples
@@ -251,9 +262,6 @@ def convert_listing(
     finally:
         if progress:
             bar.close()
-    if summary.frames == 0:
-        output.unlink(missing_ok=True)
-        raise UnlocError(f"{output}: every frame was bad; no file written")
     summary.bytes_out = output.stat().st_size
     summary.seconds = time.monotonic() - t_start
     return summary
