@@ -156,8 +156,8 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
     summary = out / "live_summary.json"
     r.step("pipeline", "run the live pipeline (replay -> Zenoh -> worker -> recorder) on the test drive",
            [live, summary], [model.stat().st_mtime_ns, mcap["test"].stat().st_mtime_ns],
-           [*unloc_cmd, "pipeline", str(mcap["test"]), "--model", str(model), "-o", str(live), "--rate",
-            str(p.replay_rate), "--summary-json", str(summary)])
+           [*unloc_cmd, "pipeline", str(mcap["test"]), "--model", str(model), "-o", str(live), "--force",
+            "--rate", str(p.replay_rate), "--summary-json", str(summary)])
     live_report = out / "live_report"
     r.step("score-live", "score the live poses against the ground truth", [live_report / "report.md"],
            live.stat().st_mtime_ns,
