@@ -220,3 +220,17 @@ def test_bad_input_one_line_no_partial_output(setup, tmp_path: Path, capsys) -> 
         "other.pt",
         "scored.mcap",
     ]
+
+
+def test_an_interrupted_report_leaves_no_scored_file(setup, tmp_path: Path, monkeypatch, capsys) -> None:
+    """Ctrl-C while the report is written (after scoring): neither the report nor SCORED.mcap is left."""
+    from unloc_stream import report
+
+    def interrupted(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(report, "write_report", interrupted)
+    out = tmp_path / "s.mcap"
+    assert _score(setup, "-o", str(out), "--report", str(tmp_path / "r")) == 130
+    assert not out.exists() and not (tmp_path / "r").exists()
+    assert "interrupted" in capsys.readouterr().err

@@ -140,9 +140,14 @@ def run(args: argparse.Namespace) -> int:
     if result.notes:
         meta["notes"] = list(result.notes)
     if args.report is not None:
-        stats = write_report(
-            args.report, result.tracks, sequence=args.file.stem, meta=meta, plots=not args.no_plots
-        )
+        try:
+            stats = write_report(
+                args.report, result.tracks, sequence=args.file.stem, meta=meta, plots=not args.no_plots
+            )
+        except BaseException:  # Ctrl-C or a failure while reporting: the run leaves neither output
+            if args.output is not None:
+                args.output.unlink(missing_ok=True)
+            raise
     else:
         stats = build_report(result.tracks)
     head = ("combination", "samples", "mean t (m)", "median t", "mean r (°)", "median r")
