@@ -258,3 +258,40 @@ def test_preload_refuses_what_would_not_fit_in_memory(
         monkeypatch.setattr(replay_mod, "available_memory_bytes", lambda: 200_000)
         with pytest.raises(UnlocError, match=rf"^{src}: --preload: the chosen channels need more than 0 MB"):
             replay_mod.preload_messages(reader, src, topics)
+
+
+def test_the_idle_writer_hands_over_in_order_when_it_falls_behind(tmp_path: Path, monkeypatch) -> None:
+    """By default an idle-priority thread writes; once the backlog passes TAKEOVER_BACKLOG the recorder's
+    own thread takes over for good (here forced mid-drive), and the file still holds every message, in
+    order, bytes and times unchanged."""
+    import threading
+
+    from unloc_stream import recorder as recorder_mod
+
+    src = tmp_path / "drive.mcap"
+    write_drive(src, seconds=2.0, sensors=("velodyne_left",), extra_topics=False)
+    source = _messages(src)
+    expected = sum(len(v) for v in source.values())
+    port = free_port()
+    out = tmp_path / "rec.mcap"
+    stop = threading.Event()
+    with session(port, listen=True) as sess, processes(tmp_path) as procs:
+        rec = recorder_mod.Recorder(sess, PREFIX, out, progress=False)
+        assert rec.yield_cpu
+        thread = threading.Thread(target=rec.run, args=(stop,), daemon=True)
+        thread.start()
+        try:
+            procs.start("replay", unloc("replay", str(src), "--quiet", "--prefix", PREFIX, "--connect",
+                                        f"tcp/127.0.0.1:{port}"))
+            wait_for(lambda: rec.stats.messages >= 10, 20.0, "the idle writer's first messages")
+            assert rec.stats.writer == "idle priority"
+            monkeypatch.setattr(recorder_mod, "TAKEOVER_BACKLOG", -1)  # "behind" from now on
+            wait_for(lambda: rec.stats.messages >= expected, 20.0, "the recorder to write every message")
+        finally:
+            stop.set()
+            thread.join(timeout=30)
+    assert not thread.is_alive()
+    assert rec.stats.writer.startswith("idle priority, then normal after ")
+    handed_at = int(rec.stats.writer.split("after ")[1].split()[0])
+    assert 10 <= handed_at < expected
+    assert _messages(out) == source

@@ -7,6 +7,7 @@ is seen; messages wait (in order) until it is known.
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import sys
 import threading
@@ -50,6 +51,8 @@ class RecordStats:
     bad_attachments: int = 0
     no_schema: int = 0
     rejected: int = 0
+    writer: str = "normal priority"
+    """Which thread wrote: at normal priority, at idle priority throughout, or idle until it fell behind."""
     latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
 
     def as_dict(self) -> dict[str, Any]:
@@ -60,7 +63,54 @@ class RecordStats:
         return {"latency_ms": latency, "messages": self.messages, "bytes": self.nbytes,
                 "per_topic": dict(self.per_topic),
                 "bad_attachments": self.bad_attachments, "no_schema": self.no_schema,
-                "rejected": self.rejected}
+                "rejected": self.rejected, "writer": self.writer}
+
+
+TAKEOVER_BACKLOG = 150
+"""Queued messages (about 2 s of six sensor streams) at which the writing leaves the idle-priority thread."""
+
+
+class _IdleWriter:
+    """Writes the recorder's queue from a thread at SCHED_IDLE, so that any woken thread of the live path
+    (a receiver, the worker) takes the core at once. Such a thread may starve when the cores are busy; once
+    the backlog passes TAKEOVER_BACKLOG the recorder's own thread (normal priority) takes over for good: an
+    unprivileged thread cannot leave SCHED_IDLE again. One thread writes at a time, in order."""
+
+    def __init__(self, recorder: Recorder, writer: Any, bar: Progress) -> None:
+        self._recorder, self._writer, self._bar = recorder, writer, bar
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="record:idle-writer", daemon=True)
+        self._thread.start()
+
+    @property
+    def running(self) -> bool:
+        """Whether the thread still writes (False once handed over, or after an error)."""
+        return self._thread.is_alive() and not self._stop.is_set()
+
+    def _run(self) -> None:
+        import os
+
+        with contextlib.suppress(AttributeError, OSError):  # not Linux: it writes at normal priority
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        rec = self._recorder
+        try:
+            while not self._stop.is_set():
+                try:
+                    item = rec._queue.get(timeout=0.1)
+                except queue.Empty:
+                    rec._retry_pending(self._writer, self._bar)
+                    continue
+                rec._handle(self._writer, self._bar, item)
+        except BaseException as exc:  # a write failure: the recorder's thread raises it
+            self.error = exc
+
+    def hand_over(self) -> None:
+        """Stop after the message in hand; the caller writes from here on. Raises the thread's error."""
+        self._stop.set()
+        self._thread.join()
+        if self.error is not None:
+            raise self.error
 
 
 @dataclass(frozen=True)
@@ -76,7 +126,7 @@ class Recorder:
 
     def __init__(self, session: Any, prefix: str, out: Path, topics: list[str] | None = None,
                  name: str = "recorder", flush_interval_s: float = 1.0, progress: bool = True,
-                 compression: str = "zstd", zstd_level: int | None = None) -> None:
+                 compression: str = "zstd", zstd_level: int | None = None, yield_cpu: bool = True) -> None:
         self.session = session
         self.prefix = prefix.rstrip("/")
         self.out = Path(out)
@@ -86,6 +136,7 @@ class Recorder:
         self.compression = compression
         self.zstd_level = RECORD_ZSTD_LEVEL if zstd_level is None else zstd_level
         self.progress = progress
+        self.yield_cpu = yield_cpu
         self.stats = RecordStats()
         self._queue: queue.Queue[_Incoming] = queue.Queue()
         self._schemas: dict[str, SchemaInfo] = {}
@@ -115,13 +166,26 @@ class Recorder:
             # A history subscriber: a recorder started after the replay still gets /tf_static.
             sub = declare_history_subscriber(self.session, f"{self.prefix}/**", self._on_sample)
             token = self.session.liveliness().declare_token(recorder_token_key(self.prefix, self.name))
+            idle = _IdleWriter(self, writer, bar) if self.yield_cpu else None
+            if idle is not None:
+                self.stats.writer = "idle priority"
             try:
                 while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                    if idle is not None:
+                        if idle.running and self._queue.qsize() <= TAKEOVER_BACKLOG:
+                            stop.wait(0.1)
+                            continue
+                        idle.hand_over()  # too far behind at idle priority (or failed): this thread writes
+                        idle = None
+                        self.stats.writer = (f"idle priority, then normal after {self.stats.messages} "
+                                             f"messages (more than {TAKEOVER_BACKLOG} were waiting)")
                     self._drain(writer, bar, block_s=0.1)
                     self._retry_pending(writer, bar)
             finally:
                 token.undeclare()
                 sub.undeclare()
+                if idle is not None:
+                    idle.hand_over()
                 self._drain(writer, bar, block_s=0.0)
                 self._retry_pending(writer, bar, final=True)
             bar.close()
