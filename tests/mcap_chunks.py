@@ -8,6 +8,14 @@ from typing import Any
 import zstandard
 
 
+def chunk_offsets(path: Path) -> list[tuple[int, int]]:
+    """(start, length) of every Chunk record, from the file's chunk index (the project's reader)."""
+    from unloc_stream.mcap_reader import McapReader
+
+    with McapReader(path) as r:
+        return [(c.chunk_start_offset, c.chunk_length) for c in r._chunk_indexes]
+
+
 def chunks(path: Path) -> list[Any]:
     """Every Chunk record of a file, read with the mcap package's stream reader (CRCs checked)."""
     from mcap.records import Chunk

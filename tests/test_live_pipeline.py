@@ -19,7 +19,7 @@ from live_helpers import (
     write_drive,
     write_no_sensor_file,
 )
-from mcap_chunks import chunks
+from mcap_chunks import chunk_offsets, chunks
 
 from unloc_stream import schemas
 from unloc_stream.mcap_reader import McapReader, decode
@@ -141,10 +141,9 @@ def test_pipeline_fails_clearly_when_a_child_fails(tmp_path: Path) -> None:
     which only reading it finds): exit 2, the child's error and one line of the pipeline's, no output."""
     drive = tmp_path / "drive.mcap"
     write_drive(drive, seconds=1.0, sensors=("velodyne_left",), extra_topics=False)
-    with McapReader(drive) as reader:
-        index = reader._chunk_indexes[0]
+    at, length = chunk_offsets(drive)[0]
     data = bytearray(drive.read_bytes())
-    data[index.chunk_start_offset + index.chunk_length // 2] ^= 0xFF
+    data[at + length // 2] ^= 0xFF
     drive.write_bytes(bytes(data))
     ckpt = tiny_checkpoint(tmp_path / "tiny.pt")
     out = tmp_path / "poses.mcap"

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap_chunks import chunk_offsets
 
 from unloc_stream import cli
 from unloc_stream import foxglove_msgs as fm
@@ -56,11 +57,6 @@ def write_images(path: Path, n: int, size: int = 30_000) -> list[bytes]:
                 T0 + i * 250_000_000,
             )
     return blobs
-
-
-def chunk_offsets(path: Path) -> list[tuple[int, int]]:
-    with McapReader(path) as r:
-        return [(c.chunk_start_offset, c.chunk_length) for c in r._chunk_indexes]
 
 
 def test_partial_file_is_renamed_on_close_and_removed_on_error_or_abort(tmp_path: Path) -> None:

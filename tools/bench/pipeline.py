@@ -553,13 +553,20 @@ def part_1c(args: argparse.Namespace, data: dict[str, list[bytes]]) -> dict[str,
     print(f"1c. raw zenoh-python, the six streams at their real rates for {args.raw_six_seconds:g} s "
           "(one publishing process, an idle subscriber as the hub, a measuring one that joins it)")
     six_raw = raw_six(data, args.raw_six_seconds)
-    for sensor in SENSORS:
-        r = six_raw[sensor]
-        print(f"  {sensor:15s} received {r['received']:4d}  p50 {r['p50_ms']:6.2f} ms  "
-              f"p99 {r['p99_ms']:7.2f} ms")
-    print(f"  received {six_raw['received']}/{six_raw['sent']} (idle subscriber {six_raw['idle_received']}); "
-          f"{steal_text(six_raw['steal'])}")
+    _print_raw_six(six_raw, "idle subscriber")
     return six_raw
+
+
+def _print_raw_six(res: dict[str, Any], hub: str, base: dict[str, Any] | None = None) -> None:
+    """Per sensor count, p50 and p99 of a raw six-stream run (and their multiples of `base`'s, 1c)."""
+    for sensor in SENSORS:
+        r, b = res[sensor], (base or {}).get(sensor, {})
+        ratio = (f"  ({r['p50_ms'] / b['p50_ms']:.2f}x / {r['p99_ms'] / b['p99_ms']:.2f}x 1c)"
+                 if b.get("p50_ms") and r["p50_ms"] else "")
+        print(f"  {sensor:15s} received {r['received']:4d}  p50 {r['p50_ms']:6.2f} ms  "
+              f"p99 {r['p99_ms']:7.2f} ms{ratio}")
+    print(f"  received {res['received']}/{res['sent']} ({hub} {res['idle_received']}); "
+          f"{steal_text(res['steal'])}")
 
 
 def part_1d(args: argparse.Namespace, data: dict[str, list[bytes]], quiet: dict[str, Any]) -> dict[str, Any]:
@@ -569,15 +576,7 @@ def part_1d(args: argparse.Namespace, data: dict[str, list[bytes]], quiet: dict[
     with tempfile.TemporaryDirectory(prefix="unloc-bench-") as tmpdir:
         out = Path(tmpdir) / "hub.bin"
         writing = raw_six(data, args.raw_six_seconds, hub_writes=out)
-    for sensor in SENSORS:
-        r = writing[sensor]
-        base = quiet.get(sensor, {})
-        ratio = (f"({r['p50_ms'] / base['p50_ms']:.2f}x / {r['p99_ms'] / base['p99_ms']:.2f}x 1c)"
-                 if base.get("p50_ms") and r["p50_ms"] else "")
-        print(f"  {sensor:15s} received {r['received']:4d}  p50 {r['p50_ms']:6.2f} ms  "
-              f"p99 {r['p99_ms']:7.2f} ms  {ratio}")
-    print(f"  received {writing['received']}/{writing['sent']} (writing hub {writing['idle_received']}); "
-          f"{steal_text(writing['steal'])}")
+    _print_raw_six(writing, "writing hub", quiet)
     return writing
 
 

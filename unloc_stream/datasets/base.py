@@ -167,6 +167,11 @@ def window_ns(options: ConvertOptions, t0: int) -> tuple[int, int | None]:
     return lo, hi
 
 
+def in_window(t_ns: int, lo: int, hi: int | None) -> bool:
+    """Whether a frame time lies in the [lo, hi) window of `window_ns` (hi None: to the end)."""
+    return lo <= t_ns and (hi is None or t_ns < hi)
+
+
 def require_sensor(options: ConvertOptions, sensor: str, dataset: str) -> None:
     """UnlocError when --sensors names something a single-sensor dataset does not have."""
     if options.sensors is None:
@@ -202,7 +207,7 @@ def lidar_frames_in_window(
     lo, hi = window_ns(options, rows[0][0])
     frames = []
     for t, scan, lineno in rows:
-        if t < lo or (hi is not None and t >= hi):
+        if not in_window(t, lo, hi):
             continue
         if not scan.is_file():
             msg = f"{table}: line {lineno}: names a missing file {scan}"

@@ -29,6 +29,7 @@ from unloc_stream.datasets.base import (
     Message,
     SourceFrame,
     StaticTransform,
+    in_window,
     reject,
     source_path,
     time_in_range,
@@ -584,7 +585,7 @@ class OxfordDataset(Dataset):
         n_inside = 0
         for ts in found.stamps:
             t = ts * 1000
-            if t < lo or (hi is not None and t >= hi):
+            if not in_window(t, lo, hi):
                 continue
             n_inside += 1
             path = folder / f"{ts}{suffix}"

@@ -25,6 +25,7 @@ from unloc_stream.datasets.base import (
     SourceFrame,
     StaticTransform,
     check_number,
+    in_window,
     reject,
     require_sensor,
     time_in_range,
@@ -572,7 +573,7 @@ class PcdFolderDataset(Dataset):
             frame_times = list(times)
         trajectory = Trajectory.from_matrices(np.array(times, dtype=np.int64), mats, "poses")
         lo, hi = window_ns(self.options, frame_times[0])
-        kept = [(p, t) for p, t in zip(scans, frame_times, strict=True) if lo <= t and (hi is None or t < hi)]
+        kept = [(p, t) for p, t in zip(scans, frame_times, strict=True) if in_window(t, lo, hi)]
         if not kept:
             raise UnlocError(f"{root}: no scans inside {window_text(self.options)}")
         params = (("viewpoint_warned", True),) if start_viewpoint_warning(kept[0][0]) else ()
