@@ -9,6 +9,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -197,6 +198,67 @@ def test_a_pose_time_beyond_the_range_names_the_file_and_line(tmp_path, capsys):
     assert err == f"unloc convert: error: {tmp_path / 'p.tum'}: line 1: time -1000000000 ns is " + TIMES_OUT
 
 
+def _damage(path: Path, line: int, column: int, value: str, sep: str = " ") -> None:
+    """Put `value` in a column of a line (1-based) of a table."""
+    rows = path.read_text().splitlines()
+    fields = rows[line - 1].split(sep)
+    fields[column] = value
+    rows[line - 1] = sep.join(fields)
+    path.write_text("\n".join(rows) + "\n")
+
+
+@pytest.mark.parametrize("fmt, column, value, message", [
+    ("tum", 1, "nan", "x 'nan' is not a finite number"),
+    ("tum", 6, "1e300", "qz '1e300' is outside -1e9..1e9"),
+    ("tum", 0, "inf", "bad time 'inf'"),  # these two were tracebacks (OverflowError, ValueError)
+    ("tum", 0, "nan", "bad time 'nan'"),
+    ("csv", 7, "-inf", "qw '-inf' is not a finite number"),
+    ("kitti", 3, "nan", "tx 'nan' is not a finite number"),
+])
+def test_pcd_pose_rows_are_range_checked(tmp_path, capsys, fmt, column, value, message):
+    folder = _pcd_scans(tmp_path / "scans", [100.0, 100.1])
+    poses = tmp_path / f"p.{fmt}"
+    rows = {"tum": "100.0 0.5 0 0 0 0 0 1\n100.1 1.5 0 0 0 0 0 1\n",
+            "csv": "timestamp,x,y,z,qx,qy,qz,qw\n100.0,0.5,0,0,0,0,0,1\n100.1,1.5,0,0,0,0,0,1\n",
+            "kitti": "1 0 0 0.5 0 1 0 0 0 0 1 0\n1 0 0 1.5 0 1 0 0 0 0 1 0\n"}
+    poses.write_text(rows[fmt])
+    line = 2 if fmt == "csv" else 1
+    _damage(poses, line, column, value, "," if fmt == "csv" else " ")
+    err = _fail(capsys, "pcd", str(folder), "-o", str(tmp_path / "o.mcap"), "--poses", str(poses),
+                "--pose-format", fmt)
+    assert err == f"unloc convert: error: {poses}: line {line}: {message}"
+
+
+def test_a_pose_time_out_of_range_is_that_rows_fault_and_skipped(tmp_path, capsys):
+    """A time beyond 2^63-1 ns is checked per row, before the order: with --skip-bad it is that row (and,
+    paired by order, its scan) that is left out, not every row after it as going backwards."""
+    folder = _pcd_scans(tmp_path / "scans", [100.0, 100.1, 100.2])
+    (tmp_path / "p.tum").write_text("1e400 0 0 0 0 0 0 1\n100.1 1 0 0 0 0 0 1\n100.2 2 0 0 0 0 0 1\n")
+    args = ["pcd", str(folder), "-o", str(tmp_path / "o.mcap"), "--poses", str(tmp_path / "p.tum")]
+    message = f"{tmp_path / 'p.tum'}: line 1: time 1.000e+409 ns is " + TIMES_OUT
+    assert _fail(capsys, *args) == "unloc convert: error: " + message
+    assert main(["convert", *args, "--jobs", "0", "--skip-bad"]) == 0
+    err = capsys.readouterr().err
+    assert f"skipped 1 bad input(s):\n  {message}\n" in err
+    assert [m.value.pose.position.x for m in read_all(tmp_path / "o.mcap")["/ground_truth/lidar"]] == [1, 2]
+
+
+def test_apollo_and_kitti_rows_are_range_checked(tmp_path, capsys):
+    session = write_apollo_session(tmp_path / "apollo", frames=3, points=20).root
+    gt = session / "poses" / "gt_poses.txt"
+    _damage(gt, 2, 4, "inf")
+    err = _fail(capsys, "apollo", str(session), "-o", str(tmp_path / "a.mcap"))
+    assert err == f"unloc convert: error: {gt}: line 2: z 'inf' is not a finite number"
+    info = write_kitti_sequence(tmp_path / "k", frames=3, points=20)
+    _damage(info.root / "times.txt", 3, 0, "inf")  # was an OverflowError traceback
+    err = _fail(capsys, "kitti", str(info.root), "-o", str(tmp_path / "k.mcap"))
+    assert err == f"unloc convert: error: {info.root / 'times.txt'}: line 3: not a time 'inf'"
+    _damage(info.root / "times.txt", 3, 0, "2.000000e-01")
+    _damage(info.poses_path, 2, 0, "1e300")
+    err = _fail(capsys, "kitti", str(info.root), "-o", str(tmp_path / "k.mcap"))
+    assert err == f"unloc convert: error: {info.poses_path}: line 2: r00 '1e300' is outside -1e9..1e9"
+
+
 # --- 5: SIGTERM and Ctrl-C -------------------------------------------------------------------------
 
 SLOW_CONVERT = """
@@ -287,6 +349,69 @@ def test_sigterm_and_ctrl_c_stop_cleanly(tmp_path, sig, whom, code, last):
     assert not out.exists() and not Path(f"{out}.partial").exists()
     assert not list(spool.SHM_ROOT.glob(f"{spool.PREFIX}{proc.pid}-*"))
     assert not [w for w in workers if _running(w)]
+
+
+def test_a_sigint_held_back_is_raised_on_leaving_not_lost():
+    """While the pool starts a decoder process SIGINT is held back (the process then starts with it
+    blocked): one that comes meanwhile, to this thread or to another, interrupts nothing inside and is
+    raised on leaving; the handler and the signal mask are as before."""
+    from unloc_stream.datasets.decoding import _sigint_held
+
+    handler, mask = signal.getsignal(signal.SIGINT), signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    done = []
+    with pytest.raises(KeyboardInterrupt), _sigint_held():
+        signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+        time.sleep(0.05)
+        done.append("main")
+    assert signal.getsignal(signal.SIGINT) is handler and signal.pthread_sigmask(signal.SIG_BLOCK, []) == mask
+    # A process-directed SIGINT (the terminal's) goes to any thread that does not block it.
+    stop = threading.Event()
+    helper = threading.Thread(target=stop.wait, args=(30,))
+    helper.start()
+    try:
+        with pytest.raises(KeyboardInterrupt), _sigint_held():
+            signal.pthread_kill(helper.ident, signal.SIGINT)
+            deadline = time.monotonic() + 0.3
+            while time.monotonic() < deadline:  # Python code runs: a KeyboardInterrupt would come here
+                pass
+            done.append("other thread")
+    finally:
+        stop.set()
+        helper.join()
+    assert done == ["main", "other thread"]
+    assert signal.getsignal(signal.SIGINT) is handler and signal.pthread_sigmask(signal.SIG_BLOCK, []) == mask
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_ctrl_c_while_a_decoder_process_starts_stops_the_conversion(tmp_path, capsys, monkeypatch):
+    """A Ctrl-C while the pool starts a decoder process was lost (SIGINT was ignored there, so that the
+    process would start with it ignored): now it stops the conversion right after the start, exit 130,
+    nothing left behind, the decoders waited for."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from unloc_stream.datasets import decoding
+
+    class CtrlCWhileStarting(ProcessPoolExecutor):
+        sent = False
+
+        def submit(self, *args, **kwargs):  # the first submit starts the first decoder process
+            if not CtrlCWhileStarting.sent:
+                CtrlCWhileStarting.sent = True
+                os.kill(os.getpid(), signal.SIGINT)  # to the process, as the terminal sends it
+            return super().submit(*args, **kwargs)
+
+    monkeypatch.setattr(decoding, "ProcessPoolExecutor", CtrlCWhileStarting)
+    folder = _pcd_scans(tmp_path / "scans", [100.0, 100.1, 100.2])
+    out = tmp_path / "o.mcap"
+    rc = main(["convert", "pcd", str(folder), "--poses", str(tmp_path / "p.tum"), "--match", "time", "-o",
+               str(out), "--jobs", "2", "--quiet"])
+    err = capsys.readouterr().err
+    assert CtrlCWhileStarting.sent
+    assert (rc, err) == (130, "unloc: interrupted\n")
+    assert not out.exists() and not Path(f"{out}.partial").exists()
+    assert not list(spool.SHM_ROOT.glob(f"{spool.PREFIX}{os.getpid()}-*"))
+    assert _decoders(os.getpid()) == []
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 # --- 6: the window first ---------------------------------------------------------------------------

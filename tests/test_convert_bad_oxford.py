@@ -215,6 +215,75 @@ def test_pose_table_bad_row(tables_template, tmp_path, capsys, table, damage):
     assert [m.log_time for m in read_all(out)[TABLES[table]]] == [t for t in clean[table] if t != gone]
 
 
+TIMES_OUT = "outside the times a conversion can write (0..2^63-1 ns)"
+
+
+@pytest.mark.parametrize("table, column, value, message", [
+    ("gps/ins.csv", "northing", "nan", "northing 'nan' is not a finite number"),
+    ("gps/ins.csv", "yaw", "1e300", "yaw '1e300' is outside -1e9..1e9"),
+    ("gps/ins.csv", "latitude", "-inf", "latitude '-inf' is not a finite number"),
+    # beyond 2^63-1 ns, but not beyond int64 µs: the rows after it must not be called backwards
+    ("gps/ins.csv", "timestamp", "9300000000000000", "timestamp 9300000000000000 µs is " + TIMES_OUT),
+    ("gps/gps.csv", "latitude", "91.5", "latitude '91.5' is outside -90..90 degrees"),
+    ("gps/gps.csv", "altitude_sigma", "inf", "altitude_sigma 'inf' is not a finite number"),
+    ("gps/gps.csv", "longitude_sigma", "-0.5", "longitude_sigma '-0.5' is outside 0..1e9 m"),
+    ("vo/vo.csv", "roll", "NaN", "roll 'NaN' is not a finite number"),
+    ("vo/vo.csv", "destination_timestamp", "-5", "destination_timestamp -5 µs is " + TIMES_OUT),
+    ("gt/radar_odometry.csv", "x", "-2e9", "x '-2e9' is outside -1e9..1e9"),
+    # beyond int64 itself (numpy cannot hold it)
+    ("gt/radar_odometry.csv", "destination_radar_timestamp", "99999999999999999999",
+     "destination_radar_timestamp 99999999999999999999 µs is " + TIMES_OUT),
+])
+def test_pose_table_numbers_out_of_range(tables_template, tmp_path, capsys, table, column, value, message):
+    """A non-finite or absurd number, or a time outside 0..2^63-1 ns, in any column of a pose table that
+    the conversion reads: one line naming the file, line and column; with --skip-bad that row alone is
+    left out."""
+    template, clean = tables_template
+    root = tmp_path / "seq"
+    shutil.copytree(template, root)
+    p = root / table
+    lines = p.read_text().splitlines()
+    k = next(i for i, line in enumerate(lines) if i > 1 and int(line.split(",")[0]) * 1000 == clean[table][2])
+    gone = int(lines[k].split(",")[0]) * 1000
+    f = lines[k].split(",")
+    f[lines[0].split(",").index(column)] = value
+    lines[k] = ",".join(f)
+    p.write_text("\n".join(lines) + "\n")
+    err = _fail(capsys, root)
+    assert err == f"unloc convert: error: {p}: line {k + 1}: {message}"
+
+    out = tmp_path / "skip.mcap"
+    assert main(["convert", "oxford", str(root), "-o", str(out), "--jobs", "0", "--skip-bad"]) == 0
+    err = capsys.readouterr().err
+    assert "skipped 1 bad input(s):" in err and f"  {p}: line {k + 1}: {message}\n" in err
+    assert [m.log_time for m in read_all(out)[TABLES[table]]] == [t for t in clean[table] if t != gone]
+
+
+def test_pose_table_names_its_first_bad_line(tables_template, tmp_path, capsys):
+    """The checks of the numbers run on the whole table at once, yet the line named is the first bad one,
+    whatever its fault; --skip-bad lists them all in line order."""
+    template, _ = tables_template
+    root = tmp_path / "seq"
+    shutil.copytree(template, root)
+    p = root / "gps" / "ins.csv"
+    lines = p.read_text().splitlines()
+    f = lines[5].split(",")
+    f[5] = "inf"  # northing
+    lines[5] = ",".join(f)
+    lines[3] = ",".join(lines[3].split(",")[:4])  # cut short, before it
+    lines[9] = lines[9].replace("INS_SOLUTION_GOOD,", "INS_SOLUTION_GOOD,x")  # malformed, after it
+    p.write_text("\n".join(lines) + "\n")
+    assert _fail(capsys, root).endswith(f"{p}: line 4: 4 columns, expected 15")
+    lines[3] = template.joinpath("gps", "ins.csv").read_text().splitlines()[3]
+    p.write_text("\n".join(lines) + "\n")
+    assert _fail(capsys, root) == f"unloc convert: error: {p}: line 6: northing 'inf' is not a finite number"
+    out = tmp_path / "skip.mcap"
+    assert main(["convert", "oxford", str(root), "-o", str(out), "--jobs", "0", "--skip-bad"]) == 0
+    listed = [ln.strip() for ln in capsys.readouterr().err.splitlines() if ln.startswith(f"  {p}")]
+    assert len(listed) == 2 and listed[0] == f"{p}: line 6: northing 'inf' is not a finite number"
+    assert listed[1].startswith(f"{p}: line 10: malformed row (could not convert string to float: 'x")
+
+
 def test_timestamps_line_names_missing_file(seq, capsys):
     root, stamps = seq
     (root / "mono_left" / f"{stamps['mono_left'][1]}.png").unlink()

@@ -299,6 +299,47 @@ def test_a_viewpoint_is_not_applied_and_warned_once(tmp_path, capfd, jobs):
         assert (p.x, p.y, p.z, q.x, q.y, q.z, q.w) == (0, 0, 0, 0, 0, 0, 1)
 
 
+def test_the_decoder_reports_a_viewpoint_to_the_writer_and_prints_nothing(tmp_path, capfd):
+    """A decoder process cannot know whether another has warned, so each result carries the finding and
+    the writer warns; decoding prints nothing, however often (no per-process flag)."""
+    from unloc_stream.datasets.base import SourceFrame
+    from unloc_stream.datasets.pcd import VIEWPOINT_WARNING, decode_pcd
+
+    scan = tmp_path / "a.pcd"
+    _xyz_scan(scan, 1.0, viewpoint="1 2 3 1 0 0 0")
+    frame = SourceFrame("lidar", "/lidar", 1, str(scan), "", "lidar")
+    text = (f"{scan}: VIEWPOINT 1 2 3 1 0 0 0 is not applied: the points are kept as stored (as PCL does; "
+            "the viewpoint is only the acquisition origin)")
+    for _ in range(2):
+        assert decode_pcd(frame).warnings == [(VIEWPOINT_WARNING, text)]
+    warned = SourceFrame("lidar", "/lidar", 1, str(scan), "", "lidar", (("viewpoint_warned", True),))
+    assert decode_pcd(warned).warnings == []
+    assert capfd.readouterr().err == ""
+
+
+def test_a_later_viewpoint_is_warned_once_with_decoder_processes(tmp_path, capfd):
+    """The first scan has no VIEWPOINT (so the listing does not warn), the later ones have: with two decoder
+    processes, which both decode some of them (the first task of 8 scans holds a large ASCII scan, so the
+    other process takes the next), the conversion warns once, naming the first scan that has one."""
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    n = 100_000
+    pts = np.random.default_rng(0).random((n, 3)).astype("<f4")
+    body = "".join(f"{a} {b} {c}\n" for a, b, c in pts.tolist()).encode()
+    (folder / "00.pcd").write_bytes(_header("x y z", "4 4 4", "F F F", "1 1 1", n, "ascii") + body)
+    for k in range(1, 24):
+        _xyz_scan(folder / f"{k:02d}.pcd", float(k), viewpoint=f"{k} 0 0 1 0 0 0")
+    _tum(tmp_path / "p.tum", 24)
+    out = tmp_path / "o.mcap"
+    assert _convert("pcd", str(folder), "--poses", str(tmp_path / "p.tum"), "-o", str(out), "--jobs", "2") \
+        == 0
+    err = capfd.readouterr().err.strip().splitlines()
+    assert err == [f"unloc convert: warning: {folder / '01.pcd'}: VIEWPOINT 1 0 0 1 0 0 0 is not applied: "
+                   "the points are kept as stored (as PCL does; the viewpoint is only the acquisition "
+                   "origin)"]
+    assert len(read_all(out)["/lidar"]) == 24
+
+
 def test_a_later_viewpoint_is_warned_once_and_a_default_one_not_at_all(tmp_path, capsys):
     folder = tmp_path / "scans"
     folder.mkdir()

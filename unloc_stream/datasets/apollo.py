@@ -16,13 +16,14 @@ from unloc_stream.datasets.base import (
     Dataset,
     Listing,
     StaticTransform,
+    check_table_numbers,
     lidar_frames_in_window,
     require_sensor,
     source_path,
     time_in_range,
     window_text,
 )
-from unloc_stream.datasets.pcd import data_lines, increasing_rows, seconds_to_ns
+from unloc_stream.datasets.pcd import TUM_NAMES, check_row_time, data_lines, increasing_rows, seconds_to_ns
 from unloc_stream.errors import UnlocError
 
 DECODER = "unloc_stream.datasets.pcd:decode_pcd"
@@ -65,6 +66,8 @@ def _pose_row(path: Path, lineno: int, line: str) -> tuple[int, int, np.ndarray]
         v = [float(x) for x in fields[2:]]
     except (ValueError, InvalidOperation):
         raise UnlocError(f"{path}: line {lineno}: malformed row {line.strip()!r}") from None
+    check_table_numbers(f"{path}: line {lineno}", TUM_NAMES, fields[2:], v)
+    check_row_time(path, lineno, t)
     try:
         return fid, t, geometry.pose_to_matrix(v[:3], geometry.canonical_quat(np.array(v[3:])))
     except ValueError as exc:

@@ -12,9 +12,12 @@ import math
 import os
 import sys
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
 
 from unloc_stream.errors import UnlocError
 
@@ -141,6 +144,55 @@ def check_seconds(option: str, value: float, rule: str, ok: bool) -> None:
 def time_in_range(t_ns: int) -> bool:
     """Whether a time (ns) is one a conversion can write: within 0..MAX_TIME_NS."""
     return 0 <= t_ns <= MAX_TIME_NS
+
+
+TIMES_TEXT = "the times a conversion can write (0..2^63-1 ns)"
+
+
+def times_in_range(times: np.ndarray, unit_ns: int = 1) -> np.ndarray:
+    """`time_in_range` of each of an integer array of times counted in units of `unit_ns` ns (1000: µs)."""
+    return (times >= 0) & (times <= MAX_TIME_NS // unit_ns)
+
+
+MAX_TABLE_NUMBER = 1e9
+"""The largest magnitude of a number in a pose table (a length in m, an angle in rad): far beyond any real
+value (a million km), and far below where float64 arithmetic on it stops making sense (1e300 squared)."""
+
+
+def numbers_in_range(values: np.ndarray, lo: Any = -MAX_TABLE_NUMBER, hi: Any = MAX_TABLE_NUMBER
+                     ) -> np.ndarray:
+    """Per value: finite and within lo..hi (`lo`, `hi` broadcast against `values`, one per column, say)."""
+    values = np.asarray(values, dtype=np.float64)
+    return np.isfinite(values) & (values >= lo) & (values <= hi)
+
+
+def number_error(name: str, text: str, lo: float = -MAX_TABLE_NUMBER, hi: float = MAX_TABLE_NUMBER,
+                 unit: str = "") -> str:
+    """Why a table's number is refused (after the file and line): "NAME 'TEXT' is not a finite number" or
+    "NAME 'TEXT' is outside LO..HI UNIT"."""
+    try:
+        finite = math.isfinite(float(text))
+    except ValueError:
+        finite = False
+    if not finite:
+        return f"{name} {text!r} is not a finite number"
+    return f"{name} {text!r} is outside {_bound(lo)}..{_bound(hi)}{' ' + unit if unit else ''}"
+
+
+def _bound(x: float) -> str:
+    """A range's end as written in a message: -90, 0, 1e9."""
+    if x == int(x) and abs(x) < 1e6:
+        return str(int(x))
+    return f"{x:.0e}".replace("e+0", "e").replace("e+", "e")
+
+
+def check_table_numbers(where: str, names: Sequence[str], texts: Sequence[str], values: Sequence[float]
+                        ) -> None:
+    """UnlocError "WHERE: NAME 'TEXT' is not a finite number" (or "... is outside ...") at the first of one
+    table row's numbers (`values`, parsed from `texts`) that is not finite or beyond ±MAX_TABLE_NUMBER."""
+    for name, text, value in zip(names, texts, values, strict=True):
+        if not -MAX_TABLE_NUMBER <= value <= MAX_TABLE_NUMBER:  # False for NaN too
+            raise UnlocError(f"{where}: {number_error(name, text)}")
 
 
 def warn(message: str) -> None:

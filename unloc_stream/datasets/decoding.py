@@ -43,6 +43,13 @@ class DecodeResult:
 
     bytes_in: int
     messages: list[tuple[str, str, Data, int]] = field(default_factory=list)
+    warnings: list[tuple[str, str]] = field(default_factory=list)
+    """(kind, text) of warnings the writer gives on stderr once per conversion for each kind: a decoder
+    process cannot tell whether another has already warned."""
+
+    def warn_once(self, kind: str, text: str) -> None:
+        """Ask the writer to warn `text` unless it has already warned of `kind` in this conversion."""
+        self.warnings.append((kind, text))
 
     def add(self, topic: str, schema: str, message: ProtobufMessage, log_time_ns: int) -> None:
         """Append a Foxglove protobuf message, serialized here (in the worker)."""
@@ -171,24 +178,41 @@ def _worker_start() -> None:
     """A decoder process ignores Ctrl-C, which the terminal sends to every process of the command: the
     converter reacts and stops its workers (each worker's own KeyboardInterrupt printed a traceback).
     SIGTERM keeps its default, so the pool can still end its workers (it terminates them when one died)."""
+    # Started inside `_sigint_held`, the process has had SIGINT blocked from its first instruction, so a
+    # Ctrl-C while it imports is pending: ignoring SIGINT discards it, and then it can be unblocked.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     heap.retain_freed_memory()
 
 
 @contextlib.contextmanager
-def _children_ignore_sigint() -> Iterator[None]:
-    """Processes started inside ignore SIGINT from their first instruction (an ignored signal stays
-    ignored across exec, and Python then installs no KeyboardInterrupt handler), so that a Ctrl-C while
-    a decoder still imports prints nothing there; the initializer comes too late for that."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
+def _sigint_held() -> Iterator[None]:
+    """Hold SIGINT back while inside, and deliver it on leaving if one came.
+
+    Processes started inside begin with SIGINT blocked (the signal mask survives fork and exec; a Python
+    handler does not), so that a Ctrl-C while a decoder still imports prints nothing there;
+    `_worker_start` then ignores it. In this process a SIGINT that arrives inside is kept pending
+    (this thread blocks it) or recorded (the handler is swapped, should another thread take it), and raised
+    again on leaving: the pool is never left half-changed by a KeyboardInterrupt, and none is lost.
+    """
+    if not hasattr(signal, "pthread_sigmask") or signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        yield  # nothing to hold back; started processes inherit the ignored SIGINT
         return
-    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    main = threading.current_thread() is threading.main_thread()
+    before = signal.getsignal(signal.SIGINT) if main else None
+    came: list[int] = []
+    if before is not None:  # None: not set from Python, so it cannot be put back
+        signal.signal(signal.SIGINT, lambda signum, _frame: came.append(signum))
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         yield
     finally:
-        # A Ctrl-C within this submit (well under a millisecond) is lost: the user presses it again.
-        signal.signal(signal.SIGINT, before)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a pending SIGINT runs the recording handler here
+        if before is not None:
+            signal.signal(signal.SIGINT, before)
+            if came:
+                signal.raise_signal(signal.SIGINT)  # as if it came now: KeyboardInterrupt, by default
 
 
 def _decode_chunk(frames: list[Any], skip_bad: bool, spool_dir: str | None) -> Any:
@@ -215,7 +239,6 @@ class _OrderedPool:
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_worker_start,
         )
-        self._jobs = jobs
         try:
             for _ in range(max(1, window // self._chunk)):
                 if not self._submit():
@@ -231,9 +254,9 @@ class _OrderedPool:
             if len(work) >= self._chunk:
                 break
         if work:
-            # With spawn a submit may start a worker (one at most), until all `jobs` run.
-            starting = len(getattr(self._pool, "_processes", None) or ()) < self._jobs
-            with _children_ignore_sigint() if starting else contextlib.nullcontext():
+            # With spawn a submit may start a worker (one at most, until all `jobs` run): held for every
+            # submit, which costs a few µs per task, rather than guessed from the pool's private state.
+            with _sigint_held():
                 self._pending.append(self._pool.submit(_decode_chunk, work, self._skip_bad, self._spool_dir))
         return bool(work)
 

@@ -11,11 +11,11 @@ import argparse
 import json
 import math
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +23,9 @@ from unloc_core.sensors import SHORT_NAMES
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import navtech, topics, velodyne
 from unloc_stream.datasets.base import (
+    MAX_TABLE_NUMBER,
+    MAX_TIME_NS,
+    TIMES_TEXT,
     Attachment,
     Dataset,
     Listing,
@@ -30,9 +33,12 @@ from unloc_stream.datasets.base import (
     SourceFrame,
     StaticTransform,
     in_window,
+    number_error,
+    numbers_in_range,
     reject,
     source_path,
     time_in_range,
+    times_in_range,
     warn,
     window_ns,
     window_text,
@@ -177,24 +183,109 @@ def _read_text(path: Path) -> str:
         raise UnlocError(f"{path}: line {line}, byte {exc.start}: not text") from None
 
 
-def _csv_rows(path: Path, header: str, ncols: int, skip_bad: bool, skipped: list[str]
-              ) -> list[tuple[int, list[str]]]:
-    """(line number, fields) of a CSV whose first line must equal `header`; a row with another number of
-    columns is an error, or with `skip_bad` left out and named in `skipped`."""
+# Number columns of the pose tables whose range is not ±MAX_TABLE_NUMBER: (lowest, highest, unit).
+COLUMN_RANGES = {
+    "latitude": (-90.0, 90.0, "degrees"),
+    "longitude": (-180.0, 180.0, "degrees"),
+    "latitude_sigma": (0.0, MAX_TABLE_NUMBER, "m"),
+    "longitude_sigma": (0.0, MAX_TABLE_NUMBER, "m"),
+    "altitude_sigma": (0.0, MAX_TABLE_NUMBER, "m"),
+}
+
+
+@dataclass
+class PoseTable:
+    """The rows of an Oxford CSV pose table that passed every check, as arrays."""
+
+    lines: np.ndarray
+    """The line number of each row."""
+    times: np.ndarray
+    """(N, k) int64 µs: the time columns asked for, the first strictly increasing."""
+    numbers: np.ndarray
+    """(N, m) float64: the number columns asked for, each finite and within its range."""
+    texts: list[tuple[str, ...]]
+    """The text columns asked for, per row."""
+
+
+def read_pose_table(
+    path: Path, header: str, times: tuple[str, ...], numbers: tuple[str, ...], skip_bad: bool,
+    skipped: list[str], texts: tuple[str, ...] = (), what: str = "timestamp",
+) -> PoseTable:
+    """Read the named columns of an Oxford CSV pose table (header exactly `header`): `times` as integer µs,
+    each within the times a conversion can write, the first strictly increasing; `numbers` as floats,
+    finite and within ±MAX_TABLE_NUMBER (or their COLUMN_RANGES).
+
+    A bad row is an error naming the file and its line (the first bad line of the file), or with
+    `skip_bad` left out and named in `skipped`, in line order. Only the parsing is per row; the checks
+    are on the arrays, so they cost next to nothing.
+    """
     lines = _read_text(path).splitlines()
     first = lines[0].strip() if lines else ""
     if first != header:
         raise UnlocError(f"{path}: line 1: header {first!r} is not the expected {header!r}")
-    rows = []
+    names = header.split(",")
+    t_at, n_at, x_at = ([names.index(c) for c in cols] for cols in (times, numbers, texts))
+    problems: list[tuple[int, str]] = []
+    # Flat lists, no list kept per row: with 10^5 rows, the garbage collector's passes over such lists
+    # took as long as the parsing.
+    kept: list[int] = []
+    t_flat: list[int] = []
+    n_flat: list[float] = []
+    x_flat: list[str] = []
     for lineno, line in enumerate(lines[1:], start=2):
-        if not line.strip():
+        line = line.strip()
+        if not line:
             continue
-        fields = line.strip().split(",")
-        if len(fields) != ncols:
-            reject(f"{path}: line {lineno}: {len(fields)} columns, expected {ncols}", skip_bad, skipped)
+        f = line.split(",")
+        if len(f) != len(names):
+            problems.append((lineno, f"{path}: line {lineno}: {len(f)} columns, expected {len(names)}"))
             continue
-        rows.append((lineno, fields))
-    return rows
+        try:
+            t = [int(f[k]) for k in t_at]
+            v = [float(f[k]) for k in n_at]
+        except ValueError as exc:
+            problems.append((lineno, f"{path}: line {lineno}: malformed row ({exc})"))
+            continue
+        kept.append(lineno)
+        t_flat += t
+        n_flat += v
+        x_flat += [f[k] for k in x_at]
+    n = len(kept)
+    try:
+        t_arr = np.array(t_flat, dtype=np.int64).reshape(n, len(t_at))
+    except OverflowError:  # a time beyond int64: clamped here (its own value is in t_flat for the message)
+        t_arr = np.array([min(max(t, -1), MAX_TIME_NS) for t in t_flat], dtype=np.int64).reshape(n, len(t_at))
+    v_arr = np.array(n_flat, dtype=np.float64).reshape(n, len(n_at))
+    ranges = [COLUMN_RANGES.get(c, (-MAX_TABLE_NUMBER, MAX_TABLE_NUMBER, "")) for c in numbers]
+    t_ok = times_in_range(t_arr, 1000)
+    n_ok = numbers_in_range(v_arr, np.array([r[0] for r in ranges]), np.array([r[1] for r in ranges]))
+    valid = t_ok.all(axis=1) & n_ok.all(axis=1)
+    for r in np.flatnonzero(~valid).tolist():  # the bad rows only
+        lineno = kept[r]
+        if not t_ok[r].all():
+            c = int(np.argmin(t_ok[r]))
+            msg = f"{times[c]} {t_flat[r * len(t_at) + c]} µs is outside {TIMES_TEXT}"
+        else:
+            c = int(np.argmin(n_ok[r]))
+            msg = number_error(numbers[c], lines[lineno - 1].strip().split(",")[n_at[c]], *ranges[c])
+        problems.append((lineno, f"{path}: line {lineno}: {msg}"))
+    # Strictly increasing, as a row loop that leaves out each row not after the last one kept: the last one
+    # kept is the latest of all the valid rows before (one left out is not after it).
+    good = np.flatnonzero(valid)
+    first = t_arr[good, 0]
+    latest = np.maximum.accumulate(first)
+    before = np.concatenate((np.array([-1], dtype=np.int64), latest[:-1]))
+    back = first <= before
+    for j in np.flatnonzero(back).tolist():
+        lineno = kept[int(good[j])]
+        problems.append((lineno, f"{path}: line {lineno}: {what} {first[j]} goes backwards (previous row "
+                                 f"has {before[j]})"))
+    for _, msg in sorted(problems):
+        reject(msg, skip_bad, skipped)  # without --skip-bad: raises at the first bad line
+    good = good[~back]
+    x_arr = np.array(x_flat, dtype=object).reshape(n, len(x_at))[good]
+    return PoseTable(np.array(kept, dtype=np.int64)[good], t_arr[good], v_arr[good],
+                     [tuple(r) for r in x_arr.tolist()])
 
 
 @dataclass
@@ -208,66 +299,34 @@ class InsTable:
     status: list[str]
 
 
-def _ordered_rows(
-    path: Path, header: str, ncols: int, parse: Callable[[list[str]], tuple[int, Any]],
-    skip_bad: bool, skipped: list[str], what: str = "timestamp",
-) -> Iterator[tuple[int, Any]]:
-    """(time, value) of each row that parses and whose time strictly increases; other rows are rejected."""
-    last: int | None = None
-    for lineno, f in _csv_rows(path, header, ncols, skip_bad, skipped):
-        try:
-            t, value = parse(f)
-        except ValueError as exc:
-            reject(f"{path}: line {lineno}: malformed row ({exc})", skip_bad, skipped)
-            continue
-        if last is not None and t <= last:
-            msg = f"{path}: line {lineno}: {what} {t} goes backwards (previous row has {last})"
-            reject(msg, skip_bad, skipped)
-            continue
-        last = t
-        yield t, value
-
-
 def read_ins(path: Path, skip_bad: bool, skipped: list[str]) -> InsTable:
-    """Parse `gps/ins.csv`: exact header, 15 columns, times strictly increasing."""
-    t, lla, ned, rpy, status = [], [], [], [], []
-
-    def parse(f: list[str]) -> tuple[int, tuple[list[float], str]]:
-        return int(f[0]), ([float(v) for v in f[2:8] + f[12:15]], f[1])
-
-    for ts, (vals, state) in _ordered_rows(path, INS_HEADER, 15, parse, skip_bad, skipped):
-        t.append(ts)
-        status.append(state)
-        lla.append(vals[0:3])
-        ned.append(vals[3:6])
-        rpy.append(vals[6:9])
-    if len(t) < 2:
-        raise UnlocError(f"{path}: needs at least 2 rows to interpolate, has {len(t)}")
-    return InsTable(np.array(t, dtype=np.int64), np.array(lla), np.array(ned), np.array(rpy), status)
+    """Parse `gps/ins.csv`: exact header, 15 columns, times strictly increasing, numbers in range."""
+    table = read_pose_table(
+        path, INS_HEADER, ("timestamp",),
+        ("latitude", "longitude", "altitude", "northing", "easting", "down", "roll", "pitch", "yaw"),
+        skip_bad, skipped, texts=("ins_status",),
+    )
+    if len(table.lines) < 2:
+        raise UnlocError(f"{path}: needs at least 2 rows to interpolate, has {len(table.lines)}")
+    v = table.numbers
+    return InsTable(table.times[:, 0].copy(), v[:, 0:3].copy(), v[:, 3:6].copy(), v[:, 6:9].copy(),
+                    [x[0] for x in table.texts])
 
 
 def read_relative(
-    path: Path, header: str, ncols: int, skip_bad: bool, skipped: list[str]
+    path: Path, header: str, skip_bad: bool, skipped: list[str]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Parse `vo.csv` / `radar_odometry.csv`: source µs, destination µs, xyzrpy (N, 6), extra columns."""
-    src, dst, pose, extra = [], [], [], []
-
-    def parse(f: list[str]) -> tuple[int, tuple[int, list[float], list[int]]]:
-        return int(f[0]), (int(f[1]), [float(v) for v in f[2:8]], [int(v) for v in f[8:]])
-
-    for s, (d, p, e) in _ordered_rows(path, header, ncols, parse, skip_bad, skipped, "source timestamp"):
-        src.append(s)
-        dst.append(d)
-        pose.append(p)
-        extra.append(e)
-    if not src:
-        raise UnlocError(f"{path}: no rows")
-    return (
-        np.array(src, dtype=np.int64),
-        np.array(dst, dtype=np.int64),
-        np.array(pose, dtype=np.float64),
-        np.array(extra, dtype=np.int64).reshape(len(src), -1),
+    """Parse `vo.csv` / `radar_odometry.csv`: source µs, destination µs, xyzrpy (N, 6), extra columns (the
+    radar file times, µs)."""
+    names = header.split(",")
+    table = read_pose_table(
+        path, header, (names[0], names[1], *names[8:]), tuple(names[2:8]), skip_bad, skipped,
+        what="source timestamp",
     )
+    if not len(table.lines):
+        raise UnlocError(f"{path}: no rows")
+    t = table.times
+    return t[:, 0].copy(), t[:, 1].copy(), table.numbers, t[:, 2:].copy()
 
 
 @dataclass
@@ -477,13 +536,13 @@ class OxfordDataset(Dataset):
                 self._ins_messages(listing, ins, traj, keep_rows)
         if gps_path.is_file() and want("gps"):
             self._gps_messages(listing, gps_path, keep_rows, skipped)
-        for path, header, ncols, topic, source in (
-            (ro_path, RADAR_ODOMETRY_HEADER, 10, topics.RADAR_ODOMETRY, "radar_odometry"),
-            (vo_path, VO_HEADER, 8, topics.VO, "vo"),
+        for path, header, topic, source in (
+            (ro_path, RADAR_ODOMETRY_HEADER, topics.RADAR_ODOMETRY, "radar_odometry"),
+            (vo_path, VO_HEADER, topics.VO, "vo"),
         ):
             if not path.is_file():
                 continue
-            src, dst, xyzrpy, radar_times = read_relative(path, header, ncols, opts.skip_bad, skipped)
+            src, dst, xyzrpy, radar_times = read_relative(path, header, opts.skip_bad, skipped)
             rel = geometry.se3_from_xyzrpy(xyzrpy).reshape(-1, 4, 4)
             frame = "radar" if source == "radar_odometry" else topics.VEHICLE_FRAME
             if want(source):
@@ -724,22 +783,23 @@ class OxfordDataset(Dataset):
     def _gps_messages(
         self, listing: Listing, path: Path, keep_rows: Callable[[np.ndarray], np.ndarray], skipped: list[str]
     ) -> None:
-        def parse(f: list[str]) -> tuple[int, tuple[float, ...]]:
-            return int(f[0]), tuple(float(v) for v in f[2:8])
-
-        rows = list(_ordered_rows(path, GPS_HEADER, 12, parse, self.options.skip_bad, skipped))
-        keep = keep_rows(np.array([t for t, _ in rows], dtype=np.int64) * 1000)
-        for (t, (lat, lon, alt, s_lat, s_lon, s_alt)), kept in zip(rows, keep, strict=True):
-            if not kept:
-                continue
+        table = read_pose_table(
+            path, GPS_HEADER, ("timestamp",),
+            ("latitude", "longitude", "altitude", "latitude_sigma", "longitude_sigma", "altitude_sigma"),
+            self.options.skip_bad, skipped,
+        )
+        t_ns = table.times[:, 0] * 1000
+        keep = keep_rows(t_ns)
+        for t, (lat, lon, alt, s_lat, s_lon, s_alt) in zip(t_ns[keep].tolist(), table.numbers[keep].tolist(),
+                                                            strict=True):
             # LocationFix covariance is ENU: east = longitude sigma, north = latitude sigma.
             cov = np.diag([s_lon**2, s_lat**2, s_alt**2]).ravel()
             listing.messages.append(
                 Message(
                     topics.GPS_FIX,
                     fm.LOCATION_FIX,
-                    fm.location_fix(t * 1000, "gps", lat, lon, alt, cov, covariance_type=2),
-                    t * 1000,
+                    fm.location_fix(t, "gps", lat, lon, alt, cov, covariance_type=2),
+                    t,
                 )
             )
 

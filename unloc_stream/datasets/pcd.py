@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import re
-import sys
 from collections.abc import Callable
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -20,15 +19,18 @@ import numpy as np
 
 from unloc_stream import topics
 from unloc_stream.datasets.base import (
+    TIMES_TEXT,
     Dataset,
     Listing,
     SourceFrame,
     StaticTransform,
     check_number,
+    check_table_numbers,
     in_window,
     reject,
     require_sensor,
     time_in_range,
+    warn,
     window_ns,
     window_text,
 )
@@ -59,9 +61,28 @@ HEADER_READ = 4096
 """Bytes of a scan read when listing, to see its VIEWPOINT (a longer header is checked when decoded)."""
 
 
+TUM_NAMES = ("x", "y", "z", "qx", "qy", "qz", "qw")
+"""The numbers of a TUM row after its time (also those of an Apollo row after its id and time)."""
+KITTI_NAMES = ("r00", "r01", "r02", "tx", "r10", "r11", "r12", "ty", "r20", "r21", "r22", "tz")
+"""The 12 numbers of a KITTI pose row: the 3×4 [R|t], row by row."""
+
+
 def seconds_to_ns(text: str, unit: str = "s") -> int:
-    """A decimal time string in `unit` as exact integer nanoseconds (no float rounding at 1e9 s)."""
-    return int((Decimal(text) * UNITS_NS[unit]).to_integral_value())
+    """A decimal time string in `unit` as exact integer nanoseconds (no float rounding at 1e9 s);
+    InvalidOperation for text that is not a finite decimal number (`nan`, `inf` too)."""
+    value = Decimal(text)
+    if not value.is_finite():
+        raise InvalidOperation(f"{text!r} is not a finite number")
+    return int((value * UNITS_NS[unit]).to_integral_value())
+
+
+def check_row_time(path: Path, lineno: int, t_ns: int) -> int:
+    """`t_ns`, or UnlocError naming the file and line when it lies outside the times a conversion can
+    write (checked per row, before the order, so that it is this row that is named or skipped)."""
+    if not time_in_range(t_ns):
+        shown = str(t_ns) if abs(t_ns) < 10**30 else f"{Decimal(t_ns):.3e}"  # `1e400` has 400 digits
+        raise UnlocError(f"{path}: line {lineno}: time {shown} ns is outside {TIMES_TEXT}")
+    return t_ns
 
 
 def parse_header(data: bytes, source: str) -> tuple[dict[str, list[str]], int]:
@@ -270,38 +291,34 @@ def point_cloud_fields(points: np.ndarray, source: str) -> np.ndarray:
     return points.astype([(n, "<f8" if n in wide else points.dtype[n]) for n in points.dtype.names])
 
 
-_viewpoint_warned = False
-"""Whether this process has warned of a VIEWPOINT in the current conversion (`warn_viewpoint`)."""
+VIEWPOINT_WARNING = "pcd-viewpoint"
+"""The kind of the VIEWPOINT warning (`DecodeResult.warn_once`): one per conversion."""
 
 
-def warn_viewpoint(source: str, viewpoint: str) -> None:
-    """Say once per conversion (on stderr) that a scan's VIEWPOINT is not applied to its points."""
-    global _viewpoint_warned
-    if _viewpoint_warned:
-        return
-    _viewpoint_warned = True
-    print(f"unloc convert: warning: {source}: VIEWPOINT {viewpoint} is not applied: the points are kept as "
-          "stored (as PCL does; the viewpoint is only the acquisition origin)", file=sys.stderr)
+def viewpoint_warning(source: str, viewpoint: str) -> str:
+    """The warning that a scan's VIEWPOINT is not applied to its points."""
+    return (f"{source}: VIEWPOINT {viewpoint} is not applied: the points are kept as stored (as PCL does; "
+            "the viewpoint is only the acquisition origin)")
 
 
 def decode_pcd(frame: SourceFrame) -> DecodeResult:
     """A PCD scan → PointCloud with every field of the file, points exactly as stored (NaNs kept)."""
     # The points stay in the frame they are stored in, as in PCL; a VIEWPOINT other than the identity is
-    # warned of once, unless the listing already did (`viewpoint_warned` in the frame's params).
+    # handed to the writer, which warns once per conversion, unless the listing already did
+    # (`viewpoint_warned` in the frame's params).
     data = read_bytes(frame.path)
     points, header = load_pcd(data, frame.path)
+    out = point_cloud_result(frame, point_cloud_fields(points, frame.path), len(data))
     viewpoint = moved_viewpoint(header)
     if viewpoint is not None and not dict(frame.params).get("viewpoint_warned"):
-        warn_viewpoint(frame.path, viewpoint)
-    return point_cloud_result(frame, point_cloud_fields(points, frame.path), len(data))
+        out.warn_once(VIEWPOINT_WARNING, viewpoint_warning(frame.path, viewpoint))
+    return out
 
 
-def start_viewpoint_warning(first: Path) -> bool:
-    """Re-arm the once-per-conversion VIEWPOINT warning and give it now if the first scan has a viewpoint."""
-    # Warned here, the decoder processes need not (each would, once); a header this cannot read (too
-    # long, damaged) is left to the decoder, which reports it or warns.
-    global _viewpoint_warned
-    _viewpoint_warned = False
+def warn_first_viewpoint(first: Path) -> bool:
+    """Warn now, before the progress line, when the first scan has a VIEWPOINT; whether it did (then the
+    decoders need not report one)."""
+    # A header this cannot read (too long, damaged) is left to the decoder, which reports it or warns.
     try:
         with first.open("rb") as f:
             head = f.read(HEADER_READ)
@@ -309,7 +326,7 @@ def start_viewpoint_warning(first: Path) -> bool:
     except (OSError, UnlocError):
         return False
     if viewpoint is not None:
-        warn_viewpoint(str(first), viewpoint)
+        warn(viewpoint_warning(str(first), viewpoint))
     return viewpoint is not None
 
 
@@ -386,11 +403,12 @@ def read_tum(path: Path, skip_bad: bool = False, skipped: list[str] | None = Non
     def parse(lineno: int, line: str) -> tuple[int, np.ndarray]:
         fields = line.split()
         v = _numbers(path, lineno, fields, 8)
+        check_table_numbers(f"{path}: line {lineno}", TUM_NAMES, fields[1:], v[1:])
         try:
             t = seconds_to_ns(fields[0])
         except InvalidOperation:
             raise UnlocError(f"{path}: line {lineno}: bad time {fields[0]!r}") from None
-        return t, geometry.pose_to_matrix(v[1:4], v[4:8])
+        return check_row_time(path, lineno, t), geometry.pose_to_matrix(v[1:4], v[4:8])
 
     rows = increasing_rows(path, data_lines(path), parse, lambda v: v[0], skip_bad, skipped)
     return ([t for _, (t, _) in rows], np.array([m for _, (_, m) in rows]).reshape(-1, 4, 4),
@@ -402,8 +420,11 @@ def read_kitti_poses(path: Path, skip_bad: bool = False, skipped: list[str] | No
     """KITTI rows of 12 values (row-major 3×4 [R|t]) → (N, 4, 4) poses, line numbers."""
 
     def parse(lineno: int, line: str) -> np.ndarray:
+        fields = line.split()
+        v = _numbers(path, lineno, fields, 12)
+        check_table_numbers(f"{path}: line {lineno}", KITTI_NAMES, fields, v)
         m = np.eye(4)
-        m[:3, :] = np.array(_numbers(path, lineno, line.split(), 12)).reshape(3, 4)
+        m[:3, :] = np.array(v).reshape(3, 4)
         return m
 
     rows = parsed_rows(path, data_lines(path), parse, skip_bad, skipped)
@@ -437,11 +458,12 @@ def read_csv_poses(path: Path, columns: list[str], unit: str, skip_bad: bool = F
             raise UnlocError(f"{path}: line {lineno}: {len(fields)} columns, expected {len(header)}")
         picked = [fields[i] for i in idx]
         v = _numbers(path, lineno, picked, 8)
+        check_table_numbers(f"{path}: line {lineno}", columns[1:], picked[1:], v[1:])
         try:
             t = seconds_to_ns(picked[0], unit)
         except InvalidOperation:
             raise UnlocError(f"{path}: line {lineno}: bad time {picked[0]!r}") from None
-        return t, geometry.pose_to_matrix(v[1:4], v[4:8])
+        return check_row_time(path, lineno, t), geometry.pose_to_matrix(v[1:4], v[4:8])
 
     parsed = increasing_rows(path, rows[1:], parse, lambda v: v[0], skip_bad, skipped)
     return ([t for _, (t, _) in parsed], np.array([m for _, (_, m) in parsed]).reshape(-1, 4, 4),
@@ -576,7 +598,7 @@ class PcdFolderDataset(Dataset):
         kept = [(p, t) for p, t in zip(scans, frame_times, strict=True) if in_window(t, lo, hi)]
         if not kept:
             raise UnlocError(f"{root}: no scans inside {window_text(self.options)}")
-        params = (("viewpoint_warned", True),) if start_viewpoint_warning(kept[0][0]) else ()
+        params = (("viewpoint_warned", True),) if warn_first_viewpoint(kept[0][0]) else ()
         frames = [
             SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(p), f"{__name__}:decode_pcd", "lidar",
                         params)

@@ -20,7 +20,7 @@ import numpy as np
 from unloc_core.sensors import SENSOR_MODALITY
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
-from unloc_stream.datasets.base import ConvertOptions, Listing, SourceFrame
+from unloc_stream.datasets.base import ConvertOptions, Listing, SourceFrame, warn
 from unloc_stream.datasets.decoding import Skipped, decode_ordered
 from unloc_stream.errors import UnlocError
 from unloc_stream.groundtruth import build_samples, choose_anchor, frame_poses
@@ -148,6 +148,7 @@ def convert_listing(
         for g in samples
     )
     failed: set[tuple[str, int]] = set()
+    warned: set[str] = set()  # the kinds of the decoders' once-per-conversion warnings given
     bad_frames: list[str] = []  # the reasons of the frames skipped while decoding, in order
     t_first = min([f.timestamp_ns for f in frames] + [m.log_time_ns for m in listing.messages[:1]])
     t_last = max([frames[-1].timestamp_ns] + [m.log_time_ns for m in listing.messages[-1:]])
@@ -217,6 +218,10 @@ def convert_listing(
                 bad_frames.append(result.reason)
                 failed.add((frame.sensor, frame.timestamp_ns))
             else:
+                for kind, text in result.warnings:  # in frame order: the first frame that has one is named
+                    if kind not in warned:
+                        warned.add(kind)
+                        warn(text)
                 for topic, schema, data, log_time in result.messages:
                     writer.write_raw(
                         topic,
