@@ -6,6 +6,7 @@ test of this module, in order; the test process is the hub of the loopback peer 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import struct
@@ -355,6 +356,89 @@ def test_the_view_sends_tf_static_to_a_client_that_subscribes_after_it_went_by(t
         _channels, got = _ws_messages(view_port, {"/tf_static", "/velodyne_left"}, 4.0)
         assert "/tf_static" in got and time.monotonic() - started < 4.0, procs.stderr("view")
         assert rep.poll() is None  # it came from the view's latch, not from a later pass of the drive
+
+
+class _FoxgloveClient:
+    """A Foxglove WebSocket client that subscribes only when told, recording (topic, log time, bytes)."""
+
+    def __init__(self, stack: contextlib.ExitStack, port: int) -> None:
+        from websockets.sync.client import connect
+
+        self.ws = stack.enter_context(
+            connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=10))
+        self.channels: dict[str, int] = {}
+        self.subs: dict[int, str] = {}
+        self.got: list[tuple[str, int, bytes]] = []
+
+    def pump(self, until: Callable[[], bool], timeout_s: float) -> None:
+        """Read what the server sends until `until()` holds or the time is up."""
+        deadline = time.monotonic() + timeout_s
+        while not until() and time.monotonic() < deadline:
+            try:
+                msg = self.ws.recv(timeout=max(0.05, deadline - time.monotonic()))
+            except TimeoutError:
+                break
+            if isinstance(msg, str):
+                obj = json.loads(msg)
+                if obj.get("op") == "advertise":
+                    self.channels.update({ch["topic"]: ch["id"] for ch in obj["channels"]})
+            elif msg[0] == 0x01:
+                sid, log_time = struct.unpack_from("<IQ", msg, 1)
+                self.got.append((self.subs[sid], log_time, bytes(msg[13:])))
+
+    def subscribe(self, topic: str) -> None:
+        """Subscribe to an advertised topic."""
+        sid = len(self.subs) + 1
+        self.subs[sid] = topic
+        sub = {"id": sid, "channelId": self.channels[topic]}
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
+
+    def of(self, topic: str) -> list[tuple[int, bytes]]:
+        """The (log time, bytes) received on `topic`."""
+        return [(t, data) for top, t, data in self.got if top == topic]
+
+
+def test_the_view_sends_the_newest_message_of_a_topic_once_to_a_client_that_subscribes_later(
+        tmp_path: Path) -> None:
+    """A topic's first (here only) message reached the view before any client subscribed; a client that
+    subscribes gets it once, then the next; a client that subscribes after that gets only the newest."""
+    from unloc_stream.zenoh_wire import SchemaInfo, SchemaServer, TopicPublisher
+
+    port, view_port = free_port(), free_port()
+    prefix, topic = "unloc/first", "/probe"
+    first = (1_700_000_000_000_000_001, b'{"n": 1}')
+    second = (1_700_000_000_500_000_002, b'{"n": 2}')
+    with processes(tmp_path) as procs:
+        procs.start("view", unloc("view", "--port", str(view_port), "--prefix", prefix,
+                                  "--listen", f"tcp/127.0.0.1:{port}"))
+        wait_for(lambda: not port_is_free("127.0.0.1", port), 30.0, "the view's listener")
+        wait_for(lambda: not port_is_free("127.0.0.1", view_port), 30.0, "the view's WebSocket server")
+        with session(port) as sess, SchemaServer(sess, prefix) as schemas_served, \
+                contextlib.ExitStack() as stack:
+            info = SchemaInfo(topic, "probe", "json", "jsonschema", b'{"type": "object"}')
+            pub = TopicPublisher(sess, prefix, info, schemas_served)
+            stack.callback(pub.close)
+            wait_for(lambda: pub.matching, 20.0, "the view's subscriber")
+            early = _FoxgloveClient(stack, view_port)  # connected, not subscribed, when the message goes by
+            pub.put(first[1], first[0])
+            early.pump(lambda: topic in early.channels, 10.0)
+            assert topic in early.channels, procs.stderr("view")
+            time.sleep(0.5)  # the view has kept the message, which went by before any subscription
+            early.subscribe(topic)
+            early.pump(lambda: bool(early.of(topic)), 5.0)
+            assert early.of(topic) == [first], procs.stderr("view")
+            pub.put(second[1], second[0])
+            early.pump(lambda: len(early.of(topic)) >= 2, 5.0)
+            late = _FoxgloveClient(stack, view_port)
+            late.pump(lambda: topic in late.channels, 10.0)
+            late.subscribe(topic)
+            late.pump(lambda: bool(late.of(topic)), 5.0)
+            for client in (early, late):  # anything sent twice would come within this time
+                client.pump(lambda: False, 1.0)
+            assert early.of(topic) == [first, second]
+            assert late.of(topic) == [second]
+        assert procs.stop("view") == 0
+        assert "view: forwarded 2 messages" in procs.stdout("view")
 
 
 def test_a_frame_left_out_for_its_age_counts_once_as_dropped_stale() -> None:

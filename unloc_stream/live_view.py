@@ -5,6 +5,10 @@ its bytes are forwarded unchanged with their log time: sensor frames, ground tru
 estimates and status. For each worker it also derives `/unloc/view/error/<name>`: the estimate's
 position and rotation error against the ground-truth pose of its pacing frame, when the replayed file
 carries ground truth.
+
+The view keeps the newest message of every topic (all of /tf_static) and sends it to a client when it
+subscribes: a client that subscribes after a topic's first (or only) message, or mid-drive, sees it at
+once.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ import json
 import queue
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -67,16 +71,24 @@ def rotation_error_deg(q_a: np.ndarray, q_b: np.ndarray) -> float:
     return float(np.degrees(2.0 * np.arccos(dot)))
 
 
-def _latch_listener(view: LiveView) -> Any:
-    """A foxglove ServerListener that sends a latched topic's messages again when a client subscribes:
-    a Foxglove app opened after /tf_static went by still places the sensor frames."""
+def _sink_id(client: Any) -> int:
+    """The sink id of a WebSocket client, for `Channel.log(sink_id=...)`."""
+    # foxglove-sdk 0.30 gives Python only the client id. The SDK numbers clients and sinks with two
+    # counters from 1, taken one after the other as a client connects, so in the view's process, whose
+    # only sinks are the server's clients, they agree (a test has two clients check it).
+    sink = getattr(client, "sink_id", None)
+    return int(sink if sink is not None else client.id)
+
+
+def _subscription_listener(view: LiveView) -> Any:
+    """A foxglove ServerListener that has the view send its kept messages to a client that subscribes."""
     from foxglove.websocket import ServerListener
 
-    class Latch(ServerListener):
+    class Subscriptions(ServerListener):
         def on_subscribe(self, client: Any, channel: Any) -> None:
-            view.resend_latched(str(channel.topic))
+            view.subscribe(str(channel.topic), _sink_id(client))
 
-    return Latch()
+    return Subscriptions()
 
 
 class LiveView:
@@ -94,8 +106,9 @@ class LiveView:
         self._last_try: dict[str, float] = {}
         self._truth: dict[str, OrderedDict[int, tuple[np.ndarray, np.ndarray]]] = {}
         self._pending: list[tuple[str, dict[str, Any]]] = []
-        self._latched: dict[str, list[tuple[bytes, int]]] = {}  # /tf_static: sent again to each subscriber
-        self._latched_lock = threading.Lock()
+        # The newest message of each topic (all of /tf_static), sent to a client when it subscribes.
+        self._kept: dict[str, deque[tuple[bytes, int]]] = {}
+        self._kept_lock = threading.Lock()
         self.dropped = 0
         self.server: Any = None
 
@@ -126,7 +139,8 @@ class LiveView:
         self._context = foxglove.Context()
         try:
             self.server = foxglove.start_server(name="unloc", host=self.host, port=self.port,
-                                                context=self._context, server_listener=_latch_listener(self))
+                                                context=self._context,
+                                                server_listener=_subscription_listener(self))
         except Exception as exc:
             why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise UnlocError(f"view: cannot serve on {self.host}:{self.port}: {why}") from exc
@@ -146,15 +160,25 @@ class LiveView:
             self.server.stop()
         return self.forwarded
 
-    def resend_latched(self, topic: str) -> None:
-        """Log the kept messages of a latched topic again (a client just subscribed to it)."""
-        with self._latched_lock:
-            kept = list(self._latched.get(topic, ()))
+    def subscribe(self, topic: str, sink: int) -> None:
+        """A client subscribed to `topic`: send it the kept messages (the SDK sends it every new one)."""
+        with self._kept_lock:
+            kept = list(self._kept.get(topic, ()))
         chan = self._channels.get(topic)
-        if chan is None:
+        if chan is None:  # subscribed in the moment the channel was made: nothing kept yet
             return
         for data, log_time in kept:
-            chan.log(data, log_time=log_time)
+            chan.log(data, log_time=log_time, sink_id=sink)
+
+    def _publish(self, topic: str, chan: Any, data: bytes, log_time: int) -> None:
+        """Send a message to the topic's subscribers and keep it for those that subscribe later."""
+        with self._kept_lock:
+            kept = self._kept.get(topic)
+            if kept is None:
+                kept = self._kept[topic] = deque(maxlen=MAX_LATCHED if topic in LATCHED_TOPICS else 1)
+            kept.append((data, log_time))
+        chan.log(data, log_time=log_time)
+        self.forwarded += 1
 
     def _channel(self, topic: str) -> Any:
         import foxglove
@@ -182,13 +206,7 @@ class LiveView:
         chan = self._channel(item.topic)
         if chan is None:
             return
-        chan.log(item.data, log_time=item.times.log_time_ns)
-        self.forwarded += 1
-        if item.topic in LATCHED_TOPICS:
-            with self._latched_lock:
-                kept = self._latched.setdefault(item.topic, [])
-                kept.append((item.data, item.times.log_time_ns))
-                del kept[:-MAX_LATCHED]
+        self._publish(item.topic, chan, item.data, item.times.log_time_ns)
         if item.topic.startswith(GT_PREFIX):
             self._keep_truth(item)
         elif item.topic.startswith(ESTIMATE_PREFIX):
@@ -255,8 +273,7 @@ class LiveView:
         if chan is None:
             chan = foxglove.Channel(topic, schema=ERROR_SCHEMA, context=self._context)
             self._channels[topic] = chan
-        chan.log(obj, log_time=obj["timestamp_ns"])
-        self.forwarded += 1
+        self._publish(topic, chan, json.dumps(obj).encode(), obj["timestamp_ns"])
 
 
 def log_line(view: LiveView) -> str:
