@@ -41,15 +41,19 @@ def _token_up(port: int, key: str) -> bool:
                         15.0, f"liveliness token {key}")
 
 
-@pytest.mark.parametrize("preload", [False, True], ids=["streamed", "preloaded"])
+@pytest.mark.parametrize("preload", [False, True], ids=["streamed", "preloaded, idle-priority writer"])
 def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path, preload: bool) -> None:
+    """Also: the recorder writes at normal priority unless `--idle-priority` (with the preloaded replay)."""
     src = tmp_path / "drive.mcap"
     counts = write_drive(src, seconds=1.0)
     out = tmp_path / "rec.mcap"
     port = free_port()
     net = ["--prefix", PREFIX]
     with processes(tmp_path) as procs:
-        procs.start("record", unloc("record", str(out), "--quiet", *net, "--listen", f"tcp/127.0.0.1:{port}"))
+        summary = tmp_path / "record.json"
+        procs.start("record", unloc("record", str(out), "--quiet", "--summary-json", str(summary),
+                                    *(["--idle-priority"] if preload else []), *net,
+                                    "--listen", f"tcp/127.0.0.1:{port}"))
         _token_up(port, recorder_token_key(PREFIX, "recorder"))
         rep = procs.start("replay", unloc("replay", str(src), "--fast", "--quiet", *net,
                                           *(["--preload"] if preload else []),
@@ -60,6 +64,8 @@ def test_replay_to_record_keeps_bytes_times_and_schemas(tmp_path: Path, preload:
         time.sleep(1.0)
         assert procs.stop("record", signal.SIGTERM) == 0, procs.stderr("record")
     assert out.is_file() and not (tmp_path / "rec.mcap.partial").exists()
+    writer = json.loads(summary.read_text())["writer"]
+    assert writer.startswith("idle priority") if preload else writer == "normal priority"
     source, recorded = _messages(src), _messages(out)
     assert {t: len(v) for t, v in source.items()} == counts
     assert set(recorded) == set(source)
@@ -261,9 +267,9 @@ def test_preload_refuses_what_would_not_fit_in_memory(
 
 
 def test_the_idle_writer_hands_over_in_order_when_it_falls_behind(tmp_path: Path, monkeypatch) -> None:
-    """By default an idle-priority thread writes; once the backlog passes TAKEOVER_BACKLOG the recorder's
-    own thread takes over for good (here forced mid-drive), and the file still holds every message, in
-    order, bytes and times unchanged."""
+    """With yield_cpu (--idle-priority) an idle-priority thread writes; once the backlog passes
+    TAKEOVER_BACKLOG the recorder's own thread takes over for good (here forced mid-drive), and the file
+    still holds every message, in order, bytes and times unchanged."""
     import threading
 
     from unloc_stream import recorder as recorder_mod
@@ -276,8 +282,7 @@ def test_the_idle_writer_hands_over_in_order_when_it_falls_behind(tmp_path: Path
     out = tmp_path / "rec.mcap"
     stop = threading.Event()
     with session(port, listen=True) as sess, processes(tmp_path) as procs:
-        rec = recorder_mod.Recorder(sess, PREFIX, out, progress=False)
-        assert rec.yield_cpu
+        rec = recorder_mod.Recorder(sess, PREFIX, out, progress=False, yield_cpu=True)
         thread = threading.Thread(target=rec.run, args=(stop,), daemon=True)
         thread.start()
         try:

@@ -224,3 +224,14 @@ def test_small_preset_overfits_a_batch_of_eight() -> None:
     assert first is not None and last is not None
     assert last * 10 <= first, f"weighted L1 error fell only from {first:.3f} to {last:.3f} in {steps} steps"
     print(f"overfit: {first:.3f} -> {last:.3f} in {steps} steps")
+
+
+def test_warm_up_predicts_every_sensor_of_the_model_and_changes_no_prediction(checkpoint: Path) -> None:
+    loc = Localizer.from_checkpoint(checkpoint, device="cpu")
+    frames = _frames(5)
+    before = loc.predict(frames, pace="radar")
+    warm = loc.warm_up()
+    assert sorted(warm.per_sensor) == sorted(loc.sensors) == sorted(PAPER_SENSORS)
+    after = loc.predict(frames, pace="radar")
+    np.testing.assert_array_equal(after.fused.position, before.fused.position)
+    np.testing.assert_array_equal(after.fused.orientation_xyzw, before.fused.orientation_xyzw)

@@ -16,7 +16,7 @@ from unloc_core.geometry import logq_to_quat
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.preprocess import Preprocessor, SensorInput
-from unloc_core.sensors import resolve_sensor, short_name
+from unloc_core.sensors import Modality, modality_of, resolve_sensor, short_name
 
 
 @dataclass(frozen=True)
@@ -83,6 +83,16 @@ class Localizer:
         n = self.model.load_resnet_weights(path)
         self.model.to(self.device)
         return n
+
+    def warm_up(self) -> Prediction:
+        """Predict once from dummy frames (Oxford-like sizes) of every sensor of the model, so that the
+        first real frame does not pay torch's and the preprocessor's first-call work."""
+        from unloc_core.summary import dummy_frames
+
+        kinds = dummy_frames(self.cfg)
+        by_modality = {Modality.LIDAR: kinds["velodyne_left"], Modality.CAMERA: kinds["mono_left"],
+                       Modality.RADAR: kinds["radar"]}
+        return self.predict({s: by_modality[modality_of(s)] for s in self.sensors})
 
     def _select(self, frames: Mapping[str, Frame], sensors: Sequence[str] | str | None) -> list[str]:
         names = {resolve_sensor(k): k for k in frames}

@@ -105,6 +105,10 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     check_trained_for(args, tuple(predictor.sensors), sensors, pace)
+    # Before subscribing: a slow first prediction would hold up the receivers while the first frames
+    # arrive, and a frame replaced before the worker's first of its sensor cannot be told from one
+    # sent before it subscribed.
+    warm_s = predictor.warm_up()
     opts = options_from_args(args)
     # The receive threads wait for the GIL while a prediction runs Python code; a 1 ms switch
     # interval (default 5 ms) lets them take each frame sooner.
@@ -114,8 +118,8 @@ def run(args: argparse.Namespace) -> int:
 
         def ready() -> None:
             print(f"localize: worker {name!r} ready under {opts.prefix}/ (model {predictor.model_id}, "
-                  f"sensors {', '.join(worker.selected)}); `unloc sensors --name {name} --status` shows "
-                  "its status", file=sys.stderr, flush=True)
+                  f"sensors {', '.join(worker.selected)}; warmed up in {warm_s:.1f} s); "
+                  f"`unloc sensors --name {name} --status` shows its status", file=sys.stderr, flush=True)
 
         final = worker.run(stop, on_ready=ready)
     write_summary(args.summary_json, {**final, "transport_ms": worker.transport_summary()})

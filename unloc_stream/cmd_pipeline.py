@@ -56,6 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="all three processes send without Zenoh's shared memory (through the socket)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the summary here")
     parser.add_argument("--force", action="store_true", help="replace an existing -o POSES.mcap")
+    parser.add_argument("--idle-priority", action="store_true",
+                        help="the recorder writes at idle CPU priority (unloc record --idle-priority)")
     add_compression_arguments(parser.add_argument_group("the recording (unloc record's options)"))
 
 
@@ -104,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
                         preload=args.preload, topics=args.topics, drain_s=args.drain,
                         startup_timeout_s=args.startup_timeout, prefix=args.prefix.strip("/"),
                         fusion=args.fusion, record_args=tuple(recorder_compression_args(args)),
-                        shm=args.shm)
+                        shm=args.shm, idle_priority=args.idle_priority)
     summary = run_pipeline(spec)
     failed = [name for name, rc in summary["exit_codes"].items() if rc != 0]
     if failed:  # its figures would be partial; the run left no output

@@ -30,10 +30,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="replace OUT.mcap, or the OUT.mcap.partial of a recording that did not finish")
     add_compression_arguments(parser)
-    parser.add_argument("--normal-priority", action="store_true",
-                        help="write at normal CPU priority (by default a thread at idle priority writes, so "
-                             "that the live path's threads take a core first; it hands over to a normal "
-                             "one when it falls behind)")
+    parser.add_argument("--idle-priority", action="store_true",
+                        help="write from a thread at idle CPU priority, so that the live path's threads "
+                             "take a core first on a quiet host (it hands over to normal priority once 150 "
+                             "messages wait); not on a busy host, where it falls seconds behind")
     parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
     parser.add_argument("--quiet", action="store_true", help="no progress line and no summary on stdout")
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     with stop_on_signals() as stop, session_scope(opts) as session:
         rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,
                        progress=not args.quiet, compression=args.compression, zstd_level=args.zstd_level,
-                       yield_cpu=not args.normal_priority)
+                       yield_cpu=args.idle_priority)
         stats = rec.run(stop, duration_s=args.duration)
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)

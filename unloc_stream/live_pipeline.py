@@ -37,8 +37,10 @@ class PipelineSpec:
     prefix: str = "unloc/car"
     fusion: str = "auto"
     record_args: tuple[str, ...] = ()
-    shm: bool = True
     """Extra options of the recorder (`unloc record`'s --compression, --zstd-level)."""
+    shm: bool = True
+    idle_priority: bool = False
+    """The recorder writes from an idle-priority thread (`unloc record --idle-priority`)."""
 
 
 def _unloc(*args: str) -> list[str]:
@@ -89,8 +91,10 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="unloc-pipeline-") as tmp:
         sums = {n: Path(tmp) / f"{n}.json" for n in ("replay", "worker", "recorder")}
         # --force: the pipeline has checked the output already (and --force of its own replaces it).
+        priority = ["--idle-priority"] if spec.idle_priority else []
         rec_cmd = _unloc("record", str(spec.output), "--quiet", "--force", "--name", "pipeline",
-                         "--summary-json", str(sums["recorder"]), *spec.record_args, *net, "--listen", hub)
+                         "--summary-json", str(sums["recorder"]), *spec.record_args, *priority, *net,
+                         "--listen", hub)
         work_cmd = _unloc("localize", "--model", str(spec.model), "--name", spec.name, "--fusion",
                           spec.fusion, "--summary-json", str(sums["worker"]), *joined)
         for flag, value in (("--sensors", spec.sensors), ("--pace", spec.pace), ("--max-age", spec.max_age)):

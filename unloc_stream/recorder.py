@@ -126,7 +126,7 @@ class Recorder:
 
     def __init__(self, session: Any, prefix: str, out: Path, topics: list[str] | None = None,
                  name: str = "recorder", flush_interval_s: float = 1.0, progress: bool = True,
-                 compression: str = "zstd", zstd_level: int | None = None, yield_cpu: bool = True) -> None:
+                 compression: str = "zstd", zstd_level: int | None = None, yield_cpu: bool = False) -> None:
         self.session = session
         self.prefix = prefix.rstrip("/")
         self.out = Path(out)

@@ -96,6 +96,12 @@ class Predictor:
         sensors = tuple(getattr(loc, "sensors", ()) or SENSOR_MODALITY)
         return Predictor(loc, model_id, sensors, loc.fusion.describe())
 
+    def warm_up(self) -> float:
+        """One prediction from dummy frames before the first real one (`Localizer.warm_up`); seconds."""
+        start = time.perf_counter()
+        self.localizer.warm_up()
+        return time.perf_counter() - start
+
     def predict(self, frames: dict[str, Any], pace: str) -> Estimate:
         """The fused pose from the given frames."""
         pred = self.localizer.predict(frames, sensors=list(frames), pace=pace)

@@ -17,7 +17,9 @@
 
 Payload sizes are the real ones: HDL-32E scans of 34,560 points x 22 bytes, 1024x1024 Bayer mono
 images, the real Navtech PNGs of ../shared/realdata. Run:
-`.venv/bin/python tools/bench/pipeline.py [--seconds 60] [--json out.json]`.
+`.venv/bin/python tools/bench/pipeline.py [--seconds 60] [--json out.json]`; `--idle-priority` has the
+recorder write from an idle-priority thread (`unloc record --idle-priority`), `--hogs 2` adds two busy
+processes for the whole run (a loaded host).
 """
 
 from __future__ import annotations
@@ -363,7 +365,7 @@ def tiny_checkpoint(path: Path) -> Path:
 
 def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worker_sensors: str, tag: str,
              loop_s: float | None = None, record_compression: str | None = None,
-             preload: bool = False) -> dict[str, Any]:
+             preload: bool = False, idle_priority: bool = False) -> dict[str, Any]:
     """Recorder + worker + replay of `topics` on one loopback peer network: summaries and RSS samples.
 
     With `ckpt` None a raw callback subscriber takes the worker's place (part 3c): the same replay and
@@ -378,9 +380,10 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
     sums = {n: tmp / f"{tag}-{n}.json" for n in names}
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     log = open(tmp / f"{tag}.log", "wb")  # noqa: SIM115 - closed below
+    priority = ["--idle-priority"] if idle_priority else []
     rec_cmd = unloc("record", str(tmp / f"recorded-{tag}.mcap"), "--quiet", "--name", "bench",
                     "--summary-json", str(sums["recorder"]), *net, "--listen", f"tcp/127.0.0.1:{port}",
-                    *(["--compression", record_compression] if record_compression else []))
+                    *(["--compression", record_compression] if record_compression else []), *priority)
     procs: dict[str, Any] = {"recorder": subprocess.Popen(rec_cmd, env=env, stdout=log, stderr=log)}
     measurer, queue = None, None
     tokens = [f"{prefix}/recorder/bench"]
@@ -477,6 +480,10 @@ def main() -> int:
                     help="parts 3a-3c: the replay reads the drive into memory first (unloc replay --preload)")
     ap.add_argument("--record-compression", choices=("zstd", "lz4", "none"), default=None,
                     help="the recorder's chunk compression (default: unloc record's)")
+    ap.add_argument("--idle-priority", action="store_true",
+                    help="parts 3a-3c: the recorder writes at idle CPU priority (record --idle-priority)")
+    ap.add_argument("--hogs", type=int, default=0, metavar="N",
+                    help="N busy-looping processes at normal priority for the whole run (a loaded host)")
     ap.add_argument("--parts", default=",".join(PARTS), metavar="LIST",
                     help=f"the parts to run, comma-separated (default: all of {','.join(PARTS)}; "
                          "1b and 2 run 1 as well, for their ratios)")
@@ -487,7 +494,17 @@ def main() -> int:
         ap.error(f"--parts: unknown part(s) {unknown} (known: {', '.join(PARTS)})")
     if args.no_shm:
         os.environ[NO_SHM_ENV] = "1"
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(max(0, args.hogs))]
+    try:
+        return run_parts(args, parts)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
 
+
+def run_parts(args: argparse.Namespace, parts: set[str]) -> int:
+    """The chosen parts, in order; the figures printed (and saved with --json)."""
     data = payloads()
     report: dict[str, Any] = {"raw": {}, "through": {}, "six": {}}
     if parts & {"1", "1b", "2"}:
@@ -508,7 +525,7 @@ def main() -> int:
             part_2(args, data, report, tmp, ckpt)
         topics = [f"/{s}" for s in SENSORS]
         live = {"loop_s": args.seconds, "record_compression": args.record_compression,
-                "preload": args.replay_preload}
+                "preload": args.replay_preload, "idle_priority": args.idle_priority}
         if "3a" in parts:
             part_3a(args, report, run_live(tmp, drive, ckpt, topics, "lidar", "six-receive", **live))
         if "3c" in parts:
@@ -654,12 +671,14 @@ def part_3b(args: argparse.Namespace, report: dict[str, Any], res: dict[str, Any
         sent, received, skipped, tr = _received(res, sensor)
         lost = sent - received - skipped
         recorded = rec["per_topic"].get(f"/{sensor}", 0)
+        early = tr.get("before_first", 0)  # sent before the worker's first frame of the sensor
         six["sensors"][sensor] = {"sent": sent, "received": received,
-                                  "skipped": skipped, "lost": lost,
+                                  "skipped": skipped, "lost": lost, "lost_before_first": min(lost, early),
                                   "recorded": recorded, "p50_ms": tr.get("p50"), "p99_ms": tr.get("p99")}
         p50, p99 = tr.get("p50", float("nan")), tr.get("p99", float("nan"))
+        at_start = f" ({min(lost, early)} before its first)" if lost else ""
         print(f"  {sensor:15s} sent {sent:4d} worker got {received:4d} "
-              f"(replaced unseen {skipped:3d}, lost {lost:3d}) recorded {recorded:4d}/{sent}  "
+              f"(replaced unseen {skipped:3d}, lost {lost:3d}{at_start}) recorded {recorded:4d}/{sent}  "
               f"receive p50 {p50:6.2f} ms p99 {p99:7.2f} ms  "
               f"{against(tr, report, sensor)}")
     # RSS grows while torch warms up on the first full-size frames; judge the second half of the run.
@@ -674,6 +693,7 @@ def part_3b(args: argparse.Namespace, report: dict[str, Any], res: dict[str, Any
     print(f"  estimates {worker['estimates_published']}, frame -> estimate p50 {lat['p50']:.1f} ms "
           f"p95 {lat['p95']:.1f} ms; recorder write p50 {rec['latency_ms']['p50']:.2f} ms "
           f"p99 {rec['latency_ms']['p99']:.2f} ms")
+    print(f"  recorder writing at {rec.get('writer', 'normal priority')}")
     print(f"  worker RSS {rss_all[0]:.0f} MB at start, {rss[0]:.0f} -> {rss[-1]:.0f} MB over the "
           f"second half (max {max(rss_all):.0f}, slope {slope:+.1f} MB/min)")
     print(f"  {cores_line(res)}")
