@@ -214,6 +214,8 @@ def _damage(path: Path, line: int, column: int, value: str, sep: str = " ") -> N
     ("tum", 0, "nan", "bad time 'nan'"),
     ("csv", 7, "-inf", "qw '-inf' is not a finite number"),
     ("kitti", 3, "nan", "tx 'nan' is not a finite number"),
+    ("tum", 7, "0", "quaternion qx qy qz qw = 0 0 0 0 has zero norm (no rotation)"),  # was a ValueError
+    ("csv", 7, "0.0", "quaternion qx qy qz qw = 0 0 0 0 has zero norm (no rotation)"),
 ])
 def test_pcd_pose_rows_are_range_checked(tmp_path, capsys, fmt, column, value, message):
     folder = _pcd_scans(tmp_path / "scans", [100.0, 100.1])

@@ -27,3 +27,28 @@ def test_a_log_gets_each_state_once_and_the_final_one_when_it_is_new() -> None:
 
 def test_format_seconds() -> None:
     assert [format_seconds(s) for s in (12.3, 754, 7300)] == ["12s", "12m34s", "2h01m"]
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_a_line_printed_above_a_terminal_progress_line_clears_it_and_draws_it_again() -> None:
+    term = _Terminal()
+    bar = Progress("convert z", total=10, stream=term, interval_s=0.0)
+    bar.update(3)
+    bar.print_above("unloc convert: warning: w")
+    bar.update(1)
+    clear = "\r\x1b[2K"
+    shown = term.getvalue().split(clear)
+    assert shown[0] == ""
+    assert shown[1].startswith("convert z | 3/10 frames") and "\n" not in shown[1]
+    assert shown[2] == "unloc convert: warning: w\n"  # on a line of its own, not after the progress text
+    assert shown[3].startswith("convert z | 3/10 frames")  # drawn again below the warning
+    assert shown[4].startswith("convert z | 4/10 frames")
+    log = io.StringIO()
+    quiet = Progress("convert q", total=10, stream=log, interval_s=0.0)
+    quiet.update(1)
+    quiet.print_above("w")  # a log: just the line, between the progress lines
+    assert log.getvalue().splitlines()[1] == "w"

@@ -83,6 +83,16 @@ class Progress:
             self.stream.write(text + "\n")
         self.stream.flush()
 
+    def print_above(self, text: str) -> None:
+        """`text` as a line of its own: on a terminal the progress line is cleared first and drawn again
+        below it, so that a warning does not land in the middle of it."""
+        if self._tty and self.enabled and self._drawn is not None:
+            self.stream.write("\r\x1b[2K" + text + "\n")
+            self._draw(final=False)
+        else:
+            self.stream.write(text + "\n")
+            self.stream.flush()
+
     def close(self) -> None:
         """Print the final line."""
         self._draw(final=True)

@@ -23,6 +23,7 @@ from unloc_stream.errors import UnlocError
 
 if TYPE_CHECKING:
     from unloc_stream.groundtruth import Trajectory
+    from unloc_stream.progress import Progress
 
 MAX_TIME_NS = 2**63 - 1
 """The latest time a conversion takes (the year 2262): MCAP's times are unsigned 64-bit, the ground truth's
@@ -195,9 +196,14 @@ def check_table_numbers(where: str, names: Sequence[str], texts: Sequence[str], 
             raise UnlocError(f"{where}: {number_error(name, text)}")
 
 
-def warn(message: str) -> None:
-    """One warning line on stderr (also with --quiet: it says that something is left out)."""
-    print(f"unloc convert: warning: {message}", file=sys.stderr)
+def warn(message: str, above: Progress | None = None) -> None:
+    """One warning line on stderr (also with --quiet: it says that something is left out); `above`: the
+    progress line being drawn, which the warning must not break."""
+    text = f"unloc convert: warning: {message}"
+    if above is not None:
+        above.print_above(text)
+    else:
+        print(text, file=sys.stderr)
 
 
 def window_text(options: ConvertOptions) -> str:

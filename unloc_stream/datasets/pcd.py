@@ -395,10 +395,20 @@ def row_ordinals(path: Path, lines: list[int], header: int = 0) -> list[int]:
     return [position[ln] for ln in lines]
 
 
+def _row_pose(path: Path, lineno: int, position: list[float], quat_xyzw: list[float]) -> np.ndarray:
+    """T_world_sensor of one pose row; a zero quaternion is an error that names the row."""
+    from unloc_core import geometry
+
+    try:  # the numbers are finite (check_table_numbers), so only a zero norm is left to refuse
+        return geometry.pose_to_matrix(position, quat_xyzw)
+    except ValueError:
+        raise UnlocError(f"{path}: line {lineno}: quaternion qx qy qz qw = "
+                         f"{' '.join(f'{q:g}' for q in quat_xyzw)} has zero norm (no rotation)") from None
+
+
 def read_tum(path: Path, skip_bad: bool = False, skipped: list[str] | None = None
              ) -> tuple[list[int], np.ndarray, list[int]]:
     """TUM rows `t x y z qx qy qz qw` (t in seconds) → times ns, (N, 4, 4) poses, line numbers."""
-    from unloc_core import geometry
 
     def parse(lineno: int, line: str) -> tuple[int, np.ndarray]:
         fields = line.split()
@@ -408,7 +418,7 @@ def read_tum(path: Path, skip_bad: bool = False, skipped: list[str] | None = Non
             t = seconds_to_ns(fields[0])
         except InvalidOperation:
             raise UnlocError(f"{path}: line {lineno}: bad time {fields[0]!r}") from None
-        return check_row_time(path, lineno, t), geometry.pose_to_matrix(v[1:4], v[4:8])
+        return check_row_time(path, lineno, t), _row_pose(path, lineno, v[1:4], v[4:8])
 
     rows = increasing_rows(path, data_lines(path), parse, lambda v: v[0], skip_bad, skipped)
     return ([t for _, (t, _) in rows], np.array([m for _, (_, m) in rows]).reshape(-1, 4, 4),
@@ -434,7 +444,6 @@ def read_kitti_poses(path: Path, skip_bad: bool = False, skipped: list[str] | No
 def read_csv_poses(path: Path, columns: list[str], unit: str, skip_bad: bool = False,
                    skipped: list[str] | None = None) -> tuple[list[int], np.ndarray, list[int]]:
     """A CSV with a header; `columns` names the t, x, y, z, qx, qy, qz, qw columns in that order."""
-    from unloc_core import geometry
 
     if len(columns) != 8:
         raise UnlocError(f"--csv-columns: {len(columns)} name(s) ({','.join(columns)}), expected 8: the "
@@ -463,7 +472,7 @@ def read_csv_poses(path: Path, columns: list[str], unit: str, skip_bad: bool = F
             t = seconds_to_ns(picked[0], unit)
         except InvalidOperation:
             raise UnlocError(f"{path}: line {lineno}: bad time {picked[0]!r}") from None
-        return check_row_time(path, lineno, t), geometry.pose_to_matrix(v[1:4], v[4:8])
+        return check_row_time(path, lineno, t), _row_pose(path, lineno, v[1:4], v[4:8])
 
     parsed = increasing_rows(path, rows[1:], parse, lambda v: v[0], skip_bad, skipped)
     return ([t for _, (t, _) in parsed], np.array([m for _, (_, m) in parsed]).reshape(-1, 4, 4),

@@ -221,7 +221,7 @@ def convert_listing(
                 for kind, text in result.warnings:  # in frame order: the first frame that has one is named
                     if kind not in warned:
                         warned.add(kind)
-                        warn(text)
+                        warn(text, above=bar)
                 for topic, schema, data, log_time in result.messages:
                     writer.write_raw(
                         topic,
