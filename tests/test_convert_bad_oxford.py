@@ -179,16 +179,34 @@ def tables_template(tmp_path_factory):
     return root, {table: [m.log_time for m in msgs[topic]] for table, topic in TABLES.items()}
 
 
-@pytest.mark.parametrize("table", TABLES)
-@pytest.mark.parametrize("damage", ["malformed", "backwards", "short"])
-def test_pose_table_bad_row(tables_template, tmp_path, capsys, table, damage):
+def _copied_table(tables_template, tmp_path: Path, table: str) -> tuple[Path, Path, list[str], int]:
+    """A copy of the template sequence: its root, the table's path and lines, and the index of a row in
+    the middle of the converted window (so that its message is in the clean file)."""
     template, clean = tables_template
     root = tmp_path / "seq"
     shutil.copytree(template, root)
     p = root / table
     lines = p.read_text().splitlines()
-    # A row in the middle of the converted window, so that its message is in the clean file.
     k = next(i for i, line in enumerate(lines) if i > 1 and int(line.split(",")[0]) * 1000 == clean[table][2])
+    return root, p, lines, k
+
+
+def _convert_skipping(capsys, root: Path, tmp_path: Path, table: str, clean: dict[str, list[int]],
+                      gone: int) -> str:
+    """Convert with --skip-bad: the table's messages must be the clean file's but the one at `gone`;
+    the stderr."""
+    out = tmp_path / "skip.mcap"
+    assert main(["convert", "oxford", str(root), "-o", str(out), "--jobs", "0", "--skip-bad"]) == 0
+    err = capsys.readouterr().err
+    assert [m.log_time for m in read_all(out)[TABLES[table]]] == [t for t in clean[table] if t != gone]
+    return err
+
+
+@pytest.mark.parametrize("table", TABLES)
+@pytest.mark.parametrize("damage", ["malformed", "backwards", "short"])
+def test_pose_table_bad_row(tables_template, tmp_path, capsys, table, damage):
+    clean = tables_template[1]
+    root, p, lines, k = _copied_table(tables_template, tmp_path, table)
     if damage == "malformed":
         f = lines[k].split(",")
         f[3] = "1.5e"
@@ -207,12 +225,8 @@ def test_pose_table_bad_row(tables_template, tmp_path, capsys, table, damage):
     if damage == "backwards":
         assert "goes backwards (previous row has " in err
 
-    out = tmp_path / "skip.mcap"
-    assert main(["convert", "oxford", str(root), "-o", str(out), "--jobs", "0", "--skip-bad"]) == 0
-    err = capsys.readouterr().err
+    err = _convert_skipping(capsys, root, tmp_path, table, clean, int(lines[rejected].split(",")[0]) * 1000)
     assert "skipped 1 bad input(s)" in err and f"{p}: {expected}" in err
-    gone = int(lines[rejected].split(",")[0]) * 1000
-    assert [m.log_time for m in read_all(out)[TABLES[table]]] == [t for t in clean[table] if t != gone]
 
 
 TIMES_OUT = "outside the times a conversion can write (0..2^63-1 ns)"
@@ -238,12 +252,8 @@ def test_pose_table_numbers_out_of_range(tables_template, tmp_path, capsys, tabl
     """A non-finite or absurd number, or a time outside 0..2^63-1 ns, in any column of a pose table that
     the conversion reads: one line naming the file, line and column; with --skip-bad that row alone is
     left out."""
-    template, clean = tables_template
-    root = tmp_path / "seq"
-    shutil.copytree(template, root)
-    p = root / table
-    lines = p.read_text().splitlines()
-    k = next(i for i, line in enumerate(lines) if i > 1 and int(line.split(",")[0]) * 1000 == clean[table][2])
+    clean = tables_template[1]
+    root, p, lines, k = _copied_table(tables_template, tmp_path, table)
     gone = int(lines[k].split(",")[0]) * 1000
     f = lines[k].split(",")
     f[lines[0].split(",").index(column)] = value
@@ -252,11 +262,8 @@ def test_pose_table_numbers_out_of_range(tables_template, tmp_path, capsys, tabl
     err = _fail(capsys, root)
     assert err == f"unloc convert: error: {p}: line {k + 1}: {message}"
 
-    out = tmp_path / "skip.mcap"
-    assert main(["convert", "oxford", str(root), "-o", str(out), "--jobs", "0", "--skip-bad"]) == 0
-    err = capsys.readouterr().err
+    err = _convert_skipping(capsys, root, tmp_path, table, clean, gone)
     assert "skipped 1 bad input(s):" in err and f"  {p}: line {k + 1}: {message}\n" in err
-    assert [m.log_time for m in read_all(out)[TABLES[table]]] == [t for t in clean[table] if t != gone]
 
 
 def test_pose_table_names_its_first_bad_line(tables_template, tmp_path, capsys):
