@@ -204,14 +204,14 @@ def test_pipeline_checks_its_input_before_starting_anything(tmp_path: Path, caps
 
 
 def test_summary_says_why_no_pose_was_published() -> None:
-    from unloc_stream.live_pipeline import summary_text
+    from unloc_stream.live_summaries import pipeline_text
 
     base = {"file": "a.mcap", "output": "p.mcap", "wall_s": 1.0, "frames_replayed": 40, "recorded": 40,
             "poses": 0, "recorded_estimates": 0, "predictions_skipped": 0, "latency_ms": None,
             "sensors": {}, "exit_codes": {"replay": 0, "worker": 0, "recorder": 0}}
-    fast = summary_text({**base, "fast": True}).splitlines()
+    fast = pipeline_text({**base, "fast": True}).splitlines()
     assert fast[-1] == ("  no pose was published: with --fast the replay can end before the worker's "
                         "first prediction; replay at --rate 1")
-    paced = summary_text({**base, "fast": False}).splitlines()
+    paced = pipeline_text({**base, "fast": False}).splitlines()
     assert paced[-1].startswith("  no pose was published: no pacing-sensor frame arrived fresh")
-    assert "no pose" not in summary_text({**base, "poses": 3, "recorded_estimates": 3})
+    assert "no pose" not in pipeline_text({**base, "poses": 3, "recorded_estimates": 3})

@@ -167,8 +167,10 @@ def test_sigkill_of_recorder_leaves_file_readable_to_its_last_second(tmp_path: P
     assert res.returncode == 0, res.stderr
     said = [line for line in res.stderr.splitlines() if "its writer did not finish" in line]
     assert len(said) == 1 and "rec.mcap.partial" in said[0], res.stderr
-    sent = json.loads(res.stdout.strip().splitlines()[-1])["replay"]["per_topic"]
-    assert sent["/velodyne_left"] == len(lidar)
+    summary = json.loads(res.stdout.strip().splitlines()[-1])["replay"]
+    assert summary["per_topic"]["/velodyne_left"] == len(lidar)
+    # Above the JSON line, the same figures for a reader.
+    assert res.stdout.splitlines()[-2].startswith(f"replay {partial}: {summary['messages']} messages (")
     # The crashed recording is its only copy: a new recorder of the same file does not replace it unasked.
     kept = partial.read_bytes()
     again = [*unloc("record", str(out), "--quiet", "--duration", "0.3", *net), "--listen",

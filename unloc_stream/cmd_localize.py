@@ -89,6 +89,7 @@ def check_trained_for(args: argparse.Namespace, known: tuple[str, ...], sensors:
 def run(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM; print the final status."""
     from unloc_stream.live_signals import stop_on_signals, write_summary
+    from unloc_stream.live_summaries import worker_text
     from unloc_stream.worker import Predictor, Worker, WorkerOptions
     from unloc_stream.zenoh_config import options_from_args, session_scope
 
@@ -123,5 +124,6 @@ def run(args: argparse.Namespace) -> int:
 
         final = worker.run(stop, on_ready=ready)
     write_summary(args.summary_json, {**final, "transport_ms": worker.transport_summary()})
+    print(worker_text(final))
     print(json.dumps({"localize": final}))
     return 0

@@ -89,8 +89,9 @@ def run(args: argparse.Namespace) -> int:
     """Run the three processes; exit 0 only when all three finished cleanly."""
     import json
 
-    from unloc_stream.live_pipeline import PipelineSpec, run_pipeline, summary_text
+    from unloc_stream.live_pipeline import PipelineSpec, run_pipeline
     from unloc_stream.live_signals import write_summary
+    from unloc_stream.live_summaries import pipeline_text
     from unloc_stream.mcap_writer import check_new_mcap
     from unloc_stream.zenoh_config import check_prefix
 
@@ -114,6 +115,6 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"pipeline: {', '.join(failed)} failed (exit codes: {codes}; the error is above); "
                          f"no output written")
     write_summary(args.summary_json, summary)
-    print(summary_text(summary))
+    print(pipeline_text(summary))
     print(json.dumps({"pipeline": summary}))
     return 0

@@ -65,6 +65,7 @@ def recorder_compression_args(args: argparse.Namespace) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     """Record until interrupted (or --duration), then finish the file."""
     from unloc_stream.live_signals import stop_on_signals, write_summary
+    from unloc_stream.live_summaries import record_text
     from unloc_stream.mcap_writer import check_new_mcap
     from unloc_stream.recorder import Recorder
     from unloc_stream.zenoh_config import options_from_args, session_scope
@@ -82,5 +83,6 @@ def run(args: argparse.Namespace) -> int:
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)
     if not args.quiet:
+        print(record_text(summary, str(out)))
         print(json.dumps({"record": summary}))
     return 0

@@ -49,6 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Replay the file; exit 0 when it was sent completely (or interrupted by a signal)."""
     from unloc_stream.live_signals import stop_on_signals, write_summary
+    from unloc_stream.live_summaries import replay_text
     from unloc_stream.replay import SHM_LINGER_S, replay
     from unloc_stream.zenoh_config import options_from_args, session_scope
 
@@ -63,5 +64,6 @@ def run(args: argparse.Namespace) -> int:
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)
     if not args.quiet:
+        print(replay_text(summary, str(args.file)))
         print(json.dumps({"replay": summary}))
     return 0

@@ -177,28 +177,3 @@ def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int],
         "fast": bool(spec.fast),
         "preloaded_bytes": replay.get("preloaded_bytes"),
     }
-
-
-def summary_text(summary: dict[str, Any]) -> str:
-    """The human-readable summary the pipeline prints."""
-    lat = summary.get("latency_ms") or {}
-    p50, p95 = lat.get("p50"), lat.get("p95")
-    lines = [
-        f"pipeline {summary['file']} -> {summary['output']} in {summary['wall_s']:.1f} s",
-        f"  replayed {summary['frames_replayed']} messages; recorded {summary['recorded']}",
-        f"  poses {summary['poses']} (recorded {summary['recorded_estimates']}), "
-        f"pacing frames skipped {summary['predictions_skipped']}",
-        "  latency p50 " + (f"{p50:.1f} ms" if p50 is not None else "-")
-        + ", p95 " + (f"{p95:.1f} ms" if p95 is not None else "-"),
-    ]
-    for sensor, st in summary["sensors"].items():
-        lines.append(f"  {sensor:15s} sent {st['sent']:6d} received {st['received']:6d} "
-                     f"skipped {st['skipped']:4d} before first {st.get('before_first', 0):3d} "
-                     f"lost {st['lost']:4d} used {st['used']:6d} "
-                     f"stale {st['stale']:4d} bad {st['bad']:4d}")
-    lines.append("  exit codes " + ", ".join(f"{k} {v}" for k, v in summary["exit_codes"].items()))
-    if summary["poses"] == 0:
-        why = ("with --fast the replay can end before the worker's first prediction; replay at --rate 1"
-               if summary.get("fast") else "no pacing-sensor frame arrived fresh while the worker ran")
-        lines.append(f"  no pose was published: {why}")
-    return "\n".join(lines)

@@ -1,0 +1,83 @@
+"""The human-readable summaries that replay, record, localize and pipeline print when they stop.
+
+Each is printed before the command's one JSON line (`{"record": {...}}`, the same as `--summary-json`
+writes), so that a user reads the figures and a script still parses the last line.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def _ms(value: float | None) -> str:
+    return f"{value:.1f} ms" if value is not None else "-"
+
+
+def _mb(nbytes: int) -> str:
+    return f"{nbytes / 1e6:.1f} MB"
+
+
+def replay_text(summary: dict[str, Any], file: str) -> str:
+    """`unloc replay`: what was sent, in how long, and how late the pace ran at worst."""
+    per = summary["per_topic"]
+    parts = [f"replay {file}: {summary['messages']} messages ({_mb(summary['bytes'])}) on {len(per)} "
+             f"topic{'s' if len(per) != 1 else ''} in {summary['wall_s']:.1f} s"]
+    if summary.get("passes", 1) > 1:
+        parts.append(f"{summary['passes']} passes")
+    parts.append(f"at most {_ms(summary.get('max_late_ms'))} behind the recorded pace")
+    if summary.get("preloaded_bytes"):
+        parts.append(f"{_mb(summary['preloaded_bytes'])} preloaded")
+    return "; ".join(parts)
+
+
+def record_text(summary: dict[str, Any], out: str) -> str:
+    """`unloc record`: what was written, how far behind the sender, and what was left out and why."""
+    per = summary["per_topic"]
+    lat = summary.get("latency_ms") or {}
+    lines = [f"record {out}: {summary['messages']} messages ({_mb(summary['bytes'])}) on {len(per)} "
+             f"topic{'s' if len(per) != 1 else ''}; publish -> write p50 {_ms(lat.get('p50'))}, "
+             f"p99 {_ms(lat.get('p99'))}; written at {summary.get('writer', 'normal priority')}"]
+    left = [f"{summary[key]} {why}" for key, why in (
+        ("bad_attachments", "with an attachment that did not read"),
+        ("no_schema", "whose schema no publisher announced"),
+        ("rejected", "that the MCAP writer refused")) if summary.get(key)]
+    if left:
+        lines.append("  not written: " + ", ".join(left) + " (the first of each kind is above)")
+    return "\n".join(lines)
+
+
+def worker_text(status: dict[str, Any]) -> str:
+    """`unloc localize`: estimates, latency, and per sensor the frames that came, were used or refused."""
+    lat = status.get("latency_ms") or {}
+    lines = [f"localize {status['name']}: {status['estimates_published']} estimates (pacing frames "
+             f"skipped {status['predictions_skipped']}); frame -> estimate p50 {_ms(lat.get('p50'))}, "
+             f"p95 {_ms(lat.get('p95'))}; selected {', '.join(status['sensors_selected']) or 'none'}"]
+    for sensor, st in status["sensors"].items():
+        lines.append(f"  {sensor:15s} frames in {st['frames_in']:6d} used {st['frames_used']:6d} "
+                     f"stale {st['dropped_stale']:4d} bad {st['bad_payloads']:4d}")
+    if status["estimates_published"] == 0:
+        lines.append(f"  no pose was published: {status['message']}")
+    return "\n".join(lines)
+
+
+def pipeline_text(summary: dict[str, Any]) -> str:
+    """`unloc pipeline`: frames, poses, drops and latency of the three processes."""
+    lat = summary.get("latency_ms") or {}
+    lines = [
+        f"pipeline {summary['file']} -> {summary['output']} in {summary['wall_s']:.1f} s",
+        f"  replayed {summary['frames_replayed']} messages; recorded {summary['recorded']}",
+        f"  poses {summary['poses']} (recorded {summary['recorded_estimates']}), "
+        f"pacing frames skipped {summary['predictions_skipped']}",
+        f"  latency p50 {_ms(lat.get('p50'))}, p95 {_ms(lat.get('p95'))}",
+    ]
+    for sensor, st in summary["sensors"].items():
+        lines.append(f"  {sensor:15s} sent {st['sent']:6d} received {st['received']:6d} "
+                     f"skipped {st['skipped']:4d} before first {st.get('before_first', 0):3d} "
+                     f"lost {st['lost']:4d} used {st['used']:6d} "
+                     f"stale {st['stale']:4d} bad {st['bad']:4d}")
+    lines.append("  exit codes " + ", ".join(f"{k} {v}" for k, v in summary["exit_codes"].items()))
+    if summary["poses"] == 0:
+        why = ("with --fast the replay can end before the worker's first prediction; replay at --rate 1"
+               if summary.get("fast") else "no pacing-sensor frame arrived fresh while the worker ran")
+        lines.append(f"  no pose was published: {why}")
+    return "\n".join(lines)
