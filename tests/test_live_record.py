@@ -302,3 +302,34 @@ def test_the_idle_writer_hands_over_in_order_when_it_falls_behind(tmp_path: Path
     handed_at = int(rec.stats.writer.split("after ")[1].split()[0])
     assert 10 <= handed_at < expected
     assert _messages(out) == source
+
+
+def test_the_recorder_says_how_many_messages_wait_to_be_written(tmp_path: Path) -> None:
+    """The progress line shows the backlog once WAITING_SHOWN messages wait, and the summary its peak; the
+    messages are written as they came (the recorder's own queue and writer, no session needed)."""
+    import io
+
+    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.progress import Progress
+    from unloc_stream.recorder import WAITING_SHOWN, Recorder, _Incoming
+    from unloc_stream.topics import topic_to_key
+    from unloc_stream.zenoh_wire import WireTimes, local_schema
+
+    out = tmp_path / "rec.mcap"
+    rec = Recorder(None, PREFIX, out, progress=False)
+    rec._schemas["/unloc/estimate/w"] = local_schema("/unloc/estimate/w", "unloc.PoseEstimate")
+    n = WAITING_SHOWN + 10
+    for i in range(n):
+        times = WireTimes(T0 + i, T0 + i, i, "/unloc/estimate/w").pack()
+        rec._queue.put(_Incoming(topic_to_key("/unloc/estimate/w", PREFIX), b"\x80", times))
+    log = io.StringIO()
+    bar = Progress("record rec.mcap", unit="msgs", stream=log, interval_s=0.0)
+    with McapWriter(out) as writer:
+        rec._drain(writer, bar, block_s=0.0)
+    lines = log.getvalue().splitlines()
+    assert len(lines) == n
+    assert lines[0].endswith(f" | {n - 1} waiting")  # the first written, the rest still queued
+    assert lines[n - 1 - WAITING_SHOWN].endswith(f" | {WAITING_SHOWN} waiting")
+    assert not any("waiting" in line for line in lines[n - WAITING_SHOWN:])
+    assert rec.stats.as_dict()["max_waiting"] == n - 1 and rec.stats.messages == n
+    assert [m[0] for m in _messages(out)["/unloc/estimate/w"]] == [T0 + i for i in range(n)]

@@ -17,10 +17,10 @@ def test_replay_summary_names_count_size_topics_time_and_lateness() -> None:
 def test_record_summary_says_what_was_not_written_and_why() -> None:
     summary = {"messages": 6261, "bytes": 160_169_198, "per_topic": {"/radar": 78},
                "latency_ms": {"p50": 0.6485, "p99": 53.14, "count": 6261}, "bad_attachments": 0,
-               "no_schema": 0, "rejected": 0, "writer": "normal priority"}
+               "no_schema": 0, "rejected": 0, "writer": "normal priority", "max_waiting": 7}
     assert record_text(summary, "poses.mcap") == (
         "record poses.mcap: 6261 messages (160.2 MB) on 1 topic; publish -> write p50 0.6 ms, p99 53.1 ms; "
-        "written at normal priority")
+        "at most 7 waiting to be written; written at normal priority")
     lines = record_text({**summary, "no_schema": 4, "rejected": 1, "latency_ms": {}}, "p.mcap").splitlines()
     assert "p50 -, p99 -" in lines[0]
     assert lines[1] == ("  not written: 4 whose schema no publisher announced, 1 that the MCAP writer "

@@ -36,7 +36,8 @@ def record_text(summary: dict[str, Any], out: str) -> str:
     lat = summary.get("latency_ms") or {}
     lines = [f"record {out}: {summary['messages']} messages ({_mb(summary['bytes'])}) on {len(per)} "
              f"topic{'s' if len(per) != 1 else ''}; publish -> write p50 {_ms(lat.get('p50'))}, "
-             f"p99 {_ms(lat.get('p99'))}; written at {summary.get('writer', 'normal priority')}"]
+             f"p99 {_ms(lat.get('p99'))}; at most {summary.get('max_waiting', 0)} waiting to be written; "
+             f"written at {summary.get('writer', 'normal priority')}"]
     left = [f"{summary[key]} {why}" for key, why in (
         ("bad_attachments", "with an attachment that did not read"),
         ("no_schema", "whose schema no publisher announced"),

@@ -54,6 +54,8 @@ class RecordStats:
     writer: str = "normal priority"
     """Which thread wrote: at normal priority, at idle priority throughout, or idle until it fell behind."""
     latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    max_waiting: int = 0
+    """The most messages received and not yet written at once (the queue never drops; this is its peak)."""
 
     def as_dict(self) -> dict[str, Any]:
         """A JSON-friendly summary (latency: publish -> written, ms)."""
@@ -63,8 +65,11 @@ class RecordStats:
         return {"latency_ms": latency, "messages": self.messages, "bytes": self.nbytes,
                 "per_topic": dict(self.per_topic),
                 "bad_attachments": self.bad_attachments, "no_schema": self.no_schema,
-                "rejected": self.rejected, "writer": self.writer}
+                "rejected": self.rejected, "writer": self.writer, "max_waiting": self.max_waiting}
 
+
+WAITING_SHOWN = 20
+"""Received messages not yet written from which the progress line says how many wait."""
 
 TAKEOVER_BACKLOG = 150
 """Queued messages (about 2 s of six sensor streams) at which the writing leaves the idle-priority thread."""
@@ -265,6 +270,8 @@ class Recorder:
         self.stats.messages += 1
         self.stats.nbytes += len(data)
         self.stats.per_topic[topic] += 1
-        bar.update(1, len(data))
+        waiting = self._queue.qsize()
+        self.stats.max_waiting = max(self.stats.max_waiting, waiting)
+        bar.update(1, len(data), extra=f"{waiting} waiting" if waiting >= WAITING_SHOWN else "")
 
 
