@@ -693,7 +693,8 @@ def part_3b(args: argparse.Namespace, report: dict[str, Any], res: dict[str, Any
     print(f"  estimates {worker['estimates_published']}, frame -> estimate p50 {lat['p50']:.1f} ms "
           f"p95 {lat['p95']:.1f} ms; recorder write p50 {rec['latency_ms']['p50']:.2f} ms "
           f"p99 {rec['latency_ms']['p99']:.2f} ms")
-    print(f"  recorder writing at {rec.get('writer', 'normal priority')}")
+    print(f"  recorder writing at {rec.get('writer', 'normal priority')}, at most "
+          f"{rec.get('max_waiting', 0)} messages waiting")
     print(f"  worker RSS {rss_all[0]:.0f} MB at start, {rss[0]:.0f} -> {rss[-1]:.0f} MB over the "
           f"second half (max {max(rss_all):.0f}, slope {slope:+.1f} MB/min)")
     print(f"  {cores_line(res)}")
