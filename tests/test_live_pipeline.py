@@ -176,6 +176,9 @@ def test_pipeline_checks_its_input_before_starting_anything(tmp_path: Path, caps
     taken = tmp_path / "taken.mcap"
     taken.write_bytes(b"a user's file")
     model = ["--model", str(ckpt)]
+    lidar_only = tmp_path / "lidar.mcap"
+    write_drive(lidar_only, seconds=0.3, sensors=("lidar",), extra_topics=False)
+    cam_model = tiny_checkpoint(tmp_path / "camera.pt", sensors=("mono_left",))
     for args, message in (([str(junk), *model], "junk.mcap: not an MCAP file: bad magic at byte 0"),
                           ([str(no_sensors), *model], "gt.mcap: no sensor topics among"),
                           ([str(drive), "--rate", "0", *model], "--rate 0.0: must be > 0"),
@@ -185,6 +188,12 @@ def test_pipeline_checks_its_input_before_starting_anything(tmp_path: Path, caps
                           ([str(drive), *model, "--sensors", "L1,XX"], "--sensors/--pace: "),
                           ([str(drive), *model, "--sensors", "R"], "tiny.pt was not trained for radar"),
                           ([str(drive), *model, "--max-age", "-1"], "--max-age -1.0: must be > 0"),
+                          ([str(drive), *model, "--sensors", "L2"],
+                           "drive.mcap: none of the sensors it sends (velodyne_left) is one the worker uses "
+                           "(velodyne_right: chosen by --sensors), so no pose could be published"),
+                          ([str(lidar_only), "--model", str(cam_model)],
+                           "lidar.mcap: none of the sensors it sends (lidar) is one the worker uses "
+                           "(mono_left: those the model was trained for), so no pose could be published"),
                           ([str(drive), *model, "--name", "a/b"], "--name 'a/b': must be one key chunk")):
         started = time.monotonic()
         assert main(["pipeline", *args, "-o", str(out)]) == 2

@@ -497,3 +497,21 @@ def test_frames_the_inbox_replaced_before_the_first_one_taken_count_as_replaced(
     late = Worker(None, SimpleNamespace(sensors=("velodyne_left",)), WorkerOptions("unloc/x"))
     late._receive("velodyne_right", sample(4), 1.0, 1.0, 0)  # subscribed after three were sent
     assert late.transport_summary()["velodyne_right"]["before_first"] == 3
+
+
+def test_the_status_names_the_sensors_that_send_when_none_of_the_selected_does() -> None:
+    """A file of other sensors (a pcd conversion's /lidar to a model of the Oxford LiDARs), or a selection
+    that left the live ones out: the status says which sensors the frames come from."""
+    from types import SimpleNamespace
+
+    from unloc_stream.worker import Worker, WorkerOptions
+
+    worker = Worker(None, SimpleNamespace(sensors=("velodyne_left", "radar")), WorkerOptions("unloc/x"))
+    lidar = worker.states["lidar"]
+    lidar.frames_in, lidar.last_arrival = 3, 10.0
+    worker._update_state(10.05)
+    assert worker.state == "idle_no_sensors"
+    assert worker.message == ("no selected sensor alive (velodyne_left, radar): publishing nothing; frames "
+                              "come from lidar, which it does not use")
+    worker._update_state(20.0)  # the lidar frames stopped too
+    assert worker.message == "no selected sensor alive (velodyne_left, radar): publishing nothing"

@@ -61,19 +61,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_compression_arguments(parser.add_argument_group("the recording (unloc record's options)"))
 
 
-def _check_replayable(path: Path, topics: list[str] | None, rate: float, fast: bool) -> None:
+def _check_replayable(path: Path, topics: list[str] | None, rate: float, fast: bool) -> list[str]:
     """The replay's own checks (an MCAP file, sensor topics among the chosen ones, the rate), made before
-    any process starts, so a bad input is one line and leaves no output."""
+    any process starts, so a bad input is one line and leaves no output; the topics it will send."""
     from unloc_stream.replay import choose_topics, open_replayable
 
     if not fast and not rate > 0:
         raise UnlocError(f"--rate {rate}: must be > 0 (or use --fast)")
     with open_replayable(path) as reader:
-        choose_topics(path, list(reader.topics()), topics)
+        return choose_topics(path, list(reader.topics()), topics)
 
 
-def _check_worker(args: argparse.Namespace) -> None:
-    """The worker's own checks of its options and checkpoint, made before any process starts."""
+def _check_worker(args: argparse.Namespace) -> tuple[str, ...]:
+    """The worker's own checks of its options and checkpoint, made before any process starts; the
+    sensors it will use (--sensors, else those the model was trained for)."""
     from unloc_core.checkpoint import load_checkpoint
     from unloc_stream.cmd_localize import check_trained_for, check_worker_arguments
 
@@ -83,6 +84,18 @@ def _check_worker(args: argparse.Namespace) -> None:
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     check_trained_for(args, known, sensors, pace)
+    return sensors or known
+
+
+def _check_sensors_meet(path: Path, topics: list[str], used: tuple[str, ...], chosen: bool) -> None:
+    """UnlocError when the replay would send no frame of a sensor the worker uses: no pose could come."""
+    from unloc_stream.replay import SENSOR_TOPICS
+
+    sent = [t.lstrip("/") for t in topics if t in SENSOR_TOPICS]
+    if not set(sent) & set(used):
+        whose = "chosen by --sensors" if chosen else "those the model was trained for"
+        raise UnlocError(f"{path}: none of the sensors it sends ({', '.join(sent)}) is one the worker uses "
+                         f"({', '.join(used)}: {whose}), so no pose could be published")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -100,8 +113,8 @@ def run(args: argparse.Namespace) -> int:
     check_prefix(args.prefix)
     out = check_new_mcap(args.output, args.force)
     check_compression_arguments(args)
-    _check_replayable(args.file, args.topics, args.rate, args.fast)
-    _check_worker(args)
+    topics = _check_replayable(args.file, args.topics, args.rate, args.fast)
+    _check_sensors_meet(args.file, topics, _check_worker(args), bool(args.sensors))
     spec = PipelineSpec(file=args.file, model=args.model, output=out, sensors=args.sensors, pace=args.pace,
                         max_age=args.max_age, name=args.name, rate=args.rate, fast=args.fast,
                         preload=args.preload, topics=args.topics, drain_s=args.drain,

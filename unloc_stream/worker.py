@@ -379,6 +379,10 @@ class Worker:
         elif not alive:
             self.state = "idle_no_sensors"
             self.message = f"no selected sensor alive ({', '.join(self.selected)}): publishing nothing"
+            others = [s for s, st in self.states.items()
+                      if s not in self.selected and st.alive(now, self.opts.max_age_s)]
+            if others:  # say why: a file of other sensors, or a selection that left them out
+                self.message += f"; frames come from {', '.join(others)}, which it does not use"
         elif len(alive) < len(self.selected):
             gone = [s for s in self.selected if s not in alive]
             self.state, self.message = "degraded", f"using {', '.join(alive)}; gone: {', '.join(gone)}"
