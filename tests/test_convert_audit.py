@@ -216,6 +216,8 @@ def _damage(path: Path, line: int, column: int, value: str, sep: str = " ") -> N
     ("kitti", 3, "nan", "tx 'nan' is not a finite number"),
     ("tum", 7, "0", "quaternion qx qy qz qw = 0 0 0 0 has zero norm (no rotation)"),  # was a ValueError
     ("csv", 7, "0.0", "quaternion qx qy qz qw = 0 0 0 0 has zero norm (no rotation)"),
+    ("kitti", 0, "0", "r00 … r22 is not a rotation (determinant 0)"),  # was an error naming no line
+    ("kitti", 0, "2", "r00 … r22 is not a rotation (R·Rᵀ is off the identity by 3)"),  # was taken as I
 ])
 def test_pcd_pose_rows_are_range_checked(tmp_path, capsys, fmt, column, value, message):
     folder = _pcd_scans(tmp_path / "scans", [100.0, 100.1])

@@ -63,6 +63,10 @@ HEADER_READ = 4096
 
 TUM_NAMES = ("x", "y", "z", "qx", "qy", "qz", "qw")
 """The numbers of a TUM row after its time (also those of an Apollo row after its id and time)."""
+ROTATION_TOLERANCE = 1e-2
+"""How far a KITTI pose row's R·Rᵀ may be off the identity (KITTI's own are within about 1e-6, text with four
+decimals within 1e-4); a row beyond it is no rotation. Within it the nearest rotation is taken."""
+
 KITTI_NAMES = ("r00", "r01", "r02", "tx", "r10", "r11", "r12", "ty", "r20", "r21", "r22", "tz")
 """The 12 numbers of a KITTI pose row: the 3×4 [R|t], row by row."""
 
@@ -435,6 +439,12 @@ def read_kitti_poses(path: Path, skip_bad: bool = False, skipped: list[str] | No
         check_table_numbers(f"{path}: line {lineno}", KITTI_NAMES, fields, v)
         m = np.eye(4)
         m[:3, :] = np.array(v).reshape(3, 4)
+        rot = m[:3, :3]
+        det = float(np.linalg.det(rot))
+        off = float(np.abs(rot @ rot.T - np.eye(3)).max())
+        if not det > 0 or off > ROTATION_TOLERANCE:
+            why = f"determinant {det:.3g}" if not det > 0 else f"R·Rᵀ is off the identity by {off:.3g}"
+            raise UnlocError(f"{path}: line {lineno}: r00 … r22 is not a rotation ({why})")
         return m
 
     rows = parsed_rows(path, data_lines(path), parse, skip_bad, skipped)
