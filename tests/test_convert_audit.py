@@ -253,6 +253,12 @@ def test_apollo_and_kitti_rows_are_range_checked(tmp_path, capsys):
     _damage(gt, 2, 4, "inf")
     err = _fail(capsys, "apollo", str(session), "-o", str(tmp_path / "a.mcap"))
     assert err == f"unloc convert: error: {gt}: line 2: z 'inf' is not a finite number"
+    _damage(gt, 2, 4, "0")
+    for column in (5, 6, 7, 8):
+        _damage(gt, 3, column, "0")
+    err = _fail(capsys, "apollo", str(session), "-o", str(tmp_path / "a.mcap"))
+    assert err == (f"unloc convert: error: {gt}: line 3: quaternion qx qy qz qw = 0 0 0 0 has zero norm "
+                   "(no rotation)")  # was "quaternion with zero norm or non-finite values"
     info = write_kitti_sequence(tmp_path / "k", frames=3, points=20)
     _damage(info.root / "times.txt", 3, 0, "inf")  # was an OverflowError traceback
     err = _fail(capsys, "kitti", str(info.root), "-o", str(tmp_path / "k.mcap"))

@@ -22,6 +22,7 @@ from unloc_stream.datasets.base import (
     source_path,
     time_in_range,
     window_text,
+    zero_quaternion,
 )
 from unloc_stream.datasets.pcd import TUM_NAMES, check_row_time, data_lines, increasing_rows, seconds_to_ns
 from unloc_stream.errors import UnlocError
@@ -68,10 +69,10 @@ def _pose_row(path: Path, lineno: int, line: str) -> tuple[int, int, np.ndarray]
         raise UnlocError(f"{path}: line {lineno}: malformed row {line.strip()!r}") from None
     check_table_numbers(f"{path}: line {lineno}", TUM_NAMES, fields[2:], v)
     check_row_time(path, lineno, t)
-    try:
+    try:  # the numbers are finite (check_table_numbers), so only a zero norm is left to refuse
         return fid, t, geometry.pose_to_matrix(v[:3], geometry.canonical_quat(np.array(v[3:])))
-    except ValueError as exc:
-        raise UnlocError(f"{path}: line {lineno}: {exc}") from None
+    except ValueError:
+        raise zero_quaternion(f"{path}: line {lineno}", v[3:]) from None
 
 
 class ApolloDataset(Dataset):

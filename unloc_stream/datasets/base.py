@@ -196,6 +196,12 @@ def check_table_numbers(where: str, names: Sequence[str], texts: Sequence[str], 
             raise UnlocError(f"{where}: {number_error(name, text)}")
 
 
+def zero_quaternion(where: str, quat_xyzw: Sequence[float]) -> UnlocError:
+    """The error for a pose row whose quaternion has zero norm (its numbers are known to be finite)."""
+    values = " ".join(f"{q:g}" for q in quat_xyzw)
+    return UnlocError(f"{where}: quaternion qx qy qz qw = {values} has zero norm (no rotation)")
+
+
 def warn(message: str, above: Progress | None = None) -> None:
     """One warning line on stderr (also with --quiet: it says that something is left out); `above`: the
     progress line being drawn, which the warning must not break."""

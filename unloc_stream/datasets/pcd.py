@@ -33,6 +33,7 @@ from unloc_stream.datasets.base import (
     warn,
     window_ns,
     window_text,
+    zero_quaternion,
 )
 from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
 from unloc_stream.errors import UnlocError
@@ -406,8 +407,7 @@ def _row_pose(path: Path, lineno: int, position: list[float], quat_xyzw: list[fl
     try:  # the numbers are finite (check_table_numbers), so only a zero norm is left to refuse
         return geometry.pose_to_matrix(position, quat_xyzw)
     except ValueError:
-        raise UnlocError(f"{path}: line {lineno}: quaternion qx qy qz qw = "
-                         f"{' '.join(f'{q:g}' for q in quat_xyzw)} has zero norm (no rotation)") from None
+        raise zero_quaternion(f"{path}: line {lineno}", quat_xyzw) from None
 
 
 def read_tum(path: Path, skip_bad: bool = False, skipped: list[str] | None = None
