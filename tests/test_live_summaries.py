@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from unloc_stream.live_summaries import record_text, replay_text, worker_text
+from unloc_stream.live_summaries import record_text, replay_text, status_text, worker_text
 
 
 def test_replay_summary_names_count_size_topics_time_and_lateness() -> None:
@@ -44,3 +44,21 @@ def test_worker_summary_lists_each_sensor_and_why_no_pose_came() -> None:
     idle = worker_text({**status, "estimates_published": 0, "sensors": {}, "latency_ms": {"count": 0},
                         "message": "no selected sensor is alive"})
     assert idle.splitlines()[-1] == "  no pose was published: no selected sensor is alive"
+
+
+def test_status_text_gives_state_estimates_and_each_sensor_alive_or_gone() -> None:
+    status = {"name": "w1", "model_id": "sha256:0248", "uptime_s": 15.8, "state": "degraded",
+              "message": "using velodyne_left; gone: radar", "estimates_published": 207,
+              "predictions_skipped": 170, "latency_ms": {"p50": 50.85, "p95": 92.54, "count": 207},
+              "sensors_selected": ["velodyne_left", "radar"], "fusion": "mean",
+              "sensors": {"velodyne_left": {"frames_in": 207, "frames_used": 206, "dropped_stale": 0,
+                                            "bad_payloads": 0, "alive": True},
+                          "radar": {"frames_in": 75, "frames_used": 75, "dropped_stale": 0,
+                                    "bad_payloads": 0, "alive": False}}}
+    lines = status_text(status).splitlines()
+    assert lines[0] == "worker w1 (model sha256:0248, up 16 s): degraded: using velodyne_left; gone: radar"
+    assert lines[1] == ("  207 estimates (pacing frames skipped 170); frame -> estimate p50 50.9 ms, "
+                        "p95 92.5 ms; selected velodyne_left, radar")
+    assert lines[2].split()[:4] == ["velodyne_left", "alive", "frames", "in"]
+    assert lines[3].split()[:2] == ["radar", "gone"]
+    assert lines[4] == "  fusion: mean"

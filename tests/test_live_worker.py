@@ -181,8 +181,9 @@ def test_garbage_payload_is_counted_not_fatal(live: Live) -> None:
 
 def test_unloc_sensors_client(live: Live) -> None:
     net = ["--prefix", PREFIX, "--connect", f"tcp/127.0.0.1:{live.port}"]
-    runs = {  # four clients at once (each is a process start)
-        "ok": unloc("sensors", "--name", NAME, "--status", *net),
+    runs = {  # five clients at once (each is a process start)
+        "ok": unloc("sensors", "--name", NAME, "--status", "--json", *net),
+        "text": unloc("sensors", "--name", NAME, "--status", *net),
         "bad": unloc("sensors", "--name", NAME, "--set", "L1,Q7", *net),
         "gone": unloc("sensors", "--name", "nobody", "--timeout", "1", *net),
         "wrong": unloc("sensors", "--name", NAME, "--timeout", "1", "--prefix", "unloc/other",
@@ -197,6 +198,11 @@ def test_unloc_sensors_client(live: Live) -> None:
     assert rc == 0, err
     status = json.loads(out)["status"]
     assert status["name"] == NAME and sorted(status["sensors_selected"]) == sorted(ALL)
+    rc, out, err = res["text"]
+    assert rc == 0, err
+    lines = out.splitlines()
+    assert lines[0].startswith(f"worker {NAME} (model sha256:") and ": running: using " in lines[0], out
+    assert {ln.split()[0]: ln.split()[1] for ln in lines[2:2 + len(ALL)]} == dict.fromkeys(ALL, "alive"), out
     rc, out, err = res["bad"]
     assert rc == 2 and "Q7" in err and len(err.strip().splitlines()) == 1, err
     rc, out, err = res["gone"]

@@ -1,7 +1,8 @@
 """Get or set the sensors a running worker uses, or read its status, through its Zenoh queryables.
 
 Without options it prints the worker's current selection; --set replaces it for the next prediction
-(an unknown name changes nothing and the reply says which); --status prints the unloc.WorkerStatus.
+(an unknown name changes nothing and the reply says which); --status prints the worker's state,
+estimates and sensors (--json: the replies as JSON, the unloc.WorkerStatus map under "status").
 A worker that does not answer within --timeout is an error.
 """
 
@@ -17,6 +18,7 @@ EXAMPLES = """examples:
   unloc sensors --name worker
   unloc sensors --name worker --set L1,R
   unloc sensors --name car1 --status --prefix unloc/car1
+  unloc sensors --name worker --status --json     # the unloc.WorkerStatus map, for scripts
 """
 
 
@@ -25,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default="worker", help="the worker's name")
     parser.add_argument("--set", default=None, metavar="LIST", help="new selection, e.g. L1,C1,R")
     parser.add_argument("--status", action="store_true", help="print the worker's status")
+    parser.add_argument("--json", action="store_true",
+                        help='print the replies as one JSON object ({"sensors": [...]}, {"status": {...}})')
     parser.add_argument("--timeout", type=float, default=3.0, metavar="S",
                         help="how long to wait for the worker to answer")
     add_zenoh_arguments(parser)
@@ -53,6 +57,7 @@ def query_worker(session: object, key: str, request: dict, timeout_s: float) -> 
 def run(args: argparse.Namespace) -> int:
     """Query the worker; exit 2 when it does not answer or refuses the new selection."""
     from unloc_stream.cmd_localize import check_name
+    from unloc_stream.live_summaries import status_text
     from unloc_stream.worker import sensors_key, status_key
     from unloc_stream.zenoh_config import options_from_args, session_scope
 
@@ -76,5 +81,12 @@ def run(args: argparse.Namespace) -> int:
         if args.status:
             out["status"] = query_worker(session, status_key(opts.prefix, name), {"op": "status"},
                                          args.timeout)
-    print(json.dumps(out, indent=1))
+    if args.json:
+        print(json.dumps(out, indent=1))
+    else:
+        if "sensors" in out:
+            verb = "now uses" if args.set is not None else "uses"
+            print(f"worker {name} {verb} {', '.join(out['sensors']) or 'no sensor'}")
+        if "status" in out:
+            print(status_text(out["status"]))
     return 0

@@ -47,18 +47,37 @@ def record_text(summary: dict[str, Any], out: str) -> str:
     return "\n".join(lines)
 
 
+def _estimates(status: dict[str, Any]) -> str:
+    lat = status.get("latency_ms") or {}
+    return (f"{status['estimates_published']} estimates (pacing frames skipped "
+            f"{status['predictions_skipped']}); frame -> estimate p50 {_ms(lat.get('p50'))}, "
+            f"p95 {_ms(lat.get('p95'))}; selected {', '.join(status['sensors_selected']) or 'none'}")
+
+
+def _sensor_lines(status: dict[str, Any], alive: bool) -> list[str]:
+    return [f"  {sensor:15s} {('alive' if st.get('alive') else 'gone') + '  ' if alive else ''}"
+            f"frames in {st['frames_in']:6d} used {st['frames_used']:6d} "
+            f"stale {st['dropped_stale']:4d} bad {st['bad_payloads']:4d}"
+            for sensor, st in status["sensors"].items()]
+
+
 def worker_text(status: dict[str, Any]) -> str:
     """`unloc localize`: estimates, latency, and per sensor the frames that came, were used or refused."""
-    lat = status.get("latency_ms") or {}
-    lines = [f"localize {status['name']}: {status['estimates_published']} estimates (pacing frames "
-             f"skipped {status['predictions_skipped']}); frame -> estimate p50 {_ms(lat.get('p50'))}, "
-             f"p95 {_ms(lat.get('p95'))}; selected {', '.join(status['sensors_selected']) or 'none'}"]
-    for sensor, st in status["sensors"].items():
-        lines.append(f"  {sensor:15s} frames in {st['frames_in']:6d} used {st['frames_used']:6d} "
-                     f"stale {st['dropped_stale']:4d} bad {st['bad_payloads']:4d}")
+    lines = [f"localize {status['name']}: {_estimates(status)}", *_sensor_lines(status, alive=False)]
     if status["estimates_published"] == 0:
         lines.append(f"  no pose was published: {status['message']}")
     return "\n".join(lines)
+
+
+def status_text(status: dict[str, Any]) -> str:
+    """`unloc sensors --status`: a running worker's state, estimates and sensors, alive or gone."""
+    return "\n".join([
+        f"worker {status['name']} (model {status['model_id']}, up {status['uptime_s']:.0f} s): "
+        f"{status['state']}: {status['message']}",
+        f"  {_estimates(status)}",
+        *_sensor_lines(status, alive=True),
+        *([f"  fusion: {status['fusion']}"] if status.get("fusion") else []),
+    ])
 
 
 def pipeline_text(summary: dict[str, Any]) -> str:
