@@ -245,7 +245,9 @@ class SparseConvBackend(Protocol):
         stride: tuple[int, int, int],
         padding: tuple[int, int, int],
         subm: bool,
-    ) -> SparseTensor: ...
+    ) -> SparseTensor:
+        """The convolution of `x` (its features at its voxels) at the rulebook's output voxels."""
+        ...
 
 
 class TorchRulebookBackend:
@@ -348,5 +350,6 @@ class SparseConv3d(nn.Module):
         return backend.conv(x, self.weight, self.bias, self.stride, self.padding, self.subm)
 
     def extra_repr(self) -> str:
+        """Channels, kernel and kind in the module's printout."""
         kind = "subm" if self.subm else f"stride={self.stride}"
         return f"{self.weight.shape[1]}, {self.weight.shape[0]}, kernel={self.kernel_size}, {kind}"

@@ -35,6 +35,7 @@ class Progress:
 
     @property
     def elapsed(self) -> float:
+        """Seconds since the work began."""
         return time.monotonic() - self._start
 
     def update(self, items: int = 1, nbytes: int = 0, extra: str | None = None) -> None:

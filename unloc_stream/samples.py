@@ -149,6 +149,7 @@ class PrepareFactory:
         self.cfg_dict = cfg_dict
 
     def __call__(self) -> Callable[[str, Any], Any]:
+        """The preprocessor's `prepare_arrays` for this configuration (built in the calling process)."""
         from unloc_core.config import ModelConfig
         from unloc_core.preprocess import Preprocessor
 

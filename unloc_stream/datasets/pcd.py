@@ -355,6 +355,7 @@ def _numbers(path: Path, lineno: int, fields: list[str], n: int) -> list[float]:
 
 
 def data_lines(path: Path) -> list[tuple[int, str]]:
+    """(line number, stripped text) of a pose table's lines that are neither blank nor `#` comments."""
     if not path.is_file():
         raise UnlocError(f"{path}: pose file not found")
     return [
