@@ -333,3 +333,32 @@ def test_the_recorder_says_how_many_messages_wait_to_be_written(tmp_path: Path) 
     assert not any("waiting" in line for line in lines[n - WAITING_SHOWN:])
     assert rec.stats.as_dict()["max_waiting"] == n - 1 and rec.stats.messages == n
     assert [m[0] for m in _messages(out)["/unloc/estimate/w"]] == [T0 + i for i in range(n)]
+
+
+def test_a_recorder_whose_disk_fills_keeps_what_it_had_flushed(tmp_path: Path) -> None:
+    """A write failure (the file-size limit standing in for a full disk) ends the recorder with one line
+    naming the error and the partial file, which stays readable up to its last flush: a live drive
+    cannot be recorded again (the writer removed it before)."""
+    import shlex
+
+    src = tmp_path / "drive.mcap"
+    write_drive(src, seconds=2.0)  # about 0.4 MB: at half speed 0.2 MB/s, a flush every second
+    out = tmp_path / "rec.mcap"
+    port = free_port()
+    net = ["--prefix", PREFIX]
+    record = shlex.join(unloc("record", str(out), "--quiet", "--compression", "none", *net,
+                              "--listen", f"tcp/127.0.0.1:{port}"))
+    with processes(tmp_path) as procs:
+        rec = procs.start("record", ["bash", "-c", f"ulimit -f 250 && exec {record}"])  # 250 KiB at most
+        _token_up(port, recorder_token_key(PREFIX, "recorder"))
+        procs.start("replay", unloc("replay", str(src), "--rate", "0.5", "--quiet", *net,
+                                    "--connect", f"tcp/127.0.0.1:{port}"))
+        assert rec.wait(timeout=30) == 2
+        err = procs.stderr("record").strip().splitlines()
+    partial = tmp_path / "rec.mcap.partial"
+    assert err[-1] == (f"unloc record: error: {partial}: write failed: File too large; what was recorded up "
+                       f"to its last flush is kept in {partial} (`unloc info` and `unloc replay` read it)")
+    assert not out.exists() and 0 < partial.stat().st_size <= 250 * 1024
+    kept = _messages(partial, tolerate=True)["/velodyne_left"]
+    source = _messages(src)["/velodyne_left"]
+    assert 3 <= len(kept) < len(source) and kept == source[:len(kept)]

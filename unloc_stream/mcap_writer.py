@@ -147,6 +147,8 @@ class McapWriter:
     thread fsyncs after each closed chunk, also in size-only mode, so the disk writes overlap the work.
     With `write_behind` (size-only mode only: a closed chunk may still be on its way to the OS) a thread
     of its own writes the file, so that the next chunk is built while the last is copied out.
+    On an error (and `abort`) the partial file is removed, so no partial output is left; with
+    `keep_partial` (a live recording, which cannot be made again) it stays, readable up to its last flush.
     Thread-safe: a lock guards every write.
     """
 
@@ -160,6 +162,7 @@ class McapWriter:
         profile: str = "",
         zstd_level: int = DEFAULT_ZSTD_LEVEL,
         write_behind: bool = False,
+        keep_partial: bool = False,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise UnlocError(f"unknown MCAP compression {compression!r} (use {', '.join(COMPRESSIONS)})")
@@ -198,6 +201,7 @@ class McapWriter:
         self._chunk_t0: float | None = None
         self._need_sync = False
         self._closed = False
+        self.keep_partial = keep_partial
         self._error: BaseException | None = None
         try:
             self._mcap.start(profile=profile, library=LIBRARY)
@@ -407,7 +411,8 @@ class McapWriter:
     # -- finishing -------------------------------------------------------------------------------
 
     def close(self) -> Path:
-        """Finish the summary, fsync and rename `X.partial` to `X`; on failure remove the partial file."""
+        """Finish the summary, fsync and rename `X.partial` to `X`; on failure remove the partial file
+        (unless `keep_partial`)."""
         if self._closed:
             return self.path
         self._stop_flusher()
@@ -430,7 +435,7 @@ class McapWriter:
         return self.path
 
     def abort(self) -> None:
-        """Stop writing and remove the partial file; no output is left behind."""
+        """Stop writing and remove the partial file (with `keep_partial`: leave it as its last flush did)."""
         if self._closed:
             return
         self._stop_flusher()
@@ -446,8 +451,9 @@ class McapWriter:
         self._closed = True
         with contextlib.suppress(OSError):
             self._file.close()
-        with contextlib.suppress(FileNotFoundError):
-            self.partial.unlink()
+        if not self.keep_partial:
+            with contextlib.suppress(FileNotFoundError):
+                self.partial.unlink()
 
     def __enter__(self) -> McapWriter:
         return self

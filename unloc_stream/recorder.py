@@ -160,41 +160,60 @@ class Recorder:
         self._queue.put(_Incoming(key, data, att.to_bytes() if att is not None else None, sent))
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> RecordStats:
-        """Record until `stop` is set (or `duration_s` passes), then drain and finish the file."""
+        """Record until `stop` is set (or `duration_s` passes), then drain and finish the file.
 
+        On a failure (a full disk, say) the partial file stays, readable up to its last flush: a live
+        drive cannot be recorded again. The error then says where it is."""
         from unloc_stream.mcap_writer import McapWriter
 
         deadline = None if duration_s is None else time.monotonic() + duration_s
         bar = Progress(f"record {self.out.name}", unit="msgs", enabled=self.progress)
-        with McapWriter(self.out, flush_interval_s=self.flush_interval_s, compression=self.compression,
-                        zstd_level=self.zstd_level) as writer:
-            # A history subscriber: a recorder started after the replay still gets /tf_static.
-            sub = declare_history_subscriber(self.session, f"{self.prefix}/**", self._on_sample)
-            token = self.session.liveliness().declare_token(recorder_token_key(self.prefix, self.name))
-            idle = _IdleWriter(self, writer, bar) if self.yield_cpu else None
-            if idle is not None:
-                self.stats.writer = "idle priority"
-            try:
-                while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                    if idle is not None:
-                        if idle.running and self._queue.qsize() <= TAKEOVER_BACKLOG:
-                            stop.wait(0.1)
-                            continue
-                        idle.hand_over()  # too far behind at idle priority (or failed): this thread writes
-                        idle = None
-                        self.stats.writer = (f"idle priority, then normal after {self.stats.messages} "
-                                             f"messages (more than {TAKEOVER_BACKLOG} were waiting)")
-                    self._drain(writer, bar, block_s=0.1)
-                    self._retry_pending(writer, bar)
-            finally:
-                token.undeclare()
-                sub.undeclare()
-                if idle is not None:
-                    idle.hand_over()
-                self._drain(writer, bar, block_s=0.0)
-                self._retry_pending(writer, bar, final=True)
-            bar.close()
+        writer = McapWriter(self.out, flush_interval_s=self.flush_interval_s, compression=self.compression,
+                            zstd_level=self.zstd_level, keep_partial=True)
+        try:
+            with writer:
+                self._record(writer, stop, deadline, bar)
+        except UnlocError as exc:
+            if writer.partial.exists():
+                raise UnlocError(f"{exc}; what was recorded up to its last flush is kept in "
+                                 f"{writer.partial} (`unloc info` and `unloc replay` read it)") from None
+            raise
+        bar.close()
         return self.stats
+
+    def _record(self, writer: Any, stop: threading.Event, deadline: float | None, bar: Progress) -> None:
+        """Subscribe and write until stopped; then write what is left (not after a failure)."""
+        # A history subscriber: a recorder started after the replay still gets /tf_static.
+        sub = declare_history_subscriber(self.session, f"{self.prefix}/**", self._on_sample)
+        token = self.session.liveliness().declare_token(recorder_token_key(self.prefix, self.name))
+        idle = _IdleWriter(self, writer, bar) if self.yield_cpu else None
+        if idle is not None:
+            self.stats.writer = "idle priority"
+        done = False
+        try:
+            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                if idle is not None:
+                    if idle.running and self._queue.qsize() <= TAKEOVER_BACKLOG:
+                        stop.wait(0.1)
+                        continue
+                    idle.hand_over()  # too far behind at idle priority (or failed): this thread writes
+                    idle = None
+                    self.stats.writer = (f"idle priority, then normal after {self.stats.messages} "
+                                         f"messages (more than {TAKEOVER_BACKLOG} were waiting)")
+                self._drain(writer, bar, block_s=0.1)
+                self._retry_pending(writer, bar)
+            done = True
+        finally:
+            token.undeclare()
+            sub.undeclare()
+            if idle is not None:
+                if done:
+                    idle.hand_over()
+                else:  # the error in flight is the one to report, not the idle thread's echo of it
+                    with contextlib.suppress(Exception):
+                        idle.hand_over()
+        self._drain(writer, bar, block_s=0.0)
+        self._retry_pending(writer, bar, final=True)
 
     def _drain(self, writer: Any, bar: Progress, block_s: float) -> None:
         try:
