@@ -19,7 +19,7 @@ Payload sizes are the real ones: HDL-32E scans of 34,560 points x 22 bytes, 1024
 images, the real Navtech PNGs of ../shared/realdata. Run:
 `.venv/bin/python tools/bench/pipeline.py [--seconds 60] [--json out.json]`; `--idle-priority` has the
 recorder write from an idle-priority thread (`unloc record --idle-priority`), `--hogs 2` adds two busy
-processes for the whole run (a loaded host).
+processes for the whole run (a loaded host), `--worker-pace radar` paces part 3b's worker by the radar.
 """
 
 from __future__ import annotations
@@ -365,7 +365,7 @@ def tiny_checkpoint(path: Path) -> Path:
 
 def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worker_sensors: str, tag: str,
              loop_s: float | None = None, record_compression: str | None = None,
-             preload: bool = False, idle_priority: bool = False) -> dict[str, Any]:
+             preload: bool = False, idle_priority: bool = False, pace: str | None = None) -> dict[str, Any]:
     """Recorder + worker + replay of `topics` on one loopback peer network: summaries and RSS samples.
 
     With `ckpt` None a raw callback subscriber takes the worker's place (part 3c): the same replay and
@@ -399,7 +399,8 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
         assert queue.get(timeout=60) == "ready"
     else:
         worker_cmd = unloc("localize", "--model", str(ckpt), "--sensors", worker_sensors,
-                           "--summary-json", str(sums["worker"]), *joined)
+                           "--summary-json", str(sums["worker"]), *joined,
+                           *(["--pace", pace] if pace else []))
         procs["worker"] = subprocess.Popen(worker_cmd, env=env, stdout=log, stderr=log)
         tokens.append(f"{prefix}/worker/worker")
     watched = measurer.pid if measurer is not None else procs["worker"].pid
@@ -482,6 +483,8 @@ def main() -> int:
                     help="the recorder's chunk compression (default: unloc record's)")
     ap.add_argument("--idle-priority", action="store_true",
                     help="parts 3a-3c: the recorder writes at idle CPU priority (record --idle-priority)")
+    ap.add_argument("--worker-pace", default=None, metavar="SENSOR",
+                    help="part 3b: the worker's pacing sensor (unloc localize --pace; default: the fastest)")
     ap.add_argument("--hogs", type=int, default=0, metavar="N",
                     help="N busy-looping processes at normal priority for the whole run (a loaded host)")
     ap.add_argument("--parts", default=",".join(PARTS), metavar="LIST",
@@ -531,7 +534,8 @@ def run_parts(args: argparse.Namespace, parts: set[str]) -> int:
         if "3c" in parts:
             part_3c(args, report, run_live(tmp, drive, None, topics, "", "six-raw", **live))
         if "3b" in parts:
-            part_3b(args, report, run_live(tmp, drive, ckpt, topics, ",".join(SENSORS), "six", **live))
+            part_3b(args, report, run_live(tmp, drive, ckpt, topics, ",".join(SENSORS), "six",
+                                           pace=args.worker_pace, **live))
     return _save(args, report)
 
 
