@@ -304,11 +304,12 @@ def test_the_idle_writer_hands_over_in_order_when_it_falls_behind(tmp_path: Path
     assert _messages(out) == source
 
 
-def test_the_recorder_says_how_many_messages_wait_to_be_written(tmp_path: Path) -> None:
+def test_the_recorder_says_how_many_messages_wait_to_be_written(tmp_path: Path, monkeypatch) -> None:
     """The progress line shows the backlog once WAITING_SHOWN messages wait, and the summary its peak; the
     messages are written as they came (the recorder's own queue and writer, no session needed)."""
     import io
 
+    from unloc_stream import recorder as recorder_mod
     from unloc_stream.mcap_writer import McapWriter
     from unloc_stream.progress import Progress
     from unloc_stream.recorder import WAITING_SHOWN, Recorder, _Incoming
@@ -333,6 +334,19 @@ def test_the_recorder_says_how_many_messages_wait_to_be_written(tmp_path: Path) 
     assert not any("waiting" in line for line in lines[n - WAITING_SHOWN:])
     assert rec.stats.as_dict()["max_waiting"] == n - 1 and rec.stats.messages == n
     assert [m[0] for m in _messages(out)["/unloc/estimate/w"]] == [T0 + i for i in range(n)]
+    # Far behind (here WAITING_WARNED at 25): one warning line, the first time only, also with --quiet.
+    monkeypatch.setattr(recorder_mod, "WAITING_WARNED", 25)
+    rec = Recorder(None, PREFIX, tmp_path / "far.mcap", progress=False)
+    rec._schemas["/unloc/estimate/w"] = local_schema("/unloc/estimate/w", "unloc.PoseEstimate")
+    for i in range(n):
+        times = WireTimes(T0 + i, T0 + i, i, "/unloc/estimate/w").pack()
+        rec._queue.put(_Incoming(topic_to_key("/unloc/estimate/w", PREFIX), b"\x80", times))
+    quiet = io.StringIO()
+    with McapWriter(tmp_path / "far.mcap") as writer:
+        rec._drain(writer, Progress("record far.mcap", stream=quiet, enabled=False), block_s=0.0)
+    assert quiet.getvalue().splitlines() == [
+        "record: 29 messages wait to be written: the host's CPU is short for this recorder (`--compression "
+        "none` writes with the least); none is dropped, but they take memory until written"]
 
 
 def test_a_recorder_whose_disk_fills_keeps_what_it_had_flushed(tmp_path: Path) -> None:

@@ -71,6 +71,9 @@ class RecordStats:
 WAITING_SHOWN = 20
 """Received messages not yet written from which the progress line says how many wait."""
 
+WAITING_WARNED = 500
+"""... and from which the recorder warns, once, that it falls behind (several seconds of six sensors)."""
+
 TAKEOVER_BACKLOG = 150
 """Queued messages (about 2 s of six sensor streams) at which the writing leaves the idle-priority thread."""
 
@@ -290,6 +293,10 @@ class Recorder:
         self.stats.nbytes += len(data)
         self.stats.per_topic[topic] += 1
         waiting = self._queue.qsize()
+        if waiting >= WAITING_WARNED > self.stats.max_waiting:  # once, the first time it gets this far
+            bar.print_above(f"record: {waiting} messages wait to be written: the host's CPU is short for "
+                            f"this recorder (`--compression none` writes with the least); none is dropped, "
+                            f"but they take memory until written")
         self.stats.max_waiting = max(self.stats.max_waiting, waiting)
         bar.update(1, len(data), extra=f"{waiting} waiting" if waiting >= WAITING_SHOWN else "")
 
