@@ -55,10 +55,12 @@ def _estimates(status: dict[str, Any]) -> str:
 
 
 def _sensor_lines(status: dict[str, Any], alive: bool) -> list[str]:
-    return [f"  {sensor:15s} {('alive' if st.get('alive') else 'gone') + '  ' if alive else ''}"
-            f"frames in {st['frames_in']:6d} used {st['frames_used']:6d} "
-            f"stale {st['dropped_stale']:4d} bad {st['bad_payloads']:4d}"
-            for sensor, st in status["sensors"].items()]
+    lines = []
+    for sensor, st in status["sensors"].items():
+        state = ("alive  " if st.get("alive") else "gone  ") if alive else ""
+        lines.append(f"  {sensor:15s} {state}frames in {st['frames_in']:6d} used {st['frames_used']:6d} "
+                     f"stale {st['dropped_stale']:4d} bad {st['bad_payloads']:4d}")
+    return lines
 
 
 def worker_text(status: dict[str, Any]) -> str:

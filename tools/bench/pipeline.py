@@ -675,12 +675,13 @@ def part_3b(args: argparse.Namespace, report: dict[str, Any], res: dict[str, Any
         sent, received, skipped, tr = _received(res, sensor)
         lost = sent - received - skipped
         recorded = rec["per_topic"].get(f"/{sensor}", 0)
-        early = tr.get("before_first", 0)  # sent before the worker's first frame of the sensor
+        # Of the lost, those sent before the worker's first frame of the sensor.
+        early = min(lost, tr.get("before_first", 0))
         six["sensors"][sensor] = {"sent": sent, "received": received,
-                                  "skipped": skipped, "lost": lost, "lost_before_first": min(lost, early),
+                                  "skipped": skipped, "lost": lost, "lost_before_first": early,
                                   "recorded": recorded, "p50_ms": tr.get("p50"), "p99_ms": tr.get("p99")}
         p50, p99 = tr.get("p50", float("nan")), tr.get("p99", float("nan"))
-        at_start = f" ({min(lost, early)} before its first)" if lost else ""
+        at_start = f" ({early} before its first)" if lost else ""
         print(f"  {sensor:15s} sent {sent:4d} worker got {received:4d} "
               f"(replaced unseen {skipped:3d}, lost {lost:3d}{at_start}) recorded {recorded:4d}/{sent}  "
               f"receive p50 {p50:6.2f} ms p99 {p99:7.2f} ms  "
