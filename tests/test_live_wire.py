@@ -49,7 +49,7 @@ def test_attachment_round_trip_keeps_times() -> None:
     (msgpack.packb([1, 2]), "not a msgpack map"),
     (msgpack.packb({"topic": "/radar"}), "missing"),
     (msgpack.packb({"log_time": -5, "topic": "/radar"}), "out of range"),
-    (msgpack.packb({"log_time": 5, "topic": "radar"}), "out of range"),
+    (msgpack.packb({"log_time": 5, "topic": "radar"}), "not an MCAP topic"),
 ])
 def test_bad_attachments_are_value_errors(raw: bytes | None, why: str) -> None:
     with pytest.raises(ValueError, match=why):

@@ -70,26 +70,55 @@ class WireTimes:
 
     @staticmethod
     def unpack(data: bytes | None) -> WireTimes:
-        """Parse an attachment; ValueError naming what is missing or malformed."""
+        """Parse an attachment from the network; ValueError naming the field that is missing, of the wrong
+        type or out of range (times and `count` within 0..2^63-1, `count` >= 1, `sequence` a u32, `topic`
+        an MCAP topic of at most MAX_TOPIC_CHARS). Nothing else escapes, whatever the bytes."""
         if not data:
             raise ValueError("sample has no attachment (log_time, publish_time, sequence, topic)")
+        if len(data) > MAX_ATTACHMENT_BYTES:
+            raise ValueError(f"attachment of {len(data)} bytes (at most {MAX_ATTACHMENT_BYTES})")
         try:
-            obj = msgpack.unpackb(bytes(data), raw=False)
+            obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
         except Exception as exc:
             raise ValueError(f"attachment is not msgpack: {exception_text(exc)}") from exc
         if not isinstance(obj, dict):
             raise ValueError("attachment is not a msgpack map")
-        try:
-            log_time = int(obj["log_time"])
-            publish_time = int(obj.get("publish_time", log_time))
-            sequence = int(obj.get("sequence", 0))
-            topic = str(obj["topic"])
-            count = int(obj["count"]) if "count" in obj else None
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"attachment field missing or wrong type: {exc}") from exc
-        if log_time < 0 or publish_time < 0 or not 0 <= sequence < 2**32 or not topic.startswith("/"):
-            raise ValueError(f"attachment values out of range: {obj!r}")
+        for name in ("log_time", "topic"):
+            if name not in obj:
+                raise ValueError(f"attachment field missing: {name!r}")
+        log_time = _wire_int(obj, "log_time", 0, MAX_WIRE_INT)
+        publish_time = _wire_int(obj, "publish_time", 0, MAX_WIRE_INT, default=log_time)
+        sequence = _wire_int(obj, "sequence", 0, 2**32 - 1, default=0)
+        count = _wire_int(obj, "count", 1, MAX_WIRE_INT, default=None)
+        topic = obj["topic"]
+        if not isinstance(topic, str):
+            raise ValueError(f"attachment field 'topic' is a {type(topic).__name__}, not a string")
+        if not topic.startswith("/") or len(topic) > MAX_TOPIC_CHARS or "\x00" in topic:
+            raise ValueError(f"attachment field 'topic' {topic[:80]!r}: not an MCAP topic (starts with /, "
+                             f"at most {MAX_TOPIC_CHARS} characters)")
         return WireTimes(log_time, publish_time, sequence, topic, count)
+
+
+MAX_WIRE_INT = 2**63 - 1
+"""Times and counters from the network must lie in 0..2^63-1 (int64 nanoseconds, msgpack's signed range)."""
+MAX_ATTACHMENT_BYTES = 1024
+"""An attachment is five small fields; anything larger is refused before it is parsed."""
+MAX_TOPIC_CHARS = 512
+
+
+def _wire_int(obj: dict[str, Any], name: str, low: int, high: int, default: Any = ...) -> Any:
+    """obj[name] as an int within low..high (a bool, float or string is refused, not converted)."""
+    if name not in obj:
+        if default is ...:
+            raise ValueError(f"attachment field missing: {name!r}")
+        return default
+    value = obj[name]
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"attachment field {name!r} is a {type(value).__name__} ({str(value)[:40]}), "
+                         f"not an integer")
+    if not low <= value <= high:
+        raise ValueError(f"attachment field {name!r} = {value} is out of range ({low}..{high})")
+    return value
 
 
 @dataclass(frozen=True)
@@ -111,13 +140,123 @@ class SchemaInfo:
 
     @staticmethod
     def unpack(data: bytes) -> SchemaInfo:
-        """Parse a schema reply; ValueError when fields are missing."""
-        obj = msgpack.unpackb(bytes(data), raw=False)
+        """Parse a schema announcement from the network; ValueError when it is too large, not msgpack, or a
+        field is missing or of the wrong type (nothing is converted: a number is no schema name)."""
+        if len(data) > MAX_SCHEMA_BYTES:
+            raise ValueError(f"schema announcement of {len(data)} bytes (at most {MAX_SCHEMA_BYTES})")
         try:
-            return SchemaInfo(str(obj["topic"]), str(obj["schema_name"]), str(obj["message_encoding"]),
-                              str(obj["schema_encoding"]), bytes(obj["schema_data"]))
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"schema announcement lacks {exc}") from exc
+            obj = msgpack.unpackb(bytes(data), raw=False)
+        except Exception as exc:
+            raise ValueError(f"schema announcement is not msgpack: {exception_text(exc)}") from exc
+        if not isinstance(obj, dict):
+            raise ValueError("schema announcement is not a msgpack map")
+        fields = []
+        for name, kind in (("topic", str), ("schema_name", str), ("message_encoding", str),
+                           ("schema_encoding", str), ("schema_data", bytes)):
+            if name not in obj:
+                raise ValueError(f"schema announcement lacks {name!r}")
+            if not isinstance(obj[name], kind):
+                raise ValueError(f"schema announcement field {name!r} is a {type(obj[name]).__name__}")
+            fields.append(obj[name])
+        info = SchemaInfo(*fields)
+        if not info.topic.startswith("/") or len(info.topic) > MAX_TOPIC_CHARS:
+            raise ValueError(f"schema announcement for {info.topic[:80]!r}: not an MCAP topic")
+        longest = max(len(info.schema_name), len(info.message_encoding), len(info.schema_encoding))
+        if longest > MAX_TOPIC_CHARS:
+            raise ValueError(f"schema announcement for {info.topic}: a name of over {MAX_TOPIC_CHARS} "
+                             f"characters")
+        return info
+
+    def matches(self, message_encoding: str, schema_name: str) -> bool:
+        """Whether data sent with this message encoding and schema name (its Zenoh encoding) fits."""
+        return self.message_encoding == message_encoding and self.schema_name == schema_name
+
+
+MAX_SCHEMA_BYTES = 4 * 1024 * 1024
+"""A schema announcement (a protobuf FileDescriptorSet, a JSON Schema) is kilobytes; larger is refused."""
+MAX_SCHEMA_SOURCES = 16
+"""Announcements kept per topic from distinct sessions, until the topic's first data picks one."""
+
+
+def sample_source(sample: Any) -> str | None:
+    """The Zenoh id of the session that stamped a sample (None when it carries no timestamp)."""
+    ts = getattr(sample, "timestamp", None)
+    if ts is None:
+        return None
+    try:
+        return str(ts.get_id())
+    except Exception:
+        return None
+
+
+class SchemaBook:
+    """Which schema each topic is written or shown with: the one its own publisher announces.
+
+    Announcements are offered with the session that sent them; the first data sample of a topic picks
+    the announcement from its own session (its sample timestamp names it) whose schema name and message
+    encoding are those of the data's Zenoh encoding, and from then on the topic keeps that schema. A
+    peer announcing another schema for the topic, before or after, is refused (`refusals`): the first
+    announcement no longer wins. Data without a timestamp takes any announcement that fits its
+    encoding."""
+
+    def __init__(self) -> None:
+        self._offers: dict[str, dict[str | None, SchemaInfo]] = {}
+        self.chosen: dict[str, SchemaInfo] = {}
+        self._source: dict[str, str | None] = {}
+        self.refusals: list[str] = []
+        self._lock = threading.Lock()
+
+    def offer(self, info: SchemaInfo, source: str | None) -> str | None:
+        """Keep an announcement for its topic; the reason when it is refused (it differs from the schema
+        the topic already has, or too many sessions announced this topic)."""
+        with self._lock:
+            chosen = self.chosen.get(info.topic)
+            if chosen is not None:
+                if chosen == info:
+                    return None
+                return self._refuse(info, source, f"the topic is already written as {chosen.schema_name} "
+                                                  f"({chosen.message_encoding}) from its publisher")
+            offers = self._offers.setdefault(info.topic, {})
+            if source not in offers and len(offers) >= MAX_SCHEMA_SOURCES:
+                return self._refuse(info, source, f"{MAX_SCHEMA_SOURCES} sessions announced this topic")
+            offers[source] = info
+            return None
+
+    def choose(self, topic: str, message_encoding: str, schema_name: str, source: str | None
+               ) -> SchemaInfo | None:
+        """The topic's schema for data sent with this encoding from `source`: the one already chosen when
+        it fits (None when it does not), else an announcement from the data's own session that fits."""
+        with self._lock:
+            chosen = self.chosen.get(topic)
+            if chosen is not None:
+                return chosen if chosen.matches(message_encoding, schema_name) else None
+            offers = self._offers.get(topic, {})
+            if source is not None:
+                info = offers.get(source)
+                candidates = [info] if info is not None else []
+            else:
+                candidates = list(offers.values())
+            for info in candidates:
+                if info.matches(message_encoding, schema_name):
+                    self.chosen[topic] = info
+                    self._source[topic] = source
+                    self._offers.pop(topic, None)
+                    for other_source, other in offers.items():
+                        if other != info:
+                            self._refuse(other, other_source, f"its publisher sends {schema_name} "
+                                                              f"({message_encoding})")
+                    return info
+            for info in candidates:
+                self._refuse(info, source, f"its data is sent as {schema_name} ({message_encoding})")
+                offers.pop(source, None)
+            return None
+
+    def _refuse(self, info: SchemaInfo, source: str | None, why: str) -> str:
+        text = (f"refused the schema {info.schema_name!r} ({info.message_encoding}) announced for "
+                f"{info.topic}{f' by session {source}' if source else ''}: {why}")
+        if len(self.refusals) < 1000:
+            self.refusals.append(text)
+        return text
 
 
 def schema_key(prefix: str, topic: str) -> str:
@@ -150,7 +289,7 @@ class SchemaServer:
             self._infos[info.topic] = info
         if announce:
             self._session.put(schema_key(self._prefix, info.topic), info.pack(),
-                              congestion_control=self._block)
+                              congestion_control=self._block, timestamp=self._session.new_timestamp())
 
     def announce_all(self) -> None:
         """Put every served schema again (after subscribers appeared), ahead of the data that needs it."""
@@ -158,7 +297,7 @@ class SchemaServer:
             infos = list(self._infos.values())
         for info in infos:
             self._session.put(schema_key(self._prefix, info.topic), info.pack(),
-                              congestion_control=self._block)
+                              congestion_control=self._block, timestamp=self._session.new_timestamp())
 
     def _on_query(self, query: Any) -> None:
         import zenoh
@@ -184,17 +323,29 @@ class SchemaServer:
 def fetch_schemas(session: Any, prefix: str, topic: str | None = None, timeout_s: float = 2.0
                   ) -> dict[str, SchemaInfo]:
     """Ask the network for one topic's schema (all with topic=None): {topic: SchemaInfo} of the answers."""
+    return {info.topic: info for _source, info in fetch_schema_offers(session, prefix, topic, timeout_s)}
+
+
+def fetch_schema_offers(session: Any, prefix: str, topic: str | None = None, timeout_s: float = 2.0
+                        ) -> list[tuple[str | None, SchemaInfo]]:
+    """Ask the network for one topic's schema (all with topic=None): each answer with the Zenoh id of
+    the session that gave it; answers that do not parse, or whose topic is not the key's, are left out."""
     key = schema_key(prefix, topic) if topic else f"{prefix.rstrip('/')}/{SCHEMA_CHUNK}/**"
-    out: dict[str, SchemaInfo] = {}
+    out: list[tuple[str | None, SchemaInfo]] = []
     for reply in session.get(key, timeout=timeout_s):
         sample = reply.ok
         if sample is None:
             continue
         try:
             info = SchemaInfo.unpack(sample.payload.to_bytes())
+            if str(sample.key_expr) != schema_key(prefix, info.topic):
+                continue
+            replier = reply.replier_id
+            source = str(replier.zid) if replier is not None else sample_source(sample)
         except Exception:
             continue
-        out[info.topic] = info
+        if len(out) < 4 * MAX_SCHEMA_SOURCES:
+            out.append((source, info))
     return out
 
 
