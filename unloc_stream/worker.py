@@ -11,6 +11,7 @@ it returns. Malformed payloads are counted and skipped.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import threading
@@ -25,6 +26,7 @@ import msgpack
 import numpy as np
 
 from unloc_core.sensors import SENSOR_MODALITY, resolve_sensor, short_name
+from unloc_stream.errors import UnlocError
 from unloc_stream.topics import (
     WORLD_FRAME,
     estimate_pose_topic,
@@ -40,11 +42,29 @@ MAX_AGE_PERIODS = 5
 STATUS_PERIOD_S = 1.0
 LATENCY_WINDOW = 2000
 FALLBACK_RATE_HZ = {"lidar": 10.0, "camera": 10.0, "radar": 4.0}
+MAX_COUNT_GAP = 1_000_000
+"""The most frames a publisher's count may skip at once and count as skipped (14 hours at 20 Hz)."""
+MAX_REQUEST_BYTES = 64 * 1024
+"""A control request (a msgpack map naming a few sensors) larger than this is refused unread."""
+MAX_REQUEST_SENSORS = 64
+DUPLICATE_CHECK_S = 1.0
+"""How long a starting worker waits for the answer whether a worker of its name holds the token."""
+DUPLICATE_RACE_S = 10.0
+"""Within this time of its start, a worker that sees another of its name that started earlier stops; later
+it only warns (a peer's token alone must not stop a worker that runs)."""
+STATUS_CACHE_S = 0.05
+"""The status queryable answers from a status at most this old, so a flood of requests costs little."""
 
 
 def worker_token_key(prefix: str, name: str) -> str:
     """The liveliness key a running worker holds (the pipeline and `unloc sensors` look for it)."""
     return f"{prefix.rstrip('/')}/worker/{name}"
+
+
+def instance_token_key(prefix: str, name: str, started_ns: int, zid: str) -> str:
+    """A second token a worker holds, naming its start time and session: of two workers of one name
+    that see each other, the later one stops."""
+    return f"{worker_token_key(prefix, name)}/instance/{started_ns:020d}-{zid}"
 
 
 def sensors_key(prefix: str, name: str) -> str:
@@ -194,11 +214,16 @@ class Worker:
         self.pace = opts.pace
         self.estimates = 0
         self.predictions_skipped = 0
+        self.predictions_failed = 0
         self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._clock: tuple[int, float] | None = None  # the newest frame's time (ns) and its arrival
         self.started = time.monotonic()
         self.state = "starting"
         self.message = "starting"
+        self._status_cache: tuple[float, bytes] | None = None
+        self.duplicate: str | None = None
+        """Why this worker stopped: another of its name, started earlier, runs under the prefix."""
+        self.duplicate_seen: str | None = None
 
     # ----- control plane -------------------------------------------------------------------------
 
@@ -211,7 +236,12 @@ class Worker:
         if request.get("op") != "set" or not isinstance(request.get("sensors"), list):
             return {"ok": False, "sensors": current,
                     "error": "request must be {op: get} or {op: set, sensors: [names]}"}
-        names = [str(n) for n in request["sensors"]]
+        if len(request["sensors"]) > MAX_REQUEST_SENSORS or not all(
+                isinstance(n, str) and len(n) <= 64 for n in request["sensors"]):
+            return {"ok": False, "sensors": current,
+                    "error": f"sensors must be at most {MAX_REQUEST_SENSORS} names (strings of at most 64 "
+                             f"characters)"}
+        names = list(request["sensors"])
         resolved: list[str] = []
         unknown: list[str] = []
         for name in names:
@@ -257,7 +287,8 @@ class Worker:
                     "timestamp_ns": time.time_ns(), "uptime_s": round(now - self.started, 3),
                     "sensors_selected": selected, "sensors_alive": alive, "sensors": per,
                     "estimates_published": self.estimates, "predictions_skipped": self.predictions_skipped,
-                    "latency_ms": latency, "state": self.state, "message": self.message}
+                    "latency_ms": latency, "state": self.state,
+                    "message": self.message + (f"; {self.duplicate_seen}" if self.duplicate_seen else "")}
 
     def transport_summary(self) -> dict[str, dict[str, Any]]:
         """Per sensor: publish -> receive latency (ms), frames replaced unseen, and those before the first."""
@@ -274,20 +305,35 @@ class Worker:
         return out
 
     def _on_sensors_query(self, query: Any) -> None:
-        try:
-            request = msgpack.unpackb(query.payload.to_bytes(), raw=False) if query.payload else None
-            if request is not None and not isinstance(request, dict):
-                raise ValueError("request is not a msgpack map")
-            reply = self.handle_sensors_request(request)
-        except Exception as exc:
-            from unloc_stream.zenoh_wire import exception_text
+        from unloc_stream.zenoh_wire import exception_text
 
-            why = exception_text(exc)
-            reply = {"ok": False, "sensors": list(self.selected), "error": f"bad request: {why}"}
-        query.reply(sensors_key(self.prefix, self.opts.name), msgpack.packb(reply))
+        try:
+            try:
+                payload = query.payload.to_bytes() if query.payload else b""
+                if len(payload) > MAX_REQUEST_BYTES:
+                    raise ValueError(f"request of {len(payload)} bytes (at most {MAX_REQUEST_BYTES})")
+                request = msgpack.unpackb(payload, raw=False) if payload else None
+                if request is not None and not isinstance(request, dict):
+                    raise ValueError("request is not a msgpack map")
+                reply = self.handle_sensors_request(request)
+            except Exception as exc:
+                why = exception_text(exc)
+                reply = {"ok": False, "sensors": list(self.selected), "error": f"bad request: {why}"}
+            query.reply(sensors_key(self.prefix, self.opts.name), msgpack.packb(reply))
+        except Exception as exc:  # a reply that cannot go (the querier left): nothing to answer
+            print(f"localize: a sensors request was not answered: {exception_text(exc)}", file=sys.stderr)
 
     def _on_status_query(self, query: Any) -> None:
-        query.reply(status_key(self.prefix, self.opts.name), msgpack.packb(self.status()))
+        from unloc_stream.zenoh_wire import exception_text
+
+        try:
+            now = time.monotonic()
+            cached = self._status_cache
+            if cached is None or now - cached[0] > STATUS_CACHE_S:
+                cached = self._status_cache = (now, msgpack.packb(self.status()))
+            query.reply(status_key(self.prefix, self.opts.name), cached[1])
+        except Exception as exc:
+            print(f"localize: a status request was not answered: {exception_text(exc)}", file=sys.stderr)
 
     def _on_liveliness(self, sample: Any) -> None:
         import zenoh
@@ -322,9 +368,11 @@ class Worker:
                 st.first_count = times.count - replaced
                 st.skipped += replaced
                 st.skipped_total += replaced
-            elif times.count > st.last_count + 1:
+            elif st.last_count + 1 < times.count <= st.last_count + 1 + MAX_COUNT_GAP:
                 st.skipped += times.count - st.last_count - 1
                 st.skipped_total += times.count - st.last_count - 1
+            # A count that goes back, or jumps further than MAX_COUNT_GAP, is a counter that started
+            # again (a new publisher, or a peer's garbage): it starts a new sequence, nothing is skipped.
             st.last_count = times.count
         if st.last_arrival is not None:
             st.intervals.append(now - st.last_arrival)
@@ -340,6 +388,17 @@ class Worker:
             return False
         st.frame, st.frame_ns, st.frame_arrival = frame, times.log_time_ns, now
         return True
+
+    def _receive_safely(self, sensor: str, sample: Any, now: float, wall: float, replaced: int = 0) -> bool:
+        """`_receive`, with anything a peer's sample makes it raise counted as a bad payload: no message
+        from the network stops the worker."""
+        try:
+            return self._receive(sensor, sample, now, wall, replaced)
+        except Exception as exc:
+            from unloc_stream.zenoh_wire import exception_text
+
+            self._bad(self.states[sensor], f"{type(exc).__name__}: {exception_text(exc)}")
+            return False
 
     def _bad(self, st: SensorState, why: str) -> None:
         st.bad_payloads += 1
@@ -431,7 +490,54 @@ class Worker:
         publishers["status"].put(json.dumps(status).encode(), log_time_ns)
 
     def run(self, stop: threading.Event, on_ready: Callable[[], None] | None = None) -> dict[str, Any]:
-        """Serve until `stop` is set (`on_ready` is called once the worker is reachable); the final status."""
+        """Serve until `stop` is set (`on_ready` is called once the worker is reachable); the final status.
+        UnlocError when a worker of the same name runs under the prefix (at the start, or seen later
+        and started earlier)."""
+        watch = self._refuse_a_second_of_the_name()
+        try:
+            self._serve(stop, on_ready)
+        finally:
+            with contextlib.suppress(Exception):
+                watch.undeclare()
+        if self.duplicate is not None:
+            raise UnlocError(self.duplicate)
+        return self.status()
+
+    def _refuse_a_second_of_the_name(self) -> Any:
+        """UnlocError when a worker of this name already runs under the prefix (its liveliness token is
+        there); the subscriber that keeps watching for one that started earlier and is seen only later
+        (two started at once, or a link that came up late): this worker then stops (`duplicate`)."""
+        import zenoh
+
+        name = self.opts.name
+        key = worker_token_key(self.prefix, name)
+        self._instance = (time.time_ns(), str(self.session.zid()))
+        mine = instance_token_key(self.prefix, name, *self._instance)
+
+        def on_instance(sample: Any) -> None:
+            other = str(sample.key_expr)
+            if sample.kind != zenoh.SampleKind.PUT or other == mine:
+                return
+            started, _, zid = other.rpartition("/")[2].partition("-")
+            if not started.isdigit() or (int(started), zid) >= self._instance or self.duplicate is not None:
+                return
+            why = f"worker {name!r} also runs under {self.prefix}/ (session {zid[:32]}, started earlier)"
+            if time.monotonic() - self.started <= DUPLICATE_RACE_S:
+                self.duplicate = f"{why}: this one stops; give it another --name"
+            elif not self.duplicate_seen:  # long after the start: a link that came up late; say so, go on
+                self.duplicate_seen = why
+                print(f"localize: {why}; both answer {key} (give one another --name)", file=sys.stderr)
+
+        watch = self.session.liveliness().declare_subscriber(
+            f"{key}/instance/*", zenoh.handlers.Callback(on_instance), history=True)
+        replies = self.session.liveliness().get(key, timeout=DUPLICATE_CHECK_S)
+        if any(r.ok is not None for r in replies):
+            watch.undeclare()
+            raise UnlocError(f"worker {name!r} already runs under {self.prefix}/ (its liveliness token {key} "
+                             f"is held): not started; stop that one or give this one another --name")
+        return _Both(watch, self.session.liveliness().declare_token(mine))
+
+    def _serve(self, stop: threading.Event, on_ready: Callable[[], None] | None) -> None:
         import zenoh
 
         from unloc_stream.zenoh_wire import SchemaServer, TopicPublisher
@@ -472,18 +578,17 @@ class Worker:
                     sub.undeclare()
                 for pub in publishers.values():
                     pub.close()
-        return self.status()
 
     def _loop(self, stop: threading.Event, inbox: _Inbox, publishers: dict[str, Any]) -> None:
         next_status = time.monotonic()
-        while not stop.is_set():
+        while not stop.is_set() and self.duplicate is None:
             arrived = inbox.take(timeout_s=0.05)
             now = time.monotonic()
             paced: str | None = None
             arrival = now
             with self._lock:
                 fresh = {s for s, (sample, at, wall, replaced) in arrived.items()
-                         if self._receive(s, sample, at, wall, replaced)}
+                         if self._receive_safely(s, sample, at, wall, replaced)}
                 # The pace is decided after the whole batch is accounted for (who is alive now).
                 pace = self._pacing_sensor(now)
                 if pace in fresh:
@@ -493,9 +598,14 @@ class Worker:
             if paced is not None and frames:
                 try:
                     est = self.predictor.predict(frames, paced)
+                    if not (np.isfinite(est.position).all() and np.isfinite(est.orientation_xyzw).all()):
+                        raise ValueError("the pose is not finite (NaN or infinite values in a frame?)")
                 except Exception as exc:
                     self.predictions_skipped += 1
-                    print(f"localize: prediction failed: {str(exc).splitlines()[0]}", file=sys.stderr)
+                    self.predictions_failed += 1
+                    if self.predictions_failed <= 3:
+                        text = (str(exc) or type(exc).__name__).splitlines()[0]
+                        print(f"localize: prediction failed: {text}", file=sys.stderr)
                 else:
                     self._publish(publishers, frames, paced, est, arrival)
             with self._lock:
@@ -515,6 +625,17 @@ Handling the first one (its accounting, and for a selected sensor its decoding, 
 up to milliseconds: a LiDAR scan 1.7 ms, a radar scan 9 ms) took the GIL that the receiver threads of the
 others needed to stamp their frames; sleeping leaves it to them, and the loop then handles
 the group in one pass."""
+
+
+class _Both:
+    """Undeclares two declarations as one."""
+
+    def __init__(self, *decls: Any) -> None:
+        self._decls = decls
+
+    def undeclare(self) -> None:
+        for d in self._decls:
+            d.undeclare()
 
 
 class _Inbox:
