@@ -1,7 +1,9 @@
 """Record what arrives on Zenoh under the prefix to MCAP: payload bytes and times unchanged, with schemas.
 
 The file is written as OUT.mcap.partial and flushed every second, so a crash leaves it readable up to
-its last second; SIGINT or SIGTERM finishes it and renames it to OUT.mcap.
+its last second; SIGINT, SIGTERM or SIGHUP finishes it and renames it to OUT.mcap. Messages its publishers
+sent that never arrived (gaps in the count of each attachment) are reported per topic, in the summary
+and in the file's unloc.record.loss metadata.
 """
 
 from __future__ import annotations
@@ -34,6 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write from a thread at idle CPU priority, so that the live path's threads "
                              "take a core first on a quiet host (it hands over to normal priority once 150 "
                              "messages wait); not on a busy host, where it falls seconds behind")
+    parser.add_argument("--max-queue-mb", type=float, default=None, metavar="MB",
+                        help="received bytes that may wait to be written before further samples are dropped "
+                             "(counted per topic in the summary and the file); default 1024, about 30 s of "
+                             "six sensor streams")
     parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
     parser.add_argument("--quiet", action="store_true", help="no progress line and no summary on stdout")
@@ -74,11 +80,16 @@ def run(args: argparse.Namespace) -> int:
     check_compression_arguments(args)
     if args.duration is not None and not args.duration > 0:
         raise UnlocError(f"--duration {args.duration}: must be > 0 seconds")
+    from unloc_stream.recorder import DEFAULT_MAX_QUEUE_MB
+
+    queue_mb = DEFAULT_MAX_QUEUE_MB if args.max_queue_mb is None else args.max_queue_mb
+    if not queue_mb > 0:
+        raise UnlocError(f"--max-queue-mb {args.max_queue_mb}: must be > 0")
     opts = options_from_args(args)
     with stop_on_signals() as stop, session_scope(opts) as session:
         rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,
                        progress=not args.quiet, compression=args.compression, zstd_level=args.zstd_level,
-                       yield_cpu=args.idle_priority)
+                       yield_cpu=args.idle_priority, max_queue_mb=queue_mb)
         stats = rec.run(stop, duration_s=args.duration)
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)

@@ -41,9 +41,26 @@ def record_text(summary: dict[str, Any], out: str) -> str:
     left = [f"{summary[key]} {why}" for key, why in (
         ("bad_attachments", "with an attachment that did not read"),
         ("no_schema", "whose schema no publisher announced"),
+        ("schema_mismatch", "sent with another schema than their topic's"),
+        ("too_many_topics", "on topics past the recording's limit"),
         ("rejected", "that the MCAP writer refused")) if summary.get(key)]
     if left:
         lines.append("  not written: " + ", ".join(left) + " (the first of each kind is above)")
+    lost = summary.get("lost") or {}
+    gaps = summary.get("gaps") or {}
+    if lost:
+        lines.append("  lost on the way (gaps in the publishers' counts): " + ", ".join(
+            f"{t} {n} in {gaps.get(t, 1)} gap{'s' if gaps.get(t, 1) != 1 else ''}" for t, n in lost.items())
+            + " (also in the file's unloc.record.loss metadata)")
+    dropped = summary.get("dropped_queue_full") or {}
+    if dropped:
+        lines.append("  dropped, the queue held its limit of bytes (--max-queue-mb): "
+                     + ", ".join(f"{t} {n}" for t, n in dropped.items()))
+    if summary.get("before_first"):
+        lines.append("  sent before the recording started: " + ", ".join(
+            f"{t} {n}" for t, n in summary["before_first"].items()))
+    for line in (summary.get("schemas_refused") or [])[:3]:
+        lines.append(f"  {line}")
     return "\n".join(lines)
 
 
@@ -97,6 +114,10 @@ def pipeline_text(summary: dict[str, Any]) -> str:
                      f"skipped {st['skipped']:4d} before first {st.get('before_first', 0):3d} "
                      f"lost {st['lost']:4d} used {st['used']:6d} "
                      f"stale {st['stale']:4d} bad {st['bad']:4d}")
+    short = summary.get("recorded_short") or {}
+    if short:
+        lines.append("  not in the recording: " + ", ".join(f"{t} {n}" for t, n in sorted(short.items()))
+                     + " of the replayed messages (the recorder's line on stderr says why)")
     lines.append("  exit codes " + ", ".join(f"{k} {v}" for k, v in summary["exit_codes"].items()))
     if summary["poses"] == 0:
         why = ("with --fast the replay can end before the worker's first prediction; replay at --rate 1"
