@@ -110,6 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
+    if os.environ.get("UNLOC_PARENT_PID"):  # a child of `unloc pipeline`: it ends with its parent
+        from unloc_stream.live_signals import die_with_parent
+
+        die_with_parent()
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     command_parser = vars(args).pop("_parser", None)

@@ -59,6 +59,19 @@ def _stop(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout_s: float = S
     return int(proc.returncode)
 
 
+def _interrupt_on(*signals: int) -> dict[int, Any]:
+    """SIGHUP (the terminal closed) and SIGTERM stop the pipeline as Ctrl-C does: its children are
+    stopped and no output is left (by default either signal would end it at once, children left
+    running); the previous handlers, to put back."""
+
+    from unloc_stream.live_signals import catchable
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    return {sig: signal.signal(sig, interrupt) for sig in catchable(*signals)}
+
+
 def _wait_tokens(session: Any, keys: list[str], procs: dict[str, subprocess.Popen], timeout_s: float) -> None:
     """Block until every liveliness key is held; UnlocError when a child dies or the time is up."""
     deadline = time.monotonic() + timeout_s
@@ -78,6 +91,7 @@ def _wait_tokens(session: Any, keys: list[str], procs: dict[str, subprocess.Pope
 
 def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
     """Run the three processes to the end of the replay; the summary of all three."""
+    from unloc_stream.live_signals import child_environment
     from unloc_stream.mcap_writer import partial_path
     from unloc_stream.recorder import recorder_token_key
     from unloc_stream.worker import worker_token_key
@@ -111,17 +125,20 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
         codes: dict[str, int] = {}
         started = time.monotonic()
         finished = False
+        hangups = _interrupt_on(signal.SIGHUP, signal.SIGTERM)
         try:
             print(f"pipeline: starting the recorder ({spec.output}) and the worker (loading {spec.model})",
                   file=sys.stderr, flush=True)
-            procs["recorder"] = subprocess.Popen(rec_cmd, stdout=subprocess.DEVNULL)
-            procs["worker"] = subprocess.Popen(work_cmd, stdout=subprocess.DEVNULL)
+            # Each child ends with this process, however it dies (SIGKILL too): see die_with_parent.
+            env = child_environment()
+            procs["recorder"] = subprocess.Popen(rec_cmd, stdout=subprocess.DEVNULL, env=env)
+            procs["worker"] = subprocess.Popen(work_cmd, stdout=subprocess.DEVNULL, env=env)
             opts = ZenohOptions("peer", [hub], ["tcp/127.0.0.1:0"], None, spec.prefix, spec.shm)
             with session_scope(opts) as session:
                 _wait_tokens(session, tokens, procs, spec.startup_timeout_s)
             print(f"pipeline: both up after {time.monotonic() - started:.1f} s; replaying {spec.file}",
                   file=sys.stderr, flush=True)
-            procs["replay"] = subprocess.Popen(rep_cmd, stdout=subprocess.DEVNULL)
+            procs["replay"] = subprocess.Popen(rep_cmd, stdout=subprocess.DEVNULL, env=env)
             while procs["replay"].poll() is None:
                 for name in ("worker", "recorder"):
                     if procs[name].poll() is not None:
@@ -142,6 +159,8 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
                 # A run that failed (a child's error is on stderr) leaves no output behind.
                 for path in (spec.output, partial_path(spec.output)):
                     path.unlink(missing_ok=True)
+            for sig, handler in hangups.items():
+                signal.signal(sig, handler)
         wall = time.monotonic() - started
         figures = {n: json.loads(p.read_text()) if p.is_file() else None for n, p in sums.items()}
     return _summary(spec, figures, codes, wall)
@@ -173,6 +192,10 @@ def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int],
         "sensors": per_sensor,
         "recorded": int(recorder.get("messages", 0)),
         "recorded_estimates": int(recorder.get("per_topic", {}).get(f"/unloc/estimate/{spec.name}", 0)),
+        "recorder_lost": {t: int(n) for t, n in (recorder.get("lost") or {}).items()},
+        "recorder_dropped": {t: int(n) for t, n in (recorder.get("dropped_queue_full") or {}).items()},
+        "recorded_short": {t: n - int(recorder.get("per_topic", {}).get(t, 0)) for t, n in sent.items()
+                           if n > int(recorder.get("per_topic", {}).get(t, 0))},
         "exit_codes": codes,
         "fast": bool(spec.fast),
         "preloaded_bytes": replay.get("preloaded_bytes"),
