@@ -149,5 +149,7 @@ def test_a_header_claiming_a_huge_image_is_an_error_not_an_allocation():
         ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
         data = PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", stream) + chunk(b"IEND", b"")
         assert _decode_sub_filtered(data) is None
-        with pytest.raises(UnlocError, match=r"^big\.png: (byte \d+: damaged PNG|PNG cannot be decoded)"):
+        # Refused on the header's sizes, against the image limit, before anything is inflated.
+        with pytest.raises(UnlocError, match=rf"^big\.png: image of {width} × {height} pixels, more than "
+                                             r"the limit of 64 megapixels"):
             decode_png_gray(data, "big.png")

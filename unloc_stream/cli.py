@@ -89,6 +89,16 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=_Formatter,
     )
+    limits = parser.add_argument_group(
+        "input limits (before the command; a file or peer declaring more is refused before anything is "
+        "allocated; the variables in brackets do the same, and child processes inherit them)")
+    limits.add_argument("--max-record-mb", type=float, default=None, metavar="MB",
+                        help="largest MCAP record, decompressed chunk, message or network payload "
+                             "(default 256; UNLOC_MAX_RECORD_MB)")
+    limits.add_argument("--max-image-mpix", type=float, default=None, metavar="MPIX",
+                        help="largest decoded image in megapixels (default 64; UNLOC_MAX_IMAGE_MPIX)")
+    limits.add_argument("--max-points", type=float, default=None, metavar="N",
+                        help="most points of one point cloud file (default 16e6; UNLOC_MAX_POINTS)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         try:
@@ -123,6 +133,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        from unloc_stream.limits import set_from_options
+
+        set_from_options(args.max_record_mb, args.max_image_mpix, args.max_points)
         return int(args._run(args) or 0)
     except UnlocError as exc:
         print(f"unloc {args.command}: error: {exc}", file=sys.stderr)

@@ -151,6 +151,9 @@ def decode_raw_image(img: Any, where: str) -> RawImageMsg:
     """RawImage -> RawImageMsg viewing the bytes with the image's step (no copy)."""
     if img.encoding not in fm.IMAGE_ENCODINGS:
         raise UnlocError(f"{where}: RawImage encoding {img.encoding!r} is not supported")
+    from unloc_stream.limits import check_image
+
+    check_image(img.width, img.height, where)
     channels, code = fm.IMAGE_ENCODINGS[img.encoding]
     dtype = np.dtype(code)
     row = img.width * channels * dtype.itemsize

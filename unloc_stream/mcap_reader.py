@@ -24,6 +24,7 @@ from deflate import crc32
 
 from unloc_stream import mcap_records as rec
 from unloc_stream.errors import UnlocError
+from unloc_stream.limits import record_limit_text
 from unloc_stream.mcap_decode import (
     CompressedImageMsg,
     FrameTransformMsg,
@@ -266,6 +267,9 @@ class McapReader:
                 return (
                     f"Footer at byte {footer_at} points outside the file (summary at {footer.summary_start})"
                 )
+            too_big = record_limit_text(footer_at - footer.summary_start)
+            if too_big:
+                return f"summary section at byte {footer.summary_start} of {too_big}"
             summary = self._read_at(footer.summary_start, footer_at - footer.summary_start)
             if footer.summary_crc:
                 crc = crc32(raw[: rec.FOOTER_SIZE - 4], crc32(summary))
@@ -359,6 +363,9 @@ class McapReader:
             if not index.message_index_offsets:
                 return None
             start = min(index.message_index_offsets.values())
+            too_big = record_limit_text(index.message_index_length)
+            if too_big:
+                raise UnlocError(f"{self.path}: MessageIndex records at byte {start}: {too_big}")
             try:
                 block = self._read_at(start, index.message_index_length)
             except _Damage as exc:
@@ -412,6 +419,9 @@ class McapReader:
         for info in self.attachments():
             if info.name == name:
                 _, length = rec.RECORD_HEAD.unpack(self._pread(info.offset, 9))
+                too_big = record_limit_text(length)
+                if too_big:
+                    raise UnlocError(f"{self.path}: Attachment record at byte {info.offset}: {too_big}")
                 body = self._pread(info.offset + 9, length)
                 try:
                     a = rec.parse_attachment(body)
@@ -425,6 +435,9 @@ class McapReader:
         raise UnlocError(f"{self.path}: no attachment named {name!r}")
 
     def _record_body(self, offset: int, length: int, opcode: int) -> bytes:
+        too_big = record_limit_text(length)
+        if too_big:
+            raise UnlocError(f"{self.path}: {rec.record_name(opcode)} record at byte {offset}: {too_big}")
         try:
             raw = self._read_at(offset, length)
         except _Damage as exc:
@@ -497,6 +510,9 @@ class McapReader:
     ) -> tuple[list[tuple[int, ...]], bytes | memoryview] | None:
         at = index.chunk_start_offset
         try:
+            too_big = record_limit_text(index.chunk_length)
+            if too_big:
+                raise _Damage(f"Chunk record at byte {at}: {too_big}")
             raw = self._read_at(at, index.chunk_length)
             opcode, length = rec.RECORD_HEAD.unpack_from(raw)
             if opcode != rec.CHUNK:
@@ -648,6 +664,9 @@ class McapReader:
                     )
                 if first and opcode != rec.HEADER:
                     raise _Damage(f"the first record (byte {pos}) is a {name}, not a Header")
+                too_big = record_limit_text(length)
+                if too_big:
+                    raise _Damage(f"{name} record at byte {pos}: {too_big}")
                 first = False
                 body = self._pread(pos + 9, length)
                 at = pos
@@ -828,9 +847,15 @@ class McapReader:
 def _decompress(head: rec.ChunkHeader, data: memoryview, at: int) -> bytes | memoryview:
     """The records of a chunk, uncompressed; _Damage naming the chunk's offset when that fails.
 
+    The declared uncompressed size is checked against the record limit (limits.py) before anything is
+    allocated, and no decompressor may produce more than it: a zstd frame that declares another size
+    is refused unread, an lz4 frame is inflated up to the declared size and no further.
     An uncompressed chunk comes back as the view it was given: each message's bytes are copied once,
     when they are handed out, not the whole chunk first.
     """
+    too_big = record_limit_text(head.uncompressed_size)
+    if too_big:
+        raise _Damage(f"Chunk record at byte {at}: uncompressed {too_big}")
     try:
         out: bytes | memoryview
         if head.compression == "":
@@ -838,11 +863,18 @@ def _decompress(head: rec.ChunkHeader, data: memoryview, at: int) -> bytes | mem
         elif head.compression == "zstd":
             import zstandard
 
+            declared = zstandard.frame_content_size(data)
+            if declared >= 0 and declared != head.uncompressed_size:
+                raise _Damage(
+                    f"Chunk record at byte {at}: its zstd frame declares {declared} bytes, "
+                    f"its header {head.uncompressed_size}"
+                )
             out = zstandard.ZstdDecompressor().decompress(data, max_output_size=head.uncompressed_size)
         elif head.compression == "lz4":
             import lz4.frame
 
-            out = lz4.frame.decompress(data)
+            inflater = lz4.frame.LZ4FrameDecompressor()
+            out = inflater.decompress(bytes(data), max_length=head.uncompressed_size + 1)
         else:
             raise _Damage(
                 f"Chunk record at byte {at} uses compression {head.compression!r}, which is unsupported"
@@ -853,6 +885,11 @@ def _decompress(head: rec.ChunkHeader, data: memoryview, at: int) -> bytes | mem
         raise _Damage(
             f"Chunk record at byte {at}: {head.compression} data does not decompress ({exc})"
         ) from None
+    if len(out) > head.uncompressed_size:
+        raise _Damage(
+            f"Chunk record at byte {at} decompresses to more than the {head.uncompressed_size} bytes "
+            f"its header says"
+        )
     if len(out) != head.uncompressed_size:
         raise _Damage(
             f"Chunk record at byte {at} decompresses to {len(out)} bytes, "

@@ -35,6 +35,7 @@ def decode_png_gray(data: bytes, source: str) -> np.ndarray:
         raise UnlocError(f"{source}: byte 0: not a PNG file (signature missing)")
     if b"IEND" not in data[-16:]:
         raise UnlocError(f"{source}: byte {len(data)}: truncated PNG (no IEND chunk at the end)")
+    check_png_size(data, source)
     image = _decode_sub_filtered(data)
     if image is not None:
         return image
@@ -53,6 +54,17 @@ def decode_png_gray(data: bytes, source: str) -> np.ndarray:
             f"{source}: expected an 8-bit single-channel PNG, got dtype {image.dtype} shape {image.shape}"
         )
     return image
+
+
+def check_png_size(data: bytes, source: str) -> None:
+    """UnlocError when the PNG's header (IHDR, the first chunk) declares more pixels than the image limit
+    (limits.py), before anything is inflated: a 389 KB file can declare 20000 × 20000 pixels."""
+    from unloc_stream.limits import check_image
+
+    at = len(PNG_SIGNATURE)
+    if len(data) >= at + 8 + _IHDR.size and data[at + 4 : at + 8] == b"IHDR":
+        width, height = struct.unpack_from(">II", data, at + 8)
+        check_image(width, height, source)
 
 
 @contextmanager

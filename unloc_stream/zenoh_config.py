@@ -24,6 +24,8 @@ from unloc_stream.topics import DEFAULT_PREFIX
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 7447
 MODES = ("peer", "client", "router")
+ZENOH_DEFAULT_MAX_MESSAGE = 1 << 30
+"""Zenoh's own bound on one received message (1 GiB); a config file that sets another is kept."""
 
 
 @dataclass
@@ -172,6 +174,11 @@ def build_config(opts: ZenohOptions) -> Any:
     try:
         if not scouting_set:
             cfg.insert_json5("scouting/multicast/enabled", "false")
+        if _json_or_none(cfg, "transport/link/rx/max_message_size") == ZENOH_DEFAULT_MAX_MESSAGE:
+            # A peer's message is allocated before anyone sees it: at most the record limit (limits.py).
+            from unloc_stream.limits import max_record_bytes
+
+            cfg.insert_json5("transport/link/rx/max_message_size", str(max_record_bytes()))
         if not opts.shm:
             cfg.insert_json5("transport/shared_memory/enabled", "false")
     except Exception as exc:

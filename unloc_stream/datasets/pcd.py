@@ -177,9 +177,16 @@ def moved_viewpoint(header: dict[str, list[str]]) -> str | None:
 
 
 def check_data(data: bytes, header: dict[str, list[str]], offset: int, source: str) -> None:
-    """UnlocError when the data block is shorter than the header says (trailing bytes are allowed)."""
+    """UnlocError when the data block is shorter than the header says (trailing bytes are allowed), or
+    when the header declares more points or bytes than the limits (limits.py) allow."""
+    from unloc_stream.limits import check_points, record_limit_text
+
     points = int(header["POINTS"][0])
     step = sum(int(s) * int(c) for s, c in zip(header["SIZE"], header["COUNT"], strict=True))
+    check_points(points, source)
+    too_big = record_limit_text(points * step)
+    if too_big:
+        raise UnlocError(f"{source}: PCD data of {points} points × {step} bytes: {too_big}")
     kind = header["DATA"][0]
     have = len(data) - offset
     if kind == "binary" and have < points * step:

@@ -1,0 +1,226 @@
+"""Hostile files: small inputs that declare huge sizes (an MCAP chunk of 2 GiB, a 20000 × 20000 PNG, a PCD
+of a billion points), dataset folders that name FIFOs, devices and files outside them, and the faults of
+`unloc train` and `unloc score`. Each is refused with one line before anything large is allocated."""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import pytest
+
+from unloc_stream.errors import UnlocError
+
+REPO = Path(__file__).resolve().parents[1]
+GIB = 1 << 30
+
+
+def _string(text: str) -> bytes:
+    raw = text.encode()
+    return struct.pack("<I", len(raw)) + raw
+
+
+def _record(opcode: int, body: bytes) -> bytes:
+    return struct.pack("<BQ", opcode, len(body)) + body
+
+
+def write_bomb(path: Path, compression: str, message_bytes: int, declared: int | None = None) -> int:
+    """An MCAP file whose one chunk holds one message of `message_bytes` zero bytes (the chunk's header
+    declares `declared` uncompressed bytes, by default the truth); its size in bytes."""
+    magic = b"\x89MCAP0\r\n"
+    message_head = struct.pack("<BQ", 5, 22 + message_bytes) + struct.pack("<HIQQ", 1, 0, 5, 5)
+    # The message record's head and then its zeros: compress the head with the first block.
+    if compression == "zstd":
+        import zstandard
+
+        comp = zstandard.ZstdCompressor(level=1).compressobj(size=len(message_head) + message_bytes)
+        parts = [comp.compress(message_head)]
+        block = bytes(1 << 20)
+        parts += [comp.compress(block) for _ in range(message_bytes >> 20)]
+        data = b"".join([*parts, comp.flush()])
+    else:
+        import lz4.frame
+
+        comp = lz4.frame.LZ4FrameCompressor()
+        block = bytes(1 << 20)
+        parts = [comp.begin(), comp.compress(message_head)]
+        parts += [comp.compress(block) for _ in range(message_bytes >> 20)]
+        data = b"".join([*parts, comp.flush()])
+    size = len(message_head) + message_bytes if declared is None else declared
+    chunk = (struct.pack("<QQQI", 5, 5, size, 0) + _string(compression) + struct.pack("<Q", len(data))
+             + data)
+    body = b"".join([
+        magic,
+        _record(1, _string("") + _string("bomb")),
+        _record(3, struct.pack("<H", 1) + _string("foxglove.RawImage") + _string("protobuf")
+                + struct.pack("<I", 0)),
+        _record(4, struct.pack("<HH", 1, 1) + _string("/mono_left") + _string("protobuf")
+                + struct.pack("<I", 0)),
+        _record(6, chunk),
+        _record(15, struct.pack("<I", 0)),
+        _record(2, struct.pack("<QQI", 0, 0, 0)),
+        magic,
+    ])
+    path.write_bytes(body)
+    return len(body)
+
+
+RUN_AND_MEASURE = """
+import resource, sys
+from unloc_stream.cli import main
+code = main(sys.argv[1:])
+print(f"maxrss_kb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}", file=sys.stderr)
+sys.exit(code)
+"""
+
+
+def run_measured(*args: str, env: dict[str, str] | None = None, timeout: float = 60.0
+                 ) -> tuple[int, str, str, int]:
+    """`unloc ARGS` in a child: exit code, stdout, stderr without the measure, peak RSS in MB."""
+    proc = subprocess.run([sys.executable, "-c", RUN_AND_MEASURE, *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=REPO, env={**os.environ, **(env or {})})
+    lines = proc.stderr.splitlines()
+    rss = [int(ln.split("=")[1]) for ln in lines if ln.startswith("maxrss_kb=")]
+    err = "\n".join(ln for ln in lines if not ln.startswith("maxrss_kb="))
+    return proc.returncode, proc.stdout, err, (rss[0] // 1024 if rss else -1)
+
+
+@pytest.fixture(scope="module")
+def zstd_bomb(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("bomb") / "bomb.mcap"
+    assert write_bomb(path, "zstd", 2 * GIB) < 200_000
+    return path
+
+
+def test_info_on_a_small_file_declaring_a_2_gib_message_costs_no_gigabytes(zstd_bomb: Path) -> None:
+    """A 65 KB file's zstd chunk holds one 2 GiB message: `unloc info` cost 2 GB; now the chunk's
+    declared size is checked against the record limit before anything is inflated."""
+    code, out, err, rss_mb = run_measured("info", str(zstd_bomb))
+    assert code == 2 and "Traceback" not in err
+    assert "Chunk record at byte " in out + err and "more than the limit of 256 MB" in out + err, (out, err)
+    assert "--max-record-mb or UNLOC_MAX_RECORD_MB" in out + err
+    assert rss_mb < 400, rss_mb
+
+
+def test_replay_refuses_the_same_file_before_gigabytes(zstd_bomb: Path) -> None:
+    code, out, err, rss_mb = run_measured("replay", str(zstd_bomb), "--quiet", "--wait-subscribers", "0",
+                                          "--prefix", "unloc/bomb", "--listen", "tcp/127.0.0.1:0")
+    assert code == 2, (out, err)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines[-1].startswith(f"unloc replay: error: {zstd_bomb}: Chunk record at byte "), err
+    assert "more than the limit of 256 MB" in lines[-1] and "Traceback" not in err
+    assert rss_mb < 400, rss_mb
+
+
+def test_the_record_limit_can_be_raised_by_option_and_variable(tmp_path: Path) -> None:
+    """8 MB of message with a 5 MB limit: refused; with --max-record-mb 16 (or the variable) read."""
+    path = tmp_path / "eight.mcap"
+    write_bomb(path, "zstd", 8 << 20)
+    code, out, err, _ = run_measured("info", str(path), env={"UNLOC_MAX_RECORD_MB": "5"})
+    assert "more than the limit of 5 MB" in out + err, (out, err)
+    for how in (["--max-record-mb", "16", "info", str(path)], ["info", str(path)]):
+        code, out, err, _ = run_measured(*how, env={"UNLOC_MAX_RECORD_MB": "16"} if len(how) == 2 else None)
+        assert code == 0 and "more than the limit" not in out + err, (how, out, err)
+        assert "/mono_left" in out
+    code, out, err, _ = run_measured("info", str(path), env={"UNLOC_MAX_RECORD_MB": "lots"})
+    assert code == 2
+    assert err.strip() == "unloc info: error: UNLOC_MAX_RECORD_MB='lots': must be a positive number"
+
+
+def test_an_lz4_chunk_is_inflated_no_further_than_its_declared_size(tmp_path: Path) -> None:
+    """An lz4 chunk that declares 1 KB and holds 512 MiB was inflated whole before the sizes were compared."""
+    from unloc_stream.mcap_reader import McapReader
+
+    path = tmp_path / "lz4.mcap"
+    write_bomb(path, "lz4", 512 << 20, declared=1024)
+    _code, out, err, rss_mb = run_measured("info", str(path))
+    assert "decompresses to more than the 1024 bytes its header says" in out + err, (out, err)
+    assert rss_mb < 250, rss_mb
+    with McapReader(path, tolerate_damage=True) as reader:
+        assert list(reader.messages()) == []
+        assert "decompresses to more than the 1024 bytes" in str(reader.damage)
+
+
+def test_a_zstd_frame_declaring_another_size_than_its_chunk_is_refused_unread(tmp_path: Path) -> None:
+    from unloc_stream.mcap_reader import McapReader
+
+    path = tmp_path / "liar.mcap"
+    write_bomb(path, "zstd", 64 << 20, declared=4096)
+    with McapReader(path, tolerate_damage=True) as reader:
+        assert list(reader.messages()) == []
+    assert "its zstd frame declares 67108895 bytes, its header 4096" in str(reader.damage)
+
+
+def _png(width: int, height: int) -> bytes:
+    """A grey 8-bit PNG of zeros, compressed a row at a time."""
+    def chunk(kind: bytes, payload: bytes) -> bytes:
+        crc = struct.pack(">I", zlib.crc32(kind + payload))
+        return struct.pack(">I", len(payload)) + kind + payload + crc
+
+    comp = zlib.compressobj(9)
+    row = bytes(width + 1)
+    idat = b"".join([*(comp.compress(row) for _ in range(height)), comp.flush()])
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+            + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+PNG_BOMB = """
+import resource, sys
+from unloc_stream.errors import UnlocError
+from unloc_stream.png_gray import decode_png_gray
+data = open(sys.argv[1], "rb").read()
+try:
+    decode_png_gray(data, "mono_left/1.png")
+    print("decoded")
+except UnlocError as exc:
+    print(exc)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+"""
+
+
+def test_a_20000_by_20000_png_of_400_kb_is_refused_before_it_is_inflated(tmp_path: Path) -> None:
+    path = tmp_path / "huge.png"
+    path.write_bytes(_png(20000, 20000))
+    assert path.stat().st_size < 600_000
+    out = subprocess.run([sys.executable, "-c", PNG_BOMB, str(path)], capture_output=True, text=True,
+                         timeout=60, cwd=REPO).stdout.splitlines()
+    assert out[0] == ("mono_left/1.png: image of 20000 × 20000 pixels, more than the limit of 64 megapixels "
+                      "(raise it with --max-image-mpix or UNLOC_MAX_IMAGE_MPIX if the input is trusted)")
+    assert int(out[1]) < 250, out
+
+
+def test_a_raw_image_declaring_more_pixels_than_the_limit_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    from unloc_stream import foxglove_msgs as fm
+    from unloc_stream.mcap_decode import decode_raw_image
+
+    img = fm.message_class("foxglove.RawImage")(width=5000, height=4000, step=5000, encoding="mono8",
+                                                 data=bytes(5000 * 4000))
+    monkeypatch.setenv("UNLOC_MAX_IMAGE_MPIX", "10")
+    with pytest.raises(UnlocError, match="image of 5000 × 4000 pixels, more than the limit of 10 megapixels"):
+        decode_raw_image(img, "/mono_left at log time 5")
+    monkeypatch.setenv("UNLOC_MAX_IMAGE_MPIX", "20")
+    assert decode_raw_image(img, "/mono_left at log time 5").image.shape == (4000, 5000)
+
+
+def test_a_pcd_declaring_a_billion_points_is_refused_before_decoding() -> None:
+    from unloc_stream.datasets.pcd import read_pcd
+
+    header = (b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1000000000\nHEIGHT 1\n"
+              b"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1000000000\nDATA binary_compressed\n")
+    data = header + struct.pack("<II", 8, 12_000_000_000 % 2**32) + bytes(8)
+    with pytest.raises(UnlocError, match=r"scan\.pcd: 1000000000 points, more than the limit of 16000000"):
+        read_pcd(data, "scan.pcd")
+
+
+def test_zenoh_takes_no_message_larger_than_the_record_limit(monkeypatch: pytest.MonkeyPatch) -> None:
+    from unloc_stream.zenoh_config import ZenohOptions, build_config
+
+    key = "transport/link/rx/max_message_size"
+    assert json.loads(build_config(ZenohOptions()).get_json(key)) == 256_000_000
+    monkeypatch.setenv("UNLOC_MAX_RECORD_MB", "2")
+    assert json.loads(build_config(ZenohOptions()).get_json(key)) == 2_000_000
