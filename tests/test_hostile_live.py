@@ -283,3 +283,51 @@ def test_the_recorder_finishes_its_file_on_sighup(net: Net) -> None:
         real = local_schema("/mono_right", "foxglove.RawImage")
         assert topics["/mono_right"].schema_data == real.schema_data
         assert any("/mono_right" in line for line in summary["schemas_refused"])
+
+
+def test_the_view_accepts_only_local_origins_and_the_foxglove_app(tmp_path: Path) -> None:
+    """Any web page could read the live stream (a browser lets a page open a local WebSocket and says
+    which page it is in the Origin header). Also: an estimate that is no unloc.PoseEstimate does not stop
+    the view."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    def opens(port: int, origin: str | None) -> bool:
+        try:
+            with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1"], origin=origin,
+                         open_timeout=10) as ws:
+                return json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
+        except InvalidStatus as exc:
+            assert exc.response.status_code == 403
+            return False
+
+    port, view_port, wide_port = free_port(), free_port(), free_port()
+    with processes(tmp_path) as procs:
+        procs.start("view", unloc("view", "--port", str(view_port), "--prefix", "unloc/origin",
+                                  "--listen", f"tcp/127.0.0.1:{port}"))
+        procs.start("wide", unloc("view", "--port", str(wide_port), "--prefix", "unloc/origin",
+                                  "--allow-origin", "https://evil.example", "--connect",
+                                  f"tcp/127.0.0.1:{port}"))
+        for p in (view_port, wide_port):
+            wait_for(lambda p=p: not port_is_free("127.0.0.1", p), 30.0, "the view's WebSocket")
+        assert not opens(view_port, "https://evil.example")
+        assert not opens(view_port, "http://localhost.evil.example")
+        assert not opens(view_port, "null")
+        for origin in (None, "http://localhost:3000", "http://127.0.0.1:8080", "https://app.foxglove.dev"):
+            assert opens(view_port, origin), origin
+        assert opens(wide_port, "https://evil.example")
+        with session(port) as sess, SchemaServer(sess, "unloc/origin") as served:
+            served.add(local_schema("/unloc/estimate/x", "unloc.PoseEstimate"))
+            time.sleep(0.5)
+            for payload in (b'{"timestamp_ns": 5, "sensors": [7]}', b"[1, 2]", b"{" * 5000):
+                sess.put("unloc/origin/unloc/estimate/x", payload,
+                         encoding="application/json;unloc.PoseEstimate",
+                         attachment=WireTimes(5, 5, 0, "/unloc/estimate/x", 1).pack(),
+                         timestamp=sess.new_timestamp())
+            time.sleep(1.0)
+        assert procs.procs["view"].poll() is None, procs.stderr("view")
+        assert procs.stop("view") == 0
+        out = procs.stdout("view")
+    assert ("refused 3 connection(s) from other origins (https://evil.example, "
+            "http://localhost.evil.example, null; --allow-origin accepts one)") in out, out
+    assert "1 malformed message(s) not shown" in out

@@ -9,6 +9,10 @@ carries ground truth.
 The view keeps the newest message of every topic (all of /tf_static) and sends it to a client when it
 subscribes: a client that subscribes after a topic's first (or only) message, or mid-drive, sees it at
 once.
+
+The WebSocket server is the project's own (foxglove_ws.py): it accepts only local browser origins and
+the Foxglove app's by default, so a web page the user opens cannot read the live stream. A topic is
+shown with its own publisher's schema (SchemaBook), and a malformed message is counted, not fatal.
 """
 
 from __future__ import annotations
@@ -24,15 +28,17 @@ from typing import Any
 
 import numpy as np
 
-from unloc_stream.errors import UnlocError
 from unloc_stream.replay import LATCHED_TOPICS, MAX_LATCHED
 from unloc_stream.topics import key_to_topic
 from unloc_stream.zenoh_wire import (
+    SchemaBook,
     SchemaInfo,
     WireTimes,
     declare_history_subscriber,
-    fetch_schemas,
+    fetch_schema_offers,
     is_schema_key,
+    parse_encoding,
+    sample_source,
 )
 
 GT_PREFIX = "/ground_truth/"
@@ -61,6 +67,8 @@ class _Incoming:
     topic: str
     data: bytes
     times: WireTimes
+    encoding: tuple[str, str] | None = None
+    source: str | None = None
 
 
 def rotation_error_deg(q_a: np.ndarray, q_b: np.ndarray) -> float:
@@ -71,38 +79,20 @@ def rotation_error_deg(q_a: np.ndarray, q_b: np.ndarray) -> float:
     return float(np.degrees(2.0 * np.arccos(dot)))
 
 
-def _sink_id(client: Any) -> int:
-    """The sink id of a WebSocket client, for `Channel.log(sink_id=...)`."""
-    # foxglove-sdk 0.30 gives Python only the client id. The SDK numbers clients and sinks with two
-    # counters from 1, taken one after the other as a client connects, so in the view's process, whose
-    # only sinks are the server's clients, they agree (a test has two clients check it).
-    sink = getattr(client, "sink_id", None)
-    return int(sink if sink is not None else client.id)
-
-
-def _subscription_listener(view: LiveView) -> Any:
-    """A foxglove ServerListener that has the view send its kept messages to a client that subscribes."""
-    from foxglove.websocket import ServerListener
-
-    class Subscriptions(ServerListener):
-        def on_subscribe(self, client: Any, channel: Any) -> None:
-            view.subscribe(str(channel.topic), _sink_id(client))
-
-    return Subscriptions()
-
-
 class LiveView:
     """Forward Zenoh traffic to a Foxglove WebSocket server until `stop` is set."""
 
-    def __init__(self, session: Any, prefix: str, host: str = "127.0.0.1", port: int = 8765) -> None:
+    def __init__(self, session: Any, prefix: str, host: str = "127.0.0.1", port: int = 8765,
+                 allowed_origins: list[str] | None = None) -> None:
         self.session = session
         self.prefix = prefix.rstrip("/")
         self.host = host
         self.port = port
+        self.allowed_origins = allowed_origins
         self.forwarded = 0
         self._queue: queue.Queue[_Incoming] = queue.Queue(maxsize=4096)
-        self._channels: dict[str, Any] = {}
-        self._schemas: dict[str, SchemaInfo] = {}
+        self._channels: dict[str, int] = {}
+        self.book = SchemaBook()
         self._last_try: dict[str, float] = {}
         self._truth: dict[str, OrderedDict[int, tuple[np.ndarray, np.ndarray]]] = {}
         self._pending: list[tuple[str, dict[str, Any]]] = []
@@ -110,40 +100,36 @@ class LiveView:
         self._kept: dict[str, deque[tuple[bytes, int]]] = {}
         self._kept_lock = threading.Lock()
         self.dropped = 0
+        self.bad = 0
         self.server: Any = None
 
     def _on_sample(self, sample: Any) -> None:
-        key = str(sample.key_expr)
-        if is_schema_key(self.prefix, key):
-            try:
-                info = SchemaInfo.unpack(sample.payload.to_bytes())
-            except Exception:
-                return
-            self._schemas.setdefault(info.topic, info)
-            return
         try:
+            key = str(sample.key_expr)
+            if is_schema_key(self.prefix, key):
+                info = SchemaInfo.unpack(sample.payload.to_bytes())
+                if key == f"{self.prefix}/_schema{info.topic}":
+                    self.book.offer(info, sample_source(sample))
+                return
             topic = key_to_topic(key, self.prefix)
             att = sample.attachment
             times = WireTimes.unpack(att.to_bytes() if att is not None else None)
-        except ValueError:
+            encoding = parse_encoding(str(sample.encoding))
+            item = _Incoming(topic, sample.payload.to_bytes(), times, encoding, sample_source(sample))
+        except Exception:  # a peer's malformed sample (attachment, encoding, schema): counted, not shown
+            self.bad += 1
             return
         try:
-            self._queue.put_nowait(_Incoming(topic, sample.payload.to_bytes(), times))
+            self._queue.put_nowait(item)
         except queue.Full:
             self.dropped += 1
 
     def run(self, stop: threading.Event, on_ready: Callable[[], None] | None = None) -> int:
         """Serve until stopped; the number of messages forwarded."""
-        import foxglove
+        from unloc_stream.foxglove_ws import FoxgloveServer
 
-        self._context = foxglove.Context()
-        try:
-            self.server = foxglove.start_server(name="unloc", host=self.host, port=self.port,
-                                                context=self._context,
-                                                server_listener=_subscription_listener(self))
-        except Exception as exc:
-            why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise UnlocError(f"view: cannot serve on {self.host}:{self.port}: {why}") from exc
+        self.server = FoxgloveServer(self.host, self.port, "unloc", self.allowed_origins,
+                                     on_subscribe=self.kept).start()
         # A history subscriber: a view opened after the replay started still gets /tf_static.
         sub = declare_history_subscriber(self.session, f"{self.prefix}/**", self._on_sample)
         if on_ready is not None:
@@ -154,56 +140,54 @@ class LiveView:
                     item = self._queue.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                self._forward(item)
+                try:
+                    self._forward(item)
+                except Exception:  # a message that parses but makes no sense (an estimate without pose)
+                    self.bad += 1
         finally:
             sub.undeclare()
             self.server.stop()
         return self.forwarded
 
-    def subscribe(self, topic: str, sink: int) -> None:
-        """A client subscribed to `topic`: send it the kept messages (the SDK sends it every new one)."""
+    def kept(self, topic: str) -> list[tuple[bytes, int]]:
+        """The kept messages of a topic, which a client that subscribes gets first."""
         with self._kept_lock:
-            kept = list(self._kept.get(topic, ()))
-        chan = self._channels.get(topic)
-        if chan is None:  # subscribed in the moment the channel was made: nothing kept yet
-            return
-        for data, log_time in kept:
-            chan.log(data, log_time=log_time, sink_id=sink)
+            return list(self._kept.get(topic, ()))
 
-    def _publish(self, topic: str, chan: Any, data: bytes, log_time: int) -> None:
+    def _publish(self, topic: str, chan: int, data: bytes, log_time: int) -> None:
         """Send a message to the topic's subscribers and keep it for those that subscribe later."""
         with self._kept_lock:
             kept = self._kept.get(topic)
             if kept is None:
                 kept = self._kept[topic] = deque(maxlen=MAX_LATCHED if topic in LATCHED_TOPICS else 1)
             kept.append((data, log_time))
-        chan.log(data, log_time=log_time)
+        self.server.log(chan, data, log_time)
         self.forwarded += 1
 
-    def _channel(self, topic: str) -> Any:
-        import foxglove
-
-        chan = self._channels.get(topic)
-        if chan is not None:
-            return chan
-        info = self._schemas.get(topic)
-        if info is None:
+    def _channel(self, item: _Incoming) -> int | None:
+        """The channel of the item's topic, with its publisher's schema; None when the item does not fit
+        the topic's schema, or no schema is known yet (asked for at most once a second)."""
+        topic = item.topic
+        enc, name = item.encoding or ("", "")
+        info = self.book.choose(topic, enc, name, item.source)
+        if info is None and topic not in self.book.chosen:
             now = time.monotonic()
             if now - self._last_try.get(topic, -1e9) < 1.0:
                 return None
             self._last_try[topic] = now
-            info = fetch_schemas(self.session, self.prefix, topic, timeout_s=1.0).get(topic)
-            if info is None:
-                return None
-            self._schemas[topic] = info
-        schema = foxglove.Schema(name=info.schema_name, encoding=info.schema_encoding, data=info.schema_data)
-        chan = foxglove.Channel(topic, schema=schema, message_encoding=info.message_encoding,
-                                context=self._context)
-        self._channels[topic] = chan
+            for source, offered in fetch_schema_offers(self.session, self.prefix, topic, timeout_s=1.0):
+                self.book.offer(offered, source)
+            info = self.book.choose(topic, enc, name, item.source)
+        if info is None:
+            return None
+        chan = self._channels.get(topic)
+        if chan is None:
+            chan = self._channels[topic] = self.server.add_channel(
+                topic, info.message_encoding, info.schema_name, info.schema_encoding, info.schema_data)
         return chan
 
     def _forward(self, item: _Incoming) -> None:
-        chan = self._channel(item.topic)
+        chan = self._channel(item)
         if chan is None:
             return
         self._publish(item.topic, chan, item.data, item.times.log_time_ns)
@@ -212,10 +196,11 @@ class LiveView:
         elif item.topic.startswith(ESTIMATE_PREFIX):
             try:
                 estimate = json.loads(item.data)
-            except ValueError:
+            except (ValueError, RecursionError):
                 return
-            self._pending.append((item.topic[len(ESTIMATE_PREFIX):], estimate))
-            del self._pending[:-PENDING_KEEP]
+            if isinstance(estimate, dict):
+                self._pending.append((item.topic[len(ESTIMATE_PREFIX):], estimate))
+                del self._pending[:-PENDING_KEEP]
         self._match_pending()
 
     def _keep_truth(self, item: _Incoming) -> None:
@@ -237,20 +222,29 @@ class LiveView:
             return
         still = []
         for worker, est in self._pending:
-            found = self._truth_for(est)
-            if found is None:
-                still.append((worker, est))
+            try:
+                found = self._truth_for(est)
+                if found is None:
+                    still.append((worker, est))
+                    continue
+                gt_topic, (gt_pos, gt_quat) = found
+                pos = est["pose"]["position"]
+                ori = est["pose"]["orientation"]
+                t_err = float(np.linalg.norm(np.array([pos["x"], pos["y"], pos["z"]], dtype=float) - gt_pos))
+                r_err = rotation_error_deg(np.array([ori["x"], ori["y"], ori["z"], ori["w"]], dtype=float),
+                                           gt_quat)
+                latency = float(est.get("latency_ms", 0.0))
+            except (KeyError, TypeError, ValueError, AttributeError):  # not an unloc.PoseEstimate
+                self.bad += 1
                 continue
-            gt_topic, (gt_pos, gt_quat) = found
-            pos = est["pose"]["position"]
-            ori = est["pose"]["orientation"]
-            t_err = float(np.linalg.norm(np.array([pos["x"], pos["y"], pos["z"]]) - gt_pos))
-            r_err = rotation_error_deg(np.array([ori["x"], ori["y"], ori["z"], ori["w"]]), gt_quat)
+            if not (np.isfinite(t_err) and np.isfinite(r_err)):
+                self.bad += 1
+                continue
             self._log_error(worker, {
                 "timestamp_ns": int(est["timestamp_ns"]), "worker": worker,
                 "combination": str(est.get("combination", "")), "ground_truth_topic": gt_topic,
                 "translation_error_m": t_err, "rotation_error_deg": r_err,
-                "latency_ms": float(est.get("latency_ms", 0.0)),
+                "latency_ms": latency,
             })
         self._pending = still
 
@@ -266,13 +260,11 @@ class LiveView:
         return None
 
     def _log_error(self, worker: str, obj: dict[str, Any]) -> None:
-        import foxglove
-
         topic = ERROR_PREFIX + worker
         chan = self._channels.get(topic)
         if chan is None:
-            chan = foxglove.Channel(topic, schema=ERROR_SCHEMA, context=self._context)
-            self._channels[topic] = chan
+            chan = self._channels[topic] = self.server.add_channel(
+                topic, "json", str(ERROR_SCHEMA["title"]), "jsonschema", json.dumps(ERROR_SCHEMA).encode())
         self._publish(topic, chan, json.dumps(obj).encode(), obj["timestamp_ns"])
 
 
