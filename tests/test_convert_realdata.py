@@ -43,7 +43,8 @@ def test_real_radar_sequence_converts_bytes_unchanged(tmp_path):
     write_timestamps(seq / "radar.timestamps", [int(p.stem) for p in scans])
     out = tmp_path / "real.mcap"
     assert (
-        main(["convert", "oxford", str(seq), "-o", str(out), "--jobs", "0", "--quiet", "--radar-cartesian"])
+        main(["convert", "oxford", str(seq), "-o", str(out), "--jobs", "0", "--quiet", "--radar-cartesian",
+              "--follow-links"])  # the frames are links to the real files, outside the folder
         == 0
     )
     msgs = read_all(out)
@@ -93,7 +94,8 @@ def test_real_apollo_session_converts(tmp_path):
         rows.append(f"{k} {1222500000.0 + k:.6f} {k * 28.5} 0 0 0 0 0 1")
     (session / "poses" / "gt_poses.txt").write_text("\n".join(rows) + "\n")
     out = tmp_path / "apollo.mcap"
-    assert main(["convert", "apollo", str(session), "-o", str(out), "--jobs", "0", "--quiet"]) == 0
+    assert main(["convert", "apollo", str(session), "-o", str(out), "--jobs", "0", "--quiet",
+                 "--follow-links"]) == 0
     msgs = read_all(out)
     for m, p in zip(msgs["/lidar"], APOLLO, strict=True):
         points = int(p.read_bytes()[:400].split(b"POINTS ")[1].split()[0])
@@ -114,7 +116,8 @@ def test_real_kitti_scan_and_poses(tmp_path):
     (tmp_path / "dataset" / "poses").mkdir()
     (tmp_path / "dataset" / "poses" / "00.txt").write_text("\n".join(poses) + "\n")
     out = tmp_path / "kitti.mcap"
-    assert main(["convert", "kitti", str(seq), "-o", str(out), "--jobs", "0", "--quiet"]) == 0
+    assert main(["convert", "kitti", str(seq), "-o", str(out), "--jobs", "0", "--quiet",
+                 "--follow-links"]) == 0
     msgs = read_all(out)
     assert len(msgs["/lidar"][0].value.data) == real.stat().st_size == 50 * 16
     assert msgs["/lidar"][0].value.data == real.read_bytes()

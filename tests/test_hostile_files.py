@@ -224,3 +224,103 @@ def test_zenoh_takes_no_message_larger_than_the_record_limit(monkeypatch: pytest
     assert json.loads(build_config(ZenohOptions()).get_json(key)) == 256_000_000
     monkeypatch.setenv("UNLOC_MAX_RECORD_MB", "2")
     assert json.loads(build_config(ZenohOptions()).get_json(key)) == 2_000_000
+
+
+def _convert(*args: str, timeout: float = 60.0) -> tuple[int, str]:
+    """`unloc convert ARGS` in a child (a FIFO must not hang the test): exit code and stderr."""
+    proc = subprocess.run([sys.executable, "-m", "unloc_stream", "convert", *args, "--jobs", "0", "--quiet"],
+                          capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    return proc.returncode, proc.stderr
+
+
+@pytest.fixture()
+def kitti(tmp_path: Path) -> Path:
+    sys.path.insert(0, str(REPO))
+    from tools.fixtures.kitti import write_kitti_sequence
+
+    return write_kitti_sequence(tmp_path / "dataset", frames=4, points=50).root
+
+
+@pytest.fixture()
+def oxford(tmp_path: Path) -> Path:
+    sys.path.insert(0, str(REPO))
+    from tools.fixtures.oxford_sequence import write_oxford_sequence
+
+    seq = tmp_path / "seq"
+    write_oxford_sequence(seq, duration_s=0.6, sensors=("radar",), with_gps=False, with_vo=False,
+                          with_radar_odometry=False)
+    return seq
+
+
+def test_a_frame_that_is_a_fifo_or_a_link_to_a_device_is_refused_at_once(oxford: Path, tmp_path: Path
+                                                                          ) -> None:
+    """A radar frame that is a FIFO hung the conversion; one that links to /dev/zero read forever."""
+    frames = sorted((oxford / "radar").glob("*.png"))
+    fifo, device = frames[0], frames[1]
+    saved = fifo.read_bytes()
+    fifo.unlink()
+    os.mkfifo(fifo)
+    out = tmp_path / "o.mcap"
+    code, err = _convert("oxford", str(oxford), "-o", str(out), timeout=30)
+    assert code == 2 and err.strip().splitlines() == [
+        f"unloc convert: error: {fifo}: a FIFO (named pipe), not a regular file"], err
+    assert not out.exists() and not Path(f"{out}.partial").exists()
+    fifo.unlink()
+    fifo.write_bytes(saved)
+    device.unlink()
+    device.symlink_to("/dev/zero")
+    code, err = _convert("oxford", str(oxford), "-o", str(out), timeout=30)
+    assert code == 2 and err.strip().splitlines() == [
+        f"unloc convert: error: {device}: leads to /dev/zero, outside {oxford} (the converter reads only "
+        f"files inside the dataset folder; --follow-links reads it)"], err
+    code, err = _convert("oxford", str(oxford), "-o", str(out), "--follow-links", timeout=30)
+    assert code == 2 and err.strip().splitlines() == [
+        f"unloc convert: error: {device}: a character device, not a regular file"], err
+    assert not out.exists()
+
+
+def test_a_link_to_a_file_out_of_the_folder_is_refused(kitti: Path, tmp_path: Path) -> None:
+    """It embedded the file it leads to; now that takes --follow-links."""
+    scan = kitti / "velodyne" / "000002.bin"
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(scan.read_bytes())
+    out = tmp_path / "k.mcap"
+    scan.unlink()
+    scan.symlink_to(secret)
+    code, err = _convert("kitti", str(kitti), "-o", str(out))
+    assert code == 2 and err.strip().splitlines() == [
+        f"unloc convert: error: {scan}: leads to {secret}, outside {kitti} (the converter reads only files "
+        f"inside the dataset folder; --follow-links reads it)"], err
+    assert not out.exists()
+    code, err = _convert("kitti", str(kitti), "-o", str(out), "--follow-links")
+    assert code == 0 and out.is_file(), err
+    inside = kitti / "velodyne" / "copy.bin"
+    inside.write_bytes(secret.read_bytes())
+    scan.unlink()
+    scan.symlink_to(inside)  # a link within the folder is fine
+    code, err = _convert("kitti", str(kitti), "-o", str(out), "--force")
+    assert code == 0, err
+
+
+def test_an_empty_scan_is_refused_or_left_out_with_skip_bad(kitti: Path, tmp_path: Path) -> None:
+    from unloc_stream.mcap_reader import McapReader
+
+    scan = kitti / "velodyne" / "000003.bin"
+    scan.write_bytes(b"")
+    out = tmp_path / "k.mcap"
+    code, err = _convert("kitti", str(kitti), "-o", str(out))
+    assert code == 2 and err.strip().splitlines() == [
+        f"unloc convert: error: {scan}: an empty file (0 bytes), not a lidar frame"], err
+    code, err = _convert("kitti", str(kitti), "-o", str(out), "--skip-bad")
+    assert code == 0, err
+    with McapReader(out) as reader:
+        assert {c.topic: c.count for c in reader.channels()}["/lidar"] == 3
+
+
+def test_an_ins_csv_that_is_a_folder_is_refused_not_taken_for_absent(oxford: Path, tmp_path: Path) -> None:
+    ins = oxford / "gps" / "ins.csv"
+    ins.unlink()
+    ins.mkdir()
+    code, err = _convert("oxford", str(oxford), "-o", str(tmp_path / "o.mcap"))
+    assert code == 2 and err.strip().splitlines() == [
+        f"unloc convert: error: {ins}: a folder, not a regular file"], err

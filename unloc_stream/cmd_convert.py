@@ -47,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("-o", "--output", type=Path, required=True, help="the MCAP file to write")
     parser.add_argument("--force", action="store_true", help="replace the output file if it exists")
+    parser.add_argument("--follow-links", action="store_true",
+                        help="read frames that symbolic links lead to outside SRC (by default such a frame "
+                             "is refused: a link must not embed a file from elsewhere)")
     parser.add_argument(
         "--sensors",
         default=None,
@@ -212,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from unloc_stream import heap
     from unloc_stream.datasets import get_dataset
-    from unloc_stream.datasets.base import Attachment, ConvertOptions, source_path
+    from unloc_stream.datasets.base import Attachment, ConvertOptions, check_frame_files, source_path
     from unloc_stream.datasets.pipeline import convert_listing
     from unloc_stream.errors import UnlocError
     from unloc_stream.mcap_writer import DEFAULT_ZSTD_LEVEL, check_new_mcap, check_zstd_option
@@ -240,6 +243,11 @@ def _run(args: argparse.Namespace) -> int:
         listing = dataset.list()
     except ValueError as exc:  # a pose table that breaks the geometry (degenerate rotation, ...)
         raise UnlocError(f"{args.src}: {exc}") from None
+    listed = len(listing.frames)
+    check_frame_files(listing, args.src, bool(getattr(args, "follow_links", False)), args.skip_bad)
+    if listed and not listing.frames:
+        raise UnlocError(f"{args.src}: none of its {listed} frames is a file to convert (the first: "
+                         f"{listing.skipped[-listed]})")
     check_times(listing, args.dataset)
     # Always one attachment: what was converted and how (no wall-clock time, so the bytes stay the same).
     facts = {

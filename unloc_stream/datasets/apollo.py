@@ -18,6 +18,7 @@ from unloc_stream.datasets.base import (
     StaticTransform,
     check_table_numbers,
     lidar_frames_in_window,
+    present,
     require_sensor,
     source_path,
     time_in_range,
@@ -44,7 +45,7 @@ def read_gt_poses(path: Path, skip_bad: bool = False, skipped: list[str] | None 
                   ) -> tuple[list[int], list[int], np.ndarray, list[int]]:
     """frame ids, times ns, (N, 4, 4) T_world_lidar and line numbers of `gt_poses.txt`; with `skip_bad`
     a bad row is left out (its scan with it) and named in `skipped`."""
-    if not path.is_file():
+    if not present(path):
         raise UnlocError(f"{path}: not found (an Apollo session has poses/gt_poses.txt)")
     rows = increasing_rows(path, data_lines(path), lambda n, text: _pose_row(path, n, text), lambda r: r[1],
                            skip_bad, skipped)

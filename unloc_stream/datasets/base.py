@@ -124,6 +124,59 @@ class Dataset(ABC):
         """Scan the source folder; UnlocError naming the file and place on bad input."""
 
 
+def present(path: Path) -> bool:
+    """Whether an optional file of a layout (gps/ins.csv, a .timestamps file) is there: False when the
+    name is absent, True for a regular file; UnlocError when the name is there but is no regular file
+    (a folder, a FIFO, a device, a broken symbolic link), which would otherwise pass for absent."""
+    import stat
+
+    from unloc_stream.datasets.decoding import file_kind
+
+    if not os.path.lexists(path):
+        return False
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        raise UnlocError(f"{path}: a broken symbolic link (to {os.readlink(path)})") from None
+    if not stat.S_ISREG(mode):
+        raise UnlocError(f"{path}: {file_kind(mode)}, not a regular file")
+    return True
+
+
+def check_frame_files(listing: Listing, root: Path, follow_links: bool, skip_bad: bool) -> None:
+    """Every frame's file is a regular, non-empty file inside the dataset folder (after symbolic links,
+    unless `follow_links`): a FIFO would hang the conversion, a link to a device read forever, a link
+    out of the folder embed a file the user did not mean to share, and an empty file is no frame.
+    UnlocError naming the first that is not; with --skip-bad each is left out and named in `skipped`."""
+    import stat
+
+    from unloc_stream.datasets.decoding import file_kind
+
+    inside = os.path.realpath(root)
+    kept = []
+    for frame in listing.frames:
+        real = os.path.realpath(frame.path)
+        why = None
+        if not follow_links and os.path.commonpath([inside, real]) != inside:
+            why = (f"leads to {real}, outside {root} (the converter reads only files inside the dataset "
+                   f"folder; --follow-links reads it)")
+        else:
+            try:
+                st = os.stat(frame.path)
+            except OSError as exc:
+                why = f"cannot read: {exc.strerror or exc}"
+            else:
+                if not stat.S_ISREG(st.st_mode):
+                    why = f"{file_kind(st.st_mode)}, not a regular file"
+                elif st.st_size == 0:
+                    why = f"an empty file (0 bytes), not a {frame.sensor} frame"
+        if why is None:
+            kept.append(frame)
+            continue
+        reject(f"{frame.path}: {why}", skip_bad, listing.skipped)
+    listing.frames = kept
+
+
 def source_path(path: Path) -> Path:
     """`path` made absolute without following symlinks: `.` inside sequences/00 is .../sequences/00, so
     its name and parents are those of the folder (the name is what metadata records)."""
@@ -273,7 +326,7 @@ def lidar_frames_in_window(
     for t, scan, lineno in rows:
         if not in_window(t, lo, hi):
             continue
-        if not scan.is_file():
+        if not os.path.lexists(scan):  # what is there but no regular file: check_frame_files names it
             msg = f"{table}: line {lineno}: names a missing file {scan}"
             reject(msg, options.skip_bad, skipped)
             continue

@@ -15,6 +15,7 @@ import multiprocessing
 import os
 import shutil
 import signal
+import stat
 import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -85,13 +86,45 @@ class Skipped:
     reason: str
 
 
-def read_bytes(path: str) -> bytes:
-    """The whole file; UnlocError naming it when it cannot be read."""
+def open_regular(path: str | os.PathLike[str]) -> Any:
+    """A regular file opened for reading (unbuffered); UnlocError naming it when it is anything else.
+
+    The open never waits (O_NONBLOCK: a FIFO would wait for a writer), and what it opened is checked
+    before a byte is read: a FIFO, a device (a symbolic link to /dev/zero reads forever), a socket or a
+    folder is refused."""
     try:
-        with open(path, "rb") as f:
-            return f.read()
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except OSError as exc:
         raise UnlocError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise UnlocError(f"{path}: {file_kind(mode)}, not a regular file (the converter reads regular "
+                             f"files only)")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb", buffering=0)
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def file_kind(mode: int) -> str:
+    """What a st_mode is, in words: `a FIFO`, `a character device`, ..."""
+    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket"), (stat.S_ISREG, "a regular file")):
+        if test(mode):
+            return name
+    return "not a file"
+
+
+def read_bytes(path: str | os.PathLike[str]) -> bytes:
+    """The whole of a regular file; UnlocError naming it when it cannot be read or is no regular file."""
+    with open_regular(path) as f:
+        try:
+            return f.readall()
+        except OSError as exc:
+            raise UnlocError(f"{path}: cannot read: {exc.strerror or exc}") from None
 
 
 def read_into_message(path: str, message_for: Callable[[int], ProtobufMessage]) -> tuple[np.ndarray, int]:
@@ -100,7 +133,7 @@ def read_into_message(path: str, message_for: Callable[[int], ProtobufMessage]) 
 
     The message is `message_for(file size)`, with `data` empty; it may raise to reject the size."""
     try:
-        with open(path, "rb", buffering=0) as f:
+        with open_regular(path) as f:
             size = os.fstat(f.fileno()).st_size
             head, tail = fm.serialized_around(message_for(size), size)
             out = np.empty(len(head) + size + len(tail), dtype=np.uint8)
@@ -132,7 +165,7 @@ def read_ahead(path: str) -> None:
     if not hasattr(os, "posix_fadvise"):
         return
     try:
-        fd = os.open(path, os.O_RDONLY)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)  # never waits (a FIFO); the decoder refuses it
     except OSError:
         return  # the decoder's own read reports a missing or unreadable file, with its name
     try:

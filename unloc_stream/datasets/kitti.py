@@ -18,11 +18,12 @@ from unloc_stream.datasets.base import (
     StaticTransform,
     check_number,
     lidar_frames_in_window,
+    present,
     require_sensor,
     time_in_range,
     window_text,
 )
-from unloc_stream.datasets.decoding import DecodeResult, read_into_message
+from unloc_stream.datasets.decoding import DecodeResult, read_bytes, read_into_message
 from unloc_stream.datasets.pcd import (
     data_lines,
     increasing_rows,
@@ -36,10 +37,10 @@ from unloc_stream.velodyne import XYZI_DTYPE
 
 def read_calib(path: Path) -> dict[str, np.ndarray]:
     """`calib.txt` lines `KEY: 12 floats` as 3×4 matrices."""
-    if not path.is_file():
+    if not present(path):
         raise UnlocError(f"{path}: not found (a KITTI sequence has calib.txt)")
     out: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_bytes(path).decode("utf-8", errors="replace").splitlines(), start=1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
@@ -57,7 +58,7 @@ def read_times(path: Path, skip_bad: bool = False, skipped: list[str] | None = N
                ) -> tuple[list[int], list[int]]:
     """`times.txt` (seconds from the sequence start, one per line) as ns, with line numbers; with
     `skip_bad` a bad or backwards line is left out and named in `skipped`."""
-    if not path.is_file():
+    if not present(path):
         raise UnlocError(f"{path}: not found (a KITTI sequence has times.txt)")
 
     def parse(lineno: int, line: str) -> int:
@@ -139,7 +140,7 @@ class KittiDataset(Dataset):
         poses_path = extra.get("poses")
         if poses_path is None:  # from the absolute path: `.` inside sequences/00 has a name and parents
             guess = self.source.parent.parent / "poses" / f"{self.source.name}.txt"
-            poses_path = guess if guess.is_file() else None
+            poses_path = guess if present(guess) else None
         trajectory = None
         if poses_path is not None:
             poses_path = Path(poses_path)

@@ -35,6 +35,7 @@ from unloc_stream.datasets.base import (
     in_window,
     number_error,
     numbers_in_range,
+    present,
     reject,
     source_path,
     time_in_range,
@@ -44,7 +45,7 @@ from unloc_stream.datasets.base import (
     window_text,
     windowed,
 )
-from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
+from unloc_stream.datasets.decoding import DecodeResult, open_regular, point_cloud_result, read_bytes
 from unloc_stream.errors import UnlocError
 from unloc_stream.png_gray import decode_png_gray
 
@@ -120,7 +121,7 @@ def read_extrinsics_dir(directory: Path) -> dict[str, tuple[float, ...]]:
         raise UnlocError(f"{directory}: extrinsics folder not found")
     out: dict[str, tuple[float, ...]] = {}
     for path in sorted(directory.glob("*.txt")):
-        fields = path.read_text().split()
+        fields = _read_text(path).split()
         try:
             values = tuple(float(v) for v in fields)
         except ValueError:
@@ -175,7 +176,7 @@ def read_timestamps(
 
 def _read_text(path: Path) -> str:
     """A text file's contents; UnlocError naming the byte where it stops being text."""
-    data = path.read_bytes()
+    data = read_bytes(path)
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -516,7 +517,7 @@ class OxfordDataset(Dataset):
         def want(channel: str) -> bool:
             return wanted is None or channel in wanted
 
-        ins = read_ins(ins_path, opts.skip_bad, skipped) if ins_path.is_file() else None
+        ins = read_ins(ins_path, opts.skip_bad, skipped) if present(ins_path) else None
         if ins is not None:
             if g_vehicle_ins is None:
                 raise UnlocError(f"{extra.get('extrinsics')}: no ins.txt, needed to place the INS poses")
@@ -534,13 +535,13 @@ class OxfordDataset(Dataset):
             listing.metadata["dataset"]["utm_zone"] = self._utm_zone(ins_path)
             if want("ins"):
                 self._ins_messages(listing, ins, traj, keep_rows)
-        if gps_path.is_file() and want("gps"):
+        if present(gps_path) and want("gps"):
             self._gps_messages(listing, gps_path, keep_rows, skipped)
         for path, header, topic, source in (
             (ro_path, RADAR_ODOMETRY_HEADER, topics.RADAR_ODOMETRY, "radar_odometry"),
             (vo_path, VO_HEADER, topics.VO, "vo"),
         ):
-            if not path.is_file():
+            if not present(path):
                 continue
             src, dst, xyzrpy, radar_times = read_relative(path, header, opts.skip_bad, skipped)
             rel = geometry.se3_from_xyzrpy(xyzrpy).reshape(-1, 4, 4)
@@ -585,7 +586,7 @@ class OxfordDataset(Dataset):
         if camera and folder.parent != self.root:
             candidates.append(folder.parent.parent / f"{stem}.timestamps")
         for candidate in candidates:
-            if candidate.is_file():
+            if present(candidate):
                 return candidate
         return None
 
@@ -705,7 +706,7 @@ class OxfordDataset(Dataset):
         for sensor in sorted(sensors & set(CAMERA_MODELS), key=SENSORS.index):
             model = CAMERA_MODELS[sensor]
             txt = models / f"{model}.txt"
-            if not txt.is_file():
+            if not present(txt):
                 absent.append(f"{txt.name} ({sensor})")
                 continue
             text = _read_text(txt)
@@ -734,17 +735,19 @@ class OxfordDataset(Dataset):
             }
             listing.attachments.append(Attachment(f"models/{model}.txt", text.encode(), "text/plain"))
             lut = models / f"{model}_distortion_lut.bin"
-            if lut.is_file():
+            if present(lut):
                 listing.attachments.append(
-                    Attachment(f"models/{lut.name}", lut.read_bytes(), "application/octet-stream")
+                    Attachment(f"models/{lut.name}", read_bytes(lut), "application/octet-stream")
                 )
         if absent:
             warn(f"{models}: no camera model {', '.join(absent)} (left out)")
 
     def _utm_zone(self, ins_path: Path) -> str:
-        with ins_path.open() as f:
+        import io
+
+        with io.BufferedReader(open_regular(ins_path)) as f:
             f.readline()
-            row = f.readline().split(",")
+            row = f.readline().decode("utf-8", errors="replace").split(",")
         return row[8] if len(row) > 8 else ""
 
     # --- pose channels ---------------------------------------------------------------------------

@@ -27,6 +27,7 @@ from unloc_stream.datasets.base import (
     check_number,
     check_table_numbers,
     in_window,
+    present,
     reject,
     require_sensor,
     time_in_range,
@@ -35,7 +36,7 @@ from unloc_stream.datasets.base import (
     window_text,
     zero_quaternion,
 )
-from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result, read_bytes
+from unloc_stream.datasets.decoding import DecodeResult, open_regular, point_cloud_result, read_bytes
 from unloc_stream.errors import UnlocError
 
 T = TypeVar("T")
@@ -332,7 +333,7 @@ def warn_first_viewpoint(first: Path) -> bool:
     decoders need not report one)."""
     # A header this cannot read (too long, damaged) is left to the decoder, which reports it or warns.
     try:
-        with first.open("rb") as f:
+        with open_regular(first) as f:
             head = f.read(HEADER_READ)
         viewpoint = moved_viewpoint(parse_header(head, str(first))[0])
     except (OSError, UnlocError):
@@ -363,11 +364,11 @@ def _numbers(path: Path, lineno: int, fields: list[str], n: int) -> list[float]:
 
 def data_lines(path: Path) -> list[tuple[int, str]]:
     """(line number, stripped text) of a pose table's lines that are neither blank nor `#` comments."""
-    if not path.is_file():
+    if not present(path):
         raise UnlocError(f"{path}: pose file not found")
     return [
         (i, ln.strip())
-        for i, ln in enumerate(path.read_text().splitlines(), start=1)
+        for i, ln in enumerate(read_bytes(path).decode("utf-8", errors="replace").splitlines(), start=1)
         if ln.strip() and not ln.lstrip().startswith("#")
     ]
 
