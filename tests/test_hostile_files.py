@@ -324,3 +324,162 @@ def test_an_ins_csv_that_is_a_folder_is_refused_not_taken_for_absent(oxford: Pat
     code, err = _convert("oxford", str(oxford), "-o", str(tmp_path / "o.mcap"))
     assert code == 2 and err.strip().splitlines() == [
         f"unloc convert: error: {ins}: a folder, not a regular file"], err
+
+
+# --- unloc train and unloc score: one line, no traceback ---------------------------------------------
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A small drive, a tiny checkpoint, and copies of the drive with one fault each."""
+    import numpy as np
+    import torch
+
+    sys.path.insert(0, str(REPO))
+    from tools.fixtures.sample_mcap import TINY_CONFIG, trajectory, write_drive
+    from unloc_core.checkpoint import save_checkpoint
+    from unloc_core.config import preset
+    from unloc_core.model import UnLoc
+    from unloc_core.normalize import PoseNormalizer
+    from unloc_stream import foxglove_msgs as fm
+    from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.mcap_writer import McapWriter
+
+    d = tmp_path_factory.mktemp("faults")
+    sensors = ("velodyne_left", "mono_left")
+    drive = write_drive(d / "drive.mcap", n_samples=8, sensors=sensors)
+    (d / "tiny.json").write_text(json.dumps(TINY_CONFIG))
+    torch.manual_seed(0)
+    _, pos, _ = trajectory(8, 0, 1)
+    model = d / "model.pt"
+    save_checkpoint(model, UnLoc(preset("small", **TINY_CONFIG)), PoseNormalizer.fit(pos), sensors)
+
+    def copy(name: str, topic: str, change) -> Path:
+        out, done = d / f"{name}.mcap", []
+        with McapReader(drive) as r, McapWriter(out) as w:
+            for m in r.messages():
+                data = m.data
+                if m.topic == topic and not done:
+                    data = change(m)
+                    done.append(m.log_time_ns)
+                w.write_raw(m.topic, m.schema_name, m.message_encoding, m.schema_encoding, m.schema_data,
+                            data, m.log_time_ns, m.publish_time_ns, m.sequence)
+        return out
+
+    def nan_pose(m) -> bytes:
+        obj = json.loads(m.data)
+        obj["pose"]["position"]["x"] = float("nan")
+        return json.dumps(obj).encode()
+
+    def empty_image(m) -> bytes:
+        return fm.raw_image(np.zeros((0, 0), np.uint8), "bayer_rggb8", m.log_time_ns,
+                            "mono_left").SerializeToString()
+
+    return {"dir": d, "drive": drive, "config": d / "tiny.json", "model": model,
+            "nan": copy("nan", "/unloc/samples", nan_pose), "empty": copy("empty", "/mono_left", empty_image)}
+
+
+def _train(drives: dict[str, Path], file: Path, out: Path, *extra: str) -> list[str]:
+    return ["train", str(file), "-o", str(out), "--config", str(drives["config"]), "--epochs", "1",
+            "--batch-size", "4", "--threads", "1", "--workers", "0", "-q", *extra]
+
+
+@pytest.mark.parametrize("fault, place", [
+    ("nan", "/unloc/samples message at log time 1547131046007000000 (sample 0): the pose is not 3 finite "
+            "coordinates and a finite, non-zero quaternion"),
+    ("empty", "/mono_left at 1547131046003000000 ns: image of 0 × 0 pixels: no image (at least 2 × 2 is "
+              "needed)"),
+], ids=["NaN pose", "0x0 image"])
+def test_train_and_score_say_a_bad_sample_in_one_line(drives: dict[str, Path], fault: str, place: str,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    from unloc_stream.cli import main
+
+    d = drives["dir"]
+    assert main(_train(drives, drives[fault], d / f"{fault}.pt", "--no-cache")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"unloc train: error: {drives[fault]}: "), err
+    assert place in err[0]
+    assert not (d / f"{fault}.pt").exists()
+    args = ["score", str(drives[fault]), "--model", str(drives["model"]), "--report", str(d / f"r-{fault}"),
+            "--threads", "1", "-q"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"unloc score: error: {drives[fault]}: "), err
+    assert place in err[0]
+    assert not (d / f"r-{fault}").exists()
+
+
+FSIZE_RUN = """
+import resource, sys
+if __name__ == "__main__":
+    resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[1]), resource.RLIM_INFINITY))
+    from unloc_stream.cli import main
+    sys.exit(main(sys.argv[2:]))
+"""
+
+
+def _full_disk(limit: int, where: Path, *args: str) -> tuple[int, str]:
+    """`unloc ARGS` in a child whose files may not grow past `limit` bytes (a full disk); the script is a
+    file, as the decoder processes it spawns import their parent's main module again."""
+    path = where / "fsize_run.py"
+    path.write_text(FSIZE_RUN)
+    proc = subprocess.run([sys.executable, str(path), str(limit), *args], capture_output=True, text=True,
+                          timeout=120, cwd=REPO)
+    return proc.returncode, proc.stderr
+
+
+def test_train_on_a_full_disk_goes_on_without_the_cache_and_leaves_no_partial(drives: dict[str, Path]
+                                                                              ) -> None:
+    """The cache (430 KB here) and the checkpoint (2.7 MB) both meet a 200 KB file-size limit: the cache
+    is optional, so training goes on; the checkpoint is one line and no `.partial` stays."""
+    d = drives["dir"]
+    out, cache = d / "full.pt", d / "cache-full"
+    code, err = _full_disk(200_000, d, *_train(drives, drives["drive"], out, "--cache-dir", str(cache)))
+    lines = err.strip().splitlines()
+    assert code == 2 and "Traceback" not in err, err
+    assert lines == [
+        f"unloc: warning: {cache}: the prepared inputs of drive.mcap were not cached (File too large); going "
+        f"on without the cache",
+        f"unloc train: error: {out}: cannot write the checkpoint: the write stopped short (the disk is full, "
+        f"or a file-size limit was reached)"], err
+    assert sorted(p.name for p in d.iterdir() if p.name.startswith("full")) == []
+    assert list(cache.iterdir()) == []
+
+
+def test_score_on_a_full_disk_under_report_is_one_line_and_leaves_neither_output(drives: dict[str, Path]
+                                                                                 ) -> None:
+    d = drives["dir"]
+    code, err = _full_disk(20_000, d, "score", str(drives["drive"]), "--model", str(drives["model"]),
+                           "--report", str(d / "rep-full"), "-o", str(d / "scored-full.mcap"), "--threads",
+                           "1", "-q")
+    assert code == 2 and err.strip().splitlines() == [
+        f"unloc score: error: {d / 'rep-full'}: cannot write the report: File too large; "
+        f"nothing written"], err
+    assert not [p for p in d.iterdir() if "full" in p.name and p.name != "cache-full"]
+
+
+def test_recorded_worker_names_that_are_no_file_names_get_safe_report_files(drives: dict[str, Path]) -> None:
+    """A recorded estimate topic with `/` in it (`../..` wrote outside the report) or a worker name too
+    long for a file name made `unloc score --report` raise; the report names its files safely."""
+    from unloc_stream.cli import main
+    from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.mcap_writer import McapWriter
+
+    d = drives["dir"]
+    scored = d / "scored.mcap"
+    assert main(["score", str(drives["drive"]), "--model", str(drives["model"]), "-o", str(scored),
+                 "--threads", "1", "-q"]) == 0
+    names = {"/unloc/estimate/L1": "a/../../escape", "/unloc/estimate/C1": "w" * 300}
+    recorded = d / "recorded.mcap"
+    with McapReader(scored) as r, McapWriter(recorded) as w:
+        for m in r.messages():
+            topic = "/unloc/estimate/" + names[m.topic] if m.topic in names else m.topic
+            w.write_raw(topic, m.schema_name, m.message_encoding, m.schema_encoding, m.schema_data, m.data,
+                        m.log_time_ns, m.publish_time_ns, m.sequence)
+    report = d / "rep-names"
+    assert main(["score", str(recorded), "--report", str(report)]) == 0
+    doc = json.loads((report / "report.json").read_text())
+    assert set(names.values()) <= set(doc["combinations"])
+    files = {p.name for p in report.iterdir()}
+    assert files == set(doc["files"])
+    assert all(len(f) < 100 and "/" not in f for f in files)
+    assert {f for f in files if f.startswith("estimate_a_.._.._escape-")} and not (d / "escape.tum").exists()

@@ -147,6 +147,10 @@ def main(argv: list[str] | None = None) -> int:
         # The reader of our output went away (`unloc info X | head`): stop quietly, as a shell tool does.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    except OSError as exc:  # a file the command could not write or read (a full disk, a name too long)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"unloc {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

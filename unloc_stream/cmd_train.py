@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import UnlocError, os_reason
 
 if TYPE_CHECKING:
     from unloc_core.config import ModelConfig
@@ -453,6 +453,9 @@ def run(args: argparse.Namespace) -> int:
             tmp = state_path.with_name(state_path.name + ".partial")
             torch.save(trainer.state_dict(), tmp)
             os.replace(tmp, state_path)
+        except (OSError, RuntimeError) as exc:  # a full disk: one line, no .partial left
+            state_path.with_name(state_path.name + ".partial").unlink(missing_ok=True)
+            raise UnlocError(f"{args.output}: cannot write the checkpoint: {os_reason(exc)}") from None
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, held)
     print(f"wrote {args.output}")

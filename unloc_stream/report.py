@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from unloc_core.metrics import AXES, ErrorStats, PoseErrors, error_stats, pose_errors
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import UnlocError, os_reason
 
 
 @dataclass(frozen=True)
@@ -188,7 +188,7 @@ def _plot(out_dir: Path, tracks: dict[str, Track], errors: dict[str, PoseErrors]
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(f"{name}: trajectory from above")
         ax.legend(loc="best")
-        fname = f"trajectory_{name}.png"
+        fname = f"trajectory_{file_label(name)}.png"
         fig.savefig(out_dir / fname, dpi=100, bbox_inches="tight")
         plt.close(fig)
         files.append(fname)
@@ -222,6 +222,19 @@ def _plot(out_dir: Path, tracks: dict[str, Track], errors: dict[str, PoseErrors]
     plt.close(fig)
     files.append("error_cdf.png")
     return files
+
+
+def file_label(name: str) -> str:
+    """A combination's name as part of a file name: the name itself where it is plain (`L1+C1`, `fused`),
+    else its letters, digits and `+-_.` with a short hash of the whole, at most 80 characters: a recorded
+    worker's name may hold `/` (which named folders outside the report) or be too long for a file."""
+    import hashlib
+    import re
+
+    plain = re.sub(r"[^A-Za-z0-9+._-]", "_", name).strip(".") or "_"
+    if plain == name and len(name) <= 80:
+        return name
+    return f"{plain[:64]}-{hashlib.sha256(name.encode()).hexdigest()[:12]}"
 
 
 def build_report(tracks: dict[str, Track]) -> dict[str, ErrorStats]:
@@ -278,11 +291,12 @@ def write_report(
         tum_files = ["truth.tum"]
         truth_times = set(truth_src.timestamps_ns.tolist())
         for name, tr in tracks.items():
-            write_tum(tmp / f"estimate_{name}.tum", tr.timestamps_ns, tr.t_est, tr.q_est)
-            tum_files.append(f"estimate_{name}.tum")
+            label = file_label(name)
+            write_tum(tmp / f"estimate_{label}.tum", tr.timestamps_ns, tr.t_est, tr.q_est)
+            tum_files.append(f"estimate_{label}.tum")
             if not truth_times.issuperset(tr.timestamps_ns.tolist()):
-                write_tum(tmp / f"truth_{name}.tum", tr.timestamps_ns, tr.t_true, tr.q_true)
-                tum_files.append(f"truth_{name}.tum")
+                write_tum(tmp / f"truth_{label}.tum", tr.timestamps_ns, tr.t_true, tr.q_true)
+                tum_files.append(f"truth_{label}.tum")
         files = _plot(tmp, tracks, errors) if plots else []
         doc = {
             "title": title,
@@ -304,7 +318,10 @@ def write_report(
             shutil.rmtree(old, ignore_errors=True)
         else:
             tmp.rename(out_dir)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError | RuntimeError):  # a full disk, a file-size limit (matplotlib, numpy)
+            raise UnlocError(f"{out_dir}: cannot write the report: {os_reason(exc)}; "
+                             f"nothing written") from None
         raise
     return stats

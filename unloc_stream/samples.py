@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import os
 import pickle
+import sys
 import tempfile
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -24,7 +25,7 @@ import numpy as np
 
 from unloc_core.sensors import SENSOR_MODALITY, short_name
 from unloc_stream import topics
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import UnlocError, os_reason
 from unloc_stream.progress import Progress
 
 CACHE_VERSION = 1
@@ -69,7 +70,7 @@ def _sample_from_json(path: Path, obj: dict[str, Any], log_time_ns: int) -> Samp
             sensor: FrameRef(str(ref["topic"]), int(ref["timestamp_ns"]))
             for sensor, ref in obj["frames"].items()
         }
-        return SampleGroup(
+        group = SampleGroup(
             index=int(obj["index"]),
             timestamp_ns=int(obj["timestamp_ns"]),
             position=np.array([pos["x"], pos["y"], pos["z"]], dtype=np.float64),
@@ -80,10 +81,16 @@ def _sample_from_json(path: Path, obj: dict[str, Any], log_time_ns: int) -> Samp
             source=str(obj.get("source", "")),
             raw=obj,
         )
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
         raise UnlocError(
             f"{path}: {topics.SAMPLES} message at log time {log_time_ns}: malformed unloc.Sample ({exc!r})"
         ) from exc
+    if not (np.isfinite(group.position).all() and np.isfinite(group.orientation).all()
+            and np.linalg.norm(group.orientation) > 0):
+        raise UnlocError(f"{path}: {topics.SAMPLES} message at log time {log_time_ns} (sample "
+                         f"{group.index}): the pose is not 3 finite coordinates and a finite, non-zero "
+                         f"quaternion")
+    return group
 
 
 def read_samples(path: Path) -> list[SampleGroup]:
@@ -512,9 +519,14 @@ def load_prepared(
         fd, tmp = tempfile.mkstemp(prefix=cache_file.name, suffix=".partial", dir=cache_file.parent)
         os.close(fd)
         try:
-            torch.save({"version": CACHE_VERSION, "sensors": list(sensors), "inputs": inputs}, tmp)
+            with open(tmp, "wb") as f:  # through a file object, a failed write keeps its OSError
+                torch.save({"version": CACHE_VERSION, "sensors": list(sensors), "inputs": inputs}, f)
             os.replace(tmp, cache_file)
-        except BaseException:
+        except BaseException as exc:
             Path(tmp).unlink(missing_ok=True)
-            raise
+            if not isinstance(exc, OSError | RuntimeError):
+                raise
+            # The cache is optional: a full disk under it costs the next run the preprocessing, no more.
+            print(f"unloc: warning: {cache_file.parent}: the prepared inputs of {path.name} were not cached "
+                  f"({os_reason(exc)}); going on without the cache", file=sys.stderr)
     return groups, inputs, False

@@ -44,10 +44,14 @@ def lidar_frame(decoded: Any, source: str = "point cloud") -> LidarFrame:
 
 
 def image_frame(decoded: Any, source: str = "image") -> ImageFrame:
-    """A RawImage message (the Bayer mosaic, or rgb8/bgr8/mono8) as an ImageFrame."""
-    return ImageFrame(
-        image=np.asarray(decoded.image), timestamp_ns=_timestamp_ns(decoded), encoding=str(decoded.encoding)
-    )
+    """A RawImage message (the Bayer mosaic, or rgb8/bgr8/mono8) as an ImageFrame; UnlocError naming the
+    frame for an image without pixels (0 × 0 made OpenCV's demosaicing raise), or one smaller than the
+    2 × 2 a Bayer mosaic needs."""
+    image = np.asarray(decoded.image)
+    height, width = (image.shape[:2] if image.ndim >= 2 else (0, 0))
+    if height < 2 or width < 2:
+        raise UnlocError(f"{source}: image of {width} × {height} pixels: no image (at least 2 × 2 is needed)")
+    return ImageFrame(image=image, timestamp_ns=_timestamp_ns(decoded), encoding=str(decoded.encoding))
 
 
 def radar_frame(decoded: Any, source: str = "radar") -> RadarFrame:
