@@ -483,3 +483,39 @@ def test_recorded_worker_names_that_are_no_file_names_get_safe_report_files(driv
     assert files == set(doc["files"])
     assert all(len(f) < 100 and "/" not in f for f in files)
     assert {f for f in files if f.startswith("estimate_a_.._.._escape-")} and not (d / "escape.tum").exists()
+
+
+@pytest.mark.parametrize("change, why", [
+    (lambda e: e["pose"]["position"].update(x=float("nan")), "not finite"),
+    (lambda e: e.update(timestamp_ns="soon"), "invalid literal for int()"),
+], ids=["NaN position", "time a string"])
+def test_a_recorded_estimate_that_is_malformed_is_one_line(drives: dict[str, Path], change, why: str,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """A NaN position went into the report's statistics; a string time raised ValueError."""
+    from unloc_stream.cli import main
+    from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.mcap_writer import McapWriter
+
+    d = drives["dir"]
+    scored = d / "scored-est.mcap"
+    if not scored.exists():
+        assert main(["score", str(drives["drive"]), "--model", str(drives["model"]), "-o", str(scored),
+                     "--threads", "1", "-q"]) == 0
+    bad, done = d / "bad-est.mcap", []
+    with McapReader(scored) as r, McapWriter(bad) as w:
+        for m in r.messages():
+            data = m.data
+            if m.topic == "/unloc/estimate/fused" and not done:
+                est = json.loads(data)
+                change(est)
+                data = json.dumps(est).encode()
+                done.append(m.log_time_ns)
+            w.write_raw(m.topic, m.schema_name, m.message_encoding, m.schema_encoding, m.schema_data, data,
+                        m.log_time_ns, m.publish_time_ns, m.sequence)
+    capsys.readouterr()
+    assert main(["score", str(bad), "--report", str(d / "rep-bad-est")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(
+        f"unloc score: error: {bad}: /unloc/estimate/fused at log time {done[0]}: malformed "
+        f"unloc.PoseEstimate") and why in err[0], err
+    assert not (d / "rep-bad-est").exists()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -267,24 +268,6 @@ def test_the_pipelines_children_end_with_it(net: Net, sig: int) -> None:
         assert not out.exists() and not Path(f"{out}.partial").exists()
 
 
-def test_the_recorder_finishes_its_file_on_sighup(net: Net) -> None:
-    """Last of the module: SIGHUP (the terminal closed) finishes the recording as SIGINT does; the file
-    holds the hostile session's valid /velodyne_right frames, not its hostile ones, and /mono_right
-    with its publisher's schema, not the one announced first."""
-    assert net.procs.stop("record", signal.SIGHUP) == 0, net.procs.stderr("record")
-    assert net.out.is_file() and not Path(f"{net.out}.partial").exists()
-    summary = json.loads(net.record_summary.read_text())
-    assert summary["bad_attachments"] >= len(HOSTILE_ATTACHMENTS)
-    with McapReader(net.out) as reader:
-        topics = reader.topics()
-        right = [m for m in reader.messages(["/velodyne_right"])]
-    assert len(right) == 5 and all(0 <= m.log_time_ns < 2**63 for m in right)
-    if getattr(net, "mono_right", False):
-        real = local_schema("/mono_right", "foxglove.RawImage")
-        assert topics["/mono_right"].schema_data == real.schema_data
-        assert any("/mono_right" in line for line in summary["schemas_refused"])
-
-
 def test_the_view_accepts_only_local_origins_and_the_foxglove_app(tmp_path: Path) -> None:
     """Any web page could read the live stream (a browser lets a page open a local WebSocket and says
     which page it is in the Origin header). Also: an estimate that is no unloc.PoseEstimate does not stop
@@ -331,3 +314,44 @@ def test_the_view_accepts_only_local_origins_and_the_foxglove_app(tmp_path: Path
     assert ("refused 3 connection(s) from other origins (https://evil.example, "
             "http://localhost.evil.example, null; --allow-origin accepts one)") in out, out
     assert "1 malformed message(s) not shown" in out
+
+
+@pytest.mark.parametrize("answer, why", [
+    (b"\xc1", "the answer is not msgpack (FormatError)"),
+    (msgpack.packb([1, 2]), "the answer is not a msgpack map"),
+    (msgpack.packb({"name": "w9", "sensors": {"radar": {"frames_in": "lots"}}}), "unloc.WorkerStatus"),
+], ids=["not msgpack", "not a map", "not a WorkerStatus"])
+def test_unloc_sensors_says_in_one_line_that_a_peers_answer_is_malformed(net: Net, answer: bytes,
+                                                                          why: str) -> None:
+    """A peer answering on a worker's status key (printing the answer raised KeyError before)."""
+    import zenoh
+
+    key = status_key(PREFIX, "w9")
+    queryable = net.session.declare_queryable(key, zenoh.handlers.Callback(lambda q: q.reply(key, answer)))
+    try:
+        proc = subprocess.run(unloc("sensors", "--name", "w9", "--status", "--prefix", PREFIX, "--connect",
+                                    f"tcp/127.0.0.1:{net.port}", "--timeout", "5"),
+                              capture_output=True, text=True, timeout=60)
+    finally:
+        queryable.undeclare()
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and why in lines[0], proc.stderr
+    assert lines[0].startswith("unloc sensors: error: ")
+
+
+def test_the_recorder_finishes_its_file_on_sighup(net: Net) -> None:
+    """Last of the module: SIGHUP (the terminal closed) finishes the recording as SIGINT does; the file
+    holds the hostile session's valid /velodyne_right frames, not its hostile ones, and /mono_right
+    with its publisher's schema, not the one announced first."""
+    assert net.procs.stop("record", signal.SIGHUP) == 0, net.procs.stderr("record")
+    assert net.out.is_file() and not Path(f"{net.out}.partial").exists()
+    summary = json.loads(net.record_summary.read_text())
+    assert summary["bad_attachments"] >= len(HOSTILE_ATTACHMENTS)
+    with McapReader(net.out) as reader:
+        topics = reader.topics()
+        right = [m for m in reader.messages(["/velodyne_right"])]
+    assert len(right) == 5 and all(0 <= m.log_time_ns < 2**63 for m in right)
+    if getattr(net, "mono_right", False):
+        real = local_schema("/mono_right", "foxglove.RawImage")
+        assert topics["/mono_right"].schema_data == real.schema_data
+        assert any("/mono_right" in line for line in summary["schemas_refused"])

@@ -34,18 +34,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
 
 
-def query_worker(session: object, key: str, request: dict, timeout_s: float) -> dict:
-    """Send a msgpack request to a queryable until it answers or the time is up (discovery takes a moment)."""
+def query_worker(session: object, key: str, request: dict, timeout_s: float, schema: str | None = None
+                 ) -> dict:
+    """Send a msgpack request to a queryable until it answers or the time is up (discovery takes a moment).
+    The answer comes from the network: UnlocError when it is not a msgpack map, or not a `schema` message."""
     import time
 
     import msgpack
+
+    from unloc_stream import schemas
+    from unloc_stream.zenoh_wire import exception_text
+
+    def parse(data: bytes) -> dict:
+        try:
+            obj = msgpack.unpackb(data, raw=False)
+        except Exception as exc:
+            raise UnlocError(f"{key}: the answer is not msgpack ({exception_text(exc)})") from None
+        if not isinstance(obj, dict):
+            raise UnlocError(f"{key}: the answer is not a msgpack map")
+        if schema is not None:
+            schemas.validate(schema, obj)
+        return obj
 
     deadline = time.monotonic() + timeout_s
     while True:
         left = deadline - time.monotonic()
         for reply in session.get(key, payload=msgpack.packb(request), timeout=max(0.1, min(0.5, left))):
             if reply.ok is not None:
-                return msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+                return parse(reply.ok.payload.to_bytes())
             err = reply.err
             raise UnlocError(f"{key}: the worker replied with an error: {err.payload.to_string()}")
         if time.monotonic() >= deadline:
@@ -70,17 +86,17 @@ def run(args: argparse.Namespace) -> int:
         if args.set is not None:
             names = [n.strip() for n in args.set.split(",") if n.strip()]
             reply = query_worker(session, sensors_key(opts.prefix, name), {"op": "set", "sensors": names},
-                                 args.timeout)
+                                 args.timeout, "unloc.SensorsReply")
             if not reply.get("ok"):
                 raise UnlocError(f"worker {name!r} refused --set {args.set}: {reply.get('error')} "
                                  f"(selection stays {','.join(reply.get('sensors', []))})")
             out["sensors"] = reply["sensors"]
         elif not args.status:
             out["sensors"] = query_worker(session, sensors_key(opts.prefix, name), {"op": "get"},
-                                          args.timeout)["sensors"]
+                                          args.timeout, "unloc.SensorsReply")["sensors"]
         if args.status:
             out["status"] = query_worker(session, status_key(opts.prefix, name), {"op": "status"},
-                                         args.timeout)
+                                         args.timeout, "unloc.WorkerStatus")
     if args.json:
         print(json.dumps(out, indent=1))
     else:

@@ -10,6 +10,7 @@ against the ground truth interpolated at each estimate's time.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -357,14 +358,13 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
             name = msg.topic[len(ESTIMATE_PREFIX) :]
             try:
                 p, o = d["pose"]["position"], d["pose"]["orientation"]
+                values = [float(v) for v in (p["x"], p["y"], p["z"], o["x"], o["y"], o["z"], o["w"])]
+                if not all(math.isfinite(v) for v in values):
+                    raise ValueError("a coordinate or quaternion element is not finite")
                 rows.setdefault(name, []).append(
-                    (
-                        int(d["timestamp_ns"]),
-                        int(d.get("sample_index", -1)),
-                        [p["x"], p["y"], p["z"], o["x"], o["y"], o["z"], o["w"]],
-                    )
+                    (int(d["timestamp_ns"]), int(d.get("sample_index", -1)), values)
                 )
-            except (KeyError, TypeError) as exc:
+            except (KeyError, TypeError, ValueError, OverflowError) as exc:
                 raise UnlocError(
                     f"{poses_path}: {msg.topic} at log time {msg.log_time_ns}: "
                     f"malformed unloc.PoseEstimate ({exc!r})"
