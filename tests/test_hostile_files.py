@@ -519,3 +519,24 @@ def test_a_recorded_estimate_that_is_malformed_is_one_line(drives: dict[str, Pat
         f"unloc score: error: {bad}: /unloc/estimate/fused at log time {done[0]}: malformed "
         f"unloc.PoseEstimate") and why in err[0], err
     assert not (d / "rep-bad-est").exists()
+
+
+def test_replay_refuses_a_time_no_receiver_takes(tmp_path: Path) -> None:
+    """MCAP times are u64, the wire's 0..2^63-1: a file's time beyond it was published and then refused
+    by every receiver, one by one."""
+    import numpy as np
+
+    from unloc_stream import foxglove_msgs as fm
+    from unloc_stream.mcap_writer import McapWriter
+
+    path = tmp_path / "late.mcap"
+    late = 2**63 + 5
+    img = np.zeros((4, 4), np.uint8)
+    with McapWriter(path) as w:
+        w.write("/mono_left", "foxglove.RawImage", fm.raw_image(img, "bayer_rggb8", 5, "mono_left"), 5)
+        w.write("/mono_left", "foxglove.RawImage", fm.raw_image(img, "bayer_rggb8", 6, "mono_left"), late)
+    code, _out, err, _ = run_measured("replay", str(path), "--quiet", "--fast", "--wait-subscribers", "0",
+                                     "--prefix", "unloc/late", "--listen", "tcp/127.0.0.1:0")
+    assert code == 2 and err.strip().splitlines()[-1] == (
+        f"unloc replay: error: {path}: /mono_left: message at log time {late} (publish time {late}): beyond "
+        f"2^63-1 ns, which no receiver takes; not sent"), err

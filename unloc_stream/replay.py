@@ -18,7 +18,7 @@ from unloc_core.sensors import SENSOR_MODALITY
 from unloc_stream.errors import UnlocError
 from unloc_stream.progress import Progress
 from unloc_stream.topics import TF_STATIC, sensor_topic
-from unloc_stream.zenoh_wire import SchemaInfo, SchemaServer, TopicPublisher
+from unloc_stream.zenoh_wire import MAX_WIRE_INT, SchemaInfo, SchemaServer, TopicPublisher
 
 SENSOR_TOPICS = frozenset(sensor_topic(s) for s in SENSOR_MODALITY)
 
@@ -196,7 +196,7 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
                 bar = Progress(f"replay {path.name}", total=None if loop else total, enabled=progress)
                 while not stop.is_set():
                     source = held if held is not None else reader.messages(topics=chosen)
-                    _one_pass(source, publishers, rate, fast, stop, stats, bar)
+                    _one_pass(source, publishers, rate, fast, stop, stats, bar, path)
                     stats.passes += 1
                     if not loop:
                         break
@@ -214,7 +214,8 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
 
 
 def _one_pass(messages: Iterable[Any], publishers: dict[str, TopicPublisher], rate: float,
-              fast: bool, stop: threading.Event, stats: ReplayStats, bar: Progress) -> None:
+              fast: bool, stop: threading.Event, stats: ReplayStats, bar: Progress, path: Path | None = None
+              ) -> None:
     wall0: float | None = None
     log0 = 0
     for msg in messages:
@@ -230,6 +231,9 @@ def _one_pass(messages: Iterable[Any], publishers: dict[str, TopicPublisher], ra
                     return
             else:
                 stats.max_late_ms = max(stats.max_late_ms, -delay * 1e3)
+        if max(msg.log_time_ns, msg.publish_time_ns) > MAX_WIRE_INT:
+            raise UnlocError(f"{path}: {msg.topic}: message at log time {msg.log_time_ns} (publish time "
+                             f"{msg.publish_time_ns}): beyond 2^63-1 ns, which no receiver takes; not sent")
         publishers[msg.topic].put(msg.data, msg.log_time_ns, msg.publish_time_ns, msg.sequence)
         stats.messages += 1
         stats.nbytes += len(msg.data)

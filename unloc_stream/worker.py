@@ -486,7 +486,7 @@ class Worker:
             clock = self._clock
         if clock is None:
             return
-        log_time_ns = clock[0] + int((time.monotonic() - clock[1]) * 1e9)
+        log_time_ns = min(clock[0] + int((time.monotonic() - clock[1]) * 1e9), 2**63 - 1)
         publishers["status"].put(json.dumps(status).encode(), log_time_ns)
 
     def run(self, stop: threading.Event, on_ready: Callable[[], None] | None = None) -> dict[str, Any]:
