@@ -540,3 +540,35 @@ def test_replay_refuses_a_time_no_receiver_takes(tmp_path: Path) -> None:
     assert code == 2 and err.strip().splitlines()[-1] == (
         f"unloc replay: error: {path}: /mono_left: message at log time {late} (publish time {late}): beyond "
         f"2^63-1 ns, which no receiver takes; not sent"), err
+
+
+def test_json_nested_too_deeply_is_one_line_not_a_recursion_error() -> None:
+    from unloc_stream.mcap_decode import decode
+    from unloc_stream.mcap_reader import RawMessage
+
+    msg = RawMessage("/unloc/estimate/x", "unloc.PoseEstimate", "jsonschema", "json", 5, 5, 0, b"[" * 200_000)
+    with pytest.raises(UnlocError, match=r"^/unloc/estimate/x at log time 5: invalid JSON message: nested "
+                                         r"too deeply$"):
+        decode(msg)
+
+
+def test_the_recorder_bounds_the_topics_that_wait_for_a_schema(tmp_path: Path) -> None:
+    """Samples of topics nobody announces wait for their schema; a peer inventing topics cannot make the
+    recorder ask for more than MAX_PENDING_TOPICS of them, nor hold more than its queue's bytes."""
+    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.progress import Progress
+    from unloc_stream.recorder import MAX_PENDING_TOPICS, Recorder, _Incoming
+    from unloc_stream.zenoh_wire import WireTimes
+
+    rec = Recorder(None, "unloc/t", tmp_path / "r.mcap", progress=False)
+    n = MAX_PENDING_TOPICS + 10
+    for i in range(n):
+        topic = f"/invented/{i}"
+        times = WireTimes(5, 5, 0, topic, 1)
+        assert rec._admit(f"unloc/t{topic}", b"x" * 100, times, None)  # as the Zenoh callback does
+        rec._queue.put(_Incoming(f"unloc/t{topic}", b"x" * 100, times.pack(),
+                                 encoding="application/json;unloc.PoseEstimate", times=times))
+    with McapWriter(tmp_path / "r.mcap") as writer:
+        rec._drain(writer, Progress("r", enabled=False), block_s=0.0)
+        assert len(rec._pending) == MAX_PENDING_TOPICS and rec.stats.no_schema == 10
+        assert rec._queued_bytes == MAX_PENDING_TOPICS * 100

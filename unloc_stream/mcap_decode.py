@@ -184,6 +184,8 @@ def decode(msg: _Message) -> Any:
             return json.loads(msg.data)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise UnlocError(f"{where}: invalid JSON message: {exc}") from None
+        except RecursionError:  # `[[[[...` a hundred thousand deep
+            raise UnlocError(f"{where}: invalid JSON message: nested too deeply") from None
     if msg.message_encoding != "protobuf":
         raise UnlocError(f"{where}: cannot decode message encoding {msg.message_encoding!r}")
     pb = fm.message_class(msg.schema_name)()

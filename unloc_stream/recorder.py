@@ -51,6 +51,8 @@ MAX_SOURCES = 4096
 """Publishers (topic and session) whose counts the recorder follows at once; the oldest is forgotten."""
 MAX_TOPICS = 1000
 """Topics a recording takes (each is a channel of the file); samples of further topics are refused."""
+MAX_PENDING_TOPICS = 64
+"""Topics whose messages may wait for a schema at once (each is asked for once a second)."""
 DEFAULT_MAX_QUEUE_MB = 1024
 """Received bytes waiting to be written (and for their schema) before new samples are dropped, counted
 per topic: about 30 s of the six sensor streams, so a stall of seconds loses nothing."""
@@ -382,6 +384,11 @@ class Recorder:
         if info is None:
             if topic in self._schemas:  # the topic has a schema and this sample does not fit it
                 self._mismatch(topic, encoding, item.source)
+                return
+            if len(self._pending) >= MAX_PENDING_TOPICS:  # each is asked for once a second: a bound
+                self.stats.no_schema += 1
+                self._report(f"record: skipped a sample on {topic[:120]}: {MAX_PENDING_TOPICS} topics "
+                             f"already wait for their schema", "topics")
                 return
             self._pending[topic].append((times, item.data, encoding, item.source))
             self._hold(len(item.data))
