@@ -70,11 +70,14 @@ def write_bomb(path: Path, compression: str, message_bytes: int, declared: int |
     return len(body)
 
 
-RUN_AND_MEASURE = """
-import resource, sys
+# The peak RSS of this process's own memory: VmHWM starts again at exec, where ru_maxrss keeps the peak
+# of the forked copy of the parent (the test process, hundreds of MB once torch is loaded).
+PEAK_KB = "int(next(ln.split()[1] for ln in open('/proc/self/status') if ln.startswith('VmHWM:')))"
+RUN_AND_MEASURE = f"""
+import sys
 from unloc_stream.cli import main
 code = main(sys.argv[1:])
-print(f"maxrss_kb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}", file=sys.stderr)
+print(f"maxrss_kb={{{PEAK_KB}}}", file=sys.stderr)
 sys.exit(code)
 """
 
@@ -169,8 +172,8 @@ def _png(width: int, height: int) -> bytes:
             + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
 
 
-PNG_BOMB = """
-import resource, sys
+PNG_BOMB = f"""
+import sys
 from unloc_stream.errors import UnlocError
 from unloc_stream.png_gray import decode_png_gray
 data = open(sys.argv[1], "rb").read()
@@ -179,7 +182,7 @@ try:
     print("decoded")
 except UnlocError as exc:
     print(exc)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+print({PEAK_KB} // 1024)
 """
 
 
