@@ -425,8 +425,9 @@ def _full_disk(limit: int, where: Path, *args: str) -> tuple[int, str]:
     file, as the decoder processes it spawns import their parent's main module again."""
     path = where / "fsize_run.py"
     path.write_text(FSIZE_RUN)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, str(path), str(limit), *args], capture_output=True, text=True,
-                          timeout=120, cwd=REPO)
+                          timeout=120, cwd=REPO, env=env)  # this checkout's code, not an installed one
     return proc.returncode, proc.stderr
 
 

@@ -20,7 +20,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
-from live_helpers import Procs, processes, query, session, tiny_checkpoint, unloc, wait_for, write_drive
+from live_helpers import REPO, Procs, processes, query, session, tiny_checkpoint, unloc, wait_for, write_drive
 
 from unloc_stream import schemas
 from unloc_stream.mcap_reader import McapReader
@@ -331,7 +331,7 @@ def test_unloc_sensors_says_in_one_line_that_a_peers_answer_is_malformed(net: Ne
     try:
         proc = subprocess.run(unloc("sensors", "--name", "w9", "--status", "--prefix", PREFIX, "--connect",
                                     f"tcp/127.0.0.1:{net.port}", "--timeout", "5"),
-                              capture_output=True, text=True, timeout=60)
+                              capture_output=True, text=True, timeout=60, cwd=REPO)
     finally:
         queryable.undeclare()
     lines = proc.stderr.strip().splitlines()
