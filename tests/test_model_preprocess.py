@@ -16,7 +16,7 @@ from unloc_core.preprocess import (
     radar_to_cartesian,
 )
 
-CFG = preset("small")  # grid 48 x 36 x 16 over rho 0-50 m, theta -pi..pi, z -4..2 m
+CFG = preset("small", z_range=(-4.0, 2.0))  # grid 48 x 36 x 16 over rho 0-50 m, theta -pi..pi, z -4..2 m
 
 
 def test_cylinder_voxels_features_and_border_clipping() -> None:
@@ -45,7 +45,7 @@ def test_lidar_prepare_drops_nan_and_subsamples_deterministically() -> None:
     rng = np.random.default_rng(0)
     pts = rng.uniform(-20, 20, (5000, 4)).astype(np.float32)
     pts[::7, 1] = np.nan
-    pre = Preprocessor(CFG)
+    pre = Preprocessor(CFG.with_(point_selection="index"))
     a = pre.prepare("L1", LidarFrame(pts, 5))
     b = pre.prepare("velodyne_left", LidarFrame(pts, 5))
     assert a.sensor == "velodyne_left" and a.timestamp_ns == 5
@@ -72,7 +72,7 @@ def test_radar_polar_to_cartesian_geometry() -> None:
     # y right is to the right: azimuth pi/2 at 20 m lands at column 47.5 + 20
     assert 0.3 < cart[47:49, 67:69].max() <= 0.7 + 1e-6
     assert cart[47:49, 27:29].max() < 1e-6
-    x = Preprocessor(CFG).prepare("radar", frame).tensors["image"]
+    x = Preprocessor(CFG.with_(radar_norm="fixed")).prepare("radar", frame).tensors["image"]
     assert x.shape == (1, 96, 96)
     assert float(x.max()) == pytest.approx((1.0 - 0.5) / 0.25, abs=0.05)
 
@@ -108,6 +108,68 @@ def test_radar_nan_power_does_not_propagate() -> None:
     fft = np.full((400, 1000), 0.5, np.float32)
     fft[10:20, 100:200] = np.nan
     fft[200, 300] = np.inf
-    x = Preprocessor(CFG).prepare("radar", RadarFrame(fft, az, 1, 0.0432)).tensors["image"]
+    x = Preprocessor(CFG.with_(radar_norm="fixed")).prepare("radar", RadarFrame(fft, az, 1, 0.0432))
+    x = x.tensors["image"]
     assert torch.isfinite(x).all()
     assert float(x.abs().max()) <= (1.0 - 0.5) / 0.25 + 1e-6
+    y = Preprocessor(CFG).prepare("radar", RadarFrame(fft, az, 1, 0.0432)).tensors["image"]
+    assert torch.isfinite(y).all()
+
+
+def test_voxel_selection_is_tied_to_geometry_not_to_the_array_order() -> None:
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-30, 30, (20000, 2)), rng.uniform(-2, 3, 20000),
+                           rng.uniform(0, 1, 20000)]).astype(np.float32)
+    pre = Preprocessor(CFG)  # voxel selection, 4 x max_points candidates
+    full = pre.prepare("L1", LidarFrame(pts, 0)).tensors["features"]
+    assert full.shape == (CFG.point_candidates * CFG.max_points, 9)
+
+    def kept(features: torch.Tensor) -> set[tuple[float, ...]]:
+        rows = pre.collate("L1", [replace_features(features)]).tensors["features"]
+        return {tuple(r) for r in rows[:, 5:8].tolist()}
+
+    def replace_features(f: torch.Tensor):
+        from unloc_core.preprocess import SensorInput, cylinder_features, point_rows
+        from unloc_core.sensors import Modality
+        voxels = torch.from_numpy(cylinder_features(point_rows(f.numpy()), CFG)[1])
+        return SensorInput("velodyne_left", Modality.LIDAR, {"features": f, "voxels": voxels}, 0)
+
+    base = kept(full)
+    assert len(base) == CFG.max_points
+    # A dropped return changes at most one kept point: its cube's representative.
+    dropped = pre.prepare("L1", LidarFrame(np.delete(pts, 17, axis=0), 0)).tensors["features"]
+    assert len(base - kept(dropped)) <= 1
+    # The old selection by array index replaces about half of them.
+    old = Preprocessor(CFG.with_(point_selection="index"))
+    a = {tuple(r) for r in old.prepare("L1", LidarFrame(pts, 0)).tensors["features"][:, 5:8].tolist()}
+    b = {tuple(r) for r in old.prepare("L1", LidarFrame(np.delete(pts, 17, axis=0), 0))
+         .tensors["features"][:, 5:8].tolist()}
+    assert len(a - b) > CFG.max_points // 3
+    # Shuffling the returns keeps the same cubes (each may be represented by another of its returns);
+    # training draws other subsets of the candidates.
+    shuffled = pre.prepare("L1", LidarFrame(pts[rng.permutation(len(pts))], 0)).tensors["features"]
+
+    def cubes(points: set[tuple[float, ...]]) -> set[tuple[int, ...]]:
+        return {tuple(np.floor(np.array([x, y, z]) / CFG.point_voxel_m).astype(int)) for z, x, y in points}
+
+    assert cubes(kept(shuffled)) == cubes(base)
+    gen = torch.Generator().manual_seed(0)
+    item = pre.prepare("L1", LidarFrame(pts, 0))
+    one = pre.collate("L1", [item], gen).tensors["features"]
+    two = pre.collate("L1", [item], gen).tensors["features"]
+    assert one.shape == two.shape == (CFG.max_points, 9) and not torch.equal(one, two)
+
+
+def test_points_are_turned_z_up_and_radar_scans_standardised() -> None:
+    pts = np.array([[10.0, 2.0, 1.5, 0.3]], dtype=np.float32)  # 1.5 m below a z-down sensor
+    feats = Preprocessor(CFG).prepare("L1", LidarFrame(pts, 0)).tensors["features"]
+    np.testing.assert_allclose(feats[0, 5:9].numpy(), [-1.5, 10.0, -2.0, 0.3])  # z, x, y, intensity
+    legacy = Preprocessor(CFG.with_(lidar_z_up=False)).prepare("L1", LidarFrame(pts, 0))
+    np.testing.assert_allclose(legacy.tensors["features"][0, 5].item(), 1.5)
+    az = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    fft = np.full((400, 1000), 0.03, np.float32)
+    fft[50:80, 100:300] = 0.2
+    img = Preprocessor(CFG).prepare("radar", RadarFrame(fft, az, 1, 0.0432)).tensors["image"]
+    assert abs(float(img.mean())) < 1e-4 and float(img.std()) == pytest.approx(1.0, abs=1e-3)
+    fixed = Preprocessor(CFG.with_(radar_norm="fixed")).prepare("radar", RadarFrame(fft, az, 1, 0.0432))
+    assert float(fixed.tensors["image"].max()) == pytest.approx((0.2 - 0.5) / 0.25, abs=1e-3)

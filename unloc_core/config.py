@@ -20,6 +20,19 @@ class ModelConfig:
     theta_range: tuple[float, float] = (-math.pi, math.pi)
     z_range: tuple[float, float] = (-4.0, 2.0)
     max_points: int | None = None
+    # The frame the grid is laid in: the sensor's own frame is z-down (Oxford, FORMATS.md), the cylinder's
+    # z range is z-up (Cylinder3D), so points are turned 180° about x first (y and z negated).
+    lidar_z_up: bool = True
+    # Which max_points points a scan keeps: "voxel" keeps one point per point_voxel_m cube, ordered by a
+    # hash of the cube (a dropped return changes at most one kept point; training draws a fresh random
+    # subset of the candidates each step); "index" the evenly spaced array indices of earlier versions.
+    point_selection: str = "voxel"
+    point_voxel_m: float = 0.3
+    # Prepared LiDAR inputs keep up to this many times max_points candidates for the per-step subsets.
+    point_candidates: int = 4
+    # Radar Cartesian image scaling: "standard" per image (zero mean, unit spread: the scans' power is a
+    # few hundredths, so a fixed scale leaves them flat), "fixed" (power - 0.5) / 0.25 of earlier versions.
+    radar_norm: str = "standard"
     point_mlp: tuple[int, ...] = (64, 128, 256, 64)
     cb_channels: int = 32
     cbd_channels: tuple[int, ...] = (64, 128, 256, 512)
@@ -78,6 +91,12 @@ class ModelConfig:
                                  f"(cameras: {', '.join(cameras)})")
         if len(set(self.camera_streams)) != len(self.camera_streams):
             raise ValueError(f"config {self.name}: camera_streams names a camera twice")
+        if self.point_selection not in ("voxel", "index"):
+            raise ValueError(f"config {self.name}: point_selection must be 'voxel' or 'index'")
+        if not (self.point_voxel_m > 0 and self.point_candidates >= 1):
+            raise ValueError(f"config {self.name}: point_voxel_m must be > 0 and point_candidates >= 1")
+        if self.radar_norm not in ("standard", "fixed"):
+            raise ValueError(f"config {self.name}: radar_norm must be 'standard' or 'fixed'")
         if self.sparse_backend not in ("torch", "spconv"):
             raise ValueError(f"config {self.name}: sparse_backend must be 'torch' or 'spconv'")
 
@@ -131,6 +150,8 @@ PAPER = ModelConfig(name="paper")
 SMALL = ModelConfig(
     name="small",
     grid_size=(48, 36, 16),
+    # z-up sensor frame: the ground lies 1.9–2.5 m below the Velodynes, roofs up to 6 m above them.
+    z_range=(-3.0, 5.0),
     max_points=1024,
     point_mlp=(32, 64, 64, 16),
     cb_channels=16,
@@ -151,6 +172,9 @@ SMALL = ModelConfig(
     shared_fc=(256, 256),
     head_fc=(256, 128, 64),
 )
+
+# What checkpoints of format version 1 (before these fields existed) were trained with.
+LEGACY_PREPROCESS: dict[str, Any] = {"lidar_z_up": False, "point_selection": "index", "radar_norm": "fixed"}
 
 PRESETS: dict[str, ModelConfig] = {"paper": PAPER, "small": SMALL}
 

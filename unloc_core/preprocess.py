@@ -94,6 +94,34 @@ def cylinder_features(points: np.ndarray, cfg: ModelConfig) -> tuple[np.ndarray,
     return feats.astype(np.float32, copy=False), voxel
 
 
+_Z_UP = np.array([1.0, -1.0, -1.0, 1.0], dtype=np.float32)  # 180° about x: z-down sensor frame → z up
+
+
+def _mix64(x: np.ndarray) -> np.ndarray:
+    """A 64-bit integer hash (the splitmix64 finaliser), elementwise on uint64."""
+    x = x.astype(np.uint64)
+    with np.errstate(over="ignore"):
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def voxel_candidates(points: np.ndarray, voxel_m: float, keep: int | None) -> np.ndarray:
+    """One point per `voxel_m` cube (its first return), ordered by a hash of the cube, the first `keep`.
+
+    The order depends on where the cubes are, not on the array order of the returns, so the first k
+    rows are a spatially even subset of any size k, and a dropped or added return changes at most one
+    of them (its cube's representative), unlike a subset taken by array index.
+    """
+    cube = np.floor(points[:, :3] / voxel_m).astype(np.int64) + (1 << 20)
+    key = (cube[:, 0].astype(np.uint64) << np.uint64(42)) | (cube[:, 1].astype(np.uint64) << np.uint64(21)) \
+        | cube[:, 2].astype(np.uint64)
+    uniq, first = np.unique(key, return_index=True)
+    order = np.argsort(_mix64(uniq), kind="stable")
+    rows = first[order if keep is None else order[:keep]]
+    return points[rows]
+
+
 def point_rows(features: np.ndarray) -> np.ndarray:
     """The (N, 4) x y z intensity points back from their `cylinder_features` rows."""
     return np.stack([features[:, 6], features[:, 7], features[:, 5], features[:, 8]], axis=1)
@@ -165,7 +193,8 @@ def as_tensors(item: SensorInput) -> SensorInput:
 
 # The ModelConfig fields preprocessing reads; a change of any other field (the network's sizes,
 # camera_streams) leaves the prepared inputs valid.
-PREPROCESS_FIELDS = ("grid_size", "image_size", "max_points", "radar_resolution_m", "radar_size",
+PREPROCESS_FIELDS = ("grid_size", "image_size", "lidar_z_up", "max_points", "point_candidates",
+                     "point_selection", "point_voxel_m", "radar_norm", "radar_resolution_m", "radar_size",
                      "rho_range", "theta_range", "z_range")
 
 
@@ -210,8 +239,13 @@ class Preprocessor:
         pts = pts[finite, :4]
         if len(pts) == 0:
             raise ValueError(f"{sensor}: frame has no finite points (all {len(finite)} have NaN/inf values)")
+        if self.cfg.lidar_z_up:
+            pts = pts * _Z_UP
         limit = self.cfg.max_points
-        if limit is not None and len(pts) > limit:
+        if self.cfg.point_selection == "voxel":
+            keep = None if limit is None else limit * self.cfg.point_candidates
+            pts = voxel_candidates(pts, self.cfg.point_voxel_m, keep)
+        elif limit is not None and len(pts) > limit:
             # Evenly spaced subset: deterministic, so a cached input equals a fresh one.
             pts = pts[np.linspace(0, len(pts) - 1, limit).astype(np.int64)]
         feats, voxel = cylinder_features(pts, self.cfg)
@@ -241,11 +275,27 @@ class Preprocessor:
             raise ValueError(f"{sensor}: {exc}") from None
         # NaN/inf power is cleaned on the small output image, not on the whole scan.
         cart = np.nan_to_num(cart, nan=0.0, posinf=1.0, neginf=0.0)
+        if self.cfg.radar_norm == "standard":
+            return ((cart - cart.mean()) / max(float(cart.std()), 1e-6))[None].astype(np.float32)
         # Centre the [0, 1] power around zero, as the camera inputs are.
         return ((cart - 0.5) / 0.25)[None].astype(np.float32)
 
-    def collate(self, sensor: str, inputs: list[SensorInput]) -> SensorBatch:
-        """Stack inputs of one sensor; LiDAR points get their sample index as the first voxel coordinate."""
+    def lidar_rows(self, n: int, gen: torch.Generator | None = None) -> torch.Tensor | slice:
+        """Which of a prepared scan's n candidate points go into the network: the first max_points
+        (the deterministic subset), or with `gen` a fresh random max_points of them (training)."""
+        import torch
+
+        limit = self.cfg.max_points
+        if limit is None or n <= limit:
+            return slice(None)
+        if gen is None:
+            return slice(0, limit)
+        return torch.randperm(n, generator=gen)[:limit].sort().values
+
+    def collate(self, sensor: str, inputs: list[SensorInput], gen: torch.Generator | None = None
+                ) -> SensorBatch:
+        """Stack inputs of one sensor; LiDAR points get their sample index as the first voxel coordinate.
+        `gen` draws each scan's point subset at random (training); without it the subset is fixed."""
         import torch
 
         name = resolve_sensor(sensor)
@@ -257,12 +307,13 @@ class Preprocessor:
         modality = modality_of(name)
         stamps = [it.timestamp_ns for it in inputs]
         if modality is Modality.LIDAR:
-            feats = torch.cat([it.tensors["features"] for it in inputs])
+            picks = [self.lidar_rows(len(it.tensors["features"]), gen) for it in inputs]
+            feats = torch.cat([it.tensors["features"][rows] for it, rows in zip(inputs, picks, strict=True)])
             coords = torch.cat(
                 [
-                    torch.cat([torch.full((len(it.tensors["voxels"]), 1), b, dtype=torch.int64),
-                               it.tensors["voxels"]], dim=1)
-                    for b, it in enumerate(inputs)
+                    torch.cat([torch.full((len(it.tensors["voxels"][rows]), 1), b, dtype=torch.int64),
+                               it.tensors["voxels"][rows]], dim=1)
+                    for b, (it, rows) in enumerate(zip(inputs, picks, strict=True))
                 ]
             )
             return SensorBatch(name, modality, {"features": feats, "coords": coords}, stamps)
