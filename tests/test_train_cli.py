@@ -46,6 +46,8 @@ def _args(drive: tuple[Path, Path], out: Path, cache: Path, *extra: str, new_mod
         str(cache),
         "--holdout-every",
         "4",
+        "--frames",  # these tests count the common-ground-truth samples; tests/test_place_map.py the frames
+        "samples",
         "-q",
         *extra,
     ]

@@ -26,13 +26,17 @@ from tools.synth.drive import DriveSpec  # noqa: E402
 # town"): the paper's lr 1e-4 is too slow for a few hundred steps, and DESIGN.md's loss-weight start
 # s_r = -3 weighs rotation ~20x and keeps the translation head at the mean position; a cosine decay
 # of the rate to 0 ends the run converged (rotation 1.4-2.5 deg against 2.9-14 deg on the demo drives);
-# 5 cm of point jitter keeps the LiDAR stream from memorising its scans ("Third round").
+# 5 cm of point jitter keeps the LiDAR stream from memorising its scans ("Third round"). Training takes
+# every labelled frame with its own pose (`--frames all`, the default): an epoch is ~5x the samples.
 CPU_TRAIN_RECIPE = ["--lr", "3e-4", "--weight-decay", "0", "--loss-init", "0,0", "--schedule", "cosine",
-                    "--point-jitter", "0.05"]
+                    "--point-jitter", "0.05", "--frames", "all"]
+
+# Every single sensor, then the paper's Table II combinations.
+DEMO_COMBINATIONS = "L1,L2,C1,C2,C3,R,L1+C1+R,L2+C2+R,L1+L2+R,all"
 
 EXAMPLES = """examples:
   python tools/demo.py --out demo_out
-  python tools/demo.py --out demo_out --epochs 8          # train longer (the cached data is reused)
+  python tools/demo.py --out demo_out --epochs 6          # train longer (the cached data is reused)
   python tools/demo.py --out /tmp/demo_tiny --tiny        # seconds-long smoke run of every step
 """
 
@@ -64,7 +68,7 @@ def plan(tiny: bool, epochs: int | None, seed: int) -> DemoPlan:
     common = {"seed": seed, "image_width": 128, "image_height": 128, "lidar_columns": 180}
     return DemoPlan(DriveSpec(drive="demo-train", duration_s=30.0, **common),
                     DriveSpec(drive="demo-test", duration_s=20.0, start_m=15.0, **common),
-                    epochs or 12)
+                    epochs or 3)
 
 
 class DemoError(Exception):
@@ -129,7 +133,7 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
     py = sys.executable
     script = Path(py).with_name("unloc")
     unloc_cmd = [str(script)] if script.exists() else [py, "-m", "unloc_stream"]
-    r = Runner(out, 8, force)
+    r = Runner(out, 9, force)
     mcap = {}
     for role, spec in (("train", p.train), ("test", p.test)):
         seq = data / spec.sequence_name()
@@ -164,12 +168,19 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
            [*unloc_cmd, "score", str(live), "--truth", str(mcap["test"]), "--report", str(live_report)])
     scored = out / "scored.mcap"
     report = out / "report"
-    r.step("score", "score every sensor and the paper's combinations on the test drive",
+    r.step("score", "score every sensor and the paper's combinations on the test drive (retrieval "
+           "refinement), beside the place-recognition baseline",
            [scored, report / "report.md"], [model.stat().st_mtime_ns, mcap["test"].stat().st_mtime_ns],
            [*unloc_cmd, "score", str(mcap["test"]), "--model", str(model), "-o", str(scored), "--force",
-            "--report", str(report), "--ablation"])
+            "--report", str(report), "--combinations", DEMO_COMBINATIONS, "--refine", "retrieval",
+            "--baseline", str(mcap["train"])])
+    regression = out / "report_regression"
+    r.step("score-regression", "score the same with the paper's regression only",
+           [regression / "report.md"], [model.stat().st_mtime_ns, mcap["test"].stat().st_mtime_ns],
+           [*unloc_cmd, "score", str(mcap["test"]), "--model", str(model), "--report", str(regression),
+            "--combinations", DEMO_COMBINATIONS, "--refine", "none"])
     return {"train": mcap["train"], "test": mcap["test"], "live": live, "scored": scored, "report": report,
-            "live_report": live_report}
+            "live_report": live_report, "regression": regression}
 
 
 def _table(report_md: Path, count: int = 2) -> str:
@@ -185,11 +196,35 @@ def _table(report_md: Path, count: int = 2) -> str:
     return "\n\n".join("\n".join(t) for t in tables[:count]) if tables else report_md.read_text()
 
 
+def comparison(report_json: Path, regression_json: Path | None = None) -> str:
+    """Per combination: the model (retrieval refinement), the paper's regression alone, the
+    place-recognition baseline on the same samples and the model / baseline ratio."""
+    from unloc_stream.baseline import RATIO_FLOOR_M
+
+    doc = json.loads(report_json.read_text())
+    reg = json.loads(regression_json.read_text())["combinations"] if regression_json else {}
+    base = doc.get("baseline", {})
+    lines = ["| combination | UnLoc + retrieval: mean t (m), r (°) | regression only | place-recognition "
+             f"baseline | ratio (÷ max(baseline, {RATIO_FLOOR_M} m)) |", "|---|---|---|---|---|"]
+    for name, c in doc["combinations"].items():
+        cells = [f"{c['translation_m']['mean']:.2f}, {c['rotation_deg']['mean']:.2f}°"]
+        r = reg.get(name)
+        cells.append(f"{r['translation_m']['mean']:.2f}, {r['rotation_deg']['mean']:.2f}°" if r else "—")
+        b = base.get(name)
+        cells.append(f"{b['translation_m']['mean']:.2f}, {b['rotation_deg']['mean']:.2f}°" if b else "—")
+        cells.append(f"{b['ratio_translation']:.2f}" if b and b.get("ratio_translation") is not None else "—")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def print_summary(paths: dict[str, Path], elapsed_s: float) -> None:
     """The closing table and the paths to look at."""
     print()
-    print("Per-sensor and fused localization error on the held-out test drive (batch scoring):")
-    print(_table(paths["report"] / "report.md"))
+    print("Per-sensor and fused localization error on the held-out test drive (batch scoring), beside "
+          "the paper's regression alone and a place-recognition baseline on the same samples:")
+    regression = paths.get("regression")
+    print(comparison(paths["report"] / "report.json",
+                     regression / "report.json" if regression is not None else None))
     meta = json.loads((paths["report"] / "report.json").read_text()).get("meta", {})
     print(f"fusion: {meta.get('fusion', 'mean (equal weights)')}")
     print()
@@ -213,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("demo_out"), help="work folder (default demo_out)")
     ap.add_argument("--tiny", action="store_true", help="tiny drives and model: a smoke run of every step")
-    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default 12; --tiny 1)")
+    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default 3; --tiny 1)")
     ap.add_argument("--seed", type=int, default=1, help="town seed (default 1)")
     ap.add_argument("--workers", type=int, default=2, help="generator processes (default 2)")
     ap.add_argument("--force", action="store_true", help="redo every step, ignoring the cache")

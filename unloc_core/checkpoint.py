@@ -10,13 +10,17 @@ from typing import Any
 
 import torch
 
-from unloc_core.config import ModelConfig
+from unloc_core.config import LEGACY_PREPROCESS, ModelConfig
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
+from unloc_core.place_map import PlaceMap
 from unloc_core.sensors import resolve_sensors
 
 FORMAT = "unloc-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# Version 1 had no place map and no preprocessing fields for the LiDAR frame, the point selection or the
+# radar scaling: such checkpoints load with the preprocessing they were trained with.
+READABLE_VERSIONS = (1, 2)
 
 
 def weights_id(state_dict: dict[str, torch.Tensor]) -> str:
@@ -42,6 +46,7 @@ class Checkpoint:
     meta: dict[str, Any] = field(default_factory=dict)
     version: int = FORMAT_VERSION
     path: str = ""
+    place_map: PlaceMap | None = None
 
     @property
     def model_id(self) -> str:
@@ -62,7 +67,8 @@ class Checkpoint:
 
 
 def save_checkpoint(path: str | Path, model: UnLoc, normalizer: PoseNormalizer,
-                    sensors: list[str] | tuple[str, ...], meta: dict[str, Any] | None = None) -> str:
+                    sensors: list[str] | tuple[str, ...], meta: dict[str, Any] | None = None,
+                    place_map: PlaceMap | None = None) -> str:
     """Write the checkpoint atomically (temporary file then rename); returns its model_id."""
     p = Path(path)
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
@@ -75,6 +81,8 @@ def save_checkpoint(path: str | Path, model: UnLoc, normalizer: PoseNormalizer,
         "sensors": list(resolve_sensors(list(sensors))),
         "meta": dict(meta or {}),
     }
+    if place_map is not None:
+        obj["place_map"] = place_map.to_state()
     tmp = p.with_name(p.name + ".partial")
     try:
         torch.save(obj, tmp)
@@ -97,13 +105,17 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise ValueError(f"{p}: not an unloc checkpoint (no format {FORMAT!r})")
     version = obj.get("version")
-    if version != FORMAT_VERSION:
-        raise ValueError(f"{p}: checkpoint format version {version}, this unloc reads {FORMAT_VERSION}")
+    if version not in READABLE_VERSIONS:
+        raise ValueError(f"{p}: checkpoint format version {version}, this unloc reads "
+                         f"{', '.join(map(str, READABLE_VERSIONS))}")
     for key in ("config", "state_dict", "normalizer", "sensors"):
         if key not in obj:
             raise ValueError(f"{p}: checkpoint lacks {key!r}")
+    config = obj["config"]
+    if version == 1 and isinstance(config, dict):
+        config = {**LEGACY_PREPROCESS, **config}
     try:
-        cfg = ModelConfig.from_dict(obj["config"])
+        cfg = ModelConfig.from_dict(config)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{p}: bad model config: {exc}") from None
     try:
@@ -112,4 +124,5 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     except ValueError as exc:
         raise ValueError(f"{p}: {exc}") from None
     meta = dict(obj.get("meta") or {})
-    return Checkpoint(cfg, obj["state_dict"], normalizer, sensors, meta, version, str(p))
+    place_map = PlaceMap.from_state(obj["place_map"], str(p)) if obj.get("place_map") is not None else None
+    return Checkpoint(cfg, obj["state_dict"], normalizer, sensors, meta, version, str(p), place_map)

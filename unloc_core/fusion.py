@@ -90,8 +90,13 @@ def _huber(residual: np.ndarray) -> np.ndarray:
     return np.minimum(1.0, HUBER_C / np.maximum(residual, 1e-12))
 
 
-def held_out_errors(meta: Mapping[str, Any]) -> tuple[dict[str, dict[str, float]], str] | None:
-    """The per-sensor validation errors of a checkpoint's last validated epoch, and where they came from."""
+def held_out_errors(meta: Mapping[str, Any], refined: bool = False
+                    ) -> tuple[dict[str, dict[str, float]], str] | None:
+    """The per-sensor validation errors of a checkpoint's last validated epoch, and where they came from;
+    `refined`: those of the retrieval refinement (its place map's validation) instead."""
+    if refined:
+        found = meta.get("place_map_validation") or {}
+        return (dict(found), "place-map validation") if found else None
     for entry in reversed(list(meta.get("history") or [])):
         validation = entry.get("validation") or {}
         if validation:
@@ -100,15 +105,16 @@ def held_out_errors(meta: Mapping[str, Any]) -> tuple[dict[str, dict[str, float]
     return None
 
 
-def choose_fusion(mode: str, meta: Mapping[str, Any], sensors: Sequence[str], where: str = "checkpoint"
-                  ) -> Fusion:
+def choose_fusion(mode: str, meta: Mapping[str, Any], sensors: Sequence[str], where: str = "checkpoint",
+                  refined: bool = False) -> Fusion:
     """The fusion for `mode`: 'mean'; 'weighted' (ValueError naming `where` without held-out errors of
-    every sensor); 'auto': weighted when the checkpoint has them, else mean."""
+    every sensor); 'auto': weighted when the checkpoint has them, else mean. `refined` weighs by the
+    retrieval refinement's held-out errors."""
     if mode not in FUSION_MODES:
         raise ValueError(f"unknown fusion {mode!r}; expected one of {', '.join(FUSION_MODES)}")
     if mode == "mean":
         return Fusion()
-    found = held_out_errors(meta)
+    found = held_out_errors(meta, refined)
     missing = list(sensors) if found is None else [s for s in sensors if s not in found[0]]
     if missing:
         if mode == "auto":

@@ -15,6 +15,7 @@ from unloc_core.fusion import Fusion, choose_fusion
 from unloc_core.geometry import logq_to_quat
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
+from unloc_core.place_map import PlaceMap, raw_descriptor
 from unloc_core.preprocess import Preprocessor, SensorInput
 from unloc_core.sensors import Modality, modality_of, resolve_sensor, short_name
 
@@ -55,11 +56,29 @@ def resolve_device(device: str | torch.device) -> torch.device:
     return torch.device(device)
 
 
+REFINE_MODES = ("auto", "none", "retrieval")
+
+
+def refine_mode(mode: str, place_map: PlaceMap | None, where: str = "checkpoint") -> str:
+    """'none' or 'retrieval' for a requested mode: 'auto' is retrieval when the checkpoint has a place
+    map; 'retrieval' without one is a ValueError naming `where`."""
+    if mode not in REFINE_MODES:
+        raise ValueError(f"unknown refinement {mode!r}; expected one of {', '.join(REFINE_MODES)}")
+    if mode == "retrieval" and place_map is None:
+        raise ValueError(f"{where}: has no place map for --refine retrieval (train it with this unloc, "
+                         "which stores one)")
+    if mode == "auto":
+        return "retrieval" if place_map is not None else "none"
+    return mode
+
+
 class Localizer:
-    """Pose estimates from any non-empty subset of sensor frames."""
+    """Pose estimates from any non-empty subset of sensor frames: the paper's regression, or with
+    `place_map` and refine 'retrieval' each sensor's pose from its nearest training frames."""
 
     def __init__(self, model: UnLoc, normalizer: PoseNormalizer, sensors: Sequence[str], model_id: str,
-                 device: str | torch.device = "auto", fusion: Fusion | None = None) -> None:
+                 device: str | torch.device = "auto", fusion: Fusion | None = None,
+                 place_map: PlaceMap | None = None, refine: str = "none") -> None:
         self.device = resolve_device(device)
         self.fusion = fusion or Fusion()
         self.model = model.to(self.device).eval()
@@ -68,15 +87,20 @@ class Localizer:
         self.sensors = tuple(sensors)
         self.model_id = model_id
         self.preprocessor = Preprocessor(self.cfg)
+        self.place_map = place_map
+        self.refine = refine_mode(refine, place_map, "model")
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "auto", fusion: str = "auto"
-                        ) -> Localizer:
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "auto", fusion: str = "auto",
+                        refine: str = "auto") -> Localizer:
         """Load a checkpoint file; ValueError naming the file when it does not fit. `fusion`: 'auto'
-        (weighted by the checkpoint's held-out errors when it has them), 'mean' or 'weighted'."""
+        (weighted by the checkpoint's held-out errors when it has them), 'mean' or 'weighted';
+        `refine`: 'auto' (retrieval when the checkpoint has a place map), 'none' or 'retrieval'."""
         ckpt: Checkpoint = load_checkpoint(path)
-        chosen = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(path))
-        return cls(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device, chosen)
+        mode = refine_mode(refine, ckpt.place_map, str(path))
+        chosen = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(path), refined=mode == "retrieval")
+        return cls(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device, chosen,
+                   ckpt.place_map, mode)
 
     def load_resnet_weights(self, path: str | Path) -> int:
         """Load torchvision-named resnet152 weights into the image streams' ResNet prefix."""
@@ -153,9 +177,13 @@ class Localizer:
         with torch.inference_mode():
             for s, idxs in groups.items():
                 batch = self.preprocessor.collate(s, [prepared[i][s] for i in idxs]).to(self.device)
-                t_norm, logq = self.model({s: batch})[s]
-                pos = self.normalizer.denormalize(t_norm.double().cpu().numpy())
-                quat = logq_to_quat(logq.double().cpu().numpy())
+                if self.refine == "retrieval" and self.place_map is not None:
+                    raw = raw_descriptor(self.model, batch, self.place_map.settings)
+                    pos, quat, _ = self.place_map.locate(s, raw)
+                else:
+                    t_norm, logq = self.model({s: batch})[s]
+                    pos = self.normalizer.denormalize(t_norm.double().cpu().numpy())
+                    quat = logq_to_quat(logq.double().cpu().numpy())
                 for row, i in enumerate(idxs):
                     results[(i, s)] = (pos[row], quat[row])
         latency = (time.perf_counter() - start) * 1000.0 / len(prepared)

@@ -118,6 +118,20 @@ class _Targets:
         self.logq = torch.from_numpy(np.ascontiguousarray(logq))
 
 
+def error_summary(truth: Sequence[TrainSample], positions: np.ndarray, quats_xyzw: np.ndarray
+                  ) -> dict[str, float]:
+    """Count, mean and median translation (m) and rotation (deg) error of poses against the samples'."""
+    err = pose_errors(np.stack([s.position for s in truth]), np.stack([s.orientation for s in truth]),
+                      positions, quats_xyzw)
+    return {
+        "count": float(len(truth)),
+        "t_mean_m": float(np.mean(err.translation_m)),
+        "t_median_m": float(np.median(err.translation_m)),
+        "r_mean_deg": float(np.mean(err.rotation_deg)),
+        "r_median_deg": float(np.median(err.rotation_deg)),
+    }
+
+
 class Trainer:
     """Adam over the model and the loss weights; `train_epoch`, `validate`, `state_dict` for resuming."""
 
@@ -170,15 +184,41 @@ class Trainer:
         gen = torch.Generator().manual_seed(self.settings.seed * 1_000_003 + epoch)
         return torch.randperm(n, generator=gen)
 
+    def epoch_steps(self, samples: Sequence[TrainSample], epoch: int) -> list[list[int]]:
+        """The rows of each optimiser step of an epoch, in seeded order.
+
+        Groups of several sensors (the common-ground-truth samples): `batch_size` groups a step. Frames
+        of one sensor each (every labelled frame with its own pose): every step takes `batch_size`
+        frames of every sensor, so each sensor adds its loss to every step as in the six-sensor sum;
+        the epoch ends when the sensor with the most frames has shown each once (the others cycle).
+        """
+        order = self._order(len(samples), epoch).tolist()
+        bs = self.settings.batch_size
+        if any(len(s.inputs) != 1 for s in samples):
+            return [order[b0 : b0 + bs] for b0 in range(0, len(order), bs)]
+        per: dict[str, list[int]] = {}
+        for r in order:
+            per.setdefault(next(iter(samples[r].inputs)), []).append(r)
+        n_steps = math.ceil(max(len(v) for v in per.values()) / bs)
+        steps = []
+        for k in range(n_steps):
+            rows: list[int] = []
+            for frames in per.values():
+                rows += [frames[(k * bs + j) % len(frames)] for j in range(min(bs, len(frames)))]
+            steps.append(rows)
+        return steps
+
     def _batch_inputs(
-        self, samples: Sequence[TrainSample], rows: Sequence[int], min_rows: int = 1
+        self, samples: Sequence[TrainSample], rows: Sequence[int], min_rows: int = 1,
+        gen: torch.Generator | None = None,
     ) -> dict[str, tuple[Any, list[int]]]:
-        """{sensor: (SensorBatch on the device, positions in `rows` that have the sensor)}."""
+        """{sensor: (SensorBatch on the device, positions in `rows` that have the sensor)}; `gen` draws
+        the LiDAR point subsets at random (training)."""
         out: dict[str, tuple[Any, list[int]]] = {}
         for sensor in self.sensors:
             have = [k for k, r in enumerate(rows) if sensor in samples[r].inputs]
             if len(have) >= min_rows:
-                batch = self.pre.collate(sensor, [samples[rows[k]].inputs[sensor] for k in have])
+                batch = self.pre.collate(sensor, [samples[rows[k]].inputs[sensor] for k in have], gen)
                 out[sensor] = (batch.to(self.device), have)
         return out
 
@@ -219,15 +259,12 @@ class Trainer:
             raise ValueError("no training samples")
         targets = self._targets(samples)
         self.model.train()
-        order = self._order(len(samples), self.epoch).tolist()
-        bs = self.settings.batch_size
         total, done = 0.0, 0
         start = time.monotonic()
         aug_gen = torch.Generator().manual_seed(self.settings.seed * 1_000_003 + self.epoch + 500_000)
-        for b0 in range(0, len(order), bs):
-            rows = order[b0 : b0 + bs]
+        for rows in self.epoch_steps(samples, self.epoch):
             # Batch normalisation needs two rows: a sensor with one frame in this batch sits the step out.
-            batches = self._batch_inputs(samples, rows, min_rows=2)
+            batches = self._batch_inputs(samples, rows, min_rows=2, gen=aug_gen)
             if not batches:
                 self.skipped_rows += len(rows)
                 continue
@@ -292,19 +329,7 @@ class Trainer:
             pos, quat, rows = self.predict(samples, sensor)
             if not rows:
                 continue
-            err = pose_errors(
-                np.stack([samples[r].position for r in rows]),
-                np.stack([samples[r].orientation for r in rows]),
-                pos,
-                quat,
-            )
-            out[sensor] = {
-                "count": float(len(rows)),
-                "t_mean_m": float(np.mean(err.translation_m)),
-                "t_median_m": float(np.median(err.translation_m)),
-                "r_mean_deg": float(np.mean(err.rotation_deg)),
-                "r_median_deg": float(np.median(err.rotation_deg)),
-            }
+            out[sensor] = error_summary([samples[r] for r in rows], pos, quat)
         if self.history:
             self.history[-1].validation = out
         return out

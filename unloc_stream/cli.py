@@ -43,6 +43,18 @@ def add_fusion_argument(parser: argparse.ArgumentParser) -> None:
                              "or auto (weighted when the checkpoint has the errors)")
 
 
+def add_refine_argument(parser: argparse.ArgumentParser) -> None:
+    """--refine, the same for every command that localizes (unloc_core.localizer.REFINE_MODES)."""
+    parser.add_argument(
+        "--refine",
+        choices=("auto", "none", "retrieval"),
+        default="auto",
+        help="each sensor's pose: none = the paper's regression; retrieval = from the nearest training "
+        "frames by the network's own features (the checkpoint's place map); auto (default): retrieval "
+        "when the checkpoint has a map",
+    )
+
+
 def check_device(name: str) -> None:
     """UnlocError for a --device this torch cannot use, before any work is done."""
     import torch

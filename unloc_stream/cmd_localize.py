@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from unloc_stream.cli import add_fusion_argument, check_device
+from unloc_stream.cli import add_fusion_argument, add_refine_argument, check_device
 from unloc_stream.errors import UnlocError
 from unloc_stream.zenoh_config import add_zenoh_arguments
 
@@ -43,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=max(1, (os.cpu_count() or 2) // 2),
                         help="torch CPU threads (few threads keep the latency of one prediction low)")
     add_fusion_argument(parser)
+    add_refine_argument(parser)
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final status here")
     add_zenoh_arguments(parser)
 
@@ -99,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
     if args.threads < 1:
         raise UnlocError(f"--threads {args.threads}: must be >= 1")
     try:
-        predictor = Predictor.from_checkpoint(args.model, device=args.device, fusion=args.fusion)
+        predictor = Predictor.from_checkpoint(args.model, device=args.device, fusion=args.fusion,
+                                               refine=args.refine)
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     import torch

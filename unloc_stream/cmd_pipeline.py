@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from unloc_stream.cli import add_fusion_argument
+from unloc_stream.cli import add_fusion_argument, add_refine_argument
 from unloc_stream.cmd_record import (
     add_compression_arguments,
     check_compression_arguments,
@@ -40,6 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-age", default=None, type=float, metavar="S", help="the worker's --max-age")
     parser.add_argument("--name", default="worker", help="the worker's name")
     add_fusion_argument(parser)
+    add_refine_argument(parser)
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
     pace.add_argument("--fast", action="store_true", help="replay flat out")
@@ -119,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
                         max_age=args.max_age, name=args.name, rate=args.rate, fast=args.fast,
                         preload=args.preload, topics=args.topics, drain_s=args.drain,
                         startup_timeout_s=args.startup_timeout, prefix=args.prefix.strip("/"),
-                        fusion=args.fusion, record_args=tuple(recorder_compression_args(args)),
+                        fusion=args.fusion, refine=args.refine,
+                        record_args=tuple(recorder_compression_args(args)),
                         shm=args.shm, idle_priority=args.idle_priority)
     summary = run_pipeline(spec)
     failed = [name for name, rc in summary["exit_codes"].items() if rc != 0]

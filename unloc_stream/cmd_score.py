@@ -9,13 +9,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from unloc_stream.cli import add_fusion_argument, check_device
+from unloc_stream.cli import add_fusion_argument, add_refine_argument, check_device
 from unloc_stream.errors import UnlocError
 
 EXAMPLES = """examples:
   unloc score test.mcap --model model.pt -o scored.mcap --report report/
   unloc score test.mcap --model model.pt -o scored.mcap --sensors L1,C1,R
   unloc score test.mcap --model model.pt --report ablation/ --ablation
+  unloc score test.mcap --model model.pt --report r/ --combinations L1,C2,L1+C1+R,all --baseline train.mcap
+  unloc score test.mcap --model model.pt --report regression/ --refine none
   unloc score test.mcap --model model.pt --report equal/ --fusion mean
   unloc score poses.mcap --truth test.mcap --report live_report/
 """
@@ -51,6 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="score the paper's Table II combinations (L1, L2, C1, R, L1+C1+R, L2+C2+R, L1+L2+R, all)",
     )
+    group.add_argument(
+        "--combinations",
+        metavar="L1,C2,L1+C1+R,all",
+        help="score these combinations (comma-separated; sensors joined by +; all = every sensor)",
+    )
     parser.add_argument(
         "--truth",
         type=Path,
@@ -72,6 +79,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="torch threads on the CPU (default: all cores but one per decoder, at least one)",
     )
     add_fusion_argument(parser)
+    add_refine_argument(parser)
+    parser.add_argument(
+        "--baseline",
+        nargs="+",
+        type=Path,
+        default=None,
+        metavar="TRAIN.mcap",
+        help="also score a place-recognition baseline on the same samples: each sample placed at the pose "
+        "of the most similar sample of these files by a classical descriptor (Scan Context, radar polar, "
+        "image thumbnail); the report gives both and their ratio",
+    )
     parser.add_argument("--no-plots", action="store_true", help="report without PNG plots")
     parser.add_argument("--force", action="store_true", help="replace an existing -o SCORED.mcap")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
@@ -92,8 +110,13 @@ def run(args: argparse.Namespace) -> int:
             raise UnlocError(
                 "-o/--output needs --model (without a model the estimates are already in the file)"
             )
-        if args.sensors or args.ablation or args.fusion != "auto":
-            raise UnlocError("--sensors/--ablation/--fusion need --model")
+        model_only = (("--sensors", args.sensors), ("--ablation", args.ablation),
+                      ("--combinations", args.combinations),
+                      ("--fusion", args.fusion != "auto"), ("--refine", args.refine != "auto"),
+                      ("--baseline", args.baseline))
+        given = [flag for flag, used in model_only if used]
+        if given:
+            raise UnlocError(f"{'/'.join(given)} need --model")
         if args.report is None:
             raise UnlocError("without --model give --report DIR")
         check_report_dir(args.report)
@@ -128,21 +151,37 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             threads=args.threads,
             fusion=args.fusion,
+            refine=args.refine,
+            combinations=[c.strip() for c in args.combinations.split(",") if c.strip()]
+            if args.combinations else None,
         )
         meta = {
             "source": str(args.file),
             "model": str(args.model),
             "samples": result.samples,
             "fusion": result.fusion,
+            "refine": result.refine,
             "scoring samples/s": round(result.samples_per_s, 2),
             "inference samples/s": round(result.samples / max(result.inference_seconds, 1e-9), 2),
         }
+    baseline = None
+    if args.baseline:
+        from unloc_stream.baseline import baseline_tracks
+        from unloc_stream.samples import read_samples
+
+        for f in args.baseline:
+            if not f.is_file():
+                raise UnlocError(f"--baseline {f}: no such file")
+        baseline = baseline_tracks(args.file, read_samples(args.file), args.baseline, result.combinations,
+                                   workers, args.quiet)
+        meta["baseline database"] = [str(f) for f in args.baseline]
     if result.notes:
         meta["notes"] = list(result.notes)
     if args.report is not None:
         try:
             stats = write_report(
-                args.report, result.tracks, sequence=args.file.stem, meta=meta, plots=not args.no_plots
+                args.report, result.tracks, sequence=args.file.stem, meta=meta, plots=not args.no_plots,
+                baseline=baseline,
             )
         except BaseException:  # Ctrl-C or a failure while reporting: the run leaves neither output
             if args.output is not None:
@@ -150,13 +189,23 @@ def run(args: argparse.Namespace) -> int:
             raise
     else:
         stats = build_report(result.tracks)
+    bstats = build_report(baseline) if baseline else {}
     head = ("combination", "samples", "mean t (m)", "median t", "mean r (°)", "median r")
-    print(f"{head[0]:<14} {head[1]:>7} {head[2]:>10} {head[3]:>9} {head[4]:>10} {head[5]:>9}")
+    line = f"{head[0]:<14} {head[1]:>7} {head[2]:>10} {head[3]:>9} {head[4]:>10} {head[5]:>9}"
+    print(line + (f" {'baseline t':>10} {'ratio':>6} {'baseline r':>10}" if bstats else ""))
     for name, s in stats.items():
-        print(
-            f"{name:<14} {s.count:>7} {s.translation_m.mean:>10.3f} {s.translation_m.median:>9.3f} "
-            f"{s.rotation_deg.mean:>10.3f} {s.rotation_deg.median:>9.3f}"
-        )
+        line = (f"{name:<14} {s.count:>7} {s.translation_m.mean:>10.3f} {s.translation_m.median:>9.3f} "
+                f"{s.rotation_deg.mean:>10.3f} {s.rotation_deg.median:>9.3f}")
+        if name in bstats:
+            from unloc_stream.baseline import ratio
+
+            b = bstats[name]
+            r = ratio(s.translation_m.mean, b.translation_m.mean)
+            line += f" {b.translation_m.mean:>10.3f} {r:>6.2f} {b.rotation_deg.mean:>10.3f}"
+        print(line)
+    if bstats:
+        print("baseline: place recognition on the same samples (database: "
+              f"{', '.join(f.name for f in args.baseline)}); ratio = model / max(baseline, 0.5 m)")
     if meta.get("fusion"):
         print(f"fusion: {meta['fusion']}")
     for note in result.notes:

@@ -14,6 +14,8 @@ from unloc_stream.errors import UnlocError
 
 if TYPE_CHECKING:
     from unloc_core.config import ModelConfig
+    from unloc_core.place_map import PlaceMap
+    from unloc_core.trainer import Trainer, TrainSample
 
 EXAMPLES = """examples:
   unloc train train1.mcap train2.mcap -o model.pt --preset small --epochs 20 --val test.mcap
@@ -68,7 +70,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="K",
         help="without --val, hold out every K-th sample of the training files for validation (0: none)",
     )
-    parser.add_argument("--batch-size", type=int, default=6, help="samples per step (the paper's 6)")
+    parser.add_argument(
+        "--frames",
+        choices=("all", "samples"),
+        default="all",
+        help="all: every labelled frame of each sensor with its own pose (about 5x the samples of a "
+        "LiDAR, each step batch-size frames of every sensor); samples: the common-ground-truth groups only "
+        "(the paper's)",
+    )
+    parser.add_argument(
+        "--no-map",
+        action="store_true",
+        help="store no place map for the retrieval refinement (`--refine retrieval` of score and localize)",
+    )
+    parser.add_argument("--batch-size", type=int, default=6,
+                        help="samples (with --frames all: frames of every sensor) per step (the paper's 6)")
     parser.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (the paper's 1e-4)")
     parser.add_argument(
         "--weight-decay", type=float, default=5e-4, help="Adam weight decay (the paper's 5e-4)"
@@ -148,7 +164,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 RUN_OPTIONS = ("batch_size", "lr", "weight_decay", "seed", "loss_weight_lr", "loss_init", "schedule",
-               "warmup_epochs", "augment", "point_jitter", "holdout_every")
+               "warmup_epochs", "augment", "point_jitter", "holdout_every", "frames")
 """The options that shape a run: stored in its checkpoint, so that --resume continues the same run."""
 
 
@@ -229,11 +245,58 @@ def _custom_config(path: Path, base: ModelConfig) -> ModelConfig:
         raise UnlocError(f"{path}: {exc}") from None
 
 
+def _place_map(trainer: Trainer, train: list[TrainSample], val: list[TrainSample], quiet: bool
+               ) -> tuple[PlaceMap, dict[str, dict[str, float]]]:
+    """The retrieval refinement's map of every training frame, and its errors on the validation samples
+    (per sensor, as the trainer's validation gives them; the fusion of refined poses weighs by them)."""
+    import time
+
+    import numpy as np
+    import torch
+
+    from unloc_core.place_map import build_place_map, raw_descriptor
+    from unloc_core.trainer import error_summary
+
+    started = time.monotonic()
+    pre, model = trainer.pre, trainer.model
+    parts: dict[str, list] = {}
+    for sensor in trainer.sensors:
+        rows = [s for s in train if sensor in s.inputs]
+        for b0 in range(0, len(rows), 32):
+            chunk = rows[b0 : b0 + 32]
+            batch = pre.collate(sensor, [s.inputs[sensor] for s in chunk]).to(trainer.device)
+            parts.setdefault(sensor, []).append(
+                (batch, np.stack([s.position for s in chunk]), np.stack([s.orientation for s in chunk])))
+    place_map = build_place_map(model, parts)
+    errors: dict[str, dict[str, float]] = {}
+    with torch.no_grad():
+        for sensor in place_map.sensors:
+            rows = [s for s in val if sensor in s.inputs]
+            if not rows:
+                continue
+            pos, quat = [], []
+            for b0 in range(0, len(rows), 32):
+                chunk = rows[b0 : b0 + 32]
+                batch = pre.collate(sensor, [s.inputs[sensor] for s in chunk]).to(trainer.device)
+                p, q, _ = place_map.locate(sensor, raw_descriptor(model, batch, place_map.settings))
+                pos.append(p)
+                quat.append(q)
+            errors[sensor] = error_summary(rows, np.concatenate(pos), np.concatenate(quat))
+    frames = sum(len(p.descriptors) for p in place_map.sensors.values())
+    took = time.monotonic() - started
+    line = f"place map: {frames} frames of {len(place_map.sensors)} sensors in {took:.1f} s"
+    if errors and not quiet:
+        line += " | val " + _fmt_val(errors)
+    print(line, flush=True)
+    return place_map, errors
+
+
 def run(args: argparse.Namespace) -> int:
     """Prepare the samples, train, write the checkpoint after every epoch."""
     import math
     import os
     import signal
+    from dataclasses import replace
 
     import numpy as np
     import torch
@@ -352,13 +415,14 @@ def run(args: argparse.Namespace) -> int:
     factory = PrepareFactory(cfg.to_dict())
     prep_id = preprocess_id(cfg)
 
-    def prepare(files: list[Path], label: str) -> list[list[TrainSample]]:
+    def prepare(files: list[Path], label: str, kind: str) -> list[list[TrainSample]]:
         out = []
         for f in files:
             with Progress(
                 f"{label} {f.name}: decode + preprocess", unit="frames", enabled=not args.quiet
             ) as bar:
-                groups, inputs, hit = load_prepared(f, sensors, factory, prep_id, cache_dir, workers, bar)
+                groups, inputs, hit = load_prepared(f, sensors, factory, prep_id, cache_dir, workers, bar,
+                                                    kind=kind)
             if hit:
                 print(f"{f.name}: {len(groups)} samples from the prepared-input cache")
             out.append(
@@ -366,11 +430,11 @@ def run(args: argparse.Namespace) -> int:
             )
         return out
 
-    train_sets = prepare(list(args.files), "train")
+    train_sets = prepare(list(args.files), "train", "frames" if args.frames == "all" else "samples")
     val: list[TrainSample] = []
     if args.val:
         train = [s for part in train_sets for s in part]
-        val = [s for part in prepare(list(args.val), "val") for s in part]
+        val = [s for part in prepare(list(args.val), "val", "samples") for s in part]
     elif args.holdout_every > 1:
         train, val = [], []
         for part in train_sets:
@@ -387,7 +451,6 @@ def run(args: argparse.Namespace) -> int:
         normalizer = PoseNormalizer.fit(np.stack([s.position for s in train]))
     torch.manual_seed(args.seed)
     model = base.build_model() if base is not None else UnLoc(cfg)
-    steps_per_epoch = math.ceil(len(train) / args.batch_size)
     settings = TrainSettings(
         args.batch_size,
         args.lr,
@@ -397,14 +460,16 @@ def run(args: argparse.Namespace) -> int:
         loss_init=_loss_init(args.loss_init),
         augment=args.augment,
         point_jitter_m=args.point_jitter,
-        schedule=args.schedule,
-        warmup_steps=round(args.warmup_epochs * steps_per_epoch) if args.schedule == "cosine" else 0,
-        total_steps=args.epochs * steps_per_epoch,
     )
     trainer = Trainer(model, Preprocessor(cfg), normalizer, sensors, settings, device)
+    steps_per_epoch = len(trainer.epoch_steps(train, 0))
+    rows_per_epoch = sum(len(rows) for rows in trainer.epoch_steps(train, 0))
+    if args.schedule == "cosine":
+        trainer.settings = replace(settings, schedule="cosine", total_steps=args.epochs * steps_per_epoch,
+                                   warmup_steps=round(args.warmup_epochs * steps_per_epoch))
     if args.resume:
         try:
-            trainer.load_state_dict(torch.load(state_path, map_location=device, weights_only=False))
+            trainer.load_state_dict(torch.load(state_path, map_location=device, weights_only=True))
         except Exception as exc:
             raise UnlocError(f"{state_path}: cannot resume from it ({type(exc).__name__}: {exc})") from None
         saved = base.meta.get("epochs") if base is not None else None
@@ -431,7 +496,7 @@ def run(args: argparse.Namespace) -> int:
     while trainer.epoch < args.epochs:
         bar = Progress(
             f"epoch {trainer.epoch + 1}/{args.epochs}",
-            total=len(train),
+            total=rows_per_epoch,
             unit="samples",
             enabled=not args.quiet,
         )
@@ -446,10 +511,13 @@ def run(args: argparse.Namespace) -> int:
             line += " | val " + _fmt_val(trainer.validate(val))
         print(line, flush=True)
         meta = {**meta_base, "epochs": trainer.epoch, "history": [h.to_dict() for h in trainer.history]}
+        place_map = None
+        if trainer.epoch == args.epochs and not args.no_map:
+            place_map, meta["place_map_validation"] = _place_map(trainer, train, val, args.quiet)
         # The checkpoint and its train state are one pair: Ctrl-C or SIGTERM waits until both are saved.
         held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         try:
-            save_checkpoint(args.output, trainer.model, normalizer, sensors, meta)
+            save_checkpoint(args.output, trainer.model, normalizer, sensors, meta, place_map)
             tmp = state_path.with_name(state_path.name + ".partial")
             torch.save(trainer.state_dict(), tmp)
             os.replace(tmp, state_path)

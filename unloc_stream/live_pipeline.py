@@ -36,6 +36,7 @@ class PipelineSpec:
     startup_timeout_s: float = 120.0
     prefix: str = "unloc/car"
     fusion: str = "auto"
+    refine: str = "auto"
     record_args: tuple[str, ...] = ()
     """Extra options of the recorder (`unloc record`'s --compression, --zstd-level)."""
     shm: bool = True
@@ -96,7 +97,8 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
                          "--summary-json", str(sums["recorder"]), *spec.record_args, *priority, *net,
                          "--listen", hub)
         work_cmd = _unloc("localize", "--model", str(spec.model), "--name", spec.name, "--fusion",
-                          spec.fusion, "--summary-json", str(sums["worker"]), *joined)
+                          spec.fusion, "--refine", spec.refine, "--summary-json", str(sums["worker"]),
+                          *joined)
         for flag, value in (("--sensors", spec.sensors), ("--pace", spec.pace), ("--max-age", spec.max_age)):
             if value is not None:
                 work_cmd += [flag, str(value)]

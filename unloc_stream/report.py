@@ -224,6 +224,26 @@ def _plot(out_dir: Path, tracks: dict[str, Track], errors: dict[str, PoseErrors]
     return files
 
 
+def baseline_markdown(stats: dict[str, ErrorStats], baseline: dict[str, ErrorStats]) -> str:
+    """The model beside the place-recognition baseline on the same samples, with their ratio."""
+    from unloc_stream.baseline import RATIO_FLOOR_M, ratio
+
+    out = ["## Against the place-recognition baseline (the same samples)", "",
+           "Each sample placed at the pose of its most similar database sample by a classical descriptor "
+           "(Scan Context for LiDAR, a polar descriptor for radar, a grey thumbnail for cameras; several "
+           f"sensors: summed standardised similarities). Ratio: model / max(baseline, {RATIO_FLOOR_M} m).",
+           "", "| combination | model mean t (m) | baseline mean t (m) | ratio | model mean r (°) | "
+           "baseline mean r (°) |", "|---" * 6 + "|"]
+    for n, s in stats.items():
+        if n not in baseline:
+            continue
+        b = baseline[n]
+        out.append(f"| {n} | {_fmt(s.translation_m.mean, 3)} | {_fmt(b.translation_m.mean, 3)} | "
+                   f"{_fmt(ratio(s.translation_m.mean, b.translation_m.mean), 2)} | "
+                   f"{_fmt(s.rotation_deg.mean, 3)} | {_fmt(b.rotation_deg.mean, 3)} |")
+    return "\n".join(out) + "\n"
+
+
 def build_report(tracks: dict[str, Track]) -> dict[str, ErrorStats]:
     """Statistics per combination; UnlocError when a combination has no samples."""
     out: dict[str, ErrorStats] = {}
@@ -261,8 +281,10 @@ def write_report(
     meta: dict[str, object] | None = None,
     title: str = "UnLoc scoring report",
     plots: bool = True,
+    baseline: dict[str, Track] | None = None,
 ) -> dict[str, ErrorStats]:
-    """Write report.md, report.json, the plots and TUM files into out_dir, all at once (temp dir + rename)."""
+    """Write report.md, report.json, the plots and TUM files into out_dir, all at once (temp dir + rename).
+    `baseline`: the place-recognition baseline's tracks, reported beside the model's with the ratio."""
     out_dir = Path(out_dir)
     if not tracks:
         raise UnlocError(f"{out_dir}: nothing to report (no estimates)")
@@ -294,8 +316,18 @@ def write_report(
             "combinations": {n: s.to_dict() for n, s in stats.items()},
             "files": ["report.md", "report.json", *tum_files, *files],
         }
+        if baseline:
+            from unloc_stream.baseline import ratio
+
+            bstats = build_report(baseline)
+            doc["baseline"] = {n: {**b.to_dict(), "ratio_translation": ratio(
+                stats[n].translation_m.mean, b.translation_m.mean) if n in stats else None}
+                for n, b in bstats.items()}
         (tmp / "report.json").write_text(json.dumps(doc, indent=2) + "\n")
-        (tmp / "report.md").write_text(markdown(title, sequence, stats, meta))
+        text = markdown(title, sequence, stats, meta)
+        if baseline:
+            text += "\n" + baseline_markdown(stats, build_report(baseline))
+        (tmp / "report.md").write_text(text)
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old")
             shutil.rmtree(old, ignore_errors=True)

@@ -27,7 +27,7 @@ from unloc_stream import topics
 from unloc_stream.errors import UnlocError
 from unloc_stream.progress import Progress
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -108,6 +108,44 @@ def read_samples(path: Path) -> list[SampleGroup]:
     if not out:
         raise UnlocError(f"{path}: {topics.SAMPLES} has no messages")
     out.sort(key=lambda s: s.index)
+    return out
+
+
+def read_frame_samples(path: Path, sensors: Iterable[str]) -> list[SampleGroup]:
+    """One group per frame of each sensor, with that frame's own pose (`/ground_truth/<sensor>`): every
+    labelled frame, where `read_samples` gives the anchor-rate groups only. UnlocError naming the file
+    when a sensor has no such topic."""
+    from unloc_stream.mcap_reader import decode
+
+    path = Path(path)
+    sensors = list(sensors)
+    wanted = {topics.ground_truth_topic(s): s for s in sensors}
+    out: list[SampleGroup] = []
+    with _open_reader(path) as reader:
+        names = {c.topic for c in reader.channels()}
+        absent = [s for t, s in wanted.items() if t not in names]
+        if absent:
+            missing = ", ".join(topics.ground_truth_topic(s) for s in absent)
+            raise UnlocError(f"{path}: no per-frame ground truth ({missing}); convert the drive again "
+                             "with this unloc, or train on the samples (--frames samples)")
+        for msg in reader.messages(topics=sorted(wanted)):
+            sensor = wanted[msg.topic]
+            try:
+                d = decode(msg)
+                pos = np.array([float(v) for v in d.position], dtype=np.float64)
+                ori = np.array([float(v) for v in d.orientation], dtype=np.float64)
+            except (TypeError, ValueError, AttributeError) as exc:
+                raise UnlocError(f"{path}: {msg.topic} message at log time {msg.log_time_ns}: malformed "
+                                 f"pose ({exc!r})") from None
+            finite = np.isfinite(pos).all() and np.isfinite(ori).all()
+            if pos.shape != (3,) or ori.shape != (4,) or not finite:
+                raise UnlocError(f"{path}: {msg.topic} message at log time {msg.log_time_ns}: the pose is "
+                                 "not 3 finite coordinates and a finite quaternion")
+            t = int(msg.log_time_ns)
+            out.append(SampleGroup(len(out), t, pos, ori, {sensor: FrameRef(topics.sensor_topic(sensor), t)},
+                                   anchor=sensor, source="ground_truth"))
+    if not out:
+        raise UnlocError(f"{path}: no labelled frames of {', '.join(sensors)}")
     return out
 
 
@@ -458,13 +496,41 @@ def default_cache_dir() -> Path:
     return Path(base) / "unloc"
 
 
-def cache_key(path: Path, prep_id: str) -> str:
-    """Key of one file's prepared inputs: the file (path, size, mtime) and the preprocessing."""
+def cache_key(path: Path, prep_id: str, kind: str = "samples") -> str:
+    """Key of one file's prepared inputs: the file (path, size, mtime), the preprocessing and the kind
+    of groups (`samples` or `frames`)."""
     st = Path(path).stat()
     text = "|".join(
-        [str(CACHE_VERSION), str(Path(path).resolve()), str(st.st_size), str(st.st_mtime_ns), prep_id]
+        [str(CACHE_VERSION), str(Path(path).resolve()), str(st.st_size), str(st.st_mtime_ns), prep_id, kind]
     )
     return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def _cache_rows(inputs: list[dict[str, Any]]) -> list[dict[str, dict[str, Any]]]:
+    """Prepared inputs as plain dicts of tensors, strings and ints: a weights-only load reads them."""
+    return [{s: {"modality": str(x.modality), "timestamp_ns": int(x.timestamp_ns), "tensors": dict(x.tensors)}
+             for s, x in row.items()} for row in inputs]
+
+
+def _from_cache_rows(rows: Any, wanted: set[str]) -> list[dict[str, Any]]:
+    """Inverse of `_cache_rows` for the wanted sensors; ValueError on anything else."""
+    import torch
+
+    from unloc_core.preprocess import SensorInput
+    from unloc_core.sensors import Modality
+
+    out = []
+    for row in rows:
+        items = {}
+        for s, x in row.items():
+            if s not in wanted:
+                continue
+            tensors = x["tensors"]
+            if not all(isinstance(t, torch.Tensor) for t in tensors.values()):
+                raise ValueError("cache entry holds something other than tensors")
+            items[s] = SensorInput(s, Modality(x["modality"]), dict(tensors), int(x["timestamp_ns"]))
+        out.append(items)
+    return out
 
 
 def load_prepared(
@@ -475,32 +541,36 @@ def load_prepared(
     cache_dir: Path | None,
     workers: int = 0,
     progress: Progress | None = None,
+    kind: str = "samples",
 ) -> tuple[list[SampleGroup], list[dict[str, Any]], bool]:
     """Every group of a file with its prepared inputs, from the cache when there; (groups, inputs, hit).
 
-    The cache holds the prepared inputs of some sensors (torch.save of plain tensors), written
-    atomically; a request for those sensors or fewer is served from it. cache_dir None disables it.
+    `kind` "samples" takes the `/unloc/samples` groups, "frames" every labelled frame of each sensor
+    with its own pose (`read_frame_samples`). The cache holds plain tensors (read back weights-only:
+    a cache file cannot run code), written atomically; a request for its sensors or fewer is served from
+    it. cache_dir None disables it.
     """
     import torch
 
     path = Path(path)
-    samples = read_samples(path)
-    check_sensors(path, samples, sensors)
+    if kind == "frames":
+        samples = read_frame_samples(path, sensors)
+    else:
+        samples = read_samples(path)
+        check_sensors(path, samples, sensors)
     cache_file = None
     if cache_dir is not None:
-        cache_file = Path(cache_dir) / f"{path.stem}-{cache_key(path, prep_id)}.pt"
+        cache_file = Path(cache_dir) / f"{path.stem}-{cache_key(path, prep_id, kind)}.pt"
         if cache_file.is_file():
             try:
-                blob = torch.load(cache_file, weights_only=False)
+                blob = torch.load(cache_file, weights_only=True)
                 if (
                     blob.get("version") == CACHE_VERSION
                     and len(blob["inputs"]) == len(samples)
                     and set(sensors) <= set(blob["sensors"])
                 ):
-                    wanted = set(sensors)
-                    inputs = [{s: x for s, x in row.items() if s in wanted} for row in blob["inputs"]]
-                    return samples, inputs, True
-            except Exception:  # a damaged cache is rebuilt, never trusted
+                    return samples, _from_cache_rows(blob["inputs"], set(sensors)), True
+            except Exception:  # a damaged or foreign cache is rebuilt, never trusted
                 cache_file.unlink(missing_ok=True)
     inputs: list[dict[str, Any]] = []
     groups: list[SampleGroup] = []
@@ -508,12 +578,22 @@ def load_prepared(
         groups.append(group)
         inputs.append(x)
     if cache_file is not None:
-        cache_file.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=cache_file.name, suffix=".partial", dir=cache_file.parent)
-        os.close(fd)
         try:
-            torch.save({"version": CACHE_VERSION, "sensors": list(sensors), "inputs": inputs}, tmp)
+            cache_file.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=cache_file.name, suffix=".partial", dir=cache_file.parent)
+            os.close(fd)
+        except OSError as exc:  # the cache is optional: go on without it
+            print(f"note: {cache_dir}: cannot write the prepared-input cache ({exc.strerror}); going on "
+                  "without it")
+            return groups, inputs, False
+        try:
+            torch.save({"version": CACHE_VERSION, "sensors": list(sensors), "inputs": _cache_rows(inputs)},
+                       tmp)
             os.replace(tmp, cache_file)
+        except OSError as exc:
+            Path(tmp).unlink(missing_ok=True)
+            print(f"note: {cache_file}: cannot write the prepared-input cache ({exc.strerror}); going on "
+                  "without it")
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise

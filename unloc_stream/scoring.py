@@ -52,12 +52,14 @@ def combination_name(sensors: Iterable[str]) -> str:
     return "+".join(short_name(s) for s in sensor_order(sensors))
 
 
-def ablation_combinations(available: Sequence[str]) -> tuple[list[Combination], list[str]]:
-    """The Table II combinations that the available sensors allow, and the names of those skipped."""
+def ablation_combinations(available: Sequence[str], names: Sequence[str] = TABLE_II
+                          ) -> tuple[list[Combination], list[str]]:
+    """The combinations of `names` (default Table II; `all` is every available sensor) that the
+    available sensors allow, and the names of those skipped."""
     have = set(available)
     out: list[Combination] = []
     skipped: list[str] = []
-    for name in TABLE_II:
+    for name in names:
         sensors = sensor_order(have) if name == "all" else resolve_sensors(name.split("+"))
         if set(sensors) <= have and sensors:
             out.append(Combination(name, sensor_order(sensors)))
@@ -87,6 +89,7 @@ class ScoreResult:
     notes: list[str] = field(default_factory=list)
     first_batch: tuple[int, float] = (0, 0.0)  # samples and seconds when the first batch was written
     fusion: str = ""  # how the combinations were fused (Fusion.describe)
+    refine: str = ""  # "none" (the paper's regression) or "retrieval" (the place map)
 
     @property
     def samples_per_s(self) -> float:
@@ -109,8 +112,10 @@ def plan_sensors(
     requested: Sequence[str] | None,
     ablation: bool,
     model_path: Path,
+    combinations: Sequence[str] | None = None,
 ) -> tuple[list[Combination], list[str], tuple[str, ...]]:
-    """Combinations to score, skipped Table II names and the sensors to decode; UnlocError on a mismatch."""
+    """Combinations to score, skipped Table II names and the sensors to decode; UnlocError on a mismatch.
+    `combinations` names them explicitly (`L1`, `L1+C1+R`, `all`), as --ablation does Table II's."""
     in_file = available_sensors(samples)
     usable = [s for s in in_file if s in model_sensors]
     if not usable:
@@ -130,7 +135,18 @@ def plan_sensors(
             raise UnlocError(
                 f"{path}: no frames of {', '.join(absent)} in the samples (the file has {', '.join(in_file)})"
             )
-    if ablation:
+    if combinations:
+        for name in combinations:
+            if name != "all":
+                try:
+                    resolve_sensors(name.split("+"))
+                except ValueError as exc:
+                    raise UnlocError(f"--combinations {name}: {exc}") from None
+        combos, skipped = ablation_combinations(usable, combinations)
+        if skipped:
+            raise UnlocError(f"{path}: --combinations {', '.join(skipped)} need sensors that the model and "
+                             f"the file do not both have (they have {', '.join(usable)})")
+    elif ablation:
         combos, skipped = ablation_combinations(requested if requested is not None else usable)
         if not combos:
             raise UnlocError(
@@ -154,16 +170,20 @@ def score_with_model(
     progress: bool = True,
     threads: int | None = None,
     fusion: str = "auto",
+    refine: str = "auto",
+    combinations: Sequence[str] | None = None,
 ) -> ScoreResult:
     """Run the checkpoint over every sample of `path`; write the estimates to `out_path` when given.
-    `fusion` (auto, mean, weighted) is how each combination's poses become one (unloc_core.fusion)."""
+    `fusion` (auto, mean, weighted) is how each combination's poses become one (unloc_core.fusion);
+    `refine` (auto, none, retrieval) whether each sensor's pose is regressed or retrieved from the
+    checkpoint's place map (unloc_core.place_map)."""
     from unloc_stream.mcap_writer import check_writable_dir
 
     if out_path is not None:  # said at once, not after the first batch in the sink process
         check_writable_dir(Path(out_path))
     from unloc_core.checkpoint import load_checkpoint
     from unloc_core.fusion import choose_fusion
-    from unloc_core.localizer import Localizer
+    from unloc_core.localizer import Localizer, refine_mode
 
     path, model_path = Path(path), Path(model_path)
     samples = read_samples(path)
@@ -172,11 +192,12 @@ def score_with_model(
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     try:
-        fuser = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(model_path))
+        mode = refine_mode(refine, ckpt.place_map, str(model_path))
+        fuser = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(model_path), refined=mode == "retrieval")
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     requested = list(resolve_sensors(list(sensors))) if sensors else None
-    plan = plan_sensors(path, samples, ckpt.sensors, requested, ablation, model_path)
+    plan = plan_sensors(path, samples, ckpt.sensors, requested, ablation, model_path, combinations)
     # The feeder process (spawn; numpy and OpenCV, no torch) starts reading and decoding while this
     # process builds the network.
     combos, needed = plan[0], plan[2]
@@ -184,7 +205,8 @@ def score_with_model(
               if workers > 0 else None)
     # With worker processes the fusing and writing run in one more too (no GIL shared with the network).
     metadata = {"source": str(path), "model": str(model_path), "model_id": ckpt.model_id,
-                "combinations": ",".join(c.name for c in combos), "fusion": fuser.describe(needed)}
+                "combinations": ",".join(c.name for c in combos), "fusion": fuser.describe(needed),
+                "refine": mode}
     sink_kind = SinkProcess if feeder is not None else EstimateSink
     try:
         sink = sink_kind(out_path, combos, samples, metadata, ckpt.model_id, fuser)
@@ -192,12 +214,14 @@ def score_with_model(
             try:
                 model = ckpt.build_model()
                 # Only the per-sensor poses are used here; the sink fuses every combination.
-                localizer = Localizer(model, ckpt.normalizer, ckpt.sensors, ckpt.model_id, device)
+                localizer = Localizer(model, ckpt.normalizer, ckpt.sensors, ckpt.model_id, device,
+                                      place_map=ckpt.place_map, refine=mode)
             except ValueError as exc:
                 raise UnlocError(str(exc)) from None
             result = _score(path, samples, localizer, feeder, sink, plan, batch_size, workers, progress,
                             threads)
             result.fusion = metadata["fusion"]
+            result.refine = mode
             return result
         except BaseException:
             sink.abort()

@@ -87,11 +87,13 @@ class Predictor:
         self.fusion = fusion
 
     @staticmethod
-    def from_checkpoint(path: Path, device: str = "cpu", fusion: str = "auto") -> Predictor:
-        """Load a checkpoint with the model engineer's Localizer (`fusion`: unloc_core.fusion's modes)."""
+    def from_checkpoint(path: Path, device: str = "cpu", fusion: str = "auto", refine: str = "auto"
+                        ) -> Predictor:
+        """Load a checkpoint with the model engineer's Localizer (`fusion`: unloc_core.fusion's modes;
+        `refine`: unloc_core.localizer.REFINE_MODES)."""
         from unloc_core.localizer import Localizer
 
-        loc = Localizer.from_checkpoint(path, device=device, fusion=fusion)
+        loc = Localizer.from_checkpoint(path, device=device, fusion=fusion, refine=refine)
         model_id = str(getattr(loc, "model_id", "") or "unknown")
         sensors = tuple(getattr(loc, "sensors", ()) or SENSOR_MODALITY)
         return Predictor(loc, model_id, sensors, loc.fusion.describe())

@@ -1,0 +1,183 @@
+"""Retrieval refinement: the network's own per-sensor features as a place descriptor against a map of the
+training drives, and a pose from the nearest places.
+
+This goes beyond the paper (which regresses the pose only). Absolute pose regression trained on a few
+drives learns the training frames rather than the places, so a frame of another day regresses far off,
+while the network's early features still say which training frame looks alike. The descriptor is taken
+where the features are still spatial: for LiDAR the point MLP's features scattered into the cylinder grid
+(max over z, pooled to `rings` × all sectors); for cameras the ResNet prefix's feature map (average-pooled
+to `side` × `side`); for radar its first convolution (`radar_side` × `radar_side`). Each is centred,
+projected on the map's principal axes and normalised, so a dot product is a cosine similarity. The pose
+is the mean of the best `k` map frames that lie within `radius_m` of the best one (interpolating between
+neighbouring training frames).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from unloc_core.geometry import fuse_poses
+from unloc_core.preprocess import SensorBatch
+from unloc_core.sensors import Modality
+
+DESCRIPTOR_VERSION = 1
+
+
+@dataclass(frozen=True)
+class MapSettings:
+    """Descriptor and neighbour settings; stored with the map."""
+
+    rings: int = 24
+    side: int = 6
+    radar_side: int = 24
+    dims: int = 256
+    k: int = 4
+    radius_m: float = 3.0
+
+    def __post_init__(self) -> None:
+        if min(self.rings, self.side, self.radar_side, self.dims, self.k) < 1 or not self.radius_m > 0:
+            raise ValueError(f"bad place-map settings {self}")
+
+
+_SETTING_KEYS = ("rings", "side", "radar_side", "dims", "k", "radius_m")
+
+
+def raw_descriptor(model: torch.nn.Module, batch: SensorBatch, settings: MapSettings) -> torch.Tensor:
+    """(B, F) float32 spatial features of one sensor's batch (before the map's projection)."""
+    if batch.modality is Modality.LIDAR:
+        stream = model.lidar
+        x = stream.voxelize(stream.point_mlp(batch.tensors["features"]), batch.tensors["coords"], batch.size)
+        rho, theta, _ = stream.voxelize.grid_size
+        idx = x.indices
+        cells = (idx[:, 0] * rho + idx[:, 1]) * theta + idx[:, 2]
+        c = x.features.shape[1]
+        dense = x.features.new_full((batch.size * rho * theta, c), -1e4)
+        dense = dense.scatter_reduce(0, cells[:, None].expand(-1, c), x.features, "amax", include_self=True)
+        dense = torch.where(dense < -1e3, torch.zeros_like(dense), dense)
+        grid = dense.view(batch.size, rho, theta, c).permute(0, 3, 1, 2)
+        pooled = F.adaptive_max_pool2d(grid, (min(settings.rings, rho), theta))
+    else:
+        stream = model.image_stream(batch.sensor)
+        img = batch.tensors["image"]
+        if stream.radar_conv is not None:
+            # The radar's ResNet features are dominated by speckle; its first convolution keeps the
+            # layout of the scan (measured in docs/model.md, "Retrieval refinement").
+            pooled = F.adaptive_avg_pool2d(stream.radar_conv(img), settings.radar_side)
+        else:
+            pooled = F.adaptive_avg_pool2d(stream.resnet(img), settings.side)
+    flat = pooled.flatten(1).float()
+    return flat - flat.mean(dim=1, keepdim=True)
+
+
+@dataclass
+class SensorPlaces:
+    """One sensor's map: projection (mean (F,), axes (F, d)), unit descriptors (N, d) and poses."""
+
+    mean: torch.Tensor
+    axes: torch.Tensor
+    descriptors: torch.Tensor
+    positions: np.ndarray
+    quats_xyzw: np.ndarray
+
+    def project(self, raw: torch.Tensor) -> torch.Tensor:
+        """Raw (B, F) features → unit (B, d) descriptors in this map's space."""
+        z = (raw.float() - self.mean) @ self.axes
+        return z / z.norm(dim=1, keepdim=True).clamp(min=1e-9)
+
+
+def fit_places(raw: torch.Tensor, positions: np.ndarray, quats_xyzw: np.ndarray, dims: int) -> SensorPlaces:
+    """Principal axes of a sensor's map features (at most `dims`) and the projected map."""
+    raw = raw.float()
+    mean = raw.mean(dim=0)
+    centred = raw - mean
+    d = max(1, min(dims, centred.shape[0] - 1, centred.shape[1]))
+    _, _, v = torch.linalg.svd(centred, full_matrices=False)
+    axes = v[:d].T.contiguous()
+    places = SensorPlaces(mean, axes, torch.empty(0), np.asarray(positions, np.float64),
+                          np.asarray(quats_xyzw, np.float64))
+    places.descriptors = places.project(raw)
+    return places
+
+
+@dataclass
+class PlaceMap:
+    """Per-sensor maps of the training frames; `locate` gives poses for a batch of descriptors."""
+
+    sensors: dict[str, SensorPlaces]
+    settings: MapSettings = field(default_factory=MapSettings)
+
+    def locate(self, sensor: str, raw: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions (B, 3), quaternions (B, 4) and best similarities (B,) for raw descriptors."""
+        if sensor not in self.sensors:
+            raise ValueError(f"{sensor}: the place map has no frames of this sensor "
+                             f"(it has {', '.join(self.sensors)})")
+        places = self.sensors[sensor]
+        sim = (places.project(raw.cpu()) @ places.descriptors.float().T).numpy()
+        k = min(self.settings.k, sim.shape[1])
+        top = np.argsort(-sim, axis=1)[:, :k]
+        pos = np.zeros((len(sim), 3))
+        quat = np.zeros((len(sim), 4))
+        for row, cand in enumerate(top):
+            near = np.linalg.norm(places.positions[cand] - places.positions[cand[0]], axis=1)
+            chosen = cand[near <= self.settings.radius_m]
+            pos[row], quat[row] = fuse_poses(places.positions[chosen], places.quats_xyzw[chosen])
+        return pos, quat, sim[np.arange(len(sim)), top[:, 0]]
+
+    def to_state(self) -> dict[str, Any]:
+        """Tensors and plain values only (a weights-only checkpoint loads it)."""
+        return {
+            "version": DESCRIPTOR_VERSION,
+            "settings": {k: getattr(self.settings, k) for k in _SETTING_KEYS},
+            "sensors": {
+                s: {"mean": p.mean, "axes": p.axes, "descriptors": p.descriptors.half(),
+                    "positions": torch.from_numpy(p.positions), "quats": torch.from_numpy(p.quats_xyzw)}
+                for s, p in self.sensors.items()
+            },
+        }
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any], where: str = "checkpoint") -> PlaceMap:
+        """Inverse of to_state; ValueError naming `where` when a part is missing or inconsistent."""
+        try:
+            if state["version"] != DESCRIPTOR_VERSION:
+                raise ValueError(f"place map version {state['version']}, this unloc reads "
+                                 f"{DESCRIPTOR_VERSION}")
+            settings = MapSettings(**{k: state["settings"][k] for k in _SETTING_KEYS})
+            sensors = {}
+            for name, p in state["sensors"].items():
+                places = SensorPlaces(p["mean"].float(), p["axes"].float(), p["descriptors"].float(),
+                                      p["positions"].double().numpy(), p["quats"].double().numpy())
+                n = len(places.descriptors)
+                if (places.axes.shape != (len(places.mean), places.descriptors.shape[1])
+                        or places.positions.shape != (n, 3) or places.quats_xyzw.shape != (n, 4) or n == 0):
+                    raise ValueError(f"place map of {name}: inconsistent shapes")
+                sensors[str(name)] = places
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"{where}: malformed place map ({exc!r})") from None
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+        return cls(sensors, settings)
+
+
+@torch.no_grad()
+def build_place_map(model: torch.nn.Module, batches: Mapping[str, list[tuple[SensorBatch, np.ndarray,
+                                                                            np.ndarray]]],
+                    settings: MapSettings | None = None) -> PlaceMap:
+    """The map of every given frame: {sensor: [(batch, positions (B, 3), quats (B, 4)), ...]}."""
+    settings = settings or MapSettings()
+    model.eval()
+    sensors = {}
+    for sensor, parts in batches.items():
+        if not parts:
+            continue
+        raw = torch.cat([raw_descriptor(model, b, settings).cpu() for b, _, _ in parts])
+        pos = np.concatenate([p for _, p, _ in parts])
+        quat = np.concatenate([q for _, _, q in parts])
+        sensors[sensor] = fit_places(raw, pos, quat, settings.dims)
+    return PlaceMap(sensors, settings)
