@@ -60,7 +60,7 @@ def _map(model: UnLoc, pre: Preprocessor, rows: list[int]) -> PlaceMap:
 def test_a_mapped_frame_is_found_at_its_own_pose_and_a_new_one_between_its_neighbours() -> None:
     torch.manual_seed(0)
     model, pre = UnLoc(CFG).eval(), Preprocessor(CFG)
-    pos, quats, lidar, cams = _frames()
+    pos, quats, lidar, _ = _frames()
     every = list(range(N))
     pm = _map(model, pre, every)
     with torch.no_grad():

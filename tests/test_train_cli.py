@@ -252,3 +252,47 @@ def test_the_output_never_replaces_an_input_and_a_bad_cache_dir_is_one_line(driv
     blocker.write_text("")
     assert main(_args(drive, tmp_path / "m.pt", blocker)) == 2
     assert f"--cache-dir {blocker}: cannot use it: File exists" in capsys.readouterr().err
+
+
+def test_resume_refuses_a_train_state_that_would_run_code(drive, tmp_path: Path, capsys) -> None:
+    import pickle
+
+    ckpt, cache = tmp_path / "m.pt", tmp_path / "cache"
+    assert main(_args(drive, ckpt, cache, "--epochs", "1", "--no-map")) == 0
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self) -> tuple:
+            return (marker.write_text, ("pwned",))
+
+    state = ckpt.with_name(ckpt.name + ".train-state.pt")
+    state.write_bytes(pickle.dumps({"epoch": Payload()}))
+    capsys.readouterr()
+    assert main(_args(drive, ckpt, cache, "--epochs", "2", "--resume", new_model=False)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{state}: cannot resume from it" in err
+    assert not marker.exists()
+
+
+def test_a_checkpoint_of_format_1_loads_with_the_preprocessing_it_was_trained_with(tmp_path: Path) -> None:
+    import torch
+
+    from unloc_core.checkpoint import load_checkpoint
+    from unloc_core.config import preset
+    from unloc_core.localizer import Localizer
+    from unloc_core.model import UnLoc
+
+    cfg = preset("small")
+    old = {k: v for k, v in cfg.to_dict().items()
+           if k not in ("lidar_z_up", "point_selection", "point_voxel_m", "point_candidates", "radar_norm")}
+    path = tmp_path / "v1.pt"
+    torch.save({"format": "unloc-checkpoint", "version": 1, "config": old,
+                "state_dict": UnLoc(cfg).state_dict(), "normalizer": {"offset": [0, 0, 0], "scale": 1.0},
+                "sensors": ["velodyne_left"], "meta": {}}, path)
+    ck = load_checkpoint(path)
+    legacy = (ck.config.lidar_z_up, ck.config.point_selection, ck.config.radar_norm)
+    assert legacy == (False, "index", "fixed")
+    assert ck.place_map is None and Localizer.from_checkpoint(path, "cpu").refine == "none"
+    torch.save({"format": "unloc-checkpoint", "version": 3, "config": old}, path)
+    with pytest.raises(ValueError, match="checkpoint format version 3, this unloc reads 1, 2"):
+        load_checkpoint(path)

@@ -194,3 +194,21 @@ def test_cosine_schedule_warms_up_decays_to_zero_and_resumes_exactly(data) -> No
     c.train_epoch(train)
     for (name, wa), wc in zip(a.model.state_dict().items(), c.model.state_dict().values(), strict=True):
         assert torch.equal(wa, wc), name
+
+
+def test_frames_of_one_sensor_each_train_in_steps_with_every_sensor(data) -> None:
+    pre, train, _ = data
+    frames = [TrainSample({s: x}, t.position, t.orientation) for t in train for s, x in t.inputs.items()]
+    trainer = _trainer(pre, frames)
+    steps = trainer.epoch_steps(frames, 0)
+    lidar = [i for i, f in enumerate(frames) if "velodyne_left" in f.inputs]
+    camera = [i for i, f in enumerate(frames) if "mono_left" in f.inputs]
+    assert len(steps) == math.ceil(max(len(lidar), len(camera)) / 2)
+    for rows in steps:  # batch_size 2 frames of every sensor in every step
+        assert sorted(next(iter(frames[r].inputs)) for r in rows) == ["mono_left"] * 2 + ["velodyne_left"] * 2
+    seen = [r for rows in steps for r in rows]
+    assert sorted(r for r in seen if r in set(lidar)) == sorted(lidar)  # the larger sensor: each once
+    assert set(seen) == set(range(len(frames)))
+    assert trainer.epoch_steps(frames, 0) == steps and trainer.epoch_steps(frames, 1) != steps
+    result = trainer.train_epoch(frames)
+    assert result.samples == len(seen) and trainer.steps == len(steps)

@@ -468,10 +468,24 @@ def run(args: argparse.Namespace) -> int:
         trainer.settings = replace(settings, schedule="cosine", total_steps=args.epochs * steps_per_epoch,
                                    warmup_steps=round(args.warmup_epochs * steps_per_epoch))
     if args.resume:
+        import pickle
+        import warnings
+
         try:
-            trainer.load_state_dict(torch.load(state_path, map_location=device, weights_only=True))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # torch's note on the pickle protocol of the file
+                state = torch.load(state_path, map_location=device, weights_only=True)
+        except pickle.UnpicklingError:
+            raise UnlocError(f"{state_path}: cannot resume from it: it holds objects other than tensors and "
+                             "plain values, which could run code when loaded; refused") from None
         except Exception as exc:
-            raise UnlocError(f"{state_path}: cannot resume from it ({type(exc).__name__}: {exc})") from None
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise UnlocError(f"{state_path}: cannot resume from it ({type(exc).__name__}: {first})") from None
+        try:
+            trainer.load_state_dict(state)
+        except Exception as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise UnlocError(f"{state_path}: cannot resume from it ({type(exc).__name__}: {first})") from None
         saved = base.meta.get("epochs") if base is not None else None
         if saved is not None and int(saved) != trainer.epoch:  # killed between the two saves
             raise UnlocError(f"{args.output}: holds epoch {saved} but {state_path.name} epoch "
