@@ -212,3 +212,22 @@ def test_resnet_weights_load_by_torchvision_names(tmp_path: Path) -> None:
     torch.save(paper_resnet, path)
     with pytest.raises(ValueError, match="has shape"):
         UnLoc(cfg).load_resnet_weights(path)
+
+
+def test_gradients_reach_every_group_of_the_lidar_stream() -> None:
+    torch.manual_seed(0)
+    cfg = preset("small")
+    rng = np.random.default_rng(0)
+    pre = Preprocessor(cfg)
+    scans = [np.column_stack([rng.uniform(-30, 30, (6000, 2)), rng.uniform(-2, 4, 6000),
+                              rng.uniform(0, 1, 6000)]).astype(np.float32) for _ in range(4)]
+    batch = pre.collate("L1", [pre.prepare("L1", LidarFrame(s, 0)) for s in scans], torch.Generator())
+    model = UnLoc(cfg).train()
+    t, q = model({"velodyne_left": batch})["velodyne_left"]
+    (t.square().sum() + q.square().sum()).backward()
+    groups: dict[str, float] = {}
+    for name, p in model.lidar.named_parameters():
+        group = name.split(".")[0] + ("." + name.split(".")[1] if name.startswith("cbd") else "")
+        groups[group] = groups.get(group, 0.0) + float(p.grad.abs().sum()) if p.grad is not None else 0.0
+    assert set(groups) >= {"point_mlp", "cb", "cbd.0", "cbd.1", "cbd.2", "cbd.3"}
+    assert all(v > 0 for v in groups.values()), groups
