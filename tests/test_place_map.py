@@ -81,6 +81,28 @@ def test_a_mapped_frame_is_found_at_its_own_pose_and_a_new_one_between_its_neigh
         pm.locate("radar", raw)
 
 
+def test_a_frame_taken_the_other_way_round_is_found_turned() -> None:
+    from dataclasses import replace
+
+    from unloc_core.geometry import rotation_error_deg
+
+    torch.manual_seed(0)
+    model, pre = UnLoc(CFG).eval(), Preprocessor(CFG)
+    pos, quats, lidar, _ = _frames()
+    pm = _map(model, pre, list(range(N)))
+    turned = [LidarFrame(f.points * np.array([-1, -1, 1, 1], np.float32), f.timestamp_ns) for f in lidar]
+    batch = pre.collate("L1", [pre.prepare("L1", f) for f in turned])
+    p, _, _ = pm.locate_batch(model, batch)
+    assert np.linalg.norm(p - pos, axis=1).mean() > 1.0  # compared as it is, it matches badly
+    pm.settings = replace(pm.settings, turned=True)
+    p, q, _ = pm.locate_batch(model, batch)
+    np.testing.assert_allclose(p, pos, atol=1e-6)
+    np.testing.assert_allclose(rotation_error_deg(q, quats), 180.0, atol=1e-4)  # the heading turned
+    p, q, _ = pm.locate_batch(model, pre.collate("L1", [pre.prepare("L1", f) for f in lidar]))
+    np.testing.assert_allclose(p, pos, atol=1e-6)  # untouched frames still match as they are
+    np.testing.assert_allclose(rotation_error_deg(q, quats), 0.0, atol=1e-4)
+
+
 def test_the_map_round_trips_through_a_weights_only_checkpoint(tmp_path: Path) -> None:
     torch.manual_seed(0)
     model, pre = UnLoc(CFG).eval(), Preprocessor(CFG)

@@ -282,6 +282,17 @@ def interpolate_poses(
     return out_pos, out_q
 
 
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a·b of (..., 4) x, y, z, w quaternions (b's rotation applied first)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
 def translation_error(p: np.ndarray, p_true: np.ndarray) -> np.ndarray:
     """Euclidean distance in metres between positions (batched)."""
     return np.linalg.norm(np.asarray(p, np.float64) - np.asarray(p_true, np.float64), axis=-1)

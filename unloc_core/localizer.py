@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +15,7 @@ from unloc_core.fusion import Fusion, choose_fusion
 from unloc_core.geometry import logq_to_quat
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
-from unloc_core.place_map import PlaceMap, raw_descriptor
+from unloc_core.place_map import PlaceMap
 from unloc_core.preprocess import Preprocessor, SensorInput
 from unloc_core.sensors import Modality, modality_of, resolve_sensor, short_name
 
@@ -56,16 +56,16 @@ def resolve_device(device: str | torch.device) -> torch.device:
     return torch.device(device)
 
 
-REFINE_MODES = ("auto", "none", "retrieval")
+REFINE_MODES = ("auto", "none", "retrieval", "retrieval-turned")
 
 
 def refine_mode(mode: str, place_map: PlaceMap | None, where: str = "checkpoint") -> str:
-    """'none' or 'retrieval' for a requested mode: 'auto' is retrieval when the checkpoint has a place
-    map; 'retrieval' without one is a ValueError naming `where`."""
+    """'none', 'retrieval' or 'retrieval-turned' for a requested mode: 'auto' is retrieval when the
+    checkpoint has a place map; a retrieval mode without one is a ValueError naming `where`."""
     if mode not in REFINE_MODES:
         raise ValueError(f"unknown refinement {mode!r}; expected one of {', '.join(REFINE_MODES)}")
-    if mode == "retrieval" and place_map is None:
-        raise ValueError(f"{where}: has no place map for --refine retrieval (train it with this unloc, "
+    if mode.startswith("retrieval") and place_map is None:
+        raise ValueError(f"{where}: has no place map for --refine {mode} (train it with this unloc, "
                          "which stores one)")
     if mode == "auto":
         return "retrieval" if place_map is not None else "none"
@@ -87,18 +87,21 @@ class Localizer:
         self.sensors = tuple(sensors)
         self.model_id = model_id
         self.preprocessor = Preprocessor(self.cfg)
-        self.place_map = place_map
         self.refine = refine_mode(refine, place_map, "model")
+        # retrieval-turned also compares LiDAR and radar frames turned 180° (streets driven the other way)
+        self.place_map = (PlaceMap(place_map.sensors, replace(place_map.settings, turned=True))
+                          if place_map is not None and self.refine == "retrieval-turned" else place_map)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "auto", fusion: str = "auto",
                         refine: str = "auto") -> Localizer:
         """Load a checkpoint file; ValueError naming the file when it does not fit. `fusion`: 'auto'
         (weighted by the checkpoint's held-out errors when it has them), 'mean' or 'weighted';
-        `refine`: 'auto' (retrieval when the checkpoint has a place map), 'none' or 'retrieval'."""
+        `refine`: 'auto' (retrieval when the checkpoint has a place map), 'none', 'retrieval' or
+        'retrieval-turned'."""
         ckpt: Checkpoint = load_checkpoint(path)
         mode = refine_mode(refine, ckpt.place_map, str(path))
-        chosen = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(path), refined=mode == "retrieval")
+        chosen = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(path), refined=mode != "none")
         return cls(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device, chosen,
                    ckpt.place_map, mode)
 
@@ -177,9 +180,8 @@ class Localizer:
         with torch.inference_mode():
             for s, idxs in groups.items():
                 batch = self.preprocessor.collate(s, [prepared[i][s] for i in idxs]).to(self.device)
-                if self.refine == "retrieval" and self.place_map is not None:
-                    raw = raw_descriptor(self.model, batch, self.place_map.settings)
-                    pos, quat, _ = self.place_map.locate(s, raw)
+                if self.refine != "none" and self.place_map is not None:
+                    pos, quat, _ = self.place_map.locate_batch(self.model, batch)
                 else:
                     t_norm, logq = self.model({s: batch})[s]
                     pos = self.normalizer.denormalize(t_norm.double().cpu().numpy())

@@ -15,15 +15,16 @@ neighbouring training frames).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from unloc_core.geometry import fuse_poses
-from unloc_core.preprocess import SensorBatch
+from unloc_core.config import ModelConfig
+from unloc_core.geometry import fuse_poses, quat_multiply
+from unloc_core.preprocess import SensorBatch, cylinder_features, point_rows
 from unloc_core.sensors import Modality
 
 DESCRIPTOR_VERSION = 1
@@ -39,13 +40,34 @@ class MapSettings:
     dims: int = 256
     k: int = 4
     radius_m: float = 3.0
+    # Also compare LiDAR and radar frames turned by 180° about the vertical: a street driven the other
+    # way matches its map frames with the heading turned (off by default: on drives in the map's
+    # direction it adds wrong matches, L2 0.61 -> 3.19 m on the demo's test drive).
+    turned: bool = False
 
     def __post_init__(self) -> None:
         if min(self.rings, self.side, self.radar_side, self.dims, self.k) < 1 or not self.radius_m > 0:
             raise ValueError(f"bad place-map settings {self}")
 
 
-_SETTING_KEYS = ("rings", "side", "radar_side", "dims", "k", "radius_m")
+_SETTING_KEYS = ("rings", "side", "radar_side", "dims", "k", "radius_m", "turned")
+_TURN = np.array([0.0, 0.0, 1.0, 0.0])  # 180° about z (x, y, z, w)
+
+
+def turned_batch(batch: SensorBatch, cfg: ModelConfig) -> SensorBatch | None:
+    """The batch as seen by the sensor turned 180° about the vertical (x and y negated), or None for
+    cameras (a turned camera sees another scene)."""
+    if batch.modality is Modality.CAMERA:
+        return None
+    if batch.modality is Modality.RADAR:
+        return replace(batch, tensors={**batch.tensors, "image": torch.flip(batch.tensors["image"], (2, 3))})
+    points = point_rows(batch.tensors["features"].cpu().numpy())
+    points[:, :2] *= -1.0
+    feats, voxels = cylinder_features(points, cfg)
+    coords = batch.tensors["coords"].clone()
+    coords[:, 1:] = torch.from_numpy(voxels).to(coords)
+    features = torch.from_numpy(feats).to(batch.tensors["features"])
+    return replace(batch, tensors={**batch.tensors, "features": features, "coords": coords})
 
 
 def raw_descriptor(model: torch.nn.Module, batch: SensorBatch, settings: MapSettings) -> torch.Tensor:
@@ -112,22 +134,41 @@ class PlaceMap:
     sensors: dict[str, SensorPlaces]
     settings: MapSettings = field(default_factory=MapSettings)
 
-    def locate(self, sensor: str, raw: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Positions (B, 3), quaternions (B, 4) and best similarities (B,) for raw descriptors."""
+    def locate(self, sensor: str, raw: torch.Tensor, raw_turned: torch.Tensor | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions (B, 3), quaternions (B, 4) and best similarities (B,) for raw descriptors; with
+        `raw_turned` (the frames turned 180°) a map frame matched turned gives its heading turned."""
         if sensor not in self.sensors:
             raise ValueError(f"{sensor}: the place map has no frames of this sensor "
                              f"(it has {', '.join(self.sensors)})")
         places = self.sensors[sensor]
         sim = (places.project(raw.cpu()) @ places.descriptors.float().T).numpy()
+        turned = np.zeros(sim.shape, dtype=bool)
+        if raw_turned is not None:
+            sim_t = (places.project(raw_turned.cpu()) @ places.descriptors.float().T).numpy()
+            turned = sim_t > sim
+            sim = np.maximum(sim, sim_t)
         k = min(self.settings.k, sim.shape[1])
         top = np.argsort(-sim, axis=1)[:, :k]
         pos = np.zeros((len(sim), 3))
         quat = np.zeros((len(sim), 4))
         for row, cand in enumerate(top):
             near = np.linalg.norm(places.positions[cand] - places.positions[cand[0]], axis=1)
-            chosen = cand[near <= self.settings.radius_m]
-            pos[row], quat[row] = fuse_poses(places.positions[chosen], places.quats_xyzw[chosen])
+            chosen = cand[(near <= self.settings.radius_m) & (turned[row, cand] == turned[row, cand[0]])]
+            quats = places.quats_xyzw[chosen]
+            if turned[row, cand[0]]:
+                quats = quat_multiply(quats, np.broadcast_to(_TURN, quats.shape))
+            pos[row], quat[row] = fuse_poses(places.positions[chosen], quats)
         return pos, quat, sim[np.arange(len(sim)), top[:, 0]]
+
+    @torch.no_grad()
+    def locate_batch(self, model: torch.nn.Module, batch: SensorBatch
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`locate` for a batch of prepared frames (its descriptors, and turned ones where they apply)."""
+        raw = raw_descriptor(model, batch, self.settings)
+        other = turned_batch(batch, model.cfg) if self.settings.turned else None
+        return self.locate(batch.sensor, raw,
+                           raw_descriptor(model, other, self.settings) if other is not None else None)
 
     def to_state(self) -> dict[str, Any]:
         """Tensors and plain values only (a weights-only checkpoint loads it)."""
@@ -148,7 +189,8 @@ class PlaceMap:
             if state["version"] != DESCRIPTOR_VERSION:
                 raise ValueError(f"place map version {state['version']}, this unloc reads "
                                  f"{DESCRIPTOR_VERSION}")
-            settings = MapSettings(**{k: state["settings"][k] for k in _SETTING_KEYS})
+            stored = state["settings"]
+            settings = MapSettings(**{k: stored[k] for k in _SETTING_KEYS if k in stored})
             sensors = {}
             for name, p in state["sensors"].items():
                 places = SensorPlaces(p["mean"].float(), p["axes"].float(), p["descriptors"].float(),

@@ -47,11 +47,12 @@ def add_refine_argument(parser: argparse.ArgumentParser) -> None:
     """--refine, the same for every command that localizes (unloc_core.localizer.REFINE_MODES)."""
     parser.add_argument(
         "--refine",
-        choices=("auto", "none", "retrieval"),
+        choices=("auto", "none", "retrieval", "retrieval-turned"),
         default="auto",
         help="each sensor's pose: none = the paper's regression; retrieval = from the nearest training "
-        "frames by the network's own features (the checkpoint's place map); auto (default): retrieval "
-        "when the checkpoint has a map",
+        "frames by the network's own features (the checkpoint's place map); retrieval-turned = the same, "
+        "LiDAR and radar frames also compared turned 180° (streets driven the other way); auto (default): "
+        "retrieval when the checkpoint has a map",
     )
 
 

@@ -254,7 +254,7 @@ def _place_map(trainer: Trainer, train: list[TrainSample], val: list[TrainSample
     import numpy as np
     import torch
 
-    from unloc_core.place_map import build_place_map, raw_descriptor
+    from unloc_core.place_map import build_place_map
     from unloc_core.trainer import error_summary
 
     started = time.monotonic()
@@ -278,7 +278,7 @@ def _place_map(trainer: Trainer, train: list[TrainSample], val: list[TrainSample
             for b0 in range(0, len(rows), 32):
                 chunk = rows[b0 : b0 + 32]
                 batch = pre.collate(sensor, [s.inputs[sensor] for s in chunk]).to(trainer.device)
-                p, q, _ = place_map.locate(sensor, raw_descriptor(model, batch, place_map.settings))
+                p, q, _ = place_map.locate_batch(model, batch)
                 pos.append(p)
                 quat.append(q)
             errors[sensor] = error_summary(rows, np.concatenate(pos), np.concatenate(quat))

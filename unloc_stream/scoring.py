@@ -175,8 +175,8 @@ def score_with_model(
 ) -> ScoreResult:
     """Run the checkpoint over every sample of `path`; write the estimates to `out_path` when given.
     `fusion` (auto, mean, weighted) is how each combination's poses become one (unloc_core.fusion);
-    `refine` (auto, none, retrieval) whether each sensor's pose is regressed or retrieved from the
-    checkpoint's place map (unloc_core.place_map)."""
+    `refine` (auto, none, retrieval, retrieval-turned) whether each sensor's pose is regressed or
+    retrieved from the checkpoint's place map (unloc_core.place_map)."""
     from unloc_stream.mcap_writer import check_writable_dir
 
     if out_path is not None:  # said at once, not after the first batch in the sink process
@@ -193,7 +193,7 @@ def score_with_model(
         raise UnlocError(str(exc)) from None
     try:
         mode = refine_mode(refine, ckpt.place_map, str(model_path))
-        fuser = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(model_path), refined=mode == "retrieval")
+        fuser = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(model_path), refined=mode != "none")
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     requested = list(resolve_sensors(list(sensors))) if sensors else None

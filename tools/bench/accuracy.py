@@ -169,15 +169,15 @@ def main(argv: list[str] | None = None) -> int:
                      str(out / "cache"), "--seed", str(args.train_seed), *CPU_TRAIN_RECIPE])
         timings["train"] = time.monotonic() - t
         reports: dict[str, tuple[Path, Path]] = {}
-        for split, spec in (("test", test), ("reverse", hard)):
+        for split, spec, mode in (("test", test, "retrieval"), ("reverse", hard, "retrieval-turned")):
             drive = out / f"{spec.drive}.mcap"
             stamp = [model.stat().st_mtime_ns, drive.stat().st_mtime_ns]
             refined, regression = out / f"report_{split}", out / f"report_{split}_regression"
             t = time.monotonic()
-            runner.step(f"score-{split}", f"score the {split} drive (retrieval refinement, beside the "
+            runner.step(f"score-{split}", f"score the {split} drive (--refine {mode}, beside the "
                         "place-recognition baseline)", [refined / "report.json"], stamp,
                         [*unloc, "score", str(drive), "--model", str(model), "--report", str(refined),
-                         "--combinations", combos, "--refine", "retrieval", "--device", "cpu", "--baseline",
+                         "--combinations", combos, "--refine", mode, "--device", "cpu", "--baseline",
                          *map(str, mcaps)])
             runner.step(f"score-{split}-regression", f"score the {split} drive (the paper's regression)",
                         [regression / "report.json"], stamp,
