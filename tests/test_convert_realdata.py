@@ -1,4 +1,4 @@
-"""The readers against the real files in ../shared/realdata: Navtech scans, Apollo PCDs, KITTI data."""
+"""The readers against the real files in tests/data/realdata: Navtech scans, Apollo PCDs, KITTI data."""
 
 from __future__ import annotations
 
@@ -9,17 +9,16 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 sys.path.insert(0, str(ROOT))
 
 from tools.fixtures.kitti import TR_00  # noqa: E402
 from tools.fixtures.mcap_dump import read_all  # noqa: E402
 from tools.fixtures.oxford import write_timestamps  # noqa: E402
+from tools.fixtures.realdata import REALDATA as REAL  # noqa: E402
 from unloc_stream import navtech  # noqa: E402
 from unloc_stream.cli import main  # noqa: E402
 from unloc_stream.datasets.pcd import read_pcd  # noqa: E402
 
-pytestmark = pytest.mark.skipif(not REAL.is_dir(), reason="../shared/realdata is not present")
 RADAR = sorted((REAL / "oxford-radar").glob("*.png"))
 APOLLO = sorted((REAL / "apollo-southbay").glob("*.pcd"))
 

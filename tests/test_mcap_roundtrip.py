@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tools.fixtures.realdata import REALDATA
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream.errors import UnlocError
 from unloc_stream.mcap_reader import (
@@ -21,7 +22,6 @@ from unloc_stream.mcap_reader import (
 )
 from unloc_stream.mcap_writer import McapWriter
 
-REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 T0 = 1547131046353776000
 
 LIDAR_DTYPE = np.dtype(

@@ -6,17 +6,17 @@ from __future__ import annotations
 import io
 import struct
 import zlib
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from PIL import Image
 
+from tools.fixtures.realdata import REALDATA
 from unloc_stream.errors import UnlocError
 from unloc_stream.png_gray import PNG_SIGNATURE, _decode_sub_filtered, decode_png_gray
 
-REAL_RADAR = sorted((Path(__file__).parents[2] / "shared" / "realdata" / "oxford-radar").glob("*.png"))
+REAL_RADAR = sorted((REALDATA / "oxford-radar").glob("*.png"))
 
 
 def pillow(data: bytes) -> np.ndarray:
@@ -72,7 +72,6 @@ def test_opencv_written_images_take_the_fast_path_and_match_pillow(shape):
     np.testing.assert_array_equal(decode_png_gray(data, "x.png"), expected)
 
 
-@pytest.mark.skipif(not REAL_RADAR, reason="../shared/realdata not present")
 def test_real_oxford_radar_scans_take_the_fast_path():
     for path in REAL_RADAR:
         data = path.read_bytes()

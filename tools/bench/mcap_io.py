@@ -18,17 +18,20 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from tools.fixtures.realdata import REALDATA
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream.mcap_reader import McapReader, decode
 from unloc_stream.mcap_writer import McapWriter
 
-REALDATA = Path(__file__).resolve().parents[3] / "shared" / "realdata"
 LIDAR = np.dtype(
     [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"), ("time", "<f4")]
 )

@@ -16,7 +16,7 @@
    its place beside the same replay and recorder (their share of 3a); 3b: the worker predicting.
 
 Payload sizes are the real ones: HDL-32E scans of 34,560 points x 22 bytes, 1024x1024 Bayer mono
-images, the real Navtech PNGs of ../shared/realdata. Run:
+images, the real Navtech PNGs of tests/data/realdata. Run:
 `.venv/bin/python tools/bench/pipeline.py [--seconds 60] [--json out.json]`; `--idle-priority` has the
 recorder write from an idle-priority thread (`unloc record --idle-priority`), `--hogs 2` adds two busy
 processes for the whole run (a loaded host), `--worker-pace radar` paces part 3b's worker by the radar.
@@ -43,8 +43,8 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from tools.bench.host import StealMeter, steal_text  # noqa: E402
+from tools.fixtures.realdata import REALDATA  # noqa: E402
 
-REALDATA = REPO.parent / "shared" / "realdata"
 T0 = 1_547_131_046_353_776_000
 SENSORS = {  # sensor: (rate Hz, kind)
     "velodyne_left": (20.0, "lidar"), "velodyne_right": (20.0, "lidar"),
