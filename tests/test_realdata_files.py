@@ -15,7 +15,8 @@ SHA256 = {
     "apollo-southbay/apollo_pair_gt.txt": "fc4033e1db724a309b05799695a2495cbaed9e7466c447425d27a381a2066d6e",
     "kitti-poses/KITTI_00_gt.txt": "90791a4113df979b149fa9e1104e960ea59f525a8318a202dbb6aec1a3d88793",
     "kitti-poses/KITTI_00_gt_times.txt": "99a2899466cdc28dd292b4856d214a8b0aab035b91b02bb6afcb4ff363e7d421",
-    "kitti-velodyne/kitti_object_000008_fov.bin": "3b9de6cc966534900f6a1bdc93b21772e47a334eb2ef18082021956520d902d1",
+    "kitti-velodyne/kitti_object_000008_fov.bin":
+        "3b9de6cc966534900f6a1bdc93b21772e47a334eb2ef18082021956520d902d1",
     "kitti-velodyne/semantickitti_seq00_000000_50pts.bin":
         "637770bb4caba212f4e2e4c33c30efbd220de95deeedf525bef004e5c72eeb88",
     "oxford-radar/1547120953445209.png": "64dc4ec2b403bf8bf32c76a6b384eefccda8cf749ebbd1d12db60c5e92b3fa16",
