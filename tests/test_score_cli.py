@@ -234,3 +234,22 @@ def test_an_interrupted_report_leaves_no_scored_file(setup, tmp_path: Path, monk
     assert _score(setup, "-o", str(out), "--report", str(tmp_path / "r")) == 130
     assert not out.exists() and not (tmp_path / "r").exists()
     assert "interrupted" in capsys.readouterr().err
+
+
+def test_report_takes_the_world_frame_from_the_file(setup, tmp_path) -> None:
+    """A converted file's metadata `dataset.world_frame` reaches the report (its meta, and the plots'
+    orientation: Oxford's x northing goes up); recorded estimates take it from the --truth file."""
+    from unloc_stream.scoring import world_frame_of
+
+    world = "UTM: x northing, y easting, z down"
+    drive = write_drive(tmp_path / "oxford.mcap", n_samples=N, sensors=SENSORS,
+                        metadata={"dataset": {"name": "oxford", "world_frame": world}})
+    assert world_frame_of(drive) == world and world_frame_of(setup["drive"]) == ""
+    assert main(["score", str(drive), "--model", str(setup["model"]), "--threads", "1", "-q", "--workers",
+                 "0", "-o", str(tmp_path / "s.mcap"), "--report", str(tmp_path / "rep"), "--no-plots"]) == 0
+    assert json.loads((tmp_path / "rep" / "report.json").read_text())["meta"]["world frame"] == world
+    assert main(["score", str(tmp_path / "s.mcap"), "--truth", str(drive), "--report", str(tmp_path / "rec"),
+                 "--no-plots"]) == 0
+    assert json.loads((tmp_path / "rec" / "report.json").read_text())["meta"]["world frame"] == world
+    assert main(["score", str(tmp_path / "s.mcap"), "--report", str(tmp_path / "bare"), "--no-plots"]) == 0
+    assert "world frame" not in json.loads((tmp_path / "bare" / "report.json").read_text())["meta"]

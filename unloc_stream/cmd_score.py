@@ -137,12 +137,15 @@ def run(args: argparse.Namespace) -> int:
             "scoring samples/s": round(result.samples_per_s, 2),
             "inference samples/s": round(result.samples / max(result.inference_seconds, 1e-9), 2),
         }
+    if result.world_frame:
+        meta["world frame"] = result.world_frame
     if result.notes:
         meta["notes"] = list(result.notes)
     if args.report is not None:
         try:
             stats = write_report(
-                args.report, result.tracks, sequence=args.file.stem, meta=meta, plots=not args.no_plots
+                args.report, result.tracks, sequence=args.file.stem, meta=meta, plots=not args.no_plots,
+                world_frame=result.world_frame,
             )
         except BaseException:  # Ctrl-C or a failure while reporting: the run leaves neither output
             if args.output is not None:

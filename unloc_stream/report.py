@@ -8,6 +8,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -95,8 +96,21 @@ def _pair(t: float, r: float) -> str:
     return f"{_fmt(t)}, {_fmt(r)}°"
 
 
-def markdown(title: str, sequence: str, stats: dict[str, ErrorStats], meta: dict[str, object]) -> str:
-    """report.md: the Tables I/II row (mean), medians, p95, the Apollo (RMSE) and Perth-WA (MAE) layouts."""
+def fused_combination(names: list[str] | tuple[str, ...]) -> str | None:
+    """The combination that fuses the most sensors: `fused` (unloc score without --ablation, the live
+    worker), `all` (--ablation), else the one of the most `+`-joined sensors; None for single sensors."""
+    for name in ("fused", "all"):
+        if name in names:
+            return name
+    joined = [n for n in names if "+" in n]
+    return max(joined, key=lambda n: n.count("+")) if joined else None
+
+
+def markdown(title: str, sequence: str, stats: dict[str, ErrorStats], meta: dict[str, object],
+             truth_files: dict[str, str] | None = None, plots: bool = True) -> str:
+    """report.md: the Tables I/II row (mean), medians, p95, RMSE, the Apollo (RMSE) and Perth-WA (MAE)
+    layouts. `truth_files` names the TUM truth of each combination (truth.tum where not named); `plots`:
+    whether the PNG plots were written (they are named only then)."""
     names = list(stats)
     out = [f"# {title}", ""]
     for key, value in meta.items():
@@ -116,111 +130,227 @@ def markdown(title: str, sequence: str, stats: dict[str, ErrorStats], meta: dict
     )
     out += ["", "## Per combination", ""]
     out.append(
-        "| combination | samples | mean t (m) | median t (m) | p95 t (m) | mean r (°) | median r (°) | "
-        "p95 r (°) | max t (m) | max r (°) |"
+        "| combination | samples | mean t (m) | median t (m) | p95 t (m) | RMSE t (m) | max t (m) | "
+        "mean r (°) | median r (°) | p95 r (°) | RMSE r (°) | max r (°) |"
     )
-    out.append("|---" * 10 + "|")
+    out.append("|---" * 12 + "|")
     for n in names:
         s = stats[n]
         t, r = s.translation_m, s.rotation_deg
         out.append(
             f"| {n} | {s.count} | {_fmt(t.mean, 3)} | {_fmt(t.median, 3)} | {_fmt(t.p95, 3)} | "
-            f"{_fmt(r.mean, 3)} | {_fmt(r.median, 3)} | {_fmt(r.p95, 3)} | {_fmt(t.max, 3)} | "
-            f"{_fmt(r.max, 3)} |"
+            f"{_fmt(t.rmse, 3)} | {_fmt(t.max, 3)} | {_fmt(r.mean, 3)} | {_fmt(r.median, 3)} | "
+            f"{_fmt(r.p95, 3)} | {_fmt(r.rmse, 3)} | {_fmt(r.max, 3)} |"
         )
+    out += ["", "t: the distance between estimated and true position; r: the angle of the rotation between "
+            "them. RMSE t is the root mean square of that distance (report.json "
+            "`translation_m.rmse`, what `evo_ape` calls the translation RMSE)."]
     axis_head = "| combination | Yaw | Roll | Pitch | Rot | X | Y | Z | Trans |"
-    for label, attr, rot, trans in (
+    for label, attr, rot, trans, key in (
         (
             "RMSE per axis (layout of the paper's Apollo-SouthBay table; deg and m)",
             "rmse_axis",
             "rmse_rotation",
             "rmse_translation",
+            "rmse_per_axis_mean",
         ),
         (
             "Mean absolute error per axis (layout of the paper's Perth-WA table; deg and m)",
             "mae_axis",
             "mae_rotation",
             "mae_translation",
+            "mae_per_axis_mean",
         ),
     ):
-        out += ["", f"## {label}", "", axis_head, "|---" * 9 + "|"]
+        what = "RMSE" if key.startswith("rmse") else "MAE"
+        out += ["", f"## {label}", "",
+                f"Rot and Trans are the mean of the three axes' {what} (report.json `{key}_deg`, "
+                f"`{key}_m`), as the paper's table has them; not the {what} of the rotation angle or of "
+                "the translation distance, which the per-combination table gives.", "",
+                axis_head, "|---" * 9 + "|"]
         for n in names:
             s = stats[n]
             ax = getattr(s, attr)
             cells = [f"{_fmt(ax[a], 3)}°" for a in AXES[3:]] + [f"{_fmt(getattr(s, rot), 3)}°"]
             cells += [_fmt(ax[a], 3) for a in AXES[:3]] + [_fmt(getattr(s, trans), 3)]
             out.append(f"| {n} | " + " | ".join(cells) + " |")
+    example = fused_combination(names) or names[0]
+    truth = (truth_files or {}).get(example, "truth.tum")
     out += [
         "",
         "## Files",
         "",
         "- `truth.tum`, `estimate_<combination>.tum`: TUM trajectories (`truth_<combination>.tum` where "
-        "a combination has its own times); `evo_ape tum truth.tum estimate_fused.tum` gives the "
-        "translation mean, median and RMSE above.",
-        "- `trajectory_<combination>.png`, `error_time.png`, `error_cdf.png`: plots.",
+        f"a combination has its own times); `evo_ape tum {truth} estimate_{example}.tum` gives the "
+        f"translation mean, median and RMSE of {example} above.",
+        *(["- `trajectory_<combination>.png` (from above, one colour scale for every combination), "
+           "`error_time.png`, `error_cdf.png`: plots."] if plots else []),
         "",
     ]
     return "\n".join(out)
 
 
-def _plot(out_dir: Path, tracks: dict[str, Track], errors: dict[str, PoseErrors]) -> list[str]:
-    """Trajectory from above coloured by error, error over time and the error CDF; returns file names."""
+def combination_json(s: ErrorStats) -> dict[str, object]:
+    """One combination's figures in report.json. `translation_m.rmse` is the RMSE of the translation
+    distance; `rmse_per_axis_mean_m` the mean of the x, y, z RMSE (the Apollo table's Trans column),
+    and likewise for rotation and for the MAE (the Perth-WA table's)."""
+    return {
+        "count": s.count,
+        "translation_m": s.translation_m.to_dict(),
+        "rotation_deg": s.rotation_deg.to_dict(),
+        "rmse_axis": dict(s.rmse_axis),
+        "mae_axis": dict(s.mae_axis),
+        "rmse_per_axis_mean_m": s.rmse_translation,
+        "rmse_per_axis_mean_deg": s.rmse_rotation,
+        "mae_per_axis_mean_m": s.mae_translation,
+        "mae_per_axis_mean_deg": s.mae_rotation,
+    }
+
+
+@dataclass(frozen=True)
+class MapView:
+    """How a trajectory is drawn from above: which world axis goes to the right and which up (indices
+    into a position), their names, and the origin (m) subtracted from each so ticks are plain metres."""
+
+    right: int
+    up: int
+    right_name: str
+    up_name: str
+    origin: tuple[float, float] = (0.0, 0.0)  # (right, up)
+
+    def xy(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Plot coordinates of (N, 3) world positions: metres to the right and up from the origin."""
+        return positions[:, self.right] - self.origin[0], positions[:, self.up] - self.origin[1]
+
+    def labels(self) -> tuple[str, str]:
+        """Axis labels that say the origin subtracted."""
+        return (f"{self.right_name} − {self.origin[0]:.0f} (m)", f"{self.up_name} − {self.origin[1]:.0f} (m)")
+
+
+def map_view(world_frame: str | None, positions: np.ndarray | None = None) -> MapView:
+    """East (or what stands for it) to the right and north (or ahead) up, for the file's `world` frame
+    (metadata `dataset.world_frame`). Oxford's UTM world is x northing, y easting, z down, so y goes to
+    the right and x up; any other z-down frame (x forward, y right) likewise; a z-up frame (or one not
+    named) x to the right and y up. Both are views from above, not mirrored. The origin is the first of
+    `positions` rounded to the metre."""
+    text = (world_frame or "").lower()
+    if "x northing" in text and "y easting" in text:
+        view = MapView(1, 0, "easting", "northing")
+    elif "z down" in text:
+        view = MapView(1, 0, "world y (right)", "world x (forward)")
+    else:
+        view = MapView(0, 1, "world x", "world y")
+    if positions is not None and len(positions):
+        first = np.asarray(positions, dtype=np.float64)[0]
+        view = MapView(view.right, view.up, view.right_name, view.up_name,
+                       (float(np.round(first[view.right])), float(np.round(first[view.up]))))
+    return view
+
+
+FUSED_STYLE = {"color": "black", "lw": 2.2, "zorder": 10}
+OTHER_STYLE = {"lw": 0.9, "alpha": 0.8, "zorder": 2}
+
+
+def figures(tracks: dict[str, Track], errors: dict[str, PoseErrors], world_frame: str | None = None
+            ) -> dict[str, Any]:
+    """The report's matplotlib figures by file name: a trajectory from above per combination (one
+    colour scale for all), the errors over time and their CDF (the fused combination drawn on top in
+    black, the legend beside the axes). The caller saves and closes them."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import Normalize
 
-    files: list[str] = []
+    out: dict[str, Any] = {}
+    longest = max(tracks.values(), key=lambda tr: len(tr.timestamps_ns))
+    view = map_view(world_frame, longest.t_true)
+    top = max(float(np.max(e.translation_m)) for e in errors.values() if len(e))
+    norm = Normalize(vmin=0.0, vmax=top if top > 0 else 1.0)
+    cmap = matplotlib.colormaps["viridis"]
     for name, tr in tracks.items():
-        fig, ax = plt.subplots(figsize=(7, 6))
-        ax.plot(tr.t_true[:, 0], tr.t_true[:, 1], "-", color="0.4", lw=1.5, label="truth")
-        sc = ax.scatter(
-            tr.t_est[:, 0],
-            tr.t_est[:, 1],
-            c=errors[name].translation_m,
-            s=10,
-            cmap="viridis",
-            label="estimate",
-        )
-        fig.colorbar(sc, ax=ax, label="translation error (m)")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
+        err = errors[name].translation_m
+        tx, ty = view.xy(tr.t_true)
+        ex, ey = view.xy(tr.t_est)
+        span_x = float(np.ptp(np.concatenate([tx, ex]))) + 10.0
+        span_y = float(np.ptp(np.concatenate([ty, ey]))) + 10.0
+        fig, ax = plt.subplots(figsize=(9.0, float(np.clip(7.5 * span_y / span_x, 3.8, 8.0)) + 1.2),
+                               layout="constrained")
+        ax.plot(tx, ty, "-", color="0.75", lw=4.0, solid_capstyle="round", zorder=1, label="truth")
+        ax.plot(tx, ty, ".", color="0.3", ms=3, zorder=2, label="truth at each estimate")
+        links = LineCollection(np.stack([np.stack([tx, ty], 1), np.stack([ex, ey], 1)], 1),
+                               colors=cmap(norm(err)), linewidths=1.0, alpha=0.85, zorder=3,
+                               label="estimate to its truth")
+        ax.add_collection(links)
+        sc = ax.scatter(ex, ey, c=err, cmap=cmap, norm=norm, s=16, zorder=4, edgecolors="none",
+                        label="estimate")
+        ax.plot(tx[:1], ty[:1], "o", ms=10, mfc="white", mec="black", mew=1.5, zorder=5, label="start")
+        ax.plot(tx[-1:], ty[-1:], "s", ms=9, color="black", zorder=5, label="end")
+        fig.colorbar(sc, ax=ax, label="translation error (m),\nthe same scale in every trajectory plot")
+        xlabel, ylabel = view.labels()
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.ticklabel_format(useOffset=False, style="plain")
         ax.set_aspect("equal", adjustable="datalim")
-        ax.set_title(f"{name}: trajectory from above")
-        ax.legend(loc="best")
-        fname = f"trajectory_{name}.png"
-        fig.savefig(out_dir / fname, dpi=100, bbox_inches="tight")
-        plt.close(fig)
-        files.append(fname)
+        ax.grid(True, alpha=0.3)
+        ax.set_title(f"{name}: trajectory from above, mean error {float(np.mean(err)):.1f} m")
+        ax.legend(loc="best", fontsize="small")
+        out[f"trajectory_{name}.png"] = fig
 
-    fig, (ax_t, ax_r) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fused = fused_combination(list(errors))
+    order = [n for n in errors if n != fused] + ([fused] if fused else [])  # the fused line drawn last
+
+    def legend(ax: Any, anchor: tuple[float, float]) -> None:
+        """Beside the axes, the fused combination first."""
+        handles, labels = ax.get_legend_handles_labels()
+        pairs = sorted(zip(labels, handles, strict=True), key=lambda p: p[0] != fused)
+        ax.legend([h for _, h in pairs], [lb for lb, _ in pairs], loc="upper left",
+                  bbox_to_anchor=anchor, fontsize="small", title="combination")
+
     t0 = min(int(tr.timestamps_ns[0]) for tr in tracks.values() if len(tr.timestamps_ns))
-    for name, err in errors.items():
+    fig, (ax_t, ax_r) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, layout="constrained")
+    for name in order:
+        err = errors[name]
         secs = (err.timestamps_ns - t0) / 1e9
-        ax_t.plot(secs, err.translation_m, lw=1, label=name)
-        ax_r.plot(secs, err.rotation_deg, lw=1, label=name)
+        style = FUSED_STYLE if name == fused else OTHER_STYLE
+        ax_t.plot(secs, err.translation_m, label=name, **style)
+        ax_r.plot(secs, err.rotation_deg, label=name, **style)
     ax_t.set_ylabel("translation error (m)")
     ax_r.set_ylabel("rotation error (deg)")
     ax_r.set_xlabel("time since start (s)")
-    ax_t.legend(loc="upper right", fontsize="small")
-    fig.savefig(out_dir / "error_time.png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    files.append("error_time.png")
+    for ax in (ax_t, ax_r):
+        ax.grid(True, alpha=0.3)
+    legend(ax_t, (1.01, 1.0))
+    out["error_time.png"] = fig
 
-    fig, (ax_t, ax_r) = plt.subplots(1, 2, figsize=(10, 4))
-    for name, err in errors.items():
+    fig, (ax_t, ax_r) = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
+    for name in order:
+        err = errors[name]
+        style = FUSED_STYLE if name == fused else OTHER_STYLE
         for ax, values in ((ax_t, err.translation_m), (ax_r, err.rotation_deg)):
             v = np.sort(values)
-            ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", label=name)
+            ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", label=name, **style)
     ax_t.set_xlabel("translation error (m)")
     ax_r.set_xlabel("rotation error (deg)")
     for ax in (ax_t, ax_r):
         ax.set_ylabel("fraction of samples")
         ax.grid(True, alpha=0.3)
-    ax_r.legend(loc="lower right", fontsize="small")
-    fig.savefig(out_dir / "error_cdf.png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    files.append("error_cdf.png")
+    legend(ax_r, (1.02, 1.0))
+    out["error_cdf.png"] = fig
+    return out
+
+
+def _plot(out_dir: Path, tracks: dict[str, Track], errors: dict[str, PoseErrors],
+          world_frame: str | None = None) -> list[str]:
+    """Write the figures as PNG; returns the file names."""
+    import matplotlib.pyplot as plt
+
+    files: list[str] = []
+    for fname, fig in figures(tracks, errors, world_frame).items():
+        fig.savefig(out_dir / fname, dpi=100, bbox_inches="tight")
+        plt.close(fig)
+        files.append(fname)
     return files
 
 
@@ -261,8 +391,10 @@ def write_report(
     meta: dict[str, object] | None = None,
     title: str = "UnLoc scoring report",
     plots: bool = True,
+    world_frame: str | None = None,
 ) -> dict[str, ErrorStats]:
-    """Write report.md, report.json, the plots and TUM files into out_dir, all at once (temp dir + rename)."""
+    """Write report.md, report.json, the plots and TUM files into out_dir, all at once (temp dir + rename).
+    `world_frame` (the file's metadata `dataset.world_frame`) decides how the trajectories are drawn."""
     out_dir = Path(out_dir)
     if not tracks:
         raise UnlocError(f"{out_dir}: nothing to report (no estimates)")
@@ -276,6 +408,7 @@ def write_report(
         truth_src = max(tracks.values(), key=lambda tr: len(tr.timestamps_ns))
         write_tum(tmp / "truth.tum", truth_src.timestamps_ns, truth_src.t_true, truth_src.q_true)
         tum_files = ["truth.tum"]
+        own_truth: dict[str, str] = {}
         truth_times = set(truth_src.timestamps_ns.tolist())
         for name, tr in tracks.items():
             write_tum(tmp / f"estimate_{name}.tum", tr.timestamps_ns, tr.t_est, tr.q_est)
@@ -283,7 +416,8 @@ def write_report(
             if not truth_times.issuperset(tr.timestamps_ns.tolist()):
                 write_tum(tmp / f"truth_{name}.tum", tr.timestamps_ns, tr.t_true, tr.q_true)
                 tum_files.append(f"truth_{name}.tum")
-        files = _plot(tmp, tracks, errors) if plots else []
+                own_truth[name] = f"truth_{name}.tum"
+        files = _plot(tmp, tracks, errors, world_frame) if plots else []
         doc = {
             "title": title,
             "sequence": sequence,
@@ -291,11 +425,11 @@ def write_report(
                 k: (v if isinstance(v, int | float | str | bool | list | dict) or v is None else str(v))
                 for k, v in meta.items()
             },
-            "combinations": {n: s.to_dict() for n, s in stats.items()},
+            "combinations": {n: combination_json(s) for n, s in stats.items()},
             "files": ["report.md", "report.json", *tum_files, *files],
         }
         (tmp / "report.json").write_text(json.dumps(doc, indent=2) + "\n")
-        (tmp / "report.md").write_text(markdown(title, sequence, stats, meta))
+        (tmp / "report.md").write_text(markdown(title, sequence, stats, meta, own_truth, bool(files)))
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old")
             shutil.rmtree(old, ignore_errors=True)

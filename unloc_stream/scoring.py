@@ -87,6 +87,7 @@ class ScoreResult:
     notes: list[str] = field(default_factory=list)
     first_batch: tuple[int, float] = (0, 0.0)  # samples and seconds when the first batch was written
     fusion: str = ""  # how the combinations were fused (Fusion.describe)
+    world_frame: str = ""  # the file's metadata dataset.world_frame ("" when it has none)
 
     @property
     def samples_per_s(self) -> float:
@@ -100,6 +101,18 @@ class ScoreResult:
         if self.samples <= n0 or self.seconds <= t0:
             return self.samples_per_s
         return (self.samples - n0) / (self.seconds - t0)
+
+
+def world_frame_of(path: Path) -> str:
+    """The `world` frame a converted file's poses are in (metadata `dataset`, key `world_frame`: Oxford's
+    "UTM: x northing, y easting, z down"); "" when the file does not say."""
+    from unloc_stream.mcap_reader import McapReader
+
+    with McapReader(path) as reader:
+        for record in reader.metadata():
+            if record.name == "dataset" and record.data.get("world_frame"):
+                return record.data["world_frame"]
+    return ""
 
 
 def plan_sensors(
@@ -198,6 +211,7 @@ def score_with_model(
             result = _score(path, samples, localizer, feeder, sink, plan, batch_size, workers, progress,
                             threads)
             result.fusion = metadata["fusion"]
+            result.world_frame = world_frame_of(path)
             return result
         except BaseException:
             sink.abort()
@@ -405,4 +419,6 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
             f"[{int(t_times[0])}, {int(t_times[-1])}] ns of {truth_src}"
         )
     combos = [Combination(n, ()) for n in tracks]
-    return ScoreResult(tracks, count, time.perf_counter() - start, 0.0, combos, [], notes)
+    world = world_frame_of(truth_src) or (world_frame_of(poses_path) if truth_src != poses_path else "")
+    return ScoreResult(tracks, count, time.perf_counter() - start, 0.0, combos, [], notes,
+                       world_frame=world)
