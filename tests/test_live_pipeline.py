@@ -88,6 +88,26 @@ def test_pipeline_replays_localizes_records_and_sums_up(tmp_path: Path) -> None:
     assert 0 < report["combinations"]["worker"]["translation_m"]["mean"] < 50
 
 
+def test_pipeline_quiet_with_a_topic_list(tmp_path: Path) -> None:
+    """-q: no status, progress or ready line, no summary on stdout (the JSON file has it); --topics as one
+    comma list reaches the replay, which sends those channels only."""
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt")
+    drive = tmp_path / "drive.mcap"
+    counts = write_drive(drive, seconds=1.0)
+    summary_path = tmp_path / "summary.json"
+    argv = ["pipeline", "--topics", "/velodyne_left,/velodyne_right", str(drive), "--model", str(ckpt),
+            "-o", str(tmp_path / "poses.mcap"), "--sensors", "L1", "--drain", "1", "--prefix", "unloc/pq",
+            "--summary-json", str(summary_path), "-q"]
+    res = subprocess.run(unloc(*argv), capture_output=True, text=True, timeout=150)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout == ""
+    for chatter in ("pipeline:", "ready under", "msg/s", "ETA"):
+        assert chatter not in res.stderr, res.stderr
+    summary = json.loads(summary_path.read_text())
+    assert summary["frames_replayed"] == counts["/velodyne_left"] + counts["/velodyne_right"]
+    assert summary["poses"] > 0
+
+
 def test_router_mode_replay_router_worker_recorder(tmp_path: Path) -> None:
     ckpt = tiny_checkpoint(tmp_path / "tiny.pt", sensors=("velodyne_left",))
     drive = tmp_path / "drive.mcap"
@@ -111,7 +131,7 @@ def test_router_mode_replay_router_worker_recorder(tmp_path: Path) -> None:
             info = s.info
             assert info.routers_zid() and not info.peers_zid()
         tokens = [recorder_token_key("unloc/rt", "recorder"), worker_token_key("unloc/rt", "worker")]
-        rep = procs.start("replay", unloc("replay", str(drive), "--quiet", "--wait-for", *tokens,
+        rep = procs.start("replay", unloc("replay", str(drive), "--quiet", "--wait-for", ",".join(tokens),
                                           "--wait-subscribers", "20", *client))
         assert rep.wait(timeout=40) == 0, procs.stderr("replay")
         # Stop once the worker has every frame (the router sends the recorder's copy in the same step).

@@ -58,7 +58,7 @@ class Live:
         """A looping replay of one group of topics in its own process."""
         self.procs.start(f"replay-{group}", unloc(
             "replay", str(self.drive), "--loop", "--quiet", "--wait-subscribers", "0", "--prefix", PREFIX,
-            "--connect", f"tcp/127.0.0.1:{self.port}", "--topics", *GROUPS[group]))
+            "--connect", f"tcp/127.0.0.1:{self.port}", "--topics", ",".join(GROUPS[group])))
 
     def status(self) -> dict[str, Any]:
         """The worker's status through its queryable."""

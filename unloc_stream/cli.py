@@ -9,20 +9,36 @@ import sys
 
 from unloc_stream.errors import UnlocError
 
-# name -> (module, one-line help). Each module defines `add_arguments(parser)` and `run(args) -> int`.
-COMMANDS: dict[str, tuple[str, str]] = {
-    "info": ("unloc_stream.cmd_info", "describe an MCAP file: channels, rates, times, metadata, damage"),
-    "convert": ("unloc_stream.cmd_convert", "convert a dataset folder (oxford, apollo, kitti, pcd) to MCAP"),
-    "model": ("unloc_stream.cmd_model", "print the network's stage shapes and parameter counts"),
-    "train": ("unloc_stream.cmd_train", "train UnLoc on the common-ground-truth samples of MCAP files"),
-    "score": ("unloc_stream.cmd_score", "run a model over MCAP files in batch; write poses and a report"),
-    "replay": ("unloc_stream.cmd_replay", "publish an MCAP file's channels over Zenoh at their pace"),
-    "localize": ("unloc_stream.cmd_localize", "live worker: localize from the sensors on Zenoh"),
-    "record": ("unloc_stream.cmd_record", "record Zenoh traffic to MCAP, bytes and times unchanged"),
-    "pipeline": ("unloc_stream.cmd_pipeline", "replay, worker and recorder as three processes; a summary"),
-    "sensors": ("unloc_stream.cmd_sensors", "get or set a running worker's sensors, or read its status"),
-    "view": ("unloc_stream.cmd_view", "serve the live system to the Foxglove app over WebSocket"),
+# name -> (module, what it takes, one-line help). Each module defines `add_arguments(parser)` and
+# `run(args) -> int`; the top-level help lists each command as "TAKES — HELP".
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "info": ("unloc_stream.cmd_info", "FILE.mcap",
+             "describe the file: channels, rates, times, metadata, damage"),
+    "convert": ("unloc_stream.cmd_convert", "oxford|apollo|kitti|pcd SRC -o OUT.mcap",
+                "convert one dataset folder to one MCAP file"),
+    "model": ("unloc_stream.cmd_model", "[--preset paper|small | --checkpoint CKPT]",
+              "print the network's stage shapes and parameter counts"),
+    "train": ("unloc_stream.cmd_train", "FILE.mcap... -o CKPT",
+              "train UnLoc on the common-ground-truth samples of one or more MCAP files"),
+    "score": ("unloc_stream.cmd_score", "FILE.mcap [--model CKPT] [-o SCORED.mcap] [--report DIR]",
+              "localize every sample of the file in batch (or score the estimates recorded in it); "
+              "poses and a report"),
+    "replay": ("unloc_stream.cmd_replay", "FILE.mcap",
+               "publish the file's channels over Zenoh at their recorded pace"),
+    "localize": ("unloc_stream.cmd_localize", "--model CKPT",
+                 "live worker: localize from the sensors on Zenoh, publish poses"),
+    "record": ("unloc_stream.cmd_record", "OUT.mcap",
+               "record Zenoh traffic to one MCAP file, bytes and times unchanged"),
+    "pipeline": ("unloc_stream.cmd_pipeline", "FILE.mcap --model CKPT -o POSES.mcap",
+                 "replay, worker and recorder as three processes; a summary"),
+    "sensors": ("unloc_stream.cmd_sensors", "[--name NAME] [--set L1,C1,R | --status]",
+                "get or set a running worker's sensors, or read its status"),
+    "view": ("unloc_stream.cmd_view", "",
+             "serve the live system to the Foxglove app over WebSocket"),
 }
+
+DEVICE_HELP = "auto (cuda when present), cpu or cuda"
+"""The help of --device, the same for every command that runs the network (localize, train, score)."""
 
 EPILOG = """examples:
   unloc convert oxford ~/data/2019-01-10-14-36-48-radar-oxford-10k -o drive.mcap
@@ -41,6 +57,32 @@ def add_fusion_argument(parser: argparse.ArgumentParser) -> None:
                         help="how the sensors' poses become one: weighted by each sensor's held-out error "
                              "stored in the checkpoint (inverse variance), mean (equal weights), "
                              "or auto (weighted when the checkpoint has the errors)")
+
+
+def add_device_argument(parser: argparse.ArgumentParser) -> None:
+    """--device, with the same default (auto) for every command that runs the network."""
+    parser.add_argument("--device", default="auto", help=DEVICE_HELP)
+
+
+def add_quiet_argument(parser: argparse.ArgumentParser, also: str = "") -> None:
+    """-q/--quiet, the same flag on every command that prints progress; `also` says what else it keeps
+    off stdout (a summary), beside the progress line on stderr."""
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="no progress line on stderr" + (f"; {also}" if also else ""))
+
+
+def comma_list(text: str) -> list[str]:
+    """The values of a list option given as one comma-separated word (`--topics /radar,/velodyne_left`),
+    so that it never takes a positional argument that follows; empty items are dropped."""
+    items = [s.strip() for s in text.split(",") if s.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
+    return items
+
+
+def add_list_argument(parser: argparse.ArgumentParser, flag: str, metavar: str, help: str) -> None:
+    """A list option as a comma list; given twice, the lists add up."""
+    parser.add_argument(flag, type=comma_list, action="extend", default=None, metavar=metavar, help=help)
 
 
 def check_device(name: str) -> None:
@@ -102,14 +144,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"unloc {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module_name, help_text) in COMMANDS.items():
+    for name, (module_name, takes, what) in COMMANDS.items():
+        help_text = f"{takes} — {what}" if takes else what
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
             if exc.name == module_name:
                 continue
             raise
-        doc = (module.__doc__ or help_text).strip()
+        doc = (module.__doc__ or what).strip()
         cmd = sub.add_parser(
             name, help=help_text, description=doc, epilog=getattr(module, "EXAMPLES", None),
             formatter_class=_Formatter,

@@ -16,6 +16,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from unloc_stream.cli import add_quiet_argument
+
 if TYPE_CHECKING:
     from unloc_stream.datasets.base import Listing
 
@@ -103,7 +105,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="a sample pairs frames at most S seconds from the anchor frame (0: no limit)",
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress line and no summary")
+    add_quiet_argument(parser, "no summary on stderr")
     for cls in datasets.values():
         cls.add_arguments(parser)
 

@@ -11,6 +11,7 @@ import sys
 from datetime import UTC, datetime
 from typing import Any
 
+from unloc_stream.cli import add_quiet_argument
 from unloc_stream.errors import UnlocError
 
 EXAMPLES = """examples:
@@ -26,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `unloc info`."""
     parser.add_argument("file", help="the MCAP file")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
-    parser.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    add_quiet_argument(parser)
 
 
 def iso_utc(ns: int | None) -> str:
@@ -188,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.progress import Progress
 
     with McapReader(args.file, tolerate_damage=True) as reader:
-        show = not args.no_progress and reader.size >= PROGRESS_MIN_BYTES
+        show = not args.quiet and reader.size >= PROGRESS_MIN_BYTES
         progress = Progress(f"scanning {args.file}", unit="chunks", enabled=show)
         report = reader.scan(progress=progress)
         if show:

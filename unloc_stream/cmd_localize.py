@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from unloc_stream.cli import add_fusion_argument, check_device
+from unloc_stream.cli import add_device_argument, add_fusion_argument, add_quiet_argument, check_device
 from unloc_stream.errors import UnlocError
 from unloc_stream.zenoh_config import add_zenoh_arguments
 
@@ -39,11 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-age", type=float, default=None, metavar="S",
                         help="max age of a sensor's newest frame (default: 5 periods at the sensor's rate, "
                              "within 0.3-0.8 s)")
-    parser.add_argument("--device", default="cpu", help="torch device of the model")
+    add_device_argument(parser)
     parser.add_argument("--threads", type=int, default=max(1, (os.cpu_count() or 2) // 2),
                         help="torch CPU threads (few threads keep the latency of one prediction low)")
     add_fusion_argument(parser)
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final status here")
+    add_quiet_argument(parser, "no ready line on stderr and no final status on stdout (warnings stay)")
     add_zenoh_arguments(parser)
 
 
@@ -118,12 +119,15 @@ def run(args: argparse.Namespace) -> int:
         worker = Worker(session, predictor, WorkerOptions(opts.prefix, name, sensors, pace, args.max_age))
 
         def ready() -> None:
+            if args.quiet:
+                return
             print(f"localize: worker {name!r} ready under {opts.prefix}/ (model {predictor.model_id}, "
                   f"sensors {', '.join(worker.selected)}; warmed up in {warm_s:.1f} s); "
                   f"`unloc sensors --name {name} --status` shows its status", file=sys.stderr, flush=True)
 
         final = worker.run(stop, on_ready=ready)
     write_summary(args.summary_json, {**final, "transport_ms": worker.transport_summary()})
-    print(worker_text(final))
-    print(json.dumps({"localize": final}))
+    if not args.quiet:
+        print(worker_text(final))
+        print(json.dumps({"localize": final}))
     return 0

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from unloc_stream.cli import add_fusion_argument
+from unloc_stream.cli import add_fusion_argument, add_list_argument, add_quiet_argument
 from unloc_stream.cmd_record import (
     add_compression_arguments,
     check_compression_arguments,
@@ -43,8 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
     pace.add_argument("--fast", action="store_true", help="replay flat out")
-    parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
-                        help="topics to replay (default: every channel)")
+    add_list_argument(parser, "--topics", "TOPIC,...",
+                      "topics to replay, comma-separated (default: every channel)")
     parser.add_argument("--preload", action="store_true",
                         help="the replay reads its channels into memory first (unloc replay --preload)")
     parser.add_argument("--drain", type=float, default=2.0, metavar="S",
@@ -55,6 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-shm", dest="shm", action="store_false",
                         help="all three processes send without Zenoh's shared memory (through the socket)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the summary here")
+    add_quiet_argument(parser, "no status lines on stderr and no summary on stdout (use --summary-json)")
     parser.add_argument("--force", action="store_true", help="replace an existing -o POSES.mcap")
     parser.add_argument("--idle-priority", action="store_true",
                         help="the recorder writes at idle CPU priority (unloc record --idle-priority)")
@@ -120,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
                         preload=args.preload, topics=args.topics, drain_s=args.drain,
                         startup_timeout_s=args.startup_timeout, prefix=args.prefix.strip("/"),
                         fusion=args.fusion, record_args=tuple(recorder_compression_args(args)),
-                        shm=args.shm, idle_priority=args.idle_priority)
+                        shm=args.shm, idle_priority=args.idle_priority,
+                        quiet=args.quiet)
     summary = run_pipeline(spec)
     failed = [name for name, rc in summary["exit_codes"].items() if rc != 0]
     if failed:  # its figures would be partial; the run left no output
@@ -128,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
         raise UnlocError(f"pipeline: {', '.join(failed)} failed (exit codes: {codes}; the error is above); "
                          f"no output written")
     write_summary(args.summary_json, summary)
-    print(pipeline_text(summary))
-    print(json.dumps({"pipeline": summary}))
+    if not args.quiet:
+        print(pipeline_text(summary))
+        print(json.dumps({"pipeline": summary}))
     return 0

@@ -10,12 +10,13 @@ import argparse
 import json
 from pathlib import Path
 
+from unloc_stream.cli import add_list_argument, add_quiet_argument
 from unloc_stream.errors import UnlocError
 from unloc_stream.zenoh_config import add_zenoh_arguments
 
 EXAMPLES = """examples:
   unloc record poses.mcap
-  unloc record out.mcap --topics /unloc/estimate/worker /unloc/pose/worker /ground_truth/radar
+  unloc record out.mcap --topics /unloc/estimate/worker,/unloc/pose/worker,/ground_truth/radar
   unloc record out.mcap --duration 30 --mode client --connect tcp/127.0.0.1:7447
   unloc record out.mcap --compression none     # the least CPU; --zstd-level 3 for smaller files
 """
@@ -24,8 +25,8 @@ EXAMPLES = """examples:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `unloc record`."""
     parser.add_argument("out", type=Path, metavar="OUT.mcap", help="the MCAP file to write")
-    parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
-                        help="topics to keep (default: everything under the prefix)")
+    add_list_argument(parser, "--topics", "TOPIC,...",
+                      "topics to keep, comma-separated (default: everything under the prefix)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--force", action="store_true",
                         help="replace OUT.mcap, or the OUT.mcap.partial of a recording that did not finish")
@@ -36,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "messages wait); not on a busy host, where it falls seconds behind")
     parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
-    parser.add_argument("--quiet", action="store_true", help="no progress line and no summary on stdout")
+    add_quiet_argument(parser, "no summary on stdout")
     add_zenoh_arguments(parser)
 
 

@@ -11,12 +11,13 @@ import argparse
 import json
 from pathlib import Path
 
+from unloc_stream.cli import add_list_argument, add_quiet_argument
 from unloc_stream.errors import UnlocError
 from unloc_stream.zenoh_config import add_zenoh_arguments
 
 EXAMPLES = """examples:
   unloc replay drive.mcap
-  unloc replay drive.mcap --fast --topics /velodyne_left /radar /ground_truth/radar
+  unloc replay drive.mcap --fast --topics /velodyne_left,/radar,/ground_truth/radar
   unloc replay drive.mcap --rate 0.5 --loop --prefix unloc/car2
   unloc replay drive.mcap --preload --loop      # read into memory first: no file reading while publishing
   unloc replay drive.mcap --mode client --connect tcp/192.168.1.10:7447
@@ -30,8 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--rate", type=float, default=1.0, help="speed factor against the recorded pace")
     pace.add_argument("--fast", action="store_true", help="publish flat out, ignoring the recorded pace")
-    parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
-                        help="topics to publish (default: every channel)")
+    add_list_argument(parser, "--topics", "TOPIC,...",
+                      "topics to publish, comma-separated (default: every channel)")
     parser.add_argument("--loop", action="store_true", help="start again at the end, until interrupted")
     parser.add_argument("--preload", action="store_true",
                         help="read the chosen channels into memory before publishing, so that no file "
@@ -39,10 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "with live sensors); at most half the available memory")
     parser.add_argument("--wait-subscribers", type=float, default=2.0, metavar="S",
                         help="wait up to S seconds for a subscriber on every topic before starting")
-    parser.add_argument("--wait-for", nargs="+", default=None, metavar="KEY",
-                        help="liveliness keys (e.g. PREFIX/worker/NAME) to see before starting")
+    add_list_argument(parser, "--wait-for", "KEY,...",
+                      "liveliness keys (e.g. PREFIX/worker/NAME), comma-separated, to see before starting")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
-    parser.add_argument("--quiet", action="store_true", help="no progress line and no summary on stdout")
+    add_quiet_argument(parser, "no summary on stdout")
     add_zenoh_arguments(parser)
 
 

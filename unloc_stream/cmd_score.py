@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from unloc_stream.cli import add_fusion_argument, check_device
+from unloc_stream.cli import add_device_argument, add_fusion_argument, add_quiet_argument, check_device
 from unloc_stream.errors import UnlocError
 
 EXAMPLES = """examples:
@@ -64,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="decoder processes (default: all cores but one; 0 decodes in the main process)",
     )
-    parser.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
+    add_device_argument(parser)
     parser.add_argument(
         "--threads",
         type=int,
@@ -74,7 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_fusion_argument(parser)
     parser.add_argument("--no-plots", action="store_true", help="report without PNG plots")
     parser.add_argument("--force", action="store_true", help="replace an existing -o SCORED.mcap")
-    parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    add_quiet_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:

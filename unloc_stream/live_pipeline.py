@@ -41,6 +41,14 @@ class PipelineSpec:
     shm: bool = True
     idle_priority: bool = False
     """The recorder writes from an idle-priority thread (`unloc record --idle-priority`)."""
+    quiet: bool = False
+    """No status lines, no progress line of the replay, no ready line of the worker (`--quiet`)."""
+
+
+def _say(spec: PipelineSpec, text: str) -> None:
+    """A status line on stderr, unless --quiet."""
+    if not spec.quiet:
+        print(text, file=sys.stderr, flush=True)
 
 
 def _unloc(*args: str) -> list[str]:
@@ -96,31 +104,32 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
                          "--summary-json", str(sums["recorder"]), *spec.record_args, *priority, *net,
                          "--listen", hub)
         work_cmd = _unloc("localize", "--model", str(spec.model), "--name", spec.name, "--fusion",
-                          spec.fusion, "--summary-json", str(sums["worker"]), *joined)
+                          spec.fusion, "--summary-json", str(sums["worker"]), *joined,
+                          *(["--quiet"] if spec.quiet else []))
         for flag, value in (("--sensors", spec.sensors), ("--pace", spec.pace), ("--max-age", spec.max_age)):
             if value is not None:
                 work_cmd += [flag, str(value)]
         tokens = [recorder_token_key(spec.prefix, "pipeline"), worker_token_key(spec.prefix, spec.name)]
-        # Not --quiet: the replay's progress line (frames/s, ETA) is the pipeline's.
+        # The replay's progress line (frames/s, ETA) is the pipeline's, unless --quiet.
         rep_cmd = _unloc("replay", str(spec.file), "--wait-subscribers", "10",
-                         "--wait-for", *tokens, "--summary-json", str(sums["replay"]), *joined)
+                         "--wait-for", ",".join(tokens), "--summary-json", str(sums["replay"]), *joined,
+                         *(["--quiet"] if spec.quiet else []))
         rep_cmd += ["--fast"] if spec.fast else ["--rate", str(spec.rate)]
         rep_cmd += ["--preload"] if spec.preload else []
         if spec.topics:
-            rep_cmd += ["--topics", *spec.topics]
+            rep_cmd += ["--topics", ",".join(spec.topics)]
         codes: dict[str, int] = {}
         started = time.monotonic()
         finished = False
         try:
-            print(f"pipeline: starting the recorder ({spec.output}) and the worker (loading {spec.model})",
-                  file=sys.stderr, flush=True)
+            _say(spec, f"pipeline: starting the recorder ({spec.output}) and the worker "
+                       f"(loading {spec.model})")
             procs["recorder"] = subprocess.Popen(rec_cmd, stdout=subprocess.DEVNULL)
             procs["worker"] = subprocess.Popen(work_cmd, stdout=subprocess.DEVNULL)
             opts = ZenohOptions("peer", [hub], ["tcp/127.0.0.1:0"], None, spec.prefix, spec.shm)
             with session_scope(opts) as session:
                 _wait_tokens(session, tokens, procs, spec.startup_timeout_s)
-            print(f"pipeline: both up after {time.monotonic() - started:.1f} s; replaying {spec.file}",
-                  file=sys.stderr, flush=True)
+            _say(spec, f"pipeline: both up after {time.monotonic() - started:.1f} s; replaying {spec.file}")
             procs["replay"] = subprocess.Popen(rep_cmd, stdout=subprocess.DEVNULL)
             while procs["replay"].poll() is None:
                 for name in ("worker", "recorder"):

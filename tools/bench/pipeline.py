@@ -408,8 +408,9 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
     cpu: list[tuple[float, dict[str, float]]] = []
     got: list[tuple[float, float, str]] = []
     try:
-        rep_cmd = unloc("replay", str(drive), "--quiet", "--topics", *topics, "--wait-for", *tokens,
-                        "--wait-subscribers", "60", "--summary-json", str(sums["replay"]), *joined,
+        rep_cmd = unloc("replay", str(drive), "--quiet", "--topics", ",".join(topics),
+                        "--wait-for", ",".join(tokens), "--wait-subscribers", "60",
+                        "--summary-json", str(sums["replay"]), *joined,
                         *(["--loop"] if loop_s else []), *(["--preload"] if preload else []))
         procs["replay"] = subprocess.Popen(rep_cmd, env=env, stdout=log, stderr=log)
         steal = StealMeter()
