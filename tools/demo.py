@@ -1,7 +1,8 @@
 """The unloc demo: a synthetic town, two drives through it, MCAP, training, live localization, scores.
 
 Every step runs the real tools (the generator in tools/synth and the `unloc` CLI) and caches its
-result under --out, so a second run skips what is done. At the end it prints the per-sensor and
+result under --out, keyed on the code it runs, its command and its inputs, so a second run skips what
+is done and a run after a code change redoes what the change touches. At the end it prints the per-sensor and
 fused error table (batch scoring with the paper's combinations) and the live pipeline's score, with
 the MCAP files to open in Foxglove and the plots.
 """
@@ -71,34 +72,117 @@ class DemoError(Exception):
     """A step failed; the message names the step and the command."""
 
 
-class Runner:
-    """Runs the numbered steps, skipping those whose outputs and parameters are already in place."""
+UNLOC_CODE: tuple[str, ...] = ("unloc_core", "unloc_stream")
+"""The source a step of the `unloc` CLI depends on (every file of both packages, data files included)."""
+GENERATOR_CODE: tuple[str, ...] = ("tools/synth", "tools/fixtures", "unloc_core", "unloc_stream")
+"""The source a generation step depends on: the generator, the fixture writers it uses, and the packages
+it imports from."""
 
-    def __init__(self, out: Path, total: int, force: bool) -> None:
+
+def source_digest(root: Path, parts: tuple[str, ...]) -> str:
+    """sha256 over the relative path and bytes of every file under `parts` (folders or files below
+    `root`), caches (__pycache__, .pyc) left out: the code a step's result depends on."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for part in sorted(parts):
+        base = root / part
+        files = [base] if base.is_file() else sorted(q for q in base.rglob("*") if q.is_file())
+        for f in files:
+            rel = f.relative_to(root).as_posix()
+            if "__pycache__" in f.parts or f.suffix == ".pyc":
+                continue
+            h.update(rel.encode() + b"\0" + hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()
+
+
+class Runner:
+    """Runs the numbered steps, skipping those whose outputs exist and whose key is unchanged.
+
+    A step's key holds what its result depends on: a digest of the source it runs (`code`: UNLOC_CODE for
+    the `unloc` CLI, GENERATOR_CODE for the generator, which a command running tools/synth gets by
+    default), its command and settings (`params`), and its inputs: for a file an earlier step wrote, that
+    step's key (so a step re-run for new code re-runs everything downstream); for any other file, its
+    size and time. Inputs are the `inputs` given plus every command argument that is an earlier step's
+    output. Paths are written relative to the work folder and the checkout, so a folder moved or copied
+    with its times stays cached. Each step says whether it came from the cache and, when it runs again,
+    what changed; after the last step one line lists the steps taken from the cache."""
+
+    def __init__(self, out: Path, total: int, force: bool, root: Path = ROOT) -> None:
         self.out = out
         self.total = total
         self.force = force
+        self.root = root
         self.index = 0
         self.started = time.monotonic()
         self.stamps = out / ".demo-steps"
         self.stamps.mkdir(parents=True, exist_ok=True)
+        self.produced: dict[Path, str] = {}  # output path -> the key of the step that writes it
+        self.cached: list[str] = []
+        self._digests: dict[tuple[str, ...], str] = {}
 
-    def step(self, key: str, title: str, outputs: list[Path], params: object, cmd: list[str]) -> bool:
-        """Run one step unless cached; returns True when it ran."""
+    def _relative(self, text: str) -> str:
+        return text.replace(str(self.out), "$OUT").replace(str(self.root), "$ROOT")
+
+    def _code(self, parts: tuple[str, ...]) -> str:
+        if parts not in self._digests:
+            self._digests[parts] = source_digest(self.root, parts)
+        return self._digests[parts]
+
+    def _input(self, path: Path) -> object:
+        """What an input contributes to a key: its producer's key, else its size and time (a folder's
+        files by relative path)."""
+        path = Path(path)
+        if path in self.produced:
+            return {"step": self.produced[path]}
+        if not path.exists():
+            return None
+        files = sorted(q for q in path.rglob("*") if q.is_file()) if path.is_dir() else [path]
+        return [[self._relative(str(f)), f.stat().st_size, f.stat().st_mtime_ns] for f in files]
+
+    def key(self, outputs: list[Path], params: object, cmd: list[str], inputs: list[Path] | tuple = (),
+            code: tuple[str, ...] | None = None) -> dict[str, object]:
+        """The parts a step's result depends on, as they go into its stamp."""
+        if code is None:
+            synth = str(self.root / "tools" / "synth")
+            code = GENERATOR_CODE if any(str(a).startswith(synth) for a in cmd) else UNLOC_CODE
+        named = {Path(a) for a in cmd if Path(a) in self.produced}
+        ins = sorted({Path(p) for p in inputs} | named, key=str)
+        rel = self._relative
+        return {"code": {"parts": list(code), "sha256": self._code(tuple(code))},
+                "cmd": rel(json.dumps(cmd, default=str)),
+                "params": rel(json.dumps(params, sort_keys=True, default=str)),
+                "inputs": {rel(str(p)): self._input(p) for p in ins}}
+
+    def step(self, key: str, title: str, outputs: list[Path], params: object, cmd: list[str],
+             inputs: list[Path] | tuple = (), code: tuple[str, ...] | None = None) -> bool:
+        """Run one step unless cached; returns True when it ran. `inputs`: files or folders the step reads
+        (beside those of its command that an earlier step wrote); `code`: the source folders its result
+        depends on (default: see the class)."""
+        import hashlib
+
         self.index += 1
         stamp = self.stamps / f"{key}.json"
-        # Paths relative to the work folder and the checkout, so a moved or copied folder stays cached.
-        want = (json.dumps({"params": params, "cmd": cmd}, sort_keys=True, default=str)
-                .replace(str(self.out), "$OUT").replace(str(ROOT), "$ROOT"))
+        parts = self.key(outputs, params, cmd, inputs, code)
+        want = json.dumps(parts, sort_keys=True)
+        digest = hashlib.sha256(want.encode()).hexdigest()
+        for p in outputs:
+            self.produced[Path(p)] = digest
         head = f"[{self.index}/{self.total}] {title}"
-        cached = stamp.exists() and stamp.read_text() == want and all(p.exists() for p in outputs)
-        if cached and not self.force:
+        try:
+            old = json.loads(stamp.read_text()) if stamp.exists() else None
+        except ValueError:
+            old = None
+        have = all(p.exists() for p in outputs)
+        if old == parts and have and not self.force:
             print(f"{head}: cached ({', '.join(self._rel(p) for p in outputs)})", flush=True)
+            self.cached.append(f"{self.index} {key}")
+            self._last()
             return False
-        print(f"{head} ... (elapsed {self._elapsed()})", flush=True)
+        print(f"{head} ... {self._why(old, parts, have)}(elapsed {self._elapsed()})", flush=True)
         stamp.unlink(missing_ok=True)
         t = time.monotonic()
-        res = subprocess.run(cmd, cwd=ROOT)
+        res = subprocess.run(cmd, cwd=self.root)
         if res.returncode != 0:
             raise DemoError(f"step {self.index} ({title}) failed with exit code {res.returncode}: "
                             f"{' '.join(cmd)}")
@@ -107,7 +191,32 @@ class Runner:
             raise DemoError(f"step {self.index} ({title}) did not write {', '.join(missing)}")
         stamp.write_text(want)
         print(f"{head}: done in {time.monotonic() - t:.0f} s", flush=True)
+        self._last()
         return True
+
+    def _why(self, old: object, parts: dict[str, object], have: bool) -> str:
+        """Why a step runs again: "(run again: new code) ", "(run again: new inputs) ", ..."""
+        if self.force:
+            return "(--force) "
+        if not isinstance(old, dict):
+            return ""
+        if "code" not in old:
+            return "(run again: a stamp of an older demo, without the code's digest) "
+        names = {"code": "new code", "cmd": "new command", "params": "new settings", "inputs": "new inputs"}
+        changed = [text for k, text in names.items() if old.get(k) != parts.get(k)]
+        if not have:
+            changed.append("an output is missing")
+        return f"(run again: {', '.join(changed)}) "
+
+    def _last(self) -> None:
+        """After the last step: which steps came from the cache."""
+        if self.index != self.total:
+            return
+        if self.cached:
+            print(f"steps from the cache: {len(self.cached)} of {self.total} ({', '.join(self.cached)})",
+                  flush=True)
+        else:
+            print(f"steps from the cache: none of {self.total}", flush=True)
 
     def _elapsed(self) -> str:
         s = int(time.monotonic() - self.started)
@@ -139,10 +248,11 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
                "--start-m", str(spec.start_m), "--image-size", f"{spec.image_width}x{spec.image_height}",
                "--lidar-columns", str(spec.lidar_columns), "--workers", str(workers), "--force"]
         r.step(f"generate-{role}", f"generate the {role} drive ({spec.duration_s:g} s) -> {seq.name}",
-               [seq], None, cmd)
+               [seq], None, cmd, code=GENERATOR_CODE)
         mcap[role] = out / f"{role}.mcap"
-        r.step(f"convert-{role}", f"convert the {role} drive to MCAP", [mcap[role]], seq.stat().st_mtime_ns,
-               [*unloc_cmd, "convert", "oxford", str(seq), "-o", str(mcap[role]), "--force"])
+        r.step(f"convert-{role}", f"convert the {role} drive to MCAP", [mcap[role]], None,
+               [*unloc_cmd, "convert", "oxford", str(seq), "-o", str(mcap[role]), "--force"],
+               inputs=[seq], code=UNLOC_CODE)
     model = out / "model.pt"
     train_cmd = [*unloc_cmd, "train", str(mcap["train"]), "-o", str(model), "--force", "--preset", "small",
                  "--epochs", str(p.epochs), "--cache-dir", str(out / "cache"), *CPU_TRAIN_RECIPE]
@@ -151,22 +261,22 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
         config.write_text(json.dumps(p.config, indent=1) + "\n")
         train_cmd += ["--config", str(config)]
     r.step("train", f"train the small preset for {p.epochs} epoch(s) on the train drive", [model],
-           [p.config, mcap["train"].stat().st_mtime_ns], train_cmd)
+           p.config, train_cmd, inputs=[mcap["train"]], code=UNLOC_CODE)
     live = out / "live.mcap"
     summary = out / "live_summary.json"
     r.step("pipeline", "run the live pipeline (replay -> Zenoh -> worker -> recorder) on the test drive",
-           [live, summary], [model.stat().st_mtime_ns, mcap["test"].stat().st_mtime_ns],
-           [*unloc_cmd, "pipeline", str(mcap["test"]), "--model", str(model), "-o", str(live), "--force",
+           [live, summary], None, inputs=[model, mcap["test"]], code=UNLOC_CODE,
+           cmd=[*unloc_cmd, "pipeline", str(mcap["test"]), "--model", str(model), "-o", str(live), "--force",
             "--rate", str(p.replay_rate), "--summary-json", str(summary)])
     live_report = out / "live_report"
     r.step("score-live", "score the live poses against the ground truth", [live_report / "report.md"],
-           live.stat().st_mtime_ns,
-           [*unloc_cmd, "score", str(live), "--truth", str(mcap["test"]), "--report", str(live_report)])
+           None, inputs=[live, mcap["test"]], code=UNLOC_CODE,
+           cmd=[*unloc_cmd, "score", str(live), "--truth", str(mcap["test"]), "--report", str(live_report)])
     scored = out / "scored.mcap"
     report = out / "report"
     r.step("score", "score every sensor and the paper's combinations on the test drive",
-           [scored, report / "report.md"], [model.stat().st_mtime_ns, mcap["test"].stat().st_mtime_ns],
-           [*unloc_cmd, "score", str(mcap["test"]), "--model", str(model), "-o", str(scored), "--force",
+           [scored, report / "report.md"], None, inputs=[model, mcap["test"]], code=UNLOC_CODE,
+           cmd=[*unloc_cmd, "score", str(mcap["test"]), "--model", str(model), "-o", str(scored), "--force",
             "--report", str(report), "--ablation"])
     return {"train": mcap["train"], "test": mcap["test"], "live": live, "scored": scored, "report": report,
             "live_report": live_report}
