@@ -87,7 +87,7 @@ class Predictor:
         self.fusion = fusion
 
     @staticmethod
-    def from_checkpoint(path: Path, device: str = "auto", fusion: str = "auto") -> Predictor:
+    def from_checkpoint(path: Path, device: str = "cpu", fusion: str = "auto") -> Predictor:
         """Load a checkpoint with the model engineer's Localizer (`fusion`: unloc_core.fusion's modes)."""
         from unloc_core.localizer import Localizer
 
