@@ -39,6 +39,8 @@ def option(parser: argparse.ArgumentParser, flag: str) -> argparse.Action | None
      ["/unloc/estimate/w", "/unloc/pose/w"]),
     (["pipeline", "--topics", "/radar", "drive.mcap", "--model", "m.pt", "-o", "p.mcap"], "topics",
      ["/radar"]),
+    (["score", "--baseline", "a.mcap,b.mcap", "drive.mcap", "--model", "m.pt"], "baseline",
+     ["a.mcap", "b.mcap"]),
 ])
 def test_list_options_take_one_comma_list_and_leave_the_positional(argv, dest, want) -> None:
     args = build_parser().parse_args(argv)
