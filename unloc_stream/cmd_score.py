@@ -9,7 +9,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from unloc_stream.cli import add_fusion_argument, add_refine_argument, check_device
+from unloc_stream.cli import (
+    add_device_argument,
+    add_fusion_argument,
+    add_list_argument,
+    add_quiet_argument,
+    add_refine_argument,
+    check_device,
+)
 from unloc_stream.errors import UnlocError
 
 EXAMPLES = """examples:
@@ -71,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="decoder processes (default: all cores but one; 0 decodes in the main process)",
     )
-    parser.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
+    add_device_argument(parser)
     parser.add_argument(
         "--threads",
         type=int,
@@ -80,19 +87,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_fusion_argument(parser)
     add_refine_argument(parser)
-    parser.add_argument(
-        "--baseline",
-        nargs="+",
-        type=Path,
-        default=None,
-        metavar="TRAIN.mcap",
-        help="also score a place-recognition baseline on the same samples: each sample placed at the pose "
-        "of the most similar sample of these files by a classical descriptor (Scan Context, radar polar, "
-        "image thumbnail); the report gives both and their ratio",
+    add_list_argument(
+        parser, "--baseline", "TRAIN.mcap,...",
+        "also score a place-recognition baseline on the same samples: each sample placed at the pose "
+        "of the most similar sample of these files (comma-separated) by a classical descriptor (Scan "
+        "Context, radar polar, image thumbnail); the report gives both and their ratio",
     )
     parser.add_argument("--no-plots", action="store_true", help="report without PNG plots")
     parser.add_argument("--force", action="store_true", help="replace an existing -o SCORED.mcap")
-    parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    add_quiet_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -164,11 +167,14 @@ def run(args: argparse.Namespace) -> int:
             "scoring samples/s": round(result.samples_per_s, 2),
             "inference samples/s": round(result.samples / max(result.inference_seconds, 1e-9), 2),
         }
+    if result.world_frame:
+        meta["world frame"] = result.world_frame
     baseline = None
     if args.baseline:
         from unloc_stream.baseline import baseline_tracks
         from unloc_stream.samples import read_samples
 
+        args.baseline = [Path(f) for f in args.baseline]
         for f in args.baseline:
             if not f.is_file():
                 raise UnlocError(f"--baseline {f}: no such file")
@@ -181,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             stats = write_report(
                 args.report, result.tracks, sequence=args.file.stem, meta=meta, plots=not args.no_plots,
+                world_frame=result.world_frame,
                 baseline=baseline,
             )
         except BaseException:  # Ctrl-C or a failure while reporting: the run leaves neither output

@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                         "place-recognition baseline)", [refined / "report.json"], stamp,
                         [*unloc, "score", str(drive), "--model", str(model), "--report", str(refined),
                          "--combinations", combos, "--refine", mode, "--device", "cpu", "--baseline",
-                         *map(str, mcaps)])
+                         ",".join(map(str, mcaps))])
             runner.step(f"score-{split}-regression", f"score the {split} drive (the paper's regression)",
                         [regression / "report.json"], stamp,
                         [*unloc, "score", str(drive), "--model", str(model), "--report", str(regression),
