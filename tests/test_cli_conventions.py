@@ -41,10 +41,14 @@ def option(parser: argparse.ArgumentParser, flag: str) -> argparse.Action | None
      ["/radar"]),
     (["score", "--baseline", "a.mcap,b.mcap", "drive.mcap", "--model", "m.pt"], "baseline",
      ["a.mcap", "b.mcap"]),
+    (["train", "--val", "v1.mcap,v2.mcap", "drive.mcap", "-o", "m.pt"], "val", ["v1.mcap", "v2.mcap"]),
 ])
 def test_list_options_take_one_comma_list_and_leave_the_positional(argv, dest, want) -> None:
     args = build_parser().parse_args(argv)
     assert getattr(args, dest) == want
+    if argv[0] == "train":
+        assert args.files == [Path("drive.mcap")]
+        return
     positional = "out" if argv[0] == "record" else "file"
     assert getattr(args, positional) == Path("out.mcap" if argv[0] == "record" else "drive.mcap")
 

@@ -10,6 +10,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from unloc_stream.cli import add_list_argument
 from unloc_stream.errors import UnlocError
 
 if TYPE_CHECKING:
@@ -18,7 +19,7 @@ if TYPE_CHECKING:
     from unloc_core.trainer import Trainer, TrainSample
 
 EXAMPLES = """examples:
-  unloc train train1.mcap train2.mcap -o model.pt --preset small --epochs 20 --val test.mcap
+  unloc train train1.mcap train2.mcap -o model.pt --preset small --epochs 20 --val val1.mcap,val2.mcap
   unloc train train.mcap -o model.pt --epochs 40 --resume
   unloc train apollo.mcap -o apollo.pt --init oxford.pt --sensors lidar --epochs 10
   unloc train train.mcap -o model.pt --epochs 12 --lr 3e-4 --weight-decay 0 --loss-init 0,0
@@ -55,14 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="sensors to train (names or short names); default: every sensor in the files",
     )
     parser.add_argument("--epochs", type=int, default=40, help="total epochs (the paper's 40)")
-    parser.add_argument(
-        "--val",
-        nargs="+",
-        type=Path,
-        default=[],
-        metavar="FILE",
-        help="validation drives; error per sensor is printed every epoch",
-    )
+    add_list_argument(parser, "--val", "FILE,...",
+                      "validation drives (comma-separated); error per sensor is printed every epoch")
     parser.add_argument(
         "--holdout-every",
         type=int,
@@ -322,6 +317,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from unloc_stream.scoring import sensor_order
 
+    args.val = [Path(v) for v in args.val or []]
     if args.epochs < 1:
         raise UnlocError(f"--epochs {args.epochs}: must be >= 1")
     if args.batch_size < 2:  # batch norm needs two samples: every step of a batch of one is skipped
