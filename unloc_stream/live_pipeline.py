@@ -36,11 +36,20 @@ class PipelineSpec:
     startup_timeout_s: float = 120.0
     prefix: str = "unloc/car"
     fusion: str = "auto"
+    refine: str = "auto"
     record_args: tuple[str, ...] = ()
     """Extra options of the recorder (`unloc record`'s --compression, --zstd-level)."""
     shm: bool = True
     idle_priority: bool = False
     """The recorder writes from an idle-priority thread (`unloc record --idle-priority`)."""
+    quiet: bool = False
+    """No status lines, no progress line of the replay, no ready line of the worker (`--quiet`)."""
+
+
+def _say(spec: PipelineSpec, text: str) -> None:
+    """A status line on stderr, unless --quiet."""
+    if not spec.quiet:
+        print(text, file=sys.stderr, flush=True)
 
 
 def _unloc(*args: str) -> list[str]:
@@ -110,25 +119,27 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
                          "--summary-json", str(sums["recorder"]), *spec.record_args, *priority, *net,
                          "--listen", hub)
         work_cmd = _unloc("localize", "--model", str(spec.model), "--name", spec.name, "--fusion",
-                          spec.fusion, "--summary-json", str(sums["worker"]), *joined)
+                          spec.fusion, "--refine", spec.refine, "--summary-json", str(sums["worker"]),
+                          *joined, *(["--quiet"] if spec.quiet else []))
         for flag, value in (("--sensors", spec.sensors), ("--pace", spec.pace), ("--max-age", spec.max_age)):
             if value is not None:
                 work_cmd += [flag, str(value)]
         tokens = [recorder_token_key(spec.prefix, "pipeline"), worker_token_key(spec.prefix, spec.name)]
-        # Not --quiet: the replay's progress line (frames/s, ETA) is the pipeline's.
+        # The replay's progress line (frames/s, ETA) is the pipeline's, unless --quiet.
         rep_cmd = _unloc("replay", str(spec.file), "--wait-subscribers", "10",
-                         "--wait-for", *tokens, "--summary-json", str(sums["replay"]), *joined)
+                         "--wait-for", ",".join(tokens), "--summary-json", str(sums["replay"]), *joined,
+                         *(["--quiet"] if spec.quiet else []))
         rep_cmd += ["--fast"] if spec.fast else ["--rate", str(spec.rate)]
         rep_cmd += ["--preload"] if spec.preload else []
         if spec.topics:
-            rep_cmd += ["--topics", *spec.topics]
+            rep_cmd += ["--topics", ",".join(spec.topics)]
         codes: dict[str, int] = {}
         started = time.monotonic()
         finished = False
         hangups = _interrupt_on(signal.SIGHUP, signal.SIGTERM)
         try:
-            print(f"pipeline: starting the recorder ({spec.output}) and the worker (loading {spec.model})",
-                  file=sys.stderr, flush=True)
+            _say(spec, f"pipeline: starting the recorder ({spec.output}) and the worker "
+                       f"(loading {spec.model})")
             # Each child ends with this process, however it dies (SIGKILL too): see die_with_parent.
             env = child_environment()
             procs["recorder"] = subprocess.Popen(rec_cmd, stdout=subprocess.DEVNULL, env=env)
@@ -136,8 +147,7 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
             opts = ZenohOptions("peer", [hub], ["tcp/127.0.0.1:0"], None, spec.prefix, spec.shm)
             with session_scope(opts) as session:
                 _wait_tokens(session, tokens, procs, spec.startup_timeout_s)
-            print(f"pipeline: both up after {time.monotonic() - started:.1f} s; replaying {spec.file}",
-                  file=sys.stderr, flush=True)
+            _say(spec, f"pipeline: both up after {time.monotonic() - started:.1f} s; replaying {spec.file}")
             procs["replay"] = subprocess.Popen(rep_cmd, stdout=subprocess.DEVNULL, env=env)
             while procs["replay"].poll() is None:
                 for name in ("worker", "recorder"):

@@ -44,8 +44,8 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from tools.bench.pipeline import SENSORS, T0, drive_events, rss_mb, tiny_checkpoint  # noqa: E402
+from tools.fixtures.realdata import REALDATA  # noqa: E402
 
-REALDATA = REPO.parent / "shared" / "realdata"
 PREFIX = "soak/car"
 WORKER = "soak"
 
