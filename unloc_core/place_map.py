@@ -14,7 +14,7 @@ neighbouring training frames).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -208,18 +208,21 @@ class PlaceMap:
 
 
 @torch.no_grad()
-def build_place_map(model: torch.nn.Module, batches: Mapping[str, list[tuple[SensorBatch, np.ndarray,
-                                                                            np.ndarray]]],
+def build_place_map(model: torch.nn.Module,
+                    batches: Mapping[str, Iterable[tuple[SensorBatch, np.ndarray, np.ndarray]]],
                     settings: MapSettings | None = None) -> PlaceMap:
-    """The map of every given frame: {sensor: [(batch, positions (B, 3), quats (B, 4)), ...]}."""
+    """The map of every given frame: {sensor: iterable of (batch, positions (B, 3), quats (B, 4))}. The
+    batches are consumed one at a time (a generator keeps only one in memory)."""
     settings = settings or MapSettings()
     model.eval()
     sensors = {}
     for sensor, parts in batches.items():
-        if not parts:
-            continue
-        raw = torch.cat([raw_descriptor(model, b, settings).cpu() for b, _, _ in parts])
-        pos = np.concatenate([p for _, p, _ in parts])
-        quat = np.concatenate([q for _, _, q in parts])
-        sensors[sensor] = fit_places(raw, pos, quat, settings.dims)
+        raw, pos, quat = [], [], []
+        for batch, p, q in parts:
+            raw.append(raw_descriptor(model, batch, settings).cpu())
+            pos.append(p)
+            quat.append(q)
+        if raw:
+            sensors[sensor] = fit_places(torch.cat(raw), np.concatenate(pos), np.concatenate(quat),
+                                         settings.dims)
     return PlaceMap(sensors, settings)

@@ -14,8 +14,11 @@ from unloc_stream.cli import add_list_argument
 from unloc_stream.errors import UnlocError, os_reason
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     from unloc_core.config import ModelConfig
     from unloc_core.place_map import PlaceMap
+    from unloc_core.preprocess import SensorBatch
     from unloc_core.trainer import Trainer, TrainSample
 
 EXAMPLES = """examples:
@@ -254,14 +257,14 @@ def _place_map(trainer: Trainer, train: list[TrainSample], val: list[TrainSample
 
     started = time.monotonic()
     pre, model = trainer.pre, trainer.model
-    parts: dict[str, list] = {}
-    for sensor in trainer.sensors:
+    def chunks(sensor: str) -> Iterator[tuple[SensorBatch, np.ndarray, np.ndarray]]:
         rows = [s for s in train if sensor in s.inputs]
         for b0 in range(0, len(rows), 32):
             chunk = rows[b0 : b0 + 32]
             batch = pre.collate(sensor, [s.inputs[sensor] for s in chunk]).to(trainer.device)
-            parts.setdefault(sensor, []).append(
-                (batch, np.stack([s.position for s in chunk]), np.stack([s.orientation for s in chunk])))
+            yield batch, np.stack([s.position for s in chunk]), np.stack([s.orientation for s in chunk])
+
+    parts = {sensor: chunks(sensor) for sensor in trainer.sensors}
     place_map = build_place_map(model, parts)
     errors: dict[str, dict[str, float]] = {}
     with torch.no_grad():
