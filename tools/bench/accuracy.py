@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
                          "cover, driven the other way in the other lane)")
     ap.add_argument("--image-size", type=int, default=128, help="camera size (default 128)")
     ap.add_argument("--lidar-columns", type=int, default=180, help="firings per sweep (default 180)")
-    ap.add_argument("--epochs", type=int, default=2, help="training epochs: the fixed budget (default 2)")
+    ap.add_argument("--epochs", type=int, default=1, help="training epochs: the fixed budget (default 1)")
     ap.add_argument("--workers", type=int, default=2, help="generator processes (default 2)")
     ap.add_argument("--force", action="store_true", help="redo every step")
     args = ap.parse_args(argv)
