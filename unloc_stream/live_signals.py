@@ -27,6 +27,9 @@ def catchable(*signals: int) -> list[int]:
 PARENT_ENV = "UNLOC_PARENT_PID"
 """Set by `unloc pipeline` for its children: the pid whose death ends them (die_with_parent)."""
 PR_SET_PDEATHSIG = 1
+ORPHAN_GRACE_S = 8.0
+"""How long a child whose parent died may take to stop cleanly before it ends at once."""
+ORPHAN_EXIT_CODE = 143  # as a process ended by SIGTERM
 
 
 def child_environment() -> dict[str, str]:
@@ -52,6 +55,10 @@ def die_with_parent() -> None:
         while os.getppid() == parent:
             time.sleep(1.0)
         os.kill(os.getpid(), signal.SIGTERM)
+        # A stop that hangs (a session that does not close) must not leave an orphan running: after
+        # the grace period the process ends at once; a recording stays readable to its last flush.
+        time.sleep(ORPHAN_GRACE_S)
+        os._exit(ORPHAN_EXIT_CODE)
 
     if os.getppid() != parent:  # it died before the prctl took hold
         os.kill(os.getpid(), signal.SIGTERM)
