@@ -48,6 +48,8 @@ MAX_REQUEST_BYTES = 64 * 1024
 """A control request (a msgpack map naming a few sensors) larger than this is refused unread."""
 MAX_REQUEST_SENSORS = 64
 DUPLICATE_CHECK_S = 1.0
+DUPLICATE_CHECK_TRIES = 3
+DUPLICATE_RETRY_S = 0.3
 """How long a starting worker waits for the answer whether a worker of its name holds the token."""
 DUPLICATE_RACE_S = 10.0
 """Within this time of its start, a worker that sees another of its name that started earlier stops; later
@@ -532,8 +534,14 @@ class Worker:
 
         watch = self.session.liveliness().declare_subscriber(
             f"{key}/instance/*", zenoh.handlers.Callback(on_instance), history=True)
-        replies = self.session.liveliness().get(key, timeout=DUPLICATE_CHECK_S)
-        if any(r.ok is not None for r in replies):
+        # A session that has just connected may not have the others' tokens yet: ask again briefly.
+        for attempt in range(DUPLICATE_CHECK_TRIES):
+            replies = self.session.liveliness().get(key, timeout=DUPLICATE_CHECK_S)
+            held = any(r.ok is not None for r in replies)
+            if held or attempt == DUPLICATE_CHECK_TRIES - 1:
+                break
+            time.sleep(DUPLICATE_RETRY_S)
+        if held:
             watch.undeclare()
             raise UnlocError(f"worker {name!r} already runs under {self.prefix}/ (its liveliness token {key} "
                              f"is held): not started; stop that one or give this one another --name")
