@@ -257,29 +257,26 @@ def _place_map(trainer: Trainer, train: list[TrainSample], val: list[TrainSample
 
     started = time.monotonic()
     pre, model = trainer.pre, trainer.model
-    def chunks(sensor: str) -> Iterator[tuple[SensorBatch, np.ndarray, np.ndarray]]:
-        rows = [s for s in train if sensor in s.inputs]
+
+    def chunks(samples: list[TrainSample], sensor: str
+               ) -> Iterator[tuple[SensorBatch, list[TrainSample]]]:
+        rows = [s for s in samples if sensor in s.inputs]
         for b0 in range(0, len(rows), 32):
             chunk = rows[b0 : b0 + 32]
-            batch = pre.collate(sensor, [s.inputs[sensor] for s in chunk]).to(trainer.device)
-            yield batch, np.stack([s.position for s in chunk]), np.stack([s.orientation for s in chunk])
+            yield pre.collate(sensor, [s.inputs[sensor] for s in chunk]).to(trainer.device), chunk
 
-    parts = {sensor: chunks(sensor) for sensor in trainer.sensors}
-    place_map = build_place_map(model, parts)
+    place_map = build_place_map(model, {
+        sensor: ((batch, np.stack([s.position for s in chunk]), np.stack([s.orientation for s in chunk]))
+                 for batch, chunk in chunks(train, sensor))
+        for sensor in trainer.sensors})
     errors: dict[str, dict[str, float]] = {}
     with torch.no_grad():
         for sensor in place_map.sensors:
-            rows = [s for s in val if sensor in s.inputs]
-            if not rows:
-                continue
-            pos, quat = [], []
-            for b0 in range(0, len(rows), 32):
-                chunk = rows[b0 : b0 + 32]
-                batch = pre.collate(sensor, [s.inputs[sensor] for s in chunk]).to(trainer.device)
-                p, q, _ = place_map.locate_batch(model, batch)
-                pos.append(p)
-                quat.append(q)
-            errors[sensor] = error_summary(rows, np.concatenate(pos), np.concatenate(quat))
+            located = [(place_map.locate_batch(model, batch), chunk) for batch, chunk in chunks(val, sensor)]
+            if located:
+                errors[sensor] = error_summary([s for _, chunk in located for s in chunk],
+                                               np.concatenate([p for (p, _, _), _ in located]),
+                                               np.concatenate([q for (_, q, _), _ in located]))
     frames = sum(len(p.descriptors) for p in place_map.sensors.values())
     took = time.monotonic() - started
     line = f"place map: {frames} frames of {len(place_map.sensors)} sensors in {took:.1f} s"
@@ -461,8 +458,8 @@ def run(args: argparse.Namespace) -> int:
         point_jitter_m=args.point_jitter,
     )
     trainer = Trainer(model, Preprocessor(cfg), normalizer, sensors, settings, device)
-    steps_per_epoch = len(trainer.epoch_steps(train, 0))
-    rows_per_epoch = sum(len(rows) for rows in trainer.epoch_steps(train, 0))
+    first_epoch = trainer.epoch_steps(train, 0)
+    steps_per_epoch, rows_per_epoch = len(first_epoch), sum(len(rows) for rows in first_epoch)
     if args.schedule == "cosine":
         trainer.settings = replace(settings, schedule="cosine", total_steps=args.epochs * steps_per_epoch,
                                    warmup_steps=round(args.warmup_epochs * steps_per_epoch))
