@@ -400,13 +400,18 @@ class McapWriter:
             return fn(*args)
         except OSError as exc:
             self._error = exc
-            raise UnlocError(f"{self.partial}: write failed: {exc.strerror or exc}") from None
+            raise UnlocError(self._failure()) from None
+
+    def _failure(self) -> str:
+        """The one line of a failed write: the same whichever thread (a write, the flusher) met it first."""
+        exc = self._error
+        return f"{self.partial}: write failed: {getattr(exc, 'strerror', None) or exc}"
 
     def _check_open(self) -> None:
         if self._closed:
             raise UnlocError(f"{self.path}: writer is closed")
         if self._error is not None:
-            raise UnlocError(f"{self.partial}: an earlier write failed: {self._error}")
+            raise UnlocError(self._failure())
 
     # -- finishing -------------------------------------------------------------------------------
 
