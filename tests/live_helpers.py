@@ -39,8 +39,8 @@ OFFSETS_NS = {"velodyne_left": 0, "velodyne_right": 7_000_000, "mono_left": 3_00
 def write_drive(path: Path, seconds: float = 2.0, sensors: tuple[str, ...] = SENSORS,
                 ground_truth: bool = True, extra_topics: bool = True) -> dict[str, int]:
     """A tiny drive with McapWriter: LiDARs at 20 Hz, the camera at 10 Hz, ground truth and tf_static."""
-    from unloc_stream import foxglove_msgs as fm
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.mcap import foxglove_msgs as fm
+    from unloc_stream.mcap.writer import McapWriter
 
     rng = np.random.default_rng(7)
     counts: dict[str, int] = {}
@@ -74,8 +74,8 @@ def write_drive(path: Path, seconds: float = 2.0, sensors: tuple[str, ...] = SEN
 
 def write_no_sensor_file(path: Path) -> None:
     """An MCAP with only a ground-truth channel (no sensor topic)."""
-    from unloc_stream import foxglove_msgs as fm
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.mcap import foxglove_msgs as fm
+    from unloc_stream.mcap.writer import McapWriter
 
     with McapWriter(path) as w:
         for i in range(3):
@@ -183,7 +183,7 @@ def wait_for(pred: Callable[[], Any], timeout_s: float, what: str, poll_s: float
 
 def session(port: int, mode: str = "peer", listen: bool = False) -> Any:
     """A test-side Zenoh session on the test's loopback network."""
-    from unloc_stream.zenoh_config import ZenohOptions, open_session
+    from unloc_stream.live.config import ZenohOptions, open_session
 
     ep = f"tcp/127.0.0.1:{port}"
     if listen:

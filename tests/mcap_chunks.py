@@ -10,7 +10,7 @@ import zstandard
 
 def chunk_offsets(path: Path) -> list[tuple[int, int]]:
     """(start, length) of every Chunk record, from the file's chunk index (the project's reader)."""
-    from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.mcap.reader import McapReader
 
     with McapReader(path) as r:
         return [(c.chunk_start_offset, c.chunk_length) for c in r._chunk_indexes]

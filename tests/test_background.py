@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from unloc_stream.background import Prefetch
-from unloc_stream.samples import DecoderPool, PrepareFactory
+from unloc_stream.batch.background import Prefetch
+from unloc_stream.batch.samples import DecoderPool, PrepareFactory
 
 
 def test_prefetch_yields_everything_in_order_and_runs_ahead() -> None:

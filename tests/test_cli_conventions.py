@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 from live_helpers import write_drive
 
-from unloc_stream import cmd_info
-from unloc_stream.cli import COMMANDS, DEVICE_HELP, build_parser, main
-from unloc_stream.zenoh_config import free_port
+from unloc_stream.cli.main import COMMANDS, DEVICE_HELP, build_parser, main
+from unloc_stream.cli.main import info as cmd_info
+from unloc_stream.live.config import free_port
 
 PROGRESS_COMMANDS = ("convert", "info", "train", "score", "replay", "record", "pipeline", "localize")
 DEVICE_COMMANDS = ("localize", "train", "score")

@@ -6,7 +6,7 @@ import re
 
 import pytest
 
-from unloc_stream.cli import COMMANDS, main
+from unloc_stream.cli.main import COMMANDS, main
 
 
 @pytest.mark.parametrize("command", sorted(COMMANDS))

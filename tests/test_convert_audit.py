@@ -25,7 +25,7 @@ from tools.fixtures.mcap_dump import attachments, metadata, read_all  # noqa: E4
 from tools.fixtures.oxford import OXFORD_EXTRINSICS, write_camera_model, write_extrinsics  # noqa: E402
 from tools.fixtures.oxford_sequence import write_oxford_sequence  # noqa: E402
 from tools.fixtures.pcd import drive, scan_points, write_kitti_poses, write_pcd, write_tum  # noqa: E402
-from unloc_stream.cli import main  # noqa: E402
+from unloc_stream.cli.main import main  # noqa: E402
 from unloc_stream.datasets import spool  # noqa: E402
 
 
@@ -286,7 +286,7 @@ def _slow(frame):  # the decoder processes import this script too (spawn), so th
 
 ox.decode_velodyne_png = _slow
 if __name__ == "__main__":
-    from unloc_stream.cli import main
+    from unloc_stream.cli.main import main
     sys.exit(main(sys.argv[1:]))
 """
 

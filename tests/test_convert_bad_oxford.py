@@ -20,7 +20,7 @@ from tools.fixtures.oxford import (  # noqa: E402
     write_velodyne_png,
 )
 from tools.fixtures.oxford_sequence import write_oxford_sequence  # noqa: E402
-from unloc_stream.cli import main  # noqa: E402
+from unloc_stream.cli.main import main  # noqa: E402
 
 
 @pytest.fixture(scope="module")

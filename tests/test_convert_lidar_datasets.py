@@ -17,7 +17,7 @@ from tools.fixtures.apollo import write_apollo_session  # noqa: E402
 from tools.fixtures.kitti import write_kitti_sequence  # noqa: E402
 from tools.fixtures.mcap_dump import cloud_points, read_all  # noqa: E402
 from tools.fixtures.pcd import drive, scan_points, write_kitti_poses, write_pcd, write_pose_csv, write_tum  # noqa: E402
-from unloc_stream.cli import main  # noqa: E402
+from unloc_stream.cli.main import main  # noqa: E402
 
 
 def _pose(m) -> tuple[np.ndarray, np.ndarray]:
@@ -340,7 +340,7 @@ def test_conversion_imports_no_slow_libraries(tmp_path):
     info = write_kitti_sequence(tmp_path / "dataset", frames=2)
     args = ["convert", "kitti", str(info.root), "-o", str(tmp_path / "k.mcap"), "--quiet"]
     code = (
-        f"import sys; from unloc_stream.cli import main; rc = main({args!r}); "
+        f"import sys; from unloc_stream.cli.main import main; rc = main({args!r}); "
         "print(rc, sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'cv2', 'jsonschema', 'torch'}))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,

@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 from tools.fixtures.mcap_dump import attachments, cloud_points, metadata, read_all  # noqa: E402
 from tools.fixtures.oxford import OXFORD_EXTRINSICS  # noqa: E402
 from tools.fixtures.oxford_sequence import vehicle_pose, write_oxford_sequence  # noqa: E402
-from unloc_stream.cli import main  # noqa: E402
+from unloc_stream.cli.main import main  # noqa: E402
 
 CAMERA_DIRS = {
     "stereo_left": "stereo/left",

@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tools.fixtures.mcap_dump import cloud_points, read_all  # noqa: E402
-from unloc_stream.cli import main  # noqa: E402
+from unloc_stream.cli.main import main  # noqa: E402
 from unloc_stream.datasets.pcd import read_pcd  # noqa: E402
 from unloc_stream.errors import UnlocError  # noqa: E402
 

@@ -15,8 +15,8 @@ sys.path.insert(0, str(ROOT))
 
 from tools.fixtures.mcap_dump import summary  # noqa: E402
 from tools.fixtures.oxford_sequence import write_oxford_sequence  # noqa: E402
-from unloc_stream.cli import main  # noqa: E402
-from unloc_stream.groundtruth import Trajectory, build_samples, frame_poses  # noqa: E402
+from unloc_stream.cli.main import main  # noqa: E402
+from unloc_stream.datasets.groundtruth import Trajectory, build_samples, frame_poses  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +74,7 @@ def test_schemas_are_foxglove_and_independent_tools_accept(seq, tmp_path):
 def test_unloc_reader_and_to_frame(seq, tmp_path):
     import cv2
 
-    from unloc_stream.mcap_reader import McapReader, decode
+    from unloc_stream.mcap.reader import McapReader, decode
     from unloc_stream.sensor_frames import to_frame
 
     out = tmp_path / "r.mcap"
@@ -192,7 +192,7 @@ def test_parallel_failure_leaves_nothing(seq, tmp_path, capsys):
 
 def test_to_frame_lidar_drops_non_finite_points_and_rejects_unknown_sensors():
     from unloc_stream.errors import UnlocError
-    from unloc_stream.mcap_decode import PointCloudMsg
+    from unloc_stream.mcap.decode import PointCloudMsg
     from unloc_stream.sensor_frames import to_frame
 
     pts = np.zeros(

@@ -16,7 +16,7 @@ from tools.fixtures.mcap_dump import read_all  # noqa: E402
 from tools.fixtures.oxford import write_timestamps  # noqa: E402
 from tools.fixtures.realdata import REALDATA as REAL  # noqa: E402
 from unloc_stream import navtech  # noqa: E402
-from unloc_stream.cli import main  # noqa: E402
+from unloc_stream.cli.main import main  # noqa: E402
 from unloc_stream.datasets.pcd import read_pcd  # noqa: E402
 
 RADAR = sorted((REAL / "oxford-radar").glob("*.png"))
@@ -58,7 +58,7 @@ def test_real_radar_sequence_converts_bytes_unchanged(tmp_path):
 
 
 def test_real_radar_to_frame():
-    from unloc_stream.mcap_decode import CompressedImageMsg
+    from unloc_stream.mcap.decode import CompressedImageMsg
     from unloc_stream.sensor_frames import to_frame
 
     path = RADAR[0]

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tools.fixtures.oxford_sequence import write_oxford_sequence  # noqa: E402
-from unloc_stream.cli import main  # noqa: E402
+from unloc_stream.cli.main import main  # noqa: E402
 from unloc_stream.datasets import spool  # noqa: E402
 from unloc_stream.datasets.base import ConvertOptions  # noqa: E402
 from unloc_stream.datasets.decoding import DecodeResult, Skipped, decode_ordered  # noqa: E402

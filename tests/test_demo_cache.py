@@ -31,7 +31,7 @@ with open(sys.argv[3], "a") as log:
 def tree(tmp_path: Path) -> Path:
     """A checkout in miniature: the two packages, the generator and a tool no step depends on."""
     root = tmp_path / "checkout"
-    for rel, text in (("unloc_core/geometry.py", "X = 1\n"), ("unloc_stream/cli.py", "Y = 1\n"),
+    for rel, text in (("unloc_core/geometry.py", "X = 1\n"), ("unloc_stream/cli/main.py", "Y = 1\n"),
                       ("unloc_stream/data/extrinsics.json", "{}\n"), ("tools/synth/generate.py", GENERATE),
                       ("tools/fixtures/oxford.py", "Z = 1\n"), ("tools/bench/other.py", "W = 1\n")):
         (root / rel).parent.mkdir(parents=True, exist_ok=True)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from tools.fixtures.sample_mcap import write_drive
+from unloc_stream.batch.estimate_sink import Combination, EstimateSink, SinkProcess
+from unloc_stream.batch.samples import read_samples
 from unloc_stream.errors import UnlocError
-from unloc_stream.estimate_sink import Combination, EstimateSink, SinkProcess
-from unloc_stream.mcap_reader import McapReader
-from unloc_stream.samples import read_samples
+from unloc_stream.mcap.reader import McapReader
 
 RIGHT_1M = np.array([1.0, 0.0, 0.0])
 COMBOS = [Combination("fused", ("velodyne_left", "mono_left")), Combination("L1", ("velodyne_left",))]

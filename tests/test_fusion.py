@@ -17,8 +17,8 @@ from unloc_core.fusion import Fusion, choose_fusion, held_out_errors
 from unloc_core.geometry import euler_to_quat, quat_mean, rotation_error_deg
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
-from unloc_stream.cli import main
-from unloc_stream.mcap_reader import McapReader, decode
+from unloc_stream.cli.main import main
+from unloc_stream.mcap.reader import McapReader, decode
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

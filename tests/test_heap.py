@@ -10,11 +10,11 @@ import pytest
 
 PROBE = """
 import resource, sys
-from unloc_stream import heap
+from unloc_stream.datasets import heap
 retained = heap.retain_freed_memory() if sys.argv[1] == "retain" else None
 import cv2, numpy as np
-from unloc_stream import foxglove_msgs as fm
-from unloc_stream.png_gray import decode_png_gray
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.datasets.png_gray import decode_png_gray
 rng = np.random.default_rng(0)
 sizes = ((960, 1280), (1024, 1024), (400, 3779))
 pngs = [cv2.imencode(".png", rng.integers(0, 64, s, dtype=np.uint8))[1].tobytes() for s in sizes]

@@ -75,7 +75,7 @@ def write_bomb(path: Path, compression: str, message_bytes: int, declared: int |
 PEAK_KB = "int(next(ln.split()[1] for ln in open('/proc/self/status') if ln.startswith('VmHWM:')))"
 RUN_AND_MEASURE = f"""
 import sys
-from unloc_stream.cli import main
+from unloc_stream.cli.main import main
 code = main(sys.argv[1:])
 print(f"maxrss_kb={{{PEAK_KB}}}", file=sys.stderr)
 sys.exit(code)
@@ -137,7 +137,7 @@ def test_the_record_limit_can_be_raised_by_option_and_variable(tmp_path: Path) -
 
 def test_an_lz4_chunk_is_inflated_no_further_than_its_declared_size(tmp_path: Path) -> None:
     """An lz4 chunk that declares 1 KB and holds 512 MiB was inflated whole before the sizes were compared."""
-    from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.mcap.reader import McapReader
 
     path = tmp_path / "lz4.mcap"
     write_bomb(path, "lz4", 512 << 20, declared=1024)
@@ -150,7 +150,7 @@ def test_an_lz4_chunk_is_inflated_no_further_than_its_declared_size(tmp_path: Pa
 
 
 def test_a_zstd_frame_declaring_another_size_than_its_chunk_is_refused_unread(tmp_path: Path) -> None:
-    from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.mcap.reader import McapReader
 
     path = tmp_path / "liar.mcap"
     write_bomb(path, "zstd", 64 << 20, declared=4096)
@@ -175,7 +175,7 @@ def _png(width: int, height: int) -> bytes:
 PNG_BOMB = f"""
 import sys
 from unloc_stream.errors import UnlocError
-from unloc_stream.png_gray import decode_png_gray
+from unloc_stream.datasets.png_gray import decode_png_gray
 data = open(sys.argv[1], "rb").read()
 try:
     decode_png_gray(data, "mono_left/1.png")
@@ -198,8 +198,8 @@ def test_a_20000_by_20000_png_of_400_kb_is_refused_before_it_is_inflated(tmp_pat
 
 
 def test_a_raw_image_declaring_more_pixels_than_the_limit_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
-    from unloc_stream import foxglove_msgs as fm
-    from unloc_stream.mcap_decode import decode_raw_image
+    from unloc_stream.mcap import foxglove_msgs as fm
+    from unloc_stream.mcap.decode import decode_raw_image
 
     img = fm.message_class("foxglove.RawImage")(width=5000, height=4000, step=5000, encoding="mono8",
                                                  data=bytes(5000 * 4000))
@@ -221,7 +221,7 @@ def test_a_pcd_declaring_a_billion_points_is_refused_before_decoding() -> None:
 
 
 def test_zenoh_takes_no_message_larger_than_the_record_limit(monkeypatch: pytest.MonkeyPatch) -> None:
-    from unloc_stream.zenoh_config import ZenohOptions, build_config
+    from unloc_stream.live.config import ZenohOptions, build_config
 
     key = "transport/link/rx/max_message_size"
     assert json.loads(build_config(ZenohOptions()).get_json(key)) == 256_000_000
@@ -306,7 +306,7 @@ def test_a_link_to_a_file_out_of_the_folder_is_refused(kitti: Path, tmp_path: Pa
 
 
 def test_an_empty_scan_is_refused_or_left_out_with_skip_bad(kitti: Path, tmp_path: Path) -> None:
-    from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.mcap.reader import McapReader
 
     scan = kitti / "velodyne" / "000003.bin"
     scan.write_bytes(b"")
@@ -343,9 +343,9 @@ def drives(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     from unloc_core.config import preset
     from unloc_core.model import UnLoc
     from unloc_core.normalize import PoseNormalizer
-    from unloc_stream import foxglove_msgs as fm
-    from unloc_stream.mcap_reader import McapReader
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.mcap import foxglove_msgs as fm
+    from unloc_stream.mcap.reader import McapReader
+    from unloc_stream.mcap.writer import McapWriter
 
     d = tmp_path_factory.mktemp("faults")
     sensors = ("velodyne_left", "mono_left")
@@ -394,7 +394,7 @@ def _train(drives: dict[str, Path], file: Path, out: Path, *extra: str) -> list[
 ], ids=["NaN pose", "0x0 image"])
 def test_train_and_score_say_a_bad_sample_in_one_line(drives: dict[str, Path], fault: str, place: str,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
-    from unloc_stream.cli import main
+    from unloc_stream.cli.main import main
 
     d = drives["dir"]
     assert main(_train(drives, drives[fault], d / f"{fault}.pt", "--no-cache")) == 2
@@ -415,7 +415,7 @@ FSIZE_RUN = """
 import resource, sys
 if __name__ == "__main__":
     resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[1]), resource.RLIM_INFINITY))
-    from unloc_stream.cli import main
+    from unloc_stream.cli.main import main
     sys.exit(main(sys.argv[2:]))
 """
 
@@ -464,9 +464,9 @@ def test_score_on_a_full_disk_under_report_is_one_line_and_leaves_neither_output
 def test_recorded_worker_names_that_are_no_file_names_get_safe_report_files(drives: dict[str, Path]) -> None:
     """A recorded estimate topic with `/` in it (`../..` wrote outside the report) or a worker name too
     long for a file name made `unloc score --report` raise; the report names its files safely."""
-    from unloc_stream.cli import main
-    from unloc_stream.mcap_reader import McapReader
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.cli.main import main
+    from unloc_stream.mcap.reader import McapReader
+    from unloc_stream.mcap.writer import McapWriter
 
     d = drives["dir"]
     scored = d / "scored.mcap"
@@ -496,9 +496,9 @@ def test_recorded_worker_names_that_are_no_file_names_get_safe_report_files(driv
 def test_a_recorded_estimate_that_is_malformed_is_one_line(drives: dict[str, Path], change, why: str,
                                                            capsys: pytest.CaptureFixture[str]) -> None:
     """A NaN position went into the report's statistics; a string time raised ValueError."""
-    from unloc_stream.cli import main
-    from unloc_stream.mcap_reader import McapReader
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.cli.main import main
+    from unloc_stream.mcap.reader import McapReader
+    from unloc_stream.mcap.writer import McapWriter
 
     d = drives["dir"]
     scored = d / "scored-est.mcap"
@@ -530,8 +530,8 @@ def test_replay_refuses_a_time_no_receiver_takes(tmp_path: Path) -> None:
     by every receiver, one by one."""
     import numpy as np
 
-    from unloc_stream import foxglove_msgs as fm
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.mcap import foxglove_msgs as fm
+    from unloc_stream.mcap.writer import McapWriter
 
     path = tmp_path / "late.mcap"
     late = 2**63 + 5
@@ -547,8 +547,8 @@ def test_replay_refuses_a_time_no_receiver_takes(tmp_path: Path) -> None:
 
 
 def test_json_nested_too_deeply_is_one_line_not_a_recursion_error() -> None:
-    from unloc_stream.mcap_decode import decode
-    from unloc_stream.mcap_reader import RawMessage
+    from unloc_stream.mcap.decode import decode
+    from unloc_stream.mcap.reader import RawMessage
 
     msg = RawMessage("/unloc/estimate/x", "unloc.PoseEstimate", "jsonschema", "json", 5, 5, 0, b"[" * 200_000)
     with pytest.raises(UnlocError, match=r"^/unloc/estimate/x at log time 5: invalid JSON message: nested "
@@ -559,10 +559,10 @@ def test_json_nested_too_deeply_is_one_line_not_a_recursion_error() -> None:
 def test_the_recorder_bounds_the_topics_that_wait_for_a_schema(tmp_path: Path) -> None:
     """Samples of topics nobody announces wait for their schema; a peer inventing topics cannot make the
     recorder ask for more than MAX_PENDING_TOPICS of them, nor hold more than its queue's bytes."""
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.live.recorder import MAX_PENDING_TOPICS, Recorder, _Incoming
+    from unloc_stream.live.wire import WireTimes
+    from unloc_stream.mcap.writer import McapWriter
     from unloc_stream.progress import Progress
-    from unloc_stream.recorder import MAX_PENDING_TOPICS, Recorder, _Incoming
-    from unloc_stream.zenoh_wire import WireTimes
 
     rec = Recorder(None, "unloc/t", tmp_path / "r.mcap", progress=False)
     n = MAX_PENDING_TOPICS + 10

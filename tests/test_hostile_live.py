@@ -22,12 +22,12 @@ import numpy as np
 import pytest
 from live_helpers import REPO, Procs, processes, query, session, tiny_checkpoint, unloc, wait_for, write_drive
 
-from unloc_stream import schemas
-from unloc_stream.mcap_reader import McapReader
-from unloc_stream.recorder import LOSS_METADATA, recorder_token_key
-from unloc_stream.worker import status_key, worker_token_key
-from unloc_stream.zenoh_config import free_port, port_is_free
-from unloc_stream.zenoh_wire import SchemaServer, WireTimes, local_schema, schema_key
+from unloc_stream.live.config import free_port, port_is_free
+from unloc_stream.live.recorder import LOSS_METADATA, recorder_token_key
+from unloc_stream.live.wire import SchemaServer, WireTimes, local_schema, schema_key
+from unloc_stream.live.worker import status_key, worker_token_key
+from unloc_stream.mcap import schemas
+from unloc_stream.mcap.reader import McapReader
 
 PREFIX = "unloc/hostile"
 NAME = "w1"
@@ -71,8 +71,7 @@ def net(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Net]:
 
 
 def _point_cloud_bytes() -> bytes:
-    from unloc_stream import foxglove_msgs as fm
-
+    from unloc_stream.mcap import foxglove_msgs as fm
     pts = np.zeros(50, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"),
                               ("ring", "<u2"), ("time", "<f4")])
     pts["x"] = np.linspace(1, 20, 50)
@@ -158,7 +157,7 @@ def test_a_second_worker_of_the_same_name_refuses_to_start(net: Net) -> None:
 def test_a_wrong_schema_announced_before_the_replay_is_refused(net: Net) -> None:
     """A peer announces /mono_right under the right schema name with junk schema bytes (and serves it)
     before the real publisher starts: the recorder writes the topic with its publisher's schema."""
-    from unloc_stream.zenoh_wire import SchemaInfo
+    from unloc_stream.live.wire import SchemaInfo
 
     drive = net.tmp / "right.mcap"
     write_drive(drive, seconds=0.5, sensors=("mono_right",), ground_truth=False, extra_topics=False)

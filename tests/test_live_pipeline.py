@@ -21,11 +21,11 @@ from live_helpers import (
 )
 from mcap_chunks import chunk_offsets, chunks
 
-from unloc_stream import schemas
-from unloc_stream.mcap_reader import McapReader, decode
-from unloc_stream.recorder import recorder_token_key
-from unloc_stream.worker import status_key, worker_token_key
-from unloc_stream.zenoh_config import free_port
+from unloc_stream.live.config import free_port
+from unloc_stream.live.recorder import recorder_token_key
+from unloc_stream.live.worker import status_key, worker_token_key
+from unloc_stream.mcap import schemas
+from unloc_stream.mcap.reader import McapReader, decode
 
 
 def _read(path: Path) -> dict[str, list]:
@@ -179,7 +179,7 @@ def test_pipeline_fails_clearly_when_a_child_fails(tmp_path: Path) -> None:
 
 
 def test_pipeline_checks_its_input_before_starting_anything(tmp_path: Path, capsys) -> None:
-    from unloc_stream.cli import main
+    from unloc_stream.cli.main import main
 
     drive = tmp_path / "drive.mcap"
     write_drive(drive, seconds=0.3, sensors=("velodyne_left",), extra_topics=False)
@@ -233,7 +233,7 @@ def test_pipeline_checks_its_input_before_starting_anything(tmp_path: Path, caps
 
 
 def test_summary_says_why_no_pose_was_published() -> None:
-    from unloc_stream.live_summaries import pipeline_text
+    from unloc_stream.live.summaries import pipeline_text
 
     base = {"file": "a.mcap", "output": "p.mcap", "wall_s": 1.0, "frames_replayed": 40, "recorded": 40,
             "poses": 0, "recorded_estimates": 0, "predictions_skipped": 0, "latency_ms": None,

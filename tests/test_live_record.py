@@ -12,11 +12,11 @@ import pytest
 from live_helpers import T0, processes, session, unloc, wait_for, write_drive, write_no_sensor_file
 from mcap_chunks import chunks, zstd_at
 
-from unloc_stream.cli import main
+from unloc_stream.cli.main import main
 from unloc_stream.errors import UnlocError
-from unloc_stream.mcap_reader import McapReader
-from unloc_stream.recorder import RECORD_ZSTD_LEVEL, recorder_token_key
-from unloc_stream.zenoh_config import free_port
+from unloc_stream.live.config import free_port
+from unloc_stream.live.recorder import RECORD_ZSTD_LEVEL, recorder_token_key
+from unloc_stream.mcap.reader import McapReader
 
 PREFIX = "unloc/test"
 
@@ -253,8 +253,7 @@ def test_record_and_localize_bad_arguments(tmp_path: Path, capsys: pytest.Captur
 def test_preload_refuses_what_would_not_fit_in_memory(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from unloc_stream import replay as replay_mod
-
+    from unloc_stream.live import replay as replay_mod
     src = tmp_path / "drive.mcap"
     counts = write_drive(src, seconds=1.0)
     with McapReader(src) as reader:
@@ -274,8 +273,7 @@ def test_the_idle_writer_hands_over_in_order_when_it_falls_behind(tmp_path: Path
     still holds every message, in order, bytes and times unchanged."""
     import threading
 
-    from unloc_stream import recorder as recorder_mod
-
+    from unloc_stream.live import recorder as recorder_mod
     src = tmp_path / "drive.mcap"
     write_drive(src, seconds=2.0, sensors=("velodyne_left",), extra_topics=False)
     source = _messages(src)
@@ -309,12 +307,12 @@ def test_the_recorder_says_how_many_messages_wait_to_be_written(tmp_path: Path, 
     messages are written as they came (the recorder's own queue and writer, no session needed)."""
     import io
 
-    from unloc_stream import recorder as recorder_mod
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.live import recorder as recorder_mod
+    from unloc_stream.live.recorder import WAITING_SHOWN, Recorder, _Incoming
+    from unloc_stream.live.wire import WireTimes, local_schema
+    from unloc_stream.mcap.writer import McapWriter
     from unloc_stream.progress import Progress
-    from unloc_stream.recorder import WAITING_SHOWN, Recorder, _Incoming
     from unloc_stream.topics import topic_to_key
-    from unloc_stream.zenoh_wire import WireTimes, local_schema
 
     out = tmp_path / "rec.mcap"
     rec = Recorder(None, PREFIX, out, progress=False)

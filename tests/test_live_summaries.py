@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from unloc_stream.live_summaries import record_text, replay_text, status_text, worker_text
+from unloc_stream.live.summaries import record_text, replay_text, status_text, worker_text
 
 
 def test_replay_summary_names_count_size_topics_time_and_lateness() -> None:

@@ -11,8 +11,7 @@ import msgpack
 import pytest
 
 from unloc_stream.errors import UnlocError
-from unloc_stream.live_signals import stop_on_signals
-from unloc_stream.zenoh_config import (
+from unloc_stream.live.config import (
     ZenohOptions,
     add_zenoh_arguments,
     build_config,
@@ -21,7 +20,8 @@ from unloc_stream.zenoh_config import (
     options_from_args,
     port_is_free,
 )
-from unloc_stream.zenoh_wire import SchemaInfo, WireTimes, parse_encoding, schema_key, zenoh_encoding
+from unloc_stream.live.signals import stop_on_signals
+from unloc_stream.live.wire import SchemaInfo, WireTimes, parse_encoding, schema_key, zenoh_encoding
 
 
 def test_encoding_names_message_encoding_and_schema() -> None:
@@ -111,7 +111,7 @@ def test_config_file_is_read_and_overridden(tmp_path) -> None:
 
 
 def test_shared_memory_transport_is_zenohs_default_and_no_shm_turns_it_off(tmp_path) -> None:
-    from unloc_stream.zenoh_config import child_arguments
+    from unloc_stream.live.config import child_arguments
 
     def shm(argv: list[str]) -> bool:
         return json.loads(build_config(_parse(argv)).get_json("transport/shared_memory/enabled"))
@@ -148,8 +148,7 @@ def test_a_session_that_cannot_close_in_time_is_a_warning(monkeypatch, capsys) -
     """A hung peer can make Zenoh's close time out once the work is done: one line, no traceback."""
     import zenoh
 
-    from unloc_stream import zenoh_config
-
+    from unloc_stream.live import config as zenoh_config
     class Hung:
         def close(self) -> None:
             raise zenoh.ZError("close operation timed out!")

@@ -31,10 +31,10 @@ from live_helpers import (
     write_drive,
 )
 
-from unloc_stream import schemas
-from unloc_stream.worker import sensors_key, status_key
-from unloc_stream.zenoh_config import free_port, port_is_free
-from unloc_stream.zenoh_wire import WireTimes
+from unloc_stream.live.config import free_port, port_is_free
+from unloc_stream.live.wire import WireTimes
+from unloc_stream.live.worker import sensors_key, status_key
+from unloc_stream.mcap import schemas
 
 PREFIX = "unloc/wt"
 NAME = "w1"
@@ -325,7 +325,7 @@ def test_the_loop_takes_frames_arriving_together_in_one_batch(settle_s: float) -
     """A frame arriving 50 ms after the first one joins its batch when the loop waits to settle."""
     import threading
 
-    from unloc_stream.worker import _Inbox
+    from unloc_stream.live.worker import _Inbox
 
     inbox = _Inbox(settle_s=settle_s)
     first = threading.Thread(target=inbox.pump, args=("mono_left", _Ring(["a"], 0.0)))
@@ -408,7 +408,7 @@ def test_the_view_sends_the_newest_message_of_a_topic_once_to_a_client_that_subs
         tmp_path: Path) -> None:
     """A topic's first (here only) message reached the view before any client subscribed; a client that
     subscribes gets it once, then the next; a client that subscribes after that gets only the newest."""
-    from unloc_stream.zenoh_wire import SchemaInfo, SchemaServer, TopicPublisher
+    from unloc_stream.live.wire import SchemaInfo, SchemaServer, TopicPublisher
 
     port, view_port = free_port(), free_port()
     prefix, topic = "unloc/first", "/probe"
@@ -452,7 +452,7 @@ def test_a_frame_left_out_for_its_age_counts_once_as_dropped_stale() -> None:
     publisher left (its token went away) is gone, not stale."""
     from types import SimpleNamespace
 
-    from unloc_stream.worker import Worker, WorkerOptions
+    from unloc_stream.live.worker import Worker, WorkerOptions
 
     predictor = SimpleNamespace(sensors=("velodyne_left", "mono_left", "radar"))
     worker = Worker(None, predictor, WorkerOptions("unloc/x", sensors=predictor.sensors, max_age_s=0.05))
@@ -480,7 +480,7 @@ def test_frames_the_inbox_replaced_before_the_first_one_taken_count_as_replaced(
     import threading
     from types import SimpleNamespace
 
-    from unloc_stream.worker import Worker, WorkerOptions, _Inbox
+    from unloc_stream.live.worker import Worker, WorkerOptions, _Inbox
 
     def sample(count: int) -> SimpleNamespace:
         times = WireTimes(1_000 + count, 1_000 + count, count, "/velodyne_right", count)
@@ -510,7 +510,7 @@ def test_the_status_names_the_sensors_that_send_when_none_of_the_selected_does()
     that left the live ones out: the status says which sensors the frames come from."""
     from types import SimpleNamespace
 
-    from unloc_stream.worker import Worker, WorkerOptions
+    from unloc_stream.live.worker import Worker, WorkerOptions
 
     worker = Worker(None, SimpleNamespace(sensors=("velodyne_left", "radar")), WorkerOptions("unloc/x"))
     lidar = worker.states["lidar"]

@@ -15,18 +15,18 @@ import numpy as np
 import pytest
 from mcap_chunks import chunk_offsets
 
-from unloc_stream import cli
-from unloc_stream import foxglove_msgs as fm
+from unloc_stream.cli import main as cli
 from unloc_stream.errors import UnlocError
-from unloc_stream.mcap_reader import McapReader, decode
-from unloc_stream.mcap_writer import McapWriter
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.mcap.reader import McapReader, decode
+from unloc_stream.mcap.writer import McapWriter
 
 T0 = 1547131046353776000
 
 CHILD = r"""
 import sys, time
-from unloc_stream import foxglove_msgs as fm
-from unloc_stream.mcap_writer import McapWriter
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.mcap.writer import McapWriter
 w = McapWriter(sys.argv[1], flush_interval_s=1.0)
 i = 0
 while True:
@@ -323,9 +323,9 @@ def test_info_command_line_exits_2_with_one_line_and_no_traceback(tmp_path: Path
 
 FAILING_CHILD = r"""
 import os, resource, signal, sys
-from unloc_stream import foxglove_msgs as fm
+from unloc_stream.mcap import foxglove_msgs as fm
 from unloc_stream.errors import UnlocError
-from unloc_stream.mcap_writer import McapWriter
+from unloc_stream.mcap.writer import McapWriter
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, resource.RLIM_INFINITY))
 try:
@@ -377,7 +377,7 @@ def test_damaged_summary_is_reported_and_the_reader_streams_instead(
 def test_two_writers_of_one_file_never_share_its_partial(tmp_path: Path) -> None:
     """The second writer is refused (one line naming the .partial) and the first one's file is intact;
     --force of a command (refuse_existing) clears a killed writer's .partial for the next one."""
-    from unloc_stream.mcap_writer import refuse_existing
+    from unloc_stream.mcap.writer import refuse_existing
 
     out = tmp_path / "x.mcap"
     with McapWriter(out) as first:

@@ -13,11 +13,11 @@ import pytest
 from mcap.writer import CompressionType, Writer
 from mcap_chunks import chunks, zstd_at
 
-from unloc_stream import foxglove_msgs as fm
-from unloc_stream import schemas
 from unloc_stream.errors import UnlocError
-from unloc_stream.mcap_reader import McapReader, PointCloudMsg, PoseMsg, decode
-from unloc_stream.mcap_writer import McapWriter
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.mcap import schemas
+from unloc_stream.mcap.reader import McapReader, PointCloudMsg, PoseMsg, decode
+from unloc_stream.mcap.writer import McapWriter
 
 PYMCAP = Path(sys.executable).parent / "pymcap-cli"
 T0 = 1547131046353776000

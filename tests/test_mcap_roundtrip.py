@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from tools.fixtures.realdata import REALDATA
-from unloc_stream import foxglove_msgs as fm
 from unloc_stream.errors import UnlocError
-from unloc_stream.mcap_reader import (
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.mcap.reader import (
     CompressedImageMsg,
     FrameTransformMsg,
     LocationFixMsg,
@@ -20,7 +20,7 @@ from unloc_stream.mcap_reader import (
     RawImageMsg,
     decode,
 )
-from unloc_stream.mcap_writer import McapWriter
+from unloc_stream.mcap.writer import McapWriter
 
 T0 = 1547131046353776000
 
@@ -305,7 +305,7 @@ def test_serialized_parts_concatenate_to_the_whole_message() -> None:
 def test_a_file_read_into_its_message_is_the_whole_message(tmp_path: Path, monkeypatch) -> None:
     """KITTI's scans are read straight into the serialized PointCloud: same bytes as building it."""
     from unloc_stream.datasets.decoding import read_into_message
-    from unloc_stream.velodyne import XYZI_DTYPE
+    from unloc_stream.datasets.velodyne import XYZI_DTYPE
 
     pts = np.zeros(5000, XYZI_DTYPE)
     for i, name in enumerate(XYZI_DTYPE.names):

@@ -10,10 +10,11 @@ import pytest
 from jsonschema import Draft202012Validator
 
 from unloc_core.sensors import SENSOR_MODALITY, Modality
-from unloc_stream import schemas, topics
+from unloc_stream import topics
 from unloc_stream.errors import UnlocError
-from unloc_stream.mcap_writer import McapWriter
-from unloc_stream.schemas import validate
+from unloc_stream.mcap import schemas
+from unloc_stream.mcap.schemas import validate
+from unloc_stream.mcap.writer import McapWriter
 
 ARCH_SAMPLE = {
     "index": 17,

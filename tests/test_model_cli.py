@@ -12,7 +12,7 @@ from unloc_core.checkpoint import save_checkpoint
 from unloc_core.config import preset
 from unloc_core.model import UnLoc, count_parameters
 from unloc_core.normalize import PoseNormalizer
-from unloc_stream.cli import main
+from unloc_stream.cli.main import main
 
 
 def test_unloc_model_json_small(capsys: pytest.CaptureFixture[str]) -> None:

@@ -17,7 +17,7 @@ import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
-from unloc_stream.cli import COMMANDS, main
+from unloc_stream.cli.main import COMMANDS, main
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("unloc_core", "unloc_stream")

@@ -28,7 +28,7 @@ from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.place_map import MapSettings, PlaceMap, build_place_map, raw_descriptor
 from unloc_core.preprocess import Preprocessor
-from unloc_stream.cli import main
+from unloc_stream.cli.main import main
 
 CFG = preset("small", **TINY_CONFIG)
 N = 16
@@ -170,7 +170,7 @@ def test_train_stores_a_map_and_score_retrieves_beside_the_baseline(tmp_path: Pa
 
 def test_the_prepared_input_cache_cannot_run_code(tmp_path: Path) -> None:
     from unloc_core.preprocess import preprocess_id
-    from unloc_stream.samples import PrepareFactory, cache_key, load_prepared
+    from unloc_stream.batch.samples import PrepareFactory, cache_key, load_prepared
 
     drive = write_drive(tmp_path / "d.mcap", n_samples=4, sensors=("velodyne_left",))
     cache = tmp_path / "cache"

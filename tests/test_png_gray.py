@@ -13,8 +13,8 @@ import pytest
 from PIL import Image
 
 from tools.fixtures.realdata import REALDATA
+from unloc_stream.datasets.png_gray import PNG_SIGNATURE, _decode_sub_filtered, decode_png_gray
 from unloc_stream.errors import UnlocError
-from unloc_stream.png_gray import PNG_SIGNATURE, _decode_sub_filtered, decode_png_gray
 
 REAL_RADAR = sorted((REALDATA / "oxford-radar").glob("*.png"))
 

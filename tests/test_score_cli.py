@@ -14,11 +14,11 @@ from unloc_core.checkpoint import save_checkpoint
 from unloc_core.config import preset
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
-from unloc_stream import foxglove_msgs as fm
-from unloc_stream.cli import main
-from unloc_stream.mcap_reader import McapReader, decode
-from unloc_stream.mcap_writer import McapWriter
-from unloc_stream.report import read_tum
+from unloc_stream.batch.report import read_tum
+from unloc_stream.cli.main import main
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.mcap.reader import McapReader, decode
+from unloc_stream.mcap.writer import McapWriter
 
 N = 10
 SENSORS = ("velodyne_left", "mono_left", "radar")
@@ -224,8 +224,7 @@ def test_bad_input_one_line_no_partial_output(setup, tmp_path: Path, capsys) -> 
 
 def test_an_interrupted_report_leaves_no_scored_file(setup, tmp_path: Path, monkeypatch, capsys) -> None:
     """Ctrl-C while the report is written (after scoring): neither the report nor SCORED.mcap is left."""
-    from unloc_stream import report
-
+    from unloc_stream.batch import report
     def interrupted(*args: object, **kwargs: object) -> None:
         raise KeyboardInterrupt
 
@@ -239,7 +238,7 @@ def test_an_interrupted_report_leaves_no_scored_file(setup, tmp_path: Path, monk
 def test_report_takes_the_world_frame_from_the_file(setup, tmp_path) -> None:
     """A converted file's metadata `dataset.world_frame` reaches the report (its meta, and the plots'
     orientation: Oxford's x northing goes up); recorded estimates take it from the --truth file."""
-    from unloc_stream.scoring import world_frame_of
+    from unloc_stream.batch.scoring import world_frame_of
 
     world = "UTM: x northing, y easting, z down"
     drive = write_drive(tmp_path / "oxford.mcap", n_samples=N, sensors=SENSORS,

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from unloc_core.metrics import error_stats, pose_errors
-from unloc_stream.errors import UnlocError
-from unloc_stream.report import (
+from unloc_stream.batch.report import (
     Track,
     figures,
     format_tum_time,
@@ -20,6 +19,7 @@ from unloc_stream.report import (
     write_report,
     write_tum,
 )
+from unloc_stream.errors import UnlocError
 
 OXFORD_WORLD = "UTM: x northing, y easting, z down"
 

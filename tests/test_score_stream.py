@@ -10,11 +10,11 @@ import torch
 
 from tools.fixtures.sample_mcap import TINY_CONFIG, lidar_points, write_drive
 from unloc_core.config import preset
-from unloc_stream import foxglove_msgs as fm
-from unloc_stream import samples as samples_mod
+from unloc_stream.batch import samples as samples_mod
 from unloc_stream.errors import UnlocError
-from unloc_stream.mcap_reader import McapReader
-from unloc_stream.mcap_writer import McapWriter
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.mcap.reader import McapReader
+from unloc_stream.mcap.writer import McapWriter
 
 
 def test_groups_stream_in_order_before_the_end(tmp_path: Path, monkeypatch) -> None:

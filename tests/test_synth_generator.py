@@ -137,7 +137,7 @@ def test_converter_accepts_the_drive(tiny_drive: Path, tmp_path: Path) -> None:
     res = subprocess.run([sys.executable, "-m", "unloc_stream", "convert", "oxford", str(tiny_drive), "-o",
                           str(out), "--quiet"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert res.returncode == 0, res.stderr
-    from unloc_stream.mcap_reader import McapReader
+    from unloc_stream.mcap.reader import McapReader
 
     with McapReader(out) as r:
         counts = {c.topic: c.count for c in r.channels()}

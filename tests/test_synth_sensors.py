@@ -15,7 +15,7 @@ from tools.fixtures.oxford import velodyne_png_array  # noqa: E402
 from tools.synth import camera, lidar, radar, raycast  # noqa: E402
 from tools.synth.drive import DriveSpec, build_world  # noqa: E402
 from tools.synth.rig import sensor_poses  # noqa: E402
-from unloc_stream.velodyne import parse_image, raw_to_points  # noqa: E402
+from unloc_stream.datasets.velodyne import parse_image, raw_to_points  # noqa: E402
 
 SPEC = DriveSpec(seed=5, drive="sensors", duration_s=20.0)
 

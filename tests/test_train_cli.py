@@ -10,10 +10,10 @@ import torch
 
 from tools.fixtures.sample_mcap import TINY_CONFIG, write_drive
 from unloc_core.checkpoint import load_checkpoint
-from unloc_stream import foxglove_msgs as fm
-from unloc_stream import samples as samples_mod
-from unloc_stream.cli import main
-from unloc_stream.mcap_writer import McapWriter
+from unloc_stream.batch import samples as samples_mod
+from unloc_stream.cli.main import main
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.mcap.writer import McapWriter
 
 
 @pytest.fixture(scope="module")
@@ -182,7 +182,7 @@ def test_a_reader_that_goes_away_ends_the_output_quietly() -> None:
     import sys
 
     code = ("import os, sys\nr, w = os.pipe()\nos.close(r)\nos.dup2(w, 1)\n"
-            "from unloc_stream.cli import main\nsys.exit(main(['model', '--preset', 'small']))\n")
+            "from unloc_stream.cli.main import main\nsys.exit(main(['model', '--preset', 'small']))\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 141 and res.stderr == ""
 

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from unloc_stream import foxglove_msgs as fm
-from unloc_stream.mcap_writer import McapWriter
-from unloc_stream.write_behind import WriteBehindFile
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.mcap.write_behind import WriteBehindFile
+from unloc_stream.mcap.writer import McapWriter
 
 
 def test_bytes_arrive_in_order_through_a_small_queue(tmp_path: Path) -> None:
@@ -43,7 +43,7 @@ def test_a_caller_buffer_changed_after_write_does_not_change_the_file(tmp_path: 
 
 CHILD = r"""
 import resource, signal, sys
-from unloc_stream.write_behind import WriteBehindFile
+from unloc_stream.mcap.write_behind import WriteBehindFile
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, resource.RLIM_INFINITY))
 out = WriteBehindFile(sys.argv[1])

@@ -309,7 +309,7 @@ def _table(report_md: Path, count: int = 2) -> str:
 def comparison(report_json: Path, regression_json: Path | None = None) -> str:
     """Per combination: the model (retrieval refinement), the paper's regression alone, the
     place-recognition baseline on the same samples and the model / baseline ratio."""
-    from unloc_stream.baseline import RATIO_FLOOR_M
+    from unloc_stream.batch.baseline import RATIO_FLOOR_M
 
     doc = json.loads(report_json.read_text())
     reg = json.loads(regression_json.read_text())["combinations"] if regression_json else {}

@@ -2,6 +2,6 @@
 
 import sys
 
-from unloc_stream.cli import main
+from unloc_stream.cli.main import main
 
 sys.exit(main())

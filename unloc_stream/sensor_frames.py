@@ -12,9 +12,9 @@ import numpy as np
 
 from unloc_core.frames import Frame, ImageFrame, LidarFrame, RadarFrame
 from unloc_core.sensors import Modality, modality_of
-from unloc_stream import navtech
+from unloc_stream.datasets import navtech
+from unloc_stream.datasets.velodyne import points_to_xyzi
 from unloc_stream.errors import UnlocError
-from unloc_stream.velodyne import points_to_xyzi
 
 
 def _timestamp_ns(decoded: Any) -> int:

@@ -28,9 +28,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from tools.fixtures.realdata import REALDATA
-from unloc_stream import foxglove_msgs as fm
-from unloc_stream.mcap_reader import McapReader, decode
-from unloc_stream.mcap_writer import McapWriter
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.mcap.reader import McapReader, decode
+from unloc_stream.mcap.writer import McapWriter
 
 LIDAR = np.dtype(
     [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"), ("time", "<f4")]

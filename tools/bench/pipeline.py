@@ -65,15 +65,14 @@ def _shm() -> bool:
 
 def zopts(mode: str, connect: list[str], listen: list[str]) -> Any:
     """The benchmark's raw sessions: the project's Zenoh settings, shared memory as `--no-shm` says."""
-    from unloc_stream.zenoh_config import ZenohOptions
+    from unloc_stream.live.config import ZenohOptions
 
     return ZenohOptions(mode, connect, listen, shm=_shm())
 
 
 def payloads() -> dict[str, list[bytes]]:
     """Serialized messages of each kind at real size (a few distinct frames, cycled)."""
-    from unloc_stream import foxglove_msgs as fm
-
+    from unloc_stream.mcap import foxglove_msgs as fm
     rng = np.random.default_rng(0)
     out: dict[str, list[bytes]] = {"lidar": [], "camera": [], "radar": []}
     for i in range(3):
@@ -101,8 +100,8 @@ def drive_events(seconds: float) -> list[tuple[int, str, str, int]]:
 
 def write_drive(path: Path, seconds: float, data: dict[str, list[bytes]]) -> dict[str, int]:
     """An MCAP with the six sensor streams at their real rates (payloads written with write_raw)."""
-    from unloc_stream import foxglove_msgs as fm
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.mcap import foxglove_msgs as fm
+    from unloc_stream.mcap.writer import McapWriter
 
     schema = {"lidar": fm.POINT_CLOUD, "camera": fm.RAW_IMAGE, "radar": fm.COMPRESSED_IMAGE}
     events = drive_events(seconds)
@@ -131,7 +130,7 @@ def _raw_subscriber(port: int, n_expected: int, out: Any, ring: bool = False, ke
 
     import zenoh
 
-    from unloc_stream.zenoh_config import open_session
+    from unloc_stream.live.config import open_session
 
     got: list[tuple[float, float, str]] = []
     done = threading.Event()
@@ -187,7 +186,7 @@ def raw_zenoh(payload: bytes, hz: float, seconds: float, burst: int, ring: bool 
     the subscriber takes the samples from a RingChannel(1) in a thread (as the worker does), paced only."""
     import zenoh
 
-    from unloc_stream.zenoh_config import free_port, open_session
+    from unloc_stream.live.config import free_port, open_session
 
     ctx = mp.get_context("spawn")
     n_paced = max(5, int(seconds * hz))
@@ -237,7 +236,7 @@ def raw_six(data: dict[str, list[bytes]], seconds: float, hub_writes: Path | Non
     payload to that file) and a measuring callback subscriber that joins it (the worker's place)."""
     import zenoh
 
-    from unloc_stream.zenoh_config import free_port, open_session
+    from unloc_stream.live.config import free_port, open_session
 
     ctx = mp.get_context("spawn")
     events = drive_events(seconds)
@@ -370,7 +369,7 @@ def run_live(tmp: Path, drive: Path, ckpt: Path | None, topics: list[str], worke
 
     With `ckpt` None a raw callback subscriber takes the worker's place (part 3c): the same replay and
     recorder, so what it measures is their share of the worker's latency."""
-    from unloc_stream.zenoh_config import DEFAULT_HOST, free_port, port_is_free
+    from unloc_stream.live.config import DEFAULT_HOST, free_port, port_is_free
 
     port = free_port()
     prefix = f"bench/{tag}"

@@ -41,8 +41,8 @@ def child(args: argparse.Namespace) -> None:
     import torch
 
     from unloc_core.localizer import Localizer
-    from unloc_stream.samples import PrepareFactory, load_prepared
-    from unloc_stream.scoring import score_with_model
+    from unloc_stream.batch.samples import PrepareFactory, load_prepared
+    from unloc_stream.batch.scoring import score_with_model
 
     out = Path(args.out)
     res = score_with_model(

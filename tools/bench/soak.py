@@ -52,8 +52,7 @@ WORKER = "soak"
 
 def payloads(scale: float) -> dict[str, list[bytes]]:
     """A few distinct messages of each kind at `scale` of the real sizes (the radar PNGs are real)."""
-    from unloc_stream import foxglove_msgs as fm
-
+    from unloc_stream.mcap import foxglove_msgs as fm
     rng = np.random.default_rng(0)
     n = max(64, int(32 * 1080 * scale))
     side = max(16, int(1024 * scale ** 0.5) // 2 * 2)
@@ -77,8 +76,8 @@ def payloads(scale: float) -> dict[str, list[bytes]]:
 
 def write_drive(path: Path, seconds: float, data: dict[str, list[bytes]]) -> None:
     """The six sensor streams at their real rates for `seconds` (the replay loops it)."""
-    from unloc_stream import foxglove_msgs as fm
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.mcap import foxglove_msgs as fm
+    from unloc_stream.mcap.writer import McapWriter
 
     schema = {"lidar": fm.POINT_CLOUD, "camera": fm.RAW_IMAGE, "radar": fm.COMPRESSED_IMAGE}
     with McapWriter(path, compression="none") as w:
@@ -102,7 +101,7 @@ class Tap:
     def __init__(self, session: Any) -> None:
         import zenoh
 
-        from unloc_stream.zenoh_wire import WireTimes, sample_source
+        from unloc_stream.live.wire import WireTimes, sample_source
 
         self._unpack, self._source = WireTimes.unpack, sample_source
         self.top: dict[tuple[str, str], int] = {}
@@ -151,7 +150,7 @@ class Garbage(threading.Thread):
     def run(self) -> None:
         import msgpack
 
-        from unloc_stream.zenoh_wire import WireTimes
+        from unloc_stream.live.wire import WireTimes
 
         rng = random.Random(1)
         encodings = {"lidar": "application/protobuf;foxglove.PointCloud",
@@ -198,7 +197,7 @@ class Flood(threading.Thread):
     def run(self) -> None:
         import msgpack
 
-        from unloc_stream.worker import sensors_key, status_key
+        from unloc_stream.live.worker import sensors_key, status_key
 
         rng = random.Random(self.seed)
         requests = [
@@ -261,9 +260,9 @@ def main() -> int:
 
 
 def run(args: argparse.Namespace, tmp: Path) -> int:
-    from unloc_stream.recorder import recorder_token_key
-    from unloc_stream.worker import status_key, worker_token_key
-    from unloc_stream.zenoh_config import ZenohOptions, free_port, open_session
+    from unloc_stream.live.config import ZenohOptions, free_port, open_session
+    from unloc_stream.live.recorder import recorder_token_key
+    from unloc_stream.live.worker import status_key, worker_token_key
 
     print(f"soak: writing a {args.drive_s:g} s drive at {args.scale:g} of the real sizes", flush=True)
     drive = tmp / "drive.mcap"

@@ -13,7 +13,10 @@ from functools import cache
 from unloc_stream.datasets.base import Dataset
 from unloc_stream.errors import UnlocError
 
-_NOT_DATASETS = {"base", "decoding", "pipeline"}
+# Modules of the package that are shared parts, not datasets.
+_NOT_DATASETS = {
+    "base", "decoding", "groundtruth", "heap", "navtech", "pipeline", "png_gray", "spool", "velodyne",
+}
 
 
 @cache

@@ -84,7 +84,7 @@ class ApolloDataset(Dataset):
 
     def list(self) -> Listing:
         """Every pose row's scan, in time order, with the pose table as the ground truth."""
-        from unloc_stream.groundtruth import Trajectory
+        from unloc_stream.datasets.groundtruth import Trajectory
 
         require_sensor(self.options, "lidar", self.name)
         if not self.root.is_dir():

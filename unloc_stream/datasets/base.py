@@ -22,7 +22,7 @@ import numpy as np
 from unloc_stream.errors import UnlocError
 
 if TYPE_CHECKING:
-    from unloc_stream.groundtruth import Trajectory
+    from unloc_stream.datasets.groundtruth import Trajectory
     from unloc_stream.progress import Progress
 
 MAX_TIME_NS = 2**63 - 1
@@ -318,7 +318,6 @@ def lidar_frames_in_window(
     --skip-bad, a skipped entry; rows outside the window are not looked at.
     """
     from unloc_stream import topics
-
     if not rows:
         return []
     lo, hi = window_ns(options, rows[0][0])

@@ -28,10 +28,9 @@ from typing import Any
 import numpy as np
 from google.protobuf.message import Message as ProtobufMessage
 
-from unloc_stream import foxglove_msgs as fm
-from unloc_stream import heap
-from unloc_stream.datasets import spool
+from unloc_stream.datasets import heap, spool
 from unloc_stream.errors import UnlocError
+from unloc_stream.mcap import foxglove_msgs as fm
 
 Data = bytes | np.ndarray | tuple[bytes | memoryview, ...]
 """A serialized message: its bytes (or a uint8 array of them, `read_into_message`), or parts whose

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
 from unloc_stream.datasets.base import (
     Dataset,
@@ -31,8 +30,9 @@ from unloc_stream.datasets.pcd import (
     row_ordinals,
     seconds_to_ns,
 )
+from unloc_stream.datasets.velodyne import XYZI_DTYPE
 from unloc_stream.errors import UnlocError
-from unloc_stream.velodyne import XYZI_DTYPE
+from unloc_stream.mcap import foxglove_msgs as fm
 
 
 def read_calib(path: Path) -> dict[str, np.ndarray]:
@@ -118,7 +118,7 @@ class KittiDataset(Dataset):
     def list(self) -> Listing:
         """Every times.txt line's scan, with the poses in the LiDAR frame when a pose file is there."""
         from unloc_core import geometry
-        from unloc_stream.groundtruth import Trajectory
+        from unloc_stream.datasets.groundtruth import Trajectory
 
         require_sensor(self.options, "lidar", self.name)
         root, extra = self.root, self.options.extra

@@ -20,8 +20,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from unloc_core.sensors import SHORT_NAMES
-from unloc_stream import foxglove_msgs as fm
-from unloc_stream import navtech, topics, velodyne
+from unloc_stream import topics
+from unloc_stream.datasets import navtech, velodyne
 from unloc_stream.datasets.base import (
     MAX_TABLE_NUMBER,
     MAX_TIME_NS,
@@ -46,11 +46,12 @@ from unloc_stream.datasets.base import (
     windowed,
 )
 from unloc_stream.datasets.decoding import DecodeResult, open_regular, point_cloud_result, read_bytes
+from unloc_stream.datasets.png_gray import decode_png_gray
 from unloc_stream.errors import UnlocError
-from unloc_stream.png_gray import decode_png_gray
+from unloc_stream.mcap import foxglove_msgs as fm
 
 if TYPE_CHECKING:
-    from unloc_stream.groundtruth import Trajectory
+    from unloc_stream.datasets.groundtruth import Trajectory
 
 INS_HEADER = (
     "timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
@@ -433,7 +434,7 @@ class OxfordDataset(Dataset):
         """Find every sensor's frames, read the pose tables and calibration."""
         # Imported here, not at the top, so that decoder processes do not load scipy.
         from unloc_core import geometry
-        from unloc_stream.groundtruth import Trajectory, integrate_relative
+        from unloc_stream.datasets.groundtruth import Trajectory, integrate_relative
 
         root = self.root
         opts = self.options

@@ -552,7 +552,7 @@ class PcdFolderDataset(Dataset):
 
     def list(self) -> Listing:
         """Pair the scans with the pose table."""
-        from unloc_stream.groundtruth import Trajectory
+        from unloc_stream.datasets.groundtruth import Trajectory
 
         require_sensor(self.options, "lidar", self.name)
         root, extra = self.root, self.options.extra

@@ -18,12 +18,12 @@ from typing import TextIO
 import numpy as np
 
 from unloc_core.sensors import SENSOR_MODALITY
-from unloc_stream import foxglove_msgs as fm
 from unloc_stream import topics
 from unloc_stream.datasets.base import ConvertOptions, Listing, SourceFrame, warn
 from unloc_stream.datasets.decoding import Skipped, decode_ordered
+from unloc_stream.datasets.groundtruth import build_samples, choose_anchor, frame_poses
 from unloc_stream.errors import UnlocError
-from unloc_stream.groundtruth import build_samples, choose_anchor, frame_poses
+from unloc_stream.mcap import foxglove_msgs as fm
 from unloc_stream.progress import Progress
 
 SAMPLE_SCHEMA = "unloc.Sample"
@@ -117,7 +117,7 @@ def convert_listing(
     chunk: int = 8,
 ) -> Summary:
     """Write the listing's frames, messages and ground truth to `output`; no file is left on failure."""
-    from unloc_stream.mcap_writer import McapWriter
+    from unloc_stream.mcap.writer import McapWriter
 
     t_start = time.monotonic()
     output = Path(output)

@@ -1,0 +1,1 @@
+"""Batch work on MCAP files: training samples, scoring, reports, the baseline."""

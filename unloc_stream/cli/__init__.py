@@ -1,0 +1,1 @@
+"""The `unloc` command line: argument parsing, one module per subcommand."""

@@ -1,0 +1,100 @@
+"""Record what arrives on Zenoh under the prefix to MCAP: payload bytes and times unchanged, with schemas.
+
+The file is written as OUT.mcap.partial and flushed every second, so a crash leaves it readable up to
+its last second; SIGINT, SIGTERM or SIGHUP finishes it and renames it to OUT.mcap. Messages its publishers
+sent that never arrived (gaps in the count of each attachment) are reported per topic, in the summary
+and in the file's unloc.record.loss metadata.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from unloc_stream.cli.main import add_list_argument, add_quiet_argument
+from unloc_stream.errors import UnlocError
+from unloc_stream.live.config import add_zenoh_arguments
+
+EXAMPLES = """examples:
+  unloc record poses.mcap
+  unloc record out.mcap --topics /unloc/estimate/worker,/unloc/pose/worker,/ground_truth/radar
+  unloc record out.mcap --duration 30 --mode client --connect tcp/127.0.0.1:7447
+  unloc record out.mcap --compression none     # the least CPU; --zstd-level 3 for smaller files
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `unloc record`."""
+    parser.add_argument("out", type=Path, metavar="OUT.mcap", help="the MCAP file to write")
+    add_list_argument(parser, "--topics", "TOPIC,...",
+                      "topics to keep, comma-separated (default: everything under the prefix)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--force", action="store_true",
+                        help="replace OUT.mcap, or the OUT.mcap.partial of a recording that did not finish")
+    add_compression_arguments(parser)
+    parser.add_argument("--idle-priority", action="store_true",
+                        help="write from a thread at idle CPU priority, so that the live path's threads "
+                             "take a core first on a quiet host (it hands over to normal priority once 150 "
+                             "messages wait); not on a busy host, where it falls seconds behind")
+    parser.add_argument("--max-queue-mb", type=float, default=None, metavar="MB",
+                        help="received bytes that may wait to be written before further samples are dropped "
+                             "(counted per topic in the summary and the file); default 1024, about 30 s of "
+                             "six sensor streams")
+    parser.add_argument("--name", default="recorder", help="name of this recorder (its liveliness token)")
+    parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
+    add_quiet_argument(parser, "no summary on stdout")
+    add_zenoh_arguments(parser)
+
+
+def add_compression_arguments(parser: argparse.ArgumentParser) -> None:
+    """--compression and --zstd-level of a recording (`unloc record`, and `unloc pipeline`'s recorder)."""
+    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
+                        help="chunk compression of the recording")
+    parser.add_argument("--zstd-level", type=int, default=None, metavar="N",
+                        help="zstd's level (default 1: 2-3x as fast as level 3 for files about 5%% larger, "
+                             "so that the recorder keeps up; higher is smaller and slower, negative faster)")
+
+
+def check_compression_arguments(args: argparse.Namespace) -> None:
+    """UnlocError for a --zstd-level without zstd or one zstd does not have, before any session is opened."""
+    from unloc_stream.mcap.writer import check_zstd_option
+
+    check_zstd_option(args.compression, args.zstd_level)
+
+
+def recorder_compression_args(args: argparse.Namespace) -> list[str]:
+    """The `unloc record` options that give a child recorder this command's compression."""
+    return ["--compression", args.compression, *(["--zstd-level", str(args.zstd_level)]
+                                                  if args.zstd_level is not None else [])]
+
+
+def run(args: argparse.Namespace) -> int:
+    """Record until interrupted (or --duration), then finish the file."""
+    from unloc_stream.live.config import options_from_args, session_scope
+    from unloc_stream.live.recorder import Recorder
+    from unloc_stream.live.signals import stop_on_signals, write_summary
+    from unloc_stream.live.summaries import record_text
+    from unloc_stream.mcap.writer import check_new_mcap
+
+    out = check_new_mcap(args.out, args.force)
+    check_compression_arguments(args)
+    if args.duration is not None and not args.duration > 0:
+        raise UnlocError(f"--duration {args.duration}: must be > 0 seconds")
+    from unloc_stream.live.recorder import DEFAULT_MAX_QUEUE_MB
+
+    queue_mb = DEFAULT_MAX_QUEUE_MB if args.max_queue_mb is None else args.max_queue_mb
+    if not queue_mb > 0:
+        raise UnlocError(f"--max-queue-mb {args.max_queue_mb}: must be > 0")
+    opts = options_from_args(args)
+    with stop_on_signals() as stop, session_scope(opts) as session:
+        rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,
+                       progress=not args.quiet, compression=args.compression, zstd_level=args.zstd_level,
+                       yield_cpu=args.idle_priority, max_queue_mb=queue_mb)
+        stats = rec.run(stop, duration_s=args.duration)
+    summary = stats.as_dict()
+    write_summary(args.summary_json, summary)
+    if not args.quiet:
+        print(record_text(summary, str(out)))
+        print(json.dumps({"record": summary}))
+    return 0

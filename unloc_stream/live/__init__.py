@@ -1,0 +1,1 @@
+"""The live system over Zenoh: sessions, wire, replay, worker, recorder, pipeline, view."""

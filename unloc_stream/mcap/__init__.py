@@ -1,0 +1,1 @@
+"""The MCAP format: reader, writer, record layouts, decoding, Foxglove message builders."""
