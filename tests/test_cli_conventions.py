@@ -11,7 +11,7 @@ import pytest
 from live_helpers import write_drive
 
 from unloc_stream.cli.main import COMMANDS, DEVICE_HELP, build_parser, main
-from unloc_stream.cli.main import info as cmd_info
+from unloc_stream.cli import info as cmd_info
 from unloc_stream.live.config import free_port
 
 PROGRESS_COMMANDS = ("convert", "info", "train", "score", "replay", "record", "pipeline", "localize")
