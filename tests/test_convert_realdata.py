@@ -15,8 +15,8 @@ from tools.fixtures.kitti import TR_00  # noqa: E402
 from tools.fixtures.mcap_dump import read_all  # noqa: E402
 from tools.fixtures.oxford import write_timestamps  # noqa: E402
 from tools.fixtures.realdata import REALDATA as REAL  # noqa: E402
-from unloc_stream import navtech  # noqa: E402
 from unloc_stream.cli.main import main  # noqa: E402
+from unloc_stream.datasets import navtech  # noqa: E402
 from unloc_stream.datasets.pcd import read_pcd  # noqa: E402
 
 RADAR = sorted((REAL / "oxford-radar").glob("*.png"))
