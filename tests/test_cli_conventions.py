@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 from live_helpers import write_drive
 
-from unloc_stream.cli.main import COMMANDS, DEVICE_HELP, build_parser, main
 from unloc_stream.cli import info as cmd_info
+from unloc_stream.cli.main import COMMANDS, DEVICE_HELP, build_parser, main
 from unloc_stream.live.config import free_port
 
 PROGRESS_COMMANDS = ("convert", "info", "train", "score", "replay", "record", "pipeline", "localize")

@@ -1,4 +1,6 @@
-"""The one error type the CLI turns into a single line on stderr and exit code 2."""
+"""The project's errors: one base type and a subclass per kind of failure, so that a caller tells them apart
+by type, not by message text. The command line turns each into one line on stderr and the exit code
+`unloc_stream.cli.main.EXIT_CODES` gives it."""
 
 from __future__ import annotations
 
@@ -6,7 +8,25 @@ from __future__ import annotations
 class UnlocError(Exception):
     """Bad input or a failed operation; the message names the file and the place (line, row, byte)."""
 
-    exit_code = 2
+
+class ConfigError(UnlocError):
+    """A setting out of its range, or settings that contradict each other (an option, a config file)."""
+
+
+class InputError(UnlocError):
+    """An input that is missing or cannot be read: no such file, not a regular file, no permission."""
+
+
+class FormatError(InputError):
+    """An input whose content breaks its format: an MCAP record, a PNG, a CSV row, a checkpoint."""
+
+
+class OutputError(UnlocError):
+    """An output that cannot be written: it exists, its folder is missing, the disk is full."""
+
+
+class NetworkError(UnlocError):
+    """The Zenoh network: a session that cannot open, a peer that does not answer, a bad payload."""
 
 
 def os_reason(exc: BaseException) -> str:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import os
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, FormatError
 
 DEFAULTS = {"UNLOC_MAX_RECORD_MB": 256.0, "UNLOC_MAX_IMAGE_MPIX": 64.0, "UNLOC_MAX_POINTS": 16e6}
 OPTIONS = {"UNLOC_MAX_RECORD_MB": "--max-record-mb", "UNLOC_MAX_IMAGE_MPIX": "--max-image-mpix",
@@ -32,7 +32,7 @@ def _value(name: str) -> float:
     except ValueError:
         value = float("nan")
     if not value > 0 or value == float("inf"):
-        raise UnlocError(f"{name}={text!r}: must be a positive number")
+        raise ConfigError(f"{name}={text!r}: must be a positive number")
     return value
 
 
@@ -68,7 +68,7 @@ def check_image(width: int, height: int, where: str) -> None:
     """UnlocError naming `where` when an image of width × height pixels exceeds the image limit."""
     limit = max_image_pixels()
     if width * height > limit:
-        raise UnlocError(f"{where}: image of {width} × {height} pixels, more than the limit of "
+        raise FormatError(f"{where}: image of {width} × {height} pixels, more than the limit of "
                          f"{limit / 1e6:g} megapixels ({how_to_raise('UNLOC_MAX_IMAGE_MPIX')})")
 
 
@@ -76,7 +76,7 @@ def check_points(count: int, where: str) -> None:
     """UnlocError naming `where` when a point cloud declares more points than the limit."""
     limit = max_points()
     if count > limit:
-        raise UnlocError(f"{where}: {count} points, more than the limit of {limit} "
+        raise FormatError(f"{where}: {count} points, more than the limit of {limit} "
                          f"({how_to_raise('UNLOC_MAX_POINTS')})")
 
 
@@ -87,5 +87,5 @@ def set_from_options(record_mb: float | None, image_mpix: float | None, points: 
         if value is None:
             continue
         if not value > 0 or value == float("inf"):
-            raise UnlocError(f"{OPTIONS[name]} {value}: must be a positive number")
+            raise ConfigError(f"{OPTIONS[name]} {value}: must be a positive number")
         os.environ[name] = repr(float(value))

@@ -14,7 +14,7 @@ from unloc_core.frames import Frame, ImageFrame, LidarFrame, RadarFrame
 from unloc_core.sensors import Modality, modality_of
 from unloc_stream.datasets import navtech
 from unloc_stream.datasets.velodyne import points_to_xyzi
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, FormatError
 
 
 def _timestamp_ns(decoded: Any) -> int:
@@ -27,7 +27,7 @@ def lidar_frame(decoded: Any, source: str = "point cloud") -> LidarFrame:
     names = points.dtype.names or ()
     missing = [n for n in ("x", "y", "z") if n not in names]
     if missing:
-        raise UnlocError(
+        raise FormatError(
             f"{source}: point cloud lacks field(s) {', '.join(missing)} (has {', '.join(names)})"
         )
     if "intensity" in names:
@@ -50,7 +50,8 @@ def image_frame(decoded: Any, source: str = "image") -> ImageFrame:
     image = np.asarray(decoded.image)
     height, width = (image.shape[:2] if image.ndim >= 2 else (0, 0))
     if height < 2 or width < 2:
-        raise UnlocError(f"{source}: image of {width} × {height} pixels: no image (at least 2 × 2 is needed)")
+        raise FormatError(f"{source}: image of {width} × {height} pixels: no image "
+                          "(at least 2 × 2 is needed)")
     return ImageFrame(image=image, timestamp_ns=_timestamp_ns(decoded), encoding=str(decoded.encoding))
 
 
@@ -58,7 +59,7 @@ def radar_frame(decoded: Any, source: str = "radar") -> RadarFrame:
     """A CompressedImage message holding the Navtech polar PNG as fft/255 and encoder azimuths."""
     fmt = str(getattr(decoded, "format", "png")).lower()
     if fmt != "png":
-        raise UnlocError(f"{source}: radar image format {fmt!r}, expected the Navtech polar 'png'")
+        raise FormatError(f"{source}: radar image format {fmt!r}, expected the Navtech polar 'png'")
     scan = navtech.parse_png(bytes(decoded.data), source)
     fft = scan.fft.astype(np.float32) * np.float32(1.0 / 255.0)
     return RadarFrame(
@@ -74,7 +75,7 @@ def to_frame(sensor: str, decoded: Any) -> Frame:
     try:
         modality = modality_of(sensor)
     except (KeyError, ValueError) as exc:
-        raise UnlocError(f"unknown sensor {sensor!r}: {exc}") from None
+        raise ConfigError(f"unknown sensor {sensor!r}: {exc}") from None
     source = f"/{sensor} at {_timestamp_ns(decoded)} ns"
     if modality is Modality.LIDAR:
         return lidar_frame(decoded, source)

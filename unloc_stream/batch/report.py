@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from unloc_core.metrics import AXES, ErrorStats, PoseErrors, error_stats, pose_errors
-from unloc_stream.errors import UnlocError, os_reason
+from unloc_stream.errors import FormatError, InputError, OutputError, UnlocError, os_reason
 
 
 @dataclass(frozen=True)
@@ -71,19 +71,20 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     try:
         text = path.read_text()
     except OSError as exc:
-        raise UnlocError(f"{path}: cannot read: {exc.strerror}") from exc
+        raise InputError(f"{path}: cannot read: {exc.strerror}") from exc
     for lineno, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
         parts = s.replace(",", " ").split()
         if len(parts) != 8:
-            raise UnlocError(f"{path}:{lineno}: expected 8 values (t tx ty tz qx qy qz qw), got {len(parts)}")
+            raise FormatError(f"{path}:{lineno}: expected 8 values (t tx ty tz qx qy qz qw), "
+                              f"got {len(parts)}")
         try:
             stamps.append(parse_tum_time(parts[0]))
             rows.append([float(v) for v in parts[1:]])
         except ValueError as exc:
-            raise UnlocError(f"{path}:{lineno}: {exc}") from exc
+            raise FormatError(f"{path}:{lineno}: {exc}") from exc
     arr = np.asarray(rows, dtype=np.float64).reshape(-1, 7)
     return np.asarray(stamps, dtype=np.int64), arr[:, :3], arr[:, 3:]
 
@@ -405,16 +406,16 @@ def check_report_dir(out_dir: Path) -> None:
     if out_dir.exists() and (
         not out_dir.is_dir() or (any(out_dir.iterdir()) and not (out_dir / "report.json").exists())
     ):
-        raise UnlocError(f"{out_dir}: exists and is not an unloc report directory; refusing to overwrite")
+        raise OutputError(f"{out_dir}: exists and is not an unloc report directory; refusing to overwrite")
     parent = out_dir.parent
     while not parent.exists() and parent != parent.parent:  # the folders write_report would make
         parent = parent.parent
     if not parent.is_dir():
-        raise UnlocError(f"{out_dir}: cannot write: {parent} is not a directory")
+        raise OutputError(f"{out_dir}: cannot write: {parent} is not a directory")
     try:  # a real try: permission bits do not tell (root, /proc, read-only mounts)
         os.rmdir(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".probe", dir=parent))
     except OSError as exc:
-        raise UnlocError(f"{out_dir}: cannot write in {parent}: {exc.strerror}") from None
+        raise OutputError(f"{out_dir}: cannot write in {parent}: {exc.strerror}") from None
 
 
 def write_report(
@@ -487,7 +488,7 @@ def write_report(
     except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(exc, OSError | RuntimeError):  # a full disk, a file-size limit (matplotlib, numpy)
-            raise UnlocError(f"{out_dir}: cannot write the report: {os_reason(exc)}; "
+            raise OutputError(f"{out_dir}: cannot write the report: {os_reason(exc)}; "
                              f"nothing written") from None
         raise
     return stats

@@ -25,7 +25,7 @@ import numpy as np
 
 from unloc_core.sensors import SENSOR_MODALITY, short_name
 from unloc_stream import topics
-from unloc_stream.errors import UnlocError, os_reason
+from unloc_stream.errors import ConfigError, FormatError, InputError, UnlocError, os_reason
 from unloc_stream.progress import Progress
 
 CACHE_VERSION = 2
@@ -58,7 +58,7 @@ def _open_reader(path: Path) -> Any:
     from unloc_stream.mcap.reader import McapReader
 
     if not Path(path).is_file():
-        raise UnlocError(f"{path}: no such file")
+        raise InputError(f"{path}: no such file")
     return McapReader(path)
 
 
@@ -82,12 +82,12 @@ def _sample_from_json(path: Path, obj: dict[str, Any], log_time_ns: int) -> Samp
             raw=obj,
         )
     except (KeyError, TypeError, ValueError, OverflowError) as exc:
-        raise UnlocError(
+        raise FormatError(
             f"{path}: {topics.SAMPLES} message at log time {log_time_ns}: malformed unloc.Sample ({exc!r})"
         ) from exc
     if not (np.isfinite(group.position).all() and np.isfinite(group.orientation).all()
             and np.linalg.norm(group.orientation) > 0):
-        raise UnlocError(f"{path}: {topics.SAMPLES} message at log time {log_time_ns} (sample "
+        raise FormatError(f"{path}: {topics.SAMPLES} message at log time {log_time_ns} (sample "
                          f"{group.index}): the pose is not 3 finite coordinates and a finite, non-zero "
                          f"quaternion")
     return group
@@ -101,10 +101,10 @@ def read_samples(path: Path) -> list[SampleGroup]:
     with _open_reader(path) as reader:
         names = {c.topic for c in reader.channels()}
         if topics.SAMPLES not in names and not reader.finished:
-            raise UnlocError(f"{path}: no {topics.SAMPLES} topic in what can be read: the file is damaged "
+            raise FormatError(f"{path}: no {topics.SAMPLES} topic in what can be read: the file is damaged "
                              f"({reader.summary_note}); `unloc info {path}` shows where")
         if topics.SAMPLES not in names:
-            raise UnlocError(
+            raise FormatError(
                 f"{path}: no {topics.SAMPLES} topic (the common-ground-truth samples); "
                 "convert the dataset with `unloc convert` to add them"
             )
@@ -113,7 +113,7 @@ def read_samples(path: Path) -> list[SampleGroup]:
             for m in reader.messages(topics=[topics.SAMPLES])
         ]
     if not out:
-        raise UnlocError(f"{path}: {topics.SAMPLES} has no messages")
+        raise FormatError(f"{path}: {topics.SAMPLES} has no messages")
     out.sort(key=lambda s: s.index)
     return out
 
@@ -133,7 +133,7 @@ def read_frame_samples(path: Path, sensors: Iterable[str]) -> list[SampleGroup]:
         absent = [s for t, s in wanted.items() if t not in names]
         if absent:
             missing = ", ".join(topics.ground_truth_topic(s) for s in absent)
-            raise UnlocError(f"{path}: no per-frame ground truth ({missing}); convert the drive again "
+            raise FormatError(f"{path}: no per-frame ground truth ({missing}); convert the drive again "
                              "with this unloc, or train on the samples (--frames samples)")
         for msg in reader.messages(topics=sorted(wanted)):
             sensor = wanted[msg.topic]
@@ -142,17 +142,17 @@ def read_frame_samples(path: Path, sensors: Iterable[str]) -> list[SampleGroup]:
                 pos = np.array([float(v) for v in d.position], dtype=np.float64)
                 ori = np.array([float(v) for v in d.orientation], dtype=np.float64)
             except (TypeError, ValueError, AttributeError) as exc:
-                raise UnlocError(f"{path}: {msg.topic} message at log time {msg.log_time_ns}: malformed "
+                raise FormatError(f"{path}: {msg.topic} message at log time {msg.log_time_ns}: malformed "
                                  f"pose ({exc!r})") from None
             finite = np.isfinite(pos).all() and np.isfinite(ori).all()
             if pos.shape != (3,) or ori.shape != (4,) or not finite:
-                raise UnlocError(f"{path}: {msg.topic} message at log time {msg.log_time_ns}: the pose is "
+                raise FormatError(f"{path}: {msg.topic} message at log time {msg.log_time_ns}: the pose is "
                                  "not 3 finite coordinates and a finite quaternion")
             t = int(msg.log_time_ns)
             out.append(SampleGroup(len(out), t, pos, ori, {sensor: FrameRef(topics.sensor_topic(sensor), t)},
                                    anchor=sensor, source="ground_truth"))
     if not out:
-        raise UnlocError(f"{path}: no labelled frames of {', '.join(sensors)}")
+        raise FormatError(f"{path}: no labelled frames of {', '.join(sensors)}")
     return out
 
 
@@ -170,7 +170,7 @@ def check_sensors(path: Path, samples: list[SampleGroup], wanted: Iterable[str])
     missing = [s for s in wanted if s not in have]
     if missing:
         names = ", ".join(f"{s} ({short_name(s)})" for s in missing)
-        raise UnlocError(
+        raise ConfigError(
             f"{path}: the samples have no frames of {names}; the file has {', '.join(have) or 'none'} "
             f"(--sensors chooses the sensors to use; by default every sensor any of the files has)"
         )
@@ -217,9 +217,9 @@ def _decode_job(sensor: str, raw: Any, where: str) -> Any:
         frame = to_frame(sensor, decode(raw))
         return _PREPARE(sensor, frame) if _PREPARE is not None else frame
     except UnlocError as exc:
-        raise UnlocError(f"{where}: {exc}") from None
+        raise FormatError(f"{where}: {exc}") from None
     except ValueError as exc:
-        raise UnlocError(f"{where}: {exc}") from None
+        raise FormatError(f"{where}: {exc}") from None
 
 
 def _decode_jobs_pickled(jobs: list[tuple[str, Any, str]]) -> bytes:
@@ -369,7 +369,7 @@ def iter_sample_inputs(
             present = {c.topic for c in reader.channels()}
             absent = sorted(set(per_topic) - present)
             if absent:
-                raise UnlocError(
+                raise FormatError(
                     f"{path}: the samples reference frames of {', '.join(absent)} "
                     "but the file has no such topic"
                 )
@@ -381,7 +381,7 @@ def iter_sample_inputs(
                 times = per_topic[topic]
                 i = cursor[topic]
                 if ordered and i < len(times) and times[i] < t:
-                    raise UnlocError(_missing(path, topic, times[i]))
+                    raise FormatError(_missing(path, topic, times[i]))
                 if (topic, t) not in needed or (topic, t) in seen:
                     continue
                 seen.add((topic, t))
@@ -410,9 +410,9 @@ def iter_sample_inputs(
             executor.shutdown(wait=True, cancel_futures=True)
     for key in needed:
         if key not in seen:
-            raise UnlocError(_missing(path, *key))
+            raise FormatError(_missing(path, *key))
     if next_sample < len(order):  # pragma: no cover - every frame was found, so every group completed
-        raise UnlocError(f"{path}: sample {order[next_sample].index} could not be completed")
+        raise FormatError(f"{path}: sample {order[next_sample].index} could not be completed")
 
 
 class SampleFeeder:
@@ -443,13 +443,13 @@ class SampleFeeder:
                 data = self._conn.recv_bytes()
             except EOFError:
                 self._proc.join(timeout=5)
-                raise UnlocError(f"{self.path}: the decoder process ended unexpectedly "
+                raise FormatError(f"{self.path}: the decoder process ended unexpectedly "
                                  f"(exit code {self._proc.exitcode})") from None
             msg = pickle.loads(data)
             if msg[0] == "sample":
                 yield self._groups[msg[1]], {s: _received(x) for s, x in msg[2].items()}
             elif msg[0] == "error":
-                raise UnlocError(msg[1])
+                raise FormatError(msg[1])
             else:
                 return
 

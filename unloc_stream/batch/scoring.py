@@ -33,7 +33,7 @@ from unloc_stream.batch.samples import (
     iter_sample_inputs,
     read_samples,
 )
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, FormatError, InputError, UnlocError
 from unloc_stream.progress import Progress
 
 TABLE_II: tuple[str, ...] = ("L1", "L2", "C1", "R", "L1+C1+R", "L2+C2+R", "L1+L2+R", "all")
@@ -155,10 +155,10 @@ def plan_sensors(
                 try:
                     resolve_sensors(name.split("+"))
                 except ValueError as exc:
-                    raise UnlocError(f"--combinations {name}: {exc}") from None
+                    raise ConfigError(f"--combinations {name}: {exc}") from None
         combos, skipped = ablation_combinations(usable, combinations)
         if skipped:
-            raise UnlocError(f"{path}: --combinations {', '.join(skipped)} need sensors that the model and "
+            raise ConfigError(f"{path}: --combinations {', '.join(skipped)} need sensors that the model and "
                              f"the file do not both have (they have {', '.join(usable)})")
     elif ablation:
         combos, skipped = ablation_combinations(requested if requested is not None else usable)
@@ -377,7 +377,7 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
 
     poses_path = Path(poses_path)
     if not poses_path.is_file():
-        raise UnlocError(f"{poses_path}: no such file")
+        raise InputError(f"{poses_path}: no such file")
     start = time.perf_counter()
     with McapReader(poses_path) as reader:
         est_topics = sorted(
@@ -386,7 +386,7 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
             if c.topic.startswith(ESTIMATE_PREFIX) and c.schema_name == "unloc.PoseEstimate"
         )
         if not est_topics:
-            raise UnlocError(
+            raise FormatError(
                 f"{poses_path}: no {ESTIMATE_PREFIX}<combination> topic (unloc.PoseEstimate) to score; "
                 "give --model to run a model over the samples instead"
             )
@@ -409,10 +409,10 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
                 ) from None
     truth_src = Path(truth_path) if truth_path is not None else poses_path
     if truth_path is not None and not truth_src.is_file():
-        raise UnlocError(f"{truth_src}: no such file")
+        raise InputError(f"{truth_src}: no such file")
     truth = _truth_from(truth_src)
     if truth is None:
-        raise UnlocError(
+        raise FormatError(
             f"{truth_src}: no ground truth: neither {topics.SAMPLES} nor /ground_truth/<sensor> topics; "
             "give --truth SOURCE.mcap (the converted file the poses were made from)"
         )

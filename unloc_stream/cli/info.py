@@ -11,7 +11,7 @@ import sys
 from datetime import UTC, datetime
 from typing import Any
 
-from unloc_stream.cli.main import add_quiet_argument
+from unloc_stream.cli.arguments import add_quiet_argument
 from unloc_stream.errors import UnlocError
 
 EXAMPLES = """examples:

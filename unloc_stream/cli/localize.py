@@ -16,14 +16,14 @@ import os
 import sys
 from pathlib import Path
 
-from unloc_stream.cli.main import (
+from unloc_stream.cli.arguments import (
     add_device_argument,
     add_fusion_argument,
     add_quiet_argument,
     add_refine_argument,
-    check_device,
 )
-from unloc_stream.errors import UnlocError
+from unloc_stream.device import check_device
+from unloc_stream.errors import ConfigError, InputError, UnlocError
 from unloc_stream.live.config import add_zenoh_arguments
 
 EXAMPLES = """examples:
@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def check_name(name: str) -> str:
     """A worker name is one key chunk: no '/', no wildcards."""
     if not name or any(ch in name for ch in "/*$?#"):
-        raise UnlocError(f"--name {name!r}: must be one key chunk without / * $ ? #")
+        raise ConfigError(f"--name {name!r}: must be one key chunk without / * $ ? #")
     return name
 
 
@@ -69,16 +69,16 @@ def check_worker_arguments(args: argparse.Namespace) -> tuple[tuple[str, ...] | 
 
     check_name(args.name)
     if not args.model.is_file():
-        raise UnlocError(f"{args.model}: no such checkpoint")
+        raise InputError(f"{args.model}: no such checkpoint")
     try:
         sensors = resolve_sensors(args.sensors) if args.sensors else None
         pace = resolve_sensor(args.pace) if args.pace else None
     except ValueError as exc:
-        raise UnlocError(f"--sensors/--pace: {exc}") from None
+        raise ConfigError(f"--sensors/--pace: {exc}") from None
     if pace and sensors and pace not in sensors:
-        raise UnlocError(f"--pace {args.pace}: not among --sensors {args.sensors}")
+        raise ConfigError(f"--pace {args.pace}: not among --sensors {args.sensors}")
     if args.max_age is not None and args.max_age <= 0:
-        raise UnlocError(f"--max-age {args.max_age}: must be > 0")
+        raise ConfigError(f"--max-age {args.max_age}: must be > 0")
     return (tuple(sensors) if sensors else None), pace
 
 
@@ -87,10 +87,10 @@ def check_trained_for(args: argparse.Namespace, known: tuple[str, ...], sensors:
     """UnlocError when --sensors or --pace names a sensor the checkpoint was not trained for."""
     unknown = [s for s in (sensors or ()) if s not in known]
     if unknown:
-        raise UnlocError(f"--sensors: {args.model} was not trained for {', '.join(unknown)} "
+        raise ConfigError(f"--sensors: {args.model} was not trained for {', '.join(unknown)} "
                          f"(it knows {', '.join(known)})")
     if pace and pace not in known:
-        raise UnlocError(f"--pace {args.pace}: {args.model} was not trained for it "
+        raise ConfigError(f"--pace {args.pace}: {args.model} was not trained for it "
                          f"(it knows {', '.join(known)})")
 
 
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     sensors, pace = check_worker_arguments(args)
     check_device(args.device)
     if args.threads < 1:
-        raise UnlocError(f"--threads {args.threads}: must be >= 1")
+        raise ConfigError(f"--threads {args.threads}: must be >= 1")
     try:
         predictor = Predictor.from_checkpoint(args.model, device=args.device, fusion=args.fusion,
                                                refine=args.refine)

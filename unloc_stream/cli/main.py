@@ -7,10 +7,31 @@ import importlib
 import os
 import sys
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.device import DEVICE_HELP
+from unloc_stream.errors import (
+    ConfigError,
+    FormatError,
+    InputError,
+    NetworkError,
+    OutputError,
+    UnlocError,
+)
 
 # name -> (module, what it takes, one-line help). Each module defines `add_arguments(parser)` and
 # `run(args) -> int`; the top-level help lists each command as "TAKES — HELP".
+EXIT_CODES: dict[type[UnlocError], int] = {
+    ConfigError: 2,
+    InputError: 2,
+    FormatError: 2,
+    OutputError: 2,
+    NetworkError: 2,
+    UnlocError: 2,
+}
+"""The exit code of each kind of error (the most specific class listed wins); every one is 2 today, as
+for a usage error, so that scripts written against earlier versions keep working."""
+
+__all__ = ["COMMANDS", "DEVICE_HELP", "EXIT_CODES", "build_parser", "exit_code", "main"]
+
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "info": ("unloc_stream.cli.info", "FILE.mcap",
              "describe the file: channels, rates, times, metadata, damage"),
@@ -37,9 +58,6 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
              "serve the live system to the Foxglove app over WebSocket"),
 }
 
-DEVICE_HELP = "auto (cuda when present), cpu or cuda"
-"""The help of --device, the same for every command that runs the network (localize, train, score)."""
-
 EPILOG = """examples:
   unloc convert oxford ~/data/2019-01-10-14-36-48-radar-oxford-10k -o drive.mcap
   unloc info drive.mcap
@@ -48,74 +66,6 @@ EPILOG = """examples:
   unloc pipeline test.mcap --model model.pt -o poses.mcap
   unloc <command> --help   (every command lists its own examples)
 """
-
-
-def add_fusion_argument(parser: argparse.ArgumentParser) -> None:
-    """--fusion, the same for every command that fuses several sensors' poses (unloc_core.fusion)."""
-    # unloc_core.fusion.FUSION_MODES, not imported here: it loads numpy and scipy for every command.
-    parser.add_argument("--fusion", choices=("auto", "mean", "weighted"), default="auto",
-                        help="how the sensors' poses become one: weighted by each sensor's held-out error "
-                             "stored in the checkpoint (inverse variance), mean (equal weights), "
-                             "or auto (weighted when the checkpoint has the errors)")
-
-
-def add_device_argument(parser: argparse.ArgumentParser) -> None:
-    """--device, with the same default (auto) for every command that runs the network."""
-    parser.add_argument("--device", default="auto", help=DEVICE_HELP)
-
-
-def add_quiet_argument(parser: argparse.ArgumentParser, also: str = "") -> None:
-    """-q/--quiet, the same flag on every command that prints progress; `also` says what else it keeps
-    off stdout (a summary), beside the progress line on stderr."""
-    parser.add_argument("-q", "--quiet", action="store_true",
-                        help="no progress line on stderr" + (f"; {also}" if also else ""))
-
-
-def comma_list(text: str) -> list[str]:
-    """The values of a list option given as one comma-separated word (`--topics /radar,/velodyne_left`),
-    so that it never takes a positional argument that follows; empty items are dropped."""
-    items = [s.strip() for s in text.split(",") if s.strip()]
-    if not items:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
-    return items
-
-
-def add_list_argument(parser: argparse.ArgumentParser, flag: str, metavar: str, help: str) -> None:
-    """A list option as a comma list; given twice, the lists add up."""
-    parser.add_argument(flag, type=comma_list, action="extend", default=None, metavar=metavar, help=help)
-
-
-def add_refine_argument(parser: argparse.ArgumentParser) -> None:
-    """--refine, the same for every command that localizes (unloc_core.localizer.REFINE_MODES)."""
-    parser.add_argument(
-        "--refine",
-        choices=("auto", "none", "retrieval", "retrieval-turned"),
-        default="auto",
-        help="each sensor's pose: none = the paper's regression; retrieval = from the nearest training "
-        "frames by the network's own features (the checkpoint's place map); retrieval-turned = the same, "
-        "LiDAR and radar frames also compared turned 180° (streets driven the other way); auto (default): "
-        "retrieval when the checkpoint has a map",
-    )
-
-
-def check_device(name: str) -> None:
-    """UnlocError for a --device this torch cannot use, before any work is done."""
-    import torch
-
-    if name == "auto":
-        return
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError):
-        raise UnlocError(f"--device {name}: not a torch device (auto, cpu, cuda or cuda:N)") from None
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise UnlocError(f"--device {name}: CUDA is not available here (no GPU, or a CPU-only torch); "
-                             f"use cpu")
-        if device.index is not None and device.index >= torch.cuda.device_count():
-            raise UnlocError(f"--device {name}: there are {torch.cuda.device_count()} CUDA device(s)")
-    elif device.type != "cpu":
-        raise UnlocError(f"--device {name}: only cpu and cuda are supported")
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter):
@@ -186,6 +136,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def exit_code(exc: UnlocError) -> int:
+    """The exit code of an error: that of its nearest class in EXIT_CODES."""
+    for kind in type(exc).__mro__:
+        if kind in EXIT_CODES:
+            return EXIT_CODES[kind]
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     if os.environ.get("UNLOC_PARENT_PID"):  # a child of `unloc pipeline`: it ends with its parent
@@ -207,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(args._run(args) or 0)
     except UnlocError as exc:
         print(f"unloc {args.command}: error: {exc}", file=sys.stderr)
-        return exc.exit_code
+        return exit_code(exc)
     except KeyboardInterrupt:
         print("unloc: interrupted", file=sys.stderr)
         return 130

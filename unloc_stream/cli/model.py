@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, UnlocError
 
 EXAMPLES = """examples:
   unloc model --preset small
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_core.summary import describe
 
     if args.points < 1:
-        raise UnlocError(f"--points must be positive, got {args.points}")
+        raise ConfigError(f"--points must be positive, got {args.points}")
     trained = _checkpoint_info(args.checkpoint) if args.checkpoint else None
     try:
         info = describe(trained.pop("config") if trained else preset(args.preset), points=args.points)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from unloc_stream.cli.main import (
+from unloc_stream.cli.arguments import (
     add_fusion_argument,
     add_list_argument,
     add_quiet_argument,
@@ -23,7 +23,7 @@ from unloc_stream.cli.record import (
     check_compression_arguments,
     recorder_compression_args,
 )
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, InputError, UnlocError
 
 EXAMPLES = """examples:
   unloc pipeline test.mcap --model model.pt -o poses.mcap
@@ -74,7 +74,7 @@ def _check_replayable(path: Path, topics: list[str] | None, rate: float, fast: b
     from unloc_stream.live.replay import choose_topics, open_replayable
 
     if not fast and not rate > 0:
-        raise UnlocError(f"--rate {rate}: must be > 0 (or use --fast)")
+        raise ConfigError(f"--rate {rate}: must be > 0 (or use --fast)")
     with open_replayable(path) as reader:
         return choose_topics(path, list(reader.topics()), topics)
 
@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.mcap.writer import check_new_mcap
 
     if not args.file.is_file():
-        raise UnlocError(f"{args.file}: no such file")
+        raise InputError(f"{args.file}: no such file")
     check_prefix(args.prefix)
     out = check_new_mcap(args.output, args.force)
     check_compression_arguments(args)

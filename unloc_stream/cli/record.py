@@ -12,8 +12,8 @@ import argparse
 import json
 from pathlib import Path
 
-from unloc_stream.cli.main import add_list_argument, add_quiet_argument
-from unloc_stream.errors import UnlocError
+from unloc_stream.cli.arguments import add_list_argument, add_quiet_argument
+from unloc_stream.errors import ConfigError
 from unloc_stream.live.config import add_zenoh_arguments
 
 EXAMPLES = """examples:
@@ -80,12 +80,12 @@ def run(args: argparse.Namespace) -> int:
     out = check_new_mcap(args.out, args.force)
     check_compression_arguments(args)
     if args.duration is not None and not args.duration > 0:
-        raise UnlocError(f"--duration {args.duration}: must be > 0 seconds")
+        raise ConfigError(f"--duration {args.duration}: must be > 0 seconds")
     from unloc_stream.live.recorder import DEFAULT_MAX_QUEUE_MB
 
     queue_mb = DEFAULT_MAX_QUEUE_MB if args.max_queue_mb is None else args.max_queue_mb
     if not queue_mb > 0:
-        raise UnlocError(f"--max-queue-mb {args.max_queue_mb}: must be > 0")
+        raise ConfigError(f"--max-queue-mb {args.max_queue_mb}: must be > 0")
     opts = options_from_args(args)
     with stop_on_signals() as stop, session_scope(opts) as session:
         rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,

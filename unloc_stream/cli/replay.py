@@ -11,8 +11,8 @@ import argparse
 import json
 from pathlib import Path
 
-from unloc_stream.cli.main import add_list_argument, add_quiet_argument
-from unloc_stream.errors import UnlocError
+from unloc_stream.cli.arguments import add_list_argument, add_quiet_argument
+from unloc_stream.errors import InputError
 from unloc_stream.live.config import add_zenoh_arguments
 
 EXAMPLES = """examples:
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.live.summaries import replay_text
 
     if not args.file.is_file():
-        raise UnlocError(f"{args.file}: no such file")
+        raise InputError(f"{args.file}: no such file")
     opts = options_from_args(args)
     with stop_on_signals() as stop, session_scope(opts) as session:
         stats = replay(session, args.file, opts.prefix, topics=args.topics, rate=args.rate, fast=args.fast,

@@ -9,15 +9,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from unloc_stream.cli.main import (
+from unloc_stream.cli.arguments import (
     add_device_argument,
     add_fusion_argument,
     add_list_argument,
     add_quiet_argument,
     add_refine_argument,
-    check_device,
 )
-from unloc_stream.errors import UnlocError
+from unloc_stream.device import check_device
+from unloc_stream.errors import ConfigError, InputError, OutputError
 
 EXAMPLES = """examples:
   unloc score test.mcap --model model.pt -o scored.mcap --report report/
@@ -107,10 +107,10 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.mcap.writer import refuse_existing
 
     if args.batch_size < 1:
-        raise UnlocError(f"--batch-size must be >= 1, got {args.batch_size}")
+        raise ConfigError(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.model is None:
         if args.output is not None:
-            raise UnlocError(
+            raise ConfigError(
                 "-o/--output needs --model (without a model the estimates are already in the file)"
             )
         model_only = (("--sensors", args.sensors), ("--ablation", args.ablation),
@@ -119,28 +119,28 @@ def run(args: argparse.Namespace) -> int:
                       ("--baseline", args.baseline))
         given = [flag for flag, used in model_only if used]
         if given:
-            raise UnlocError(f"{'/'.join(given)} need --model")
+            raise ConfigError(f"{'/'.join(given)} need --model")
         if args.report is None:
-            raise UnlocError("without --model give --report DIR")
+            raise ConfigError("without --model give --report DIR")
         check_report_dir(args.report)
         result = scoring.score_recorded(args.file, args.truth)
         meta: dict[str, object] = {"estimates": str(args.file), "truth": str(args.truth or args.file)}
     else:
         if args.truth is not None:
-            raise UnlocError("--truth is for scoring recorded estimates without --model")
+            raise ConfigError("--truth is for scoring recorded estimates without --model")
         if args.output is None and args.report is None:
-            raise UnlocError("give -o SCORED.mcap and/or --report DIR")
+            raise ConfigError("give -o SCORED.mcap and/or --report DIR")
         if args.report is not None:
             check_report_dir(args.report)
         if args.output is not None and args.output.resolve() == args.file.resolve():
-            raise UnlocError(f"{args.output}: the output would overwrite the input")
+            raise OutputError(f"{args.output}: the output would overwrite the input")
         if args.output is not None:
             refuse_existing(args.output, args.force)
         check_device(args.device)
         try:
             sensors = list(resolve_sensors(args.sensors)) if args.sensors else None
         except ValueError as exc:
-            raise UnlocError(f"--sensors: {exc}") from None
+            raise ConfigError(f"--sensors: {exc}") from None
         workers = default_workers() if args.workers is None else max(0, args.workers)
         result = scoring.score_with_model(
             args.file,
@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
         args.baseline = [Path(f) for f in args.baseline]
         for f in args.baseline:
             if not f.is_file():
-                raise UnlocError(f"--baseline {f}: no such file")
+                raise InputError(f"--baseline {f}: no such file")
         baseline = baseline_tracks(args.file, read_samples(args.file), args.baseline, result.combinations,
                                    workers, args.quiet)
         meta["baseline database"] = [str(f) for f in args.baseline]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, NetworkError, UnlocError
 from unloc_stream.live.config import add_zenoh_arguments
 
 EXAMPLES = """examples:
@@ -65,7 +65,7 @@ def query_worker(session: object, key: str, request: dict, timeout_s: float, sch
             err = reply.err
             raise UnlocError(f"{key}: the worker replied with an error: {err.payload.to_string()}")
         if time.monotonic() >= deadline:
-            raise UnlocError(f"{key}: no worker answered within {timeout_s:g} s "
+            raise NetworkError(f"{key}: no worker answered within {timeout_s:g} s "
                              f"(is it running, with this --name and --prefix?)")
         time.sleep(0.1)
 
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
 
     name = check_name(args.name)
     if not args.timeout > 0:
-        raise UnlocError(f"--timeout {args.timeout}: must be > 0 seconds")
+        raise ConfigError(f"--timeout {args.timeout}: must be > 0 seconds")
     opts = options_from_args(args)
     out: dict = {}
     with session_scope(opts) as session:
@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
             reply = query_worker(session, sensors_key(opts.prefix, name), {"op": "set", "sensors": names},
                                  args.timeout, "unloc.SensorsReply")
             if not reply.get("ok"):
-                raise UnlocError(f"worker {name!r} refused --set {args.set}: {reply.get('error')} "
+                raise ConfigError(f"worker {name!r} refused --set {args.set}: {reply.get('error')} "
                                  f"(selection stays {','.join(reply.get('sensors', []))})")
             out["sensors"] = reply["sensors"]
         elif not args.status:

@@ -37,16 +37,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM."""
-    from unloc_stream.errors import UnlocError
+    from unloc_stream.errors import ConfigError
     from unloc_stream.live.config import options_from_args, session_scope
     from unloc_stream.live.signals import stop_on_signals
     from unloc_stream.live.view import LiveView, log_line
 
     if not 0 <= args.port <= 65535:
-        raise UnlocError(f"--port {args.port}: not a TCP port")
+        raise ConfigError(f"--port {args.port}: not a TCP port")
     bad = [o for o in args.allow_origin if o != "*" and "://" not in o]
     if bad:
-        raise UnlocError(f"--allow-origin {bad[0]!r}: an origin is SCHEME://HOST[:PORT] (or '*')")
+        raise ConfigError(f"--allow-origin {bad[0]!r}: an origin is SCHEME://HOST[:PORT] (or '*')")
     opts = options_from_args(args)
     with stop_on_signals() as stop, session_scope(opts) as session:
         view = LiveView(session, opts.prefix, args.host, args.port, allowed_origins=args.allow_origin)

@@ -11,7 +11,7 @@ import pkgutil
 from functools import cache
 
 from unloc_stream.datasets.base import Dataset
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError
 
 # Modules of the package that are shared parts, not datasets.
 _NOT_DATASETS = {
@@ -37,5 +37,5 @@ def get_dataset(name: str) -> type[Dataset]:
     """The converter class of a dataset name; UnlocError listing the known ones."""
     known = registry()
     if name not in known:
-        raise UnlocError(f"unknown dataset {name!r} (known: {', '.join(sorted(known))})")
+        raise ConfigError(f"unknown dataset {name!r} (known: {', '.join(sorted(known))})")
     return known[name]

@@ -26,7 +26,7 @@ from unloc_stream.datasets.base import (
     zero_quaternion,
 )
 from unloc_stream.datasets.pcd import TUM_NAMES, check_row_time, data_lines, increasing_rows, seconds_to_ns
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import FormatError, InputError
 
 DECODER = "unloc_stream.datasets.pcd:decode_pcd"
 
@@ -46,7 +46,7 @@ def read_gt_poses(path: Path, skip_bad: bool = False, skipped: list[str] | None 
     """frame ids, times ns, (N, 4, 4) T_world_lidar and line numbers of `gt_poses.txt`; with `skip_bad`
     a bad row is left out (its scan with it) and named in `skipped`."""
     if not present(path):
-        raise UnlocError(f"{path}: not found (an Apollo session has poses/gt_poses.txt)")
+        raise FormatError(f"{path}: not found (an Apollo session has poses/gt_poses.txt)")
     rows = increasing_rows(path, data_lines(path), lambda n, text: _pose_row(path, n, text), lambda r: r[1],
                            skip_bad, skipped)
     return ([fid for _, (fid, _, _) in rows], [t for _, (_, t, _) in rows],
@@ -59,7 +59,7 @@ def _pose_row(path: Path, lineno: int, line: str) -> tuple[int, int, np.ndarray]
 
     fields = line.split()
     if len(fields) != 9:
-        raise UnlocError(
+        raise FormatError(
             f"{path}: line {lineno}: {len(fields)} values, expected 9 (frame_id timestamp x y z qx qy qz qw)"
         )
     try:
@@ -67,7 +67,7 @@ def _pose_row(path: Path, lineno: int, line: str) -> tuple[int, int, np.ndarray]
         t = seconds_to_ns(fields[1])
         v = [float(x) for x in fields[2:]]
     except (ValueError, InvalidOperation):
-        raise UnlocError(f"{path}: line {lineno}: malformed row {line.strip()!r}") from None
+        raise FormatError(f"{path}: line {lineno}: malformed row {line.strip()!r}") from None
     check_table_numbers(f"{path}: line {lineno}", TUM_NAMES, fields[2:], v)
     check_row_time(path, lineno, t)
     try:  # the numbers are finite (check_table_numbers), so only a zero norm is left to refuse
@@ -88,28 +88,28 @@ class ApolloDataset(Dataset):
 
         require_sensor(self.options, "lidar", self.name)
         if not self.root.is_dir():
-            raise UnlocError(f"{self.root}: not a folder (expected {self.layout})")
+            raise InputError(f"{self.root}: not a folder (expected {self.layout})")
         sessions = find_sessions(self.root)
         if not sessions:
-            raise UnlocError(f"{self.root}: no folder with pcds/ and poses/ inside (expected {self.layout})")
+            raise FormatError(f"{self.root}: no folder with pcds/ and poses/ inside (expected {self.layout})")
         if len(sessions) > 1:
             names = ", ".join(str(s.relative_to(self.root)) for s in sessions[:6])
-            raise UnlocError(f"{self.root}: holds {len(sessions)} sessions ({names}); convert one at a time")
+            raise FormatError(f"{self.root}: holds {len(sessions)} sessions ({names}); convert one at a time")
         session = sessions[0]
         pose_path = session / "poses" / "gt_poses.txt"
         skipped: list[str] = []
         ids, times, mats, lines = read_gt_poses(pose_path, self.options.skip_bad, skipped)
         if len(ids) < 2:
-            raise UnlocError(f"{pose_path}: needs at least 2 poses, has {len(ids)}")
+            raise FormatError(f"{pose_path}: needs at least 2 poses, has {len(ids)}")
         outside = next((k for k, t in enumerate(times) if not time_in_range(t)), None)
         if outside is not None:
-            raise UnlocError(f"{pose_path}: line {lines[outside]}: time {times[outside]} ns is outside the "
+            raise FormatError(f"{pose_path}: line {lines[outside]}: time {times[outside]} ns is outside the "
                              "times a conversion can write (0..2^63-1 ns)")
         scans = [session / "pcds" / f"{fid}.pcd" for fid in ids]
         rows = list(zip(times, scans, lines, strict=True))
         frames = lidar_frames_in_window(self.options, rows, pose_path, DECODER, skipped)
         if not frames:
-            raise UnlocError(f"{session}: no scans inside {window_text(self.options)}")
+            raise FormatError(f"{session}: no scans inside {window_text(self.options)}")
         listing = Listing(
             frames=frames,
             skipped=skipped,

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, FormatError, InputError, UnlocError
 
 if TYPE_CHECKING:
     from unloc_stream.datasets.groundtruth import Trajectory
@@ -72,15 +72,20 @@ class Attachment:
     media_type: str
 
 
+@dataclass(frozen=True)
+class NoSettings:
+    """The settings of a dataset that has none of its own."""
+
+
 @dataclass
 class ConvertOptions:
-    """The options every dataset understands, plus the dataset's own under `extra`."""
+    """The options every dataset understands, plus the dataset's own settings (its `settings_type`)."""
 
     sensors: tuple[str, ...] | None = None
     start_s: float = 0.0
     duration_s: float | None = None
     skip_bad: bool = False
-    extra: dict[str, Any] = field(default_factory=dict)
+    own: Any = None
 
 
 @dataclass
@@ -104,8 +109,8 @@ class Dataset(ABC):
     decode_in_workers: ClassVar[bool] = True
     """Whether decoding is worth decoder processes by default; False where a frame is nearly a copy
     (shipping it between processes would cost more than decoding it)."""
-    shared_options: ClassVar[tuple[str, ...]] = ()
-    """Options of another dataset's group that this one reads too (recorded with its own in convert.json)."""
+    settings_type: ClassVar[type] = NoSettings
+    """The frozen dataclass of the dataset's own settings (defaults and checks); recorded in convert.json."""
 
     def __init__(self, root: Path, options: ConvertOptions) -> None:
         self.root = Path(root)
@@ -113,10 +118,13 @@ class Dataset(ABC):
         self.source = source_path(self.root)
         """The same folder as an absolute path, so that `.` has a name and a parent."""
         self.options = options
+        self.settings = options.own if options.own is not None else self.settings_type()
+        """The dataset's own settings."""
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        """Add the dataset's own command-line options (none by default)."""
+        """Add the dataset's own command-line options (none by default), each with the default
+        argparse.SUPPRESS: `unloc convert` maps the given ones onto `settings_type` and refuses the rest."""
         return None
 
     @abstractmethod
@@ -137,9 +145,9 @@ def present(path: Path) -> bool:
     try:
         mode = os.stat(path).st_mode
     except OSError:
-        raise UnlocError(f"{path}: a broken symbolic link (to {os.readlink(path)})") from None
+        raise InputError(f"{path}: a broken symbolic link (to {os.readlink(path)})") from None
     if not stat.S_ISREG(mode):
-        raise UnlocError(f"{path}: {file_kind(mode)}, not a regular file")
+        raise InputError(f"{path}: {file_kind(mode)}, not a regular file")
     return True
 
 
@@ -186,7 +194,7 @@ def source_path(path: Path) -> Path:
 def check_number(option: str, value: float, rule: str, ok: bool) -> None:
     """UnlocError "OPTION VALUE: must be RULE" unless `value` is finite and `ok` (the option's own test)."""
     if not (math.isfinite(value) and ok):
-        raise UnlocError(f"{option} {value}: must be {rule}")
+        raise ConfigError(f"{option} {value}: must be {rule}")
 
 
 def check_seconds(option: str, value: float, rule: str, ok: bool) -> None:
@@ -246,7 +254,7 @@ def check_table_numbers(where: str, names: Sequence[str], texts: Sequence[str], 
     table row's numbers (`values`, parsed from `texts`) that is not finite or beyond ±MAX_TABLE_NUMBER."""
     for name, text, value in zip(names, texts, values, strict=True):
         if not -MAX_TABLE_NUMBER <= value <= MAX_TABLE_NUMBER:  # False for NaN too
-            raise UnlocError(f"{where}: {number_error(name, text)}")
+            raise FormatError(f"{where}: {number_error(name, text)}")
 
 
 def zero_quaternion(where: str, quat_xyzw: Sequence[float]) -> UnlocError:
@@ -295,13 +303,13 @@ def require_sensor(options: ConvertOptions, sensor: str, dataset: str) -> None:
         return
     unknown = [s for s in options.sensors if s != sensor]
     if unknown:
-        raise UnlocError(f"--sensors: {dataset} has only the sensor {sensor!r}, not {', '.join(unknown)}")
+        raise ConfigError(f"--sensors: {dataset} has only the sensor {sensor!r}, not {', '.join(unknown)}")
 
 
 def reject(msg: str, skip_bad: bool, skipped: list[str]) -> None:
     """Raise UnlocError(msg); with --skip-bad record it in `skipped` instead (the caller skips the item)."""
     if not skip_bad:
-        raise UnlocError(msg)
+        raise FormatError(msg)
     skipped.append(msg)
 
 

@@ -29,7 +29,7 @@ import numpy as np
 from google.protobuf.message import Message as ProtobufMessage
 
 from unloc_stream.datasets import heap, spool
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import FormatError, InputError, UnlocError
 from unloc_stream.mcap import foxglove_msgs as fm
 
 Data = bytes | np.ndarray | tuple[bytes | memoryview, ...]
@@ -94,11 +94,11 @@ def open_regular(path: str | os.PathLike[str]) -> Any:
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except OSError as exc:
-        raise UnlocError(f"{path}: cannot read: {exc.strerror or exc}") from None
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
     try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):
-            raise UnlocError(f"{path}: {file_kind(mode)}, not a regular file (the converter reads regular "
+            raise InputError(f"{path}: {file_kind(mode)}, not a regular file (the converter reads regular "
                              f"files only)")
         os.set_blocking(fd, True)
         return os.fdopen(fd, "rb", buffering=0)
@@ -123,7 +123,7 @@ def read_bytes(path: str | os.PathLike[str]) -> bytes:
         try:
             return f.readall()
         except OSError as exc:
-            raise UnlocError(f"{path}: cannot read: {exc.strerror or exc}") from None
+            raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
 
 
 def read_into_message(path: str, message_for: Callable[[int], ProtobufMessage]) -> tuple[np.ndarray, int]:
@@ -144,11 +144,11 @@ def read_into_message(path: str, message_for: Callable[[int], ProtobufMessage]) 
                 n = f.readinto(view[got:end])
                 if not n:
                     at = got - len(head)
-                    raise UnlocError(f"{path}: byte {at}: file ended early (it had {size} bytes)")
+                    raise FormatError(f"{path}: byte {at}: file ended early (it had {size} bytes)")
                 got += n
             view[end:] = tail
     except OSError as exc:
-        raise UnlocError(f"{path}: cannot read: {exc.strerror or exc}") from None
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
     return out, size
 
 

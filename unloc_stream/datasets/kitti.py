@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from decimal import InvalidOperation
 from pathlib import Path
 
@@ -31,14 +32,14 @@ from unloc_stream.datasets.pcd import (
     seconds_to_ns,
 )
 from unloc_stream.datasets.velodyne import XYZI_DTYPE
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, FormatError, InputError
 from unloc_stream.mcap import foxglove_msgs as fm
 
 
 def read_calib(path: Path) -> dict[str, np.ndarray]:
     """`calib.txt` lines `KEY: 12 floats` as 3×4 matrices."""
     if not present(path):
-        raise UnlocError(f"{path}: not found (a KITTI sequence has calib.txt)")
+        raise FormatError(f"{path}: not found (a KITTI sequence has calib.txt)")
     out: dict[str, np.ndarray] = {}
     for lineno, line in enumerate(read_bytes(path).decode("utf-8", errors="replace").splitlines(), start=1):
         if not line.strip():
@@ -49,7 +50,7 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
         except ValueError:
             values = []
         if not sep or len(values) != 12:
-            raise UnlocError(f"{path}: line {lineno}: expected 'KEY: 12 numbers', got {line.strip()[:40]!r}")
+            raise FormatError(f"{path}: line {lineno}: expected 'KEY: 12 numbers', got {line.strip()[:40]!r}")
         out[key.strip()] = np.array(values).reshape(3, 4)
     return out
 
@@ -59,13 +60,13 @@ def read_times(path: Path, skip_bad: bool = False, skipped: list[str] | None = N
     """`times.txt` (seconds from the sequence start, one per line) as ns, with line numbers; with
     `skip_bad` a bad or backwards line is left out and named in `skipped`."""
     if not present(path):
-        raise UnlocError(f"{path}: not found (a KITTI sequence has times.txt)")
+        raise FormatError(f"{path}: not found (a KITTI sequence has times.txt)")
 
     def parse(lineno: int, line: str) -> int:
         try:
             return seconds_to_ns(line)
         except InvalidOperation:
-            raise UnlocError(f"{path}: line {lineno}: not a time {line!r}") from None
+            raise FormatError(f"{path}: line {lineno}: not a time {line!r}") from None
 
     rows = increasing_rows(path, data_lines(path), parse, lambda t: t, skip_bad, skipped)
     return [t for _, t in rows], [n for n, _ in rows]
@@ -84,7 +85,7 @@ def decode_kitti_bin(frame: SourceFrame) -> DecodeResult:
 
     def message_for(size: int) -> fm.PointCloud:
         if size % 16:
-            raise UnlocError(f"{frame.path}: byte {size}: size is not a multiple of 16 (N × 4 float32)")
+            raise FormatError(f"{frame.path}: byte {size}: size is not a multiple of 16 (N × 4 float32)")
         return fm.point_cloud_split(np.empty(0, XYZI_DTYPE), frame.timestamp_ns, frame.frame_id)[0]
 
     data, size = read_into_message(frame.path, message_for)
@@ -93,11 +94,24 @@ def decode_kitti_bin(frame: SourceFrame) -> DecodeResult:
     return out
 
 
+@dataclass(frozen=True)
+class KittiSettings:
+    """KITTI's own conversion settings: the pose file and the time base."""
+
+    poses: Path | None = None
+    """The pose file (None: ../../poses/<seq>.txt where it is there)."""
+    time_offset: float = 0.0
+    """Seconds since the epoch added to times.txt (MCAP times are absolute)."""
+
+    def __post_init__(self) -> None:
+        check_number("--time-offset", self.time_offset, "a finite number of seconds", True)
+
+
 class KittiDataset(Dataset):
     """One KITTI odometry sequence folder."""
 
     decode_in_workers = False  # a scan is float32 x y z i as stored: decoding is a copy
-    shared_options = ("poses",)  # the pcd group's --poses
+    settings_type = KittiSettings  # its --poses is the pcd group's flag
     name = "kitti"
     layout = (
         "a KITTI odometry sequence folder (sequences/NN) with velodyne/NNNNNN.bin, times.txt and calib.txt"
@@ -107,13 +121,9 @@ class KittiDataset(Dataset):
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         """KITTI's time base (times.txt counts from the sequence start)."""
         group = parser.add_argument_group("kitti")
-        group.add_argument(
-            "--time-offset",
-            type=float,
-            default=0.0,
-            metavar="S",
-            help="kitti: seconds since the epoch added to times.txt (MCAP times are absolute)",
-        )
+        group.add_argument("--time-offset", type=float, metavar="S", default=argparse.SUPPRESS,
+                           help="kitti: seconds since the epoch added to times.txt (MCAP times are absolute; "
+                                f"default: {KittiSettings.time_offset})")
 
     def list(self) -> Listing:
         """Every times.txt line's scan, with the poses in the LiDAR frame when a pose file is there."""
@@ -121,23 +131,22 @@ class KittiDataset(Dataset):
         from unloc_stream.datasets.groundtruth import Trajectory
 
         require_sensor(self.options, "lidar", self.name)
-        root, extra = self.root, self.options.extra
+        root, own = self.root, self.settings
         if not root.is_dir() or not (root / "velodyne").is_dir():
-            raise UnlocError(f"{root}: no velodyne/ folder (expected {self.layout})")
+            raise InputError(f"{root}: no velodyne/ folder (expected {self.layout})")
         skipped: list[str] = []
         times, lines = read_times(root / "times.txt", self.options.skip_bad, skipped)
         scan_of = row_ordinals(root / "times.txt", lines)  # scan k is line k of times.txt
         calib = read_calib(root / "calib.txt")
-        offset_s = float(extra.get("time_offset") or 0.0)
-        check_number("--time-offset", offset_s, "a finite number of seconds", True)
+        offset_s = float(own.time_offset)
         offset = seconds_to_ns(repr(offset_s))
         times = [t + offset for t in times]
         outside = next((k for k, t in enumerate(times) if not time_in_range(t)), None)
         if outside is not None:
-            raise UnlocError(f"--time-offset {offset_s}: puts the scan of {root / 'times.txt'} line "
+            raise ConfigError(f"--time-offset {offset_s}: puts the scan of {root / 'times.txt'} line "
                              f"{lines[outside]} at {times[outside]} ns, outside the times a conversion can "
                              "write (0..2^63-1 ns)")
-        poses_path = extra.get("poses")
+        poses_path = own.poses
         if poses_path is None:  # from the absolute path: `.` inside sequences/00 has a name and parents
             guess = self.source.parent.parent / "poses" / f"{self.source.name}.txt"
             poses_path = guess if present(guess) else None
@@ -145,14 +154,14 @@ class KittiDataset(Dataset):
         if poses_path is not None:
             poses_path = Path(poses_path)
             if "Tr" not in calib:
-                raise UnlocError(
+                raise FormatError(
                     f"{root / 'calib.txt'}: no 'Tr:' line (the velodyne→cam0 transform; use the "
                     "calib.txt of data_odometry_calib.zip)"
                 )
             cam, pose_lines = read_kitti_poses(poses_path, self.options.skip_bad, skipped)
             n_poses, n_times = len(data_lines(poses_path)), len(data_lines(root / "times.txt"))
             if n_poses != n_times:
-                raise UnlocError(f"{poses_path}: {n_poses} poses but times.txt has {n_times} lines")
+                raise FormatError(f"{poses_path}: {n_poses} poses but times.txt has {n_times} lines")
             pose_of = dict(zip(row_ordinals(poses_path, pose_lines), cam, strict=True))
             both = [i for i, k in enumerate(scan_of) if k in pose_of]  # a scan needs its time and its pose
             times, lines = [times[i] for i in both], [lines[i] for i in both]
@@ -168,7 +177,7 @@ class KittiDataset(Dataset):
             self.options, rows, root / "times.txt", f"{__name__}:decode_kitti_bin", skipped
         )
         if not frames:
-            raise UnlocError(f"{root}: no scans inside {window_text(self.options)}")
+            raise FormatError(f"{root}: no scans inside {window_text(self.options)}")
         listing = Listing(frames=frames, skipped=skipped, trajectory=trajectory)
         listing.transforms = [
             StaticTransform(topics.VEHICLE_FRAME, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from unloc_stream.datasets.png_gray import decode_png_gray
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import FormatError
 
 AZIMUTHS = 400
 RANGE_BINS = 3768
@@ -43,7 +43,7 @@ def encoder_to_rad(encoder: np.ndarray) -> np.ndarray:
 def parse_image(image: np.ndarray, source: str) -> NavtechScan:
     """Split a 400 × 3779 uint8 polar image into its columns and check the encoder is increasing."""
     if image.shape != (AZIMUTHS, COLUMNS):
-        raise UnlocError(
+        raise FormatError(
             f"{source}: radar PNG is {image.shape[0]} × {image.shape[1]}, expected {AZIMUTHS} × {COLUMNS}"
         )
     times = np.ascontiguousarray(image[:, 0:8]).view("<i8").reshape(-1).astype(np.int64)
@@ -52,12 +52,12 @@ def parse_image(image: np.ndarray, source: str) -> NavtechScan:
     bad = np.flatnonzero(step <= 0)
     if bad.size:
         row = int(bad[0]) + 1
-        raise UnlocError(
+        raise FormatError(
             f"{source}: row {row}: encoder {int(encoder[row])} does not increase "
             f"(row {row - 1} has {int(encoder[row - 1])})"
         )
     if int(encoder[-1]) >= ENCODER_SIZE:
-        raise UnlocError(
+        raise FormatError(
             f"{source}: row {AZIMUTHS - 1}: encoder {int(encoder[-1])} is not below {ENCODER_SIZE}"
         )
     return NavtechScan(timestamps_us=times, encoder=encoder, valid=image[:, 10].copy(), fft=image[:, 11:])
@@ -115,5 +115,5 @@ def cartesian_preview_png(
 
     ok, buf = cv2.imencode(".png", image)
     if not ok:
-        raise UnlocError("radar Cartesian preview: PNG encoding failed")
+        raise FormatError("radar Cartesian preview: PNG encoding failed")
     return buf.tobytes()

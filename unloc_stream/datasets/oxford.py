@@ -47,7 +47,7 @@ from unloc_stream.datasets.base import (
 )
 from unloc_stream.datasets.decoding import DecodeResult, open_regular, point_cloud_result, read_bytes
 from unloc_stream.datasets.png_gray import decode_png_gray
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, FormatError, InputError
 from unloc_stream.mcap import foxglove_msgs as fm
 
 if TYPE_CHECKING:
@@ -119,19 +119,19 @@ def published_extrinsics() -> dict[str, tuple[float, ...]]:
 def read_extrinsics_dir(directory: Path) -> dict[str, tuple[float, ...]]:
     """Read the SDK's `extrinsics/*.txt` (one line `x y z roll pitch yaw` each)."""
     if not directory.is_dir():
-        raise UnlocError(f"{directory}: extrinsics folder not found")
+        raise FormatError(f"{directory}: extrinsics folder not found")
     out: dict[str, tuple[float, ...]] = {}
     for path in sorted(directory.glob("*.txt")):
         fields = _read_text(path).split()
         try:
             values = tuple(float(v) for v in fields)
         except ValueError:
-            raise UnlocError(f"{path}: line 1: expected 6 numbers x y z roll pitch yaw") from None
+            raise FormatError(f"{path}: line 1: expected 6 numbers x y z roll pitch yaw") from None
         if len(values) != 6:
-            raise UnlocError(f"{path}: line 1: expected 6 numbers x y z roll pitch yaw, got {len(values)}")
+            raise FormatError(f"{path}: line 1: expected 6 numbers x y z roll pitch yaw, got {len(values)}")
         out[path.stem] = values
     if not out:
-        raise UnlocError(f"{directory}: no extrinsics/*.txt files")
+        raise FormatError(f"{directory}: no extrinsics/*.txt files")
     return out
 
 
@@ -182,7 +182,7 @@ def _read_text(path: Path) -> str:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
         line = data[: exc.start].count(b"\n") + 1
-        raise UnlocError(f"{path}: line {line}, byte {exc.start}: not text") from None
+        raise FormatError(f"{path}: line {line}, byte {exc.start}: not text") from None
 
 
 # Number columns of the pose tables whose range is not ±MAX_TABLE_NUMBER: (lowest, highest, unit).
@@ -224,7 +224,7 @@ def read_pose_table(
     lines = _read_text(path).splitlines()
     first = lines[0].strip() if lines else ""
     if first != header:
-        raise UnlocError(f"{path}: line 1: header {first!r} is not the expected {header!r}")
+        raise FormatError(f"{path}: line 1: header {first!r} is not the expected {header!r}")
     names = header.split(",")
     t_at, n_at, x_at = ([names.index(c) for c in cols] for cols in (times, numbers, texts))
     problems: list[tuple[int, str]] = []
@@ -309,7 +309,7 @@ def read_ins(path: Path, skip_bad: bool, skipped: list[str]) -> InsTable:
         skip_bad, skipped, texts=("ins_status",),
     )
     if len(table.lines) < 2:
-        raise UnlocError(f"{path}: needs at least 2 rows to interpolate, has {len(table.lines)}")
+        raise FormatError(f"{path}: needs at least 2 rows to interpolate, has {len(table.lines)}")
     v = table.numbers
     return InsTable(table.times[:, 0].copy(), v[:, 0:3].copy(), v[:, 3:6].copy(), v[:, 6:9].copy(),
                     [x[0] for x in table.texts])
@@ -326,7 +326,7 @@ def read_relative(
         what="source timestamp",
     )
     if not len(table.lines):
-        raise UnlocError(f"{path}: no rows")
+        raise FormatError(f"{path}: no rows")
     t = table.times
     return t[:, 0].copy(), t[:, 1].copy(), table.numbers, t[:, 2:].copy()
 
@@ -372,17 +372,41 @@ def _resolve_sensors(names: tuple[str, ...] | None) -> set[str] | None:
         elif name in SENSORS or name in POSE_CHANNELS:
             out.add(name)
         else:
-            raise UnlocError(
+            raise ConfigError(
                 f"--sensors: unknown Oxford sensor {raw!r} "
                 f"(known: {', '.join((*SENSORS, 'stereo', *POSE_CHANNELS))}, L1 L2 C1 C2 C3 R)"
             )
     return out
 
 
+@dataclass(frozen=True)
+class OxfordSettings:
+    """Oxford's own conversion settings: extrinsics, camera models, the Velodyne source, the radar preview."""
+
+    extrinsics: Path | None = None
+    """The SDK's extrinsics/ folder (None: the published values shipped)."""
+    models: Path | None = None
+    """The SDK's models/ folder: camera models stored as attachments and metadata."""
+    velodyne: str = "auto"
+    """auto, png or bin."""
+    radar_cartesian: bool = False
+    cart_resolution: float = 0.25
+    cart_width: int = 501
+
+    def __post_init__(self) -> None:
+        if self.velodyne not in ("auto", "png", "bin"):
+            raise ConfigError(f"--velodyne {self.velodyne}: use auto, png or bin")
+        if self.cart_width < 2:
+            raise ConfigError(f"--cart-width {self.cart_width}: must be at least 2 pixels")
+        if not (self.cart_resolution > 0 and math.isfinite(self.cart_resolution)):
+            raise ConfigError(f"--cart-resolution {self.cart_resolution}: must be > 0 m per pixel")
+
+
 class OxfordDataset(Dataset):
     """An Oxford (Radar) RobotCar sequence folder."""
 
     name = "oxford"
+    settings_type = OxfordSettings
     layout = (
         "an Oxford RobotCar sequence folder: radar/, velodyne_left/, velodyne_right/, stereo/left|centre|"
         "right/, mono_left|right|rear/, lms_front/, lms_rear/, ldmrs/ with <sensor>.timestamps, gps/ins.csv"
@@ -391,44 +415,21 @@ class OxfordDataset(Dataset):
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         """Oxford options: extrinsics, camera models, the Velodyne source and the radar preview."""
+        d = OxfordSettings
         group = parser.add_argument_group("oxford")
-        group.add_argument(
-            "--extrinsics",
-            type=Path,
-            metavar="DIR",
-            help="read the SDK's extrinsics/*.txt instead of the published values shipped",
-        )
-        group.add_argument(
-            "--models",
-            type=Path,
-            metavar="DIR",
-            help="the SDK's models/ folder: camera models stored as attachments and metadata",
-        )
-        group.add_argument(
-            "--velodyne",
-            choices=("auto", "png", "bin"),
-            default="auto",
-            help="Velodyne source: raw png (has ring and per-point time), planar bin, or png where present",
-        )
-        group.add_argument(
-            "--radar-cartesian",
-            action="store_true",
-            help="also write a Cartesian preview of each radar scan on /radar/cartesian",
-        )
-        group.add_argument(
-            "--cart-resolution",
-            type=float,
-            default=0.25,
-            metavar="M",
-            help="metres per pixel of the Cartesian preview",
-        )
-        group.add_argument(
-            "--cart-width",
-            type=int,
-            default=501,
-            metavar="PX",
-            help="width and height of the Cartesian preview",
-        )
+        group.add_argument("--extrinsics", type=Path, metavar="DIR", default=argparse.SUPPRESS,
+                           help="read the SDK's extrinsics/*.txt instead of the published values shipped")
+        group.add_argument("--models", type=Path, metavar="DIR", default=argparse.SUPPRESS,
+                           help="the SDK's models/ folder: camera models stored as attachments and metadata")
+        group.add_argument("--velodyne", choices=("auto", "png", "bin"), default=argparse.SUPPRESS,
+                           help="Velodyne source: raw png (has ring and per-point time), planar bin, or png "
+                                f"where present (default: {d.velodyne})")
+        group.add_argument("--radar-cartesian", action="store_true", default=argparse.SUPPRESS,
+                           help="also write a Cartesian preview of each radar scan on /radar/cartesian")
+        group.add_argument("--cart-resolution", type=float, metavar="M", default=argparse.SUPPRESS,
+                           help=f"metres per pixel of the Cartesian preview (default: {d.cart_resolution})")
+        group.add_argument("--cart-width", type=int, metavar="PX", default=argparse.SUPPRESS,
+                           help=f"width and height of the Cartesian preview (default: {d.cart_width})")
 
     def list(self) -> Listing:
         """Find every sensor's frames, read the pose tables and calibration."""
@@ -438,15 +439,9 @@ class OxfordDataset(Dataset):
 
         root = self.root
         opts = self.options
-        extra = opts.extra
+        own = self.settings
         if not root.is_dir():
-            raise UnlocError(f"{root}: not a folder (expected {self.layout})")
-        cart_width = int(extra.get("cart_width", 501))
-        cart_resolution = float(extra.get("cart_resolution", 0.25))
-        if cart_width < 2:
-            raise UnlocError(f"--cart-width {cart_width}: must be at least 2 pixels")
-        if not (cart_resolution > 0 and math.isfinite(cart_resolution)):
-            raise UnlocError(f"--cart-resolution {cart_resolution}: must be > 0 m per pixel")
+            raise InputError(f"{root}: not a folder (expected {self.layout})")
         wanted = _resolve_sensors(opts.sensors)
         skipped: list[str] = []
         listed: dict[str, SensorListing] = {}
@@ -462,17 +457,17 @@ class OxfordDataset(Dataset):
             absent = [s for s in SENSORS if s in wanted and s not in listed]
             if absent:
                 held = [s for s in SENSORS if (root / CAMERAS.get(s, (s,))[0]).is_dir()]
-                raise UnlocError(f"{root}: --sensors names {', '.join(absent)}, but the folder holds no "
+                raise ConfigError(f"{root}: --sensors names {', '.join(absent)}, but the folder holds no "
                                  f"frames of {'it' if len(absent) == 1 else 'them'} (its sensor folders: "
                                  f"{', '.join(held) or 'none'})")
             if not listed:
-                raise UnlocError(f"--sensors {','.join(opts.sensors or ())}: names no camera, LiDAR or "
+                raise ConfigError(f"--sensors {','.join(opts.sensors or ())}: names no camera, LiDAR or "
                                  f"radar; a conversion needs at least one (with --sensors a pose channel is "
                                  f"written only when named beside one, as in --sensors radar,ins)")
         if not listed:
             found = [p.name for p in sorted(root.iterdir())] if any(root.iterdir()) else []
             what = f"it holds {', '.join(found[:8])}" if found else "it is empty"
-            raise UnlocError(f"{root}: no Oxford sensor data found ({what}); expected {self.layout}")
+            raise FormatError(f"{root}: no Oxford sensor data found ({what}); expected {self.layout}")
 
         # The window counts from the first listed frame; only the frames inside it are looked for.
         t0 = min(found.stamps[0] for found in listed.values()) * 1000
@@ -486,20 +481,20 @@ class OxfordDataset(Dataset):
             inside_window += n_inside
         if not frames:
             if inside_window:  # every frame inside names a missing file, skipped with --skip-bad
-                raise UnlocError(f"{root}: every frame inside {window_text(opts)} names a missing file; "
+                raise FormatError(f"{root}: every frame inside {window_text(opts)} names a missing file; "
                                  f"the first: {next(r for r in skipped if 'names a missing file' in r)}")
             t_end = max(found.stamps[-1] for found in listed.values()) * 1000
-            raise UnlocError(f"{root}: no frames inside {window_text(opts)} (the frames of the sensors "
+            raise FormatError(f"{root}: no frames inside {window_text(opts)} (the frames of the sensors "
                              f"converted span {(t_end - t0) / 1e9:.1f} s)")
         frames.sort(key=lambda f: (f.timestamp_ns, SENSORS.index(f.sensor)))
 
         def keep_rows(t_ns: np.ndarray) -> np.ndarray:
             return rows_around(t_ns, lo, hi, cut)
 
-        if extra.get("extrinsics") is not None:
-            ext = read_extrinsics_dir(Path(extra["extrinsics"]))
-            ext_source = source_path(Path(extra["extrinsics"])).name  # a name: no bytes depend on the place
-            self._warn_missing_extrinsics(Path(extra["extrinsics"]), ext, {f.sensor for f in frames})
+        if own.extrinsics is not None:
+            ext = read_extrinsics_dir(own.extrinsics)
+            ext_source = source_path(own.extrinsics).name  # a name: no bytes depend on the place
+            self._warn_missing_extrinsics(own.extrinsics, ext, {f.sensor for f in frames})
         else:
             ext = published_extrinsics()
             ext_source = "published Oxford RobotCar SDK values (shipped with unloc)"
@@ -521,7 +516,7 @@ class OxfordDataset(Dataset):
         ins = read_ins(ins_path, opts.skip_bad, skipped) if present(ins_path) else None
         if ins is not None:
             if g_vehicle_ins is None:
-                raise UnlocError(f"{extra.get('extrinsics')}: no ins.txt, needed to place the INS poses")
+                raise FormatError(f"{own.extrinsics}: no ins.txt, needed to place the INS poses")
             try:
                 traj = Trajectory(
                     ins.t_us * 1000,
@@ -531,7 +526,7 @@ class OxfordDataset(Dataset):
                     geometry.invert_se3(g_vehicle_ins),
                 )
             except ValueError as exc:
-                raise UnlocError(f"{ins_path}: {exc}") from None
+                raise FormatError(f"{ins_path}: {exc}") from None
             listing.trajectory = traj
             listing.metadata["dataset"]["utm_zone"] = self._utm_zone(ins_path)
             if want("ins"):
@@ -564,18 +559,18 @@ class OxfordDataset(Dataset):
                     # Radar odometry moves the radar frame: T_v = G_vr · T_r · inv(G_vr).
                     # Its rows are matched to scans by the radar file times (columns 8 and 9).
                     if "radar" not in ext:
-                        raise UnlocError(f"{extra.get('extrinsics')}: no radar.txt, needed to place {path}")
+                        raise FormatError(f"{own.extrinsics}: no radar.txt, needed to place {path}")
                     g_vr = sensor_pose_in_vehicle("radar", ext["radar"])
                     rel = g_vr @ rel @ geometry.invert_se3(g_vr)
                     src, dst = radar_times[:, 0], radar_times[:, 1]
                 try:
                     listing.trajectory = integrate_relative(src * 1000, dst * 1000, rel, source)
                 except ValueError as exc:
-                    raise UnlocError(f"{path}: {exc}") from None
+                    raise FormatError(f"{path}: {exc}") from None
         if listing.trajectory is not None:  # INS poses are UTM; integrated odometry starts at identity
             listing.metadata["dataset"]["world_frame"] = WORLD_FRAMES[listing.trajectory.source]
-        if extra.get("models") is not None:
-            self._camera_models(listing, Path(extra["models"]), {f.sensor for f in frames})
+        if own.models is not None:
+            self._camera_models(listing, own.models, {f.sensor for f in frames})
         listing.messages.sort(key=lambda m: (m.log_time_ns, m.topic))
         return listing
 
@@ -626,14 +621,14 @@ class OxfordDataset(Dataset):
         if sensor == "radar":
             decoder = "radar"
             params = (
-                ("cartesian", bool(self.options.extra.get("radar_cartesian"))),
-                ("cart_resolution", float(self.options.extra.get("cart_resolution", 0.25))),
-                ("cart_width", int(self.options.extra.get("cart_width", 501))),
+                ("cartesian", self.settings.radar_cartesian),
+                ("cart_resolution", float(self.settings.cart_resolution)),
+                ("cart_width", int(self.settings.cart_width)),
             )
         elif sensor in LIDARS:
             # One source per sensor, so that its clouds all have one set of fields: with auto the raw
             # PNG when every listed frame has one, else the .bin when every one has that, else the PNG.
-            mode = self.options.extra.get("velodyne", "auto")
+            mode = self.settings.velodyne
             if mode == "auto":
                 has = {ext: all(f"{ts}{ext}" in names for ts in found.stamps) for ext in (".png", ".bin")}
                 mode = "bin" if has[".bin"] and not has[".png"] else "png"
@@ -702,7 +697,7 @@ class OxfordDataset(Dataset):
 
     def _camera_models(self, listing: Listing, models: Path, sensors: set[str]) -> None:
         if not models.is_dir():
-            raise UnlocError(f"{models}: camera models folder not found")
+            raise FormatError(f"{models}: camera models folder not found")
         absent = []
         for sensor in sorted(sensors & set(CAMERA_MODELS), key=SENSORS.index):
             model = CAMERA_MODELS[sensor]
@@ -713,7 +708,7 @@ class OxfordDataset(Dataset):
             text = _read_text(txt)
             lines = [(n, ln.split()) for n, ln in enumerate(text.splitlines(), start=1) if ln.strip()]
             if len(lines) < 5:
-                raise UnlocError(f"{txt}: line {len(text.splitlines()) + 1}: ends after {len(lines)} "
+                raise FormatError(f"{txt}: line {len(text.splitlines()) + 1}: ends after {len(lines)} "
                                  "line(s); expected 'fx fy cx cy' and 4 lines of G_camera_image")
             for k, (lineno, values) in enumerate(lines[:5]):
                 what = "'fx fy cx cy'" if k == 0 else f"row {k} of G_camera_image"
@@ -723,7 +718,7 @@ class OxfordDataset(Dataset):
                     ok = False
                 if not ok:
                     got = " ".join(values)
-                    raise UnlocError(f"{txt}: line {lineno}: expected 4 numbers, {what}, got {got!r}")
+                    raise FormatError(f"{txt}: line {lineno}: expected 4 numbers, {what}, got {got!r}")
             rows = [values for _, values in lines]
             fx, fy, cx, cy = rows[0]
             listing.metadata[f"camera_model/{sensor}"] = {
@@ -850,7 +845,7 @@ def decode_bayer(frame: SourceFrame) -> DecodeResult:
     data = read_bytes(frame.path)
     image = decode_png_gray(data, frame.path)
     if image.shape[0] % 2 or image.shape[1] % 2:
-        raise UnlocError(
+        raise FormatError(
             f"{frame.path}: Bayer image is {image.shape[1]} × {image.shape[0]}, not of even size"
         )
     out = DecodeResult(len(data))
@@ -868,7 +863,7 @@ def decode_sick(frame: SourceFrame) -> DecodeResult:
     """SICK `.bin` (float64 triples) → PointCloud in float64: LMS x y 0 reflectance, LD-MRS x y z."""
     data = read_bytes(frame.path)
     if len(data) % 24:
-        raise UnlocError(f"{frame.path}: byte {len(data)}: size is not a multiple of 24 (float64 triples)")
+        raise FormatError(f"{frame.path}: byte {len(data)}: size is not a multiple of 24 (float64 triples)")
     triples = np.frombuffer(data, dtype="<f8").reshape(-1, 3)
     if dict(frame.params).get("ldmrs"):
         points = np.empty(len(triples), dtype=LDMRS_DTYPE)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import re
 from collections.abc import Callable
+from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import TypeVar
@@ -37,7 +38,7 @@ from unloc_stream.datasets.base import (
     zero_quaternion,
 )
 from unloc_stream.datasets.decoding import DecodeResult, open_regular, point_cloud_result, read_bytes
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, FormatError, InputError, UnlocError
 
 T = TypeVar("T")
 
@@ -87,7 +88,7 @@ def check_row_time(path: Path, lineno: int, t_ns: int) -> int:
     write (checked per row, before the order, so that it is this row that is named or skipped)."""
     if not time_in_range(t_ns):
         shown = str(t_ns) if abs(t_ns) < 10**30 else f"{Decimal(t_ns):.3e}"  # `1e400` has 400 digits
-        raise UnlocError(f"{path}: line {lineno}: time {shown} ns is outside {TIMES_TEXT}")
+        raise FormatError(f"{path}: line {lineno}: time {shown} ns is outside {TIMES_TEXT}")
     return t_ns
 
 
@@ -100,63 +101,63 @@ def parse_header(data: bytes, source: str) -> tuple[dict[str, list[str]], int]:
     while True:
         end = data.find(b"\n", pos)
         if end < 0:
-            raise UnlocError(f"{source}: byte {pos}: PCD header ends before its DATA line")
+            raise FormatError(f"{source}: byte {pos}: PCD header ends before its DATA line")
         try:
             line = data[pos:end].decode("ascii").strip()
         except UnicodeDecodeError:
-            raise UnlocError(f"{source}: byte {pos}: PCD header line is not ASCII") from None
+            raise FormatError(f"{source}: byte {pos}: PCD header line is not ASCII") from None
         start, pos = pos, end + 1
         if not line or line.startswith("#"):
             continue
         key, *values = line.split()
         if key not in HEADER_KEYS:
-            raise UnlocError(f"{source}: byte {start}: unknown PCD header line {line[:40]!r}")
+            raise FormatError(f"{source}: byte {start}: unknown PCD header line {line[:40]!r}")
         fields[key], at[key] = values, start
         if key == "DATA":
             break
     missing = [k for k in required if k not in fields]
     if missing:
-        raise UnlocError(f"{source}: PCD header lacks {', '.join(missing)}")
+        raise FormatError(f"{source}: PCD header lacks {', '.join(missing)}")
     if fields["VERSION"][:1] not in ([v] for v in VERSIONS):
-        raise UnlocError(f"{source}: byte {at['VERSION']}: PCD VERSION {' '.join(fields['VERSION'])} is not "
+        raise FormatError(f"{source}: byte {at['VERSION']}: PCD VERSION {' '.join(fields['VERSION'])} is not "
                          "supported (0.7 is)")
     names = fields["FIELDS"]
     n = len(names)
     if all(name == PADDING for name in names):
-        raise UnlocError(f"{source}: byte {at['FIELDS']}: PCD FIELDS names no field"
+        raise FormatError(f"{source}: byte {at['FIELDS']}: PCD FIELDS names no field"
                          f"{f' but padding ({PADDING})' if n else ''}")
     seen: set[str] = set()
     for name in names:
         if name in seen and name != PADDING:
-            raise UnlocError(f"{source}: byte {at['FIELDS']}: PCD FIELDS names {name!r} twice")
+            raise FormatError(f"{source}: byte {at['FIELDS']}: PCD FIELDS names {name!r} twice")
         seen.add(name)
     fields.setdefault("COUNT", ["1"] * n)  # PCD v0.7: COUNT defaults to 1 per field
     for key in ("SIZE", "TYPE", "COUNT"):
         if len(fields[key]) != n:
-            raise UnlocError(f"{source}: PCD header {key} has {len(fields[key])} entries for {n} FIELDS")
+            raise FormatError(f"{source}: PCD header {key} has {len(fields[key])} entries for {n} FIELDS")
     try:
         width, height, points = (int(fields[k][0]) for k in ("WIDTH", "HEIGHT", "POINTS"))
     except (ValueError, IndexError):
-        raise UnlocError(f"{source}: PCD header WIDTH/HEIGHT/POINTS are not integers") from None
+        raise FormatError(f"{source}: PCD header WIDTH/HEIGHT/POINTS are not integers") from None
     if min(width, height, points) < 0:
-        raise UnlocError(f"{source}: PCD header WIDTH/HEIGHT/POINTS are negative")
+        raise FormatError(f"{source}: PCD header WIDTH/HEIGHT/POINTS are negative")
     if width * height != points:
-        raise UnlocError(f"{source}: PCD header POINTS {points} is not WIDTH × HEIGHT = {width * height}")
+        raise FormatError(f"{source}: PCD header POINTS {points} is not WIDTH × HEIGHT = {width * height}")
     if fields["DATA"][:1] not in (["ascii"], ["binary"], ["binary_compressed"]):
-        raise UnlocError(
+        raise FormatError(
             f"{source}: PCD header DATA {' '.join(fields['DATA'])!r} is not ascii, binary or "
             "binary_compressed"
         )
     for name, size, typ, count in zip(names, fields["SIZE"], fields["TYPE"], fields["COUNT"], strict=True):
         if (typ, int(size) if size.isdigit() else -1) not in PCD_TYPES:
-            raise UnlocError(
+            raise FormatError(
                 f"{source}: PCD field {name!r} has TYPE {typ} SIZE {size}, which is not supported"
             )
         if not (count.isascii() and count.isdigit() and int(count) > 0):
-            raise UnlocError(f"{source}: byte {at.get('COUNT')}: PCD COUNT {count!r} of field {name!r} is "
+            raise FormatError(f"{source}: byte {at.get('COUNT')}: PCD COUNT {count!r} of field {name!r} is "
                              "not a positive integer")
         if name != PADDING and count != "1":  # a COUNT > 1 field would need an array field in PointCloud
-            raise UnlocError(f"{source}: byte {at.get('COUNT')}: PCD field {name!r} has COUNT {count}; only "
+            raise FormatError(f"{source}: byte {at.get('COUNT')}: PCD field {name!r} has COUNT {count}; only "
                              f"padding ({PADDING}) may have COUNT > 1")
     if "VIEWPOINT" in fields:
         try:
@@ -164,7 +165,7 @@ def parse_header(data: bytes, source: str) -> tuple[dict[str, list[str]], int]:
         except ValueError:
             ok = False
         if not ok:
-            raise UnlocError(f"{source}: byte {at['VIEWPOINT']}: PCD VIEWPOINT needs 7 numbers (tx ty tz qw "
+            raise FormatError(f"{source}: byte {at['VIEWPOINT']}: PCD VIEWPOINT needs 7 numbers (tx ty tz qw "
                              f"qx qy qz), got {' '.join(fields['VIEWPOINT'])!r}")
     return fields, pos
 
@@ -187,25 +188,25 @@ def check_data(data: bytes, header: dict[str, list[str]], offset: int, source: s
     check_points(points, source)
     too_big = record_limit_text(points * step)
     if too_big:
-        raise UnlocError(f"{source}: PCD data of {points} points × {step} bytes: {too_big}")
+        raise FormatError(f"{source}: PCD data of {points} points × {step} bytes: {too_big}")
     kind = header["DATA"][0]
     have = len(data) - offset
     if kind == "binary" and have < points * step:
-        raise UnlocError(
+        raise FormatError(
             f"{source}: byte {len(data)}: data block is {have} bytes, expected {points * step} "
             f"({points} points × {step})"
         )
     if kind == "binary_compressed":
         if have < 8:
-            raise UnlocError(f"{source}: byte {len(data)}: binary_compressed block has no size words")
+            raise FormatError(f"{source}: byte {len(data)}: binary_compressed block has no size words")
         compressed, uncompressed = np.frombuffer(data, dtype="<u4", count=2, offset=offset)
         if have - 8 < int(compressed):
-            raise UnlocError(
+            raise FormatError(
                 f"{source}: byte {len(data)}: compressed block is {have - 8} bytes, the header "
                 f"says {int(compressed)}"
             )
         if int(uncompressed) != points * step:
-            raise UnlocError(
+            raise FormatError(
                 f"{source}: byte {offset + 4}: uncompressed size {int(uncompressed)} is not "
                 f"{points} points × {step}"
             )
@@ -259,11 +260,12 @@ def load_pcd(data: bytes, source: str) -> tuple[np.ndarray, dict[str, list[str]]
         cloud = PointCloud.from_fileobj(_PcdStream(plain_header(header), data, offset))
     except Exception as exc:  # pypcd4 (numpy, lzf) raises several types on damaged data
         first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), "")
-        raise UnlocError(f"{source}: PCD data does not decode: {type(exc).__name__}"
+        raise FormatError(f"{source}: PCD data does not decode: {type(exc).__name__}"
                          f"{': ' + first if first else ''}") from None
     points = np.atleast_1d(cloud.pc_data)  # loadtxt gives a 0-d array for one ascii point
     if points.shape[0] != int(header["POINTS"][0]):
-        raise UnlocError(f"{source}: decoded {points.shape[0]} points, the header says {header['POINTS'][0]}")
+        raise FormatError(f"{source}: decoded {points.shape[0]} points, the header says "
+                          f"{header['POINTS'][0]}")
     # pypcd4 has a column per field, or per element of a COUNT > 1 field; padding is dropped by position.
     columns = points.dtype.names
     starts = np.cumsum([0, *counts[:-1]])
@@ -299,7 +301,7 @@ def point_cloud_fields(points: np.ndarray, source: str) -> np.ndarray:
         if lossy.size:
             k = int(lossy[0])
             kind = "I" if column.dtype.kind == "i" else "U"
-            raise UnlocError(f"{source}: point {k}: PCD field {name!r} ({kind} 8) holds {int(column[k])}, "
+            raise FormatError(f"{source}: point {k}: PCD field {name!r} ({kind} 8) holds {int(column[k])}, "
                              "which float64 cannot hold exactly (a PointCloud has no 64-bit integers)")
     return points.astype([(n, "<f8" if n in wide else points.dtype[n]) for n in points.dtype.names])
 
@@ -355,17 +357,17 @@ def scan_order(paths: list[Path]) -> list[Path]:
 
 def _numbers(path: Path, lineno: int, fields: list[str], n: int) -> list[float]:
     if len(fields) != n:
-        raise UnlocError(f"{path}: line {lineno}: {len(fields)} values, expected {n}")
+        raise FormatError(f"{path}: line {lineno}: {len(fields)} values, expected {n}")
     try:
         return [float(v) for v in fields]
     except ValueError:
-        raise UnlocError(f"{path}: line {lineno}: not a number in {' '.join(fields)!r}") from None
+        raise FormatError(f"{path}: line {lineno}: not a number in {' '.join(fields)!r}") from None
 
 
 def data_lines(path: Path) -> list[tuple[int, str]]:
     """(line number, stripped text) of a pose table's lines that are neither blank nor `#` comments."""
     if not present(path):
-        raise UnlocError(f"{path}: pose file not found")
+        raise FormatError(f"{path}: pose file not found")
     return [
         (i, ln.strip())
         for i, ln in enumerate(read_bytes(path).decode("utf-8", errors="replace").splitlines(), start=1)
@@ -430,7 +432,7 @@ def read_tum(path: Path, skip_bad: bool = False, skipped: list[str] | None = Non
         try:
             t = seconds_to_ns(fields[0])
         except InvalidOperation:
-            raise UnlocError(f"{path}: line {lineno}: bad time {fields[0]!r}") from None
+            raise FormatError(f"{path}: line {lineno}: bad time {fields[0]!r}") from None
         return check_row_time(path, lineno, t), _row_pose(path, lineno, v[1:4], v[4:8])
 
     rows = increasing_rows(path, data_lines(path), parse, lambda v: v[0], skip_bad, skipped)
@@ -453,7 +455,7 @@ def read_kitti_poses(path: Path, skip_bad: bool = False, skipped: list[str] | No
         off = float(np.abs(rot @ rot.T - np.eye(3)).max())
         if not det > 0 or off > ROTATION_TOLERANCE:
             why = f"determinant {det:.3g}" if not det > 0 else f"R·Rᵀ is off the identity by {off:.3g}"
-            raise UnlocError(f"{path}: line {lineno}: r00 … r22 is not a rotation ({why})")
+            raise FormatError(f"{path}: line {lineno}: r00 … r22 is not a rotation ({why})")
         return m
 
     rows = parsed_rows(path, data_lines(path), parse, skip_bad, skipped)
@@ -465,17 +467,17 @@ def read_csv_poses(path: Path, columns: list[str], unit: str, skip_bad: bool = F
     """A CSV with a header; `columns` names the t, x, y, z, qx, qy, qz, qw columns in that order."""
 
     if len(columns) != 8:
-        raise UnlocError(f"--csv-columns: {len(columns)} name(s) ({','.join(columns)}), expected 8: the "
+        raise ConfigError(f"--csv-columns: {len(columns)} name(s) ({','.join(columns)}), expected 8: the "
                          f"time, x, y, z, qx, qy, qz and qw columns of {path.name}'s header, in that order")
     rows = data_lines(path)
     if not rows:
-        raise UnlocError(f"{path}: empty pose file")
+        raise FormatError(f"{path}: empty pose file")
     header = [h.strip() for h in rows[0][1].split(",")]
     try:
         idx = [header.index(c) for c in columns]
     except ValueError:
         missing = [c for c in columns if c not in header]
-        raise UnlocError(
+        raise FormatError(
             f"{path}: line {rows[0][0]}: header lacks column(s) {', '.join(missing)} "
             f"(has {', '.join(header)})"
         ) from None
@@ -483,14 +485,14 @@ def read_csv_poses(path: Path, columns: list[str], unit: str, skip_bad: bool = F
     def parse(lineno: int, line: str) -> tuple[int, np.ndarray]:
         fields = [f.strip() for f in line.split(",")]
         if len(fields) != len(header):
-            raise UnlocError(f"{path}: line {lineno}: {len(fields)} columns, expected {len(header)}")
+            raise FormatError(f"{path}: line {lineno}: {len(fields)} columns, expected {len(header)}")
         picked = [fields[i] for i in idx]
         v = _numbers(path, lineno, picked, 8)
         check_table_numbers(f"{path}: line {lineno}", columns[1:], picked[1:], v[1:])
         try:
             t = seconds_to_ns(picked[0], unit)
         except InvalidOperation:
-            raise UnlocError(f"{path}: line {lineno}: bad time {picked[0]!r}") from None
+            raise FormatError(f"{path}: line {lineno}: bad time {picked[0]!r}") from None
         return check_row_time(path, lineno, t), _row_pose(path, lineno, v[1:4], v[4:8])
 
     parsed = increasing_rows(path, rows[1:], parse, lambda v: v[0], skip_bad, skipped)
@@ -501,98 +503,102 @@ def read_csv_poses(path: Path, columns: list[str], unit: str, skip_bad: bool = F
 _NUMBER = re.compile(r"^\d+(\.\d+)?$")
 
 
+@dataclass(frozen=True)
+class PcdSettings:
+    """The PCD folder's own conversion settings: the pose table, its form and how scans pair with it."""
+
+    poses: Path | None = None
+    """The pose table (needed)."""
+    pose_format: str = "tum"
+    """tum, kitti or csv."""
+    csv_columns: str = "timestamp,x,y,z,qx,qy,qz,qw"
+    time_unit: str = "s"
+    match: str = "order"
+    """order: scans and rows one to one; time: each scan's time from its file name."""
+    rate: float = 10.0
+    """Frames per second with KITTI poses (which carry no times)."""
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("pose_format", ("tum", "kitti", "csv")), ("time_unit", tuple(UNITS_NS)),
+                              ("match", ("order", "time"))):
+            if getattr(self, name) not in allowed:
+                flag = "--" + name.replace("_", "-")
+                raise ConfigError(f"{flag} {getattr(self, name)}: use {', '.join(allowed)}")
+        check_number("--rate", self.rate, "a finite number > 0 (frames per second)", self.rate > 0)
+
+
 class PcdFolderDataset(Dataset):
     """A folder of `.pcd` scans plus a pose table."""
 
     name = "pcd"
+    settings_type = PcdSettings
     layout = "a folder of *.pcd scans (any PCD v0.7 encoding) and a pose table given with --poses"
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         """Pose-table options of the generic PCD folder (also used by kitti for --poses)."""
+        d = PcdSettings
         group = parser.add_argument_group("pcd (and kitti --poses)")
-        group.add_argument(
-            "--poses",
-            type=Path,
-            metavar="FILE",
-            help="pose table: pcd needs it; kitti defaults to ../../poses/<seq>.txt",
-        )
-        group.add_argument(
-            "--pose-format",
-            choices=("tum", "kitti", "csv"),
-            default="tum",
-            help="pcd: pose rows as TUM 't x y z qx qy qz qw', KITTI 12 values, or CSV",
-        )
-        group.add_argument(
-            "--csv-columns",
-            default="timestamp,x,y,z,qx,qy,qz,qw",
-            metavar="T,X,Y,Z,QX,QY,QZ,QW",
-            help="pcd --pose-format csv: the header names of time, position and quaternion",
-        )
-        group.add_argument(
-            "--time-unit",
-            choices=tuple(UNITS_NS),
-            default="s",
-            help="pcd: unit of csv times and of scan file names with --match time",
-        )
-        group.add_argument(
-            "--match",
-            choices=("order", "time"),
-            default="order",
-            help="pcd: pair scans (sorted by name, or by number when every name is an integer) with pose "
-            "rows one to one, or read each scan's time from its file name and interpolate the poses there",
-        )
-        group.add_argument(
-            "--rate",
-            type=float,
-            default=10.0,
-            metavar="HZ",
-            help="pcd --pose-format kitti: frame rate that gives the frame times",
-        )
+        group.add_argument("--poses", type=Path, metavar="FILE", default=argparse.SUPPRESS,
+                           help="pose table: pcd needs it; kitti defaults to ../../poses/<seq>.txt")
+        group.add_argument("--pose-format", choices=("tum", "kitti", "csv"), default=argparse.SUPPRESS,
+                           help="pcd: pose rows as TUM 't x y z qx qy qz qw', KITTI 12 values, or CSV "
+                                f"(default: {d.pose_format})")
+        group.add_argument("--csv-columns", metavar="T,X,Y,Z,QX,QY,QZ,QW", default=argparse.SUPPRESS,
+                           help="pcd --pose-format csv: the header names of time, position and quaternion "
+                                f"(default: {d.csv_columns})")
+        group.add_argument("--time-unit", choices=tuple(UNITS_NS), default=argparse.SUPPRESS,
+                           help=f"pcd: unit of csv times and of scan file names with --match time "
+                                f"(default: {d.time_unit})")
+        group.add_argument("--match", choices=("order", "time"), default=argparse.SUPPRESS,
+                           help="pcd: pair scans (sorted by name, or by number when every name is an "
+                                "integer) with pose rows one to one, or read each scan's time from its "
+                                f"file name and interpolate the poses there (default: {d.match})")
+        group.add_argument("--rate", type=float, metavar="HZ", default=argparse.SUPPRESS,
+                           help=f"pcd --pose-format kitti: frame rate that gives the frame times "
+                                f"(default: {d.rate:g})")
 
     def list(self) -> Listing:
         """Pair the scans with the pose table."""
         from unloc_stream.datasets.groundtruth import Trajectory
 
         require_sensor(self.options, "lidar", self.name)
-        root, extra = self.root, self.options.extra
+        root, own = self.root, self.settings
         if not root.is_dir():
-            raise UnlocError(f"{root}: not a folder (expected {self.layout})")
+            raise InputError(f"{root}: not a folder (expected {self.layout})")
         scans = scan_order([p for p in root.iterdir() if p.suffix == ".pcd"])
         if not scans:
-            raise UnlocError(f"{root}: no .pcd files (expected {self.layout})")
-        poses_path = extra.get("poses")
+            raise FormatError(f"{root}: no .pcd files (expected {self.layout})")
+        poses_path = own.poses
         if poses_path is None:
-            raise UnlocError(f"{root}: the pcd layout needs --poses FILE (and --pose-format tum|kitti|csv)")
+            raise ConfigError(f"{root}: the pcd layout needs --poses FILE (and --pose-format tum|kitti|csv)")
         poses_path = Path(poses_path)
-        fmt = extra.get("pose_format", "tum")
-        unit = extra.get("time_unit", "s")
+        fmt, unit = own.pose_format, own.time_unit
         skip_bad, skipped = self.options.skip_bad, []
-        rate = float(extra.get("rate", 10.0))
-        check_number("--rate", rate, "a finite number > 0 (frames per second)", rate > 0)
+        rate = float(own.rate)
         if fmt == "kitti":
             mats, lines = read_kitti_poses(poses_path, skip_bad, skipped)
             period = 1e9 / rate
             times = [round(k * period) for k in row_ordinals(poses_path, lines)]
         elif fmt == "csv":
-            columns = str(extra.get("csv_columns")).split(",")
+            columns = str(own.csv_columns).split(",")
             times, mats, lines = read_csv_poses(poses_path, columns, unit, skip_bad, skipped)
         else:
             times, mats, lines = read_tum(poses_path, skip_bad, skipped)
         if len(mats) < 2:
-            raise UnlocError(f"{poses_path}: needs at least 2 poses, has {len(mats)}")
+            raise FormatError(f"{poses_path}: needs at least 2 poses, has {len(mats)}")
         outside = next((k for k, t in enumerate(times) if not time_in_range(t)), None)
         if outside is not None:
             given = f" (from --rate {rate})" if fmt == "kitti" else ""
-            raise UnlocError(f"{poses_path}: line {lines[outside]}: time {times[outside]} ns{given} is "
+            raise FormatError(f"{poses_path}: line {lines[outside]}: time {times[outside]} ns{given} is "
                              "outside the times a conversion can write (0..2^63-1 ns)")
-        if extra.get("match", "order") == "time":
+        if own.match == "time":
             if fmt == "kitti":
-                raise UnlocError(f"{poses_path}: KITTI poses carry no times; use --match order")
+                raise ConfigError(f"{poses_path}: KITTI poses carry no times; use --match order")
             frame_times = []
             for p in scans:
                 if not _NUMBER.match(p.stem):
-                    raise UnlocError(f"{p}: --match time needs scan names that are times, got {p.stem!r}")
+                    raise ConfigError(f"{p}: --match time needs scan names that are times, got {p.stem!r}")
                 frame_times.append(seconds_to_ns(p.stem, unit))
             order = np.argsort(frame_times, kind="stable")
             scans = [scans[i] for i in order]
@@ -608,13 +614,14 @@ class PcdFolderDataset(Dataset):
             scans, frame_times = [scans[k] for k in keep], [frame_times[k] for k in keep]
             if frame_times and not time_in_range(frame_times[-1]):  # sorted: the last is the latest
                 late = next(k for k, t in enumerate(frame_times) if not time_in_range(t))
-                raise UnlocError(f"{scans[late]}: --match time: its name gives {frame_times[late]} ns, later "
-                                 f"than the times a conversion can write (0..2^63-1 ns; check --time-unit)")
+                raise ConfigError(f"{scans[late]}: --match time: its name gives {frame_times[late]} ns, "
+                                  "later than the times a conversion can write (0..2^63-1 ns; check "
+                                  "--time-unit)")
         else:
             header = 1 if fmt == "csv" else 0
             rows = len(data_lines(poses_path)) - header
             if len(scans) != rows:
-                raise UnlocError(
+                raise ConfigError(
                     f"{root}: {len(scans)} scans but {poses_path} has {rows} poses "
                     "(--match order pairs them one to one)"
                 )
@@ -625,7 +632,7 @@ class PcdFolderDataset(Dataset):
         lo, hi = window_ns(self.options, frame_times[0])
         kept = [(p, t) for p, t in zip(scans, frame_times, strict=True) if in_window(t, lo, hi)]
         if not kept:
-            raise UnlocError(f"{root}: no scans inside {window_text(self.options)}")
+            raise FormatError(f"{root}: no scans inside {window_text(self.options)}")
         params = (("viewpoint_warned", True),) if warn_first_viewpoint(kept[0][0]) else ()
         frames = [
             SourceFrame("lidar", topics.sensor_topic("lidar"), t, str(p), f"{__name__}:decode_pcd", "lidar",

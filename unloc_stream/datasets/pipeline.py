@@ -22,7 +22,7 @@ from unloc_stream import topics
 from unloc_stream.datasets.base import ConvertOptions, Listing, SourceFrame, warn
 from unloc_stream.datasets.decoding import Skipped, decode_ordered
 from unloc_stream.datasets.groundtruth import build_samples, choose_anchor, frame_poses
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import FormatError
 from unloc_stream.mcap import foxglove_msgs as fm
 from unloc_stream.progress import Progress
 
@@ -130,7 +130,7 @@ def convert_listing(
         frame_pose, samples = _gt_and_samples(listing, max_gap_ns)
     except ValueError as exc:
         _close(results)
-        raise UnlocError(f"ground truth: {exc}") from None
+        raise FormatError(f"ground truth: {exc}") from None
     except BaseException:
         _close(results)
         raise
@@ -253,7 +253,7 @@ def convert_listing(
             # output (with --force), which must stay as it was. The writer's abort below removes the partial.
             more = f" (and {len(bad_frames) - 1} more)" if len(bad_frames) > 1 else ""
             kept = " and the existing one is kept" if output.exists() else ""
-            raise UnlocError(f"{output}: every frame was bad ({len(bad_frames)} of {len(frames)}), so no "
+            raise FormatError(f"{output}: every frame was bad ({len(bad_frames)} of {len(frames)}), so no "
                              f"file was written{kept}; the first: {bad_frames[0]}{more}")
         for m in messages[m_i:]:
             writer.write(m.topic, m.schema, m.payload, m.log_time_ns, sequence=seq(m.topic))

@@ -19,7 +19,7 @@ from contextlib import contextmanager
 import deflate
 import numpy as np
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import FormatError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _CHUNK_HEAD = struct.Struct(">I4s")
@@ -32,9 +32,9 @@ _MAX_INFLATE_RATIO = 1032
 def decode_png_gray(data: bytes, source: str) -> np.ndarray:
     """Decode an 8-bit single-channel PNG; UnlocError naming `source` if it is not one or is damaged."""
     if len(data) < len(PNG_SIGNATURE) or not data.startswith(PNG_SIGNATURE):
-        raise UnlocError(f"{source}: byte 0: not a PNG file (signature missing)")
+        raise FormatError(f"{source}: byte 0: not a PNG file (signature missing)")
     if b"IEND" not in data[-16:]:
-        raise UnlocError(f"{source}: byte {len(data)}: truncated PNG (no IEND chunk at the end)")
+        raise FormatError(f"{source}: byte {len(data)}: truncated PNG (no IEND chunk at the end)")
     check_png_size(data, source)
     image = _decode_sub_filtered(data)
     if image is not None:
@@ -46,11 +46,11 @@ def decode_png_gray(data: bytes, source: str) -> np.ndarray:
             image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     except cv2.error as exc:  # e.g. a header claiming more pixels than OpenCV accepts
         reason = (getattr(exc, "err", "") or str(exc)).strip()
-        raise UnlocError(f"{source}: PNG cannot be decoded (OpenCV: {reason})") from None
+        raise FormatError(f"{source}: PNG cannot be decoded (OpenCV: {reason})") from None
     if image is None:
-        raise UnlocError(f"{source}: {where_damaged(data)}")
+        raise FormatError(f"{source}: {where_damaged(data)}")
     if image.dtype != np.uint8 or image.ndim != 2:
-        raise UnlocError(
+        raise FormatError(
             f"{source}: expected an 8-bit single-channel PNG, got dtype {image.dtype} shape {image.shape}"
         )
     return image

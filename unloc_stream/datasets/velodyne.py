@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from unloc_stream.datasets.png_gray import decode_png_gray
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import FormatError
 
 ROWS = 106
 LASERS = 32
@@ -78,10 +78,10 @@ class RawScan:
 def parse_image(image: np.ndarray, source: str) -> RawScan:
     """Split a 106 × N uint8 image into its fields; UnlocError if the size breaks the layout."""
     if image.shape[0] != ROWS:
-        raise UnlocError(f"{source}: Velodyne raw PNG has height {image.shape[0]}, expected {ROWS}")
+        raise FormatError(f"{source}: Velodyne raw PNG has height {image.shape[0]}, expected {ROWS}")
     n = image.shape[1]
     if n == 0 or n % 12:
-        raise UnlocError(f"{source}: Velodyne raw PNG width {n} is not a positive multiple of 12")
+        raise FormatError(f"{source}: Velodyne raw PNG width {n} is not a positive multiple of 12")
     ranges = np.ascontiguousarray(image[32:96].T).view("<u2").T
     azimuth = np.ascontiguousarray(image[96:98].T).view("<u2").reshape(-1)
     times = np.ascontiguousarray(image[98:106].T).view("<i8").reshape(-1)
@@ -114,7 +114,7 @@ def raw_to_points(scan: RawScan, timestamp_us: int) -> np.ndarray:
 def parse_bin(data: bytes, source: str) -> np.ndarray:
     """Points of a planar `.bin` (x..., y..., z..., i... float32 LE) as XYZI_DTYPE."""
     if len(data) % 16:
-        raise UnlocError(
+        raise FormatError(
             f"{source}: byte {len(data)}: size is not a multiple of 16 (planar float32 x, y, z, i)"
         )
     planar = np.frombuffer(data, dtype="<f4").reshape(4, -1)

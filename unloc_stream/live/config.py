@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, InputError
 from unloc_stream.topics import DEFAULT_PREFIX
 
 DEFAULT_HOST = "127.0.0.1"
@@ -85,7 +85,7 @@ def check_prefix(prefix: str) -> None:
     chunks = prefix.strip("/").split("/")
     bad = [c for c in chunks if not c or any(ch in c for ch in "*$?#")]
     if bad:
-        raise UnlocError(f"--prefix {prefix!r}: chunk {bad[0]!r} is empty or holds a wildcard (* $ ? #)")
+        raise ConfigError(f"--prefix {prefix!r}: chunk {bad[0]!r} is empty or holds a wildcard (* $ ? #)")
 
 
 def _split(values: list[str] | None) -> list[str]:
@@ -145,11 +145,11 @@ def build_config(opts: ZenohOptions) -> Any:
     if opts.config_file:
         path = Path(opts.config_file)
         if not path.is_file():
-            raise UnlocError(f"{path}: zenoh config file not found")
+            raise InputError(f"{path}: zenoh config file not found")
         try:
             cfg = zenoh.Config.from_file(str(path))
         except Exception as exc:
-            raise UnlocError(f"{path}: not a valid Zenoh config: {zenoh_reason(exc)}") from exc
+            raise ConfigError(f"{path}: not a valid Zenoh config: {zenoh_reason(exc)}") from exc
         file_mode = _json_or_none(cfg, "mode")
         mode = opts.mode or file_mode or "peer"
         file_connect = _endpoint_list(cfg, "connect/endpoints")
@@ -169,7 +169,7 @@ def build_config(opts: ZenohOptions) -> Any:
             cfg.insert_json5(key, json.dumps(value))
         except Exception as exc:
             shown = " ".join(value) if isinstance(value, list) else value
-            raise UnlocError(f"{options[key]} {shown}: Zenoh refuses it (an endpoint is "
+            raise ConfigError(f"{options[key]} {shown}: Zenoh refuses it (an endpoint is "
                              f"PROTOCOL/ADDRESS:PORT, e.g. tcp/127.0.0.1:7447)") from exc
     try:
         if not scouting_set:
@@ -182,7 +182,7 @@ def build_config(opts: ZenohOptions) -> Any:
         if not opts.shm:
             cfg.insert_json5("transport/shared_memory/enabled", "false")
     except Exception as exc:
-        raise UnlocError(f"zenoh config: {zenoh_reason(exc)}") from exc
+        raise ConfigError(f"zenoh config: {zenoh_reason(exc)}") from exc
     return cfg
 
 
@@ -211,7 +211,7 @@ def open_session(opts: ZenohOptions) -> Any:
         why = zenoh_reason(exc)
         if opts.mode == "client" and not opts.connect and "No peer specified" in why:
             why = "a client needs --connect with the router's endpoint (e.g. tcp/127.0.0.1:7447)"
-        raise UnlocError(f"zenoh: cannot open a {opts.mode or 'peer'} session on {where}: {why}") from exc
+        raise InputError(f"zenoh: cannot open a {opts.mode or 'peer'} session on {where}: {why}") from exc
 
 
 def zenoh_reason(exc: BaseException) -> str:

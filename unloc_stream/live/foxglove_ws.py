@@ -30,7 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import NetworkError
 
 SUBPROTOCOLS = ("foxglove.websocket.v1", "foxglove.sdk.v1")
 DEFAULT_ORIGINS = ("http://localhost", "https://localhost", "http://127.0.0.1", "https://127.0.0.1",
@@ -128,7 +128,7 @@ class FoxgloveServer:
         self._ready.wait(30)
         if self._error is not None:
             why = str(self._error).splitlines()[0] if str(self._error) else type(self._error).__name__
-            raise UnlocError(f"view: cannot serve on {self.host}:{self.port}: {why}")
+            raise NetworkError(f"view: cannot serve on {self.host}:{self.port}: {why}")
         return self
 
     def stop(self) -> None:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import NetworkError
 
 STOP_TIMEOUT_S = 30.0
 
@@ -88,12 +88,12 @@ def _wait_tokens(session: Any, keys: list[str], procs: dict[str, subprocess.Pope
     while missing:
         for name, proc in procs.items():
             if proc.poll() is not None:
-                raise UnlocError(f"pipeline: {name} exited with code {proc.returncode} while starting")
+                raise NetworkError(f"pipeline: {name} exited with code {proc.returncode} while starting")
         for key in list(missing):
             if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
                 missing.remove(key)
         if missing and time.monotonic() > deadline:
-            raise UnlocError(f"pipeline: {', '.join(missing)} did not come up within {timeout_s:g} s")
+            raise NetworkError(f"pipeline: {', '.join(missing)} did not come up within {timeout_s:g} s")
         if missing:
             time.sleep(0.1)
 
@@ -152,7 +152,7 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
             while procs["replay"].poll() is None:
                 for name in ("worker", "recorder"):
                     if procs[name].poll() is not None:
-                        raise UnlocError(f"pipeline: {name} exited with code {procs[name].returncode} "
+                        raise NetworkError(f"pipeline: {name} exited with code {procs[name].returncode} "
                                          f"during the replay")
                 time.sleep(0.1)
             codes["replay"] = int(procs["replay"].returncode)

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import NetworkError, UnlocError
 from unloc_stream.live.wire import (
     SchemaBook,
     SchemaInfo,
@@ -287,7 +287,7 @@ class Recorder:
                 self._record(writer, stop, deadline, bar)
         except UnlocError as exc:
             if writer.partial.exists():
-                raise UnlocError(f"{exc}; what was recorded up to its last flush is kept in "
+                raise NetworkError(f"{exc}; what was recorded up to its last flush is kept in "
                                  f"{writer.partial} (`unloc info` and `unloc replay` read it)") from None
             raise
         bar.close()

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from unloc_core.sensors import SENSOR_MODALITY
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, FormatError
 from unloc_stream.live.wire import MAX_WIRE_INT, SchemaInfo, SchemaServer, TopicPublisher
 from unloc_stream.progress import Progress
 from unloc_stream.topics import TF_STATIC, sensor_topic
@@ -45,17 +45,17 @@ class ReplayStats:
 def choose_topics(path: Path, available: list[str], topics: list[str] | None) -> list[str]:
     """The topics to replay (all by default); UnlocError for a missing one or for no sensor topic at all."""
     if not available:
-        raise UnlocError(f"{path}: no channel could be read (an empty or damaged file: `unloc info {path}` "
+        raise FormatError(f"{path}: no channel could be read (an empty or damaged file: `unloc info {path}` "
                          f"says which)")
     if topics:
         wanted = [t if t.startswith("/") else "/" + t for t in topics]
         missing = [t for t in wanted if t not in available]
         if missing:
-            raise UnlocError(f"{path}: no channel {missing[0]!r} (channels: {', '.join(sorted(available))})")
+            raise FormatError(f"{path}: no channel {missing[0]!r} (channels: {', '.join(sorted(available))})")
     else:
         wanted = list(available)
     if not any(t in SENSOR_TOPICS for t in wanted):
-        raise UnlocError(f"{path}: no sensor topics among {', '.join(sorted(wanted)) or 'no channels'} "
+        raise FormatError(f"{path}: no sensor topics among {', '.join(sorted(wanted)) or 'no channels'} "
                          f"(expected one of {', '.join(sorted(SENSOR_TOPICS))})")
     return wanted
 
@@ -136,7 +136,7 @@ def preload_messages(reader: Any, path: Path, chosen: list[str]) -> tuple[list[A
         held.append(msg)
         total += len(msg.data)
         if limit is not None and total > limit:
-            raise UnlocError(f"{path}: --preload: the chosen channels need more than {limit / 1e6:.0f} MB "
+            raise ConfigError(f"{path}: --preload: the chosen channels need more than {limit / 1e6:.0f} MB "
                              f"(half the available memory); choose fewer --topics or leave --preload out")
     return held, total
 
@@ -151,7 +151,7 @@ def open_replayable(path: Path) -> Any:
     reader = McapReader(path, tolerate_damage=unfinished)
     if not unfinished and not reader.finished:
         reader.close()
-        raise UnlocError(f"{path}: {reader.summary_note} (truncated at byte {reader.size}?); not replayed "
+        raise FormatError(f"{path}: {reader.summary_note} (truncated at byte {reader.size}?); not replayed "
                          f"(`unloc info {path}` shows how far it reads)")
     return reader
 
@@ -166,7 +166,7 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
     transport while publishing (as with live sensors); every pass of `loop` reuses them. After the
     last message the session stays open `linger_s` (see SHM_LINGER_S)."""
     if not fast and rate <= 0:
-        raise UnlocError(f"--rate {rate}: must be > 0 (or use --fast)")
+        raise ConfigError(f"--rate {rate}: must be > 0 (or use --fast)")
     stop = stop or threading.Event()
     stats = ReplayStats()
     started = time.monotonic()
@@ -232,7 +232,7 @@ def _one_pass(messages: Iterable[Any], publishers: dict[str, TopicPublisher], ra
             else:
                 stats.max_late_ms = max(stats.max_late_ms, -delay * 1e3)
         if max(msg.log_time_ns, msg.publish_time_ns) > MAX_WIRE_INT:
-            raise UnlocError(f"{path}: {msg.topic}: message at log time {msg.log_time_ns} (publish time "
+            raise FormatError(f"{path}: {msg.topic}: message at log time {msg.log_time_ns} (publish time "
                              f"{msg.publish_time_ns}): beyond 2^63-1 ns, which no receiver takes; not sent")
         publishers[msg.topic].put(msg.data, msg.log_time_ns, msg.publish_time_ns, msg.sequence)
         stats.messages += 1

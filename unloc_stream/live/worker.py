@@ -26,7 +26,7 @@ import msgpack
 import numpy as np
 
 from unloc_core.sensors import SENSOR_MODALITY, resolve_sensor, short_name
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import NetworkError
 from unloc_stream.topics import (
     WORLD_FRAME,
     estimate_pose_topic,
@@ -504,7 +504,7 @@ class Worker:
             with contextlib.suppress(Exception):
                 watch.undeclare()
         if self.duplicate is not None:
-            raise UnlocError(self.duplicate)
+            raise NetworkError(self.duplicate)
         return self.status()
 
     def _refuse_a_second_of_the_name(self) -> Any:
@@ -543,7 +543,8 @@ class Worker:
             time.sleep(DUPLICATE_RETRY_S)
         if held:
             watch.undeclare()
-            raise UnlocError(f"worker {name!r} already runs under {self.prefix}/ (its liveliness token {key} "
+            raise NetworkError(f"worker {name!r} already runs under {self.prefix}/ (its liveliness "
+                               f"token {key} "
                              f"is held): not started; stop that one or give this one another --name")
         return _Both(watch, self.session.liveliness().declare_token(mine))
 

@@ -10,7 +10,7 @@ from typing import Any, Protocol
 import numpy as np
 from google.protobuf.message import DecodeError
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import FormatError
 from unloc_stream.mcap import foxglove_msgs as fm
 
 
@@ -106,10 +106,10 @@ def point_dtype(pc: Any, where: str) -> tuple[np.dtype, bool]:
     for f in pc.fields:
         code = fm.NUMERIC_TO_DTYPE.get(f.type)
         if code is None:
-            raise UnlocError(f"{where}: PointCloud field {f.name!r} has unknown numeric type {f.type}")
+            raise FormatError(f"{where}: PointCloud field {f.name!r} has unknown numeric type {f.type}")
         size = np.dtype(code).itemsize
         if f.offset + size > stride:
-            raise UnlocError(
+            raise FormatError(
                 f"{where}: PointCloud field {f.name!r} at offset {f.offset} (+{size}) "
                 f"exceeds point_stride {stride}"
             )
@@ -117,9 +117,9 @@ def point_dtype(pc: Any, where: str) -> tuple[np.dtype, bool]:
         formats.append(code)
         offsets.append(f.offset)
     if stride <= 0 or not names:
-        raise UnlocError(f"{where}: PointCloud has point_stride {stride} and {len(names)} fields")
+        raise FormatError(f"{where}: PointCloud has point_stride {stride} and {len(names)} fields")
     if len(set(names)) != len(names):
-        raise UnlocError(f"{where}: PointCloud has repeated field names {names}")
+        raise FormatError(f"{where}: PointCloud has repeated field names {names}")
     dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": stride})
     spans = sorted((o, o + np.dtype(c).itemsize) for o, c in zip(offsets, formats, strict=True))
     tiled = spans[0][0] == 0 and spans[-1][1] == stride and all(a[1] == b[0] for a, b in pairwise(spans))
@@ -131,7 +131,7 @@ def decode_point_cloud(pc: Any, where: str) -> PointCloudMsg:
     dtype, packed = point_dtype(pc, where)
     data = pc.data
     if len(data) % pc.point_stride:
-        raise UnlocError(
+        raise FormatError(
             f"{where}: PointCloud data of {len(data)} bytes is not a multiple of "
             f"point_stride {pc.point_stride}"
         )
@@ -150,7 +150,7 @@ def decode_point_cloud(pc: Any, where: str) -> PointCloudMsg:
 def decode_raw_image(img: Any, where: str) -> RawImageMsg:
     """RawImage -> RawImageMsg viewing the bytes with the image's step (no copy)."""
     if img.encoding not in fm.IMAGE_ENCODINGS:
-        raise UnlocError(f"{where}: RawImage encoding {img.encoding!r} is not supported")
+        raise FormatError(f"{where}: RawImage encoding {img.encoding!r} is not supported")
     from unloc_stream.limits import check_image
 
     check_image(img.width, img.height, where)
@@ -160,7 +160,7 @@ def decode_raw_image(img: Any, where: str) -> RawImageMsg:
     data = img.data
     need = img.step * (img.height - 1) + row if img.height else 0
     if img.step < row or len(data) < need:
-        raise UnlocError(
+        raise FormatError(
             f"{where}: RawImage {img.width}x{img.height} {img.encoding} with step {img.step} "
             f"needs {need} bytes of data, has {len(data)}"
         )
@@ -183,16 +183,16 @@ def decode(msg: _Message) -> Any:
         try:
             return json.loads(msg.data)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise UnlocError(f"{where}: invalid JSON message: {exc}") from None
+            raise FormatError(f"{where}: invalid JSON message: {exc}") from None
         except RecursionError:  # `[[[[...` a hundred thousand deep
-            raise UnlocError(f"{where}: invalid JSON message: nested too deeply") from None
+            raise FormatError(f"{where}: invalid JSON message: nested too deeply") from None
     if msg.message_encoding != "protobuf":
-        raise UnlocError(f"{where}: cannot decode message encoding {msg.message_encoding!r}")
+        raise FormatError(f"{where}: cannot decode message encoding {msg.message_encoding!r}")
     pb = fm.message_class(msg.schema_name)()
     try:
         pb.ParseFromString(msg.data)
     except DecodeError as exc:
-        raise UnlocError(f"{where}: invalid {msg.schema_name} protobuf: {exc}") from None
+        raise FormatError(f"{where}: invalid {msg.schema_name} protobuf: {exc}") from None
     name = msg.schema_name
     if name == fm.POINT_CLOUD:
         return decode_point_cloud(pb, where)

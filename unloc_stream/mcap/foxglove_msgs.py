@@ -19,7 +19,7 @@ from google.protobuf.descriptor import Descriptor, FileDescriptor
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 from google.protobuf.message import Message
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import FormatError
 
 SCHEMA_ENCODING = "protobuf"
 MESSAGE_ENCODING = "protobuf"
@@ -88,11 +88,11 @@ def message_class(schema_name: str) -> type[Message]:
         return cls
     package, _, short = schema_name.rpartition(".")
     if package != "foxglove" or not short.isidentifier():
-        raise UnlocError(f"{schema_name!r} is not a Foxglove protobuf schema")
+        raise FormatError(f"{schema_name!r} is not a Foxglove protobuf schema")
     try:
         module = importlib.import_module(f"foxglove_schemas_protobuf.{short}_pb2")
     except ModuleNotFoundError:
-        raise UnlocError(f"{schema_name!r} is not a Foxglove protobuf schema") from None
+        raise FormatError(f"{schema_name!r} is not a Foxglove protobuf schema") from None
     cls = getattr(module, short)
     MESSAGE_CLASSES[schema_name] = cls
     return cls
@@ -124,7 +124,7 @@ def schema_data(schema_name: str) -> bytes:
 def _stamp(msg: Any, timestamp_ns: int) -> None:
     ns = int(timestamp_ns)
     if ns < 0:
-        raise UnlocError(f"negative timestamp {ns} ns")
+        raise FormatError(f"negative timestamp {ns} ns")
     msg.timestamp.seconds, msg.timestamp.nanos = divmod(ns, 1_000_000_000)
 
 
@@ -150,7 +150,7 @@ def point_cloud_split(
 ) -> tuple[PointCloud, np.ndarray]:
     """`point_cloud` with `data` left empty, and the contiguous array whose bytes belong there."""
     if points.dtype.names is None or points.ndim != 1:
-        raise UnlocError(
+        raise FormatError(
             f"point_cloud needs a 1-D structured array, got shape {points.shape} dtype {points.dtype}"
         )
     msg = PointCloud(frame_id=frame_id, point_stride=points.dtype.itemsize)
@@ -159,11 +159,11 @@ def point_cloud_split(
     for name in points.dtype.names:
         ftype, offset = points.dtype.fields[name][:2]
         if ftype.shape or ftype.kind not in "uif":
-            raise UnlocError(f"point_cloud: field {name!r} has type {ftype}, not a scalar number")
+            raise FormatError(f"point_cloud: field {name!r} has type {ftype}, not a scalar number")
         ftype = ftype.newbyteorder("<") if ftype.byteorder == ">" else ftype
         numeric = DTYPE_TO_NUMERIC.get(ftype.str)
         if numeric is None:
-            raise UnlocError(f"point_cloud: field {name!r} has type {ftype}, which PointCloud cannot hold")
+            raise FormatError(f"point_cloud: field {name!r} has type {ftype}, which PointCloud cannot hold")
         msg.fields.add(name=name, offset=offset, type=numeric)
         little.append((name, ftype, offset))
     target = np.dtype(
@@ -193,11 +193,11 @@ def raw_image_split(
 ) -> tuple[RawImage, np.ndarray]:
     """`raw_image` with `data` left empty, and the contiguous array whose bytes belong there."""
     if encoding not in IMAGE_ENCODINGS:
-        raise UnlocError(f"raw_image: unknown encoding {encoding!r} (known: {', '.join(IMAGE_ENCODINGS)})")
+        raise FormatError(f"raw_image: unknown encoding {encoding!r} (known: {', '.join(IMAGE_ENCODINGS)})")
     channels, vtype = IMAGE_ENCODINGS[encoding]
     have = 1 if image.ndim == 2 else (image.shape[2] if image.ndim == 3 else -1)
     if have != channels or np.dtype(vtype).newbyteorder("=") != image.dtype.newbyteorder("="):
-        raise UnlocError(
+        raise FormatError(
             f"raw_image: {encoding} needs {channels} channel(s) of {np.dtype(vtype)}, "
             f"got shape {image.shape} dtype {image.dtype}"
         )
@@ -270,7 +270,7 @@ def location_fix(
     if covariance is not None:
         cov = [float(v) for v in np.asarray(covariance, dtype=np.float64).ravel()]
         if len(cov) != 9:
-            raise UnlocError(f"location_fix: covariance needs 9 values, got {len(cov)}")
+            raise FormatError(f"location_fix: covariance needs 9 values, got {len(cov)}")
         msg.position_covariance.extend(cov)
     return msg
 
@@ -298,7 +298,7 @@ def serialized_around(msg: Message, nbytes: int) -> tuple[bytes, bytes]:
     (`serialized_parts` without the value: for a caller that puts the value in place itself)."""
     field = msg.DESCRIPTOR.fields_by_name["data"]
     if msg.data:
-        raise UnlocError(f"serialized_parts: {msg.DESCRIPTOR.full_name}.data is already set")
+        raise FormatError(f"serialized_parts: {msg.DESCRIPTOR.full_name}.data is already set")
     head, tail = type(msg)(), type(msg)()
     head.CopyFrom(msg)
     tail.CopyFrom(msg)

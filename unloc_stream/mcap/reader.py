@@ -22,7 +22,7 @@ from typing import Any
 
 from deflate import crc32
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import FormatError, InputError
 from unloc_stream.limits import record_limit_text
 from unloc_stream.mcap import records as rec
 from unloc_stream.mcap.decode import (
@@ -194,11 +194,11 @@ class McapReader:
             mode = None  # open() below says why
         if mode is not None and not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
             # Opening a FIFO would wait for a writer; /dev/zero would read as an endless file.
-            raise UnlocError(f"{self.path}: not a regular file (a pipe, device or socket is no MCAP file)")
+            raise InputError(f"{self.path}: not a regular file (a pipe, device or socket is no MCAP file)")
         try:
             self._file = open(self.path, "rb")  # noqa: SIM115 - closed by close()
         except OSError as exc:
-            raise UnlocError(f"{self.path}: cannot open: {exc.strerror}") from None
+            raise InputError(f"{self.path}: cannot open: {exc.strerror}") from None
         try:
             self.size = os.fstat(self._file.fileno()).st_size
             self._check_magic()
@@ -220,12 +220,12 @@ class McapReader:
 
     def _check_magic(self) -> None:
         if self.size == 0:
-            raise UnlocError(f"{self.path}: empty file (0 bytes), not an MCAP file")
+            raise FormatError(f"{self.path}: empty file (0 bytes), not an MCAP file")
         head = self._pread(0, len(rec.MAGIC))
         if head != rec.MAGIC:
             if len(head) < len(rec.MAGIC) and rec.MAGIC.startswith(head):
-                raise UnlocError(f"{self.path}: truncated at byte {self.size}, inside the MCAP magic")
-            raise UnlocError(f"{self.path}: not an MCAP file: bad magic at byte 0 ({head[:8]!r})")
+                raise FormatError(f"{self.path}: truncated at byte {self.size}, inside the MCAP magic")
+            raise FormatError(f"{self.path}: not an MCAP file: bad magic at byte 0 ({head[:8]!r})")
 
     def _pread(self, offset: int, length: int) -> bytes:
         """Up to `length` bytes at `offset`, without touching a file position (iterations may interleave)."""
@@ -365,23 +365,23 @@ class McapReader:
             start = min(index.message_index_offsets.values())
             too_big = record_limit_text(index.message_index_length)
             if too_big:
-                raise UnlocError(f"{self.path}: MessageIndex records at byte {start}: {too_big}")
+                raise FormatError(f"{self.path}: MessageIndex records at byte {start}: {too_big}")
             try:
                 block = self._read_at(start, index.message_index_length)
             except _Damage as exc:
-                raise UnlocError(f"{self.path}: {exc}") from None
+                raise FormatError(f"{self.path}: {exc}") from None
             for cid, offset in index.message_index_offsets.items():
                 at = offset - start
                 try:
                     opcode, _ = rec.RECORD_HEAD.unpack_from(block, at)
                     records = rec.parse_message_index(memoryview(block)[at + 9 :])
                 except (struct.error, rec.RecordError) as exc:
-                    raise UnlocError(
+                    raise FormatError(
                         f"{self.path}: malformed MessageIndex record at byte {offset}: {exc}"
                     ) from None
                 info = infos.get(cid)
                 if opcode != rec.MESSAGE_INDEX or info is None:
-                    raise UnlocError(
+                    raise FormatError(
                         f"{self.path}: ChunkIndex points to byte {offset}, not a MessageIndex record "
                         f"of a known channel"
                     )
@@ -421,30 +421,30 @@ class McapReader:
                 _, length = rec.RECORD_HEAD.unpack(self._pread(info.offset, 9))
                 too_big = record_limit_text(length)
                 if too_big:
-                    raise UnlocError(f"{self.path}: Attachment record at byte {info.offset}: {too_big}")
+                    raise FormatError(f"{self.path}: Attachment record at byte {info.offset}: {too_big}")
                 body = self._pread(info.offset + 9, length)
                 try:
                     a = rec.parse_attachment(body)
                 except rec.RecordError as exc:
-                    raise UnlocError(
+                    raise FormatError(
                         f"{self.path}: malformed Attachment record at byte {info.offset}: {exc}"
                     ) from None
                 if a.crc and a.crc != a.computed_crc:
-                    raise UnlocError(f"{self.path}: CRC mismatch in Attachment record at byte {info.offset}")
+                    raise FormatError(f"{self.path}: CRC mismatch in Attachment record at byte {info.offset}")
                 return body[a.data_at : a.data_at + a.data_size]
-        raise UnlocError(f"{self.path}: no attachment named {name!r}")
+        raise FormatError(f"{self.path}: no attachment named {name!r}")
 
     def _record_body(self, offset: int, length: int, opcode: int) -> bytes:
         too_big = record_limit_text(length)
         if too_big:
-            raise UnlocError(f"{self.path}: {rec.record_name(opcode)} record at byte {offset}: {too_big}")
+            raise FormatError(f"{self.path}: {rec.record_name(opcode)} record at byte {offset}: {too_big}")
         try:
             raw = self._read_at(offset, length)
         except _Damage as exc:
-            raise UnlocError(f"{self.path}: {exc}") from None
+            raise FormatError(f"{self.path}: {exc}") from None
         op, size = rec.RECORD_HEAD.unpack_from(raw)
         if op != opcode:
-            raise UnlocError(
+            raise FormatError(
                 f"{self.path}: expected a {rec.record_name(opcode)} record at byte {offset}, "
                 f"found {rec.record_name(op)}"
             )
@@ -474,7 +474,7 @@ class McapReader:
             return
         self.damage = f"{self.path}: {state.damage}"
         if not self.tolerate_damage:
-            raise UnlocError(self.damage)
+            raise FormatError(self.damage)
 
     def _indexed_messages(self, wanted: set[str] | None, start: int, end: int) -> Iterator[RawMessage]:
         ids = None if wanted is None else {c.id for c in self._channels.values() if c.topic in wanted}
@@ -525,7 +525,7 @@ class McapReader:
         except _Damage as exc:
             self.damage = f"{self.path}: {exc}"
             if not self.tolerate_damage:
-                raise UnlocError(self.damage) from None
+                raise FormatError(self.damage) from None
             return None
 
     def _raw(self, item: tuple[int, ...], data: bytes | memoryview) -> RawMessage:

@@ -9,7 +9,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import FormatError
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
@@ -25,7 +25,7 @@ def schema_dir() -> Path:
     packaged = Path(str(resources.files("unloc_stream") / "data" / "schemas"))
     if (packaged / TOPICS_FILE).is_file():
         return packaged
-    raise UnlocError(f"schemas not found: neither {repo} nor {packaged} holds {TOPICS_FILE}")
+    raise FormatError(f"schemas not found: neither {repo} nor {packaged} holds {TOPICS_FILE}")
 
 
 def names() -> list[str]:
@@ -38,7 +38,7 @@ def schema_bytes(name: str) -> bytes:
     """The schema file's bytes, exactly as an MCAP writer registers them."""
     path = schema_dir() / f"{name}.json"
     if not path.is_file():
-        raise UnlocError(f"no JSON schema named {name!r} in {schema_dir()} (known: {', '.join(names())})")
+        raise FormatError(f"no JSON schema named {name!r} in {schema_dir()} (known: {', '.join(names())})")
     return path.read_bytes()
 
 
@@ -48,7 +48,7 @@ def load(name: str) -> dict[str, Any]:
     try:
         return json.loads(schema_bytes(name))
     except json.JSONDecodeError as exc:
-        raise UnlocError(
+        raise FormatError(
             f"{schema_dir() / (name + '.json')}: line {exc.lineno}: invalid JSON: {exc.msg}"
         ) from None
 
@@ -91,8 +91,8 @@ def validate(name: str, obj: Any) -> None:
 
     error = best_match(_validator(name).iter_errors(obj))
     if error is not None:
-        raise UnlocError(f"{name}: invalid message at {error.json_path}: {error.message}")
-    raise UnlocError(f"{name}: invalid message at {fast_error.name}: {fast_error.message}")
+        raise FormatError(f"{name}: invalid message at {error.json_path}: {error.message}")
+    raise FormatError(f"{name}: invalid message at {fast_error.name}: {fast_error.message}")
 
 
 @cache
@@ -102,4 +102,4 @@ def topic_table() -> dict[str, Any]:
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
-        raise UnlocError(f"{path}: line {exc.lineno}: invalid JSON: {exc.msg}") from None
+        raise FormatError(f"{path}: line {exc.lineno}: invalid JSON: {exc.msg}") from None

@@ -20,7 +20,7 @@ from deflate import crc32
 from google.protobuf.message import Message as ProtobufMessage
 from mcap.writer import CompressionType, Writer
 
-from unloc_stream.errors import UnlocError
+from unloc_stream.errors import ConfigError, OutputError, UnlocError
 from unloc_stream.mcap import foxglove_msgs, schemas
 from unloc_stream.mcap.write_behind import WriteBehindFile
 
@@ -77,7 +77,7 @@ mcap.writer.zstandard = _ZSTD  # type: ignore[attr-defined]
 def check_zstd_level(level: int, what: str = "zstd level") -> int:
     """`level` if zstd has it (negative ones are faster, compress less), else UnlocError naming `what`."""
     if level not in ZSTD_LEVELS:
-        raise UnlocError(f"{what} {level}: must be within {ZSTD_LEVELS[0]}..{ZSTD_LEVELS[-1]}")
+        raise ConfigError(f"{what} {level}: must be within {ZSTD_LEVELS[0]}..{ZSTD_LEVELS[-1]}")
     return level
 
 
@@ -86,7 +86,7 @@ def check_zstd_option(compression: str, level: int | None) -> None:
     if level is None:
         return
     if compression != "zstd":
-        raise UnlocError(f"--zstd-level {level} is for --compression zstd, not {compression}")
+        raise ConfigError(f"--zstd-level {level} is for --compression zstd, not {compression}")
     check_zstd_level(level, "--zstd-level")
 
 
@@ -100,7 +100,7 @@ def refuse_existing(path: Path, force: bool, alternative: str = "") -> None:
     """UnlocError when `path` exists and --force was not given: no command replaces a file unasked.
     With --force the `.partial` a killed writer of `path` left is removed, so a new writer can start."""
     if path.exists() and not force:
-        raise UnlocError(f"{path}: exists (use --force to replace it{alternative})")
+        raise OutputError(f"{path}: exists (use --force to replace it{alternative})")
     if force:
         partial_path(path).unlink(missing_ok=True)
 
@@ -112,11 +112,11 @@ def check_new_mcap(path: Path, force: bool) -> Path:
     recorder's is the only copy of its recording) or that still runs."""
     path = Path(path)
     if path.suffix != ".mcap":
-        raise UnlocError(f"{path}: output must end in .mcap")
+        raise OutputError(f"{path}: output must end in .mcap")
     check_writable_dir(path)  # a folder of that name: "is a directory", not "exists (use --force)"
     unfinished = partial_path(path)
     if unfinished.exists() and not force:
-        raise UnlocError(f"{unfinished}: left by a writer that did not finish, or one still running "
+        raise OutputError(f"{unfinished}: left by a writer that did not finish, or one still running "
                          f"(`unloc info` reads it); move it away or use --force to replace it")
     refuse_existing(path, force)
     return path
@@ -126,16 +126,16 @@ def check_writable_dir(path: Path) -> None:
     """UnlocError naming the directory when `path`'s directory is missing, not a directory or read-only."""
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.exists():
-        raise UnlocError(f"{path}: cannot write: directory {parent} does not exist")
+        raise OutputError(f"{path}: cannot write: directory {parent} does not exist")
     if not parent.is_dir():
-        raise UnlocError(f"{path}: cannot write: {parent} is not a directory")
+        raise OutputError(f"{path}: cannot write: {parent} is not a directory")
     if path.is_dir():
-        raise UnlocError(f"{path}: cannot write: it is a directory")
+        raise OutputError(f"{path}: cannot write: it is a directory")
     # A directory without any write bit is read-only by intent, even for root (who bypasses permissions).
     if not os.access(parent, os.W_OK | os.X_OK) or not parent.stat().st_mode & (
         stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH
     ):
-        raise UnlocError(f"{path}: cannot write: directory {parent} is read-only")
+        raise OutputError(f"{path}: cannot write: directory {parent} is read-only")
 
 
 class McapWriter:
@@ -165,13 +165,13 @@ class McapWriter:
         keep_partial: bool = False,
     ) -> None:
         if compression not in COMPRESSIONS:
-            raise UnlocError(f"unknown MCAP compression {compression!r} (use {', '.join(COMPRESSIONS)})")
+            raise ConfigError(f"unknown MCAP compression {compression!r} (use {', '.join(COMPRESSIONS)})")
         check_zstd_level(zstd_level)
         self.zstd_level = int(zstd_level)
         if flush_interval_s is not None and flush_interval_s <= 0:
-            raise UnlocError(f"flush_interval_s must be > 0 or None (size-only), got {flush_interval_s}")
+            raise ConfigError(f"flush_interval_s must be > 0 or None (size-only), got {flush_interval_s}")
         if write_behind and flush_interval_s is not None:
-            raise UnlocError("write_behind needs size-only chunks (flush_interval_s=None)")
+            raise OutputError("write_behind needs size-only chunks (flush_interval_s=None)")
         self.path = Path(path)
         self.partial = partial_path(self.path)
         # None: chunks close on size alone, so the output depends on the input only (deterministic).
@@ -185,10 +185,11 @@ class McapWriter:
                 WriteBehindFile(self.partial) if write_behind else open(self.partial, "xb")  # noqa: SIM115
             )
         except FileExistsError:
-            raise UnlocError(f"{self.partial}: exists: another writer of {self.path.name} is running, or one "
+            raise OutputError(f"{self.partial}: exists: another writer of {self.path.name} is running, "
+                              "or one "
                              f"was killed; remove it (or give the command --force)") from None
         except OSError as exc:
-            raise UnlocError(f"{self.partial}: cannot create: {exc.strerror}") from None
+            raise OutputError(f"{self.partial}: cannot create: {exc.strerror}") from None
         self._lock = threading.Lock()
         # The mcap Writer never closes chunks by itself; this class decides when (size or age).
         self._mcap = Writer(
@@ -208,7 +209,7 @@ class McapWriter:
             self._file.flush()
         except OSError as exc:
             self._discard()
-            raise UnlocError(f"{self.partial}: cannot write: {exc.strerror}") from None
+            raise OutputError(f"{self.partial}: cannot write: {exc.strerror}") from None
         self._stop = threading.Event()
         self._flusher = threading.Thread(
             target=self._flush_loop, name=f"mcap-flush:{self.path.name}", daemon=True
@@ -235,7 +236,7 @@ class McapWriter:
         entry = self._channels.get(topic)
         if isinstance(message, ProtobufMessage):
             if message.DESCRIPTOR.full_name != schema_name:
-                raise UnlocError(f"{topic}: message is {message.DESCRIPTOR.full_name}, not {schema_name}")
+                raise OutputError(f"{topic}: message is {message.DESCRIPTOR.full_name}, not {schema_name}")
             data = message.SerializeToString()
             if entry is None:
                 entry = self._open_channel(
@@ -258,9 +259,9 @@ class McapWriter:
                     schemas.MESSAGE_ENCODING,
                 )
         else:
-            raise UnlocError(f"{topic}: cannot write a {type(message).__name__}; use write_raw for bytes")
+            raise OutputError(f"{topic}: cannot write a {type(message).__name__}; use write_raw for bytes")
         if entry[1] != schema_name:
-            raise UnlocError(f"{topic}: channel has schema {entry[1]}, message has {schema_name}")
+            raise OutputError(f"{topic}: channel has schema {entry[1]}, message has {schema_name}")
         self._add(entry[0], topic, data, log_time_ns, publish_time_ns, sequence)
 
     def write_raw(
@@ -282,7 +283,7 @@ class McapWriter:
                 topic, schema_name, schema_encoding, bytes(schema_data), message_encoding
             )
         elif entry[1] != schema_name or entry[2] != message_encoding:
-            raise UnlocError(
+            raise OutputError(
                 f"{topic}: channel has schema {entry[1]} ({entry[2]}), "
                 f"message has {schema_name} ({message_encoding})"
             )
@@ -292,7 +293,7 @@ class McapWriter:
         """A metadata record: a name and a string -> string map (dataset facts, camera models)."""
         bad = [k for k, v in data.items() if not isinstance(k, str) or not isinstance(v, str)]
         if bad:
-            raise UnlocError(f"metadata {name!r}: keys and values must be strings (bad key {bad[0]!r})")
+            raise ConfigError(f"metadata {name!r}: keys and values must be strings (bad key {bad[0]!r})")
         with self._lock:
             self._check_open()
             self._guard(self._mcap.add_metadata, name, dict(data))
@@ -316,7 +317,7 @@ class McapWriter:
         self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes, message_encoding: str
     ) -> tuple[int, str, str]:
         if not topic.startswith("/"):
-            raise UnlocError(f"topic {topic!r} must start with '/'")
+            raise OutputError(f"topic {topic!r} must start with '/'")
         with self._lock:
             self._check_open()
             entry = self._channels.get(topic)
@@ -345,7 +346,7 @@ class McapWriter:
         log_time = int(log_time_ns)
         publish = log_time if publish_time_ns is None else int(publish_time_ns)
         if log_time < 0 or publish < 0:
-            raise UnlocError(f"{topic}: negative time (log {log_time}, publish {publish})")
+            raise OutputError(f"{topic}: negative time (log {log_time}, publish {publish})")
         with self._lock:
             self._check_open()
             count = self.counts[topic]
@@ -400,7 +401,7 @@ class McapWriter:
             return fn(*args)
         except OSError as exc:
             self._error = exc
-            raise UnlocError(self._failure()) from None
+            raise OutputError(self._failure()) from None
 
     def _failure(self) -> str:
         """The one line of a failed write: the same whichever thread (a write, the flusher) met it first."""
@@ -409,9 +410,9 @@ class McapWriter:
 
     def _check_open(self) -> None:
         if self._closed:
-            raise UnlocError(f"{self.path}: writer is closed")
+            raise OutputError(f"{self.path}: writer is closed")
         if self._error is not None:
-            raise UnlocError(self._failure())
+            raise OutputError(self._failure())
 
     # -- finishing -------------------------------------------------------------------------------
 
@@ -432,7 +433,7 @@ class McapWriter:
                 os.replace(self.partial, self.path)
             except OSError as exc:
                 self._discard()
-                raise UnlocError(f"{self.path}: cannot finish: {exc.strerror or exc}") from None
+                raise OutputError(f"{self.path}: cannot finish: {exc.strerror or exc}") from None
             except BaseException:
                 self._discard()
                 raise
