@@ -126,7 +126,7 @@ def test_the_demo_keys_every_step_on_its_code_and_inputs(tmp_path: Path, monkeyp
             self.total = total
             out.mkdir(parents=True, exist_ok=True)
 
-        def step(self, key, title, outputs, params, cmd, inputs=(), code=None) -> bool:
+        def step(self, key, title, outputs, params, cmd, inputs=(), code=None, call=None) -> bool:
             calls.append({"key": key, "outputs": outputs, "cmd": [str(c) for c in cmd],
                           "inputs": [Path(i) for i in inputs], "code": code})
             return True

@@ -15,6 +15,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,6 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tools.synth.drive import DriveSpec  # noqa: E402
+from unloc_stream.batch.training import TrainSettings, train  # noqa: E402
 
 # A short CPU training run learns translation only with these (docs/model.md, "Learning on the synthetic
 # town"): the paper's lr 1e-4 is too slow for a few hundred steps, and DESIGN.md's loss-weight start
@@ -29,8 +31,9 @@ from tools.synth.drive import DriveSpec  # noqa: E402
 # of the rate to 0 ends the run converged (rotation 1.4-2.5 deg against 2.9-14 deg on the demo drives);
 # 5 cm of point jitter keeps the LiDAR stream from memorising its scans ("Third round"). Training takes
 # every labelled frame with its own pose (`--frames all`, the default): an epoch is ~5x the samples.
-CPU_TRAIN_RECIPE = ["--lr", "3e-4", "--weight-decay", "0", "--loss-init", "0,0", "--schedule", "cosine",
-                    "--point-jitter", "0.05", "--frames", "all"]
+CPU_TRAIN_RECIPE: dict[str, object] = {"lr": 3e-4, "weight_decay": 0.0, "loss_init": "0,0",
+                                       "schedule": "cosine", "point_jitter": 0.05, "frames": "all"}
+"""TrainSettings fields of the recipe."""
 
 # Every single sensor, then the paper's Table II combinations.
 DEMO_COMBINATIONS = "L1,L2,C1,C2,C3,R,L1+C1+R,L2+C2+R,L1+L2+R,all"
@@ -159,10 +162,12 @@ class Runner:
                 "inputs": {rel(str(p)): self._input(p) for p in ins}}
 
     def step(self, key: str, title: str, outputs: list[Path], params: object, cmd: list[str],
-             inputs: list[Path] | tuple = (), code: tuple[str, ...] | None = None) -> bool:
+             inputs: list[Path] | tuple = (), code: tuple[str, ...] | None = None,
+             call: Callable[[], object] | None = None) -> bool:
         """Run one step unless cached; returns True when it ran. `inputs`: files or folders the step reads
         (beside those of its command that an earlier step wrote); `code`: the source folders its result
-        depends on (default: see the class)."""
+        depends on (default: see the class); `call`: a library call run in this process instead of `cmd`
+        (whose words then only name the step in its key)."""
         import hashlib
 
         self.index += 1
@@ -186,10 +191,18 @@ class Runner:
         print(f"{head} ... {self._why(old, parts, have)}(elapsed {self._elapsed()})", flush=True)
         stamp.unlink(missing_ok=True)
         t = time.monotonic()
-        res = subprocess.run(cmd, cwd=self.root)
-        if res.returncode != 0:
-            raise DemoError(f"step {self.index} ({title}) failed with exit code {res.returncode}: "
-                            f"{' '.join(cmd)}")
+        if call is not None:
+            from unloc_stream.errors import UnlocError
+
+            try:
+                call()
+            except UnlocError as exc:
+                raise DemoError(f"step {self.index} ({title}) failed: {exc}") from None
+        else:
+            res = subprocess.run(cmd, cwd=self.root)
+            if res.returncode != 0:
+                raise DemoError(f"step {self.index} ({title}) failed with exit code {res.returncode}: "
+                                f"{' '.join(cmd)}")
         missing = [str(p) for p in outputs if not p.exists()]
         if missing:
             raise DemoError(f"step {self.index} ({title}) did not write {', '.join(missing)}")
@@ -258,14 +271,15 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
                [*unloc_cmd, "convert", "oxford", str(seq), "-o", str(mcap[role]), "--force"],
                inputs=[seq], code=UNLOC_CODE)
     model = out / "model.pt"
-    train_cmd = [*unloc_cmd, "train", str(mcap["train"]), "-o", str(model), "--force", "--preset", "small",
-                 "--epochs", str(p.epochs), "--cache-dir", str(out / "cache"), *CPU_TRAIN_RECIPE]
+    config = None
     if p.config:
         config = out / "model_config.json"
         config.write_text(json.dumps(p.config, indent=1) + "\n")
-        train_cmd += ["--config", str(config)]
+    training = TrainSettings(files=(mcap["train"],), output=model, force=True, preset="small",
+                             epochs=p.epochs, cache_dir=out / "cache", config=config, **CPU_TRAIN_RECIPE)  # type: ignore[arg-type]
     r.step("train", f"train the small preset for {p.epochs} epoch(s) on the train drive", [model],
-           p.config, train_cmd, inputs=[mcap["train"]], code=UNLOC_CODE)
+           {"config": p.config, "settings": training.record()}, ["train"], inputs=[mcap["train"]],
+           code=UNLOC_CODE, call=lambda: train(training))
     live = out / "live.mcap"
     summary = out / "live_summary.json"
     r.step("pipeline", "run the live pipeline (replay -> Zenoh -> worker -> recorder) on the test drive",

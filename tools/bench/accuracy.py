@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from tools.demo import CPU_TRAIN_RECIPE, DemoError, Runner  # noqa: E402
 from tools.synth.drive import DriveSpec  # noqa: E402
+from unloc_stream.batch.training import TrainSettings  # noqa: E402
 
 EXAMPLES = """examples:
   python tools/bench/accuracy.py --out bench_out/accuracy
@@ -162,11 +163,13 @@ def main(argv: list[str] | None = None) -> int:
         val_mcap = out / f"{val.drive}.mcap"
         model = out / "model.pt"
         t = time.monotonic()
+        training = TrainSettings(files=tuple(mcaps), val=(val_mcap,), output=model, force=True,
+                                 preset="small", epochs=args.epochs, device="cpu", cache_dir=out / "cache",
+                                 seed=args.train_seed, **CPU_TRAIN_RECIPE)  # type: ignore[arg-type]
         runner.step("train", f"train the small preset for {args.epochs} epochs on {len(mcaps)} drives",
-                    [model], [m.stat().st_mtime_ns for m in (*mcaps, val_mcap)],
-                    [*unloc, "train", *map(str, mcaps), "--val", str(val_mcap), "-o", str(model), "--force",
-                     "--preset", "small", "--epochs", str(args.epochs), "--device", "cpu", "--cache-dir",
-                     str(out / "cache"), "--seed", str(args.train_seed), *CPU_TRAIN_RECIPE])
+                    [model], {"inputs": [m.stat().st_mtime_ns for m in (*mcaps, val_mcap)],
+                              "settings": training.record()},
+                    ["train"], inputs=[*mcaps, val_mcap], call=lambda: train(training))
         timings["train"] = time.monotonic() - t
         reports: dict[str, tuple[Path, Path]] = {}
         for split, spec, mode in (("test", test, "retrieval"), ("reverse", hard, "retrieval-turned")):
