@@ -1,0 +1,108 @@
+"""The package's public API: lazy exports, typed settings that check themselves, the error kinds and their
+exit codes, per-dataset convert options, and a conversion through the library that matches the CLI's."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tools.fixtures.mcap_dump import attachments
+from tools.fixtures.oxford_sequence import write_oxford_sequence
+from unloc_stream.cli.main import EXIT_CODES, build_parser, exit_code, main
+from unloc_stream.errors import ConfigError, FormatError, InputError, NetworkError, OutputError, UnlocError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_importing_the_package_and_reading_a_file_loads_no_torch(tmp_path: Path) -> None:
+    code = ("import sys, unloc_stream as u; names = sorted(u.__all__); "
+            "assert u.McapReader.__name__ == 'McapReader' and callable(u.convert); "
+            "assert u.ConvertSettings().compression == 'none'; "
+            "print(names, 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    names, torch_loaded = out.stdout.rsplit(" ", 1)
+    assert torch_loaded.strip() == "False"
+    for name in ("convert", "train", "score", "Localizer", "McapReader", "TrainSettings", "ConfigError"):
+        assert repr(name) in names
+
+
+def test_an_unknown_name_is_an_attribute_error() -> None:
+    import unloc_stream
+
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        unloc_stream.nope  # noqa: B018
+
+
+def test_train_settings_check_themselves_and_give_the_cli_its_defaults() -> None:
+    from unloc_stream.batch.training import DEFAULTS, TrainSettings
+
+    with pytest.raises(ConfigError, match=r"--epochs 0: must be >= 1"):
+        TrainSettings(files=("a.mcap",), output="m.pt", epochs=0)
+    with pytest.raises(ConfigError, match=r"--loss-init must be two numbers"):
+        TrainSettings(files=("a.mcap",), output="m.pt", loss_init="1")
+    with pytest.raises(ConfigError, match="give one of them"):
+        TrainSettings(files=("a.mcap",), output="m.pt", resume=True, init="other.pt")
+    s = TrainSettings(files=["a.mcap"], output="m.pt", val=["v.mcap"], sensors=("L1", "R"))
+    assert s.files == (Path("a.mcap"),) and s.val == (Path("v.mcap"),) and s.sensors == "L1,R"
+    assert s.record()["files"] == ["a.mcap"] and s.record()["output"] == "m.pt"
+    args = build_parser().parse_args(["train", "a.mcap", "-o", "m.pt"])
+    for key in ("epochs", "batch_size", "lr", "weight_decay", "loss_init", "schedule", "warmup_epochs",
+                "point_jitter", "seed", "holdout_every", "frames", "device"):
+        assert getattr(args, key) == DEFAULTS[key], key
+
+
+def test_a_resume_holds_to_the_run_options_against_the_dataclass_defaults() -> None:
+    from unloc_stream.batch.training import TrainSettings, adopt_run_options
+
+    stored = {"lr": 3e-4, "batch_size": 6, "files": ["a.mcap"], "val": []}
+    s = adopt_run_options(TrainSettings(files=("a.mcap",), output="m.pt"), stored, Path("m.pt"))
+    assert s.lr == 3e-4  # left at its default: the run's value
+    with pytest.raises(ConfigError, match=r"--lr 0.001 \(the run's: 0.0003\)"):
+        adopt_run_options(TrainSettings(files=("a.mcap",), output="m.pt", lr=1e-3), stored, Path("m.pt"))
+
+
+KINDS = [ConfigError, InputError, FormatError, OutputError, NetworkError, UnlocError]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_every_error_kind_has_its_exit_code(kind: type[UnlocError]) -> None:
+    assert issubclass(kind, UnlocError) and kind in EXIT_CODES
+    assert exit_code(kind("x")) == EXIT_CODES[kind] == 2
+    assert issubclass(FormatError, InputError)
+
+
+def test_an_option_of_another_dataset_is_refused(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "k.mcap"
+    rc = main(["convert", "kitti", str(tmp_path), "-o", str(out), "--radar-cartesian", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--radar-cartesian is an option of oxford, not of kitti" in err, err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+    rc = main(["convert", "oxford", str(tmp_path), "-o", str(out), "--cart-width", "1", "--quiet"])
+    assert rc == 2 and "--cart-width 1: must be at least 2 pixels" in capsys.readouterr().err
+
+
+def test_the_library_conversion_is_the_cli_conversion(tmp_path: Path) -> None:
+    """convert() with typed settings writes the same bytes as `unloc convert` with the same options, and
+    unloc/convert.json records the settings that shape the file."""
+    from unloc_stream import ConvertSettings, convert
+    from unloc_stream.datasets.oxford import OxfordSettings
+
+    seq = tmp_path / "seq"
+    write_oxford_sequence(seq, duration_s=0.5)
+    by_cli, by_lib = tmp_path / "cli.mcap", tmp_path / "lib.mcap"
+    assert main(["convert", "oxford", str(seq), "-o", str(by_cli), "--jobs", "0", "--quiet",
+                 "--sensors", "radar,L1", "--radar-cartesian", "--cart-width", "64"]) == 0
+    summary = convert("oxford", seq, by_lib, ConvertSettings(jobs=0, quiet=True, sensors="radar,L1"),
+                      OxfordSettings(radar_cartesian=True, cart_width=64))
+    assert by_lib.read_bytes() == by_cli.read_bytes()
+    assert summary.samples > 0
+    facts = json.loads(attachments(by_lib)["unloc/convert.json"])
+    assert facts["options"]["cart_width"] == 64 and facts["options"]["radar_cartesian"] is True
+    assert facts["sensors"] == ["radar", "L1"]
+    with pytest.raises(ConfigError, match="its settings are OxfordSettings"):
+        convert("oxford", seq, tmp_path / "x.mcap", ConvertSettings(), object())
