@@ -106,3 +106,20 @@ def test_the_library_conversion_is_the_cli_conversion(tmp_path: Path) -> None:
     assert facts["sensors"] == ["radar", "L1"]
     with pytest.raises(ConfigError, match="its settings are OxfordSettings"):
         convert("oxford", seq, tmp_path / "x.mcap", ConvertSettings(), object())
+
+
+def test_replay_settings_check_the_rate_once_and_travel_as_json(tmp_path: Path) -> None:
+    from unloc_stream.live.replay import ReplaySettings
+
+    with pytest.raises(ConfigError, match=r"--rate 0: must be > 0 \(or use --fast\)"):
+        ReplaySettings(file="d.mcap", rate=0)
+    with pytest.raises(ConfigError, match=r"--rate nan"):
+        ReplaySettings(file="d.mcap", rate=float("nan"))
+    assert ReplaySettings(file="d.mcap", rate=0, fast=True).fast
+    s = ReplaySettings(file="d.mcap", topics=["/radar"], rate=0.5, preload=True, wait_for=["k/a"])
+    path = tmp_path / "replay.json"
+    path.write_text(s.to_json())
+    assert ReplaySettings.from_json(path) == s
+    path.write_text(json.dumps({"file": "d.mcap", "speed": 2}))
+    with pytest.raises(ConfigError, match="not replay settings"):
+        ReplaySettings.from_json(path)

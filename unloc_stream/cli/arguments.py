@@ -64,3 +64,20 @@ def add_refine_argument(parser: argparse.ArgumentParser) -> None:
         "LiDAR and radar frames also compared turned 180° (streets driven the other way); auto (default): "
         "retrieval when the checkpoint has a map",
     )
+
+
+def add_replay_arguments(parser: argparse.ArgumentParser, what: str = "publish") -> None:
+    """--rate/--fast, --topics and --preload of a replay (`unloc replay`, and `unloc pipeline`'s replay);
+    the defaults are ReplaySettings'."""
+    from unloc_stream.live.replay import ReplaySettings
+
+    pace = parser.add_mutually_exclusive_group()
+    pace.add_argument("--rate", type=float, default=ReplaySettings.rate,
+                      help="speed factor against the recorded pace")
+    pace.add_argument("--fast", action="store_true", help="publish flat out, ignoring the recorded pace")
+    add_list_argument(parser, "--topics", "TOPIC,...",
+                      f"topics to {what}, comma-separated (default: every channel)")
+    parser.add_argument("--preload", action="store_true",
+                        help="read the chosen channels into memory before publishing, so that no file "
+                             "reading runs beside the transport (lower latency for the subscribers, as "
+                             "with live sensors); at most half the available memory")

@@ -14,16 +14,18 @@ from pathlib import Path
 
 from unloc_stream.cli.arguments import (
     add_fusion_argument,
-    add_list_argument,
     add_quiet_argument,
     add_refine_argument,
+    add_replay_arguments,
+    settings_from_args,
 )
 from unloc_stream.cli.record import (
     add_compression_arguments,
     check_compression_arguments,
     recorder_compression_args,
 )
-from unloc_stream.errors import ConfigError, InputError, UnlocError
+from unloc_stream.errors import InputError, UnlocError
+from unloc_stream.live.replay import ReplaySettings
 
 EXAMPLES = """examples:
   unloc pipeline test.mcap --model model.pt -o poses.mcap
@@ -46,13 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default="worker", help="the worker's name")
     add_fusion_argument(parser)
     add_refine_argument(parser)
-    pace = parser.add_mutually_exclusive_group()
-    pace.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
-    pace.add_argument("--fast", action="store_true", help="replay flat out")
-    add_list_argument(parser, "--topics", "TOPIC,...",
-                      "topics to replay, comma-separated (default: every channel)")
-    parser.add_argument("--preload", action="store_true",
-                        help="the replay reads its channels into memory first (unloc replay --preload)")
+    add_replay_arguments(parser.add_argument_group("the replay (unloc replay's options)"), "replay")
     parser.add_argument("--drain", type=float, default=2.0, metavar="S",
                         help="seconds to wait after the replay before stopping worker and recorder")
     parser.add_argument("--startup-timeout", type=float, default=120.0, metavar="S",
@@ -68,15 +64,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_compression_arguments(parser.add_argument_group("the recording (unloc record's options)"))
 
 
-def _check_replayable(path: Path, topics: list[str] | None, rate: float, fast: bool) -> list[str]:
-    """The replay's own checks (an MCAP file, sensor topics among the chosen ones, the rate), made before
-    any process starts, so a bad input is one line and leaves no output; the topics it will send."""
+def _check_replayable(settings: ReplaySettings) -> list[str]:
+    """The replay's own checks of its file (an MCAP file, sensor topics among the chosen ones), made
+    before any process starts, so a bad input is one line and leaves no output; the topics it will send."""
     from unloc_stream.live.replay import choose_topics, open_replayable
 
-    if not fast and not rate > 0:
-        raise ConfigError(f"--rate {rate}: must be > 0 (or use --fast)")
-    with open_replayable(path) as reader:
-        return choose_topics(path, list(reader.topics()), topics)
+    with open_replayable(settings.file) as reader:
+        return choose_topics(settings.file, list(reader.topics()), list(settings.topics or []) or None)
 
 
 def _check_worker(args: argparse.Namespace) -> tuple[str, ...]:
@@ -120,11 +114,11 @@ def run(args: argparse.Namespace) -> int:
     check_prefix(args.prefix)
     out = check_new_mcap(args.output, args.force)
     check_compression_arguments(args)
-    topics = _check_replayable(args.file, args.topics, args.rate, args.fast)
+    replay = settings_from_args(ReplaySettings, args)
+    topics = _check_replayable(replay)
     _check_sensors_meet(args.file, topics, _check_worker(args), bool(args.sensors))
-    spec = PipelineSpec(file=args.file, model=args.model, output=out, sensors=args.sensors, pace=args.pace,
-                        max_age=args.max_age, name=args.name, rate=args.rate, fast=args.fast,
-                        preload=args.preload, topics=args.topics, drain_s=args.drain,
+    spec = PipelineSpec(replay=replay, model=args.model, output=out, sensors=args.sensors, pace=args.pace,
+                        max_age=args.max_age, name=args.name, drain_s=args.drain,
                         startup_timeout_s=args.startup_timeout, prefix=args.prefix.strip("/"),
                         fusion=args.fusion, refine=args.refine,
                         record_args=tuple(recorder_compression_args(args)),

@@ -11,8 +11,13 @@ import argparse
 import json
 from pathlib import Path
 
-from unloc_stream.cli.arguments import add_list_argument, add_quiet_argument
-from unloc_stream.errors import InputError
+from unloc_stream.cli.arguments import (
+    add_list_argument,
+    add_quiet_argument,
+    add_replay_arguments,
+    settings_from_args,
+)
+from unloc_stream.errors import ConfigError, InputError
 from unloc_stream.live.config import add_zenoh_arguments
 
 EXAMPLES = """examples:
@@ -27,17 +32,12 @@ EXAMPLES = """examples:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `unloc replay`."""
-    parser.add_argument("file", type=Path, metavar="FILE.mcap", help="the MCAP file to replay")
-    pace = parser.add_mutually_exclusive_group()
-    pace.add_argument("--rate", type=float, default=1.0, help="speed factor against the recorded pace")
-    pace.add_argument("--fast", action="store_true", help="publish flat out, ignoring the recorded pace")
-    add_list_argument(parser, "--topics", "TOPIC,...",
-                      "topics to publish, comma-separated (default: every channel)")
+    parser.add_argument("file", type=Path, nargs="?", metavar="FILE.mcap", help="the MCAP file to replay")
+    add_replay_arguments(parser)
     parser.add_argument("--loop", action="store_true", help="start again at the end, until interrupted")
-    parser.add_argument("--preload", action="store_true",
-                        help="read the chosen channels into memory before publishing, so that no file "
-                             "reading runs beside the transport (lower latency for the subscribers, as "
-                             "with live sensors); at most half the available memory")
+    parser.add_argument("--settings", type=Path, default=None, metavar="FILE.json",
+                        help="take the replay's settings from this file (ReplaySettings.to_json, as "
+                             "`unloc pipeline` gives its replay) instead of FILE.mcap and the options above")
     parser.add_argument("--wait-subscribers", type=float, default=2.0, metavar="S",
                         help="wait up to S seconds for a subscriber on every topic before starting")
     add_list_argument(parser, "--wait-for", "KEY,...",
@@ -50,21 +50,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Replay the file; exit 0 when it was sent completely (or interrupted by a signal)."""
     from unloc_stream.live.config import options_from_args, session_scope
-    from unloc_stream.live.replay import SHM_LINGER_S, replay
+    from unloc_stream.live.replay import SHM_LINGER_S, ReplaySettings, replay
     from unloc_stream.live.signals import stop_on_signals, write_summary
     from unloc_stream.live.summaries import replay_text
 
-    if not args.file.is_file():
-        raise InputError(f"{args.file}: no such file")
+    if args.settings is not None:
+        settings = ReplaySettings.from_json(args.settings)
+    elif args.file is None:
+        raise ConfigError("give FILE.mcap (or --settings FILE.json)")
+    else:
+        settings = settings_from_args(ReplaySettings, args)
+    if not settings.file.is_file():
+        raise InputError(f"{settings.file}: no such file")
     opts = options_from_args(args)
     with stop_on_signals() as stop, session_scope(opts) as session:
-        stats = replay(session, args.file, opts.prefix, topics=args.topics, rate=args.rate, fast=args.fast,
-                       loop=args.loop, wait_subscribers_s=args.wait_subscribers, stop=stop,
-                       progress=not args.quiet, wait_tokens=args.wait_for, preload=args.preload,
+        stats = replay(session, settings, opts.prefix, stop=stop, progress=not args.quiet,
                        linger_s=SHM_LINGER_S if opts.shm else 0.0)
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)
     if not args.quiet:
-        print(replay_text(summary, str(args.file)))
+        print(replay_text(summary, str(settings.file)))
         print(json.dumps({"replay": summary}))
     return 0

@@ -8,11 +8,12 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from unloc_stream.errors import NetworkError
+from unloc_stream.live.replay import ReplaySettings
 
 STOP_TIMEOUT_S = 30.0
 
@@ -21,17 +22,14 @@ STOP_TIMEOUT_S = 30.0
 class PipelineSpec:
     """What `unloc pipeline` was asked to do."""
 
-    file: Path
+    replay: ReplaySettings
+    """The replay's settings, handed to its process as they are (its file is the pipeline's input)."""
     model: Path
     output: Path
     sensors: str | None = None
     pace: str | None = None
     max_age: float | None = None
     name: str = "worker"
-    rate: float = 1.0
-    fast: bool = False
-    preload: bool = False
-    topics: list[str] | None = None
     drain_s: float = 2.0
     startup_timeout_s: float = 120.0
     prefix: str = "unloc/car"
@@ -126,13 +124,11 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
                 work_cmd += [flag, str(value)]
         tokens = [recorder_token_key(spec.prefix, "pipeline"), worker_token_key(spec.prefix, spec.name)]
         # The replay's progress line (frames/s, ETA) is the pipeline's, unless --quiet.
-        rep_cmd = _unloc("replay", str(spec.file), "--wait-subscribers", "10",
-                         "--wait-for", ",".join(tokens), "--summary-json", str(sums["replay"]), *joined,
-                         *(["--quiet"] if spec.quiet else []))
-        rep_cmd += ["--fast"] if spec.fast else ["--rate", str(spec.rate)]
-        rep_cmd += ["--preload"] if spec.preload else []
-        if spec.topics:
-            rep_cmd += ["--topics", ",".join(spec.topics)]
+        replay_settings = Path(tmp) / "replay-settings.json"
+        replay_settings.write_text(replace(spec.replay, wait_subscribers=10.0, wait_for=tuple(tokens)
+                                           ).to_json())
+        rep_cmd = _unloc("replay", "--settings", str(replay_settings), "--summary-json", str(sums["replay"]),
+                         *joined, *(["--quiet"] if spec.quiet else []))
         codes: dict[str, int] = {}
         started = time.monotonic()
         finished = False
@@ -147,7 +143,8 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
             opts = ZenohOptions("peer", [hub], ["tcp/127.0.0.1:0"], None, spec.prefix, spec.shm)
             with session_scope(opts) as session:
                 _wait_tokens(session, tokens, procs, spec.startup_timeout_s)
-            _say(spec, f"pipeline: both up after {time.monotonic() - started:.1f} s; replaying {spec.file}")
+            _say(spec, f"pipeline: both up after {time.monotonic() - started:.1f} s; replaying "
+                       f"{spec.replay.file}")
             procs["replay"] = subprocess.Popen(rep_cmd, stdout=subprocess.DEVNULL, env=env)
             while procs["replay"].poll() is None:
                 for name in ("worker", "recorder"):
@@ -194,7 +191,7 @@ def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int],
                               "stale": st["dropped_stale"], "bad": st["bad_payloads"],
                               "transport_ms": transport.get(sensor)}
     return {
-        "file": str(spec.file), "output": str(spec.output), "wall_s": round(wall_s, 3),
+        "file": str(spec.replay.file), "output": str(spec.output), "wall_s": round(wall_s, 3),
         "frames_replayed": int(replay.get("messages", 0)),
         "poses": int(worker.get("estimates_published", 0)),
         "predictions_skipped": int(worker.get("predictions_skipped", 0)),
@@ -207,6 +204,6 @@ def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int],
         "recorded_short": {t: n - int(recorder.get("per_topic", {}).get(t, 0)) for t, n in sent.items()
                            if n > int(recorder.get("per_topic", {}).get(t, 0))},
         "exit_codes": codes,
-        "fast": bool(spec.fast),
+        "fast": bool(spec.replay.fast),
         "preloaded_bytes": replay.get("preloaded_bytes"),
     }

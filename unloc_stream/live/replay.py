@@ -6,11 +6,13 @@ each topic holds a liveliness token and its schema is served on `<prefix>/_schem
 
 from __future__ import annotations
 
+import json
+import math
 import sys
 import threading
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -156,17 +158,66 @@ def open_replayable(path: Path) -> Any:
     return reader
 
 
-def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = None, rate: float = 1.0,
-           fast: bool = False, loop: bool = False, wait_subscribers_s: float = 2.0,
-           stop: threading.Event | None = None, progress: bool = True,
-           wait_tokens: list[str] | None = None, preload: bool = False, linger_s: float = 0.0) -> ReplayStats:
+@dataclass(frozen=True)
+class ReplaySettings:
+    """What a replay publishes and at what pace: `unloc replay`'s options, which `unloc pipeline` passes
+    to its replay process as they are (`to_json`, `from_json`). Checked here, once."""
+
+    file: Path
+    topics: tuple[str, ...] | None = None
+    """Topics to publish (None: every channel)."""
+    rate: float = 1.0
+    """Speed factor against the recorded pace."""
+    fast: bool = False
+    """Publish flat out, ignoring the recorded pace."""
+    loop: bool = False
+    preload: bool = False
+    """Read the chosen channels into memory before publishing (no file reading beside the transport)."""
+    wait_subscribers: float = 2.0
+    """Seconds to wait for a subscriber on every topic before starting."""
+    wait_for: tuple[str, ...] | None = None
+    """Liveliness keys to see before starting."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "file", Path(self.file))
+        for name in ("topics", "wait_for"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, tuple(str(t) for t in getattr(self, name)))
+        if not self.fast and not (self.rate > 0 and math.isfinite(self.rate)):
+            raise ConfigError(f"--rate {self.rate}: must be > 0 (or use --fast)")
+        if not self.wait_subscribers >= 0:
+            raise ConfigError(f"--wait-subscribers {self.wait_subscribers}: must be >= 0 seconds")
+
+    def to_json(self) -> str:
+        """The settings as one JSON object (`asdict`, the path as text)."""
+        return json.dumps({**asdict(self), "file": str(self.file)})
+
+    @classmethod
+    def from_json(cls, path: Path) -> ReplaySettings:
+        """The settings a `to_json` file holds; ConfigError naming the file for anything else."""
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{path}: not replay settings ({exc})") from None
+        names = {f.name for f in fields(cls)}
+        if not isinstance(data, dict) or "file" not in data or set(data) - names:
+            raise ConfigError(f"{path}: not replay settings (a JSON object of {', '.join(sorted(names))})")
+        try:
+            return cls(**data)
+        except TypeError as exc:
+            raise ConfigError(f"{path}: not replay settings ({exc})") from None
+
+
+def replay(session: Any, settings: ReplaySettings, prefix: str, stop: threading.Event | None = None,
+           progress: bool = True, linger_s: float = 0.0) -> ReplayStats:
     """Publish the file's chosen channels; returns when the file (or the stop event) ends it.
 
     With `preload` the messages are read into memory first, so no file reading runs beside the
     transport while publishing (as with live sensors); every pass of `loop` reuses them. After the
     last message the session stays open `linger_s` (see SHM_LINGER_S)."""
-    if not fast and rate <= 0:
-        raise ConfigError(f"--rate {rate}: must be > 0 (or use --fast)")
+    path, rate, fast, loop = settings.file, settings.rate, settings.fast, settings.loop
+    topics = list(settings.topics) if settings.topics else None
+    wait_subscribers_s, wait_tokens = settings.wait_subscribers, settings.wait_for
     stop = stop or threading.Event()
     stats = ReplayStats()
     started = time.monotonic()
@@ -177,7 +228,7 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
         total = None if any(c is None for c in counts) else sum(counts)
         infos = schema_infos(table, chosen)
         held = None
-        if preload:
+        if settings.preload:
             held, stats.preloaded_bytes = preload_messages(reader, path, chosen)
         with SchemaServer(session, prefix) as schemas:
             publishers = {t: TopicPublisher(session, prefix, infos[t], schemas, announce=False,
