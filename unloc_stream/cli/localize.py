@@ -21,6 +21,7 @@ from unloc_stream.cli.arguments import (
     add_fusion_argument,
     add_quiet_argument,
     add_refine_argument,
+    settings_from_args,
 )
 from unloc_stream.device import check_device
 from unloc_stream.errors import ConfigError, InputError, UnlocError
@@ -55,54 +56,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
 
 
-def check_name(name: str) -> str:
-    """A worker name is one key chunk: no '/', no wildcards."""
-    if not name or any(ch in name for ch in "/*$?#"):
-        raise ConfigError(f"--name {name!r}: must be one key chunk without / * $ ? #")
-    return name
-
-
-def check_worker_arguments(args: argparse.Namespace) -> tuple[tuple[str, ...] | None, str | None]:
-    """--name, --model, --sensors, --pace and --max-age of a worker (`localize`, and `pipeline` before it
-    starts one); the sensors and the pacing sensor by their full names."""
-    from unloc_core.sensors import resolve_sensor, resolve_sensors
-
-    check_name(args.name)
-    if not args.model.is_file():
-        raise InputError(f"{args.model}: no such checkpoint")
-    try:
-        sensors = resolve_sensors(args.sensors) if args.sensors else None
-        pace = resolve_sensor(args.pace) if args.pace else None
-    except ValueError as exc:
-        raise ConfigError(f"--sensors/--pace: {exc}") from None
-    if pace and sensors and pace not in sensors:
-        raise ConfigError(f"--pace {args.pace}: not among --sensors {args.sensors}")
-    if args.max_age is not None and args.max_age <= 0:
-        raise ConfigError(f"--max-age {args.max_age}: must be > 0")
-    return (tuple(sensors) if sensors else None), pace
-
-
-def check_trained_for(args: argparse.Namespace, known: tuple[str, ...], sensors: tuple[str, ...] | None,
-                      pace: str | None) -> None:
-    """UnlocError when --sensors or --pace names a sensor the checkpoint was not trained for."""
-    unknown = [s for s in (sensors or ()) if s not in known]
-    if unknown:
-        raise ConfigError(f"--sensors: {args.model} was not trained for {', '.join(unknown)} "
-                         f"(it knows {', '.join(known)})")
-    if pace and pace not in known:
-        raise ConfigError(f"--pace {args.pace}: {args.model} was not trained for it "
-                         f"(it knows {', '.join(known)})")
-
-
 def run(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM; print the final status."""
     from unloc_stream.live.config import options_from_args, session_scope
     from unloc_stream.live.signals import stop_on_signals, write_summary
     from unloc_stream.live.summaries import worker_text
     from unloc_stream.live.worker import Predictor, Worker, WorkerOptions
+    from unloc_stream.live.worker_settings import WorkerSettings
 
     name = args.name
-    sensors, pace = check_worker_arguments(args)
+    settings = settings_from_args(WorkerSettings, args)
+    if not settings.model.is_file():
+        raise InputError(f"{settings.model}: no such checkpoint")
+    sensors, pace = settings.chosen()
     check_device(args.device)
     if args.threads < 1:
         raise ConfigError(f"--threads {args.threads}: must be >= 1")
@@ -114,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    check_trained_for(args, tuple(predictor.sensors), sensors, pace)
+    settings.check_trained_for(tuple(predictor.sensors))
     # Before subscribing: a slow first prediction would hold up the receivers while the first frames
     # arrive, and a frame replaced before the worker's first of its sensor cannot be told from one
     # sent before it subscribed.

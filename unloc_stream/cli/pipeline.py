@@ -13,16 +13,14 @@ import argparse
 from pathlib import Path
 
 from unloc_stream.cli.arguments import (
+    add_compression_arguments,
     add_fusion_argument,
     add_quiet_argument,
     add_refine_argument,
     add_replay_arguments,
-    settings_from_args,
-)
-from unloc_stream.cli.record import (
-    add_compression_arguments,
     check_compression_arguments,
     recorder_compression_args,
+    settings_from_args,
 )
 from unloc_stream.errors import InputError, UnlocError
 from unloc_stream.live.replay import ReplaySettings
@@ -77,14 +75,17 @@ def _check_worker(args: argparse.Namespace) -> tuple[str, ...]:
     """The worker's own checks of its options and checkpoint, made before any process starts; the
     sensors it will use (--sensors, else those the model was trained for)."""
     from unloc_core.checkpoint import load_checkpoint
-    from unloc_stream.cli.localize import check_trained_for, check_worker_arguments
+    from unloc_stream.live.worker_settings import WorkerSettings
 
-    sensors, pace = check_worker_arguments(args)
+    settings = settings_from_args(WorkerSettings, args)
+    if not settings.model.is_file():
+        raise InputError(f"{settings.model}: no such checkpoint")
+    sensors, _ = settings.chosen()
     try:
         known = tuple(load_checkpoint(args.model).sensors)
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
-    check_trained_for(args, known, sensors, pace)
+    settings.check_trained_for(known)
     return sensors or known
 
 

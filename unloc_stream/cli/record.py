@@ -12,7 +12,12 @@ import argparse
 import json
 from pathlib import Path
 
-from unloc_stream.cli.arguments import add_list_argument, add_quiet_argument
+from unloc_stream.cli.arguments import (
+    add_compression_arguments,
+    add_list_argument,
+    add_quiet_argument,
+    check_compression_arguments,
+)
 from unloc_stream.errors import ConfigError
 from unloc_stream.live.config import add_zenoh_arguments
 
@@ -45,28 +50,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
     add_quiet_argument(parser, "no summary on stdout")
     add_zenoh_arguments(parser)
-
-
-def add_compression_arguments(parser: argparse.ArgumentParser) -> None:
-    """--compression and --zstd-level of a recording (`unloc record`, and `unloc pipeline`'s recorder)."""
-    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
-                        help="chunk compression of the recording")
-    parser.add_argument("--zstd-level", type=int, default=None, metavar="N",
-                        help="zstd's level (default 1: 2-3x as fast as level 3 for files about 5%% larger, "
-                             "so that the recorder keeps up; higher is smaller and slower, negative faster)")
-
-
-def check_compression_arguments(args: argparse.Namespace) -> None:
-    """UnlocError for a --zstd-level without zstd or one zstd does not have, before any session is opened."""
-    from unloc_stream.mcap.writer import check_zstd_option
-
-    check_zstd_option(args.compression, args.zstd_level)
-
-
-def recorder_compression_args(args: argparse.Namespace) -> list[str]:
-    """The `unloc record` options that give a child recorder this command's compression."""
-    return ["--compression", args.compression, *(["--zstd-level", str(args.zstd_level)]
-                                                  if args.zstd_level is not None else [])]
 
 
 def run(args: argparse.Namespace) -> int:

@@ -72,10 +72,10 @@ def query_worker(session: object, key: str, request: dict, timeout_s: float, sch
 
 def run(args: argparse.Namespace) -> int:
     """Query the worker; exit 2 when it does not answer or refuses the new selection."""
-    from unloc_stream.cli.localize import check_name
     from unloc_stream.live.config import options_from_args, session_scope
     from unloc_stream.live.summaries import status_text
     from unloc_stream.live.worker import sensors_key, status_key
+    from unloc_stream.live.worker_settings import check_name
 
     name = check_name(args.name)
     if not args.timeout > 0:

@@ -1,0 +1,61 @@
+"""The settings of a live worker (`unloc localize`, and the worker `unloc pipeline` starts), checked once."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from unloc_stream.errors import ConfigError
+
+
+def check_name(name: str) -> str:
+    """A worker name is one key chunk: no '/', no wildcards."""
+    if not name or any(ch in name for ch in "/*$?#"):
+        raise ConfigError(f"--name {name!r}: must be one key chunk without / * $ ? #")
+    return name
+
+
+@dataclass(frozen=True)
+class WorkerSettings:
+    """Which model a worker runs, with which sensors, under which name; invalid values raise ConfigError
+    naming the option."""
+
+    model: Path
+    sensors: str | None = None
+    """Sensors to use: names or short names, comma-separated (None: the model's)."""
+    name: str = "worker"
+    pace: str | None = None
+    """The pacing sensor (None: the fastest selected one alive)."""
+    max_age: float | None = None
+    """Max age in seconds of a sensor's newest frame (None: 5 periods at its rate, within 0.3-0.8 s)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "model", Path(self.model))
+        check_name(self.name)
+        self.chosen()
+        if self.max_age is not None and not self.max_age > 0:
+            raise ConfigError(f"--max-age {self.max_age}: must be > 0")
+
+    def chosen(self) -> tuple[tuple[str, ...] | None, str | None]:
+        """The sensors (None: the model's) and the pacing sensor, by their full names."""
+        from unloc_core.sensors import resolve_sensor, resolve_sensors
+
+        try:
+            sensors = resolve_sensors(self.sensors) if self.sensors else None
+            pace = resolve_sensor(self.pace) if self.pace else None
+        except ValueError as exc:
+            raise ConfigError(f"--sensors/--pace: {exc}") from None
+        if pace and sensors and pace not in sensors:
+            raise ConfigError(f"--pace {self.pace}: not among --sensors {self.sensors}")
+        return (tuple(sensors) if sensors else None), pace
+
+    def check_trained_for(self, known: tuple[str, ...]) -> None:
+        """ConfigError when the sensors or the pacing sensor are ones the checkpoint was not trained for."""
+        sensors, pace = self.chosen()
+        unknown = [s for s in (sensors or ()) if s not in known]
+        if unknown:
+            raise ConfigError(f"--sensors: {self.model} was not trained for {', '.join(unknown)} "
+                              f"(it knows {', '.join(known)})")
+        if pace and pace not in known:
+            raise ConfigError(f"--pace {self.pace}: {self.model} was not trained for it "
+                              f"(it knows {', '.join(known)})")
