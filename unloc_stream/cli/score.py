@@ -15,9 +15,8 @@ from unloc_stream.cli.arguments import (
     add_list_argument,
     add_quiet_argument,
     add_refine_argument,
+    settings_from_args,
 )
-from unloc_stream.device import check_device
-from unloc_stream.errors import ConfigError, InputError, OutputError
 
 EXAMPLES = """examples:
   unloc score test.mcap --model model.pt -o scored.mcap --report report/
@@ -99,104 +98,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Score, write the outputs, print the summary table."""
-    from unloc_core.sensors import resolve_sensors
-    from unloc_stream.batch import scoring
-    from unloc_stream.batch.report import build_report, check_report_dir, write_report
-    from unloc_stream.batch.samples import default_workers
-    from unloc_stream.mcap.writer import refuse_existing
+    """Score (unloc_stream.batch.evaluation.evaluate), then print the summary table."""
+    from unloc_stream.batch.evaluation import ScoreSettings, evaluate
 
-    if args.batch_size < 1:
-        raise ConfigError(f"--batch-size must be >= 1, got {args.batch_size}")
-    if args.model is None:
-        if args.output is not None:
-            raise ConfigError(
-                "-o/--output needs --model (without a model the estimates are already in the file)"
-            )
-        model_only = (("--sensors", args.sensors), ("--ablation", args.ablation),
-                      ("--combinations", args.combinations),
-                      ("--fusion", args.fusion != "auto"), ("--refine", args.refine != "auto"),
-                      ("--baseline", args.baseline))
-        given = [flag for flag, used in model_only if used]
-        if given:
-            raise ConfigError(f"{'/'.join(given)} need --model")
-        if args.report is None:
-            raise ConfigError("without --model give --report DIR")
-        check_report_dir(args.report)
-        result = scoring.score_recorded(args.file, args.truth)
-        meta: dict[str, object] = {"estimates": str(args.file), "truth": str(args.truth or args.file)}
-    else:
-        if args.truth is not None:
-            raise ConfigError("--truth is for scoring recorded estimates without --model")
-        if args.output is None and args.report is None:
-            raise ConfigError("give -o SCORED.mcap and/or --report DIR")
-        if args.report is not None:
-            check_report_dir(args.report)
-        if args.output is not None and args.output.resolve() == args.file.resolve():
-            raise OutputError(f"{args.output}: the output would overwrite the input")
-        if args.output is not None:
-            refuse_existing(args.output, args.force)
-        check_device(args.device)
-        try:
-            sensors = list(resolve_sensors(args.sensors)) if args.sensors else None
-        except ValueError as exc:
-            raise ConfigError(f"--sensors: {exc}") from None
-        workers = default_workers() if args.workers is None else max(0, args.workers)
-        result = scoring.score_with_model(
-            args.file,
-            args.model,
-            args.output,
-            sensors=sensors,
-            ablation=args.ablation,
-            batch_size=args.batch_size,
-            workers=workers,
-            device=args.device,
-            progress=not args.quiet,
-            threads=args.threads,
-            fusion=args.fusion,
-            refine=args.refine,
-            combinations=[c.strip() for c in args.combinations.split(",") if c.strip()]
-            if args.combinations else None,
-        )
-        meta = {
-            "source": str(args.file),
-            "model": str(args.model),
-            "samples": result.samples,
-            "fusion": result.fusion,
-            "refine": result.refine,
-            "scoring samples/s": round(result.samples_per_s, 2),
-            "inference samples/s": round(result.samples / max(result.inference_seconds, 1e-9), 2),
-        }
-    if result.world_frame:
-        meta["world frame"] = result.world_frame
-    baseline = None
-    if args.baseline:
-        from unloc_stream.batch.baseline import baseline_tracks
-        from unloc_stream.batch.samples import read_samples
+    s = settings_from_args(ScoreSettings, args)
+    done = evaluate(s)
+    print_table(done.stats, done.baseline_stats)
+    if done.baseline_stats:
+        print("baseline: place recognition on the same samples (database: "
+              f"{', '.join(f.name for f in s.baseline or ())}); ratio = model / max(baseline, 0.5 m)")
+    if done.meta.get("fusion"):
+        print(f"fusion: {done.meta['fusion']}")
+    for note in done.result.notes:
+        print(f"note: {note}")
+    if s.output is not None:
+        print(f"wrote {s.output}")
+    if s.report is not None:
+        print(f"wrote {s.report}/report.md")
+    return 0
 
-        args.baseline = [Path(f) for f in args.baseline]
-        for f in args.baseline:
-            if not f.is_file():
-                raise InputError(f"--baseline {f}: no such file")
-        baseline = baseline_tracks(args.file, read_samples(args.file), args.baseline, result.combinations,
-                                   workers, args.quiet)
-        meta["baseline database"] = [str(f) for f in args.baseline]
-    if result.notes:
-        meta["notes"] = list(result.notes)
-    if args.report is not None:
-        try:
-            stats = write_report(
-                args.report, result.tracks, sequence=args.file.stem, meta=meta, plots=not args.no_plots,
-                world_frame=result.world_frame,
-                baseline=baseline,
-            )
-        except BaseException:  # Ctrl-C or a failure while reporting: the run leaves neither output
-            if args.output is not None:
-                args.output.unlink(missing_ok=True)
-            raise
-    else:
-        stats = build_report(result.tracks)
-    bstats = build_report(baseline) if baseline else {}
+
+def print_table(stats: dict, bstats: dict) -> None:
+    """One line per combination: samples, mean and median errors (and the baseline's beside them)."""
+    from unloc_stream.batch.baseline import ratio
+
     head = ("combination", "samples", "mean t (m)", "median t", "mean r (°)", "median r")
     line = f"{head[0]:<14} {head[1]:>7} {head[2]:>10} {head[3]:>9} {head[4]:>10} {head[5]:>9}"
     print(line + (f" {'baseline t':>10} {'ratio':>6} {'baseline r':>10}" if bstats else ""))
@@ -204,21 +129,7 @@ def run(args: argparse.Namespace) -> int:
         line = (f"{name:<14} {s.count:>7} {s.translation_m.mean:>10.3f} {s.translation_m.median:>9.3f} "
                 f"{s.rotation_deg.mean:>10.3f} {s.rotation_deg.median:>9.3f}")
         if name in bstats:
-            from unloc_stream.batch.baseline import ratio
-
             b = bstats[name]
             r = ratio(s.translation_m.mean, b.translation_m.mean)
             line += f" {b.translation_m.mean:>10.3f} {r:>6.2f} {b.rotation_deg.mean:>10.3f}"
         print(line)
-    if bstats:
-        print("baseline: place recognition on the same samples (database: "
-              f"{', '.join(f.name for f in args.baseline)}); ratio = model / max(baseline, 0.5 m)")
-    if meta.get("fusion"):
-        print(f"fusion: {meta['fusion']}")
-    for note in result.notes:
-        print(f"note: {note}")
-    if args.output is not None:
-        print(f"wrote {args.output}")
-    if args.report is not None:
-        print(f"wrote {args.report}/report.md")
-    return 0
