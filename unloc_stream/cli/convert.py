@@ -59,6 +59,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="skip bad frames or rows (counted in the end summary) instead of stopping",
     )
+    _add_file_arguments(parser)
+    add_quiet_argument(parser, "no summary on stderr")
+    for cls in datasets.values():
+        cls.add_arguments(parser)
+
+
+
+def _add_file_arguments(parser: argparse.ArgumentParser) -> None:
+    """Decoder processes and the MCAP file's compression, chunking and sample pairing."""
     parser.add_argument(
         "--jobs",
         type=int,
@@ -97,9 +106,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="a sample pairs frames at most S seconds from the anchor frame (0: no limit)",
     )
-    add_quiet_argument(parser, "no summary on stderr")
-    for cls in datasets.values():
-        cls.add_arguments(parser)
 
 
 class Terminated(BaseException):

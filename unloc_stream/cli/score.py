@@ -70,6 +70,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SOURCE.mcap",
         help="without --model: take the ground truth from this file instead of FILE",
     )
+    _add_run_arguments(parser)
+    parser.add_argument("--no-plots", action="store_true", help="report without PNG plots")
+    parser.add_argument("--force", action="store_true", help="replace an existing -o SCORED.mcap")
+    add_quiet_argument(parser)
+
+
+
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Batching, decoder processes, device and threads, fusion, refinement and the baseline."""
     parser.add_argument("--batch-size", type=int, default=8, help="samples per network batch")
     parser.add_argument(
         "--workers",
@@ -92,9 +101,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "of the most similar sample of these files (comma-separated) by a classical descriptor (Scan "
         "Context, radar polar, image thumbnail); the report gives both and their ratio",
     )
-    parser.add_argument("--no-plots", action="store_true", help="report without PNG plots")
-    parser.add_argument("--force", action="store_true", help="replace an existing -o SCORED.mcap")
-    add_quiet_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:

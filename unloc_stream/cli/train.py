@@ -70,6 +70,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="store no place map for the retrieval refinement (`--refine retrieval` of score and localize)",
     )
+    _add_optimiser_arguments(parser)
+    _add_run_arguments(parser)
+
+
+def _add_optimiser_arguments(parser: argparse.ArgumentParser) -> None:
+    """The optimiser, the loss weights, the schedule and the augmentation."""
     parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"],
                         help="samples (with --frames all: frames of every sensor) per step (the paper's 6)")
     parser.add_argument("--lr", type=float, default=DEFAULTS["lr"],
@@ -122,6 +128,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=DEFAULTS["seed"],
                         help="seed of the weights and of the sample order")
+
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Resume or fine-tune, the device and threads, the prepared-input cache."""
     parser.add_argument(
         "--resume", action="store_true", help="continue the run of -o CKPT (weights, optimiser, epoch)"
     )
