@@ -292,14 +292,21 @@ def test_protobuf_schemas_are_self_contained_file_descriptor_sets(tmp_path: Path
 
 
 def test_the_writer_checksums_with_libdeflate_giving_zlibs_values() -> None:
+    """The project's writer checksums with libdeflate through a private instance of the package's writer
+    module; `mcap.writer` itself is left as the package made it."""
     import zlib
 
     import mcap.writer
+    from deflate import crc32
 
+    from unloc_stream.mcap import writer as ours
+
+    lib = ours._LIBRARY_WRITER
+    assert lib.zlib.crc32 is crc32 and mcap.writer.zlib is zlib and mcap.writer.zstandard is not ours._ZSTD
     data = os.urandom(1 << 20)
-    assert mcap.writer.zlib.crc32(data) == zlib.crc32(data)
-    assert mcap.writer.zlib.crc32(data[7:], mcap.writer.zlib.crc32(data[:7])) == zlib.crc32(data)
-    assert mcap.writer.zlib.crc32(b"") == 0
+    assert lib.zlib.crc32(data) == zlib.crc32(data)
+    assert lib.zlib.crc32(data[7:], lib.zlib.crc32(data[:7])) == zlib.crc32(data)
+    assert lib.zlib.crc32(b"") == 0
 
 
 def _write_compressible(path: Path, level: int | None, frames: int = 12) -> list[bytes]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import math
 import os
@@ -11,14 +12,12 @@ import threading
 import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from types import SimpleNamespace, TracebackType
+from types import ModuleType, SimpleNamespace, TracebackType
 from typing import Any
 
-import mcap.writer
 import zstandard
 from deflate import crc32
 from google.protobuf.message import Message as ProtobufMessage
-from mcap.writer import CompressionType, Writer
 
 from unloc_stream.errors import ConfigError, OutputError, UnlocError
 from unloc_stream.mcap import foxglove_msgs, schemas
@@ -28,13 +27,7 @@ PARTIAL_SUFFIX = ".partial"
 DEFAULT_CHUNK_SIZE = 4 * 1024 * 1024
 # Bytes of a Message record besides its data: opcode, length, channel id, sequence, log and publish time.
 MESSAGE_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
-COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 LIBRARY = "unloc-0.1.0"
-
-# The mcap Writer checksums every chunk with `zlib.crc32`, which it looks up as a module global, at
-# about 1.4 GB/s here: 0.9 s of the writing process's CPU for a 10 s Oxford drive. libdeflate's CRC-32
-# gives the same values at 7 GB/s, so the Writer is handed a `zlib` whose crc32 is libdeflate's.
-mcap.writer.zlib = SimpleNamespace(crc32=crc32)  # type: ignore[attr-defined]
 
 DEFAULT_ZSTD_LEVEL = 3
 """zstd's own default, the level the mcap Writer always used."""
@@ -71,7 +64,32 @@ class _ZstdAtWriterLevel:
 
 
 _ZSTD = _ZstdAtWriterLevel()
-mcap.writer.zstandard = _ZSTD  # type: ignore[attr-defined]
+
+
+def _private_writer_module() -> ModuleType:
+    """A private instance of the mcap package's `mcap.writer` module, loaded from the package's own file,
+    whose chunk checksum and zstd are this module's, so that `mcap.writer` itself stays as the package
+    made it for every other user in the process.
+
+    The mcap Writer checksums every chunk with `zlib.crc32`, which it looks up as a module global, at
+    about 1.4 GB/s here: 0.9 s of the writing process's CPU for a 10 s Oxford drive; libdeflate's CRC-32
+    gives the same values at 7 GB/s. It compresses with `zstandard.compress` (level 3, a new context per
+    chunk); `_ZSTD` gives each McapWriter its level and reuses one compressor per thread and level."""
+    found = importlib.util.find_spec("mcap.writer")
+    assert found is not None and found.origin is not None
+    spec = importlib.util.spec_from_file_location("mcap._unloc_writer", found.origin)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.zlib = SimpleNamespace(crc32=crc32)  # type: ignore[attr-defined]
+    module.zstandard = _ZSTD  # type: ignore[attr-defined]
+    return module
+
+
+_LIBRARY_WRITER = _private_writer_module()
+Writer = _LIBRARY_WRITER.Writer
+CompressionType = _LIBRARY_WRITER.CompressionType
+COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
 
 def check_zstd_level(level: int, what: str = "zstd level") -> int:
