@@ -104,6 +104,11 @@ def test_the_library_conversion_is_the_cli_conversion(tmp_path: Path) -> None:
     facts = json.loads(attachments(by_lib)["unloc/convert.json"])
     assert facts["options"]["cart_width"] == 64 and facts["options"]["radar_cartesian"] is True
     assert facts["sensors"] == ["radar", "L1"]
+    rig = {s["name"]: s for s in facts["rig"]["sensors"]}
+    assert set(rig) == {"radar", "velodyne_left"}
+    assert rig["radar"]["modality"] == "radar" and rig["radar"]["topic"] == "/radar"
+    assert rig["velodyne_left"]["modality"] == "lidar" and rig["velodyne_left"]["frame_id"] == "velodyne_left"
+    assert all(s["rate_hz"] > 0 and len(s["extrinsics"]) == 7 for s in rig.values())
     with pytest.raises(ConfigError, match="its settings are OxfordSettings"):
         convert("oxford", seq, tmp_path / "x.mcap", ConvertSettings(), object())
 
@@ -123,3 +128,16 @@ def test_replay_settings_check_the_rate_once_and_travel_as_json(tmp_path: Path) 
     path.write_text(json.dumps({"file": "d.mcap", "speed": 2}))
     with pytest.raises(ConfigError, match="not replay settings"):
         ReplaySettings.from_json(path)
+
+
+def test_the_default_rig_gives_every_sensor_its_table_rate() -> None:
+    from unloc_core.sensors import SENSOR_MODALITY
+    from unloc_stream.live.worker import nominal_rates
+    from unloc_stream.mcap.schemas import topic_table
+    from unloc_stream.rig import default_rig
+
+    table = {e["topic"].lstrip("/"): e["rate_hz"] for e in topic_table()["topics"] if e.get("rate_hz")}
+    rig = default_rig()
+    assert set(rig.names()) == set(SENSOR_MODALITY)
+    assert nominal_rates() == {s: table[s] for s in SENSOR_MODALITY}
+    assert {s.name: s.modality for s in rig.sensors} == {s: str(m) for s, m in SENSOR_MODALITY.items()}

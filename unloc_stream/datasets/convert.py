@@ -150,6 +150,7 @@ def convert(dataset: str, src: str | Path, output: str | Path, settings: Convert
     from unloc_stream.datasets.base import Attachment, ConvertOptions, source_path
     from unloc_stream.datasets.pipeline import convert_listing
     from unloc_stream.mcap.writer import DEFAULT_ZSTD_LEVEL, check_new_mcap
+    from unloc_stream.rig import Rig
 
     settings = settings or ConvertSettings()
     src, output = Path(src), Path(output)
@@ -174,6 +175,7 @@ def convert(dataset: str, src: str | Path, output: str | Path, settings: Convert
         "max_gap_s": settings.max_gap,
         "ground_truth": listing.trajectory.source if listing.trajectory else None,
         "options": recorded_options(settings, own),
+        "rig": Rig.from_listing(listing).to_dict(),
     }
     listing.attachments.insert(
         0, Attachment("unloc/convert.json", json.dumps(facts, sort_keys=True).encode(), "application/json")

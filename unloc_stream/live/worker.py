@@ -41,7 +41,6 @@ MAX_AGE_FLOOR_S = 0.3
 MAX_AGE_PERIODS = 5
 STATUS_PERIOD_S = 1.0
 LATENCY_WINDOW = 2000
-FALLBACK_RATE_HZ = {"lidar": 10.0, "camera": 10.0, "radar": 4.0}
 MAX_COUNT_GAP = 1_000_000
 """The most frames a publisher's count may skip at once and count as skipped (14 hours at 20 Hz)."""
 MAX_REQUEST_BYTES = 64 * 1024
@@ -80,15 +79,10 @@ def status_key(prefix: str, name: str) -> str:
 
 
 def nominal_rates() -> dict[str, float]:
-    """Nominal sensor rates (Hz) from schemas/topics.json; a per-modality fallback for any it lacks."""
-    from unloc_stream.mcap.schemas import topic_table
+    """Nominal sensor rates (Hz): the default rig's (unloc_stream.rig, from schemas/topics.json)."""
+    from unloc_stream.rig import default_rig
 
-    rates = {s: FALLBACK_RATE_HZ[str(m)] for s, m in SENSOR_MODALITY.items()}
-    for entry in topic_table().get("topics", []):
-        sensor, rate = str(entry.get("topic", "")).lstrip("/"), entry.get("rate_hz")
-        if sensor in rates and isinstance(rate, int | float) and rate > 0:
-            rates[sensor] = float(rate)
-    return rates
+    return default_rig().rates()
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from pathlib import Path
 from types import ModuleType, SimpleNamespace, TracebackType
 from typing import Any
 
+import mcap.writer as package_writer
 import zstandard
 from deflate import crc32
 from google.protobuf.message import Message as ProtobufMessage
@@ -75,9 +76,7 @@ def _private_writer_module() -> ModuleType:
     about 1.4 GB/s here: 0.9 s of the writing process's CPU for a 10 s Oxford drive; libdeflate's CRC-32
     gives the same values at 7 GB/s. It compresses with `zstandard.compress` (level 3, a new context per
     chunk); `_ZSTD` gives each McapWriter its level and reuses one compressor per thread and level."""
-    found = importlib.util.find_spec("mcap.writer")
-    assert found is not None and found.origin is not None
-    spec = importlib.util.spec_from_file_location("mcap._unloc_writer", found.origin)
+    spec = importlib.util.spec_from_file_location("mcap._unloc_writer", package_writer.__file__)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
