@@ -15,7 +15,8 @@ from unloc_stream.errors import ConfigError
 
 # Modules of the package that are shared parts, not datasets.
 _NOT_DATASETS = {
-    "base", "decoding", "groundtruth", "heap", "navtech", "pipeline", "png_gray", "spool", "velodyne",
+    "base", "convert", "decoding", "groundtruth", "heap", "navtech", "pipeline", "png_gray", "pose_tables",
+    "spool", "velodyne",
 }
 
 

@@ -25,7 +25,13 @@ from unloc_stream.datasets.base import (
     window_text,
     zero_quaternion,
 )
-from unloc_stream.datasets.pcd import TUM_NAMES, check_row_time, data_lines, increasing_rows, seconds_to_ns
+from unloc_stream.datasets.pose_tables import (
+    TUM_NAMES,
+    check_row_time,
+    data_lines,
+    increasing_rows,
+    seconds_to_ns,
+)
 from unloc_stream.errors import FormatError, InputError
 
 DECODER = "unloc_stream.datasets.pcd:decode_pcd"

@@ -24,7 +24,7 @@ from unloc_stream.datasets.base import (
     window_text,
 )
 from unloc_stream.datasets.decoding import DecodeResult, read_bytes, read_into_message
-from unloc_stream.datasets.pcd import (
+from unloc_stream.datasets.pose_tables import (
     data_lines,
     increasing_rows,
     read_kitti_poses,
