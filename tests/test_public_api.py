@@ -141,3 +141,21 @@ def test_the_default_rig_gives_every_sensor_its_table_rate() -> None:
     assert set(rig.names()) == set(SENSOR_MODALITY)
     assert nominal_rates() == {s: table[s] for s in SENSOR_MODALITY}
     assert {s.name: s.modality for s in rig.sensors} == {s: str(m) for s, m in SENSOR_MODALITY.items()}
+
+
+def test_worker_settings_check_themselves_and_travel_as_json(tmp_path: Path, capsys) -> None:
+    from unloc_stream.live.worker_settings import WorkerSettings
+
+    with pytest.raises(ConfigError, match=r"--name 'a/b': must be one key chunk"):
+        WorkerSettings(model="m.pt", name="a/b")
+    with pytest.raises(ConfigError, match=r"--pace C1: not among --sensors L1,R"):
+        WorkerSettings(model="m.pt", sensors="L1,R", pace="C1")
+    s = WorkerSettings(model="m.pt", sensors="L1,R", pace="R", max_age=0.5, threads=2, refine="none")
+    assert s.chosen() == (("velodyne_left", "radar"), "radar")
+    path = tmp_path / "worker.json"
+    path.write_text(s.to_json())
+    assert WorkerSettings.from_json(path) == s
+    with pytest.raises(ConfigError, match="was not trained for velodyne_left"):
+        s.check_trained_for(("radar",))
+    assert main(["localize", "--quiet"]) == 2
+    assert "give --model CKPT (or --settings FILE.json)" in capsys.readouterr().err

@@ -38,7 +38,10 @@ EXAMPLES = """examples:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `unloc localize`."""
-    parser.add_argument("--model", required=True, type=Path, metavar="CKPT", help="the UnLoc checkpoint")
+    parser.add_argument("--model", type=Path, metavar="CKPT", help="the UnLoc checkpoint (needed)")
+    parser.add_argument("--settings", type=Path, default=None, metavar="FILE.json",
+                        help="take the worker's settings from this file (WorkerSettings.to_json, as `unloc "
+                             "pipeline` gives its worker) instead of the options of the model and sensors")
     parser.add_argument("--sensors", default=None,
                         help="sensors to use: names or short names, comma-separated (default: the model's)")
     parser.add_argument("--name", default="worker", help="worker name (its topics and queryables)")
@@ -64,22 +67,25 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.live.worker import Predictor, Worker, WorkerOptions
     from unloc_stream.live.worker_settings import WorkerSettings
 
-    name = args.name
-    settings = settings_from_args(WorkerSettings, args)
+    if args.settings is not None:
+        settings = WorkerSettings.from_json(args.settings)
+    elif args.model is None:
+        raise ConfigError("give --model CKPT (or --settings FILE.json)")
+    else:
+        settings = settings_from_args(WorkerSettings, args)
+    name = settings.name
     if not settings.model.is_file():
         raise InputError(f"{settings.model}: no such checkpoint")
     sensors, pace = settings.chosen()
-    check_device(args.device)
-    if args.threads < 1:
-        raise ConfigError(f"--threads {args.threads}: must be >= 1")
+    check_device(settings.device)
     try:
-        predictor = Predictor.from_checkpoint(args.model, device=args.device, fusion=args.fusion,
-                                               refine=args.refine)
+        predictor = Predictor.from_checkpoint(settings.model, device=settings.device, fusion=settings.fusion,
+                                               refine=settings.refine)
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     import torch
 
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(settings.threads)
     settings.check_trained_for(tuple(predictor.sensors))
     # Before subscribing: a slow first prediction would hold up the receivers while the first frames
     # arrive, and a frame replaced before the worker's first of its sensor cannot be told from one
@@ -90,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     # interval (default 5 ms) lets them take each frame sooner.
     sys.setswitchinterval(0.001)
     with stop_on_signals() as stop, session_scope(opts) as session:
-        worker = Worker(session, predictor, WorkerOptions(opts.prefix, name, sensors, pace, args.max_age))
+        worker = Worker(session, predictor, WorkerOptions(opts.prefix, name, sensors, pace, settings.max_age))
 
         def ready() -> None:
             if args.quiet:

@@ -24,6 +24,7 @@ from unloc_stream.cli.arguments import (
 )
 from unloc_stream.errors import InputError, UnlocError
 from unloc_stream.live.replay import ReplaySettings
+from unloc_stream.live.worker_settings import WorkerSettings
 
 EXAMPLES = """examples:
   unloc pipeline test.mcap --model model.pt -o poses.mcap
@@ -71,18 +72,16 @@ def _check_replayable(settings: ReplaySettings) -> list[str]:
         return choose_topics(settings.file, list(reader.topics()), list(settings.topics or []) or None)
 
 
-def _check_worker(args: argparse.Namespace) -> tuple[str, ...]:
-    """The worker's own checks of its options and checkpoint, made before any process starts; the
-    sensors it will use (--sensors, else those the model was trained for)."""
+def _check_worker(settings: WorkerSettings) -> tuple[str, ...]:
+    """The worker's own checks of its checkpoint, made before any process starts; the sensors it will use
+    (--sensors, else those the model was trained for)."""
     from unloc_core.checkpoint import load_checkpoint
-    from unloc_stream.live.worker_settings import WorkerSettings
 
-    settings = settings_from_args(WorkerSettings, args)
     if not settings.model.is_file():
         raise InputError(f"{settings.model}: no such checkpoint")
     sensors, _ = settings.chosen()
     try:
-        known = tuple(load_checkpoint(args.model).sensors)
+        known = tuple(load_checkpoint(settings.model).sensors)
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     settings.check_trained_for(known)
@@ -117,11 +116,10 @@ def run(args: argparse.Namespace) -> int:
     check_compression_arguments(args)
     replay = settings_from_args(ReplaySettings, args)
     topics = _check_replayable(replay)
-    _check_sensors_meet(args.file, topics, _check_worker(args), bool(args.sensors))
-    spec = PipelineSpec(replay=replay, model=args.model, output=out, sensors=args.sensors, pace=args.pace,
-                        max_age=args.max_age, name=args.name, drain_s=args.drain,
+    worker = settings_from_args(WorkerSettings, args)
+    _check_sensors_meet(args.file, topics, _check_worker(worker), bool(args.sensors))
+    spec = PipelineSpec(replay=replay, worker=worker, output=out, drain_s=args.drain,
                         startup_timeout_s=args.startup_timeout, prefix=args.prefix.strip("/"),
-                        fusion=args.fusion, refine=args.refine,
                         record_args=tuple(recorder_compression_args(args)),
                         shm=args.shm, idle_priority=args.idle_priority, quiet=args.quiet)
     summary = run_pipeline(spec)

@@ -14,6 +14,7 @@ from typing import Any
 
 from unloc_stream.errors import NetworkError
 from unloc_stream.live.replay import ReplaySettings
+from unloc_stream.live.worker_settings import WorkerSettings
 
 STOP_TIMEOUT_S = 30.0
 
@@ -24,17 +25,12 @@ class PipelineSpec:
 
     replay: ReplaySettings
     """The replay's settings, handed to its process as they are (its file is the pipeline's input)."""
-    model: Path
+    worker: WorkerSettings
+    """The worker's settings, handed to its process as they are."""
     output: Path
-    sensors: str | None = None
-    pace: str | None = None
-    max_age: float | None = None
-    name: str = "worker"
     drain_s: float = 2.0
     startup_timeout_s: float = 120.0
     prefix: str = "unloc/car"
-    fusion: str = "auto"
-    refine: str = "auto"
     record_args: tuple[str, ...] = ()
     """Extra options of the recorder (`unloc record`'s --compression, --zstd-level)."""
     shm: bool = True
@@ -116,13 +112,12 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
         rec_cmd = _unloc("record", str(spec.output), "--quiet", "--force", "--name", "pipeline",
                          "--summary-json", str(sums["recorder"]), *spec.record_args, *priority, *net,
                          "--listen", hub)
-        work_cmd = _unloc("localize", "--model", str(spec.model), "--name", spec.name, "--fusion",
-                          spec.fusion, "--refine", spec.refine, "--summary-json", str(sums["worker"]),
-                          *joined, *(["--quiet"] if spec.quiet else []))
-        for flag, value in (("--sensors", spec.sensors), ("--pace", spec.pace), ("--max-age", spec.max_age)):
-            if value is not None:
-                work_cmd += [flag, str(value)]
-        tokens = [recorder_token_key(spec.prefix, "pipeline"), worker_token_key(spec.prefix, spec.name)]
+        worker_settings = Path(tmp) / "worker-settings.json"
+        worker_settings.write_text(spec.worker.to_json())
+        work_cmd = _unloc("localize", "--settings", str(worker_settings), "--summary-json",
+                          str(sums["worker"]), *joined, *(["--quiet"] if spec.quiet else []))
+        tokens = [recorder_token_key(spec.prefix, "pipeline"),
+                  worker_token_key(spec.prefix, spec.worker.name)]
         # The replay's progress line (frames/s, ETA) is the pipeline's, unless --quiet.
         replay_settings = Path(tmp) / "replay-settings.json"
         replay_settings.write_text(replace(spec.replay, wait_subscribers=10.0, wait_for=tuple(tokens)
@@ -135,7 +130,7 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
         hangups = _interrupt_on(signal.SIGHUP, signal.SIGTERM)
         try:
             _say(spec, f"pipeline: starting the recorder ({spec.output}) and the worker "
-                       f"(loading {spec.model})")
+                       f"(loading {spec.worker.model})")
             # Each child ends with this process, however it dies (SIGKILL too): see die_with_parent.
             env = child_environment()
             procs["recorder"] = subprocess.Popen(rec_cmd, stdout=subprocess.DEVNULL, env=env)
@@ -198,7 +193,8 @@ def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int],
         "latency_ms": worker.get("latency_ms"),
         "sensors": per_sensor,
         "recorded": int(recorder.get("messages", 0)),
-        "recorded_estimates": int(recorder.get("per_topic", {}).get(f"/unloc/estimate/{spec.name}", 0)),
+        "recorded_estimates": int(recorder.get("per_topic", {}).get(
+            f"/unloc/estimate/{spec.worker.name}", 0)),
         "recorder_lost": {t: int(n) for t, n in (recorder.get("lost") or {}).items()},
         "recorder_dropped": {t: int(n) for t, n in (recorder.get("dropped_queue_full") or {}).items()},
         "recorded_short": {t: n - int(recorder.get("per_topic", {}).get(t, 0)) for t, n in sent.items()

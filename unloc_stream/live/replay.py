@@ -6,13 +6,12 @@ each topic holds a liveliness token and its schema is served on `<prefix>/_schem
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import threading
 import time
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -190,22 +189,16 @@ class ReplaySettings:
 
     def to_json(self) -> str:
         """The settings as one JSON object (`asdict`, the path as text)."""
-        return json.dumps({**asdict(self), "file": str(self.file)})
+        from unloc_stream.settings_file import settings_json
+
+        return settings_json(self)
 
     @classmethod
     def from_json(cls, path: Path) -> ReplaySettings:
         """The settings a `to_json` file holds; ConfigError naming the file for anything else."""
-        try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"{path}: not replay settings ({exc})") from None
-        names = {f.name for f in fields(cls)}
-        if not isinstance(data, dict) or "file" not in data or set(data) - names:
-            raise ConfigError(f"{path}: not replay settings (a JSON object of {', '.join(sorted(names))})")
-        try:
-            return cls(**data)
-        except TypeError as exc:
-            raise ConfigError(f"{path}: not replay settings ({exc})") from None
+        from unloc_stream.settings_file import read_settings
+
+        return read_settings(cls, path, "replay settings")
 
 
 def replay(session: Any, settings: ReplaySettings, prefix: str, stop: threading.Event | None = None,

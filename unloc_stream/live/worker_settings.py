@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from unloc_stream.errors import ConfigError
@@ -28,6 +29,11 @@ class WorkerSettings:
     """The pacing sensor (None: the fastest selected one alive)."""
     max_age: float | None = None
     """Max age in seconds of a sensor's newest frame (None: 5 periods at its rate, within 0.3-0.8 s)."""
+    device: str = "auto"
+    threads: int = field(default_factory=lambda: max(1, (os.cpu_count() or 2) // 2))
+    """Torch CPU threads (few threads keep the latency of one prediction low)."""
+    fusion: str = "auto"
+    refine: str = "auto"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model", Path(self.model))
@@ -35,6 +41,21 @@ class WorkerSettings:
         self.chosen()
         if self.max_age is not None and not self.max_age > 0:
             raise ConfigError(f"--max-age {self.max_age}: must be > 0")
+        if self.threads < 1:
+            raise ConfigError(f"--threads {self.threads}: must be >= 1")
+
+    def to_json(self) -> str:
+        """The settings as one JSON object, for a worker process (`unloc localize --settings`)."""
+        from unloc_stream.settings_file import settings_json
+
+        return settings_json(self)
+
+    @classmethod
+    def from_json(cls, path: Path) -> WorkerSettings:
+        """The settings a `to_json` file holds; ConfigError naming the file for anything else."""
+        from unloc_stream.settings_file import read_settings
+
+        return read_settings(cls, path, "worker settings")
 
     def chosen(self) -> tuple[tuple[str, ...] | None, str | None]:
         """The sensors (None: the model's) and the pacing sensor, by their full names."""
