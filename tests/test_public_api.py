@@ -159,3 +159,16 @@ def test_worker_settings_check_themselves_and_travel_as_json(tmp_path: Path, cap
         s.check_trained_for(("radar",))
     assert main(["localize", "--quiet"]) == 2
     assert "give --model CKPT (or --settings FILE.json)" in capsys.readouterr().err
+
+
+def test_record_settings_check_themselves_and_travel_as_json(tmp_path: Path) -> None:
+    from unloc_stream.live.record_settings import RecordSettings
+
+    with pytest.raises(ConfigError, match=r"--zstd-level 3 is for --compression zstd, not lz4"):
+        RecordSettings(out="o.mcap", compression="lz4", zstd_level=3)
+    with pytest.raises(ConfigError, match=r"--duration 0: must be > 0 seconds"):
+        RecordSettings(out="o.mcap", duration=0)
+    s = RecordSettings(out="o.mcap", topics=["/radar"], compression="zstd", zstd_level=5, idle_priority=True)
+    path = tmp_path / "record.json"
+    path.write_text(s.to_json())
+    assert RecordSettings.from_json(path) == s

@@ -90,16 +90,3 @@ def add_compression_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zstd-level", type=int, default=None, metavar="N",
                         help="zstd's level (default 1: 2-3x as fast as level 3 for files about 5%% larger, "
                              "so that the recorder keeps up; higher is smaller and slower, negative faster)")
-
-
-def check_compression_arguments(args: argparse.Namespace) -> None:
-    """UnlocError for a --zstd-level without zstd or one zstd does not have, before any session is opened."""
-    from unloc_stream.mcap.writer import check_zstd_option
-
-    check_zstd_option(args.compression, args.zstd_level)
-
-
-def recorder_compression_args(args: argparse.Namespace) -> list[str]:
-    """The `unloc record` options that give a child recorder this command's compression."""
-    return ["--compression", args.compression, *(["--zstd-level", str(args.zstd_level)]
-                                                  if args.zstd_level is not None else [])]

@@ -18,11 +18,10 @@ from unloc_stream.cli.arguments import (
     add_quiet_argument,
     add_refine_argument,
     add_replay_arguments,
-    check_compression_arguments,
-    recorder_compression_args,
     settings_from_args,
 )
 from unloc_stream.errors import InputError, UnlocError
+from unloc_stream.live.record_settings import RecordSettings
 from unloc_stream.live.replay import ReplaySettings
 from unloc_stream.live.worker_settings import WorkerSettings
 
@@ -113,15 +112,15 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"{args.file}: no such file")
     check_prefix(args.prefix)
     out = check_new_mcap(args.output, args.force)
-    check_compression_arguments(args)
     replay = settings_from_args(ReplaySettings, args)
     topics = _check_replayable(replay)
     worker = settings_from_args(WorkerSettings, args)
     _check_sensors_meet(args.file, topics, _check_worker(worker), bool(args.sensors))
     spec = PipelineSpec(replay=replay, worker=worker, output=out, drain_s=args.drain,
                         startup_timeout_s=args.startup_timeout, prefix=args.prefix.strip("/"),
-                        record_args=tuple(recorder_compression_args(args)),
-                        shm=args.shm, idle_priority=args.idle_priority, quiet=args.quiet)
+                        record=RecordSettings(out, compression=args.compression, zstd_level=args.zstd_level,
+                                              idle_priority=args.idle_priority),
+                        shm=args.shm, quiet=args.quiet)
     summary = run_pipeline(spec)
     failed = [name for name, rc in summary["exit_codes"].items() if rc != 0]
     if failed:  # its figures would be partial; the run left no output

@@ -16,7 +16,7 @@ from unloc_stream.cli.arguments import (
     add_compression_arguments,
     add_list_argument,
     add_quiet_argument,
-    check_compression_arguments,
+    settings_from_args,
 )
 from unloc_stream.errors import ConfigError
 from unloc_stream.live.config import add_zenoh_arguments
@@ -31,7 +31,10 @@ EXAMPLES = """examples:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `unloc record`."""
-    parser.add_argument("out", type=Path, metavar="OUT.mcap", help="the MCAP file to write")
+    parser.add_argument("out", type=Path, nargs="?", metavar="OUT.mcap", help="the MCAP file to write")
+    parser.add_argument("--settings", type=Path, default=None, metavar="FILE.json",
+                        help="take the recording's settings from this file (RecordSettings.to_json, as "
+                             "`unloc pipeline` gives its recorder) instead of OUT.mcap and the options below")
     add_list_argument(parser, "--topics", "TOPIC,...",
                       "topics to keep, comma-separated (default: everything under the prefix)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
@@ -55,26 +58,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Record until interrupted (or --duration), then finish the file."""
     from unloc_stream.live.config import options_from_args, session_scope
-    from unloc_stream.live.recorder import Recorder
+    from unloc_stream.live.record_settings import RecordSettings
+    from unloc_stream.live.recorder import DEFAULT_MAX_QUEUE_MB, Recorder
     from unloc_stream.live.signals import stop_on_signals, write_summary
     from unloc_stream.live.summaries import record_text
     from unloc_stream.mcap.writer import check_new_mcap
 
-    out = check_new_mcap(args.out, args.force)
-    check_compression_arguments(args)
-    if args.duration is not None and not args.duration > 0:
-        raise ConfigError(f"--duration {args.duration}: must be > 0 seconds")
-    from unloc_stream.live.recorder import DEFAULT_MAX_QUEUE_MB
-
-    queue_mb = DEFAULT_MAX_QUEUE_MB if args.max_queue_mb is None else args.max_queue_mb
-    if not queue_mb > 0:
-        raise ConfigError(f"--max-queue-mb {args.max_queue_mb}: must be > 0")
+    if args.settings is not None:
+        s = RecordSettings.from_json(args.settings)
+    elif args.out is None:
+        raise ConfigError("give OUT.mcap (or --settings FILE.json)")
+    else:
+        s = settings_from_args(RecordSettings, args)
+    out = check_new_mcap(s.out, s.force)
+    queue_mb = DEFAULT_MAX_QUEUE_MB if s.max_queue_mb is None else s.max_queue_mb
     opts = options_from_args(args)
     with stop_on_signals() as stop, session_scope(opts) as session:
-        rec = Recorder(session, opts.prefix, out, topics=args.topics, name=args.name,
-                       progress=not args.quiet, compression=args.compression, zstd_level=args.zstd_level,
-                       yield_cpu=args.idle_priority, max_queue_mb=queue_mb)
-        stats = rec.run(stop, duration_s=args.duration)
+        rec = Recorder(session, opts.prefix, out, topics=list(s.topics) if s.topics else None, name=s.name,
+                       progress=not args.quiet, compression=s.compression, zstd_level=s.zstd_level,
+                       yield_cpu=s.idle_priority, max_queue_mb=queue_mb)
+        stats = rec.run(stop, duration_s=s.duration)
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)
     if not args.quiet:

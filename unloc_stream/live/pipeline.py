@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from unloc_stream.errors import NetworkError
+from unloc_stream.live.record_settings import RecordSettings
 from unloc_stream.live.replay import ReplaySettings
 from unloc_stream.live.worker_settings import WorkerSettings
 
@@ -31,11 +32,11 @@ class PipelineSpec:
     drain_s: float = 2.0
     startup_timeout_s: float = 120.0
     prefix: str = "unloc/car"
-    record_args: tuple[str, ...] = ()
-    """Extra options of the recorder (`unloc record`'s --compression, --zstd-level)."""
+    record: RecordSettings | None = None
+    """The recording's settings (compression, idle priority), handed to its process as they are; its file
+    is `output`."""
     shm: bool = True
-    idle_priority: bool = False
-    """The recorder writes from an idle-priority thread (`unloc record --idle-priority`)."""
+    """The three processes send through Zenoh's shared memory (`--no-shm`: through the socket)."""
     quiet: bool = False
     """No status lines, no progress line of the replay, no ready line of the worker (`--quiet`)."""
 
@@ -108,9 +109,12 @@ def run_pipeline(spec: PipelineSpec) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="unloc-pipeline-") as tmp:
         sums = {n: Path(tmp) / f"{n}.json" for n in ("replay", "worker", "recorder")}
         # --force: the pipeline has checked the output already (and --force of its own replaces it).
-        priority = ["--idle-priority"] if spec.idle_priority else []
-        rec_cmd = _unloc("record", str(spec.output), "--quiet", "--force", "--name", "pipeline",
-                         "--summary-json", str(sums["recorder"]), *spec.record_args, *priority, *net,
+        record_settings = Path(tmp) / "record-settings.json"
+        record = replace(spec.record or RecordSettings(spec.output), out=spec.output, force=True,
+                         name="pipeline")
+        record_settings.write_text(record.to_json())
+        rec_cmd = _unloc("record", "--settings", str(record_settings), "--quiet",
+                         "--summary-json", str(sums["recorder"]), *net,
                          "--listen", hub)
         worker_settings = Path(tmp) / "worker-settings.json"
         worker_settings.write_text(spec.worker.to_json())
