@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, fields
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 from unloc_stream.errors import ConfigError
 
@@ -31,3 +31,20 @@ def read_settings(cls: type[T], path: Path, what: str) -> T:
         return cls(**data)
     except TypeError as exc:
         raise ConfigError(f"{path}: not {what} ({exc})") from None
+
+
+class JsonSettings:
+    """For a frozen settings dataclass: `to_json()` and `from_json(path)`, as a parent hands a child
+    process its settings (`unloc pipeline` to its replay, worker and recorder)."""
+
+    kind: ClassVar[str] = "settings"
+    """What a file of them is called in an error."""
+
+    def to_json(self) -> str:
+        """The settings as one JSON object."""
+        return settings_json(self)
+
+    @classmethod
+    def from_json(cls: type[T], path: Path) -> T:
+        """The settings a `to_json` file holds; ConfigError naming the file for anything else."""
+        return read_settings(cls, path, cls.kind)  # type: ignore[attr-defined]

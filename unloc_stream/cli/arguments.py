@@ -18,6 +18,18 @@ def settings_from_args(cls: type[T], args: argparse.Namespace, **given: Any) -> 
     return cls(**{**values, **given})
 
 
+def settings_from_file_or_args(cls: type[T], args: argparse.Namespace, needed: str, given: object) -> T:
+    """A child's settings: from `--settings FILE.json` (`cls.from_json`) when given, else from the
+    arguments; ConfigError when neither names what it needs (`needed`, e.g. "OUT.mcap")."""
+    from unloc_stream.errors import ConfigError
+
+    if args.settings is not None:
+        return cls.from_json(args.settings)  # type: ignore[attr-defined,no-any-return]
+    if given is None:
+        raise ConfigError(f"give {needed} (or --settings FILE.json)")
+    return settings_from_args(cls, args)
+
+
 def add_fusion_argument(parser: argparse.ArgumentParser) -> None:
     """--fusion, the same for every command that fuses several sensors' poses (unloc_core.fusion)."""
     # unloc_core.fusion.FUSION_MODES, not imported here: it loads numpy and scipy for every command.

@@ -21,10 +21,10 @@ from unloc_stream.cli.arguments import (
     add_fusion_argument,
     add_quiet_argument,
     add_refine_argument,
-    settings_from_args,
+    settings_from_file_or_args,
 )
 from unloc_stream.device import check_device
-from unloc_stream.errors import ConfigError, InputError, UnlocError
+from unloc_stream.errors import InputError, UnlocError
 from unloc_stream.live.config import add_zenoh_arguments
 
 EXAMPLES = """examples:
@@ -67,12 +67,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.live.worker import Predictor, Worker, WorkerOptions
     from unloc_stream.live.worker_settings import WorkerSettings
 
-    if args.settings is not None:
-        settings = WorkerSettings.from_json(args.settings)
-    elif args.model is None:
-        raise ConfigError("give --model CKPT (or --settings FILE.json)")
-    else:
-        settings = settings_from_args(WorkerSettings, args)
+    settings = settings_from_file_or_args(WorkerSettings, args, "--model CKPT", args.model)
     name = settings.name
     if not settings.model.is_file():
         raise InputError(f"{settings.model}: no such checkpoint")

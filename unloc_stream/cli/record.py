@@ -16,9 +16,8 @@ from unloc_stream.cli.arguments import (
     add_compression_arguments,
     add_list_argument,
     add_quiet_argument,
-    settings_from_args,
+    settings_from_file_or_args,
 )
-from unloc_stream.errors import ConfigError
 from unloc_stream.live.config import add_zenoh_arguments
 
 EXAMPLES = """examples:
@@ -64,12 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.live.summaries import record_text
     from unloc_stream.mcap.writer import check_new_mcap
 
-    if args.settings is not None:
-        s = RecordSettings.from_json(args.settings)
-    elif args.out is None:
-        raise ConfigError("give OUT.mcap (or --settings FILE.json)")
-    else:
-        s = settings_from_args(RecordSettings, args)
+    s = settings_from_file_or_args(RecordSettings, args, "OUT.mcap", args.out)
     out = check_new_mcap(s.out, s.force)
     queue_mb = DEFAULT_MAX_QUEUE_MB if s.max_queue_mb is None else s.max_queue_mb
     opts = options_from_args(args)

@@ -15,9 +15,9 @@ from unloc_stream.cli.arguments import (
     add_list_argument,
     add_quiet_argument,
     add_replay_arguments,
-    settings_from_args,
+    settings_from_file_or_args,
 )
-from unloc_stream.errors import ConfigError, InputError
+from unloc_stream.errors import InputError
 from unloc_stream.live.config import add_zenoh_arguments
 
 EXAMPLES = """examples:
@@ -54,12 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.live.signals import stop_on_signals, write_summary
     from unloc_stream.live.summaries import replay_text
 
-    if args.settings is not None:
-        settings = ReplaySettings.from_json(args.settings)
-    elif args.file is None:
-        raise ConfigError("give FILE.mcap (or --settings FILE.json)")
-    else:
-        settings = settings_from_args(ReplaySettings, args)
+    settings = settings_from_file_or_args(ReplaySettings, args, "FILE.mcap", args.file)
     if not settings.file.is_file():
         raise InputError(f"{settings.file}: no such file")
     opts = options_from_args(args)

@@ -35,6 +35,11 @@ class NavtechScan:
         return encoder_to_rad(self.encoder)
 
 
+CART_RESOLUTION_M = 0.25
+"""Metres per pixel of the Cartesian preview by default."""
+CART_WIDTH_PX = 501
+"""Width and height in pixels of the Cartesian preview by default."""
+
 def encoder_to_rad(encoder: np.ndarray) -> np.ndarray:
     """Convert encoder ticks (0..5599) to radians as float64."""
     return np.asarray(encoder, dtype=np.float64) * (2.0 * np.pi / ENCODER_SIZE)
@@ -72,8 +77,8 @@ def polar_to_cartesian(
     azimuths: np.ndarray,
     fft: np.ndarray,
     radar_resolution: float = RESOLUTION_M,
-    cart_resolution: float = 0.25,
-    cart_pixel_width: int = 501,
+    cart_resolution: float = CART_RESOLUTION_M,
+    cart_pixel_width: int = CART_WIDTH_PX,
     interpolate_crossover: bool = True,
 ) -> np.ndarray:
     """Resample a polar scan onto a square grid (forward up, vehicle right to the right), bilinear.
@@ -105,7 +110,7 @@ def polar_to_cartesian(
 
 
 def cartesian_preview_png(
-    scan: NavtechScan, cart_resolution: float = 0.25, cart_pixel_width: int = 501
+    scan: NavtechScan, cart_resolution: float = CART_RESOLUTION_M, cart_pixel_width: int = CART_WIDTH_PX
 ) -> bytes:
     """A PNG of the Cartesian scan for viewing, power rescaled so the scan's 99.9th percentile is white."""
     cart = polar_to_cartesian(scan.azimuths_rad, scan.fft, RESOLUTION_M, cart_resolution, cart_pixel_width)

@@ -390,8 +390,8 @@ class OxfordSettings:
     velodyne: str = "auto"
     """auto, png or bin."""
     radar_cartesian: bool = False
-    cart_resolution: float = 0.25
-    cart_width: int = 501
+    cart_resolution: float = navtech.CART_RESOLUTION_M
+    cart_width: int = navtech.CART_WIDTH_PX
 
     def __post_init__(self) -> None:
         if self.velodyne not in ("auto", "png", "bin"):

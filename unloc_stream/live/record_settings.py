@@ -6,12 +6,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from unloc_stream.errors import ConfigError
+from unloc_stream.settings_file import JsonSettings
 
 
 @dataclass(frozen=True)
-class RecordSettings:
+class RecordSettings(JsonSettings):
     """Where a recorder writes, what it keeps and how it compresses; invalid values raise ConfigError
     naming the option."""
+
+    kind = "record settings"
 
     out: Path
     topics: tuple[str, ...] | None = None
@@ -40,16 +43,3 @@ class RecordSettings:
             raise ConfigError(f"--duration {self.duration}: must be > 0 seconds")
         if self.max_queue_mb is not None and not self.max_queue_mb > 0:
             raise ConfigError(f"--max-queue-mb {self.max_queue_mb}: must be > 0")
-
-    def to_json(self) -> str:
-        """The settings as one JSON object, for a recorder process (`unloc record --settings`)."""
-        from unloc_stream.settings_file import settings_json
-
-        return settings_json(self)
-
-    @classmethod
-    def from_json(cls, path: Path) -> RecordSettings:
-        """The settings a `to_json` file holds; ConfigError naming the file for anything else."""
-        from unloc_stream.settings_file import read_settings
-
-        return read_settings(cls, path, "record settings")

@@ -19,6 +19,7 @@ from unloc_core.sensors import SENSOR_MODALITY
 from unloc_stream.errors import ConfigError, FormatError
 from unloc_stream.live.wire import MAX_WIRE_INT, SchemaInfo, SchemaServer, TopicPublisher
 from unloc_stream.progress import Progress
+from unloc_stream.settings_file import JsonSettings
 from unloc_stream.topics import TF_STATIC, sensor_topic
 
 SENSOR_TOPICS = frozenset(sensor_topic(s) for s in SENSOR_MODALITY)
@@ -158,9 +159,11 @@ def open_replayable(path: Path) -> Any:
 
 
 @dataclass(frozen=True)
-class ReplaySettings:
+class ReplaySettings(JsonSettings):
     """What a replay publishes and at what pace: `unloc replay`'s options, which `unloc pipeline` passes
     to its replay process as they are (`to_json`, `from_json`). Checked here, once."""
+
+    kind = "replay settings"
 
     file: Path
     topics: tuple[str, ...] | None = None
@@ -186,19 +189,6 @@ class ReplaySettings:
             raise ConfigError(f"--rate {self.rate}: must be > 0 (or use --fast)")
         if not self.wait_subscribers >= 0:
             raise ConfigError(f"--wait-subscribers {self.wait_subscribers}: must be >= 0 seconds")
-
-    def to_json(self) -> str:
-        """The settings as one JSON object (`asdict`, the path as text)."""
-        from unloc_stream.settings_file import settings_json
-
-        return settings_json(self)
-
-    @classmethod
-    def from_json(cls, path: Path) -> ReplaySettings:
-        """The settings a `to_json` file holds; ConfigError naming the file for anything else."""
-        from unloc_stream.settings_file import read_settings
-
-        return read_settings(cls, path, "replay settings")
 
 
 def replay(session: Any, settings: ReplaySettings, prefix: str, stop: threading.Event | None = None,

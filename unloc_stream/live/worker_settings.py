@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from unloc_stream.errors import ConfigError
+from unloc_stream.settings_file import JsonSettings
 
 
 def check_name(name: str) -> str:
@@ -17,9 +18,11 @@ def check_name(name: str) -> str:
 
 
 @dataclass(frozen=True)
-class WorkerSettings:
+class WorkerSettings(JsonSettings):
     """Which model a worker runs, with which sensors, under which name; invalid values raise ConfigError
     naming the option."""
+
+    kind = "worker settings"
 
     model: Path
     sensors: str | None = None
@@ -43,19 +46,6 @@ class WorkerSettings:
             raise ConfigError(f"--max-age {self.max_age}: must be > 0")
         if self.threads < 1:
             raise ConfigError(f"--threads {self.threads}: must be >= 1")
-
-    def to_json(self) -> str:
-        """The settings as one JSON object, for a worker process (`unloc localize --settings`)."""
-        from unloc_stream.settings_file import settings_json
-
-        return settings_json(self)
-
-    @classmethod
-    def from_json(cls, path: Path) -> WorkerSettings:
-        """The settings a `to_json` file holds; ConfigError naming the file for anything else."""
-        from unloc_stream.settings_file import read_settings
-
-        return read_settings(cls, path, "worker settings")
 
     def chosen(self) -> tuple[tuple[str, ...] | None, str | None]:
         """The sensors (None: the model's) and the pacing sensor, by their full names."""
