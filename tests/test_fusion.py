@@ -1,5 +1,5 @@
-"""Late fusion: the equal mean, the inverse-variance weights, the Huber re-weighting of a failing sensor,
-the choice from a checkpoint's held-out errors, and `--fusion` in the Localizer and `unloc score`."""
+"""Late fusion: the equal mean, the inverse-variance weights, the consensus that leaves out a failing
+sensor, the choice from a checkpoint's held-out errors, and `--fusion` in the Localizer and `unloc score`."""
 
 from __future__ import annotations
 
@@ -43,8 +43,8 @@ def test_mean_is_the_plain_average() -> None:
 
 
 def test_weighted_is_inverse_variance_when_the_poses_agree() -> None:
-    # held-out errors 1 m and 3 m: weights 1 and 1/9; both poses lie within 2 errors of the result,
-    # so the Huber step leaves the weights alone.
+    # held-out errors 1 m and 3 m: weights 1 and 1/9; the poses lie 2 m apart, within AGREE_C x 3 m,
+    # so both count.
     fusion = Fusion.from_errors(_errors(**{A: (1.0, 1.0), B: (3.0, 3.0)}), "test")
     pos = np.array([[0.0, 0, 0], [2, 0, 0]])
     p, q = fusion.fuse([A, B], pos, np.stack([_yaw(0), _yaw(2)]))
@@ -58,16 +58,37 @@ def test_weighted_is_inverse_variance_when_the_poses_agree() -> None:
     assert fusion.t_error_m == {A: 1.0, B: 3.0} and fusion.mode == "weighted"
 
 
-def test_weighted_discounts_a_sensor_that_fails_on_this_frame() -> None:
+def test_weighted_leaves_out_a_sensor_that_fails_on_this_frame() -> None:
     fusion = Fusion.from_errors(_errors(**{A: (1.0, 1.0), B: (1.0, 1.0), C: (1.0, 1.0)}))
     pos = np.array([[0.0, 0, 0], [0.5, 0, 0], [100, 0, 0]])
     quats = np.stack([_yaw(0), _yaw(1), _yaw(90)])
     p, q = fusion.fuse([A, B, C], pos, quats)
     mean_p, mean_q = Fusion().fuse([A, B, C], pos, quats)
     assert mean_p[0] == pytest.approx(100.5 / 3)
-    assert 0.25 < p[0] < 2.0  # the 100 m outlier keeps a weight of about 2/100
-    assert rotation_error_deg(q, _yaw(0.5)) < 3.0 < rotation_error_deg(mean_q, _yaw(0.5))
+    np.testing.assert_allclose(p, [0.25, 0, 0], atol=1e-12)  # the 100 m outlier does not count
+    assert rotation_error_deg(q, _yaw(0.5)) < 1e-6 and rotation_error_deg(mean_q, _yaw(0.5)) > 3.0
     assert abs(np.linalg.norm(q) - 1) < 1e-12
+
+
+def test_the_largest_agreeing_set_wins_and_precision_breaks_ties() -> None:
+    # Two sensors of 1 m agree with each other; the 0.1 m one lies 10 m away: the pair wins.
+    fusion = Fusion.from_errors(_errors(**{A: (0.1, 1.0), B: (1.0, 1.0), C: (1.0, 1.0)}))
+    pos = np.array([[10.0, 0, 0], [0, 0, 0], [1, 0, 0]])
+    p, _ = fusion.fuse([A, B, C], pos, np.stack([_yaw(0)] * 3))
+    np.testing.assert_allclose(p, [0.5, 0, 0], atol=1e-12)
+    # Alone against one other, the more precise sensor wins (2 m apart > AGREE_C x 0.3 m).
+    fusion = Fusion.from_errors(_errors(**{A: (0.1, 1.0), B: (0.3, 1.0)}))
+    p, _ = fusion.fuse([A, B], np.array([[0.0, 0, 0], [2, 0, 0]]), np.stack([_yaw(0)] * 2))
+    np.testing.assert_allclose(p, [0, 0, 0], atol=1e-12)
+
+
+def test_the_held_out_median_is_the_typical_error_where_there_is_one() -> None:
+    # Heavy-tailed errors: a sensor that is 0.3 m off on most frames and 50 m off on a few has a mean
+    # of several metres; its median says how close it lands when it lands on the right place.
+    entries = {A: {"t_mean_m": 5.0, "t_median_m": 0.3, "r_mean_deg": 2.0, "r_median_deg": 0.2},
+               B: {"t_mean_m": 0.4, "r_mean_deg": 0.5}}
+    fusion = Fusion.from_errors(entries)
+    assert fusion.t_error_m == {A: 0.3, B: 0.4} and fusion.r_error_deg == {A: 0.2, B: 0.5}
 
 
 def test_a_single_sensor_is_itself_and_an_unknown_one_is_refused() -> None:

@@ -1,9 +1,12 @@
-"""How the selected sensors' poses become one: DESIGN.md's equal average, or a robust average weighted by
-each sensor's held-out error, so that a sensor that localises badly (or fails on this frame) counts little.
+"""How the selected sensors' poses become one: DESIGN.md's equal average, or a consensus weighted by each
+sensor's held-out error, so that a sensor that localises badly on this frame does not count.
 
-The weighted fusion starts from inverse-variance weights 1/e² (e: the sensor's mean held-out error) and
-then down-weights, Huber-style, each pose lying more than `HUBER_C` held-out errors from the fused one,
-re-fusing until the weights settle (iteratively reweighted least squares).
+Held-out errors of retrieval and regression are heavy-tailed: most frames land near the truth and a few
+land on another place altogether. A sensor's typical error is therefore its held-out *median* (the mean
+measures how often it fails, not how close it lands when it does not). The weighted fusion finds the
+largest set of sensors whose poses agree, two poses agreeing when they lie within `AGREE_C` times the
+larger of their two median errors, and averages that set with inverse-variance weights 1/median²; the
+sensors outside it do not count for this frame.
 """
 
 from __future__ import annotations
@@ -14,20 +17,19 @@ from typing import Any
 
 import numpy as np
 
-from unloc_core.geometry import fuse_poses, rotation_error_deg
+from unloc_core.geometry import fuse_poses
 from unloc_core.sensors import short_name
 
 FUSION_MODES = ("auto", "mean", "weighted")
-HUBER_C = 2.0  # residuals beyond this many held-out errors lose weight
-IRLS_STEPS = 10
+AGREE_C = 4.0  # two poses agree within this many (larger) held-out median errors
 # Held-out errors below these count as these: a weight stays finite for a perfect validation.
 _FLOOR_M, _FLOOR_DEG = 0.01, 0.01
 
 
 @dataclass(frozen=True)
 class Fusion:
-    """Equal weights (no errors given) or a robust fusion from each sensor's held-out mean translation (m)
-    and rotation (deg) error."""
+    """Equal weights (no errors given) or the consensus fusion from each sensor's typical held-out
+    translation (m) and rotation (deg) error: its median where the validation gives one, else its mean."""
 
     t_error_m: Mapping[str, float] = field(default_factory=dict)
     r_error_deg: Mapping[str, float] = field(default_factory=dict)
@@ -40,9 +42,15 @@ class Fusion:
 
     @classmethod
     def from_errors(cls, errors: Mapping[str, Mapping[str, float]], source: str = "") -> Fusion:
-        """From the trainer's validation entries (t_mean_m, r_mean_deg per sensor)."""
-        return cls({s: max(float(e["t_mean_m"]), _FLOOR_M) for s, e in errors.items()},
-                   {s: max(float(e["r_mean_deg"]), _FLOOR_DEG) for s, e in errors.items()}, source)
+        """From the trainer's validation entries per sensor (t_median_m and r_median_deg, or for older
+        checkpoints t_mean_m and r_mean_deg)."""
+
+        def typical(e: Mapping[str, float], median: str, mean: str, floor: float) -> float:
+            return max(float(e[median] if median in e else e[mean]), floor)
+
+        return cls({s: typical(e, "t_median_m", "t_mean_m", _FLOOR_M) for s, e in errors.items()},
+                   {s: typical(e, "r_median_deg", "r_mean_deg", _FLOOR_DEG) for s, e in errors.items()},
+                   source)
 
     def fuse(self, names: Sequence[str], positions: np.ndarray, quats_xyzw: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -53,24 +61,19 @@ class Fusion:
         if missing:
             raise ValueError(f"no held-out error for {', '.join(missing)}: cannot weight its pose")
         pos = np.asarray(positions, np.float64)
-        quats = np.asarray(quats_xyzw, np.float64)
         et = np.array([self.t_error_m[s] for s in names])
         er = np.array([self.r_error_deg[s] for s in names])
         wt, wr = 1.0 / et**2, 1.0 / er**2
-        p, q = fuse_poses(pos, quats, wt, wr)
-        for _ in range(IRLS_STEPS):
-            dt = np.linalg.norm(pos - p, axis=1) / et
-            dr = rotation_error_deg(quats, q) / er
-            p_new, q_new = fuse_poses(pos, quats, wt * _huber(dt), wr * _huber(dr))
-            done = np.linalg.norm(p_new - p) < 1e-6 and abs(float(np.dot(q_new, q))) > 1.0 - 1e-12
-            p, q = p_new, q_new
-            if done:
-                break
-        return p, q
+        agree = (np.linalg.norm(pos[:, None] - pos[None], axis=2)
+                 <= AGREE_C * np.maximum(et[:, None], et[None, :]))
+        # The largest agreeing set; among sets of one size, the most precise.
+        best = int(np.argmax(agree.sum(axis=1) + (agree * wt).sum(axis=1) / (wt.sum() * 2.0)))
+        inside = agree[best].astype(np.float64)
+        return fuse_poses(pos, np.asarray(quats_xyzw, np.float64), wt * inside, wr * inside)
 
     def describe(self, sensors: Sequence[str] | None = None) -> str:
         """One line for reports and status: the mode and each sensor's share of the translation and of
-        the rotation (each weighted by its own held-out error)."""
+        the rotation when all agree (each weighted by its own held-out error)."""
         if not self.t_error_m:
             return "mean (equal weights)"
         names = [s for s in (sensors or self.t_error_m) if s in self.t_error_m]
@@ -83,11 +86,6 @@ class Fusion:
         source = f" ({self.source})" if self.source else ""
         return (f"weighted by held-out error{source}: translation {shares(self.t_error_m)}; "
                 f"rotation {shares(self.r_error_deg)}")
-
-
-def _huber(residual: np.ndarray) -> np.ndarray:
-    """Huber weights of residuals in units of the held-out error: 1 inside HUBER_C, then HUBER_C/r."""
-    return np.minimum(1.0, HUBER_C / np.maximum(residual, 1e-12))
 
 
 def held_out_errors(meta: Mapping[str, Any], refined: bool = False
