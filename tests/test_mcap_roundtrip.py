@@ -96,7 +96,6 @@ def worker_status(ts: int) -> dict:
                 "frames_used": 0,
                 "dropped_stale": 0,
                 "bad_payloads": 0,
-                "last_frame_ns": None,
                 "alive": False,
             },
         },

@@ -50,13 +50,12 @@ STATUS = {
             "frames_used": 0,
             "dropped_stale": 0,
             "bad_payloads": 0,
-            "last_frame_ns": None,
             "alive": False,
         }
     },
     "estimates_published": 0,
     "predictions_skipped": 0,
-    "latency_ms": {"p50": None, "p95": None, "count": 0},
+    "latency_ms": {"count": 0},
     "state": "idle_no_sensors",
     "message": "no sensor alive",
 }

@@ -282,10 +282,13 @@ class Worker:
                 if st.frames_in or s in selected:
                     per[s] = {"frames_in": st.frames_in, "frames_used": st.frames_used,
                               "dropped_stale": st.dropped_stale, "bad_payloads": st.bad_payloads,
-                              "last_frame_ns": st.last_frame_ns, "alive": is_alive}
+                              "alive": is_alive}
+                    if st.last_frame_ns is not None:  # absent before the first frame (no nulls: viewers)
+                        per[s]["last_frame_ns"] = st.last_frame_ns
             lat = np.asarray(self.latencies, dtype=float)
-            latency = {"p50": float(np.percentile(lat, 50)) if lat.size else None,
-                       "p95": float(np.percentile(lat, 95)) if lat.size else None, "count": int(lat.size)}
+            latency: dict[str, Any] = {"count": int(lat.size)}
+            if lat.size:
+                latency.update(p50=float(np.percentile(lat, 50)), p95=float(np.percentile(lat, 95)))
             extra = {"fusion": self.predictor.fusion} if self.predictor.fusion else {}
             return {"name": self.opts.name, "model_id": self.predictor.model_id, **extra,
                     "timestamp_ns": time.time_ns(), "uptime_s": round(now - self.started, 3),
