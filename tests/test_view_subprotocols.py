@@ -1,5 +1,5 @@
 """`unloc view`'s WebSocket server speaks to clients of either Foxglove subprotocol name: the SDK's
-(foxglove.sdk.v1) and the ws-protocol's (foxglove.websocket.v1, older Lichtblick and the ws-protocol client)."""
+(foxglove.sdk.v1) and the ws-protocol's (foxglove.websocket.v1: older Lichtblick, the ws-protocol client)."""
 
 from __future__ import annotations
 
