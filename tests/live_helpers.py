@@ -37,8 +37,10 @@ OFFSETS_NS = {"velodyne_left": 0, "velodyne_right": 7_000_000, "mono_left": 3_00
 
 
 def write_drive(path: Path, seconds: float = 2.0, sensors: tuple[str, ...] = SENSORS,
-                ground_truth: bool = True, extra_topics: bool = True) -> dict[str, int]:
-    """A tiny drive with McapWriter: LiDARs at 20 Hz, the camera at 10 Hz, ground truth and tf_static."""
+                ground_truth: bool = True, extra_topics: bool = True,
+                file_records: bool = False) -> dict[str, int]:
+    """A tiny drive with McapWriter: LiDARs at 20 Hz, the camera at 10 Hz, ground truth and tf_static
+    (with `file_records`: a metadata record and a calibration attachment too)."""
     from unloc_stream import foxglove_msgs as fm
     from unloc_stream.mcap_writer import McapWriter
 
@@ -51,6 +53,9 @@ def write_drive(path: Path, seconds: float = 2.0, sensors: tuple[str, ...] = SEN
         events += [(T0 + offset + int(i * 1e9 / hz), sensor) for i in range(int(seconds * hz))]
     events.sort()
     with McapWriter(path) as w:
+        if file_records:
+            w.add_metadata("dataset", {"name": "test drive", "utm_zone": "30U"})
+            w.add_attachment("calib/mono_left.txt", b"fx 400\nfy 400\n", "text/plain", T0, T0 - 5)
         if extra_topics:
             for sensor in sensors:
                 w.write("/tf_static", "foxglove.FrameTransform",

@@ -317,7 +317,7 @@ def test_the_recorder_says_how_many_messages_wait_to_be_written(tmp_path: Path, 
     from unloc_stream.zenoh_wire import WireTimes, local_schema
 
     out = tmp_path / "rec.mcap"
-    rec = Recorder(None, PREFIX, out, progress=False)
+    rec = Recorder(None, PREFIX, out, progress=False, order_hold_s=0.0)  # each written as it is taken
     rec._schemas["/unloc/estimate/w"] = local_schema("/unloc/estimate/w", "unloc.PoseEstimate")
     n = WAITING_SHOWN + 10
     for i in range(n):
@@ -336,7 +336,7 @@ def test_the_recorder_says_how_many_messages_wait_to_be_written(tmp_path: Path, 
     assert [m[0] for m in _messages(out)["/unloc/estimate/w"]] == [T0 + i for i in range(n)]
     # Far behind (here WAITING_WARNED at 25): one warning line, the first time only, also with --quiet.
     monkeypatch.setattr(recorder_mod, "WAITING_WARNED", 25)
-    rec = Recorder(None, PREFIX, tmp_path / "far.mcap", progress=False)
+    rec = Recorder(None, PREFIX, tmp_path / "far.mcap", progress=False, order_hold_s=0.0)
     rec._schemas["/unloc/estimate/w"] = local_schema("/unloc/estimate/w", "unloc.PoseEstimate")
     for i in range(n):
         times = WireTimes(T0 + i, T0 + i, i, "/unloc/estimate/w").pack()

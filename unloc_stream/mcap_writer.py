@@ -198,6 +198,7 @@ class McapWriter:
         self._channels: dict[str, tuple[int, str, str]] = {}
         self.counts: dict[str, int] = {}
         self._chunk_bytes = 0
+        self._chunk_last_log = -1
         self._chunk_t0: float | None = None
         self._need_sync = False
         self._closed = False
@@ -348,6 +349,9 @@ class McapWriter:
             raise UnlocError(f"{topic}: negative time (log {log_time}, publish {publish})")
         with self._lock:
             self._check_open()
+            if self._chunk_t0 is not None and log_time < self._chunk_last_log:
+                self._close_chunk()  # within a chunk log times never go back (streaming readers)
+            self._chunk_last_log = max(self._chunk_last_log, log_time)
             count = self.counts[topic]
             self._guard(
                 self._mcap.add_message,
@@ -373,6 +377,7 @@ class McapWriter:
             self._guard(self._mcap.flush)
         self._chunk_bytes = 0
         self._chunk_t0 = None
+        self._chunk_last_log = -1
         self._need_sync = True
 
     def _flush_loop(self) -> None:

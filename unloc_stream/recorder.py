@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 
 from unloc_stream.errors import UnlocError
+from unloc_stream.file_records import FileRecordCollector, write_file_records
+from unloc_stream.log_order import DEFAULT_HOLD_S, LogTimeOrder
 from unloc_stream.progress import Progress
 from unloc_stream.topics import key_to_topic
 from unloc_stream.zenoh_wire import (
@@ -93,7 +95,7 @@ class RecordStats:
     too_many_topics: int = 0
 
     def as_dict(self) -> dict[str, Any]:
-        """A JSON-friendly summary (latency: publish -> written, ms)."""
+        """A JSON-friendly summary (latency: publish -> taken by the writer, before the log-time hold; ms)."""
         lat = np.asarray(self.latency_ms, dtype=float)
         latency = {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                    "p99": float(np.percentile(lat, 99)) if lat.size else None, "count": int(lat.size)}
@@ -163,6 +165,7 @@ class _IdleWriter:
                     item = rec._queue.get(timeout=0.1)
                 except queue.Empty:
                     rec._retry_pending(self._writer, self._bar)
+                    rec._write_due(self._writer, self._bar)
                     continue
                 rec._handle(self._writer, self._bar, item)
         except BaseException as exc:  # a write failure: the recorder's thread raises it
@@ -196,7 +199,7 @@ class Recorder:
     def __init__(self, session: Any, prefix: str, out: Path, topics: list[str] | None = None,
                  name: str = "recorder", flush_interval_s: float = 1.0, progress: bool = True,
                  compression: str = "zstd", zstd_level: int | None = None, yield_cpu: bool = False,
-                 max_queue_mb: float = DEFAULT_MAX_QUEUE_MB) -> None:
+                 max_queue_mb: float = DEFAULT_MAX_QUEUE_MB, order_hold_s: float = DEFAULT_HOLD_S) -> None:
         self.session = session
         self.prefix = prefix.rstrip("/")
         self.out = Path(out)
@@ -220,6 +223,9 @@ class Recorder:
         self._counts: dict[tuple[str, str | None], int] = {}
         self._topics: set[str] = set()
         self._reported: dict[str, int] = defaultdict(int)
+        self._order = LogTimeOrder(order_hold_s)
+        self.file_records = FileRecordCollector(session, self.prefix, frozenset({LOSS_METADATA}))
+        self._sources: set[str] = set()
 
     def _on_sample(self, sample: Any) -> None:
         """The Zenoh callback: follow the publisher's count and queue the sample (never blocks, never
@@ -298,6 +304,7 @@ class Recorder:
         # A history subscriber: a recorder started after the replay still gets /tf_static.
         sub = declare_history_subscriber(self.session, f"{self.prefix}/**", self._on_sample)
         token = self.session.liveliness().declare_token(recorder_token_key(self.prefix, self.name))
+        self.file_records.ask()  # a replay already running: its file's metadata and attachments
         idle = _IdleWriter(self, writer, bar) if self.yield_cpu else None
         if idle is not None:
             self.stats.writer = "idle priority"
@@ -314,6 +321,7 @@ class Recorder:
                                          f"messages (more than {TAKEOVER_BACKLOG} were waiting)")
                 self._drain(writer, bar, block_s=0.1)
                 self._retry_pending(writer, bar)
+                self._write_due(writer, bar)
             done = True
         finally:
             token.undeclare()
@@ -326,6 +334,11 @@ class Recorder:
                         idle.hand_over()
         self._drain(writer, bar, block_s=0.0)
         self._retry_pending(writer, bar, final=True)
+        for topic, times, data in self._order.drain():
+            self._emit(writer, bar, topic, times, data)
+        write_file_records(writer, self.file_records.finish())
+        for line in self.file_records.refused[:REPORTED_PER_KIND]:
+            print(f"record: {line}", file=sys.stderr)
         self.stats.schemas_refused = list(self.book.refusals)
         writer.add_metadata(LOSS_METADATA, self.stats.loss_metadata())
 
@@ -343,6 +356,9 @@ class Recorder:
 
     def _handle(self, writer: Any, bar: Progress, item: _Incoming) -> None:
         self._release(len(item.data))
+        if item.source is not None and item.source not in self._sources and len(self._sources) < MAX_SOURCES:
+            self._sources.add(item.source)
+            self.file_records.ask()  # a new publisher session may be a replay with a file's records
         if is_schema_key(self.prefix, item.key):
             try:
                 info = SchemaInfo.unpack(item.data)
@@ -500,6 +516,17 @@ class Recorder:
                       f"for its schema", file=sys.stderr)
 
     def _write(self, writer: Any, bar: Progress, topic: str, times: WireTimes, data: bytes) -> None:
+        """Hold the message for log-time order (its bytes count against the queue's limit meanwhile)."""
+        self._hold(len(data))
+        self._order.push(times.log_time_ns, (topic, times, data))
+        self._write_due(writer, bar)
+
+    def _write_due(self, writer: Any, bar: Progress) -> None:
+        for topic, times, data in self._order.due():
+            self._release(len(data))
+            self._emit(writer, bar, topic, times, data)
+
+    def _emit(self, writer: Any, bar: Progress, topic: str, times: WireTimes, data: bytes) -> None:
         info = self._schemas[topic]
         try:
             writer.write_raw(topic, info.schema_name, info.message_encoding, info.schema_encoding,

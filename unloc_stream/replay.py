@@ -16,6 +16,7 @@ from typing import Any
 
 from unloc_core.sensors import SENSOR_MODALITY
 from unloc_stream.errors import UnlocError
+from unloc_stream.file_records import FileRecordServer, read_file_records
 from unloc_stream.progress import Progress
 from unloc_stream.topics import TF_STATIC, sensor_topic
 from unloc_stream.zenoh_wire import MAX_WIRE_INT, SchemaInfo, SchemaServer, TopicPublisher
@@ -179,7 +180,8 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
         held = None
         if preload:
             held, stats.preloaded_bytes = preload_messages(reader, path, chosen)
-        with SchemaServer(session, prefix) as schemas:
+        with SchemaServer(session, prefix) as schemas, \
+                FileRecordServer(session, prefix, read_file_records(reader)):
             publishers = {t: TopicPublisher(session, prefix, infos[t], schemas, announce=False,
                                             latched=latched_depth(t, table[t].count))
                           for t in chosen}
