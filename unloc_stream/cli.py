@@ -16,6 +16,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
              "describe the file: channels, rates, times, metadata, damage"),
     "convert": ("unloc_stream.cmd_convert", "oxford|apollo|kitti|pcd SRC -o OUT.mcap",
                 "convert one dataset folder to one MCAP file"),
+    "export": ("unloc_stream.cmd_export", "ros2 FILE.mcap -o OUT/",
+               "write the file as a ROS 2 bag (rosbag2 folder, MCAP storage, CDR)"),
     "model": ("unloc_stream.cmd_model", "[--preset paper|small | --checkpoint CKPT]",
               "print the network's stage shapes and parameter counts"),
     "train": ("unloc_stream.cmd_train", "FILE.mcap... -o CKPT",
