@@ -37,6 +37,7 @@ from unloc_stream.zenoh_config import free_port, port_is_free
 from unloc_stream.zenoh_wire import WireTimes
 
 PREFIX = "unloc/wt"
+ROS_DOMAIN = 7
 NAME = "w1"
 ALL = ["velodyne_left", "velodyne_right", "mono_left"]
 # Two publisher processes: the right LiDAR alone (to be killed), and the rest.
@@ -78,7 +79,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     port, view_port = free_port(), free_port()
     with processes(tmp) as procs, session(port, listen=True) as sess:
         net = ["--prefix", PREFIX, "--connect", f"tcp/127.0.0.1:{port}"]
-        procs.start("worker", unloc("localize", "--model", str(ckpt), "--name", NAME, *net))
+        procs.start("worker", unloc("localize", "--model", str(ckpt), "--name", NAME, "--ros2", "--domain",
+                                    str(ROS_DOMAIN), *net))
         procs.start("view", unloc("view", "--port", str(view_port), *net))
         state = Live(procs, port, drive, sess, view_port)
         for group in GROUPS:
@@ -120,6 +122,59 @@ def test_estimates_use_every_selected_sensor_with_the_pacing_time(live: Live) ->
     assert status["estimates_published"] >= len(full)
     lat = status["latency_ms"]
     assert lat["count"] > 0 and lat["p95"] >= lat["p50"] > 0
+
+
+def test_ros2_nodes_get_the_estimates_on_rmw_zenoh_keys(live: Live) -> None:
+    """Keys, CDR payloads, attachments and liveliness tokens as rmw_zenoh's design has them, decoded here
+    with rosbags' deserializer and Zenoh's own deserializer."""
+    import re
+
+    import zenoh
+    from rosbags.typesys import Stores, get_typestore
+
+    msgtype = "geometry_msgs/msg/PoseWithCovarianceStamped"
+    store = get_typestore(Stores.ROS2_JAZZY)
+    got: list[tuple[str, bytes, bytes, str]] = []
+    def take(s: Any) -> None:
+        got.append((str(s.key_expr), s.payload.to_bytes(), s.attachment.to_bytes(), str(s.encoding)))
+
+    sub = live.session.declare_subscriber(f"{ROS_DOMAIN}/**", zenoh.handlers.Callback(take))
+    try:
+        wait_for(lambda: len(got) >= 4, 30.0, "four ROS 2 poses")
+    finally:
+        sub.undeclare()
+    replies = live.session.liveliness().get(f"@ros2_lv/{ROS_DOMAIN}/**", timeout=5.0)
+    tokens = sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+    type_hash = store.hash_rihs01(msgtype)
+    assert re.fullmatch(r"RIHS01_[0-9a-f]{64}", type_hash)
+    key = f"{ROS_DOMAIN}/unloc/pose/geometry_msgs::msg::dds_::PoseWithCovarianceStamped_/{type_hash}"
+    estimates = {e["timestamp_ns"]: e for e in live.tap.since(0)}
+    sequences, gids = [], set()
+    for k, payload, att, encoding in got:
+        assert k == key and encoding.startswith("application/cdr")
+        msg = store.deserialize_cdr(payload, msgtype)
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        seq, ts, gid_len, gid = struct.unpack("<qqB16s", att)  # rmw_zenoh: int64, int64, then 16 gid bytes
+        assert (ts, gid_len, len(att)) == (stamp, 16, 33)
+        sequences.append(seq)
+        gids.add(gid)
+        est = wait_for(lambda stamp=stamp: estimates.get(stamp) or {
+            e["timestamp_ns"]: e for e in live.tap.since(0)}.get(stamp), 10.0, "its unloc estimate")
+        p = msg.pose.pose.position
+        assert (p.x, p.y, p.z) == tuple(est["pose"]["position"][c] for c in "xyz")
+        assert msg.header.frame_id == est["frame_id"] and not msg.pose.covariance.any()
+    assert sequences == list(range(sequences[0], sequences[0] + len(sequences))) and len(gids) == 1
+    node = [t for t in tokens if "/NN/" in t]
+    pub = [t for t in tokens if "/MP/" in t]
+    assert len(node) == 1 and len(pub) == 1, tokens
+    parts = pub[0].split("/")
+    zid = parts[2]  # the worker's Zenoh session
+    assert parts[:2] == ["@ros2_lv", str(ROS_DOMAIN)]
+    assert zid in {str(z) for z in live.session.info.peers_zid()}
+    assert parts[3:] == ["0", "1", "MP", "%", "%", f"unloc_{NAME}", "%unloc%pose",
+                         "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_", type_hash,
+                         "1:2:1,10:0,0:0,0:1,0,0"]
+    assert node[0] == f"@ros2_lv/{ROS_DOMAIN}/{zid}/0/0/NN/%/%/unloc_{NAME}"
 
 
 def test_setting_sensors_changes_the_estimates_that_follow(live: Live) -> None:

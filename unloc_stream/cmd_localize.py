@@ -50,6 +50,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torch CPU threads (few threads keep the latency of one prediction low)")
     add_fusion_argument(parser)
     add_refine_argument(parser)
+    parser.add_argument("--ros2", action="store_true",
+                        help="also publish the estimates for ROS 2 nodes on rmw_zenoh (geometry_msgs/msg/"
+                             "PoseWithCovarianceStamped on --ros2-topic; `ros2 topic echo /unloc/pose` with "
+                             "RMW_IMPLEMENTATION=rmw_zenoh_cpp on the same Zenoh network reads them)")
+    parser.add_argument("--domain", type=int, default=None, metavar="N",
+                        help="the ROS domain id of --ros2 (default: $ROS_DOMAIN_ID, else 0)")
+    parser.add_argument("--ros2-topic", default="/unloc/pose", help="the ROS 2 topic of --ros2")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final status here")
     add_quiet_argument(parser, "no ready line on stderr and no final status on stdout (warnings stay)")
     add_zenoh_arguments(parser)
@@ -94,6 +101,23 @@ def check_trained_for(args: argparse.Namespace, known: tuple[str, ...], sensors:
                          f"(it knows {', '.join(known)})")
 
 
+def ros2_domain_of(args: argparse.Namespace) -> int | None:
+    """The ROS domain of --ros2 (--domain, else $ROS_DOMAIN_ID, else 0); None without --ros2."""
+    from unloc_stream.ros2_live import check_domain
+
+    if not args.ros2:
+        if args.domain is not None:
+            raise UnlocError("--domain: only with --ros2")
+        return None
+    text = str(args.domain) if args.domain is not None else os.environ.get("ROS_DOMAIN_ID", "0")
+    where = "--domain" if args.domain is not None else "ROS_DOMAIN_ID"
+    try:
+        return check_domain(int(text))
+    except ValueError as exc:
+        raise UnlocError(f"{where} {text!r}: {exc}" if "domain id" in str(exc) else
+                         f"{where} {text!r}: not a number") from None
+
+
 def run(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM; print the final status."""
     from unloc_stream.live_signals import stop_on_signals, write_summary
@@ -106,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     check_device(args.device)
     if args.threads < 1:
         raise UnlocError(f"--threads {args.threads}: must be >= 1")
+    ros2_domain = ros2_domain_of(args)
     try:
         predictor = Predictor.from_checkpoint(args.model, device=args.device, fusion=args.fusion,
                                                refine=args.refine)
@@ -124,7 +149,9 @@ def run(args: argparse.Namespace) -> int:
     # interval (default 5 ms) lets them take each frame sooner.
     sys.setswitchinterval(0.001)
     with stop_on_signals() as stop, session_scope(opts) as session:
-        worker = Worker(session, predictor, WorkerOptions(opts.prefix, name, sensors, pace, args.max_age))
+        settings = WorkerOptions(opts.prefix, name, sensors, pace, args.max_age, ros2_domain=ros2_domain,
+                                 ros2_topic=args.ros2_topic)
+        worker = Worker(session, predictor, settings)
 
         def ready() -> None:
             if args.quiet:

@@ -185,6 +185,9 @@ class WorkerOptions:
     pace: str | None = None
     max_age_s: float | None = None
     status_period_s: float = STATUS_PERIOD_S
+    ros2_domain: int | None = None
+    """Also publish the estimates for ROS 2 nodes (rmw_zenoh) in this domain; None: not."""
+    ros2_topic: str = "/unloc/pose"
 
 
 def _decode_sample(sensor: str, data: bytes, encoding: str, log_time_ns: int) -> Any:
@@ -475,6 +478,8 @@ class Worker:
         pose_pb = pose_in_frame(int(pace_ns), WORLD_FRAME, np.asarray(pos), np.asarray(quat))
         publishers["pose"].put(pose_pb.SerializeToString(), pace_ns)
         publishers["estimate"].put(json.dumps(estimate).encode(), pace_ns)
+        if "ros2" in publishers:
+            publishers["ros2"].put_pose(int(pace_ns), WORLD_FRAME, pos, quat)
         with self._lock:
             self.estimates += 1
             self.latencies.append(latency_ms)
@@ -565,6 +570,11 @@ class Worker:
                                             ("estimate", estimate_topic(name), "unloc.PoseEstimate"),
                                             ("status", worker_status_topic(name), "unloc.WorkerStatus"))
             }
+            if self.opts.ros2_domain is not None:
+                from unloc_stream.ros2_live import Ros2PosePublisher
+
+                publishers["ros2"] = Ros2PosePublisher(self.session, self.opts.ros2_domain, name,
+                                                       self.opts.ros2_topic)
             try:
                 for s in self.states:
                     subs[s] = self.session.declare_subscriber(

@@ -1,0 +1,185 @@
+"""Live estimates a ROS 2 node reads through rmw_zenoh: the key expressions, CDR payloads, attachment and
+liveliness tokens of rmw_zenoh's design (ROS 2 Jazzy and later), on the worker's own Zenoh session.
+
+- data key: `<domain>/<topic without its leading />/<DDS type name>/<type hash>`, for example
+  `0/unloc/pose/geometry_msgs::msg::dds_::PoseWithCovarianceStamped_/RIHS01_<64 hex>`;
+- payload: the message in CDR (little-endian encapsulation), serialized by rosbags;
+- attachment: the sequence number (int64), the source timestamp (int64 ns) and the publisher's 16-byte
+  gid, in Zenoh's own serialization (zenoh.ext.z_serialize): 8 + 8 + 1 + 16 bytes;
+- liveliness tokens, so that `ros2 topic list` and `ros2 topic echo` discover the publisher:
+  `@ros2_lv/<domain>/<zid>/<node id>/<node id>/NN/<enclave>/<namespace>/<node>` for the node and
+  `@ros2_lv/<domain>/<zid>/<node id>/<entity id>/MP/<enclave>/<namespace>/<node>/<topic>/<type>/<hash>/<qos>`
+  for the publisher, with `/` in names written as `%` and an empty name as `%`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from functools import cache
+from typing import Any
+
+POSE_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+DEFAULT_POSE_TOPIC = "/unloc/pose"
+ADMIN_SPACE = "@ros2_lv"
+QOS_RELIABLE_VOLATILE_KEEP_LAST_10 = "1:2:1,10:0,0:0,0:1,0,0"
+"""reliability:durability:history,depth:deadline s,ns:lifespan s,ns:liveliness,lease s,ns (rmw enum values:
+reliable 1, volatile 2, keep-last 1, automatic 1; a zero duration is rmw's "unspecified")."""
+MAX_DOMAIN = 232
+"""The largest ROS domain id (as in DDS, 0..232)."""
+
+
+@cache
+def typestore() -> Any:
+    """The rosbags type store of the ROS 2 distribution whose type hashes the keys carry."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def dds_type_name(msgtype: str) -> str:
+    """`geometry_msgs/msg/Pose` -> `geometry_msgs::msg::dds_::Pose_` (the type name in keys and tokens)."""
+    pkg, kind, name = msgtype.split("/")
+    return f"{pkg}::{kind}::dds_::{name}_"
+
+
+def mangle(name: str) -> str:
+    """A ROS name in a liveliness token: each `/` written as `%`; an empty name is `%`."""
+    return name.replace("/", "%") if name else "%"
+
+
+def data_key(domain: int, topic: str, msgtype: str) -> str:
+    """The key expression of a topic's samples."""
+    return f"{domain}/{topic.strip('/')}/{dds_type_name(msgtype)}/{typestore().hash_rihs01(msgtype)}"
+
+
+def node_token(domain: int, zid: str, node_id: int, node: str, namespace: str = "", enclave: str = "") -> str:
+    """The liveliness token of a node."""
+    return f"{ADMIN_SPACE}/{domain}/{zid}/{node_id}/{node_id}/NN/{mangle(enclave)}/{mangle(namespace)}/{node}"
+
+
+def publisher_token(
+    domain: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    node: str,
+    topic: str,
+    msgtype: str,
+    qos: str = QOS_RELIABLE_VOLATILE_KEEP_LAST_10,
+    namespace: str = "",
+    enclave: str = "",
+) -> str:
+    """The liveliness token of a publisher."""
+    return (
+        f"{ADMIN_SPACE}/{domain}/{zid}/{node_id}/{entity_id}/MP/{mangle(enclave)}/{mangle(namespace)}/"
+        f"{node}/{mangle(topic)}/{dds_type_name(msgtype)}/{typestore().hash_rihs01(msgtype)}/{qos}"
+    )
+
+
+def attachment(sequence: int, source_timestamp_ns: int, gid: bytes) -> bytes:
+    """rmw_zenoh's attachment: sequence number, source timestamp, 16-byte gid (Zenoh serialization)."""
+    from zenoh.ext import Int64, z_serialize
+
+    if len(gid) != 16:
+        raise ValueError(f"a gid has 16 bytes, not {len(gid)}")
+    return z_serialize((Int64(sequence), Int64(source_timestamp_ns), gid)).to_bytes()
+
+
+def parse_attachment(data: bytes) -> tuple[int, int, bytes]:
+    """(sequence number, source timestamp ns, gid) of an rmw_zenoh attachment; ValueError if it is none."""
+    from zenoh import ZBytes
+    from zenoh.ext import Int64, z_deserialize
+
+    try:
+        seq, ts, gid = z_deserialize(tuple[Int64, Int64, bytes], ZBytes(data))
+    except Exception as exc:
+        raise ValueError(f"not an rmw_zenoh attachment ({type(exc).__name__})") from None
+    if len(gid) != 16:
+        raise ValueError(f"an rmw_zenoh attachment's gid has 16 bytes, not {len(gid)}")
+    return int(seq), int(ts), bytes(gid)
+
+
+def check_domain(domain: int) -> int:
+    """A ROS domain id; ValueError outside 0..MAX_DOMAIN."""
+    if not 0 <= int(domain) <= MAX_DOMAIN:
+        raise ValueError(f"a ROS domain id is 0..{MAX_DOMAIN}, not {domain}")
+    return int(domain)
+
+
+def ros_node_name(name: str) -> str:
+    """A valid ROS node name from a worker name: letters, digits and `_`, not starting with a digit."""
+    import re
+
+    out = re.sub(r"[^A-Za-z0-9_]", "_", name) or "unloc"
+    return f"unloc_{out}" if not out.startswith("unloc") else out
+
+
+class Ros2PosePublisher:
+    """Publishes each estimate as geometry_msgs/msg/PoseWithCovarianceStamped on `topic`, as a node
+    `node` of ROS domain `domain`, with its node and publisher liveliness tokens; `close()` withdraws all.
+    The covariance is unknown and left zero."""
+
+    NODE_ID, ENTITY_ID = 0, 1
+
+    def __init__(self, session: Any, domain: int, node: str, topic: str = DEFAULT_POSE_TOPIC) -> None:
+        import zenoh
+
+        self.domain = check_domain(domain)
+        self.node, self.topic = ros_node_name(node), "/" + topic.strip("/")
+        zid = str(session.zid())
+        self.key = data_key(self.domain, self.topic, POSE_TYPE)
+        self.gid = hashlib.sha256(f"{zid}/{self.NODE_ID}/{self.ENTITY_ID}".encode()).digest()[:16]
+        self._types = typestore().types
+        self._lock = threading.Lock()
+        self._sequence = 0
+        self._publisher = session.declare_publisher(
+            self.key,
+            encoding=zenoh.Encoding("application/cdr"),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        liveliness = session.liveliness()
+        self.tokens = [
+            node_token(self.domain, zid, self.NODE_ID, self.node),
+            publisher_token(self.domain, zid, self.NODE_ID, self.ENTITY_ID, self.node, self.topic, POSE_TYPE),
+        ]
+        self._declared = [liveliness.declare_token(t) for t in self.tokens]
+
+    def message(self, stamp_ns: int, frame_id: str, position: Any, orientation_xyzw: Any) -> Any:
+        """The ROS 2 message of one estimate."""
+        import numpy as np
+
+        t = self._types
+        pose = t["geometry_msgs/msg/Pose"](
+            position=t["geometry_msgs/msg/Point"](
+                x=float(position[0]), y=float(position[1]), z=float(position[2])
+            ),
+            orientation=t["geometry_msgs/msg/Quaternion"](
+                **{k: float(v) for k, v in zip("xyzw", orientation_xyzw, strict=True)}
+            ),
+        )
+        header = t["std_msgs/msg/Header"](
+            stamp=t["builtin_interfaces/msg/Time"](
+                sec=int(stamp_ns) // 1_000_000_000, nanosec=int(stamp_ns) % 1_000_000_000
+            ),
+            frame_id=frame_id,
+        )
+        return t[POSE_TYPE](
+            header=header, pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36))
+        )
+
+    def put_pose(self, stamp_ns: int, frame_id: str, position: Any, orientation_xyzw: Any) -> None:
+        """Publish one estimate (the source timestamp is the estimate's time, as its header's stamp)."""
+        payload = typestore().serialize_cdr(
+            self.message(stamp_ns, frame_id, position, orientation_xyzw), POSE_TYPE
+        )
+        with self._lock:
+            self._sequence += 1
+            att = attachment(self._sequence, int(stamp_ns), self.gid)
+            self._publisher.put(bytes(payload), attachment=att)
+
+    def close(self) -> None:
+        """Withdraw the tokens and the publisher."""
+        for token in self._declared:
+            token.undeclare()
+        self._publisher.undeclare()
