@@ -92,13 +92,44 @@ def _pose(types: Any, position: Any, orientation: Any) -> Any:
     )
 
 
-class _Converter:
-    """Turns one decoded source message into its ROS 2 message (rosbags' typestore classes)."""
+class Ros2Converter:
+    """Turns one source message into its ROS 2 message (rosbags' typestore classes): for the export,
+    and for the live topics of `unloc replay --ros2`."""
 
     def __init__(self, typestore: Any, base_frame: str) -> None:
         self.ts = typestore
         self.t = typestore.types
         self.base_frame = base_frame
+
+    @staticmethod
+    def parse(schema_name: str, data: bytes, where: str) -> Any:
+        """The Foxglove protobuf message of `data`; UnlocError naming `where` when it does not parse."""
+        from unloc_stream import foxglove_msgs as fm
+
+        pb = fm.message_class(schema_name)()
+        try:
+            pb.ParseFromString(data)
+        except Exception as exc:
+            raise UnlocError(f"{where}: invalid {schema_name} protobuf: {exc}") from None
+        return pb
+
+    def convert(self, schema_name: str, message_encoding: str, msgtype: str, data: bytes, where: str) -> Any:
+        """The ROS 2 message of one source message (see `plan_topics` for `msgtype`)."""
+        if message_encoding == "json":
+            if msgtype == JSON_TEXT_TYPE:
+                return self.text(data, where)
+            return self.estimate(_json(data, where), where)
+        pb = self.parse(schema_name, data, where)
+        build: dict[str, Callable[[Any, str], Any]] = {
+            "foxglove.PointCloud": self.point_cloud,
+            "foxglove.RawImage": self.raw_image,
+            "foxglove.CompressedImage": self.compressed_image,
+            "foxglove.CameraCalibration": self.camera_info,
+            "foxglove.LocationFix": self.nav_sat_fix,
+            "foxglove.FrameTransform": lambda m, _where: self.tf_message([self.transform(m)]),
+            "foxglove.PoseInFrame": self.odometry,
+        }
+        return build[schema_name](pb, where)
 
     def point_cloud(self, pb: Any, where: str) -> Any:
         from unloc_stream.mcap_decode import point_dtype
@@ -312,7 +343,6 @@ def export_ros2(src: Path, out: Path, force: bool = False, progress: bool = True
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from unloc_stream import foxglove_msgs as fm
     from unloc_stream.mcap_reader import McapReader
     from unloc_stream.progress import Progress
 
@@ -334,7 +364,7 @@ def export_ros2(src: Path, out: Path, force: bool = False, progress: bool = True
             plan, stats.left_out = plan_topics(table)
             if not plan:
                 raise UnlocError(f"{src}: no topic has a ROS 2 type (left out: {', '.join(stats.left_out)})")
-            conv = _Converter(typestore, base_frame_of(reader))
+            conv = Ros2Converter(typestore, base_frame_of(reader))
             names = {t: ros2_topic(t) for t in plan}
             stats.renamed = {t: n for t, n in names.items() if n != t}
             if len(set(names.values())) != len(names):
@@ -350,28 +380,18 @@ def export_ros2(src: Path, out: Path, force: bool = False, progress: bool = True
                     )
                     for t in plan
                 }
-                build = _builders(conv)
                 static: list[Any] = []
                 static_time: int | None = None
                 for msg in reader.messages(topics=list(plan)):
                     where = f"{src}: {msg.topic} at log time {msg.log_time_ns}"
-                    if table[msg.topic].message_encoding == "json":
-                        if plan[msg.topic] == JSON_TEXT_TYPE:
-                            ros = conv.text(msg.data, where)
-                        else:
-                            ros = conv.estimate(_json(msg.data, where), where)
-                    else:
-                        pb = fm.message_class(table[msg.topic].schema_name)()
-                        try:
-                            pb.ParseFromString(msg.data)
-                        except Exception as exc:
-                            raise UnlocError(f"{where}: invalid protobuf: {exc}") from None
-                        if msg.topic == TF_STATIC:  # one latched message with every transform
-                            static.append(conv.transform(pb))
-                            static_time = msg.log_time_ns if static_time is None else static_time
-                            bar.update(1)
-                            continue
-                        ros = build[table[msg.topic].schema_name](pb, where)
+                    info = table[msg.topic]
+                    if msg.topic == TF_STATIC and info.schema_name == "foxglove.FrameTransform":
+                        static.append(conv.transform(conv.parse(info.schema_name, msg.data, where)))
+                        static_time = msg.log_time_ns if static_time is None else static_time
+                        bar.update(1)  # one latched message with every transform, at the end
+                        continue
+                    ros = conv.convert(info.schema_name, info.message_encoding, plan[msg.topic], msg.data,
+                                       where)
                     writer.write(
                         conns[msg.topic], msg.log_time_ns, typestore.serialize_cdr(ros, plan[msg.topic])
                     )
@@ -406,19 +426,6 @@ def _json(data: bytes, where: str) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise UnlocError(f"{where}: a JSON message that is not an object")
     return obj
-
-
-def _builders(conv: _Converter) -> dict[str, Callable[[Any, str], Any]]:
-    tf = conv.transform
-    return {
-        "foxglove.PointCloud": conv.point_cloud,
-        "foxglove.RawImage": conv.raw_image,
-        "foxglove.CompressedImage": conv.compressed_image,
-        "foxglove.CameraCalibration": conv.camera_info,
-        "foxglove.LocationFix": conv.nav_sat_fix,
-        "foxglove.FrameTransform": lambda pb, where: conv.tf_message([tf(pb)]),
-        "foxglove.PoseInFrame": conv.odometry,
-    }
 
 
 def print_summary(stats: ExportStats, out: Path, stream: Any = None) -> None:
