@@ -14,8 +14,8 @@ from unloc_stream.errors import UnlocError
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "info": ("unloc_stream.cmd_info", "FILE.mcap",
              "describe the file: channels, rates, times, metadata, damage"),
-    "convert": ("unloc_stream.cmd_convert", "oxford|apollo|kitti|pcd SRC -o OUT.mcap",
-                "convert one dataset folder to one MCAP file"),
+    "convert": ("unloc_stream.cmd_convert", "oxford|apollo|kitti|pcd|rosbag SRC -o OUT.mcap",
+                "convert one dataset folder (or ROS bag) to one MCAP file"),
     "export": ("unloc_stream.cmd_export", "ros2 FILE.mcap -o OUT/",
                "write the file as a ROS 2 bag (rosbag2 folder, MCAP storage, CDR)"),
     "model": ("unloc_stream.cmd_model", "[--preset paper|small | --checkpoint CKPT]",
@@ -71,6 +71,33 @@ def add_quiet_argument(parser: argparse.ArgumentParser, also: str = "") -> None:
     off stdout (a summary), beside the progress line on stderr."""
     parser.add_argument("-q", "--quiet", action="store_true",
                         help="no progress line on stderr" + (f"; {also}" if also else ""))
+
+
+def add_ros2_arguments(parser: argparse.ArgumentParser, what: str) -> None:
+    """--ros2 and --domain, the same for every command that can also speak to ROS 2 nodes (rmw_zenoh)."""
+    parser.add_argument("--ros2", action="store_true",
+                        help=f"also publish {what} for ROS 2 nodes on rmw_zenoh's keys (CDR, its "
+                             f"attachment and liveliness tokens): `ros2 topic echo` with "
+                             f"RMW_IMPLEMENTATION=rmw_zenoh_cpp on the same Zenoh network reads them")
+    parser.add_argument("--domain", type=int, default=None, metavar="N",
+                        help="the ROS domain id of --ros2 (default: $ROS_DOMAIN_ID, else 0)")
+
+
+def ros2_domain_of(args: argparse.Namespace) -> int | None:
+    """The ROS domain of --ros2 (--domain, else $ROS_DOMAIN_ID, else 0); None without --ros2."""
+    if not args.ros2:
+        if args.domain is not None:
+            raise UnlocError("--domain: only with --ros2")
+        return None
+    text = str(args.domain) if args.domain is not None else os.environ.get("ROS_DOMAIN_ID", "0")
+    where = "--domain" if args.domain is not None else "ROS_DOMAIN_ID"
+    try:
+        domain = int(text)
+    except ValueError:
+        raise UnlocError(f"{where} {text!r}: not a number") from None
+    if not 0 <= domain <= 232:
+        raise UnlocError(f"{where} {text!r}: a ROS domain id is 0..232")
+    return domain
 
 
 def comma_list(text: str) -> list[str]:

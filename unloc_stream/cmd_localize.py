@@ -21,7 +21,9 @@ from unloc_stream.cli import (
     add_fusion_argument,
     add_quiet_argument,
     add_refine_argument,
+    add_ros2_arguments,
     check_device,
+    ros2_domain_of,
 )
 from unloc_stream.errors import UnlocError
 from unloc_stream.zenoh_config import add_zenoh_arguments
@@ -50,12 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torch CPU threads (few threads keep the latency of one prediction low)")
     add_fusion_argument(parser)
     add_refine_argument(parser)
-    parser.add_argument("--ros2", action="store_true",
-                        help="also publish the estimates for ROS 2 nodes on rmw_zenoh (geometry_msgs/msg/"
-                             "PoseWithCovarianceStamped on --ros2-topic; `ros2 topic echo /unloc/pose` with "
-                             "RMW_IMPLEMENTATION=rmw_zenoh_cpp on the same Zenoh network reads them)")
-    parser.add_argument("--domain", type=int, default=None, metavar="N",
-                        help="the ROS domain id of --ros2 (default: $ROS_DOMAIN_ID, else 0)")
+    add_ros2_arguments(parser, "the estimates (geometry_msgs/msg/PoseWithCovarianceStamped on --ros2-topic)")
     parser.add_argument("--ros2-topic", default="/unloc/pose", help="the ROS 2 topic of --ros2")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final status here")
     add_quiet_argument(parser, "no ready line on stderr and no final status on stdout (warnings stay)")
@@ -99,23 +96,6 @@ def check_trained_for(args: argparse.Namespace, known: tuple[str, ...], sensors:
     if pace and pace not in known:
         raise UnlocError(f"--pace {args.pace}: {args.model} was not trained for it "
                          f"(it knows {', '.join(known)})")
-
-
-def ros2_domain_of(args: argparse.Namespace) -> int | None:
-    """The ROS domain of --ros2 (--domain, else $ROS_DOMAIN_ID, else 0); None without --ros2."""
-    from unloc_stream.ros2_live import check_domain
-
-    if not args.ros2:
-        if args.domain is not None:
-            raise UnlocError("--domain: only with --ros2")
-        return None
-    text = str(args.domain) if args.domain is not None else os.environ.get("ROS_DOMAIN_ID", "0")
-    where = "--domain" if args.domain is not None else "ROS_DOMAIN_ID"
-    try:
-        return check_domain(int(text))
-    except ValueError as exc:
-        raise UnlocError(f"{where} {text!r}: {exc}" if "domain id" in str(exc) else
-                         f"{where} {text!r}: not a number") from None
 
 
 def run(args: argparse.Namespace) -> int:

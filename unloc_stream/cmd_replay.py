@@ -11,7 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
-from unloc_stream.cli import add_list_argument, add_quiet_argument
+from unloc_stream.cli import add_list_argument, add_quiet_argument, add_ros2_arguments, ros2_domain_of
 from unloc_stream.errors import UnlocError
 from unloc_stream.zenoh_config import add_zenoh_arguments
 
@@ -42,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="wait up to S seconds for a subscriber on every topic before starting")
     add_list_argument(parser, "--wait-for", "KEY,...",
                       "liveliness keys (e.g. PREFIX/worker/NAME), comma-separated, to see before starting")
+    add_ros2_arguments(parser, "the frames, poses and transforms (the types of `unloc export ros2`)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
     add_quiet_argument(parser, "no summary on stdout")
     add_zenoh_arguments(parser)
@@ -57,11 +58,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.file.is_file():
         raise UnlocError(f"{args.file}: no such file")
     opts = options_from_args(args)
+    ros2_domain = ros2_domain_of(args)
     with stop_on_signals() as stop, session_scope(opts) as session:
         stats = replay(session, args.file, opts.prefix, topics=args.topics, rate=args.rate, fast=args.fast,
                        loop=args.loop, wait_subscribers_s=args.wait_subscribers, stop=stop,
                        progress=not args.quiet, wait_tokens=args.wait_for, preload=args.preload,
-                       linger_s=SHM_LINGER_S if opts.shm else 0.0)
+                       linger_s=SHM_LINGER_S if opts.shm else 0.0, ros2_domain=ros2_domain)
     summary = stats.as_dict()
     write_summary(args.summary_json, summary)
     if not args.quiet:

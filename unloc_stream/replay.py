@@ -160,12 +160,14 @@ def open_replayable(path: Path) -> Any:
 def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = None, rate: float = 1.0,
            fast: bool = False, loop: bool = False, wait_subscribers_s: float = 2.0,
            stop: threading.Event | None = None, progress: bool = True,
-           wait_tokens: list[str] | None = None, preload: bool = False, linger_s: float = 0.0) -> ReplayStats:
+           wait_tokens: list[str] | None = None, preload: bool = False, linger_s: float = 0.0,
+           ros2_domain: int | None = None) -> ReplayStats:
     """Publish the file's chosen channels; returns when the file (or the stop event) ends it.
 
     With `preload` the messages are read into memory first, so no file reading runs beside the
     transport while publishing (as with live sensors); every pass of `loop` reuses them. After the
-    last message the session stays open `linger_s` (see SHM_LINGER_S)."""
+    last message the session stays open `linger_s` (see SHM_LINGER_S). With `ros2_domain` the messages
+    are also published for ROS 2 nodes (ros2_live.Ros2TopicBridge)."""
     if not fast and rate <= 0:
         raise UnlocError(f"--rate {rate}: must be > 0 (or use --fast)")
     stop = stop or threading.Event()
@@ -185,6 +187,13 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
             publishers = {t: TopicPublisher(session, prefix, infos[t], schemas, announce=False,
                                             latched=latched_depth(t, table[t].count))
                           for t in chosen}
+            bridge = None
+            if ros2_domain is not None:
+                from unloc_stream.ros2_export import base_frame_of
+                from unloc_stream.ros2_live import Ros2TopicBridge
+
+                bridge = Ros2TopicBridge(session, ros2_domain, table, chosen,
+                                         base_frame=base_frame_of(reader))
             try:
                 missing = wait_for_tokens(session, list(wait_tokens or []), wait_subscribers_s, stop)
                 if missing and not stop.is_set():
@@ -198,7 +207,7 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
                 bar = Progress(f"replay {path.name}", total=None if loop else total, enabled=progress)
                 while not stop.is_set():
                     source = held if held is not None else reader.messages(topics=chosen)
-                    _one_pass(source, publishers, rate, fast, stop, stats, bar, path)
+                    _one_pass(source, publishers, rate, fast, stop, stats, bar, path, bridge)
                     stats.passes += 1
                     if not loop:
                         break
@@ -211,13 +220,15 @@ def replay(session: Any, path: Path, prefix: str, topics: list[str] | None = Non
                     time.sleep(linger_s)
                 for pub in publishers.values():
                     pub.close()
+                if bridge is not None:
+                    bridge.close()
     stats.wall_s = time.monotonic() - started
     return stats
 
 
 def _one_pass(messages: Iterable[Any], publishers: dict[str, TopicPublisher], rate: float,
-              fast: bool, stop: threading.Event, stats: ReplayStats, bar: Progress, path: Path | None = None
-              ) -> None:
+              fast: bool, stop: threading.Event, stats: ReplayStats, bar: Progress, path: Path | None = None,
+              bridge: Any = None) -> None:
     wall0: float | None = None
     log0 = 0
     for msg in messages:
@@ -237,6 +248,8 @@ def _one_pass(messages: Iterable[Any], publishers: dict[str, TopicPublisher], ra
             raise UnlocError(f"{path}: {msg.topic}: message at log time {msg.log_time_ns} (publish time "
                              f"{msg.publish_time_ns}): beyond 2^63-1 ns, which no receiver takes; not sent")
         publishers[msg.topic].put(msg.data, msg.log_time_ns, msg.publish_time_ns, msg.sequence)
+        if bridge is not None:
+            bridge.put(msg.topic, msg.data, msg.log_time_ns)
         stats.messages += 1
         stats.nbytes += len(msg.data)
         stats.per_topic[msg.topic] = stats.per_topic.get(msg.topic, 0) + 1

@@ -115,48 +115,121 @@ def ros_node_name(name: str) -> str:
     return f"unloc_{out}" if not out.startswith("unloc") else out
 
 
-class Ros2PosePublisher:
-    """Publishes each estimate as geometry_msgs/msg/PoseWithCovarianceStamped on `topic`, as a node
-    `node` of ROS domain `domain`, with its node and publisher liveliness tokens; `close()` withdraws all.
-    The covariance is unknown and left zero."""
+def qos_text(transient_local: bool = False, depth: int = 10) -> str:
+    """A publisher's QoS in its liveliness token: reliable, keep-last `depth`, volatile or transient-local."""
+    return f"1:{1 if transient_local else 2}:1,{depth}:0,0:0,0:1,0,0"
 
-    NODE_ID, ENTITY_ID = 0, 1
 
-    def __init__(self, session: Any, domain: int, node: str, topic: str = DEFAULT_POSE_TOPIC) -> None:
+class Ros2Node:
+    """One ROS 2 node on a Zenoh session: its liveliness token, and the publishers it declares."""
+
+    NODE_ID = 0
+
+    def __init__(self, session: Any, domain: int, node: str) -> None:
+        self.session = session
+        self.domain = check_domain(domain)
+        self.node = ros_node_name(node)
+        self.zid = str(session.zid())
+        self.token = node_token(self.domain, self.zid, self.NODE_ID, self.node)
+        self._declared = session.liveliness().declare_token(self.token)
+        self._next_entity = self.NODE_ID + 1
+        self.publishers: list[Ros2Publisher] = []
+
+    def publisher(
+        self, topic: str, msgtype: str, transient_local: bool = False, depth: int = 10
+    ) -> Ros2Publisher:
+        """A publisher of `msgtype` on `topic`; a transient-local one keeps its last `depth` messages for
+        subscribers that join later."""
+        pub = Ros2Publisher(self, self._next_entity, topic, msgtype, transient_local, depth)
+        self._next_entity += 1
+        self.publishers.append(pub)
+        return pub
+
+    def close(self) -> None:
+        """Withdraw every publisher and the node's token."""
+        for pub in self.publishers:
+            pub.close()
+        self.publishers.clear()
+        self._declared.undeclare()
+
+
+class Ros2Publisher:
+    """One rmw_zenoh publisher: its data key, gid, sequence numbers and liveliness token."""
+
+    def __init__(
+        self, node: Ros2Node, entity_id: int, topic: str, msgtype: str, transient_local: bool, depth: int
+    ) -> None:
         import zenoh
 
-        self.domain = check_domain(domain)
-        self.node, self.topic = ros_node_name(node), "/" + topic.strip("/")
-        zid = str(session.zid())
-        self.key = data_key(self.domain, self.topic, POSE_TYPE)
-        self.gid = hashlib.sha256(f"{zid}/{self.NODE_ID}/{self.ENTITY_ID}".encode()).digest()[:16]
-        self._types = typestore().types
+        self.topic, self.msgtype = "/" + topic.strip("/"), msgtype
+        self.key = data_key(node.domain, self.topic, msgtype)
+        self.gid = hashlib.sha256(f"{node.zid}/{node.NODE_ID}/{entity_id}".encode()).digest()[:16]
+        self.token = publisher_token(
+            node.domain,
+            node.zid,
+            node.NODE_ID,
+            entity_id,
+            node.node,
+            self.topic,
+            msgtype,
+            qos_text(transient_local, depth),
+        )
+        options = {
+            "encoding": zenoh.Encoding("application/cdr"),
+            "congestion_control": zenoh.CongestionControl.BLOCK,
+        }
+        if transient_local:
+            import zenoh.ext
+
+            self._publisher = zenoh.ext.declare_advanced_publisher(
+                node.session,
+                self.key,
+                cache=zenoh.ext.CacheConfig(depth),
+                publisher_detection=True,
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(),  # sequenced: no timestamping needed
+                **options,
+            )
+        else:
+            self._publisher = node.session.declare_publisher(self.key, **options)
         self._lock = threading.Lock()
         self._sequence = 0
-        self._publisher = session.declare_publisher(
-            self.key,
-            encoding=zenoh.Encoding("application/cdr"),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
-        liveliness = session.liveliness()
-        self.tokens = [
-            node_token(self.domain, zid, self.NODE_ID, self.node),
-            publisher_token(self.domain, zid, self.NODE_ID, self.ENTITY_ID, self.node, self.topic, POSE_TYPE),
-        ]
-        self._declared = [liveliness.declare_token(t) for t in self.tokens]
+        self._declared = node.session.liveliness().declare_token(self.token)
+
+    def put(self, message: Any, source_timestamp_ns: int) -> None:
+        """Publish one ROS 2 message (a rosbags typestore object) in CDR with rmw_zenoh's attachment."""
+        payload = bytes(typestore().serialize_cdr(message, self.msgtype))
+        with self._lock:
+            self._sequence += 1
+            self._publisher.put(
+                payload, attachment=attachment(self._sequence, int(source_timestamp_ns), self.gid)
+            )
+
+    def close(self) -> None:
+        """Withdraw the token and the publisher."""
+        self._declared.undeclare()
+        self._publisher.undeclare()
+
+
+class Ros2PosePublisher:
+    """Publishes each estimate as geometry_msgs/msg/PoseWithCovarianceStamped on `topic`, as a node
+    `node` of ROS domain `domain`; `close()` withdraws it. The covariance is unknown and left zero."""
+
+    def __init__(self, session: Any, domain: int, node: str, topic: str = DEFAULT_POSE_TOPIC) -> None:
+        self._node = Ros2Node(session, domain, node)
+        self._pub = self._node.publisher(topic, POSE_TYPE)
+        self.key, self.tokens = self._pub.key, [self._node.token, self._pub.token]
 
     def message(self, stamp_ns: int, frame_id: str, position: Any, orientation_xyzw: Any) -> Any:
         """The ROS 2 message of one estimate."""
         import numpy as np
 
-        t = self._types
+        t = typestore().types
+        xyzw = dict(zip("xyzw", (float(v) for v in orientation_xyzw), strict=True))
         pose = t["geometry_msgs/msg/Pose"](
             position=t["geometry_msgs/msg/Point"](
                 x=float(position[0]), y=float(position[1]), z=float(position[2])
             ),
-            orientation=t["geometry_msgs/msg/Quaternion"](
-                **{k: float(v) for k, v in zip("xyzw", orientation_xyzw, strict=True)}
-            ),
+            orientation=t["geometry_msgs/msg/Quaternion"](**xyzw),
         )
         header = t["std_msgs/msg/Header"](
             stamp=t["builtin_interfaces/msg/Time"](
@@ -170,16 +243,50 @@ class Ros2PosePublisher:
 
     def put_pose(self, stamp_ns: int, frame_id: str, position: Any, orientation_xyzw: Any) -> None:
         """Publish one estimate (the source timestamp is the estimate's time, as its header's stamp)."""
-        payload = typestore().serialize_cdr(
-            self.message(stamp_ns, frame_id, position, orientation_xyzw), POSE_TYPE
-        )
-        with self._lock:
-            self._sequence += 1
-            att = attachment(self._sequence, int(stamp_ns), self.gid)
-            self._publisher.put(bytes(payload), attachment=att)
+        self._pub.put(self.message(stamp_ns, frame_id, position, orientation_xyzw), int(stamp_ns))
 
     def close(self) -> None:
-        """Withdraw the tokens and the publisher."""
-        for token in self._declared:
-            token.undeclare()
-        self._publisher.undeclare()
+        """Withdraw the node, its publisher and their tokens."""
+        self._node.close()
+
+
+class Ros2TopicBridge:
+    """The replay's topics for ROS 2 nodes: each message that has a ROS 2 type (as `unloc export ros2`
+    gives it) is also published on its rmw_zenoh key; /tf_static transient-local."""
+
+    def __init__(
+        self, session: Any, domain: int, table: dict[str, Any], chosen: list[str], node: str = "unloc_replay",
+        base_frame: str = "base_link",
+    ) -> None:
+        from unloc_stream.ros2_export import TF_STATIC, Ros2Converter, plan_topics, ros2_topic
+
+        plan, self.left_out = plan_topics({t: table[t] for t in chosen})
+        self._node = Ros2Node(session, domain, node)
+        self._conv = Ros2Converter(typestore(), base_frame)
+        self._infos = table
+        self._plan = plan
+        self._pubs = {
+            t: self._node.publisher(
+                ros2_topic(t),
+                msgtype,
+                transient_local=t == TF_STATIC,
+                depth=max(1, min(1024, table[t].count or 1)) if t == TF_STATIC else 10,
+            )
+            for t, msgtype in plan.items()
+        }
+
+    def put(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        """Convert and publish one message of the file (topics without a ROS 2 type are left out)."""
+        pub = self._pubs.get(topic)
+        if pub is None:
+            return
+        info = self._infos[topic]
+        where = f"{topic} at log time {log_time_ns}"
+        pub.put(
+            self._conv.convert(info.schema_name, info.message_encoding, self._plan[topic], data, where),
+            log_time_ns,
+        )
+
+    def close(self) -> None:
+        """Withdraw the node and its publishers."""
+        self._node.close()
