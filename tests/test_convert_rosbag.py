@@ -3,23 +3,18 @@ source: frames byte for byte, the ground truth at every frame, the samples."""
 
 from __future__ import annotations
 
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 from live_helpers import GT_TOPIC, write_drive
+from ros_tools import to_ros1
 
 from unloc_stream.cli import main
 from unloc_stream.mcap_decode import decode
 from unloc_stream.mcap_reader import McapReader
 
-BIN = Path(__file__).resolve().parents[1] / ".venv" / "bin"
 MAP = f"velodyne_left=/velodyne_left,L2=/velodyne_right,mono_left=/mono_left,poses={GT_TOPIC}"
-
-
-def _tool(name: str) -> str:
-    return str(BIN / name) if (BIN / name).exists() else name
 
 
 @pytest.fixture(scope="module")
@@ -29,13 +24,7 @@ def bags(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
     src, ros2, ros1 = tmp / "drive.mcap", tmp / "drive_ros2", tmp / "drive.bag"
     write_drive(src, seconds=1.0)
     assert main(["export", "ros2", str(src), "-o", str(ros2), "--quiet"]) == 0
-    conv = subprocess.run(
-        [_tool("rosbags-convert"), "--src", str(ros2), "--dst", str(ros1)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert conv.returncode == 0, conv.stderr
+    to_ros1(ros2, ros1)
     return src, ros2, ros1
 
 

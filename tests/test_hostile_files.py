@@ -451,8 +451,8 @@ def test_train_on_a_full_disk_goes_on_without_the_cache_and_leaves_no_partial(dr
 
 def test_score_on_a_full_disk_under_report_is_one_line_and_leaves_neither_output(drives: dict[str, Path]
                                                                                  ) -> None:
-    d = drives["dir"]
-    code, err = _full_disk(20_000, d, "score", str(drives["drive"]), "--model", str(drives["model"]),
+    d = drives["dir"]  # the scored file (its JSON schemas included) fits in 30 kB, the report's plots do not
+    code, err = _full_disk(30_000, d, "score", str(drives["drive"]), "--model", str(drives["model"]),
                            "--report", str(d / "rep-full"), "-o", str(d / "scored-full.mcap"), "--threads",
                            "1", "-q")
     assert code == 2 and err.strip().splitlines() == [

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from live_helpers import T0, processes, session, unloc, wait_for, write_drive
 from mcap_chunks import chunks
+from ros_tools import tool
 
 from unloc_stream.log_order import LogTimeOrder
 from unloc_stream.mcap_reader import McapReader
@@ -19,14 +20,12 @@ from unloc_stream.recorder import LOSS_METADATA, recorder_token_key
 from unloc_stream.zenoh_config import free_port
 
 PREFIX = "unloc/order"
-PYMCAP = Path(__file__).resolve().parents[1] / ".venv" / "bin" / "pymcap-cli"
 
 
 def doctor_codes(path: Path) -> set[str]:
     """The finding codes of `pymcap-cli doctor --strict-message-order` (which must pass)."""
-    exe = str(PYMCAP) if PYMCAP.exists() else "pymcap-cli"
-    run = subprocess.run([exe, "doctor", "--strict-message-order", "--format", "jsonl", str(path)],
-                         capture_output=True, text=True, timeout=60)
+    argv = [tool("pymcap-cli"), "doctor", "--strict-message-order", "--format", "jsonl", str(path)]
+    run = subprocess.run(argv, capture_output=True, text=True, timeout=60)
     codes = {json.loads(line).get("code", "") for line in run.stdout.splitlines() if line.startswith("{")}
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     return codes
@@ -50,7 +49,7 @@ def test_the_hold_releases_the_earliest_log_time_once_it_has_waited() -> None:
 def test_a_message_earlier_than_its_chunk_starts_a_new_chunk(tmp_path: Path) -> None:
     path = tmp_path / "ooo.mcap"
     times = [5, 3, 9, 1, 2]
-    with McapWriter(path, flush_interval_s=None) as w:
+    with McapWriter(path, flush_interval_s=None, ordered_chunks=True) as w:
         for t in times:
             w.write_raw("/a", "a", "json", "", b"", b"{}", t, t, 0)
     assert len(chunks(path)) == 3

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from live_helpers import GT_TOPIC, T0, write_drive
+from ros_tools import to_ros1, tool
 
 from unloc_stream import foxglove_msgs as fm
 from unloc_stream.cli import main
@@ -17,7 +18,6 @@ from unloc_stream.mcap_decode import decode
 from unloc_stream.mcap_reader import McapReader
 from unloc_stream.mcap_writer import McapWriter
 
-BIN = Path(__file__).resolve().parents[1] / ".venv" / "bin"
 ESTIMATE = {
     "timestamp_ns": T0 + 50_000_000,
     "frame_id": "world",
@@ -30,10 +30,6 @@ ESTIMATE = {
     "model_id": "sha256:ab",
     "latency_ms": 3.0,
 }
-
-
-def _tool(name: str) -> str:
-    return str(BIN / name) if (BIN / name).exists() else name
 
 
 def _source(path: Path) -> None:
@@ -185,19 +181,13 @@ def test_ros_tools_accept_the_bag(tmp_path: Path) -> None:
     write_drive(src, seconds=0.3)
     assert main(["export", "ros2", str(src), "-o", str(out), "--quiet"]) == 0
     tree = subprocess.run(
-        [_tool("pymcap-cli"), "tftree", str(out / "bag.mcap")], capture_output=True, text=True, timeout=60
+        [tool("pymcap-cli"), "tftree", str(out / "bag.mcap")], capture_output=True, text=True, timeout=60
     )
     assert tree.returncode == 0 and "Static: 3" in tree.stdout and "velodyne_right" in tree.stdout, (
         tree.stdout
     )
     ros1 = tmp_path / "drive.bag"
-    conv = subprocess.run(
-        [_tool("rosbags-convert"), "--src", str(out), "--dst", str(ros1)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert conv.returncode == 0, conv.stderr
+    to_ros1(out, ros1)
     from rosbags.rosbag1 import Reader
 
     with Reader(ros1) as r:

@@ -163,6 +163,7 @@ class McapWriter:
         zstd_level: int = DEFAULT_ZSTD_LEVEL,
         write_behind: bool = False,
         keep_partial: bool = False,
+        ordered_chunks: bool = False,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise UnlocError(f"unknown MCAP compression {compression!r} (use {', '.join(COMPRESSIONS)})")
@@ -199,6 +200,9 @@ class McapWriter:
         self.counts: dict[str, int] = {}
         self._chunk_bytes = 0
         self._chunk_last_log = -1
+        self.ordered_chunks = ordered_chunks
+        """Start a new chunk for a message earlier than its chunk's latest, so that within a chunk log times
+        never go back (a recorder, whose messages arrive out of order); off, chunks close on size and age."""
         self._chunk_t0: float | None = None
         self._need_sync = False
         self._closed = False
@@ -349,7 +353,7 @@ class McapWriter:
             raise UnlocError(f"{topic}: negative time (log {log_time}, publish {publish})")
         with self._lock:
             self._check_open()
-            if self._chunk_t0 is not None and log_time < self._chunk_last_log:
+            if self.ordered_chunks and self._chunk_t0 is not None and log_time < self._chunk_last_log:
                 self._close_chunk()  # within a chunk log times never go back (streaming readers)
             self._chunk_last_log = max(self._chunk_last_log, log_time)
             count = self.counts[topic]

@@ -287,7 +287,7 @@ class Recorder:
         deadline = None if duration_s is None else time.monotonic() + duration_s
         bar = Progress(f"record {self.out.name}", unit="msgs", enabled=self.progress)
         writer = McapWriter(self.out, flush_interval_s=self.flush_interval_s, compression=self.compression,
-                            zstd_level=self.zstd_level, keep_partial=True)
+                            zstd_level=self.zstd_level, keep_partial=True, ordered_chunks=True)
         try:
             with writer:
                 self._record(writer, stop, deadline, bar)
