@@ -21,7 +21,9 @@ from unloc_stream.cli import (
     add_fusion_argument,
     add_quiet_argument,
     add_refine_argument,
+    add_ros2_arguments,
     check_device,
+    ros2_domain_of,
 )
 from unloc_stream.errors import UnlocError
 from unloc_stream.zenoh_config import add_zenoh_arguments
@@ -50,6 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torch CPU threads (few threads keep the latency of one prediction low)")
     add_fusion_argument(parser)
     add_refine_argument(parser)
+    add_ros2_arguments(parser, "the estimates (geometry_msgs/msg/PoseWithCovarianceStamped on --ros2-topic)")
+    parser.add_argument("--ros2-topic", default="/unloc/pose", help="the ROS 2 topic of --ros2")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final status here")
     add_quiet_argument(parser, "no ready line on stderr and no final status on stdout (warnings stay)")
     add_zenoh_arguments(parser)
@@ -106,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
     check_device(args.device)
     if args.threads < 1:
         raise UnlocError(f"--threads {args.threads}: must be >= 1")
+    ros2_domain = ros2_domain_of(args)
     try:
         predictor = Predictor.from_checkpoint(args.model, device=args.device, fusion=args.fusion,
                                                refine=args.refine)
@@ -124,7 +129,9 @@ def run(args: argparse.Namespace) -> int:
     # interval (default 5 ms) lets them take each frame sooner.
     sys.setswitchinterval(0.001)
     with stop_on_signals() as stop, session_scope(opts) as session:
-        worker = Worker(session, predictor, WorkerOptions(opts.prefix, name, sensors, pace, args.max_age))
+        settings = WorkerOptions(opts.prefix, name, sensors, pace, args.max_age, ros2_domain=ros2_domain,
+                                 ros2_topic=args.ros2_topic)
+        worker = Worker(session, predictor, settings)
 
         def ready() -> None:
             if args.quiet:

@@ -185,6 +185,9 @@ class WorkerOptions:
     pace: str | None = None
     max_age_s: float | None = None
     status_period_s: float = STATUS_PERIOD_S
+    ros2_domain: int | None = None
+    """Also publish the estimates for ROS 2 nodes (rmw_zenoh) in this domain; None: not."""
+    ros2_topic: str = "/unloc/pose"
 
 
 def _decode_sample(sensor: str, data: bytes, encoding: str, log_time_ns: int) -> Any:
@@ -282,10 +285,13 @@ class Worker:
                 if st.frames_in or s in selected:
                     per[s] = {"frames_in": st.frames_in, "frames_used": st.frames_used,
                               "dropped_stale": st.dropped_stale, "bad_payloads": st.bad_payloads,
-                              "last_frame_ns": st.last_frame_ns, "alive": is_alive}
+                              "alive": is_alive}
+                    if st.last_frame_ns is not None:  # absent before the first frame (no nulls: viewers)
+                        per[s]["last_frame_ns"] = st.last_frame_ns
             lat = np.asarray(self.latencies, dtype=float)
-            latency = {"p50": float(np.percentile(lat, 50)) if lat.size else None,
-                       "p95": float(np.percentile(lat, 95)) if lat.size else None, "count": int(lat.size)}
+            latency: dict[str, Any] = {"count": int(lat.size)}
+            if lat.size:
+                latency.update(p50=float(np.percentile(lat, 50)), p95=float(np.percentile(lat, 95)))
             extra = {"fusion": self.predictor.fusion} if self.predictor.fusion else {}
             return {"name": self.opts.name, "model_id": self.predictor.model_id, **extra,
                     "timestamp_ns": time.time_ns(), "uptime_s": round(now - self.started, 3),
@@ -472,6 +478,8 @@ class Worker:
         pose_pb = pose_in_frame(int(pace_ns), WORLD_FRAME, np.asarray(pos), np.asarray(quat))
         publishers["pose"].put(pose_pb.SerializeToString(), pace_ns)
         publishers["estimate"].put(json.dumps(estimate).encode(), pace_ns)
+        if "ros2" in publishers:
+            publishers["ros2"].put_pose(int(pace_ns), WORLD_FRAME, pos, quat)
         with self._lock:
             self.estimates += 1
             self.latencies.append(latency_ms)
@@ -562,6 +570,11 @@ class Worker:
                                             ("estimate", estimate_topic(name), "unloc.PoseEstimate"),
                                             ("status", worker_status_topic(name), "unloc.WorkerStatus"))
             }
+            if self.opts.ros2_domain is not None:
+                from unloc_stream.ros2_live import Ros2PosePublisher
+
+                publishers["ros2"] = Ros2PosePublisher(self.session, self.opts.ros2_domain, name,
+                                                       self.opts.ros2_topic)
             try:
                 for s in self.states:
                     subs[s] = self.session.declare_subscriber(
