@@ -51,6 +51,17 @@ def add_quiet_argument(parser: argparse.ArgumentParser, also: str = "") -> None:
                         help="no progress line on stderr" + (f"; {also}" if also else ""))
 
 
+def add_ros2_arguments(parser: argparse.ArgumentParser, what: str) -> None:
+    """--ros2 and --domain, the same for every command that can also speak to ROS 2 nodes (rmw_zenoh);
+    the settings (WorkerSettings, ReplaySettings) check them and resolve the domain."""
+    parser.add_argument("--ros2", action="store_true",
+                        help=f"also publish {what} for ROS 2 nodes on rmw_zenoh's keys (CDR, its "
+                             f"attachment and liveliness tokens): `ros2 topic echo` with "
+                             f"RMW_IMPLEMENTATION=rmw_zenoh_cpp on the same Zenoh network reads them")
+    parser.add_argument("--domain", type=int, default=None, metavar="N",
+                        help="the ROS domain id of --ros2 (default: $ROS_DOMAIN_ID, else 0)")
+
+
 def comma_list(text: str) -> list[str]:
     """The values of a list option given as one comma-separated word (`--topics /radar,/velodyne_left`),
     so that it never takes a positional argument that follows; empty items are dropped."""

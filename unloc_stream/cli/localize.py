@@ -21,6 +21,7 @@ from unloc_stream.cli.arguments import (
     add_fusion_argument,
     add_quiet_argument,
     add_refine_argument,
+    add_ros2_arguments,
     settings_from_file_or_args,
 )
 from unloc_stream.device import check_device
@@ -54,6 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torch CPU threads (few threads keep the latency of one prediction low)")
     add_fusion_argument(parser)
     add_refine_argument(parser)
+    add_ros2_arguments(parser, "the estimates (geometry_msgs/msg/PoseWithCovarianceStamped on --ros2-topic)")
+    parser.add_argument("--ros2-topic", default="/unloc/pose", help="the ROS 2 topic of --ros2")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final status here")
     add_quiet_argument(parser, "no ready line on stderr and no final status on stdout (warnings stay)")
     add_zenoh_arguments(parser)
@@ -91,7 +94,9 @@ def run(args: argparse.Namespace) -> int:
     # interval (default 5 ms) lets them take each frame sooner.
     sys.setswitchinterval(0.001)
     with stop_on_signals() as stop, session_scope(opts) as session:
-        worker = Worker(session, predictor, WorkerOptions(opts.prefix, name, sensors, pace, settings.max_age))
+        options = WorkerOptions(opts.prefix, name, sensors, pace, settings.max_age,
+                                ros2_domain=settings.ros2_domain, ros2_topic=settings.ros2_topic)
+        worker = Worker(session, predictor, options)
 
         def ready() -> None:
             if args.quiet:

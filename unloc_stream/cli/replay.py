@@ -15,6 +15,7 @@ from unloc_stream.cli.arguments import (
     add_list_argument,
     add_quiet_argument,
     add_replay_arguments,
+    add_ros2_arguments,
     settings_from_file_or_args,
 )
 from unloc_stream.errors import InputError
@@ -42,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="wait up to S seconds for a subscriber on every topic before starting")
     add_list_argument(parser, "--wait-for", "KEY,...",
                       "liveliness keys (e.g. PREFIX/worker/NAME), comma-separated, to see before starting")
+    add_ros2_arguments(parser, "the frames, poses and transforms (the types of `unloc export ros2`)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final figures here")
     add_quiet_argument(parser, "no summary on stdout")
     add_zenoh_arguments(parser)

@@ -17,8 +17,10 @@ from typing import Any
 
 from unloc_core.sensors import SENSOR_MODALITY
 from unloc_stream.errors import ConfigError, FormatError
+from unloc_stream.file_records import FileRecordServer, read_file_records
 from unloc_stream.live.wire import MAX_WIRE_INT, SchemaInfo, SchemaServer, TopicPublisher
 from unloc_stream.progress import Progress
+from unloc_stream.ros2_live import resolve_domain
 from unloc_stream.settings_file import JsonSettings
 from unloc_stream.topics import TF_STATIC, sensor_topic
 
@@ -179,6 +181,10 @@ class ReplaySettings(JsonSettings):
     """Seconds to wait for a subscriber on every topic before starting."""
     wait_for: tuple[str, ...] | None = None
     """Liveliness keys to see before starting."""
+    ros2: bool = False
+    """Also publish the frames, poses and transforms for ROS 2 nodes (rmw_zenoh's keys)."""
+    domain: int | None = None
+    """The ROS domain of `ros2` (None: $ROS_DOMAIN_ID, else 0), resolved when the settings are made."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "file", Path(self.file))
@@ -189,6 +195,12 @@ class ReplaySettings(JsonSettings):
             raise ConfigError(f"--rate {self.rate}: must be > 0 (or use --fast)")
         if not self.wait_subscribers >= 0:
             raise ConfigError(f"--wait-subscribers {self.wait_subscribers}: must be >= 0 seconds")
+        object.__setattr__(self, "domain", resolve_domain(self.ros2, self.domain))
+
+    @property
+    def ros2_domain(self) -> int | None:
+        """The ROS domain the replay also publishes in; None: no ROS 2 topics."""
+        return self.domain if self.ros2 else None
 
 
 def replay(session: Any, settings: ReplaySettings, prefix: str, stop: threading.Event | None = None,
@@ -197,10 +209,12 @@ def replay(session: Any, settings: ReplaySettings, prefix: str, stop: threading.
 
     With `preload` the messages are read into memory first, so no file reading runs beside the
     transport while publishing (as with live sensors); every pass of `loop` reuses them. After the
-    last message the session stays open `linger_s` (see SHM_LINGER_S)."""
+    last message the session stays open `linger_s` (see SHM_LINGER_S). With `settings.ros2` the messages
+    are also published for ROS 2 nodes (ros2_live.Ros2TopicBridge)."""
     path, rate, fast, loop = settings.file, settings.rate, settings.fast, settings.loop
     topics = list(settings.topics) if settings.topics else None
     wait_subscribers_s, wait_tokens = settings.wait_subscribers, settings.wait_for
+    ros2_domain = settings.ros2_domain
     stop = stop or threading.Event()
     stats = ReplayStats()
     started = time.monotonic()
@@ -213,10 +227,18 @@ def replay(session: Any, settings: ReplaySettings, prefix: str, stop: threading.
         held = None
         if settings.preload:
             held, stats.preloaded_bytes = preload_messages(reader, path, chosen)
-        with SchemaServer(session, prefix) as schemas:
+        with SchemaServer(session, prefix) as schemas, \
+                FileRecordServer(session, prefix, read_file_records(reader)):
             publishers = {t: TopicPublisher(session, prefix, infos[t], schemas, announce=False,
                                             latched=latched_depth(t, table[t].count))
                           for t in chosen}
+            bridge = None
+            if ros2_domain is not None:
+                from unloc_stream.ros2_export import base_frame_of
+                from unloc_stream.ros2_live import Ros2TopicBridge
+
+                bridge = Ros2TopicBridge(session, ros2_domain, table, chosen,
+                                         base_frame=base_frame_of(reader))
             try:
                 missing = wait_for_tokens(session, list(wait_tokens or []), wait_subscribers_s, stop)
                 if missing and not stop.is_set():
@@ -230,7 +252,7 @@ def replay(session: Any, settings: ReplaySettings, prefix: str, stop: threading.
                 bar = Progress(f"replay {path.name}", total=None if loop else total, enabled=progress)
                 while not stop.is_set():
                     source = held if held is not None else reader.messages(topics=chosen)
-                    _one_pass(source, publishers, rate, fast, stop, stats, bar, path)
+                    _one_pass(source, publishers, rate, fast, stop, stats, bar, path, bridge)
                     stats.passes += 1
                     if not loop:
                         break
@@ -243,13 +265,15 @@ def replay(session: Any, settings: ReplaySettings, prefix: str, stop: threading.
                     time.sleep(linger_s)
                 for pub in publishers.values():
                     pub.close()
+                if bridge is not None:
+                    bridge.close()
     stats.wall_s = time.monotonic() - started
     return stats
 
 
 def _one_pass(messages: Iterable[Any], publishers: dict[str, TopicPublisher], rate: float,
-              fast: bool, stop: threading.Event, stats: ReplayStats, bar: Progress, path: Path | None = None
-              ) -> None:
+              fast: bool, stop: threading.Event, stats: ReplayStats, bar: Progress, path: Path | None = None,
+              bridge: Any = None) -> None:
     wall0: float | None = None
     log0 = 0
     for msg in messages:
@@ -269,6 +293,8 @@ def _one_pass(messages: Iterable[Any], publishers: dict[str, TopicPublisher], ra
             raise FormatError(f"{path}: {msg.topic}: message at log time {msg.log_time_ns} (publish time "
                              f"{msg.publish_time_ns}): beyond 2^63-1 ns, which no receiver takes; not sent")
         publishers[msg.topic].put(msg.data, msg.log_time_ns, msg.publish_time_ns, msg.sequence)
+        if bridge is not None:
+            bridge.put(msg.topic, msg.data, msg.log_time_ns)
         stats.messages += 1
         stats.nbytes += len(msg.data)
         stats.per_topic[msg.topic] = stats.per_topic.get(msg.topic, 0) + 1

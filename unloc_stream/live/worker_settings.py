@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from unloc_stream.errors import ConfigError
+from unloc_stream.ros2_live import DEFAULT_POSE_TOPIC, check_topic_name, resolve_domain
 from unloc_stream.settings_file import JsonSettings
 
 
@@ -37,6 +38,12 @@ class WorkerSettings(JsonSettings):
     """Torch CPU threads (few threads keep the latency of one prediction low)."""
     fusion: str = "auto"
     refine: str = "auto"
+    ros2: bool = False
+    """Also publish the estimates for ROS 2 nodes (PoseWithCovarianceStamped on rmw_zenoh's keys)."""
+    domain: int | None = None
+    """The ROS domain of `ros2` (None: $ROS_DOMAIN_ID, else 0), resolved when the settings are made."""
+    ros2_topic: str = DEFAULT_POSE_TOPIC
+    """The ROS 2 topic of the estimates."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model", Path(self.model))
@@ -46,6 +53,13 @@ class WorkerSettings(JsonSettings):
             raise ConfigError(f"--max-age {self.max_age}: must be > 0")
         if self.threads < 1:
             raise ConfigError(f"--threads {self.threads}: must be >= 1")
+        object.__setattr__(self, "domain", resolve_domain(self.ros2, self.domain))
+        check_topic_name("--ros2-topic", self.ros2_topic)
+
+    @property
+    def ros2_domain(self) -> int | None:
+        """The ROS domain the estimates also go to; None: no ROS 2 topic."""
+        return self.domain if self.ros2 else None
 
     def chosen(self) -> tuple[tuple[str, ...] | None, str | None]:
         """The sensors (None: the model's) and the pacing sensor, by their full names."""
