@@ -14,8 +14,8 @@ from mcap_chunks import chunks
 from ros_tools import tool
 
 from unloc_stream.live.config import free_port
+from unloc_stream.live.log_order import LogTimeOrder
 from unloc_stream.live.recorder import LOSS_METADATA, recorder_token_key
-from unloc_stream.log_order import LogTimeOrder
 from unloc_stream.mcap.reader import McapReader
 from unloc_stream.mcap.writer import McapWriter
 

@@ -10,8 +10,7 @@ import pytest
 from unloc_stream.cli.main import main
 from unloc_stream.errors import ConfigError
 from unloc_stream.live.replay import ReplaySettings
-from unloc_stream.live.worker_settings import WorkerSettings
-from unloc_stream.ros2_live import (
+from unloc_stream.live.ros2_live import (
     attachment,
     data_key,
     dds_type_name,
@@ -19,6 +18,7 @@ from unloc_stream.ros2_live import (
     parse_attachment,
     ros_node_name,
 )
+from unloc_stream.live.worker_settings import WorkerSettings
 
 
 def test_names_follow_rmw_zenoh() -> None:

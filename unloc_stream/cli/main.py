@@ -37,7 +37,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
              "describe the file: channels, rates, times, metadata, damage"),
     "convert": ("unloc_stream.cli.convert", "oxford|apollo|kitti|pcd|rosbag SRC -o OUT.mcap",
                 "convert one dataset folder (or ROS bag) to one MCAP file"),
-    "export": ("unloc_stream.cmd_export", "ros2 FILE.mcap -o OUT/",
+    "export": ("unloc_stream.cli.export", "ros2 FILE.mcap -o OUT/",
                "write the file as a ROS 2 bag (rosbag2 folder, MCAP storage, CDR)"),
     "model": ("unloc_stream.cli.model", "[--preset paper|small | --checkpoint CKPT]",
               "print the network's stage shapes and parameter counts"),

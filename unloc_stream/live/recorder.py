@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from unloc_stream.errors import NetworkError, UnlocError
-from unloc_stream.file_records import FileRecordCollector, write_file_records
+from unloc_stream.live.file_records import FileRecordCollector, write_file_records
+from unloc_stream.live.log_order import DEFAULT_HOLD_S, LogTimeOrder
 from unloc_stream.live.wire import (
     SchemaBook,
     SchemaInfo,
@@ -33,7 +34,6 @@ from unloc_stream.live.wire import (
     parse_encoding,
     sample_source,
 )
-from unloc_stream.log_order import DEFAULT_HOLD_S, LogTimeOrder
 from unloc_stream.progress import Progress
 from unloc_stream.topics import key_to_topic
 

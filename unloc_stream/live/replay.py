@@ -17,10 +17,10 @@ from typing import Any
 
 from unloc_core.sensors import SENSOR_MODALITY
 from unloc_stream.errors import ConfigError, FormatError
-from unloc_stream.file_records import FileRecordServer, read_file_records
+from unloc_stream.live.file_records import FileRecordServer, read_file_records
+from unloc_stream.live.ros2_live import resolve_domain
 from unloc_stream.live.wire import MAX_WIRE_INT, SchemaInfo, SchemaServer, TopicPublisher
 from unloc_stream.progress import Progress
-from unloc_stream.ros2_live import resolve_domain
 from unloc_stream.settings_file import JsonSettings
 from unloc_stream.topics import TF_STATIC, sensor_topic
 
@@ -234,8 +234,8 @@ def replay(session: Any, settings: ReplaySettings, prefix: str, stop: threading.
                           for t in chosen}
             bridge = None
             if ros2_domain is not None:
-                from unloc_stream.ros2_export import base_frame_of
-                from unloc_stream.ros2_live import Ros2TopicBridge
+                from unloc_stream.batch.ros2_export import base_frame_of
+                from unloc_stream.live.ros2_live import Ros2TopicBridge
 
                 bridge = Ros2TopicBridge(session, ros2_domain, table, chosen,
                                          base_frame=base_frame_of(reader))

@@ -566,7 +566,7 @@ class Worker:
                                             ("status", worker_status_topic(name), "unloc.WorkerStatus"))
             }
             if self.opts.ros2_domain is not None:
-                from unloc_stream.ros2_live import Ros2PosePublisher
+                from unloc_stream.live.ros2_live import Ros2PosePublisher
 
                 publishers["ros2"] = Ros2PosePublisher(self.session, self.opts.ros2_domain, name,
                                                        self.opts.ros2_topic)

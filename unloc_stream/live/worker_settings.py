@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from unloc_stream.errors import ConfigError
-from unloc_stream.ros2_live import DEFAULT_POSE_TOPIC, check_topic_name, resolve_domain
+from unloc_stream.live.ros2_live import DEFAULT_POSE_TOPIC, check_topic_name, resolve_domain
 from unloc_stream.settings_file import JsonSettings
 
 

@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Export, then print what the bag holds."""
-    from unloc_stream.ros2_export import export_ros2, print_summary
+    from unloc_stream.batch.ros2_export import export_ros2, print_summary
 
     out = Path(args.output)
     stats = export_ros2(Path(args.file), out, force=args.force, progress=not args.quiet)
