@@ -223,7 +223,7 @@ def test_bad_exports_are_one_line_and_leave_nothing(tmp_path: Path, capsys) -> N
     ],
 )
 def test_topic_names_are_made_valid_for_ros2(topic: str, name: str) -> None:
-    from unloc_stream.batch.ros2_export import ros2_topic
+    from unloc_stream.mcap.ros2_types import ros2_topic
 
     assert ros2_topic(topic) == name
 

@@ -234,8 +234,8 @@ def replay(session: Any, settings: ReplaySettings, prefix: str, stop: threading.
                           for t in chosen}
             bridge = None
             if ros2_domain is not None:
-                from unloc_stream.batch.ros2_export import base_frame_of
                 from unloc_stream.live.ros2_live import Ros2TopicBridge
+                from unloc_stream.mcap.ros2_types import base_frame_of
 
                 bridge = Ros2TopicBridge(session, ros2_domain, table, chosen,
                                          base_frame=base_frame_of(reader))

@@ -291,7 +291,7 @@ class Ros2TopicBridge:
         self, session: Any, domain: int, table: dict[str, Any], chosen: list[str], node: str = "unloc_replay",
         base_frame: str = "base_link",
     ) -> None:
-        from unloc_stream.batch.ros2_export import TF_STATIC, Ros2Converter, plan_topics, ros2_topic
+        from unloc_stream.mcap.ros2_types import TF_STATIC, Ros2Converter, plan_topics, ros2_topic
 
         plan, self.left_out = plan_topics({t: table[t] for t in chosen})
         self._node = Ros2Node(session, domain, node)
