@@ -1,7 +1,7 @@
-"""Convert a raw dataset folder (Oxford Radar RobotCar, Apollo-SouthBay, KITTI odometry, a PCD folder) into
-one MCAP file with every sensor, the calibration on /tf_static and the common ground truth (a pose per
-sensor frame on /ground_truth/<sensor> and the sample groups on /unloc/samples). Frames are decoded in
-parallel worker processes; the same input gives a byte-identical file."""
+"""Convert a raw dataset folder (Oxford Radar RobotCar, Apollo-SouthBay, KITTI odometry, a PCD folder) or a
+ROS bag into one MCAP file with every sensor, the calibration on /tf_static and the common ground truth (a
+pose per sensor frame on /ground_truth/<sensor> and the sample groups on /unloc/samples). Frames are decoded
+in parallel worker processes; the same input gives a byte-identical file."""
 
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ EXAMPLES = """examples:
   unloc convert kitti ~/kitti/dataset/sequences/00 --poses ~/kitti/dataset/poses/00.txt -o kitti00.mcap
   unloc convert pcd ~/perth/scans --poses poses.txt --pose-format tum -o perth.mcap --skip-bad
   unloc convert apollo ~/apollo/SunnyvaleBigloop/2018-10-03 -o apollo.mcap --compression zstd  # smallest
+  unloc convert rosbag drive.bag -o drive.mcap --map L1=/points_raw,C1=/image_raw,poses=/odom
 """
 
 
