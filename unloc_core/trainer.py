@@ -303,36 +303,59 @@ class Trainer:
         return result
 
     @torch.no_grad()
-    def predict(
-        self, samples: Sequence[TrainSample], sensor: str
-    ) -> tuple[np.ndarray, np.ndarray, list[int]]:
-        """Positions (N, 3) and quaternions (N, 4) of one sensor where the samples have it; the rows."""
+    def _outputs(self, samples: Sequence[TrainSample], sensor: str
+                 ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+        """The network's normalised translations and log-quaternions of one sensor (eval mode), the rows."""
         self.model.eval()
         rows = [i for i, s in enumerate(samples) if sensor in s.inputs]
-        pos: list[np.ndarray] = []
-        quat: list[np.ndarray] = []
+        t_out: list[torch.Tensor] = []
+        q_out: list[torch.Tensor] = []
         bs = max(self.settings.batch_size, 8)
         for b0 in range(0, len(rows), bs):
             chunk = rows[b0 : b0 + bs]
             batch = self.pre.collate(sensor, [samples[r].inputs[sensor] for r in chunk]).to(self.device)
             t_pred, q_pred = self.model({sensor: batch})[sensor]
-            pos.append(self.normalizer.denormalize(t_pred.double().cpu().numpy()))
-            quat.append(logq_to_quat(q_pred.double().cpu().numpy()).reshape(-1, 4))
+            t_out.append(t_pred.float())
+            q_out.append(q_pred.float())
+        if not rows:
+            return torch.zeros(0, 3), torch.zeros(0, 3), rows
+        return torch.cat(t_out), torch.cat(q_out), rows
+
+    def predict(
+        self, samples: Sequence[TrainSample], sensor: str
+    ) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """Positions (N, 3) and quaternions (N, 4) of one sensor where the samples have it; the rows."""
+        t_pred, q_pred, rows = self._outputs(samples, sensor)
         if not rows:
             return np.zeros((0, 3)), np.zeros((0, 4)), rows
-        return np.concatenate(pos).reshape(-1, 3), np.concatenate(quat), rows
+        pos = self.normalizer.denormalize(t_pred.double().cpu().numpy())
+        quat = logq_to_quat(q_pred.double().cpu().numpy()).reshape(-1, 4)
+        return pos.reshape(-1, 3), quat, rows
 
     def validate(self, samples: Sequence[TrainSample]) -> dict[str, dict[str, float]]:
         """Mean and median translation (m) and rotation (deg) error per sensor on held-out samples."""
+        return self.validate_with_loss(samples)[0]
+
+    @torch.no_grad()
+    def validate_with_loss(self, samples: Sequence[TrainSample]) -> tuple[dict[str, dict[str, float]], float]:
+        """`validate`'s errors per sensor and the training loss of the held-out samples (the sum over
+        sensors of each one's loss over all its samples), from one pass of the network."""
         out: dict[str, dict[str, float]] = {}
+        targets = _Targets(samples, self.normalizer) if samples else None
+        loss = 0.0
         for sensor in self.sensors:
-            pos, quat, rows = self.predict(samples, sensor)
-            if not rows:
+            t_pred, q_pred, rows = self._outputs(samples, sensor)
+            if not rows or targets is None:
                 continue
+            idx = torch.as_tensor(rows)
+            loss += float(self.loss_fn(t_pred, q_pred, targets.t[idx].to(self.device),
+                                       targets.logq[idx].to(self.device)))
+            pos = self.normalizer.denormalize(t_pred.double().cpu().numpy()).reshape(-1, 3)
+            quat = logq_to_quat(q_pred.double().cpu().numpy()).reshape(-1, 4)
             out[sensor] = error_summary([samples[r] for r in rows], pos, quat)
         if self.history:
             self.history[-1].validation = out
-        return out
+        return out, loss
 
     def state_dict(self) -> dict[str, Any]:
         """Everything a resumed run needs beyond the model weights: optimiser, loss weights, epoch, RNG."""

@@ -1,7 +1,8 @@
 """Train UnLoc on the common-ground-truth samples (/unloc/samples) of converted MCAP files: every sensor of
 a group adds its loss (the paper's six-sensor sum); Adam with the paper's lr 1e-4, weight decay 5e-4 and
 batch 6 by default. Frames are decoded and preprocessed once, in worker processes, and cached on disk, so
-later epochs and later runs never decode MCAP again. The checkpoint is written after every epoch;
+later epochs and later runs never decode MCAP again. The checkpoint is written after every epoch, with
+the epoch's losses and errors as CKPT.metrics.csv and TensorBoard events in CKPT.tensorboard/;
 --resume continues it, --init fine-tunes another checkpoint on other data or fewer sensors."""
 
 from __future__ import annotations
@@ -316,6 +317,7 @@ def run(args: argparse.Namespace) -> int:
         read_samples,
     )
     from unloc_stream.scoring import sensor_order
+    from unloc_stream.train_metrics import MetricsLog, epoch_scalars
 
     args.val = [Path(v) for v in args.val or []]
     if args.epochs < 1:
@@ -503,6 +505,7 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "run_options": run_options(args),
     }
+    metrics = MetricsLog(args.output, trainer.epoch)
     while trainer.epoch < args.epochs:
         bar = Progress(
             f"epoch {trainer.epoch + 1}/{args.epochs}",
@@ -517,9 +520,13 @@ def run(args: argparse.Namespace) -> int:
         line = (
             f"epoch {result.epoch}/{args.epochs} loss {result.loss:.4f} {result.samples_per_s:.1f} samples/s"
         )
+        errors, val_loss = trainer.validate_with_loss(val) if val else ({}, None)
         if val:
-            line += " | val " + _fmt_val(trainer.validate(val))
+            line += " | val " + _fmt_val(errors)
         print(line, flush=True)
+        metrics.write(result.epoch, trainer.steps, epoch_scalars(
+            result.loss, val_loss, errors, trainer.optimizer.param_groups[0]["lr"],
+            (trainer.loss_fn.s_t.item(), trainer.loss_fn.s_r.item()), result.samples_per_s))
         meta = {**meta_base, "epochs": trainer.epoch, "history": [h.to_dict() for h in trainer.history]}
         place_map = None
         if trainer.epoch == args.epochs and not args.no_map:
@@ -536,5 +543,6 @@ def run(args: argparse.Namespace) -> int:
             raise UnlocError(f"{args.output}: cannot write the checkpoint: {os_reason(exc)}") from None
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, held)
+    metrics.close()
     print(f"wrote {args.output}")
     return 0
