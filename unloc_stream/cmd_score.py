@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from unloc_stream.cli import (
     add_device_argument,
@@ -19,6 +20,9 @@ from unloc_stream.cli import (
 )
 from unloc_stream.errors import UnlocError
 
+if TYPE_CHECKING:
+    from unloc_stream.report import Track
+
 EXAMPLES = """examples:
   unloc score test.mcap --model model.pt -o scored.mcap --report report/
   unloc score test.mcap --model model.pt -o scored.mcap --sensors L1,C1,R
@@ -27,16 +31,20 @@ EXAMPLES = """examples:
   unloc score test.mcap --model model.pt --report regression/ --refine none
   unloc score test.mcap --model model.pt --report equal/ --fusion mean
   unloc score poses.mcap --truth test.mcap --report live_report/
+  unloc score seq1.mcap seq2.mcap seq3.mcap --model model.pt -o scored/ --report table1/
+  torchrun --nproc-per-node 4 -m unloc_stream score seq*.mcap --model model.pt --report table1/
 """
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `unloc score`."""
     parser.add_argument(
-        "file",
+        "files",
+        nargs="+",
         type=Path,
         metavar="FILE.mcap",
-        help="converted drive (with --model) or a file of recorded estimates (without)",
+        help="converted drive (with --model) or a file of recorded estimates (without); several files are "
+        "several sequences: -o is then a folder, and --report gets a row per sequence and one for all",
     )
     parser.add_argument("--model", type=Path, metavar="CKPT", help="checkpoint to run over the samples")
     parser.add_argument(
@@ -99,7 +107,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Score, write the outputs, print the summary table."""
+    """Score one file, or several (unloc_stream.score_many: a report row per sequence, shardable with
+    torchrun)."""
+    if len(args.files) > 1:
+        from unloc_stream.score_many import score_many
+
+        return score_many(args, score_one)
+    args.file = args.files[0]
+    score_one(args)
+    return 0
+
+
+def score_one(args: argparse.Namespace) -> dict[str, Track]:
+    """Score `args.file`, write the outputs, print the summary table; the tracks scored."""
     from unloc_core.sensors import resolve_sensors
     from unloc_stream import scoring
     from unloc_stream.mcap_writer import refuse_existing
@@ -220,5 +240,5 @@ def run(args: argparse.Namespace) -> int:
     if args.output is not None:
         print(f"wrote {args.output}")
     if args.report is not None:
-        print(f"wrote {args.report}/report.md")
-    return 0
+        print(f"wrote {getattr(args, 'report_shown', args.report)}/report.md")
+    return result.tracks

@@ -96,6 +96,14 @@ def _pair(t: float, r: float) -> str:
     return f"{_fmt(t)}, {_fmt(r)}°"
 
 
+def sequence_row(sequence: str, stats: dict[str, ErrorStats], names: list[str]) -> str:
+    """One row of the Tables I/II layout: the sequence, then `mean t, mean r` of each named combination
+    (`–` where the sequence has none of it)."""
+    cells = [_pair(stats[n].translation_m.mean, stats[n].rotation_deg.mean) if n in stats else "–"
+             for n in names]
+    return f"| {sequence} | " + " | ".join(cells) + " |"
+
+
 def fused_combination(names: list[str] | tuple[str, ...]) -> str | None:
     """The combination that fuses the most sensors: `fused` (unloc score without --ablation, the live
     worker), `all` (--ablation), else the one of the most `+`-joined sensors; None for single sensors."""
@@ -123,25 +131,8 @@ def markdown(title: str, sequence: str, stats: dict[str, ErrorStats], meta: dict
     ]
     out.append("| Seq | " + " | ".join(names) + " |")
     out.append("|---" * (len(names) + 1) + "|")
-    out.append(
-        f"| {sequence} | "
-        + " | ".join(_pair(stats[n].translation_m.mean, stats[n].rotation_deg.mean) for n in names)
-        + " |"
-    )
-    out += ["", "## Per combination", ""]
-    out.append(
-        "| combination | samples | mean t (m) | median t (m) | p95 t (m) | RMSE t (m) | max t (m) | "
-        "mean r (°) | median r (°) | p95 r (°) | RMSE r (°) | max r (°) |"
-    )
-    out.append("|---" * 12 + "|")
-    for n in names:
-        s = stats[n]
-        t, r = s.translation_m, s.rotation_deg
-        out.append(
-            f"| {n} | {s.count} | {_fmt(t.mean, 3)} | {_fmt(t.median, 3)} | {_fmt(t.p95, 3)} | "
-            f"{_fmt(t.rmse, 3)} | {_fmt(t.max, 3)} | {_fmt(r.mean, 3)} | {_fmt(r.median, 3)} | "
-            f"{_fmt(r.p95, 3)} | {_fmt(r.rmse, 3)} | {_fmt(r.max, 3)} |"
-        )
+    out.append(sequence_row(sequence, stats, names))
+    out += ["", "## Per combination", "", *combination_table(stats)]
     out += ["", "t: the distance between estimated and true position; r: the angle of the rotation between "
             "them. RMSE t is the root mean square of that distance (report.json "
             "`translation_m.rmse`, what `evo_ape` calls the translation RMSE)."]
@@ -188,6 +179,20 @@ def markdown(title: str, sequence: str, stats: dict[str, ErrorStats], meta: dict
         "",
     ]
     return "\n".join(out)
+
+
+def combination_table(stats: dict[str, ErrorStats]) -> list[str]:
+    """The markdown table of every combination's count, mean, median, p95, RMSE and max errors."""
+    out = ["| combination | samples | mean t (m) | median t (m) | p95 t (m) | RMSE t (m) | max t (m) | "
+           "mean r (°) | median r (°) | p95 r (°) | RMSE r (°) | max r (°) |", "|---" * 12 + "|"]
+    for n, s in stats.items():
+        t, r = s.translation_m, s.rotation_deg
+        out.append(
+            f"| {n} | {s.count} | {_fmt(t.mean, 3)} | {_fmt(t.median, 3)} | {_fmt(t.p95, 3)} | "
+            f"{_fmt(t.rmse, 3)} | {_fmt(t.max, 3)} | {_fmt(r.mean, 3)} | {_fmt(r.median, 3)} | "
+            f"{_fmt(r.p95, 3)} | {_fmt(r.rmse, 3)} | {_fmt(r.max, 3)} |"
+        )
+    return out
 
 
 def combination_json(s: ErrorStats) -> dict[str, object]:
