@@ -1,0 +1,86 @@
+"""Benchmark of `unloc score A.mcap B.mcap ...`: the time of N files in one run against N times one file.
+
+Writes N synthetic drives of the same length (tools/fixtures/sample_mcap.py, another seed each) and a
+randomly initialised checkpoint, then times, in this process after one warm-up run (imports, first
+allocations): `unloc score` of the first file alone, of all N files in one run, and of the first alone
+again (the two single runs bracket the long one, so a machine that slows down meanwhile shows as their
+spread). Prints one JSON object with the ratio t(N files) / (N × t(one file)) (goal: 1 ± 0.05); a fresh
+process adds its start (torch's import, a few seconds) once per run, not once per file.
+
+    .venv/bin/python tools/bench/score_many.py --files 4 --samples 24
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def _timed(cmd: list[str]) -> float:
+    """Wall seconds of one `unloc` command run in this process (its output kept off the screen)."""
+    import contextlib
+    import io
+
+    from unloc_stream.cli import main as unloc
+
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = unloc(cmd)
+    if code != 0:
+        raise SystemExit(f"unloc {' '.join(cmd)} failed")
+    return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    """Run the benchmark; returns (and prints) its figures."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--files", type=int, default=4, help="sequences scored together (default 4)")
+    parser.add_argument("--samples", type=int, default=24, help="samples per sequence (default 24)")
+    parser.add_argument("--workers", type=int, default=1, help="decoder processes per run (default 1)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--tiny", action="store_true", help="the tests' tiny network instead of small")
+    args = parser.parse_args(argv)
+    if args.files < 2 or args.samples < 2:
+        parser.error("--files and --samples must be >= 2")
+
+    import torch
+
+    from tools.fixtures.sample_mcap import TINY_CONFIG, trajectory, write_drive
+    from unloc_core.checkpoint import save_checkpoint
+    from unloc_core.config import preset
+    from unloc_core.model import UnLoc
+    from unloc_core.normalize import PoseNormalizer
+
+    sensors = ("velodyne_left", "mono_left", "radar")
+    with tempfile.TemporaryDirectory(prefix="unloc-bench-many-") as tmp:
+        d = Path(tmp)
+        files = [write_drive(d / f"seq{i}.mcap", n_samples=args.samples, sensors=sensors, seed=11 + i)
+                 for i in range(args.files)]
+        torch.manual_seed(0)
+        _, pos, _ = trajectory(args.samples, 0, 1)
+        cfg = preset("small", **TINY_CONFIG) if args.tiny else preset("small")
+        save_checkpoint(d / "model.pt", UnLoc(cfg), PoseNormalizer.fit(pos), sensors)
+        common = ["--model", str(d / "model.pt"), "--workers", str(args.workers), "--threads",
+                  str(args.threads), "-q", "--no-plots"]
+        _timed(["score", str(files[1]), *common, "--report", str(d / "r0")])
+        one_a = _timed(["score", str(files[0]), *common, "--report", str(d / "r1")])
+        many = _timed(["score", *map(str, files), *common, "--report", str(d / "rn")])
+        one_b = _timed(["score", str(files[0]), *common, "--report", str(d / "r1")])
+    one = (one_a + one_b) / 2
+    result = {"files": args.files, "samples_per_file": args.samples, "one_file_s": round(one, 3),
+              "one_file_spread_s": round(abs(one_a - one_b), 3), "n_files_s": round(many, 3),
+              "ratio_to_n_times_one": round(many / (args.files * one), 3)}
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
