@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -21,6 +21,7 @@ from unloc_core.geometry import logq_to_quat
 from unloc_core.loss import PoseLoss
 from unloc_core.metrics import pose_errors
 from unloc_core.normalize import PoseNormalizer
+from unloc_core.precision import PRECISIONS, Precision, StepLoss
 from unloc_core.preprocess import Preprocessor, SensorInput, cylinder_features, point_rows
 from unloc_core.sensors import Modality, modality_of
 
@@ -44,6 +45,14 @@ class TrainSettings:
     # Gaussian σ (m) added to every LiDAR point's x, y, z while training, the voxels recomputed: without
     # it the LiDAR stream memorises which voxel each point fell in (docs/model.md, "Third round").
     point_jitter_m: float = 0.0
+    # Forward passes per process and step: a step's rows split into this many parts whose gradients add
+    # up (the same step as one pass, in less memory; batch statistics are those of each part).
+    accumulate: int = 1
+    # "fp32", "bf16" or "fp16": the autocast type of the network's forward pass (fp16 with loss scaling).
+    precision: str = "fp32"
+    # Batch norms use their running statistics while training (affine parameters still learn): a step
+    # then does not depend on how its rows are split over processes and passes.
+    frozen_batchnorm: bool = False
     # "constant" (the paper's) or "cosine": linear warm-up over `warmup_steps`, then a half cosine
     # from lr down to 0 at `total_steps` (short runs end converged instead of at full step noise).
     schedule: str = "constant"
@@ -55,6 +64,10 @@ class TrainSettings:
             raise ValueError(f"unknown learning-rate schedule {self.schedule!r} (use {', '.join(SCHEDULES)})")
         if self.schedule == "cosine" and self.total_steps < 1:
             raise ValueError("the cosine schedule needs total_steps >= 1")
+        if self.accumulate < 1:
+            raise ValueError(f"accumulate must be >= 1, got {self.accumulate}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {self.precision!r} (use {', '.join(PRECISIONS)})")
         if not (self.point_jitter_m >= 0 and math.isfinite(self.point_jitter_m)):
             raise ValueError(f"point jitter must be a distance >= 0 m, got {self.point_jitter_m}")
 
@@ -173,6 +186,11 @@ class Trainer:
         self.history: list[EpochResult] = []
         torch.manual_seed(self.settings.seed)
         self._targets_cache: tuple[int, _Targets] | None = None
+        # One process of one; unloc_core.data_parallel makes it a rank of several (and `net` DDP).
+        self.rank, self.world = 0, 1
+        self.reduce_sum: Callable[[float], float] = float
+        self.precision = Precision(self.settings.precision, self.device)
+        self.net: torch.nn.Module = StepLoss(self.model, self.loss_fn, self.precision)
 
     def _targets(self, samples: Sequence[TrainSample]) -> _Targets:
         if self._targets_cache is None or self._targets_cache[0] != id(samples):
@@ -210,15 +228,22 @@ class Trainer:
 
     def _batch_inputs(
         self, samples: Sequence[TrainSample], rows: Sequence[int], min_rows: int = 1,
-        gen: torch.Generator | None = None,
+        gen: torch.Generator | None = None, only: Collection[str] | None = None,
     ) -> dict[str, tuple[Any, list[int]]]:
-        """{sensor: (SensorBatch on the device, positions in `rows` that have the sensor)}; `gen` draws
-        the LiDAR point subsets at random (training)."""
+        """{sensor: (SensorBatch on the device, positions in `rows` that have the sensor)} for the
+        sensors (of `only` where given) with `min_rows` rows; `gen` draws the LiDAR point subsets at
+        random (training). Batches bound for a GPU are collated into pinned memory and copied without
+        blocking."""
         out: dict[str, tuple[Any, list[int]]] = {}
+        pin = self.device.type == "cuda"
         for sensor in self.sensors:
+            if only is not None and sensor not in only:
+                continue
             have = [k for k, r in enumerate(rows) if sensor in samples[r].inputs]
             if len(have) >= min_rows:
                 batch = self.pre.collate(sensor, [samples[rows[k]].inputs[sensor] for k in have], gen)
+                if pin:
+                    batch = replace(batch, tensors={k: v.pin_memory() for k, v in batch.tensors.items()})
                 out[sensor] = (batch.to(self.device), have)
         return out
 
@@ -251,46 +276,71 @@ class Trainer:
             tensors = {**batch.tensors, "features": features, "coords": coords}
             batches[sensor] = (replace(batch, tensors=tensors), have)
 
+    def _present(self, samples: Sequence[TrainSample], rows: Sequence[int]) -> dict[str, int]:
+        """{sensor: rows of this step that have it}, for the sensors with at least two (batch
+        normalisation needs two rows: a sensor with one frame in a step sits that step out)."""
+        counts = {s: sum(1 for r in rows if s in samples[r].inputs) for s in self.sensors}
+        return {s: n for s, n in counts.items() if n >= 2}
+
+    def _parts(self, rows: Sequence[int]) -> list[list[int]]:
+        """This process's rows of a step (every world-th, from its rank) in `accumulate` forward passes."""
+        mine = list(rows[self.rank :: self.world])
+        size = max(1, math.ceil(len(mine) / self.settings.accumulate))
+        return [mine[i : i + size] for i in range(0, len(mine), size)] or [[]]
+
     def train_epoch(
         self, samples: Sequence[TrainSample], on_batch: Callable[[int, float], None] | None = None
     ) -> EpochResult:
-        """One pass over the samples in seeded random order; on_batch(samples_done, loss) after each step."""
+        """One pass over the samples in seeded random order; on_batch(samples_done, loss) after each step.
+
+        A step's loss is the same sum whether its rows run in one forward pass or are split over
+        processes (`rank`, `world`) and `accumulate` passes: each part's loss of a sensor is weighted by
+        its share of that sensor's rows, and the gradients add up (data-parallel gradients are averaged,
+        so each part is weighted by `world` too)."""
         if not samples:
             raise ValueError("no training samples")
         targets = self._targets(samples)
         self.model.train()
+        if self.settings.frozen_batchnorm:
+            for module in self.model.modules():
+                if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                    module.eval()
         total, done = 0.0, 0
         start = time.monotonic()
-        aug_gen = torch.Generator().manual_seed(self.settings.seed * 1_000_003 + self.epoch + 500_000)
+        aug_gen = torch.Generator().manual_seed(self.settings.seed * 1_000_003 + self.epoch + 500_000
+                                                + 7919 * self.rank)
         for rows in self.epoch_steps(samples, self.epoch):
-            # Batch normalisation needs two rows: a sensor with one frame in this batch sits the step out.
-            batches = self._batch_inputs(samples, rows, min_rows=2, gen=aug_gen)
-            if not batches:
+            counts = self._present(samples, rows)
+            if not counts:
                 self.skipped_rows += len(rows)
                 continue
-            if self.settings.augment:
-                self._jitter(batches, aug_gen)
-            if self.settings.point_jitter_m > 0:
-                self._jitter_points(batches, aug_gen)
-            out = self.model({s: b for s, (b, _) in batches.items()})
-            rows_t = torch.as_tensor(rows)
-            loss = torch.zeros((), device=self.device)
-            for sensor, (_, have) in batches.items():
-                t_pred, q_pred = out[sensor]
-                idx = rows_t[have]
-                loss = loss + self.loss_fn(
-                    t_pred, q_pred, targets.t[idx].to(self.device), targets.logq[idx].to(self.device)
-                )
             self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            value = 0.0
+            for part in self._parts(rows):
+                batches = self._batch_inputs(samples, part, gen=aug_gen, only=counts)
+                if self.settings.augment:
+                    self._jitter(batches, aug_gen)
+                if self.settings.point_jitter_m > 0:
+                    self._jitter_points(batches, aug_gen)
+                part_t = torch.as_tensor(part, dtype=torch.int64)
+                wanted = {}
+                for sensor, (_, have) in batches.items():
+                    idx = part_t[have]
+                    wanted[sensor] = (targets.t[idx].to(self.device, non_blocking=True),
+                                      targets.logq[idx].to(self.device, non_blocking=True),
+                                      len(have) * self.world / counts[sensor])
+                loss = self.net({s: b for s, (b, _) in batches.items()}, wanted)
+                self.precision.backward(loss)
+                value += float(loss.detach()) / self.world
+            value = self.reduce_sum(value)
+            self.precision.unscale(self.optimizer)
             if self.settings.grad_clip:
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.settings.grad_clip)
             factor = self.settings.lr_factor(self.steps)
             for group, base in zip(self.optimizer.param_groups, self._base_lrs, strict=True):
                 group["lr"] = base * factor
-            self.optimizer.step()
+            self.precision.step(self.optimizer)
             self.steps += 1
-            value = float(loss.detach())
             if not math.isfinite(value):
                 raise ValueError(f"epoch {self.epoch + 1}: loss became {value} (lower the learning rate)")
             total += value * len(rows)
@@ -366,6 +416,7 @@ class Trainer:
             "steps": self.steps,
             "history": [h.to_dict() for h in self.history],
             "torch_rng": torch.get_rng_state(),
+            "grad_scaler": self.precision.state_dict(),
             "settings": {
                 "batch_size": self.settings.batch_size,
                 "lr": self.settings.lr,
@@ -395,3 +446,4 @@ class Trainer:
             for h in state.get("history", [])
         ]
         torch.set_rng_state(state["torch_rng"])
+        self.precision.load_state_dict(state.get("grad_scaler") or {})
