@@ -41,7 +41,8 @@ def _timed(cmd: list[str]) -> float:
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
     """Run the benchmark; returns (and prints) its figures."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--files", type=int, default=4, help="sequences scored together (default 4)")
     parser.add_argument("--samples", type=int, default=24, help="samples per sequence (default 24)")
     parser.add_argument("--workers", type=int, default=1, help="decoder processes per run (default 1)")
