@@ -6,6 +6,7 @@ so the trainer can cache it); `collate(sensor, inputs)` stacks several into a `S
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import TYPE_CHECKING
@@ -292,10 +293,11 @@ class Preprocessor:
             return slice(0, limit)
         return torch.randperm(n, generator=gen)[:limit].sort().values
 
-    def collate(self, sensor: str, inputs: list[SensorInput], gen: torch.Generator | None = None
-                ) -> SensorBatch:
+    def collate(self, sensor: str, inputs: list[SensorInput],
+                gen: torch.Generator | Sequence[torch.Generator] | None = None) -> SensorBatch:
         """Stack inputs of one sensor; LiDAR points get their sample index as the first voxel coordinate.
-        `gen` draws each scan's point subset at random (training); without it the subset is fixed."""
+        `gen` draws each scan's point subset at random (training), or one generator per input does;
+        without it the subset is fixed."""
         import torch
 
         name = resolve_sensor(sensor)
@@ -307,7 +309,8 @@ class Preprocessor:
         modality = modality_of(name)
         stamps = [it.timestamp_ns for it in inputs]
         if modality is Modality.LIDAR:
-            picks = [self.lidar_rows(len(it.tensors["features"]), gen) for it in inputs]
+            gens = gen if isinstance(gen, Sequence) else [gen] * len(inputs)
+            picks = [self.lidar_rows(len(it.tensors["features"]), g) for it, g in zip(inputs, gens, strict=True)]
             feats = torch.cat([it.tensors["features"][rows] for it, rows in zip(inputs, picks, strict=True)])
             coords = torch.cat(
                 [

@@ -228,12 +228,13 @@ class Trainer:
 
     def _batch_inputs(
         self, samples: Sequence[TrainSample], rows: Sequence[int], min_rows: int = 1,
-        gen: torch.Generator | None = None, only: Collection[str] | None = None,
+        random_subsets: bool = False, only: Collection[str] | None = None,
     ) -> dict[str, tuple[Any, list[int]]]:
         """{sensor: (SensorBatch on the device, positions in `rows` that have the sensor)} for the
-        sensors (of `only` where given) with `min_rows` rows; `gen` draws the LiDAR point subsets at
-        random (training). Batches bound for a GPU are collated into pinned memory and copied without
-        blocking."""
+        sensors (of `only` where given) with `min_rows` rows; `random_subsets` draws the LiDAR point
+        subsets at random (training), each row's from a generator of (seed, epoch, row), so a sample's
+        subset does not depend on the process or pass it falls in. Batches bound for a GPU are collated
+        into pinned memory and copied without blocking."""
         out: dict[str, tuple[Any, list[int]]] = {}
         pin = self.device.type == "cuda"
         for sensor in self.sensors:
@@ -241,7 +242,11 @@ class Trainer:
                 continue
             have = [k for k, r in enumerate(rows) if sensor in samples[r].inputs]
             if len(have) >= min_rows:
-                batch = self.pre.collate(sensor, [samples[rows[k]].inputs[sensor] for k in have], gen)
+                gens = None
+                if random_subsets:
+                    base = (self.settings.seed * 1_000_003 + self.epoch) * 1_000_033
+                    gens = [torch.Generator().manual_seed(base + rows[k]) for k in have]
+                batch = self.pre.collate(sensor, [samples[rows[k]].inputs[sensor] for k in have], gens)
                 if pin:
                     batch = replace(batch, tensors={k: v.pin_memory() for k, v in batch.tensors.items()})
                 out[sensor] = (batch.to(self.device), have)
@@ -317,7 +322,7 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
             value = 0.0
             for part in self._parts(rows):
-                batches = self._batch_inputs(samples, part, gen=aug_gen, only=counts)
+                batches = self._batch_inputs(samples, part, random_subsets=True, only=counts)
                 if self.settings.augment:
                     self._jitter(batches, aug_gen)
                 if self.settings.point_jitter_m > 0:

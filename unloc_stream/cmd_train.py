@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 from unloc_stream.cli import add_list_argument
 from unloc_stream.errors import UnlocError, os_reason
+from unloc_stream.train_scale import add_scale_arguments
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -29,6 +30,8 @@ EXAMPLES = """examples:
   unloc train train.mcap -o model.pt --epochs 12 --lr 3e-4 --weight-decay 0 --loss-init 0,0
   unloc train train.mcap -o model.pt --epochs 12 --lr 1e-3 --schedule cosine --warmup-epochs 1
   unloc train train.mcap -o model.pt --epochs 12 --lr 3e-4 --loss-init 0,0 --point-jitter 0.05
+  unloc train train*.mcap -o model.pt --preset paper --device cuda --precision bf16 --accumulate 3
+  torchrun --nproc-per-node 4 -m unloc_stream train train*.mcap -o model.pt --preset paper --device cuda
 """
 
 STATE_SUFFIX = ".train-state.pt"
@@ -159,6 +162,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="replace an existing -o CKPT (without it, an existing one is refused unless "
                              "--resume continues it)")
+    add_scale_arguments(parser)
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
 
 
@@ -318,6 +322,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from unloc_stream.scoring import sensor_order
     from unloc_stream.train_metrics import MetricsLog, epoch_scalars
+    from unloc_stream.train_scale import scale_settings, start_world
 
     args.val = [Path(v) for v in args.val or []]
     if args.epochs < 1:
@@ -407,7 +412,8 @@ def run(args: argparse.Namespace) -> int:
         if not os.access(args.cache_dir, os.W_OK | os.X_OK):
             raise UnlocError(f"--cache-dir {args.cache_dir}: cannot use it: not writable")
     device = resolve_device(args.device)
-    torch.set_num_threads(max(1, args.threads or os.cpu_count() or 1))
+    world = start_world(args, device)
+    torch.set_num_threads(max(1, args.threads or (os.cpu_count() or 1) // world.local_size))
     workers = default_workers() if args.workers is None else max(0, args.workers)
     cache_dir = None if args.no_cache else (args.cache_dir or default_cache_dir())
     factory = PrepareFactory(cfg.to_dict())
@@ -428,11 +434,13 @@ def run(args: argparse.Namespace) -> int:
             )
         return out
 
-    train_sets = prepare(list(args.files), "train", "frames" if args.frames == "all" else "samples")
+    with world.cache_filled_by_rank0(cache_dir is not None):
+        train_sets = prepare(list(args.files), "train", "frames" if args.frames == "all" else "samples")
+        val_sets = prepare(list(args.val), "val", "samples") if args.val and world.main else []
     val: list[TrainSample] = []
     if args.val:
         train = [s for part in train_sets for s in part]
-        val = [s for part in prepare(list(args.val), "val", "samples") for s in part]
+        val = [s for part in val_sets for s in part]
     elif args.holdout_every > 1:
         train, val = [], []
         for part in train_sets:
@@ -458,6 +466,7 @@ def run(args: argparse.Namespace) -> int:
         loss_init=_loss_init(args.loss_init),
         augment=args.augment,
         point_jitter_m=args.point_jitter,
+        **scale_settings(args),
     )
     trainer = Trainer(model, Preprocessor(cfg), normalizer, sensors, settings, device)
     first_epoch = trainer.epoch_steps(train, 0)
@@ -493,9 +502,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"{args.output}: already trained for {trainer.epoch} epochs (--epochs {args.epochs})")
             return 0
 
+    world.wrap(trainer, args)
     print(
         f"training {cfg.name} on {len(train)} samples ({len(val)} validation), sensors "
-        f"{', '.join(sensors)}, device {device}, {torch.get_num_threads()} threads"
+        f"{', '.join(sensors)}, device {device}, {torch.get_num_threads()} threads{world.describe()}"
     )
     meta_base = {
         "preset": cfg.name,
@@ -505,7 +515,7 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "run_options": run_options(args),
     }
-    metrics = MetricsLog(args.output, trainer.epoch)
+    metrics = MetricsLog(args.output, trainer.epoch) if world.main else None
     while trainer.epoch < args.epochs:
         bar = Progress(
             f"epoch {trainer.epoch + 1}/{args.epochs}",
@@ -517,6 +527,8 @@ def run(args: argparse.Namespace) -> int:
             train, on_batch=lambda n, loss, b=bar: b.update(n, extra=f"loss {loss:.4f}")
         )
         bar.close()
+        if not world.main:  # rank 0 validates, writes the metrics and the checkpoint
+            continue
         line = (
             f"epoch {result.epoch}/{args.epochs} loss {result.loss:.4f} {result.samples_per_s:.1f} samples/s"
         )
@@ -543,6 +555,8 @@ def run(args: argparse.Namespace) -> int:
             raise UnlocError(f"{args.output}: cannot write the checkpoint: {os_reason(exc)}") from None
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, held)
-    metrics.close()
-    print(f"wrote {args.output}")
+    world.finish()
+    if metrics is not None:
+        metrics.close()
+        print(f"wrote {args.output}")
     return 0
