@@ -22,7 +22,8 @@ LR = 1e-3
 
 
 def _weights(model: torch.nn.Module) -> torch.Tensor:
-    return torch.cat([v.detach().float().flatten() for v in model.state_dict().values() if v.is_floating_point()])
+    values = model.state_dict().values()
+    return torch.cat([v.detach().float().flatten() for v in values if v.is_floating_point()])
 
 
 @pytest.mark.timeout(240)
@@ -39,9 +40,9 @@ def test_two_gloo_processes_equal_one_and_resume_with_one(tmp_path: Path) -> Non
     assert main(["train", *common, *size, "-o", str(tmp_path / "one.pt"), "--epochs", "2"]) == 0
 
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
-    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-                          "-m", "unloc_stream", "train", *common, *size, "-o", str(tmp_path / "two.pt"),
-                          "--epochs", "1"],
+    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                          "--nproc-per-node", "2", "-m", "unloc_stream", "train", *common, *size,
+                          "-o", str(tmp_path / "two.pt"), "--epochs", "1"],
                          env=env, capture_output=True, text=True, timeout=180)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "2 processes (gloo, batch norm frozen" in run.stdout

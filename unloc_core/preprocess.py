@@ -310,7 +310,8 @@ class Preprocessor:
         stamps = [it.timestamp_ns for it in inputs]
         if modality is Modality.LIDAR:
             gens = gen if isinstance(gen, Sequence) else [gen] * len(inputs)
-            picks = [self.lidar_rows(len(it.tensors["features"]), g) for it, g in zip(inputs, gens, strict=True)]
+            picks = [self.lidar_rows(len(it.tensors["features"]), g)
+                     for it, g in zip(inputs, gens, strict=True)]
             feats = torch.cat([it.tensors["features"][rows] for it, rows in zip(inputs, picks, strict=True)])
             coords = torch.cat(
                 [
