@@ -97,8 +97,9 @@ class ModelConfig:
             raise ValueError(f"config {self.name}: point_voxel_m must be > 0 and point_candidates >= 1")
         if self.radar_norm not in ("standard", "fixed"):
             raise ValueError(f"config {self.name}: radar_norm must be 'standard' or 'fixed'")
-        if self.sparse_backend not in ("torch", "spconv"):
-            raise ValueError(f"config {self.name}: sparse_backend must be 'torch' or 'spconv'")
+        if self.sparse_backend not in ("torch", "gather_scatter", "spconv"):
+            raise ValueError(f"config {self.name}: sparse_backend must be 'torch', 'gather_scatter' or "
+                             "'spconv'")
 
     @property
     def lidar_out_shape(self) -> tuple[int, int, int]:

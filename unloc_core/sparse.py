@@ -201,11 +201,24 @@ def _gather_matmul(src: torch.Tensor, index: torch.Tensor, w: torch.Tensor) -> t
     return out
 
 
+def _compute_dtype(feats: torch.Tensor) -> torch.dtype:
+    """The type the convolution's matmuls run in: autocast's where it is on, else the features'."""
+    device = feats.device.type
+    if torch.is_autocast_enabled(device):
+        return torch.get_autocast_dtype(device)
+    return feats.dtype
+
+
 class _RulebookConv(torch.autograd.Function):
-    """y = conv(x) through a rulebook; forward and both gradients are gather + matmul."""
+    """y = conv(x) through a rulebook; forward and both gradients are gather + matmul. Under autocast
+    the matmuls run in its type (the weight gradient is summed in fp32) and the gradients come back
+    in the types of the inputs."""
 
     @staticmethod
     def forward(ctx, feats: torch.Tensor, w: torch.Tensor, rb: Rulebook) -> torch.Tensor:  # type: ignore[override]
+        dtype = _compute_dtype(feats)
+        ctx.types = (feats.dtype, w.dtype)
+        feats, w = feats.to(dtype), w.to(dtype)
         ctx.save_for_backward(feats, w)
         ctx.rulebook = rb
         return _gather_matmul(feats, rb.fwd, w)
@@ -214,21 +227,22 @@ class _RulebookConv(torch.autograd.Function):
     def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
         feats, w = ctx.saved_tensors
         fwd = ctx.rulebook.fwd
-        grad_out = grad_out.contiguous()
+        grad_out = grad_out.to(feats.dtype).contiguous()
         grad_x = grad_w = None
         if ctx.needs_input_grad[0]:
             grad_x = _gather_matmul(grad_out, ctx.rulebook.bwd, w.transpose(1, 2).contiguous())
+            grad_x = grad_x.to(ctx.types[0])
         if ctx.needs_input_grad[1]:
             K, c_in, c_out = w.shape
             padded = torch.cat([feats, feats.new_zeros((1, c_in))])
             n = len(fwd)
             step = _chunk_rows(n, K * c_in)
-            acc = feats.new_zeros((K * c_in, c_out))
+            acc = feats.new_zeros((K * c_in, c_out), dtype=torch.promote_types(feats.dtype, torch.float32))
             for i in range(0, n, step):
                 idx = fwd[i:i + step]
                 cols = padded.index_select(0, idx.reshape(-1)).reshape(len(idx), K * c_in)
-                acc += cols.T @ grad_out[i:i + step]
-            grad_w = acc.reshape(K, c_in, c_out)
+                acc += (cols.T @ grad_out[i:i + step]).to(acc.dtype)
+            grad_w = acc.reshape(K, c_in, c_out).to(ctx.types[1])
         return grad_x, grad_w, None
 
 
@@ -287,6 +301,8 @@ _BACKENDS: dict[str, SparseConvBackend] = {"torch": TorchRulebookBackend()}
 
 def get_backend(name: str) -> SparseConvBackend:
     """The named backend; ValueError when it is unknown or its package is not installed."""
+    if name not in _BACKENDS and name == "gather_scatter":
+        import unloc_core.sparse_gather_scatter  # noqa: F401 (registers it)
     if name in _BACKENDS:
         return _BACKENDS[name]
     if name == "spconv":
