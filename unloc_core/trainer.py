@@ -287,11 +287,25 @@ class Trainer:
         counts = {s: sum(1 for r in rows if s in samples[r].inputs) for s in self.sensors}
         return {s: n for s, n in counts.items() if n >= 2}
 
-    def _parts(self, rows: Sequence[int]) -> list[list[int]]:
-        """This process's rows of a step (every world-th, from its rank) in `accumulate` forward passes."""
+    def _parts(self, rows: Sequence[int], samples: Sequence[TrainSample] | None = None,
+               sensors: Collection[str] = ()) -> list[list[int]]:
+        """This process's rows of a step (every world-th, from its rank) in `accumulate` forward passes.
+        With batch statistics, a pass that would hold a single row of one of `sensors` is joined to its
+        neighbour (a batch norm over one image's 1×1 map has no variance)."""
         mine = list(rows[self.rank :: self.world])
         size = max(1, math.ceil(len(mine) / self.settings.accumulate))
-        return [mine[i : i + size] for i in range(0, len(mine), size)] or [[]]
+        parts = [mine[i : i + size] for i in range(0, len(mine), size)] or [[]]
+        if samples is None or self.settings.frozen_batchnorm:
+            return parts
+        k = 0
+        while k < len(parts) and len(parts) > 1:
+            if any(sum(1 for r in parts[k] if s in samples[r].inputs) == 1 for s in sensors):
+                j = k - 1 if k == len(parts) - 1 else k
+                parts[j : j + 2] = [parts[j] + parts[j + 1]]
+                k = max(0, j - 1)
+            else:
+                k += 1
+        return parts
 
     def train_epoch(
         self, samples: Sequence[TrainSample], on_batch: Callable[[int, float], None] | None = None
@@ -321,7 +335,7 @@ class Trainer:
                 continue
             self.optimizer.zero_grad(set_to_none=True)
             value = 0.0
-            for part in self._parts(rows):
+            for part in self._parts(rows, samples, counts):
                 batches = self._batch_inputs(samples, part, random_subsets=True, only=counts)
                 if self.settings.augment:
                     self._jitter(batches, aug_gen)
