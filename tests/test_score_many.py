@@ -4,13 +4,11 @@ the same report from two torchrun processes; nothing left behind when one sequen
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from torchrun_helpers import run_torchrun
 
 from tools.fixtures.sample_mcap import TINY_CONFIG, trajectory, write_drive
 from unloc_core.checkpoint import save_checkpoint
@@ -85,11 +83,8 @@ def test_a_failing_sequence_leaves_no_report_and_no_scored_file(setup, tmp_path:
 def test_two_torchrun_processes_give_the_single_process_report(setup, tmp_path: Path) -> None:
     files = [str(setup["a"]), str(setup["b"])]
     assert _score(setup, *files, "--report", str(tmp_path / "single")) == 0
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "unloc_stream", "score", *files, "--model", str(setup["model"]), "--threads", "1",
-           "--workers", "0", "-q", "--no-plots", "--report", str(tmp_path / "sharded")]
-    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    run = run_torchrun(2, ["score", *files, "--model", str(setup["model"]), "--threads", "1",
+                           "--workers", "0", "-q", "--no-plots", "--report", str(tmp_path / "sharded")])
     assert run.returncode == 0, run.stderr[-2000:]
     assert "rank 0/2: seq_a.mcap" in run.stdout and "rank 1/2: seq_b.mcap" in run.stdout
     single = json.loads((tmp_path / "single" / "report.json").read_text())

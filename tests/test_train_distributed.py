@@ -4,13 +4,11 @@ the same global batch, and a run started with two processes resumes in one."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from torchrun_helpers import run_torchrun
 
 from tools.fixtures.sample_mcap import TINY_CONFIG, write_drive
 from unloc_core.checkpoint import load_checkpoint
@@ -39,11 +37,7 @@ def test_two_gloo_processes_equal_one_and_resume_with_one(tmp_path: Path) -> Non
     size = ["--config", str(cfg)]
     assert main(["train", *common, *size, "-o", str(tmp_path / "one.pt"), "--epochs", "2"]) == 0
 
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
-    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                          "--nproc-per-node", "2", "-m", "unloc_stream", "train", *common, *size,
-                          "-o", str(tmp_path / "two.pt"), "--epochs", "1"],
-                         env=env, capture_output=True, text=True, timeout=180)
+    run = run_torchrun(2, ["train", *common, *size, "-o", str(tmp_path / "two.pt"), "--epochs", "1"], 180)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "2 processes (gloo, batch norm frozen" in run.stdout
     assert run.stdout.count("epoch 1/1") == 1  # rank 0 alone reports

@@ -35,7 +35,8 @@ def data(one_torch_thread_module: None) -> tuple[Preprocessor, list[TrainSample]
                       bayer_mosaic(camera_rgb(pos[i], float(yaw[i])), "rggb"), i, "bayer_rggb8"))}
         if i % 4 == 1:  # a group without its camera: the parts weigh each sensor by its own rows
             del inputs["mono_left"]
-        samples.append(TrainSample(inputs, pos[i], np.array([0, 0, math.sin(yaw[i] / 2), math.cos(yaw[i] / 2)])))
+        quat = np.array([0, 0, math.sin(yaw[i] / 2), math.cos(yaw[i] / 2)])
+        samples.append(TrainSample(inputs, pos[i], quat))
     return pre, samples
 
 
