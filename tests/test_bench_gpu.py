@@ -17,7 +17,8 @@ def test_the_gpu_check_runs_on_the_cpu_and_reports_every_figure(tmp_path: Path, 
     result = gpu.main(["--tiny", "--device", "cpu", "--batch", "2", "--steps", "1", "--points", "1500",
                        "--pipeline-samples", "4", "--workers", "1", "--json", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
-    assert result["device"] == f"CPU, {torch.get_num_threads()} threads" and result["preset"] == "tiny (tests)"
+    assert result["device"] == f"CPU, {torch.get_num_threads()} threads"
+    assert result["preset"] == "tiny (tests)"
     for precision in ("fp32", "bf16"):
         figures = result[precision]
         assert set(figures) == {"model_step_samples_per_s", "fed_step_samples_per_s", "memory_peak_mb"}
