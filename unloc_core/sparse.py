@@ -279,21 +279,38 @@ class TorchRulebookBackend:
         subm: bool,
     ) -> SparseTensor:
         """weight is (C_out, C_in, kx, ky, kz) as torch.nn.functional.conv3d's."""
-        kernel = (int(weight.shape[2]), int(weight.shape[3]), int(weight.shape[4]))
-        key = (kernel, stride, padding, subm)
-        rb = x.cache.get(key)
-        if rb is None:
-            with torch.no_grad():
-                rb = build_rulebook(x, kernel, stride, padding, subm)
-            x.cache[key] = rb
-        c_in = int(weight.shape[1])
-        w = weight.permute(2, 3, 4, 1, 0).reshape(-1, c_in, int(weight.shape[0]))
-        out = _RulebookConv.apply(x.features, w, rb)
-        if bias is not None:
-            out = out + bias
-        if subm:
-            return x.replace_features(out)
-        return SparseTensor(out, rb.out_indices, rb.out_shape, x.batch_size, rb.out_keys)
+        rb = cached_rulebook(x, weight, stride, padding, subm)
+        out = _RulebookConv.apply(x.features, offset_weights(weight), rb)
+        return conv_output(x, rb, out, bias, subm)
+
+
+def cached_rulebook(x: SparseTensor, weight: torch.Tensor, stride: tuple[int, int, int],
+                    padding: tuple[int, int, int], subm: bool) -> Rulebook:
+    """The rulebook of a convolution with this weight's kernel over `x`, built once and kept on `x`
+    (every backend shares it)."""
+    kernel = (int(weight.shape[2]), int(weight.shape[3]), int(weight.shape[4]))
+    key = (kernel, stride, padding, subm)
+    rb = x.cache.get(key)
+    if rb is None:
+        with torch.no_grad():
+            rb = build_rulebook(x, kernel, stride, padding, subm)
+        x.cache[key] = rb
+    return rb
+
+
+def offset_weights(weight: torch.Tensor) -> torch.Tensor:
+    """conv3d's (C_out, C_in, kx, ky, kz) weight as (K, C_in, C_out), one matrix per kernel offset."""
+    return weight.permute(2, 3, 4, 1, 0).reshape(-1, int(weight.shape[1]), int(weight.shape[0]))
+
+
+def conv_output(x: SparseTensor, rb: Rulebook, out: torch.Tensor, bias: torch.Tensor | None,
+                subm: bool) -> SparseTensor:
+    """The convolution's output features (plus bias) at the rulebook's output voxels."""
+    if bias is not None:
+        out = out + bias
+    if subm:
+        return x.replace_features(out)
+    return SparseTensor(out, rb.out_indices, rb.out_shape, x.batch_size, rb.out_keys)
 
 
 _BACKENDS: dict[str, SparseConvBackend] = {"torch": TorchRulebookBackend()}

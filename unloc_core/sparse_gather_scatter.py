@@ -14,7 +14,14 @@ from __future__ import annotations
 
 import torch
 
-from unloc_core.sparse import Rulebook, SparseTensor, build_rulebook, register_backend
+from unloc_core.sparse import (
+    Rulebook,
+    SparseTensor,
+    cached_rulebook,
+    conv_output,
+    offset_weights,
+    register_backend,
+)
 
 
 def offset_pairs(rb: Rulebook) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
@@ -50,27 +57,16 @@ class GatherScatterBackend:
         subm: bool,
     ) -> SparseTensor:
         """weight is (C_out, C_in, kx, ky, kz) as torch.nn.functional.conv3d's."""
-        kernel = (int(weight.shape[2]), int(weight.shape[3]), int(weight.shape[4]))
-        key = (kernel, stride, padding, subm)
-        rb = x.cache.get(key)
-        if rb is None:
-            with torch.no_grad():
-                rb = build_rulebook(x, kernel, stride, padding, subm)
-            x.cache[key] = rb
-        c_in, c_out = int(weight.shape[1]), int(weight.shape[0])
-        w = weight.permute(2, 3, 4, 1, 0).reshape(-1, c_in, c_out)
+        rb = cached_rulebook(x, weight, stride, padding, subm)
+        w = offset_weights(weight)
         feats = x.features
-        pairs = offset_pairs(rb)
-        parts = [(out_rows, feats.index_select(0, in_rows) @ w[k]) for k, in_rows, out_rows in pairs]
+        parts = [(out_rows, feats.index_select(0, in_rows) @ w[k])
+                 for k, in_rows, out_rows in offset_pairs(rb)]
         dtype = parts[0][1].dtype if parts else torch.promote_types(feats.dtype, w.dtype)
-        out = feats.new_zeros((len(rb.fwd), c_out), dtype=dtype)
+        out = feats.new_zeros((len(rb.fwd), int(weight.shape[0])), dtype=dtype)
         for out_rows, values in parts:
             out.index_add_(0, out_rows, values)
-        if bias is not None:
-            out = out + bias
-        if subm:
-            return x.replace_features(out)
-        return SparseTensor(out, rb.out_indices, rb.out_shape, x.batch_size, rb.out_keys)
+        return conv_output(x, rb, out, bias, subm)
 
 
 register_backend(GatherScatterBackend())

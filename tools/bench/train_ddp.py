@@ -1,5 +1,7 @@
-"""Benchmark of data-parallel training on the CPU: one process with N torch threads against
-`torchrun --nproc-per-node N` (gloo) with one thread each, the same drive, global batch and epochs.
+"""Benchmark of data-parallel training on the CPU: one process with one torch thread and with N threads
+against `torchrun --nproc-per-node N` (gloo) with one thread each, the same drive, global batch and
+epochs. The speed-up is against the faster single process (on a loaded machine N threads of one
+process can be much slower than one).
 
 The prepared-input cache is filled first, so both runs time training only; the figure is the samples/s
 of each run's last epoch (the first includes process and allocator warm-up) and their ratio.
@@ -63,14 +65,16 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         unloc = [sys.executable, "-m", "unloc_stream", "train"]
         _run([*unloc, *common, "-o", str(d / "warm.pt"), "--epochs", "1"], env)  # fills the cache
-        one = _last_epoch_rate(_run([*unloc, *common, "-o", str(d / "one.pt"), "--threads", str(args.procs)],
-                                    {**env, "OMP_NUM_THREADS": str(args.procs)}))
+        single = {t: _last_epoch_rate(_run([*unloc, *common, "-o", str(d / "one.pt"), "--threads", str(t)],
+                                           {**env, "OMP_NUM_THREADS": str(t)})) for t in (1, args.procs)}
         many = _last_epoch_rate(_run([sys.executable, "-m", "torch.distributed.run", "--standalone",
                                       "--nproc-per-node", str(args.procs), "-m", "unloc_stream", "train",
                                       *common, "-o", str(d / "many.pt"), "--threads", "1"],
                                      {**env, "OMP_NUM_THREADS": "1"}))
     result = {"procs": args.procs, "preset": args.preset, "batch_size": args.batch_size,
-              "one_process_samples_per_s": one, "ddp_samples_per_s": many, "speed_up": round(many / one, 3)}
+              "one_process_1_thread_samples_per_s": single[1],
+              f"one_process_{args.procs}_threads_samples_per_s": single[args.procs],
+              "ddp_samples_per_s": many, "speed_up": round(many / max(single.values()), 3)}
     print(json.dumps(result))
     return result
 
