@@ -229,6 +229,8 @@ def test_resume_continues_the_run_with_its_own_options(drive, tmp_path: Path, ca
     (["--weight-decay", "-1"], "--weight-decay -1.0: must be a finite number >= 0"),
     (["--threads", "0"], "--threads 0: must be >= 1"),
     (["--sensors", ""], "--sensors: empty"),
+    (["--accumulate", "0"], "--accumulate 0: must be >= 1"),
+    (["--accumulate", "5"], "--accumulate 5: more passes than --batch-size 4"),
 ])
 def test_bad_training_options_are_refused_before_any_work(drive, tmp_path: Path, capsys, extra: list[str],
                                                           message: str) -> None:

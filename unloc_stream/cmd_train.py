@@ -345,6 +345,7 @@ def run(args: argparse.Namespace) -> int:
     if not (args.warmup_epochs >= 0 and math.isfinite(args.warmup_epochs)):
         raise UnlocError(f"--warmup-epochs {args.warmup_epochs}: must be a number >= 0")
     _loss_init(args.loss_init)
+    scale_settings(args)
     if args.loss_weight_lr is not None and not args.loss_weight_lr > 0:
         raise UnlocError(f"--loss-weight-lr must be positive, got {args.loss_weight_lr}")
     if not (args.point_jitter >= 0 and math.isfinite(args.point_jitter)):
