@@ -46,7 +46,7 @@ def option(parser: argparse.ArgumentParser, flag: str) -> argparse.Action | None
 def test_list_options_take_one_comma_list_and_leave_the_positional(argv, dest, want) -> None:
     args = build_parser().parse_args(argv)
     assert getattr(args, dest) == want
-    if argv[0] == "train":
+    if argv[0] in ("train", "score"):
         assert args.files == [Path("drive.mcap")]
         return
     positional = "out" if argv[0] == "record" else "file"
@@ -116,5 +116,5 @@ def test_top_level_help_says_what_each_command_takes(capsys) -> None:
                 shown = action.metavar or action.dest.upper()
                 assert shown + ("..." if action.nargs == "+" else "") in takes, (name, shown)
     score = re.search(r"score (.*?) — ", flat).group(1)
-    assert score.split()[0] == "FILE.mcap" and "..." not in score  # one file
+    assert score.split()[0] == "FILE.mcap..."  # one file or several sequences
     assert "MCAP files" not in flat.split("score", 1)[1].split("replay", 1)[0]

@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
               "print the network's stage shapes and parameter counts"),
     "train": ("unloc_stream.cmd_train", "FILE.mcap... -o CKPT",
               "train UnLoc on the common-ground-truth samples of one or more MCAP files"),
-    "score": ("unloc_stream.cmd_score", "FILE.mcap [--model CKPT] [-o SCORED.mcap] [--report DIR]",
+    "score": ("unloc_stream.cmd_score", "FILE.mcap... [--model CKPT] [-o SCORED.mcap] [--report DIR]",
               "localize every sample of the file in batch (or score the estimates recorded in it); "
               "poses and a report"),
     "replay": ("unloc_stream.cmd_replay", "FILE.mcap",
