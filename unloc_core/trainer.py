@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -191,6 +191,9 @@ class Trainer:
         self.reduce_sum: Callable[[float], float] = float
         self.precision = Precision(self.settings.precision, self.device)
         self.net: torch.nn.Module = StepLoss(self.model, self.loss_fn, self.precision)
+        # How the steps' inputs are produced ahead of the network: in line by default; the training
+        # command runs them in a thread (collating, pinning and copying while the device computes).
+        self.ahead: Callable[[Iterator[Any]], Iterable[Any]] = lambda steps: steps
 
     def _targets(self, samples: Sequence[TrainSample]) -> _Targets:
         if self._targets_cache is None or self._targets_cache[0] != id(samples):
@@ -307,6 +310,56 @@ class Trainer:
                 k += 1
         return parts
 
+    def _step_inputs(self, samples: Sequence[TrainSample], targets: _Targets
+                     ) -> Iterator[tuple[list[int], list[tuple[dict[str, Any], dict[str, Any]]]]]:
+        """Each step's rows and its passes, ready for the network: (batches, targets with weights) on
+        the device, augmented. Only this generator draws from the augmentation generator, in step
+        order, so running it ahead in a thread (`ahead`) changes nothing."""
+        aug_gen = torch.Generator().manual_seed(self.settings.seed * 1_000_003 + self.epoch + 500_000
+                                                + 7919 * self.rank)
+        for rows in self.epoch_steps(samples, self.epoch):
+            counts = self._present(samples, rows)
+            if not counts:
+                yield rows, []
+                continue
+            parts = []
+            for part in self._parts(rows, samples, counts):
+                batches = self._batch_inputs(samples, part, random_subsets=True, only=counts)
+                if self.settings.augment:
+                    self._jitter(batches, aug_gen)
+                if self.settings.point_jitter_m > 0:
+                    self._jitter_points(batches, aug_gen)
+                part_t = torch.as_tensor(part, dtype=torch.int64)
+                wanted = {}
+                for sensor, (_, have) in batches.items():
+                    idx = part_t[have]
+                    wanted[sensor] = (targets.t[idx].to(self.device, non_blocking=True),
+                                      targets.logq[idx].to(self.device, non_blocking=True),
+                                      len(have) * self.world / counts[sensor])
+                parts.append(({s: b for s, (b, _) in batches.items()}, wanted))
+            yield rows, parts
+
+    def _step(self, parts: list[tuple[dict[str, Any], dict[str, Any]]]) -> float:
+        """One optimiser step over its passes; the step's loss (summed over every process)."""
+        self.optimizer.zero_grad(set_to_none=True)
+        value = 0.0
+        for batches, wanted in parts:
+            loss = self.net(batches, wanted)
+            self.precision.backward(loss)
+            value += float(loss.detach()) / self.world
+        value = self.reduce_sum(value)
+        self.precision.unscale(self.optimizer)
+        if self.settings.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.settings.grad_clip)
+        factor = self.settings.lr_factor(self.steps)
+        for group, base in zip(self.optimizer.param_groups, self._base_lrs, strict=True):
+            group["lr"] = base * factor
+        self.precision.step(self.optimizer)
+        self.steps += 1
+        if not math.isfinite(value):
+            raise ValueError(f"epoch {self.epoch + 1}: loss became {value} (lower the learning rate)")
+        return value
+
     def train_epoch(
         self, samples: Sequence[TrainSample], on_batch: Callable[[int, float], None] | None = None
     ) -> EpochResult:
@@ -326,46 +379,21 @@ class Trainer:
                     module.eval()
         total, done = 0.0, 0
         start = time.monotonic()
-        aug_gen = torch.Generator().manual_seed(self.settings.seed * 1_000_003 + self.epoch + 500_000
-                                                + 7919 * self.rank)
-        for rows in self.epoch_steps(samples, self.epoch):
-            counts = self._present(samples, rows)
-            if not counts:
-                self.skipped_rows += len(rows)
-                continue
-            self.optimizer.zero_grad(set_to_none=True)
-            value = 0.0
-            for part in self._parts(rows, samples, counts):
-                batches = self._batch_inputs(samples, part, random_subsets=True, only=counts)
-                if self.settings.augment:
-                    self._jitter(batches, aug_gen)
-                if self.settings.point_jitter_m > 0:
-                    self._jitter_points(batches, aug_gen)
-                part_t = torch.as_tensor(part, dtype=torch.int64)
-                wanted = {}
-                for sensor, (_, have) in batches.items():
-                    idx = part_t[have]
-                    wanted[sensor] = (targets.t[idx].to(self.device, non_blocking=True),
-                                      targets.logq[idx].to(self.device, non_blocking=True),
-                                      len(have) * self.world / counts[sensor])
-                loss = self.net({s: b for s, (b, _) in batches.items()}, wanted)
-                self.precision.backward(loss)
-                value += float(loss.detach()) / self.world
-            value = self.reduce_sum(value)
-            self.precision.unscale(self.optimizer)
-            if self.settings.grad_clip:
-                torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.settings.grad_clip)
-            factor = self.settings.lr_factor(self.steps)
-            for group, base in zip(self.optimizer.param_groups, self._base_lrs, strict=True):
-                group["lr"] = base * factor
-            self.precision.step(self.optimizer)
-            self.steps += 1
-            if not math.isfinite(value):
-                raise ValueError(f"epoch {self.epoch + 1}: loss became {value} (lower the learning rate)")
-            total += value * len(rows)
-            done += len(rows)
-            if on_batch is not None:
-                on_batch(len(rows), value)
+        stream = self.ahead(self._step_inputs(samples, targets))
+        try:
+            for rows, parts in stream:
+                if not parts:
+                    self.skipped_rows += len(rows)
+                    continue
+                value = self._step(parts)
+                total += value * len(rows)
+                done += len(rows)
+                if on_batch is not None:
+                    on_batch(len(rows), value)
+        finally:
+            close = getattr(stream, "close", None)
+            if close is not None:
+                close()
         self.epoch += 1
         result = EpochResult(self.epoch, total / max(done, 1), done, time.monotonic() - start)
         self.history.append(result)

@@ -79,13 +79,18 @@ class TrainWorld:
                 distributed.all_succeeded(ok)
 
     def wrap(self, trainer: Trainer, args: argparse.Namespace) -> None:
-        """Make the trainer a rank of the launch (DDP) and compile what --compile asks for."""
+        """Make the trainer a rank of the launch (DDP), feed it from a thread ahead, and compile what
+        --compile asks for."""
         from unloc_core.data_parallel import batchnorm_mode, make_data_parallel
 
         try:
             mode = batchnorm_mode(args.batch_norm, self.backend)
         except ValueError as exc:
             raise UnlocError(str(exc)) from None
+        from unloc_stream.background import Prefetch
+
+        # The next steps are collated (and on a GPU pinned and copied) while this one computes.
+        trainer.ahead = lambda steps: Prefetch(steps, depth=2, name="train-inputs")
         if args.compile:
             for stream in (trainer.model.camera, trainer.model.radar):
                 stream.compile()

@@ -4,8 +4,8 @@ With CUDA (the `paper` preset, every sensor, batch 6):
 
 1. the training step on batches already on the device (model only: forward + backward + Adam), in fp32
    and under autocast (bf16 where the card has it, else fp16 with loss scaling): samples/s;
-2. the same step fed the way `unloc train` feeds it (prepared samples collated, pinned, copied without
-   blocking, through `Trainer.train_epoch`): samples/s;
+2. the same step fed the way `unloc train` feeds it (prepared samples collated, pinned and copied
+   without blocking in a thread ahead of the network, through `Trainer.train_epoch`): samples/s;
 3. the data pipeline from MCAP: a synthetic drive with every sensor read, decoded and preprocessed by
    `SampleFeeder` worker processes, samples/s, against the model-only step (goal >= 0.9);
 4. the memory peak of the step (GPU: max allocated; CPU: peak RSS);
@@ -46,6 +46,7 @@ from unloc_core.preprocess import Preprocessor  # noqa: E402
 from unloc_core.sensors import PAPER_SENSORS, modality_of  # noqa: E402
 from unloc_core.summary import dummy_frames  # noqa: E402
 from unloc_core.trainer import Trainer, TrainSample, TrainSettings  # noqa: E402
+from unloc_stream.background import Prefetch  # noqa: E402
 
 KIND = {"lidar": "velodyne_left", "camera": "mono_left", "radar": "radar"}
 
@@ -101,7 +102,9 @@ def bench_step(cfg: ModelConfig, batch: int, steps: int, points: int, precision:
     model_ms = _time(_synced(step, device), steps)
     peak = (torch.cuda.max_memory_allocated() / 2**20 if device.type == "cuda"
             else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
-    epoch = samples * steps  # `steps` optimiser steps of the same samples, fed as `unloc train` feeds them
+    # `steps` optimiser steps of the same samples, fed as `unloc train` feeds them (a thread ahead).
+    trainer.ahead = lambda it: Prefetch(it, depth=2, name="train-inputs")
+    epoch = samples * steps
     trainer.train_epoch(samples[:batch])  # warm-up
     fed_ms = _time(_synced(lambda: trainer.train_epoch(epoch), device), 1, warmup=0) / steps
     return {"model_step_samples_per_s": batch * 1000.0 / model_ms,
