@@ -67,7 +67,8 @@ def test_a_failing_sequence_leaves_no_report_and_no_scored_file(setup, tmp_path:
     bad = tmp_path / "seq_c.mcap"
     bad.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 64)
     code = main(["score", str(setup["a"]), str(bad), "--model", str(setup["model"]), "--threads", "1",
-                 "--workers", "0", "-q", "-o", str(tmp_path / "scored"), "--report", str(tmp_path / "r")])
+                 "--workers", "0", "-q", "--no-plots", "-o", str(tmp_path / "scored"),
+                 "--report", str(tmp_path / "r")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code != 0 and len(err) == 1 and "seq_c.mcap" in err[0]
     assert not (tmp_path / "r").exists() and list((tmp_path / "scored").iterdir()) == []
