@@ -134,7 +134,8 @@ def bench_pipeline(cfg: ModelConfig, samples: int, workers: int, image_size: int
     return (got - 1) / seconds if seconds > 0 and got > 1 else math.nan
 
 
-def bench_sparse(cfg: ModelConfig, points: int, repeat: int, device: torch.device) -> dict[str, float]:
+def bench_sparse(cfg: ModelConfig, points: int, repeat: int, device: torch.device, dense: bool = True
+                 ) -> dict[str, float]:
     """fwd + bwd of the LiDAR stream's first convolution: both sparse backends and a dense conv3d."""
     import torch.nn.functional as F
 
@@ -165,14 +166,16 @@ def bench_sparse(cfg: ModelConfig, points: int, repeat: int, device: torch.devic
             y.features.sum().backward()
 
         out[f"sparse_{name}_ms"] = _time(_synced(run, device), repeat, warmup=2)
-    dense = x0.dense().detach()
+    out["dense_grid_cells"] = float(math.prod(x0.spatial_shape))
+    if not dense:
+        return out
+    grid = x0.dense().detach()
 
     def run_dense() -> None:
-        x = dense.clone().requires_grad_(True)
+        x = grid.clone().requires_grad_(True)
         F.conv3d(x, weight, None, stride=conv.stride, padding=conv.padding).sum().backward()
 
     out["dense_conv3d_ms"] = _time(_synced(run_dense, device), repeat, warmup=2)
-    out["dense_grid_cells"] = float(math.prod(dense.shape[2:]))
     return out
 
 
@@ -199,6 +202,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
                         help="side of the drive's camera images (default 512 on a GPU, 96 on the CPU)")
     parser.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument("--sparse-only", action="store_true",
+                        help="only the sparse convolution figures (the paper preset's grid on a CPU)")
+    parser.add_argument("--no-dense", action="store_true",
+                        help="leave out the dense conv3d (minutes on a CPU at the paper preset's grid)")
     args = parser.parse_args(argv)
     if args.batch < 2 or args.steps < 1:
         parser.error("--batch must be >= 2 and --steps >= 1")
@@ -212,6 +219,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     low = autocast_precision(device)
     result: dict[str, object] = {"device": card, "preset": label, "batch": args.batch,
                                  "torch": torch.__version__}
+    if args.sparse_only:
+        result["sparse_conv"] = bench_sparse(cfg, args.points, max(5, args.steps), device, not args.no_dense)
+        print(json.dumps(result))
+        return result
     result["fp32"] = bench_step(cfg, args.batch, args.steps, args.points, "fp32", device)
     result[low] = bench_step(cfg, args.batch, args.steps, args.points, low, device)
     image = args.image_size or (512 if device.type == "cuda" else 96)
@@ -219,7 +230,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     result["pipeline_samples_per_s"] = pipe
     best = max(result["fp32"]["model_step_samples_per_s"], result[low]["model_step_samples_per_s"])
     result["pipeline_over_model_step"] = pipe / best
-    result["sparse_conv"] = bench_sparse(cfg, args.points, max(5, args.steps), device)
+    result["sparse_conv"] = bench_sparse(cfg, args.points, max(5, args.steps), device, not args.no_dense)
     print(f"device: {card}; preset {label}; batch {args.batch}; every sensor ({', '.join(PAPER_SENSORS)})")
     print("| precision | model-only step (samples/s) | fed by train_epoch (samples/s) | memory peak (MB) |")
     print("|---|---|---|---|")
@@ -234,7 +245,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
           f"{sp['channels_out']:.0f} ch, "
           f"fwd+bwd): rulebook {sp['sparse_torch_ms']:.2f} ms, gather-GEMM-scatter "
           f"{sp['sparse_gather_scatter_ms']:.2f} ms, dense conv3d over {sp['dense_grid_cells']:.0f} cells "
-          f"{sp['dense_conv3d_ms']:.2f} ms")
+          f"{sp.get('dense_conv3d_ms', math.nan):.2f} ms")
     text = json.dumps(result)
     print(text)
     if args.json is not None:
