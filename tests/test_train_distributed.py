@@ -62,3 +62,13 @@ def test_two_gloo_processes_equal_one_and_resume_with_one(tmp_path: Path) -> Non
     assert int(trained.sum()) > 10_000
     close = diff[trained] <= 1e-2 * moved[trained]
     assert float(close.float().mean()) > 0.99
+
+
+def test_batch_norm_modes_follow_the_backend() -> None:
+    from unloc_core.data_parallel import batchnorm_mode
+
+    assert batchnorm_mode("auto", "nccl") == "sync"
+    assert batchnorm_mode("auto", "gloo") == batchnorm_mode("auto", "") == "local"
+    assert batchnorm_mode("frozen", "gloo") == "frozen" and batchnorm_mode("sync", "nccl") == "sync"
+    with pytest.raises(ValueError, match="the gloo backend cannot synchronise"):
+        batchnorm_mode("sync", "gloo")
