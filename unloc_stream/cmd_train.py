@@ -537,9 +537,9 @@ def run(args: argparse.Namespace) -> int:
         if val:
             line += " | val " + _fmt_val(errors)
         print(line, flush=True)
-        metrics.write(result.epoch, trainer.steps, epoch_scalars(
-            result.loss, val_loss, errors, trainer.optimizer.param_groups[0]["lr"],
-            (trainer.loss_fn.s_t.item(), trainer.loss_fn.s_r.item()), result.samples_per_s))
+        lr = trainer.optimizer.param_groups[0]["lr"]
+        weights = (trainer.loss_fn.s_t.item(), trainer.loss_fn.s_r.item())
+        scalars = epoch_scalars(result.loss, val_loss, errors, lr, weights, result.samples_per_s)
         meta = {**meta_base, "epochs": trainer.epoch, "history": [h.to_dict() for h in trainer.history]}
         place_map = None
         if trainer.epoch == args.epochs and not args.no_map:
@@ -556,6 +556,7 @@ def run(args: argparse.Namespace) -> int:
             raise UnlocError(f"{args.output}: cannot write the checkpoint: {os_reason(exc)}") from None
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, held)
+        metrics.write(result.epoch, trainer.steps, scalars)  # the epochs the checkpoint holds
     world.finish()
     if metrics is not None:
         metrics.close()

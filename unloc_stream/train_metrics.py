@@ -57,29 +57,36 @@ class MetricsLog:
     """Writes each epoch's scalars to the CSV (rewritten whole, atomically) and the event files.
 
     `resume_epoch` > 0 continues a run: the CSV keeps its rows up to that epoch and TensorBoard purges
-    later steps; 0 starts anew and removes an earlier run's CSV and events.
+    later steps; 0 starts anew and removes an earlier run's CSV and events (at the first write, so a
+    run that fails before saving an epoch leaves the earlier files as they were).
     """
 
     def __init__(self, checkpoint: Path, resume_epoch: int = 0) -> None:
+        self.csv_path, self.events_dir = metrics_paths(Path(checkpoint))
+        self.resume_epoch = resume_epoch
+        self.rows: list[dict[str, float]] = []
+        self.writer = None  # opened by the first write: a run that saves no epoch leaves no metrics
+
+    def _open(self) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
-        self.csv_path, self.events_dir = metrics_paths(Path(checkpoint))
-        self.rows: list[dict[str, float]] = []
         try:
-            if resume_epoch > 0:
-                self.rows = [r for r in _read_rows(self.csv_path) if r["epoch"] <= resume_epoch]
+            if self.resume_epoch > 0:
+                self.rows = [r for r in _read_rows(self.csv_path) if r["epoch"] <= self.resume_epoch]
             else:
                 self.csv_path.unlink(missing_ok=True)
                 shutil.rmtree(self.events_dir, ignore_errors=True)
             self.events_dir.mkdir(parents=True, exist_ok=True)
-            self.writer = SummaryWriter(str(self.events_dir), purge_step=resume_epoch + 1 if resume_epoch
-                                        else None, flush_secs=30)
+            purge = self.resume_epoch + 1 if self.resume_epoch else None
+            self.writer = SummaryWriter(str(self.events_dir), purge_step=purge, flush_secs=30)
         except OSError as exc:
             raise UnlocError(f"{self.events_dir}: cannot write the training metrics: {os_reason(exc)}"
                              ) from None
 
     def write(self, epoch: int, step: int, scalars: Mapping[str, float]) -> None:
         """Add one epoch: a CSV row (epoch, optimiser steps, every tag) and a TensorBoard point per tag."""
+        if self.writer is None:
+            self._open()
         for tag, value in scalars.items():
             self.writer.add_scalar(tag, value, global_step=epoch)
         self.writer.flush()
@@ -102,7 +109,8 @@ class MetricsLog:
 
     def close(self) -> None:
         """Flush and close the event file."""
-        self.writer.close()
+        if self.writer is not None:
+            self.writer.close()
 
 
 def _columns(rows: Sequence[Mapping[str, float]]) -> list[str]:
