@@ -9,6 +9,9 @@ from pathlib import Path
 
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.compat.proto.event_pb2 import Event
+from tensorboard.compat.proto.summary_pb2 import Summary
+from tensorboard.summary.writer.event_file_writer import EventFileWriter
 
 from tools.fixtures.sample_mcap import TINY_CONFIG, write_drive
 from unloc_core.checkpoint import load_checkpoint
@@ -60,17 +63,23 @@ def test_events_and_csv_hold_every_epoch_and_resume_continues_them(drive, tmp_pa
         history[1]["validation"]["mono_left"]["t_median_m"], rel=1e-12)
     assert int(rows[1]["step"]) == 2 * int(rows[0]["step"]) > 0
 
-    # A CSV row of an epoch the checkpoint never reached (cut short) is dropped on resume.
+    # A row and a point of an epoch the checkpoint never reached (a run cut short between the two
+    # writes) are dropped on resume.
     with csv_path.open("a") as f:
         f.write("3," + ",".join("9" for key in rows[0] if key != "epoch") + "\n")
+    stray = EventFileWriter(str(events), filename_suffix=".stray")
+    stray.add_event(Event(wall_time=1.0, step=3, summary=Summary(value=[Summary.Value(
+        tag="train/loss", simple_value=99.0)])))
+    stray.close()
     _train(drive, ckpt, 3, "--resume")
     capsys.readouterr()
     history = load_checkpoint(ckpt).meta["history"]
     rows = list(csv.DictReader(csv_path.open()))
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3]
     assert float(rows[2]["train/loss"]) == pytest.approx(history[2]["loss"], rel=1e-12)
-    steps = [s for s, _ in _scalars(events)["train/loss"]]
-    assert steps == [1, 2, 3]
+    points = _scalars(events)["train/loss"]
+    assert [s for s, _ in points] == [1, 2, 3]
+    assert points[2][1] == pytest.approx(history[2]["loss"], rel=1e-6)
 
     # A new run (--force) starts its metrics anew.
     _train(drive, ckpt, 1, "--force")

@@ -13,6 +13,7 @@ import io
 import math
 import os
 import shutil
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -54,7 +55,8 @@ def epoch_scalars(
 
 
 class MetricsLog:
-    """Writes each epoch's scalars to the CSV (rewritten whole, atomically) and the event files.
+    """Writes each epoch's scalars to the CSV (rewritten whole, atomically) and the event files
+    (tensorboard's own event-file writer, one scalar summary per tag).
 
     `resume_epoch` > 0 continues a run: the CSV keeps its rows up to that epoch and TensorBoard purges
     later steps; 0 starts anew and removes an earlier run's CSV and events (at the first write, so a
@@ -68,7 +70,8 @@ class MetricsLog:
         self.writer = None  # opened by the first write: a run that saves no epoch leaves no metrics
 
     def _open(self) -> None:
-        from torch.utils.tensorboard import SummaryWriter
+        from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+        from tensorboard.summary.writer.event_file_writer import EventFileWriter
 
         try:
             if self.resume_epoch > 0:
@@ -77,18 +80,23 @@ class MetricsLog:
                 self.csv_path.unlink(missing_ok=True)
                 shutil.rmtree(self.events_dir, ignore_errors=True)
             self.events_dir.mkdir(parents=True, exist_ok=True)
-            purge = self.resume_epoch + 1 if self.resume_epoch else None
-            self.writer = SummaryWriter(str(self.events_dir), purge_step=purge, flush_secs=30)
+            self.writer = EventFileWriter(str(self.events_dir), flush_secs=30)
+            if self.resume_epoch:  # TensorBoard drops the earlier files' points from this step on
+                self.writer.add_event(Event(wall_time=time.time(), step=self.resume_epoch + 1,
+                                            session_log=SessionLog(status=SessionLog.START)))
         except OSError as exc:
             raise UnlocError(f"{self.events_dir}: cannot write the training metrics: {os_reason(exc)}"
                              ) from None
 
     def write(self, epoch: int, step: int, scalars: Mapping[str, float]) -> None:
         """Add one epoch: a CSV row (epoch, optimiser steps, every tag) and a TensorBoard point per tag."""
+        from tensorboard.compat.proto.event_pb2 import Event
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
         if self.writer is None:
             self._open()
-        for tag, value in scalars.items():
-            self.writer.add_scalar(tag, value, global_step=epoch)
+        values = [Summary.Value(tag=tag, simple_value=float(value)) for tag, value in scalars.items()]
+        self.writer.add_event(Event(wall_time=time.time(), step=epoch, summary=Summary(value=values)))
         self.writer.flush()
         self.rows = [r for r in self.rows if r["epoch"] < epoch]
         self.rows.append({"epoch": float(epoch), "step": float(step), **scalars})
