@@ -56,6 +56,29 @@ def test_train_settings_check_themselves_and_give_the_cli_its_defaults() -> None
         assert getattr(args, key) == DEFAULTS[key], key
 
 
+def test_the_scale_and_several_file_settings_check_themselves() -> None:
+    from unloc_stream.batch.evaluation import ScoreSettings
+    from unloc_stream.batch.training import TrainSettings
+
+    base = {"files": ("a.mcap",), "output": "m.pt", "batch_size": 4}
+    with pytest.raises(ConfigError, match=r"--accumulate 5: more passes than --batch-size 4"):
+        TrainSettings(**base, accumulate=5)
+    with pytest.raises(ConfigError, match=r"--precision fp8: use fp32, bf16 or fp16"):
+        TrainSettings(**base, precision="fp8")
+    with pytest.raises(ConfigError, match=r"--batch-norm global"):
+        TrainSettings(**base, batch_norm="global")
+    s = TrainSettings(**base, accumulate=2, precision="bf16", batch_norm="frozen")
+    assert s.record()["accumulate"] == 2 and s.record()["batch_norm"] == "frozen"
+    args = build_parser().parse_args(["score", "a.mcap", "b.mcap", "--model", "m.pt", "--report", "r"])
+    assert args.files == [Path("a.mcap"), Path("b.mcap")]
+    one = ScoreSettings(files="a.mcap", model="m.pt", report="r")
+    assert one.files == (Path("a.mcap"),) and one.file == Path("a.mcap")
+    with pytest.raises(ConfigError, match="give one file with it"):
+        ScoreSettings(files=("a.mcap", "b.mcap"), report="r", truth="t.mcap")
+    with pytest.raises(ConfigError, match=r"give -o OUT \(a folder"):
+        ScoreSettings(files=("a.mcap", "b.mcap"), model="m.pt")
+
+
 def test_a_resume_holds_to_the_run_options_against_the_dataclass_defaults() -> None:
     from unloc_stream.batch.training import TrainSettings, adopt_run_options
 

@@ -1,6 +1,7 @@
 """Scoring a file end to end as a library call: `evaluate(ScoreSettings(...))` localizes every sample with a
 model (or takes the estimates recorded in the file), writes the scored MCAP and the report, and scores the
 place-recognition baseline beside it; `unloc score` maps its arguments onto the settings and prints the table.
+Several files are several sequences, scored by unloc_stream.score_many.score_many with the same settings.
 """
 
 from __future__ import annotations
@@ -20,13 +21,15 @@ if TYPE_CHECKING:
 class ScoreSettings:
     """What `unloc score` does; invalid values or combinations raise ConfigError naming the options."""
 
-    file: Path
-    """A converted drive (with a model) or a file of recorded estimates (without)."""
+    files: tuple[Path, ...]
+    """Converted drives (with a model) or files of recorded estimates (without); several files are several
+    sequences (unloc_stream.score_many)."""
     model: Path | None = None
     output: Path | None = None
-    """The scored MCAP: estimates and ground truth (with a model)."""
+    """The scored MCAP: estimates and ground truth (with a model); with several files a folder of them."""
     report: Path | None = None
-    """The report folder: report.md, report.json, plots, TUM files."""
+    """The report folder: report.md, report.json, plots, TUM files; with several files a row per sequence
+    and one for all, and each sequence's own report in a folder of its name."""
     sensors: str | None = None
     ablation: bool = False
     combinations: str | None = None
@@ -47,17 +50,35 @@ class ScoreSettings:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        for name in ("file", "model", "output", "report", "truth"):
+        set_(self, "files", (Path(self.files),) if isinstance(self.files, str | Path)
+             else tuple(Path(f) for f in self.files))
+        for name in ("model", "output", "report", "truth"):
             if getattr(self, name) is not None:
                 set_(self, name, Path(getattr(self, name)))
         if self.baseline is not None:
             set_(self, "baseline", tuple(Path(f) for f in self.baseline))
+        if not self.files:
+            raise ConfigError("no file to score given")
+        if len(self.files) > 1:
+            self._check_several()
         if self.batch_size < 1:
             raise ConfigError(f"--batch-size must be >= 1, got {self.batch_size}")
         if self.model is None:
             self._check_recorded()
         else:
             self._check_with_model()
+
+    @property
+    def file(self) -> Path:
+        """The file of a one-file run."""
+        return self.files[0]
+
+    def _check_several(self) -> None:
+        if self.truth is not None:
+            raise ConfigError("--truth names the ground truth of one file of recorded estimates; "
+                              "give one file with it")
+        if self.output is None and self.report is None:
+            raise ConfigError("give -o OUT (a folder for the scored files) and/or --report DIR")
 
     def _check_recorded(self) -> None:
         if self.output is not None:
@@ -151,10 +172,13 @@ def _baseline(s: ScoreSettings, result: ScoreResult, workers: int) -> dict[str, 
 
 
 def evaluate(settings: ScoreSettings) -> Evaluation:
-    """Score, write the scored MCAP and the report; a failure while reporting leaves neither output."""
+    """Score one file, write the scored MCAP and the report; a failure while reporting leaves neither
+    output. Several files: unloc_stream.score_many.score_many."""
     from unloc_stream.batch.report import build_report, write_report
 
     s = settings
+    if len(s.files) != 1:
+        raise ConfigError(f"evaluate() scores one file, got {len(s.files)}; score_many() scores several")
     result, meta, workers = _score(s)
     if result.world_frame:
         meta["world frame"] = result.world_frame

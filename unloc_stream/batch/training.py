@@ -1,5 +1,7 @@
 """Training as a library call: `train(TrainSettings(...))` prepares the samples, runs the epochs and writes
-the checkpoint after every one; `unloc train` only maps its arguments onto the settings.
+the checkpoint after every one, with the epoch's losses and errors as CKPT.metrics.csv and TensorBoard events
+in CKPT.tensorboard/ (unloc_stream.train_metrics); under torchrun each process trains its share of every
+step (unloc_stream.train_scale). `unloc train` only maps its arguments onto the settings.
 
 `TrainSettings` owns the defaults and the checks of every option (the paper's Adam lr 1e-4, weight decay
 5e-4, batch 6, 40 epochs). The loop's own settings (unloc_core.trainer.TrainSettings) are built from it.
@@ -24,6 +26,7 @@ if TYPE_CHECKING:
     from unloc_core.place_map import PlaceMap
     from unloc_core.preprocess import SensorBatch
     from unloc_core.trainer import Trainer, TrainSample
+    from unloc_stream.train_scale import TrainWorld
 
 STATE_SUFFIX = ".train-state.pt"
 """The optimiser's state beside the checkpoint (`model.pt.train-state.pt`), for --resume."""
@@ -89,6 +92,16 @@ class TrainSettings:
     no_cache: bool = False
     force: bool = False
     quiet: bool = False
+    precision: Literal["fp32", "bf16", "fp16"] = "fp32"
+    """Autocast type of the forward pass (fp16 with loss scaling)."""
+    accumulate: int = 1
+    """Forward passes per step whose gradients add up (about 1/K of the memory; batch_size stays the
+    samples per step)."""
+    batch_norm: Literal["auto", "local", "sync", "frozen"] = "auto"
+    """Batch statistics under torchrun or accumulate: sync (the whole step; GPUs), local (each process's
+    part), frozen (running statistics); auto: sync on GPUs, local on the CPU."""
+    compile: bool = False
+    """torch.compile the image streams (the LiDAR stream's sparse shapes stay eager)."""
     extra_meta: dict[str, object] = field(default_factory=dict, compare=False)
     """More entries for the checkpoint's meta (a caller's own record of the run)."""
 
@@ -138,6 +151,15 @@ class TrainSettings:
             raise ConfigError(f"--loss-weight-lr must be positive, got {self.loss_weight_lr}")
         if not (self.point_jitter >= 0 and math.isfinite(self.point_jitter)):
             raise ConfigError(f"--point-jitter must be a distance >= 0 m, got {self.point_jitter}")
+        if self.precision not in ("fp32", "bf16", "fp16"):
+            raise ConfigError(f"--precision {self.precision}: use fp32, bf16 or fp16")
+        if self.batch_norm not in ("auto", "local", "sync", "frozen"):
+            raise ConfigError(f"--batch-norm {self.batch_norm}: use auto, local, sync or frozen")
+        if self.accumulate < 1:
+            raise ConfigError(f"--accumulate {self.accumulate}: must be >= 1")
+        if self.accumulate > self.batch_size:
+            raise ConfigError(f"--accumulate {self.accumulate}: more passes than --batch-size "
+                              f"{self.batch_size} samples per step")
         if self.resume and self.init:
             raise ConfigError("--resume continues -o CKPT; --init starts from another checkpoint: "
                               "give one of them")
@@ -309,16 +331,16 @@ def _cache_dir(s: TrainSettings) -> Path | None:
     return s.cache_dir or default_cache_dir()
 
 
-def _prepare_samples(s: TrainSettings, cfg: ModelConfig, sensors: list[str]
-                     ) -> tuple[list[TrainSample], list[TrainSample]]:
-    """Decode and preprocess the files once (or take them from the cache): the training samples and the
-    validation samples (the --val files, else every holdout_every-th sample)."""
+def _prepare_samples(s: TrainSettings, cfg: ModelConfig, sensors: list[str], cache_dir: Path | None,
+                     world: TrainWorld) -> tuple[list[TrainSample], list[TrainSample]]:
+    """Decode and preprocess the files once (or take them from the cache; under torchrun rank 0 fills it
+    first): the training samples and the validation samples (the --val files, else every holdout_every-th
+    sample; the --val files on rank 0 only, which validates)."""
     from unloc_core.preprocess import preprocess_id
     from unloc_core.trainer import TrainSample
     from unloc_stream.batch.samples import PrepareFactory, default_workers, load_prepared
     from unloc_stream.progress import Progress
 
-    cache_dir = _cache_dir(s)
     workers = default_workers() if s.workers is None else max(0, s.workers)
     factory = PrepareFactory(cfg.to_dict())
     prep_id = preprocess_id(cfg)
@@ -337,11 +359,13 @@ def _prepare_samples(s: TrainSettings, cfg: ModelConfig, sensors: list[str]
             )
         return out
 
-    train_sets = prepare(s.files, "train", "frames" if s.frames == "all" else "samples")
+    with world.cache_filled_by_rank0(cache_dir is not None):
+        train_sets = prepare(s.files, "train", "frames" if s.frames == "all" else "samples")
+        val_sets = prepare(s.val, "val", "samples") if s.val and world.main else []
     val: list[TrainSample] = []
     if s.val:
         train = [x for part in train_sets for x in part]
-        val = [x for part in prepare(s.val, "val", "samples") for x in part]
+        val = [x for part in val_sets for x in part]
     elif s.holdout_every > 1:
         train = []
         for part in train_sets:
@@ -447,7 +471,8 @@ def _build_trainer(s: TrainSettings, cfg: ModelConfig, base: Checkpoint | None, 
     model = base.build_model() if base is not None else UnLoc(cfg)
     loop = LoopSettings(s.batch_size, s.lr, s.weight_decay, s.seed, loss_weight_lr=s.loss_weight_lr,
                         loss_init=parse_loss_init(s.loss_init), augment=s.augment,
-                        point_jitter_m=s.point_jitter)
+                        point_jitter_m=s.point_jitter, accumulate=s.accumulate, precision=s.precision,
+                        frozen_batchnorm=s.batch_norm == "frozen")
     trainer = Trainer(model, Preprocessor(cfg), normalizer, sensors, loop, device)
     first_epoch = trainer.epoch_steps(train_samples, 0)
     steps_per_epoch, rows_per_epoch = len(first_epoch), sum(len(rows) for rows in first_epoch)
@@ -480,8 +505,9 @@ def _save(s: TrainSettings, trainer: Trainer, sensors: list[str], meta: dict[str
         signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
 
-def train(settings: TrainSettings) -> Checkpoint:
-    """Prepare the samples, train, write the checkpoint after every epoch; returns the written checkpoint."""
+def train(settings: TrainSettings) -> Checkpoint | None:
+    """Prepare the samples, train, write the checkpoint and its metrics after every epoch; returns the
+    written checkpoint (None on the ranks other than 0 of a torchrun launch: rank 0 writes it)."""
     import os
 
     import torch
@@ -489,13 +515,19 @@ def train(settings: TrainSettings) -> Checkpoint:
     from unloc_core.checkpoint import load_checkpoint
     from unloc_core.localizer import resolve_device
     from unloc_stream.progress import Progress
+    from unloc_stream.train_metrics import MetricsLog, epoch_scalars
+    from unloc_stream.train_scale import start_world
 
     _check_paths(settings)
     s, base, cfg = _start(settings)
     sensors = _sensors(s, base)
+    cache_dir = _cache_dir(s)
     device = resolve_device(s.device)
-    torch.set_num_threads(max(1, s.threads or os.cpu_count() or 1))
-    train_samples, val = _prepare_samples(s, cfg, sensors)
+    world = start_world(device)
+    if not world.main:
+        s = replace(s, quiet=True)
+    torch.set_num_threads(max(1, s.threads or (os.cpu_count() or 1) // world.local_size))
+    train_samples, val = _prepare_samples(s, cfg, sensors, cache_dir, world)
     trainer, rows_per_epoch = _build_trainer(s, cfg, base, sensors, train_samples, device)
     if s.resume:
         _load_state(s, trainer, device, base)
@@ -503,9 +535,10 @@ def train(settings: TrainSettings) -> Checkpoint:
             print(f"{s.output}: already trained for {trainer.epoch} epochs (--epochs {s.epochs})")
             return load_checkpoint(s.output)
 
+    world.wrap(trainer, s.batch_norm, s.compile)
     print(
         f"training {cfg.name} on {len(train_samples)} samples ({len(val)} validation), sensors "
-        f"{', '.join(sensors)}, device {device}, {torch.get_num_threads()} threads"
+        f"{', '.join(sensors)}, device {device}, {torch.get_num_threads()} threads{world.describe()}"
     )
     meta_base = {
         "preset": cfg.name,
@@ -517,6 +550,7 @@ def train(settings: TrainSettings) -> Checkpoint:
         "settings": s.record(),
         **s.extra_meta,
     }
+    metrics = MetricsLog(s.output, trainer.epoch) if world.main else None
     while trainer.epoch < s.epochs:
         bar = Progress(f"epoch {trainer.epoch + 1}/{s.epochs}", total=rows_per_epoch, unit="samples",
                        enabled=not s.quiet)
@@ -524,15 +558,26 @@ def train(settings: TrainSettings) -> Checkpoint:
             train_samples, on_batch=lambda n, loss, b=bar: b.update(n, extra=f"loss {loss:.4f}")
         )
         bar.close()
+        if metrics is None:  # rank 0 validates, writes the metrics and the checkpoint
+            continue
         line = f"epoch {result.epoch}/{s.epochs} loss {result.loss:.4f} {result.samples_per_s:.1f} samples/s"
+        errors, val_loss = trainer.validate_with_loss(val) if val else ({}, None)
         if val:
-            line += " | val " + val_text(trainer.validate(val))
+            line += " | val " + val_text(errors)
         print(line, flush=True)
+        lr = trainer.optimizer.param_groups[0]["lr"]
+        weights = (trainer.loss_fn.s_t.item(), trainer.loss_fn.s_r.item())
+        scalars = epoch_scalars(result.loss, val_loss, errors, lr, weights, result.samples_per_s)
         meta = {**meta_base, "epochs": trainer.epoch, "history": [h.to_dict() for h in trainer.history]}
         place_map = None
         if trainer.epoch == s.epochs and not s.no_map:
             place_map, meta["place_map_validation"] = build_place_map_with_errors(trainer, train_samples, val,
                                                                                   s.quiet)
         _save(s, trainer, sensors, meta, place_map)
+        metrics.write(result.epoch, trainer.steps, scalars)  # the epochs the checkpoint holds
+    world.finish()
+    if metrics is None:
+        return None
+    metrics.close()
     print(f"wrote {s.output}")
     return load_checkpoint(s.output)

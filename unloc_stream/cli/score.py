@@ -2,12 +2,14 @@
 write one unloc.PoseEstimate and one foxglove.PoseInFrame channel per sensor combination (fused and per
 sensor, or the paper's Table II combinations with --ablation) beside the ground truth, plus a report
 (tables as in the paper, RMSE/MAE per axis, plots, TUM files). Without --model, score the
-/unloc/estimate/* channels already in the file (a live recording) against the ground truth."""
+/unloc/estimate/* channels already in the file (a live recording) against the ground truth. Several files are
+several sequences: a report row each and one for all (unloc_stream.score_many), shardable with torchrun."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from unloc_stream.cli.arguments import (
     add_device_argument,
@@ -18,6 +20,10 @@ from unloc_stream.cli.arguments import (
     settings_from_args,
 )
 
+if TYPE_CHECKING:
+    from unloc_stream.batch.evaluation import ScoreSettings
+    from unloc_stream.batch.report import Track
+
 EXAMPLES = """examples:
   unloc score test.mcap --model model.pt -o scored.mcap --report report/
   unloc score test.mcap --model model.pt -o scored.mcap --sensors L1,C1,R
@@ -26,16 +32,20 @@ EXAMPLES = """examples:
   unloc score test.mcap --model model.pt --report regression/ --refine none
   unloc score test.mcap --model model.pt --report equal/ --fusion mean
   unloc score poses.mcap --truth test.mcap --report live_report/
+  unloc score seq1.mcap seq2.mcap seq3.mcap --model model.pt -o scored/ --report table1/
+  torchrun --nproc-per-node 4 -m unloc_stream score seq*.mcap --model model.pt --report table1/
 """
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `unloc score`."""
     parser.add_argument(
-        "file",
+        "files",
+        nargs="+",
         type=Path,
         metavar="FILE.mcap",
-        help="converted drive (with --model) or a file of recorded estimates (without)",
+        help="converted drive (with --model) or a file of recorded estimates (without); several files are "
+        "several sequences: -o is then a folder, and --report gets a row per sequence and one for all",
     )
     parser.add_argument("--model", type=Path, metavar="CKPT", help="checkpoint to run over the samples")
     parser.add_argument(
@@ -104,10 +114,25 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Score (unloc_stream.batch.evaluation.evaluate), then print the summary table."""
-    from unloc_stream.batch.evaluation import ScoreSettings, evaluate
+    """Score one file, or several (unloc_stream.score_many: a report row per sequence, shardable with
+    torchrun)."""
+    from unloc_stream.batch.evaluation import ScoreSettings
 
     s = settings_from_args(ScoreSettings, args)
+    if len(s.files) > 1:
+        from unloc_stream.score_many import score_many
+
+        score_many(s, score_and_print)
+    else:
+        score_and_print(s, s.report)
+    return 0
+
+
+def score_and_print(s: ScoreSettings, shown_report: Path | None) -> dict[str, Track]:
+    """Score one file (unloc_stream.batch.evaluation.evaluate), print the summary table and what was
+    written (the report as `shown_report`, where it ends up); the tracks scored."""
+    from unloc_stream.batch.evaluation import evaluate
+
     done = evaluate(s)
     print_table(done.stats, done.baseline_stats)
     if done.baseline_stats:
@@ -119,9 +144,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: {note}")
     if s.output is not None:
         print(f"wrote {s.output}")
-    if s.report is not None:
-        print(f"wrote {s.report}/report.md")
-    return 0
+    if shown_report is not None:
+        print(f"wrote {shown_report}/report.md")
+    return done.result.tracks
 
 
 def print_table(stats: dict, bstats: dict) -> None:

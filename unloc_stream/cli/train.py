@@ -1,7 +1,8 @@
 """Train UnLoc on the common-ground-truth samples (/unloc/samples) of converted MCAP files: every sensor of
 a group adds its loss (the paper's six-sensor sum); Adam with the paper's lr 1e-4, weight decay 5e-4 and
 batch 6 by default. Frames are decoded and preprocessed once, in worker processes, and cached on disk, so
-later epochs and later runs never decode MCAP again. The checkpoint is written after every epoch;
+later epochs and later runs never decode MCAP again. The checkpoint is written after every epoch, with
+the epoch's losses and errors as CKPT.metrics.csv and TensorBoard events in CKPT.tensorboard/;
 --resume continues it, --init fine-tunes another checkpoint on other data or fewer sensors."""
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ EXAMPLES = """examples:
   unloc train train.mcap -o model.pt --epochs 12 --lr 3e-4 --weight-decay 0 --loss-init 0,0
   unloc train train.mcap -o model.pt --epochs 12 --lr 1e-3 --schedule cosine --warmup-epochs 1
   unloc train train.mcap -o model.pt --epochs 12 --lr 3e-4 --loss-init 0,0 --point-jitter 0.05
+  unloc train train*.mcap -o model.pt --preset paper --device cuda --precision bf16 --accumulate 3
+  torchrun --nproc-per-node 4 -m unloc_stream train train*.mcap -o model.pt --preset paper --device cuda
 """
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -159,7 +162,26 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="replace an existing -o CKPT (without it, an existing one is refused unless "
                              "--resume continues it)")
+    _add_scale_arguments(parser)
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+
+
+def _add_scale_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options for GPUs and several processes (torchrun)."""
+    parser.add_argument("--precision", choices=("fp32", "bf16", "fp16"), default=DEFAULTS["precision"],
+                        help="autocast type of the forward pass (default fp32; bf16 on recent GPUs and CPUs; "
+                             "fp16 with loss scaling)")
+    parser.add_argument("--accumulate", type=int, default=DEFAULTS["accumulate"], metavar="K",
+                        help="split each step's samples into K forward passes whose gradients add up: the "
+                             "same step in about 1/K of the memory (--batch-size stays the samples per step)")
+    parser.add_argument("--batch-norm", choices=("auto", "local", "sync", "frozen"),
+                        default=DEFAULTS["batch_norm"],
+                        help="batch statistics under torchrun or --accumulate: sync (over the whole step; "
+                             "GPUs), local (each process's own part), frozen (running statistics); auto: "
+                             "sync on GPUs, local on the CPU")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the image streams (dense convolutions; the LiDAR stream's sparse "
+                             "shapes change every scan and stay eager)")
 
 
 def run(args: argparse.Namespace) -> int:
