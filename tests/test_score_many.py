@@ -16,8 +16,8 @@ from unloc_core.config import preset
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_stream.batch.evaluation import ScoreSettings
+from unloc_stream.batch.score_many import score_many
 from unloc_stream.cli.main import main
-from unloc_stream.score_many import score_many
 
 SENSORS = ("velodyne_left", "mono_left")
 

@@ -15,8 +15,8 @@ from tensorboard.summary.writer.event_file_writer import EventFileWriter
 
 from tools.fixtures.sample_mcap import TINY_CONFIG, write_drive
 from unloc_core.checkpoint import load_checkpoint
+from unloc_stream.batch.train_metrics import metrics_paths
 from unloc_stream.cli.main import main
-from unloc_stream.train_metrics import metrics_paths
 
 
 @pytest.fixture(scope="module")

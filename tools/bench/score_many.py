@@ -32,7 +32,7 @@ def _timed(files: list[Path], report: Path, common: dict[str, object]) -> float:
     import io
 
     from unloc_stream.batch.evaluation import ScoreSettings, evaluate
-    from unloc_stream.score_many import score_many
+    from unloc_stream.batch.score_many import score_many
 
     settings = ScoreSettings(files=tuple(files), report=report, **common)  # type: ignore[arg-type]
     t0 = time.perf_counter()

@@ -1,7 +1,8 @@
 """Scoring a file end to end as a library call: `evaluate(ScoreSettings(...))` localizes every sample with a
 model (or takes the estimates recorded in the file), writes the scored MCAP and the report, and scores the
 place-recognition baseline beside it; `unloc score` maps its arguments onto the settings and prints the table.
-Several files are several sequences, scored by unloc_stream.score_many.score_many with the same settings.
+Several files are several sequences, scored by unloc_stream.batch.score_many.score_many with the same
+settings.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ class ScoreSettings:
 
     files: tuple[Path, ...]
     """Converted drives (with a model) or files of recorded estimates (without); several files are several
-    sequences (unloc_stream.score_many)."""
+    sequences (unloc_stream.batch.score_many)."""
     model: Path | None = None
     output: Path | None = None
     """The scored MCAP: estimates and ground truth (with a model); with several files a folder of them."""
@@ -173,7 +174,7 @@ def _baseline(s: ScoreSettings, result: ScoreResult, workers: int) -> dict[str, 
 
 def evaluate(settings: ScoreSettings) -> Evaluation:
     """Score one file, write the scored MCAP and the report; a failure while reporting leaves neither
-    output. Several files: unloc_stream.score_many.score_many."""
+    output. Several files: unloc_stream.batch.score_many.score_many."""
     from unloc_stream.batch.report import build_report, write_report
 
     s = settings

@@ -1,7 +1,7 @@
 """Training as a library call: `train(TrainSettings(...))` prepares the samples, runs the epochs and writes
 the checkpoint after every one, with the epoch's losses and errors as CKPT.metrics.csv and TensorBoard events
-in CKPT.tensorboard/ (unloc_stream.train_metrics); under torchrun each process trains its share of every
-step (unloc_stream.train_scale). `unloc train` only maps its arguments onto the settings.
+in CKPT.tensorboard/ (unloc_stream.batch.train_metrics); under torchrun each process trains its share of
+every step (unloc_stream.batch.train_scale). `unloc train` only maps its arguments onto the settings.
 
 `TrainSettings` owns the defaults and the checks of every option (the paper's Adam lr 1e-4, weight decay
 5e-4, batch 6, 40 epochs). The loop's own settings (unloc_core.trainer.TrainSettings) are built from it.
@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from unloc_core.place_map import PlaceMap
     from unloc_core.preprocess import SensorBatch
     from unloc_core.trainer import Trainer, TrainSample
-    from unloc_stream.train_scale import TrainWorld
+    from unloc_stream.batch.train_scale import TrainWorld
 
 STATE_SUFFIX = ".train-state.pt"
 """The optimiser's state beside the checkpoint (`model.pt.train-state.pt`), for --resume."""
@@ -514,9 +514,9 @@ def train(settings: TrainSettings) -> Checkpoint | None:
 
     from unloc_core.checkpoint import load_checkpoint
     from unloc_core.localizer import resolve_device
+    from unloc_stream.batch.train_metrics import MetricsLog, epoch_scalars
+    from unloc_stream.batch.train_scale import start_world
     from unloc_stream.progress import Progress
-    from unloc_stream.train_metrics import MetricsLog, epoch_scalars
-    from unloc_stream.train_scale import start_world
 
     _check_paths(settings)
     s, base, cfg = _start(settings)

@@ -2,8 +2,9 @@
 write one unloc.PoseEstimate and one foxglove.PoseInFrame channel per sensor combination (fused and per
 sensor, or the paper's Table II combinations with --ablation) beside the ground truth, plus a report
 (tables as in the paper, RMSE/MAE per axis, plots, TUM files). Without --model, score the
-/unloc/estimate/* channels already in the file (a live recording) against the ground truth. Several files are
-several sequences: a report row each and one for all (unloc_stream.score_many), shardable with torchrun."""
+/unloc/estimate/* channels already in the file (a live recording) against the ground truth.
+Several files are several sequences: a report row each and one for all (unloc_stream.batch.score_many),
+shardable with torchrun."""
 
 from __future__ import annotations
 
@@ -114,13 +115,13 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Score one file, or several (unloc_stream.score_many: a report row per sequence, shardable with
+    """Score one file, or several (unloc_stream.batch.score_many: a report row per sequence, shardable with
     torchrun)."""
     from unloc_stream.batch.evaluation import ScoreSettings
 
     s = settings_from_args(ScoreSettings, args)
     if len(s.files) > 1:
-        from unloc_stream.score_many import score_many
+        from unloc_stream.batch.score_many import score_many
 
         score_many(s, score_and_print)
     else:

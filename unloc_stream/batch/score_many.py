@@ -140,7 +140,7 @@ def score_many(settings: ScoreSettings, score_one: ScoreOne = evaluate_tracks
                ) -> dict[str, dict[str, Track]]:
     """Score every file of `settings.files` with `score_one` (this rank's share of them under torchrun) and
     merge the reports on rank 0; the tracks of the sequences this rank scored, by sequence name."""
-    from unloc_stream import distributed
+    from unloc_stream.batch import distributed
     from unloc_stream.batch.report import check_report_dir
 
     s = settings

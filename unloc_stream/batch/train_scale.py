@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from unloc_stream import distributed
+from unloc_stream.batch import distributed
 from unloc_stream.errors import ConfigError, InputError
 
 if TYPE_CHECKING:
