@@ -423,6 +423,19 @@ def check_report_dir(out_dir: Path) -> None:
         raise OutputError(f"{out_dir}: cannot write in {parent}: {exc.strerror}") from None
 
 
+def replace_dir(new: Path, target: Path) -> None:
+    """Put the finished folder `new` where `target` is: an earlier `target` is moved aside first and removed
+    after, so the folder is at no time half old, half new."""
+    if target.exists():
+        old = target.with_name(f".{target.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        target.rename(old)
+        new.rename(target)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        new.rename(target)
+
+
 def write_report(
     out_dir: Path,
     tracks: dict[str, Track],
@@ -482,14 +495,7 @@ def write_report(
         if baseline:
             text += "\n" + baseline_markdown(stats, build_report(baseline))
         (tmp / "report.md").write_text(text)
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            out_dir.rename(old)
-            tmp.rename(out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out_dir)
+        replace_dir(tmp, out_dir)
     except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(exc, OSError | RuntimeError):  # a full disk, a file-size limit (matplotlib, numpy)

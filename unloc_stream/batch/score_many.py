@@ -199,6 +199,8 @@ def score_many(settings: ScoreSettings, score_one: ScoreOne = evaluate_tracks
 
 def _publish(s: ScoreSettings, files: list[Path], staging: Path) -> None:
     """Write the merged report into the staging folder beside the sequences' and move it to --report."""
+    from unloc_stream.batch.report import replace_dir
+
     sequences = {f.stem: tracks_from_report(staging / f.stem) for f in files}
     meta: dict[str, object] = {"sequences": [f.stem for f in files], "files": [str(f) for f in files]}
     if s.model is not None:
@@ -209,14 +211,7 @@ def _publish(s: ScoreSettings, files: list[Path], staging: Path) -> None:
     try:
         (staging / "report.json").write_text(json.dumps(doc, indent=2) + "\n")
         (staging / "report.md").write_text(text)
-        if report.exists():
-            old = report.with_name(f".{report.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            report.rename(old)
-            staging.rename(report)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            staging.rename(report)
+        replace_dir(staging, report)
     except OSError as exc:
         shutil.rmtree(staging, ignore_errors=True)
         raise OutputError(f"{report}: cannot write the report: {exc.strerror}; nothing written") from None
