@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from mcap_chunks import chunk_offsets
 
-from unloc_stream.cli import main as cli
+import unloc_stream.cli.main as cli
 from unloc_stream.errors import UnlocError
 from unloc_stream.mcap import foxglove_msgs as fm
 from unloc_stream.mcap.reader import McapReader, decode

@@ -201,11 +201,24 @@ def _gather_matmul(src: torch.Tensor, index: torch.Tensor, w: torch.Tensor) -> t
     return out
 
 
+def _compute_dtype(feats: torch.Tensor) -> torch.dtype:
+    """The type the convolution's matmuls run in: autocast's where it is on, else the features'."""
+    device = feats.device.type
+    if torch.is_autocast_enabled(device):
+        return torch.get_autocast_dtype(device)
+    return feats.dtype
+
+
 class _RulebookConv(torch.autograd.Function):
-    """y = conv(x) through a rulebook; forward and both gradients are gather + matmul."""
+    """y = conv(x) through a rulebook; forward and both gradients are gather + matmul. Under autocast
+    the matmuls run in its type (the weight gradient is summed in fp32) and the gradients come back
+    in the types of the inputs."""
 
     @staticmethod
     def forward(ctx, feats: torch.Tensor, w: torch.Tensor, rb: Rulebook) -> torch.Tensor:  # type: ignore[override]
+        dtype = _compute_dtype(feats)
+        ctx.types = (feats.dtype, w.dtype)
+        feats, w = feats.to(dtype), w.to(dtype)
         ctx.save_for_backward(feats, w)
         ctx.rulebook = rb
         return _gather_matmul(feats, rb.fwd, w)
@@ -214,21 +227,22 @@ class _RulebookConv(torch.autograd.Function):
     def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
         feats, w = ctx.saved_tensors
         fwd = ctx.rulebook.fwd
-        grad_out = grad_out.contiguous()
+        grad_out = grad_out.to(feats.dtype).contiguous()
         grad_x = grad_w = None
         if ctx.needs_input_grad[0]:
             grad_x = _gather_matmul(grad_out, ctx.rulebook.bwd, w.transpose(1, 2).contiguous())
+            grad_x = grad_x.to(ctx.types[0])
         if ctx.needs_input_grad[1]:
             K, c_in, c_out = w.shape
             padded = torch.cat([feats, feats.new_zeros((1, c_in))])
             n = len(fwd)
             step = _chunk_rows(n, K * c_in)
-            acc = feats.new_zeros((K * c_in, c_out))
+            acc = feats.new_zeros((K * c_in, c_out), dtype=torch.promote_types(feats.dtype, torch.float32))
             for i in range(0, n, step):
                 idx = fwd[i:i + step]
                 cols = padded.index_select(0, idx.reshape(-1)).reshape(len(idx), K * c_in)
-                acc += cols.T @ grad_out[i:i + step]
-            grad_w = acc.reshape(K, c_in, c_out)
+                acc += (cols.T @ grad_out[i:i + step]).to(acc.dtype)
+            grad_w = acc.reshape(K, c_in, c_out).to(ctx.types[1])
         return grad_x, grad_w, None
 
 
@@ -265,21 +279,38 @@ class TorchRulebookBackend:
         subm: bool,
     ) -> SparseTensor:
         """weight is (C_out, C_in, kx, ky, kz) as torch.nn.functional.conv3d's."""
-        kernel = (int(weight.shape[2]), int(weight.shape[3]), int(weight.shape[4]))
-        key = (kernel, stride, padding, subm)
-        rb = x.cache.get(key)
-        if rb is None:
-            with torch.no_grad():
-                rb = build_rulebook(x, kernel, stride, padding, subm)
-            x.cache[key] = rb
-        c_in = int(weight.shape[1])
-        w = weight.permute(2, 3, 4, 1, 0).reshape(-1, c_in, int(weight.shape[0]))
-        out = _RulebookConv.apply(x.features, w, rb)
-        if bias is not None:
-            out = out + bias
-        if subm:
-            return x.replace_features(out)
-        return SparseTensor(out, rb.out_indices, rb.out_shape, x.batch_size, rb.out_keys)
+        rb = cached_rulebook(x, weight, stride, padding, subm)
+        out = _RulebookConv.apply(x.features, offset_weights(weight), rb)
+        return conv_output(x, rb, out, bias, subm)
+
+
+def cached_rulebook(x: SparseTensor, weight: torch.Tensor, stride: tuple[int, int, int],
+                    padding: tuple[int, int, int], subm: bool) -> Rulebook:
+    """The rulebook of a convolution with this weight's kernel over `x`, built once and kept on `x`
+    (every backend shares it)."""
+    kernel = (int(weight.shape[2]), int(weight.shape[3]), int(weight.shape[4]))
+    key = (kernel, stride, padding, subm)
+    rb = x.cache.get(key)
+    if rb is None:
+        with torch.no_grad():
+            rb = build_rulebook(x, kernel, stride, padding, subm)
+        x.cache[key] = rb
+    return rb
+
+
+def offset_weights(weight: torch.Tensor) -> torch.Tensor:
+    """conv3d's (C_out, C_in, kx, ky, kz) weight as (K, C_in, C_out), one matrix per kernel offset."""
+    return weight.permute(2, 3, 4, 1, 0).reshape(-1, int(weight.shape[1]), int(weight.shape[0]))
+
+
+def conv_output(x: SparseTensor, rb: Rulebook, out: torch.Tensor, bias: torch.Tensor | None,
+                subm: bool) -> SparseTensor:
+    """The convolution's output features (plus bias) at the rulebook's output voxels."""
+    if bias is not None:
+        out = out + bias
+    if subm:
+        return x.replace_features(out)
+    return SparseTensor(out, rb.out_indices, rb.out_shape, x.batch_size, rb.out_keys)
 
 
 _BACKENDS: dict[str, SparseConvBackend] = {"torch": TorchRulebookBackend()}
@@ -287,6 +318,8 @@ _BACKENDS: dict[str, SparseConvBackend] = {"torch": TorchRulebookBackend()}
 
 def get_backend(name: str) -> SparseConvBackend:
     """The named backend; ValueError when it is unknown or its package is not installed."""
+    if name not in _BACKENDS and name == "gather_scatter":
+        import unloc_core.sparse_gather_scatter  # noqa: F401 (registers it)
     if name in _BACKENDS:
         return _BACKENDS[name]
     if name == "spconv":

@@ -26,7 +26,8 @@ class OutputError(UnlocError):
 
 
 class NetworkError(UnlocError):
-    """The Zenoh network: a session that cannot open, a peer that does not answer, a bad payload."""
+    """The network: a Zenoh session that cannot open, a peer that does not answer, a bad payload; a
+    torchrun process group that cannot be joined."""
 
 
 def os_reason(exc: BaseException) -> str:
