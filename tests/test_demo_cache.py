@@ -144,5 +144,5 @@ def test_the_demo_keys_every_step_on_its_code_and_inputs(tmp_path: Path, monkeyp
         written |= {Path(o) for o in call["outputs"]}
     by_key = {c["key"]: c for c in calls}
     out = (tmp_path / "out").resolve()
-    assert set(by_key["train"]["inputs"]) == {out / "train.mcap"}
+    assert set(by_key["train"]["inputs"]) == {out / "train.mcap", out / "val.mcap"}
     assert {out / "model.pt", out / "test.mcap"} <= set(by_key["score"]["inputs"])

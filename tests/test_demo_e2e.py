@@ -17,8 +17,8 @@ def test_tiny_demo_runs_every_step_and_caches(tmp_path: Path) -> None:
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=400, cwd=ROOT)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     text = res.stdout
-    for step in range(1, 10):
-        assert f"[{step}/9]" in text and "done in" in text
+    for step in range(1, 12):
+        assert f"[{step}/11]" in text and "done in" in text
     assert "open them in Foxglove" in text
     for name in ("train.mcap", "test.mcap", "live.mcap", "scored.mcap"):
         assert (out / name).stat().st_size > 5_000 and str(out / name) in text
@@ -46,11 +46,11 @@ def test_tiny_demo_runs_every_step_and_caches(tmp_path: Path) -> None:
     assert "| worker |" in text
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert again.returncode == 0
-    assert again.stdout.count(": cached") == 9
+    assert again.stdout.count(": cached") == 11
     # A copied work folder (times kept) is still cached: the step stamps hold no absolute paths.
     moved = tmp_path / "moved"
     shutil.copytree(out, moved)
     copied = subprocess.run([*cmd[:-2], str(moved), "--tiny"], capture_output=True, text=True, timeout=120,
                             cwd=ROOT)
-    assert copied.returncode == 0 and copied.stdout.count(": cached") == 9, copied.stdout[-2000:]
+    assert copied.returncode == 0 and copied.stdout.count(": cached") == 11, copied.stdout[-2000:]
     assert str(moved / "scored.mcap") in copied.stdout

@@ -57,6 +57,10 @@ class DemoPlan:
 
     train: DriveSpec
     test: DriveSpec
+    val: DriveSpec
+    """A drive of another day on the train drive's streets: the held-out errors the fusion weighs by
+    (frames held out of the train drive itself sit between map frames of the same pass, so their
+    retrieval errors are centimetres and say nothing of another day)."""
     epochs: int
     config: dict[str, object] = field(default_factory=dict)
     replay_rate: float = 1.0
@@ -68,10 +72,12 @@ def plan(tiny: bool, epochs: int | None, seed: int) -> DemoPlan:
         common = {"seed": seed, "image_width": 32, "image_height": 32, "lidar_columns": 48}
         return DemoPlan(DriveSpec(drive="demo-train", duration_s=2.5, **common),
                         DriveSpec(drive="demo-test", duration_s=2.0, start_m=3.0, **common),
+                        DriveSpec(drive="demo-val", duration_s=1.5, start_m=2.0, **common),
                         epochs or 1, TINY_CONFIG)
     common = {"seed": seed, "image_width": 128, "image_height": 128, "lidar_columns": 180}
     return DemoPlan(DriveSpec(drive="demo-train", duration_s=30.0, **common),
                     DriveSpec(drive="demo-test", duration_s=20.0, start_m=15.0, **common),
+                    DriveSpec(drive="demo-val", duration_s=10.0, start_m=100.0, **common),
                     epochs or 3)
 
 
@@ -255,9 +261,9 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
     py = sys.executable
     script = Path(py).with_name("unloc")
     unloc_cmd = [str(script)] if script.exists() else [py, "-m", "unloc_stream"]
-    r = Runner(out, 9, force)
+    r = Runner(out, 11, force)
     mcap = {}
-    for role, spec in (("train", p.train), ("test", p.test)):
+    for role, spec in (("train", p.train), ("test", p.test), ("val", p.val)):
         seq = data / spec.sequence_name()
         cmd = [py, str(ROOT / "tools" / "synth" / "generate.py"), "--out", str(data),
                "--seed", str(spec.seed), "--drive", spec.drive, "--duration", str(spec.duration_s),
@@ -275,10 +281,12 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
     if p.config:
         config = out / "model_config.json"
         config.write_text(json.dumps(p.config, indent=1) + "\n")
-    training = TrainSettings(files=(mcap["train"],), output=model, force=True, preset="small",
-                             epochs=p.epochs, cache_dir=out / "cache", config=config, **CPU_TRAIN_RECIPE)  # type: ignore[arg-type]
+    training = TrainSettings(files=(mcap["train"],), val=(mcap["val"],), output=model, force=True,
+                             preset="small", epochs=p.epochs, cache_dir=out / "cache", config=config,
+                             **CPU_TRAIN_RECIPE)  # type: ignore[arg-type]
     r.step("train", f"train the small preset for {p.epochs} epoch(s) on the train drive", [model],
-           {"config": p.config, "settings": training.record()}, ["train"], inputs=[mcap["train"]],
+           {"config": p.config, "settings": training.record()}, ["train"],
+           inputs=[mcap["train"], mcap["val"]],
            code=UNLOC_CODE, call=lambda: train(training))
     live = out / "live.mcap"
     summary = out / "live_summary.json"
