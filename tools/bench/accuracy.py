@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from tools.demo import CPU_TRAIN_RECIPE, DemoError, Runner  # noqa: E402
 from tools.synth.drive import DriveSpec  # noqa: E402
-from unloc_stream.batch.training import TrainSettings  # noqa: E402
+from unloc_stream.batch.training import TrainSettings, train  # noqa: E402
 
 EXAMPLES = """examples:
   python tools/bench/accuracy.py --out bench_out/accuracy
@@ -138,14 +138,15 @@ def main(argv: list[str] | None = None) -> int:
     py = sys.executable
     script = Path(py).with_name("unloc")
     unloc = [str(script)] if script.exists() else [py, "-m", "unloc_stream"]
-    train, val, test, hard = drives(args)
-    runner = Runner(out, 2 * (len(train) + 3) + 5, args.force)
+    train_drives, val, test, hard = drives(args)
+    runner = Runner(out, 2 * (len(train_drives) + 3) + 5, args.force)
     started = time.monotonic()
     timings: dict[str, float] = {}
     mcaps: list[Path] = []
     combos = ",".join(COMBINATIONS)
     try:
-        for role, spec in [*(("train", s) for s in train), ("val", val), ("test", test), ("hard", hard)]:
+        roles = [*(("train", s) for s in train_drives), ("val", val), ("test", test), ("hard", hard)]
+        for role, spec in roles:
             seq = out / "data" / spec.sequence_name()
             t = time.monotonic()
             runner.step(f"generate-{spec.drive}", f"generate {spec.drive} ({spec.duration_s:g} s)", [seq],
@@ -201,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         report = json.loads((refined / "report.json").read_text())
         reg = json.loads((regression / "report.json").read_text())
         print()
-        print(table(report, reg, f"{titles[split]}; seed {args.seed}, {len(train)} train drives x "
+        print(table(report, reg, f"{titles[split]}; seed {args.seed}, {len(train_drives)} train drives x "
                                  f"{args.train_duration:g} s, {args.epochs} epochs, small preset, CPU"))
         print(f"fusion: {report['meta'].get('fusion', '?')}")
         results = goals(report)
