@@ -146,3 +146,33 @@ def test_the_demo_keys_every_step_on_its_code_and_inputs(tmp_path: Path, monkeyp
     out = (tmp_path / "out").resolve()
     assert set(by_key["train"]["inputs"]) == {out / "train.mcap", out / "val.mcap"}
     assert {out / "model.pt", out / "test.mcap"} <= set(by_key["score"]["inputs"])
+
+
+def test_the_accuracy_benchmark_trains_through_the_library(tmp_path: Path, monkeypatch) -> None:
+    """The benchmark's train step calls unloc's train() with the train drives, the val drive and the
+    recipe (its steps recorded, not run; the step after training stops it)."""
+    from tools.bench import accuracy
+
+    trained: list[object] = []
+
+    class Recorder:
+        def __init__(self, out: Path, total: int, force: bool) -> None:
+            out.mkdir(parents=True, exist_ok=True)
+
+        def step(self, key, title, outputs, params, cmd, inputs=(), code=None, call=None) -> bool:
+            if key.startswith("score"):
+                raise demo.DemoError("stop after training")
+            for p in outputs:
+                p.parent.mkdir(parents=True, exist_ok=True)
+                p.touch()  # the next steps stat the files this one writes
+            if call is not None:
+                call()
+            return True
+
+    monkeypatch.setattr(accuracy, "Runner", Recorder)
+    monkeypatch.setattr(accuracy, "train", trained.append)
+    assert accuracy.main(["--out", str(tmp_path / "acc"), "--train-drives", "2"]) == 2
+    (settings,) = trained
+    assert [p.name for p in settings.files] == ["accuracy-train-1.mcap", "accuracy-train-2.mcap"]
+    assert [p.name for p in settings.val] == ["accuracy-val.mcap"] and settings.epochs == 1
+    assert settings.lr == demo.CPU_TRAIN_RECIPE["lr"] and settings.device == "cpu"
