@@ -68,7 +68,7 @@ def test_unloc_model_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[st
     # Weights that do not fit the stored config are refused here as localize and score refuse them.
     import torch
 
-    raw = torch.load(path, weights_only=False)
+    raw = torch.load(path, weights_only=True)
     key = next(iter(raw["state_dict"]))
     raw["state_dict"][key] = torch.zeros(1)
     torch.save(raw, tmp_path / "bad.pt")

@@ -100,7 +100,7 @@ def test_train_resume_cache_and_seed(drive, tmp_path: Path, capsys, monkeypatch)
     jittered = tmp_path / "jittered.pt"
     assert main(_args(drive, jittered, cache, "--epochs", "1", "--point-jitter", "0.05")) == 0
     assert load_checkpoint(jittered).model_id != first.model_id
-    state = torch.load(jittered.with_name("jittered.pt.train-state.pt"), weights_only=False)
+    state = torch.load(jittered.with_name("jittered.pt.train-state.pt"), weights_only=True)
     assert state["settings"]["point_jitter_m"] == 0.05
 
     # Fine-tune the checkpoint on LiDAR alone.
