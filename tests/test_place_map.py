@@ -54,7 +54,9 @@ def _map(model: UnLoc, pre: Preprocessor, rows: list[int]) -> PlaceMap:
         "mono_left": [(pre.collate("mono_left", [pre.prepare("C1", cams[i]) for i in rows]),
                        pos[rows], quats[rows])],
     }
-    return build_place_map(model, parts, MapSettings(k=1))
+    # Every ring of the grid: the mechanism under test, on an untrained network's features (the default
+    # pooling is chosen on trained ones, by tools/bench/accuracy.py).
+    return build_place_map(model, parts, MapSettings(k=1, rings=model.lidar.voxelize.grid_size[0]))
 
 
 def test_a_mapped_frame_is_found_at_its_own_pose_and_a_new_one_between_its_neighbours() -> None:
@@ -128,6 +130,28 @@ def test_the_map_round_trips_through_a_weights_only_checkpoint(tmp_path: Path) -
     pred = loc.predict({"L1": lidar[5], "C1": cams[5]})
     np.testing.assert_allclose(pred.per_sensor["velodyne_left"].position, pos[5], atol=1e-6)
     np.testing.assert_allclose(pred.fused.position, pos[5], atol=1e-6)
+
+
+def test_a_version_1_map_reads_with_the_grid_maxed_over_rings_as_it_was_built() -> None:
+    torch.manual_seed(0)
+    model, pre = UnLoc(CFG).eval(), Preprocessor(CFG)
+    pm = _map(model, pre, list(range(N)))
+    state = pm.to_state()
+    assert state["version"] == 2 and state["settings"]["lidar_pool"] == "avg"
+    state["version"] = 1
+    del state["settings"]["lidar_pool"]
+    old = PlaceMap.from_state(state, "old.pt")
+    assert old.settings.lidar_pool == "max" and old.settings.rings == pm.settings.rings
+    batch = pre.collate("L1", [pre.prepare("L1", f) for f in _frames()[2][:3]])
+    with torch.no_grad():
+        avg = raw_descriptor(model, batch, MapSettings(rings=6))
+        top = raw_descriptor(model, batch, MapSettings(rings=6, lidar_pool="max"))
+    assert avg.shape == top.shape and not torch.allclose(avg, top)
+    state["version"] = 3
+    with pytest.raises(ValueError, match=r"old\.pt: place map version 3, this unloc reads 1 to 2"):
+        PlaceMap.from_state(state, "old.pt")
+    with pytest.raises(ValueError, match="bad place-map settings"):
+        MapSettings(lidar_pool="sum")
 
 
 def test_train_stores_a_map_and_score_retrieves_beside_the_baseline(tmp_path: Path,

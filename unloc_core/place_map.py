@@ -5,7 +5,7 @@ This goes beyond the paper (which regresses the pose only). Absolute pose regres
 drives learns the training frames rather than the places, so a frame of another day regresses far off,
 while the network's early features still say which training frame looks alike. The descriptor is taken
 where the features are still spatial: for LiDAR the point MLP's features scattered into the cylinder grid
-(max over z, pooled to `rings` × all sectors); for cameras the ResNet prefix's feature map (average-pooled
+(max over z, averaged to `rings` × all sectors); for cameras the ResNet prefix's feature map (average-pooled
 to `side` × `side`); for radar its first convolution (`radar_side` × `radar_side`). Each is centred,
 projected on the map's principal axes and normalised, so a dot product is a cosine similarity. The pose
 is the mean of the best `k` map frames that lie within `radius_m` of the best one (interpolating between
@@ -27,17 +27,23 @@ from unloc_core.geometry import fuse_poses, quat_multiply
 from unloc_core.preprocess import SensorBatch, cylinder_features, point_rows
 from unloc_core.sensors import Modality
 
-DESCRIPTOR_VERSION = 1
+DESCRIPTOR_VERSION = 2
+"""2: LiDAR grids averaged over rings, 512 axes (version 1, read too: maxed, 256 axes)."""
 
 
 @dataclass(frozen=True)
 class MapSettings:
     """Descriptor and neighbour settings; stored with the map."""
 
-    rings: int = 24
+    rings: int = 12
     side: int = 6
     radar_side: int = 24
-    dims: int = 256
+    dims: int = 512
+    # Averaging the grid's rings keeps every cell's evidence, where the maximum keeps the one strongest
+    # cell: on the accuracy bench the maximum put 2-3 of 158 test frames 45-190 m off (L1 1.85 m mean,
+    # L2 1.87 m) and the average none (0.31 m, 0.28 m). 512 axes for the same reason: 256 lost the
+    # low-variance directions that tell two similar streets apart (L1 0.35 m, max 2.8 m).
+    lidar_pool: str = "avg"
     k: int = 4
     radius_m: float = 3.0
     # Also compare LiDAR and radar frames turned by 180° about the vertical: a street driven the other
@@ -46,11 +52,12 @@ class MapSettings:
     turned: bool = False
 
     def __post_init__(self) -> None:
-        if min(self.rings, self.side, self.radar_side, self.dims, self.k) < 1 or not self.radius_m > 0:
+        if (min(self.rings, self.side, self.radar_side, self.dims, self.k) < 1 or not self.radius_m > 0
+                or self.lidar_pool not in ("avg", "max")):
             raise ValueError(f"bad place-map settings {self}")
 
 
-_SETTING_KEYS = ("rings", "side", "radar_side", "dims", "k", "radius_m", "turned")
+_SETTING_KEYS = ("rings", "side", "radar_side", "dims", "k", "radius_m", "turned", "lidar_pool")
 _TURN = np.array([0.0, 0.0, 1.0, 0.0])  # 180° about z (x, y, z, w)
 
 
@@ -83,7 +90,8 @@ def raw_descriptor(model: torch.nn.Module, batch: SensorBatch, settings: MapSett
         dense = dense.scatter_reduce(0, cells[:, None].expand(-1, c), x.features, "amax", include_self=True)
         dense = torch.where(dense < -1e3, torch.zeros_like(dense), dense)
         grid = dense.view(batch.size, rho, theta, c).permute(0, 3, 1, 2)
-        pooled = F.adaptive_max_pool2d(grid, (min(settings.rings, rho), theta))
+        pool = F.adaptive_avg_pool2d if settings.lidar_pool == "avg" else F.adaptive_max_pool2d
+        pooled = pool(grid, (min(settings.rings, rho), theta))
     else:
         stream = model.image_stream(batch.sensor)
         img = batch.tensors["image"]
@@ -186,10 +194,12 @@ class PlaceMap:
     def from_state(cls, state: Mapping[str, Any], where: str = "checkpoint") -> PlaceMap:
         """Inverse of to_state; ValueError naming `where` when a part is missing or inconsistent."""
         try:
-            if state["version"] != DESCRIPTOR_VERSION:
-                raise ValueError(f"place map version {state['version']}, this unloc reads "
+            if state["version"] not in (1, DESCRIPTOR_VERSION):
+                raise ValueError(f"place map version {state['version']}, this unloc reads 1 to "
                                  f"{DESCRIPTOR_VERSION}")
-            stored = state["settings"]
+            stored = dict(state["settings"])
+            if state["version"] == 1:
+                stored["lidar_pool"] = "max"
             settings = MapSettings(**{k: stored[k] for k in _SETTING_KEYS if k in stored})
             sensors = {}
             for name, p in state["sensors"].items():
