@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from unloc_stream.rig import default_sensors
+
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_547_131_046_000_000_000
 LIDAR_HZ = 20.0
@@ -103,7 +105,8 @@ def tiny_checkpoint(path: Path, sensors: tuple[str, ...] = SENSORS) -> Path:
                  cbd_channels=(8, 8, 8, 8), point_mlp=(8, 8), resnet_width=8, resnet_layers=(1, 1),
                  ft_channels=((8,), (8,), (8,)), feature_dim=16, num_slots=2, slot_iters=1,
                  slot_mlp_hidden=16, shared_fc=(16,), head_fc=(16,))
-    save_checkpoint(path, UnLoc(cfg), PoseNormalizer((100.0, 200.0, 0.0), 10.0), list(sensors))
+    chosen = default_sensors().subset(sensors)
+    save_checkpoint(path, UnLoc(cfg, chosen), PoseNormalizer((100.0, 200.0, 0.0), 10.0), chosen)
     return path
 
 

@@ -19,6 +19,7 @@ from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_stream.cli.main import main
 from unloc_stream.mcap.reader import McapReader, decode
+from unloc_stream.rig import default_sensors
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -53,7 +54,7 @@ def test_weighted_is_inverse_variance_when_the_poses_agree() -> None:
     # the order of the sensors does not matter; the weights follow the names
     p2, _ = fusion.fuse([B, A], pos[::-1], np.stack([_yaw(2), _yaw(0)]))
     np.testing.assert_allclose(p2, p, atol=1e-12)
-    assert fusion.describe([A, B]) == ("weighted by held-out error (test): translation L1 0.900, C1 0.100; "
+    assert fusion.describe([A, B], default_sensors().labels()) == ("weighted by held-out error (test): translation L1 0.900, C1 0.100; "
                                        "rotation L1 0.900, C1 0.100")
     assert fusion.t_error_m == {A: 1.0, B: 3.0} and fusion.mode == "weighted"
 
@@ -134,11 +135,12 @@ def scored(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("fusion")
     torch.manual_seed(0)
     _, pos, _ = trajectory(N, 0, 1)
-    model = UnLoc(preset("small", **TINY_CONFIG))
+    chosen = default_sensors().subset(SENSORS)
+    model = UnLoc(preset("small", **TINY_CONFIG), chosen)
     norm = PoseNormalizer.fit(pos)
     meta = {"history": [{"epoch": 1, "validation": _errors(**{A: (1.0, 1.0), B: (2.0, 2.0), C: (8.0, 4.0)})}]}
-    save_checkpoint(d / "weighted.pt", model, norm, SENSORS, meta)
-    save_checkpoint(d / "plain.pt", model, norm, SENSORS)
+    save_checkpoint(d / "weighted.pt", model, norm, chosen, meta)
+    save_checkpoint(d / "plain.pt", model, norm, chosen)
     return {"dir": d, "drive": write_drive(d / "drive.mcap", n_samples=N, sensors=SENSORS)}
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from unloc_stream.errors import UnlocError
+from unloc_stream.rig import default_sensors
 
 REPO = Path(__file__).resolve().parents[1]
 GIB = 1 << 30
@@ -354,7 +355,8 @@ def drives(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     torch.manual_seed(0)
     _, pos, _ = trajectory(8, 0, 1)
     model = d / "model.pt"
-    save_checkpoint(model, UnLoc(preset("small", **TINY_CONFIG)), PoseNormalizer.fit(pos), sensors)
+    chosen = default_sensors().subset(sensors)
+    save_checkpoint(model, UnLoc(preset("small", **TINY_CONFIG), chosen), PoseNormalizer.fit(pos), chosen)
 
     def copy(name: str, topic: str, change) -> Path:
         out, done = d / f"{name}.mcap", []

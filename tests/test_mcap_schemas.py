@@ -9,12 +9,13 @@ from pathlib import Path
 import pytest
 from jsonschema import Draft202012Validator
 
-from unloc_core.sensors import SENSOR_MODALITY, Modality
+from unloc_core.sensors import Modality
 from unloc_stream import topics
 from unloc_stream.errors import UnlocError
 from unloc_stream.mcap import schemas
 from unloc_stream.mcap.schemas import validate
 from unloc_stream.mcap.writer import McapWriter
+from unloc_stream.rig import default_sensors
 
 ARCH_SAMPLE = {
     "index": 17,
@@ -168,7 +169,7 @@ def test_topic_table_matches_topics_module() -> None:
         Modality.CAMERA: "foxglove.RawImage",
         Modality.RADAR: "foxglove.CompressedImage",
     }
-    for sensor, modality in SENSOR_MODALITY.items():
+    for sensor, modality in default_sensors().modalities:
         assert rows[topics.sensor_topic(sensor)]["schema"] == expected_schema[modality]
     fixed = {
         topics.TF_STATIC: "foxglove.FrameTransform",

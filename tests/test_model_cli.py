@@ -13,6 +13,7 @@ from unloc_core.config import preset
 from unloc_core.model import UnLoc, count_parameters
 from unloc_core.normalize import PoseNormalizer
 from unloc_stream.cli.main import main
+from unloc_stream.rig import default_sensors
 
 
 def test_unloc_model_json_small(capsys: pytest.CaptureFixture[str]) -> None:
@@ -49,7 +50,8 @@ def test_unloc_model_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[st
     meta = {"preset": "small", "epochs": 3, "train_files": ["a.mcap"], "val_files": ["v.mcap"],
             "history": [{"epoch": 3, "validation": errors}]}
     path = tmp_path / "m.pt"
-    save_checkpoint(path, UnLoc(cfg), PoseNormalizer((0.0, 0.0, 0.0), 1.0), ["velodyne_left", "radar"], meta)
+    chosen = default_sensors().subset(["velodyne_left", "radar"])
+    save_checkpoint(path, UnLoc(cfg, chosen), PoseNormalizer((0.0, 0.0, 0.0), 1.0), chosen, meta)
     assert main(["model", "--checkpoint", str(path), "--points", "500"]) == 0
     out = capsys.readouterr().out
     assert "3 epochs" in out and "trained on a.mcap; validated on v.mcap" in out

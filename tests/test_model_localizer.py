@@ -18,9 +18,11 @@ from unloc_core.loss import PoseLoss
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.preprocess import Preprocessor
-from unloc_core.sensors import PAPER_SENSORS, short_name
+from unloc_stream.rig import default_sensors, paper_sensors
 
 CFG = preset("small")
+PAPER_SENSORS = paper_sensors()
+SENSOR_SET = default_sensors().subset(PAPER_SENSORS)
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -52,7 +54,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("ckpt") / "small.pt"
     norm = PoseNormalizer((620000.0, 5735000.0, -110.0), 250.0)
-    save_checkpoint(path, UnLoc(CFG), norm, list(PAPER_SENSORS), {"note": "untrained"})
+    save_checkpoint(path, UnLoc(CFG, SENSOR_SET), norm, SENSOR_SET, {"note": "untrained"})
     return path
 
 
@@ -83,7 +85,7 @@ def test_every_non_empty_subset_of_six_sensors_predicts(checkpoint: Path) -> Non
         assert abs(np.linalg.norm(pred.fused.orientation_xyzw) - 1) < 1e-9
     for subset in (("mono_rear",), ("velodyne_right", "radar"), ("velodyne_left", "mono_left", "mono_right")):
         single = loc.predict(frames, sensors=list(subset))
-        assert single.combination == "+".join(short_name(s) for s in subset)
+        assert single.combination == "+".join(SENSOR_SET.short_name(s) for s in subset)
         batched = preds[subsets.index(subset)].fused.position
         np.testing.assert_allclose(single.fused.position, batched, atol=1e-2)
     # positions come back in the world frame through the normaliser (offset ~ 620 km)
@@ -98,7 +100,7 @@ def test_checkpoint_held_out_errors_weight_the_fused_pose(checkpoint: Path, tmp_
     errors = {s: {"t_mean_m": 1.0 + 10 * i, "r_mean_deg": 1.0 + i, "count": 5.0}
               for i, s in enumerate(PAPER_SENSORS)}
     weighted_path = tmp_path / "weighted.pt"
-    save_checkpoint(weighted_path, ckpt.build_model(), ckpt.normalizer, list(PAPER_SENSORS),
+    save_checkpoint(weighted_path, ckpt.build_model(), ckpt.normalizer, SENSOR_SET,
                     {"history": [{"epoch": 1, "validation": errors}]})
     frames = _frames(5)
     weighted = Localizer.from_checkpoint(weighted_path, device="cpu")
@@ -135,12 +137,13 @@ def test_checkpoint_round_trip_and_mismatch(checkpoint: Path, tmp_path: Path) ->
     ck = load_checkpoint(checkpoint)
     assert ck.config == CFG and ck.sensors == PAPER_SENSORS and ck.meta == {"note": "untrained"}
     assert Localizer.from_checkpoint(checkpoint, device="cpu").model_id == ck.model_id
-    other = UnLoc(CFG)
+    other = UnLoc(CFG, SENSOR_SET)
     with torch.no_grad():
         other.load_state_dict(ck.state_dict)
         other.modality_encoding[0, 0] += 1.0
-    assert save_checkpoint(tmp_path / "other.pt", other, ck.normalizer, ["L1"]) != ck.model_id
-    assert load_checkpoint(tmp_path / "other.pt").sensors == ("velodyne_left",)
+    assert save_checkpoint(tmp_path / "other.pt", other, ck.normalizer, SENSOR_SET) != ck.model_id
+    assert load_checkpoint(tmp_path / "other.pt").sensors == PAPER_SENSORS
+    assert SENSOR_SET.subset(["L1"]).names == ("velodyne_left",)
     assert ck.normalizer.scale == 250.0
     model = ck.build_model()
     key = "regression.trans_head.1.weight"

@@ -16,7 +16,9 @@ from unloc_core.loss import PoseLoss, logq_to_quat_torch, quat_to_logq_torch
 from unloc_core.model import UnLoc
 from unloc_core.preprocess import Preprocessor
 from unloc_core.resnet import ResNetPrefix
+from unloc_core.sensors import Modality
 from unloc_core.slot_attention import SlotAttention
+from unloc_stream.rig import default_sensors, paper_sensors
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -165,7 +167,8 @@ def test_cameras_with_own_streams_go_through_them_and_the_others_share_one() -> 
     model = UnLoc(cfg).eval()
     assert sorted(model.cameras) == ["mono_left", "mono_rear"]
     assert model.image_stream("mono_left") is model.cameras["mono_left"]
-    assert model.image_stream("mono_right") is model.camera and model.image_stream("radar") is model.radar
+    assert model.image_stream("mono_right") is model.camera
+    assert model.image_stream("radar", Modality.RADAR) is model.radar
     pre = Preprocessor(cfg)
     img = np.random.default_rng(0).integers(0, 256, (32, 32), dtype=np.uint8)
     batches = {s: pre.collate(s, [pre.prepare(s, ImageFrame(img, 0, "bayer_rggb8"))])
@@ -180,7 +183,7 @@ def test_cameras_with_own_streams_go_through_them_and_the_others_share_one() -> 
     for s in ("mono_right", "mono_rear", "stereo_left"):
         torch.testing.assert_close(after[s][0], before[s][0])
     with pytest.raises(ValueError, match="camera_streams names 'radar', not a camera"):
-        preset("small", camera_streams=("radar",))
+        UnLoc(preset("small", camera_streams=("radar",)), default_sensors())
 
 
 def test_resnet_weights_load_by_torchvision_names(tmp_path: Path) -> None:
@@ -196,7 +199,7 @@ def test_resnet_weights_load_by_torchvision_names(tmp_path: Path) -> None:
     full["layer3.0.conv1.weight"] = torch.zeros(1)
     path = tmp_path / "resnet152.pth"
     torch.save(full, path)
-    dst = UnLoc(cfg)
+    dst = UnLoc(cfg, default_sensors().subset(paper_sensors()))
     assert not torch.equal(dst.camera.resnet.conv1.weight, src.camera.resnet.conv1.weight)
     n = dst.load_resnet_weights(path)
     streams = [*dst.camera_stream_modules(), dst.radar]  # small: shared, mono_left/right/rear, radar

@@ -29,6 +29,7 @@ from unloc_core.normalize import PoseNormalizer
 from unloc_core.place_map import MapSettings, PlaceMap, build_place_map, raw_descriptor
 from unloc_core.preprocess import Preprocessor
 from unloc_stream.cli.main import main
+from unloc_stream.rig import default_sensors
 
 CFG = preset("small", **TINY_CONFIG)
 N = 16
@@ -108,7 +109,8 @@ def test_the_map_round_trips_through_a_weights_only_checkpoint(tmp_path: Path) -
     model, pre = UnLoc(CFG).eval(), Preprocessor(CFG)
     pm = _map(model, pre, list(range(N)))
     path = tmp_path / "m.pt"
-    save_checkpoint(path, model, PoseNormalizer.fit(_frames()[0]), ("velodyne_left", "mono_left"), {}, pm)
+    chosen = default_sensors().subset(("velodyne_left", "mono_left"))
+    save_checkpoint(path, model, PoseNormalizer.fit(_frames()[0]), chosen, {}, pm)
     ck = load_checkpoint(path)
     assert ck.place_map is not None and set(ck.place_map.sensors) == {"velodyne_left", "mono_left"}
     for s, places in pm.sensors.items():

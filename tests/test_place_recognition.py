@@ -41,7 +41,7 @@ def test_lidar_retrieval_finds_the_same_place_also_turned() -> None:
     turned[:, :2] = turned[:, :2] @ np.array([[c, -s], [s, c]], dtype=np.float32).T
     noisy = scene(2)[::2]  # half the returns dropped
     q = np.stack([pr.scan_context(turned, S), pr.scan_context(noisy, S)])
-    sim = pr.similarity("velodyne_left", q, db)
+    sim = pr.similarity("lidar", q, db)
     assert sim.shape == (2, 8)
     assert list(sim.argmax(axis=1)) == [5, 2]
     assert sim[0, 5] > 0.9
@@ -59,7 +59,7 @@ def test_radar_and_camera_descriptors_retrieve_their_place() -> None:
     dbi = np.stack([pr.describe("mono_left", ImageFrame(im, 0, "rgb8"), S) for im in images])
     darker = (images[1] * 0.7).astype(np.uint8)  # another day's light: correlation ignores gain
     qi = pr.describe("mono_left", ImageFrame(darker, 0, "rgb8"), S)
-    assert pr.similarity("mono_left", qi[None], dbi).argmax() == 1
+    assert pr.similarity("camera", qi[None], dbi).argmax() == 1
     with pytest.raises(ValueError, match="mono_left: no descriptor for a LidarFrame"):
         pr.describe("mono_left", LidarFrame(scene(0), 0), S)
 

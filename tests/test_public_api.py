@@ -14,6 +14,7 @@ from tools.fixtures.mcap_dump import attachments
 from tools.fixtures.oxford_sequence import write_oxford_sequence
 from unloc_stream.cli.main import EXIT_CODES, build_parser, exit_code, main
 from unloc_stream.errors import ConfigError, FormatError, InputError, NetworkError, OutputError, UnlocError
+from unloc_stream.rig import default_sensors
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -154,7 +155,7 @@ def test_replay_settings_check_the_rate_once_and_travel_as_json(tmp_path: Path) 
 
 
 def test_the_default_rig_gives_every_sensor_its_table_rate() -> None:
-    from unloc_core.sensors import SENSOR_MODALITY
+    SENSOR_MODALITY = dict(default_sensors().modalities)
     from unloc_stream.live.worker import nominal_rates
     from unloc_stream.mcap.schemas import topic_table
     from unloc_stream.rig import default_rig

@@ -19,6 +19,7 @@ from unloc_stream.cli.main import main
 from unloc_stream.mcap import foxglove_msgs as fm
 from unloc_stream.mcap.reader import McapReader, decode
 from unloc_stream.mcap.writer import McapWriter
+from unloc_stream.rig import default_sensors
 
 N = 10
 SENSORS = ("velodyne_left", "mono_left", "radar")
@@ -27,7 +28,8 @@ SENSORS = ("velodyne_left", "mono_left", "radar")
 def _checkpoint(path: Path, sensors: tuple[str, ...], seed: int = 0) -> Path:
     torch.manual_seed(seed)
     _, pos, _ = trajectory(N, 0, 1)
-    save_checkpoint(path, UnLoc(preset("small", **TINY_CONFIG)), PoseNormalizer.fit(pos), sensors)
+    chosen = default_sensors().subset(sensors)
+    save_checkpoint(path, UnLoc(preset("small", **TINY_CONFIG), chosen), PoseNormalizer.fit(pos), chosen)
     return path
 
 

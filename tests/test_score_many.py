@@ -18,6 +18,7 @@ from unloc_core.normalize import PoseNormalizer
 from unloc_stream.batch.evaluation import ScoreSettings
 from unloc_stream.batch.score_many import score_many
 from unloc_stream.cli.main import main
+from unloc_stream.rig import default_sensors
 
 SENSORS = ("velodyne_left", "mono_left")
 
@@ -27,7 +28,9 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("many")
     torch.manual_seed(0)
     _, pos, _ = trajectory(8, 0, 1)
-    save_checkpoint(d / "model.pt", UnLoc(preset("small", **TINY_CONFIG)), PoseNormalizer.fit(pos), SENSORS)
+    chosen = default_sensors().subset(SENSORS)
+    save_checkpoint(d / "model.pt", UnLoc(preset("small", **TINY_CONFIG), chosen), PoseNormalizer.fit(pos),
+                    chosen)
     return {
         "dir": d,
         "model": d / "model.pt",

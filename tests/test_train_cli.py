@@ -14,6 +14,7 @@ from unloc_stream.batch import samples as samples_mod
 from unloc_stream.cli.main import main
 from unloc_stream.mcap import foxglove_msgs as fm
 from unloc_stream.mcap.writer import McapWriter
+from unloc_stream.rig import default_sensors
 
 
 @pytest.fixture(scope="module")
@@ -291,10 +292,14 @@ def test_a_checkpoint_of_format_1_loads_with_the_preprocessing_it_was_trained_wi
     torch.save({"format": "unloc-checkpoint", "version": 1, "config": old,
                 "state_dict": UnLoc(cfg).state_dict(), "normalizer": {"offset": [0, 0, 0], "scale": 1.0},
                 "sensors": ["velodyne_left"], "meta": {}}, path)
-    ck = load_checkpoint(path)
+    with pytest.raises(ValueError, match="version 1 names its sensors without their modality"):
+        load_checkpoint(path)
+    ck = load_checkpoint(path, default_sensors())
     legacy = (ck.config.lidar_z_up, ck.config.point_selection, ck.config.radar_norm)
     assert legacy == (False, "index", "fixed")
-    assert ck.place_map is None and Localizer.from_checkpoint(path, "cpu").refine == "none"
-    torch.save({"format": "unloc-checkpoint", "version": 3, "config": old}, path)
-    with pytest.raises(ValueError, match="checkpoint format version 3, this unloc reads 1, 2"):
+    assert ck.sensor_set.modality_of("velodyne_left") == "lidar"
+    assert ck.place_map is None
+    assert Localizer.from_checkpoint(path, "cpu", legacy=default_sensors()).refine == "none"
+    torch.save({"format": "unloc-checkpoint", "version": 4, "config": old}, path)
+    with pytest.raises(ValueError, match="checkpoint format version 4, this unloc reads 1, 2, 3"):
         load_checkpoint(path)

@@ -1,4 +1,4 @@
-"""Checkpoints: format version, model config, weights, pose normaliser, sensor list and free metadata."""
+"""Checkpoints: format version, model config, weights, pose normaliser, sensor set and free metadata."""
 
 from __future__ import annotations
 
@@ -14,13 +14,14 @@ from unloc_core.config import LEGACY_PREPROCESS, ModelConfig
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.place_map import PlaceMap
-from unloc_core.sensors import resolve_sensors
+from unloc_core.sensors import SensorSet
 
 FORMAT = "unloc-checkpoint"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 # Version 1 had no place map and no preprocessing fields for the LiDAR frame, the point selection or the
-# radar scaling: such checkpoints load with the preprocessing they were trained with.
-READABLE_VERSIONS = (1, 2)
+# radar scaling: such checkpoints load with the preprocessing they were trained with. Versions 1 and 2
+# list sensor names without their modality: they load with the rig they were trained on (`legacy`).
+READABLE_VERSIONS = (1, 2, 3)
 
 
 def weights_id(state_dict: dict[str, torch.Tensor]) -> str:
@@ -42,11 +43,16 @@ class Checkpoint:
     config: ModelConfig
     state_dict: dict[str, torch.Tensor]
     normalizer: PoseNormalizer
-    sensors: tuple[str, ...]
+    sensor_set: SensorSet
     meta: dict[str, Any] = field(default_factory=dict)
     version: int = FORMAT_VERSION
     path: str = ""
     place_map: PlaceMap | None = None
+
+    @property
+    def sensors(self) -> tuple[str, ...]:
+        """The names of the sensors the model was trained on, in order."""
+        return self.sensor_set.names
 
     @property
     def model_id(self) -> str:
@@ -55,7 +61,7 @@ class Checkpoint:
 
     def build_model(self) -> UnLoc:
         """UnLoc(config) with the stored weights; ValueError when they do not fit the config."""
-        model = UnLoc(self.config)
+        model = UnLoc(self.config, self.sensor_set)
         try:
             model.load_state_dict(self.state_dict, strict=True)
         except RuntimeError as exc:
@@ -67,10 +73,16 @@ class Checkpoint:
 
 
 def save_checkpoint(path: str | Path, model: UnLoc, normalizer: PoseNormalizer,
-                    sensors: list[str] | tuple[str, ...], meta: dict[str, Any] | None = None,
+                    sensors: SensorSet, meta: dict[str, Any] | None = None,
                     place_map: PlaceMap | None = None) -> str:
     """Write the checkpoint atomically (temporary file then rename); returns its model_id."""
     p = Path(path)
+    own = model.cfg.own_camera_streams(sensors)
+    if sorted(model.cameras) != sorted(own):
+        raise ValueError(f"{p}: the model has camera streams of its own for "
+                         f"{', '.join(model.cameras) or 'none'}, "
+                         f"its config gives {', '.join(own) or 'none'} for sensors {', '.join(sensors)}: "
+                         "build it with UnLoc(config, sensors)")
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     obj = {
         "format": FORMAT,
@@ -78,7 +90,8 @@ def save_checkpoint(path: str | Path, model: UnLoc, normalizer: PoseNormalizer,
         "config": model.cfg.to_dict(),
         "state_dict": state,
         "normalizer": normalizer.to_dict(),
-        "sensors": list(resolve_sensors(list(sensors))),
+        "sensors": list(sensors.names),
+        "sensor_set": sensors.to_dict(),
         "meta": dict(meta or {}),
     }
     if place_map is not None:
@@ -93,8 +106,9 @@ def save_checkpoint(path: str | Path, model: UnLoc, normalizer: PoseNormalizer,
     return weights_id(state)
 
 
-def load_checkpoint(path: str | Path) -> Checkpoint:
-    """Read and check a checkpoint; ValueError naming the file and what is wrong."""
+def load_checkpoint(path: str | Path, legacy: SensorSet | None = None) -> Checkpoint:
+    """Read and check a checkpoint; ValueError naming the file and what is wrong. `legacy`: the sensor
+    set (the rig) that checkpoints of versions 1 and 2 were trained with, which name sensors only."""
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"{p}: no such checkpoint file")
@@ -119,10 +133,25 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{p}: bad model config: {exc}") from None
     try:
-        sensors = resolve_sensors(list(obj["sensors"]))
+        sensors = _sensor_set(obj, version, legacy)
         normalizer = PoseNormalizer.from_dict(obj["normalizer"])
     except ValueError as exc:
         raise ValueError(f"{p}: {exc}") from None
     meta = dict(obj.get("meta") or {})
     place_map = PlaceMap.from_state(obj["place_map"], str(p)) if obj.get("place_map") is not None else None
     return Checkpoint(cfg, obj["state_dict"], normalizer, sensors, meta, version, str(p), place_map)
+
+
+def _sensor_set(obj: dict[str, Any], version: int, legacy: SensorSet | None) -> SensorSet:
+    names = obj["sensors"]
+    if not isinstance(names, list | tuple) or not all(isinstance(n, str) for n in names):
+        raise ValueError("'sensors' is not a list of names")
+    if version >= 3:
+        stored = SensorSet.from_dict(obj.get("sensor_set"))
+        if stored.names != tuple(names):
+            raise ValueError(f"'sensors' ({', '.join(names)}) and 'sensor_set' ({', '.join(stored)}) differ")
+        return stored
+    if legacy is None:
+        raise ValueError(f"checkpoint format version {version} names its sensors without their modality; "
+                         "load it with the rig it was trained on (unloc_stream.load_checkpoint)")
+    return legacy.subset(names)

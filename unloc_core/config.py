@@ -6,7 +6,10 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from unloc_core.sensors import SENSOR_MODALITY, Modality
+from unloc_core.sensors import Modality, SensorSet
+
+# camera_streams value: every camera of the model's sensor set gets a stream of its own.
+EACH_CAMERA = "each"
 
 
 @dataclass(frozen=True)
@@ -41,8 +44,9 @@ class ModelConfig:
     # Cameras: square input after demosaic and resize; radar: Cartesian image width and m/pixel.
     image_size: int = 512
     # Camera sensors with a stream of their own; every other camera shares the `camera` stream (the
-    # paper's one stream for all cameras is the default, ()).
-    camera_streams: tuple[str, ...] = ()
+    # paper's one stream for all cameras is the default, ()). "each": every camera of the sensor set the
+    # model is built for (a checkpoint stores that set).
+    camera_streams: tuple[str, ...] | str = ()
     radar_size: int = 512
     radar_resolution_m: float = 0.25
     # ResNet prefix (conv1 .. layer2): base width and blocks per layer (ResNet-152: 64, (3, 8)).
@@ -84,12 +88,9 @@ class ModelConfig:
             raise ValueError(f"config {self.name}: num_slots and slot_iters must be >= 1")
         if self.max_points is not None and self.max_points < 1:
             raise ValueError(f"config {self.name}: max_points must be positive or None")
-        cameras = [n for n, m in SENSOR_MODALITY.items() if m is Modality.CAMERA]
-        for name in self.camera_streams:
-            if name not in cameras:
-                raise ValueError(f"config {self.name}: camera_streams names {name!r}, not a camera "
-                                 f"(cameras: {', '.join(cameras)})")
-        if len(set(self.camera_streams)) != len(self.camera_streams):
+        if isinstance(self.camera_streams, str) and self.camera_streams != EACH_CAMERA:
+            raise ValueError(f"config {self.name}: camera_streams must be camera names or {EACH_CAMERA!r}")
+        if len(set(self.camera_streams)) != len(self.camera_streams) and self.camera_streams != EACH_CAMERA:
             raise ValueError(f"config {self.name}: camera_streams names a camera twice")
         if self.point_selection not in ("voxel", "index"):
             raise ValueError(f"config {self.name}: point_selection must be 'voxel' or 'index'")
@@ -120,6 +121,20 @@ class ModelConfig:
         if side < 1:
             raise ValueError(f"config {self.name}: input of {size} px leaves no tokens after fine-tuning")
         return side
+
+    def own_camera_streams(self, sensors: SensorSet | None) -> tuple[str, ...]:
+        """The cameras with a stream of their own for a model of `sensors`; ValueError naming a camera_streams
+        entry that is not one of its cameras (without a sensor set, 'each' is none)."""
+        if self.camera_streams == EACH_CAMERA:
+            return sensors.with_modality(Modality.CAMERA) if sensors is not None else ()
+        names = tuple(self.camera_streams)
+        if sensors is not None:
+            cameras = sensors.with_modality(Modality.CAMERA)
+            for name in names:
+                if name in sensors and name not in cameras:
+                    raise ValueError(f"config {self.name}: camera_streams names {name!r}, not a camera "
+                                     f"(cameras: {', '.join(cameras) or 'none'})")
+        return names
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python form (lists, numbers, strings) for checkpoints and JSON."""
@@ -158,7 +173,7 @@ SMALL = ModelConfig(
     cb_channels=16,
     cbd_channels=(16, 24, 32, 64),
     image_size=96,
-    camera_streams=("mono_left", "mono_right", "mono_rear"),
+    camera_streams=EACH_CAMERA,
     radar_size=96,
     radar_resolution_m=1.0,
     resnet_width=16,

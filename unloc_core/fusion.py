@@ -18,7 +18,6 @@ from typing import Any
 import numpy as np
 
 from unloc_core.geometry import fuse_poses
-from unloc_core.sensors import short_name
 
 FUSION_MODES = ("auto", "mean", "weighted")
 AGREE_C = 4.0  # two poses agree within this many (larger) held-out median errors
@@ -71,9 +70,10 @@ class Fusion:
         inside = agree[best].astype(np.float64)
         return fuse_poses(pos, np.asarray(quats_xyzw, np.float64), wt * inside, wr * inside)
 
-    def describe(self, sensors: Sequence[str] | None = None) -> str:
+    def describe(self, sensors: Sequence[str] | None = None, labels: Mapping[str, str] | None = None) -> str:
         """One line for reports and status: the mode and each sensor's share of the translation and of
-        the rotation when all agree (each weighted by its own held-out error)."""
+        the rotation when all agree (each weighted by its own held-out error); `labels` names the sensors
+        (their short names), else their names."""
         if not self.t_error_m:
             return "mean (equal weights)"
         names = [s for s in (sensors or self.t_error_m) if s in self.t_error_m]
@@ -81,7 +81,7 @@ class Fusion:
         def shares(errors: Mapping[str, float]) -> str:
             w = {s: 1.0 / errors[s] ** 2 for s in names}
             total = sum(w.values()) or 1.0
-            return ", ".join(f"{short_name(s)} {w[s] / total:.3f}" for s in names)
+            return ", ".join(f"{(labels or {}).get(s, s)} {w[s] / total:.3f}" for s in names)
 
         source = f" ({self.source})" if self.source else ""
         return (f"weighted by held-out error{source}: translation {shares(self.t_error_m)}; "

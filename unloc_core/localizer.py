@@ -16,8 +16,8 @@ from unloc_core.geometry import logq_to_quat
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.place_map import PlaceMap
-from unloc_core.preprocess import Preprocessor, SensorInput
-from unloc_core.sensors import Modality, modality_of, resolve_sensor, short_name
+from unloc_core.preprocess import FRAME_MODALITY, Preprocessor, SensorInput, frame_modality
+from unloc_core.sensors import SensorSet
 
 
 @dataclass(frozen=True)
@@ -42,9 +42,9 @@ class Prediction:
     extra: dict[str, object] = field(default_factory=dict)
 
 
-def combination_name(sensors: Sequence[str]) -> str:
-    """'L1+C1+R': the paper's short names joined in the given order."""
-    return "+".join(short_name(s) for s in sensors)
+def combination_name(sensors: Sequence[str], sensor_set: SensorSet | None = None) -> str:
+    """'L1+C1+R': the sensors' short names (their names where they have none) joined in the given order."""
+    return "+".join(sensor_set.short_name(s) if sensor_set is not None else s for s in sensors)
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
@@ -76,15 +76,19 @@ class Localizer:
     """Pose estimates from any non-empty subset of sensor frames: the paper's regression, or with
     `place_map` and refine 'retrieval' each sensor's pose from its nearest training frames."""
 
-    def __init__(self, model: UnLoc, normalizer: PoseNormalizer, sensors: Sequence[str], model_id: str,
+    def __init__(self, model: UnLoc, normalizer: PoseNormalizer, sensors: SensorSet, model_id: str,
                  device: str | torch.device = "auto", fusion: Fusion | None = None,
-                 place_map: PlaceMap | None = None, refine: str = "none") -> None:
+                 place_map: PlaceMap | None = None, refine: str = "none",
+                 meta: Mapping[str, object] | None = None) -> None:
         self.device = resolve_device(device)
+        self.meta = dict(meta or {})
+        """The checkpoint's free metadata (its training run)."""
         self.fusion = fusion or Fusion()
         self.model = model.to(self.device).eval()
         self.cfg = model.cfg
         self.normalizer = normalizer
-        self.sensors = tuple(sensors)
+        self.sensor_set = sensors
+        self.sensors = sensors.names
         self.model_id = model_id
         self.preprocessor = Preprocessor(self.cfg)
         self.refine = refine_mode(refine, place_map, "model")
@@ -94,16 +98,16 @@ class Localizer:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "auto", fusion: str = "auto",
-                        refine: str = "auto") -> Localizer:
+                        refine: str = "auto", legacy: SensorSet | None = None) -> Localizer:
         """Load a checkpoint file; ValueError naming the file when it does not fit. `fusion`: 'auto'
         (weighted by the checkpoint's held-out errors when it has them), 'mean' or 'weighted';
         `refine`: 'auto' (retrieval when the checkpoint has a place map), 'none', 'retrieval' or
-        'retrieval-turned'."""
-        ckpt: Checkpoint = load_checkpoint(path)
+        'retrieval-turned'; `legacy`: the rig of checkpoints that name their sensors only."""
+        ckpt: Checkpoint = load_checkpoint(path, legacy)
         mode = refine_mode(refine, ckpt.place_map, str(path))
         chosen = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(path), refined=mode != "none")
-        return cls(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device, chosen,
-                   ckpt.place_map, mode)
+        return cls(ckpt.build_model(), ckpt.normalizer, ckpt.sensor_set, ckpt.model_id, device, chosen,
+                   ckpt.place_map, mode, ckpt.meta)
 
     def load_resnet_weights(self, path: str | Path) -> int:
         """Load torchvision-named resnet152 weights into the image streams' ResNet prefix."""
@@ -117,19 +121,17 @@ class Localizer:
         from unloc_core.summary import dummy_frames
 
         kinds = dummy_frames(self.cfg)
-        by_modality = {Modality.LIDAR: kinds["velodyne_left"], Modality.CAMERA: kinds["mono_left"],
-                       Modality.RADAR: kinds["radar"]}
-        return self.predict({s: by_modality[modality_of(s)] for s in self.sensors})
+        return self.predict({s: kinds[self.sensor_set.modality_of(s)] for s in self.sensors})
 
     def _select(self, frames: Mapping[str, Frame], sensors: Sequence[str] | str | None) -> list[str]:
-        names = {resolve_sensor(k): k for k in frames}
+        names = {self.sensor_set.resolve(k): k for k in frames}
         if sensors is None:
             chosen = list(names)
         else:
             items = sensors.split(",") if isinstance(sensors, str) else list(sensors)
             chosen = []
             for s in items:
-                r = resolve_sensor(s)
+                r = self.sensor_set.resolve(s)
                 if r not in names:
                     raise ValueError(f"{r}: selected but no frame was given for it")
                 if r not in chosen:
@@ -140,9 +142,17 @@ class Localizer:
 
     def prepare(self, frames: Mapping[str, Frame], sensors: Sequence[str] | str | None = None
                 ) -> dict[str, SensorInput]:
-        """Preprocess the selected frames (CPU work; can run apart from the network)."""
-        keys = {resolve_sensor(k): k for k in frames}
-        return {s: self.preprocessor.prepare(s, frames[keys[s]]) for s in self._select(frames, sensors)}
+        """Preprocess the selected frames (CPU work; can run apart from the network); ValueError for a frame
+        that is not of its sensor's modality."""
+        keys = {self.sensor_set.resolve(k): k for k in frames}
+        out = {}
+        for s in self._select(frames, sensors):
+            frame, expected = frames[keys[s]], self.sensor_set.modality_of(s)
+            if frame_modality(frame, s) is not expected:
+                kind = next(k for k, m in FRAME_MODALITY.items() if m is expected)
+                raise ValueError(f"{s}: expected a {kind.__name__}, got {type(frame).__name__}")
+            out[s] = self.preprocessor.prepare(s, frame)
+        return out
 
     def predict(self, frames: Mapping[str, Frame], sensors: Sequence[str] | str | None = None,
                 pace: str | None = None) -> Prediction:
@@ -167,7 +177,7 @@ class Localizer:
         import time
 
         start = time.perf_counter() if _start is None else _start
-        pace_name = resolve_sensor(pace) if pace is not None else None
+        pace_name = self.sensor_set.resolve(pace) if pace is not None else None
         groups: dict[str, list[int]] = {}
         for i, inputs in enumerate(prepared):
             if not inputs:
@@ -201,5 +211,6 @@ class Localizer:
             position, quat = self.fusion.fuse(names, np.stack([per[s].position for s in names]),
                                               np.stack([per[s].orientation_xyzw for s in names]))
             fused = PosePrediction(position, quat, int(stamp), {s: inputs[s].timestamp_ns for s in names})
-            out.append(Prediction(fused, per, combination_name(names), self.model_id, latency))
+            name = combination_name(names, self.sensor_set)
+            out.append(Prediction(fused, per, name, self.model_id, latency))
         return out

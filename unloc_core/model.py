@@ -13,17 +13,19 @@ from unloc_core.lidar_stream import LidarStream
 from unloc_core.preprocess import SensorBatch
 from unloc_core.regression import RegressionModule
 from unloc_core.resnet import load_resnet_prefix, read_resnet_state_dict
-from unloc_core.sensors import Modality, modality_of
+from unloc_core.sensors import Modality, SensorSet
 
 MODALITY_INDEX = {Modality.LIDAR: 0, Modality.CAMERA: 1, Modality.RADAR: 2}
 
 
 class UnLoc(nn.Module):
-    """forward({sensor: SensorBatch}) → {sensor: (t_norm (B, 3), logq (B, 3))}."""
+    """forward({sensor: SensorBatch}) → {sensor: (t_norm (B, 3), logq (B, 3))}; `sensors` (the sensor set
+    it is built for) names the cameras of camera_streams 'each'."""
 
-    def __init__(self, cfg: ModelConfig) -> None:
+    def __init__(self, cfg: ModelConfig, sensors: SensorSet | None = None) -> None:
         super().__init__()
         self.cfg = cfg
+        own_cameras = cfg.own_camera_streams(sensors)
         self.lidar = LidarStream(cfg)
         self.camera = ImageStream(cfg, 3, cfg.image_size)
         self.radar = ImageStream(cfg, 1, cfg.radar_size)
@@ -33,7 +35,7 @@ class UnLoc(nn.Module):
         # Cameras named in cfg.camera_streams get a stream of their own (docs/model.md, "Third round").
         # Built last, so the other modules start from the same weights as with one shared stream.
         self.cameras = nn.ModuleDict(
-            {name: ImageStream(cfg, 3, cfg.image_size) for name in cfg.camera_streams}
+            {name: ImageStream(cfg, 3, cfg.image_size) for name in own_cameras}
         )
 
     def features(self, batch: SensorBatch) -> torch.Tensor:
@@ -41,12 +43,12 @@ class UnLoc(nn.Module):
         if batch.modality is Modality.LIDAR:
             f = self.lidar(batch.tensors["features"], batch.tensors["coords"], batch.size)
         else:
-            f = self.image_stream(batch.sensor)(batch.tensors["image"])
+            f = self.image_stream(batch.sensor, batch.modality)(batch.tensors["image"])
         return f + self.modality_encoding[MODALITY_INDEX[batch.modality]]
 
-    def image_stream(self, sensor: str) -> ImageStream:
-        """The image stream that a camera or the radar goes through."""
-        if modality_of(sensor) is Modality.RADAR:
+    def image_stream(self, sensor: str, modality: Modality = Modality.CAMERA) -> ImageStream:
+        """The image stream that a camera or a radar goes through."""
+        if modality is Modality.RADAR:
             return self.radar
         if sensor in self.cameras:  # a ModuleDict has no .get
             return self.cameras[sensor]

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from unloc_core.frames import Frame, ImageFrame, LidarFrame, RadarFrame
-from unloc_core.sensors import Modality, modality_of
+from unloc_core.sensors import Modality
 
 
 @dataclass(frozen=True)
@@ -86,11 +86,11 @@ def thumbnail(rgb: np.ndarray, s: DescriptorSettings) -> np.ndarray:
 
 
 def describe(sensor: str, frame: Frame, s: DescriptorSettings | None = None) -> np.ndarray:
-    """The global descriptor of one frame for its modality; ValueError for the wrong frame type."""
-    from unloc_core.preprocess import image_to_rgb
+    """The global descriptor of one frame for its modality (its frame type); ValueError for other types."""
+    from unloc_core.preprocess import frame_modality, image_to_rgb
 
     s = s or DescriptorSettings()
-    modality = modality_of(sensor)
+    modality = frame_modality(frame, sensor)
     if modality is Modality.LIDAR and isinstance(frame, LidarFrame):
         return scan_context(frame.points, s)
     if modality is Modality.RADAR and isinstance(frame, RadarFrame):
@@ -105,19 +105,20 @@ def _unit_rows(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-9)
 
 
-def similarity(sensor: str, queries: np.ndarray, database: np.ndarray) -> np.ndarray:
-    """(Q, N) similarity in [-1, 1] of descriptors of one sensor; higher is more alike.
+def similarity(modality: Modality | str, queries: np.ndarray, database: np.ndarray) -> np.ndarray:
+    """(Q, N) similarity in [-1, 1] of descriptors of one sensor of `modality`; higher is more alike.
 
     LiDAR and radar compare every column (sector / azimuth) shift and keep the best, so a scan taken
     with another heading still matches; cameras compare the thumbnail as it is.
     """
     q = np.asarray(queries, dtype=np.float32)
     d = np.asarray(database, dtype=np.float32)
-    if modality_of(sensor) is Modality.CAMERA:
+    modality = Modality(modality)
+    if modality is Modality.CAMERA:
         return _unit_rows(q.reshape(len(q), -1)) @ _unit_rows(d.reshape(len(d), -1)).T
     # Descriptors are (rows, cols) with cols the angle axis for LiDAR (rings x sectors) and rows the
     # angle axis for radar (azimuths x bins): bring the angle axis last.
-    if modality_of(sensor) is Modality.RADAR:
+    if modality is Modality.RADAR:
         q, d = q.transpose(0, 2, 1), d.transpose(0, 2, 1)
     n_shift = q.shape[2]
     db = _unit_rows(d.reshape(len(d), -1))

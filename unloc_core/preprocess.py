@@ -16,7 +16,7 @@ import numpy as np
 
 from unloc_core.config import ModelConfig
 from unloc_core.frames import Frame, ImageFrame, LidarFrame, RadarFrame
-from unloc_core.sensors import Modality, modality_of, resolve_sensor
+from unloc_core.sensors import Modality
 
 if TYPE_CHECKING:  # torch is imported where tensors are made, so decoder processes can do without it
     import torch
@@ -204,6 +204,19 @@ def preprocess_id(cfg: ModelConfig) -> str:
     return repr(sorted((f, getattr(cfg, f)) for f in PREPROCESS_FIELDS))
 
 
+FRAME_MODALITY: dict[type, Modality] = {LidarFrame: Modality.LIDAR, ImageFrame: Modality.CAMERA,
+                                         RadarFrame: Modality.RADAR}
+
+
+def frame_modality(frame: object, sensor: str = "frame") -> Modality:
+    """The modality a frame is of (a LidarFrame is LiDAR, ...); ValueError naming the sensor for others."""
+    modality = FRAME_MODALITY.get(type(frame))
+    if modality is None:
+        raise ValueError(f"{sensor}: expected a LidarFrame, ImageFrame or RadarFrame, "
+                         f"got {type(frame).__name__}")
+    return modality
+
+
 class Preprocessor:
     """Frames of any sensor → SensorInput / SensorBatch with the sizes of one ModelConfig."""
 
@@ -216,12 +229,8 @@ class Preprocessor:
 
     def prepare_arrays(self, sensor: str, frame: Frame) -> SensorInput:
         """As `prepare`, with numpy arrays in place of the tensors (no torch: for decoder processes)."""
-        name = resolve_sensor(sensor)
-        modality = modality_of(name)
-        kinds = {Modality.LIDAR: LidarFrame, Modality.CAMERA: ImageFrame, Modality.RADAR: RadarFrame}
-        expected = kinds[modality]
-        if not isinstance(frame, expected):
-            raise ValueError(f"{name}: expected a {expected.__name__}, got {type(frame).__name__}")
+        name = sensor
+        modality = frame_modality(frame, name)
         if modality is Modality.LIDAR:
             tensors = self._lidar(name, frame)
         elif modality is Modality.CAMERA:
@@ -300,13 +309,14 @@ class Preprocessor:
         without it the subset is fixed."""
         import torch
 
-        name = resolve_sensor(sensor)
+        name = sensor
         if not inputs:
             raise ValueError(f"{name}: cannot collate an empty list of inputs")
+        modality = inputs[0].modality
         for item in inputs:
-            if item.sensor != name and modality_of(item.sensor) != modality_of(name):
-                raise ValueError(f"{name}: input of sensor {item.sensor} in its batch")
-        modality = modality_of(name)
+            if item.modality is not modality:
+                raise ValueError(f"{name}: {item.modality} input of sensor {item.sensor} in its {modality} "
+                                 "batch")
         stamps = [it.timestamp_ns for it in inputs]
         if modality is Modality.LIDAR:
             gens = gen if isinstance(gen, Sequence) else [gen] * len(inputs)

@@ -12,11 +12,13 @@ from unloc_core.config import ModelConfig
 from unloc_core.frames import ImageFrame, LidarFrame, RadarFrame
 from unloc_core.model import UnLoc, count_parameters
 from unloc_core.preprocess import Preprocessor
+from unloc_core.sensors import Modality
 from unloc_core.sparse import SparseTensor
 
 
 def dummy_frames(cfg: ModelConfig, points: int = 20000, seed: int = 0) -> dict[str, Any]:
-    """One LiDAR scan, camera image and radar scan of plausible sizes (Oxford-like), random content."""
+    """One LiDAR scan, camera image and radar scan of plausible sizes (Oxford-like), random content, keyed
+    by their modality (lidar, camera, radar)."""
     rng = np.random.default_rng(seed)
     rho = rng.uniform(1.0, cfg.rho_range[1], points)
     th = rng.uniform(-np.pi, np.pi, points)
@@ -24,8 +26,8 @@ def dummy_frames(cfg: ModelConfig, points: int = 20000, seed: int = 0) -> dict[s
     pts = np.stack([rho * np.cos(th), rho * np.sin(th), z, rng.uniform(0, 1, points)], axis=1)
     side = max(cfg.image_size, 64)
     return {
-        "velodyne_left": LidarFrame(pts.astype(np.float32), 0),
-        "mono_left": ImageFrame(rng.integers(0, 256, (side, side), dtype=np.uint8), 0, "bayer_rggb8"),
+        "lidar": LidarFrame(pts.astype(np.float32), 0),
+        "camera": ImageFrame(rng.integers(0, 256, (side, side), dtype=np.uint8), 0, "bayer_rggb8"),
         "radar": RadarFrame(rng.uniform(0, 1, (400, 3768)).astype(np.float32),
                             np.linspace(0, 2 * np.pi, 400, endpoint=False), 0),
     }
@@ -49,8 +51,8 @@ def _stages(model: UnLoc) -> dict[str, list[tuple[str, nn.Module]]]:
                   ("CB", lidar.cb), *[(f"CBD{i + 1}", b) for i, b in enumerate(lidar.cbd)],
                   ("feature", lidar)],
     }
-    for name, sensor in (("camera", "mono_left"), ("radar", "radar")):
-        s = model.image_stream(sensor)  # the stream the dummy frame of that modality goes through
+    for name in (Modality.CAMERA, Modality.RADAR):
+        s = model.image_stream(name, name)  # the stream the dummy frame of that modality goes through
         items: list[tuple[str, nn.Module]] = []
         if s.radar_conv is not None:
             items.append(("conv 3x3 1->3", s.radar_conv))
@@ -58,7 +60,7 @@ def _stages(model: UnLoc) -> dict[str, list[tuple[str, nn.Module]]]:
         items += [("resnet.conv1", r.conv1), ("resnet.maxpool", r.maxpool), ("resnet.layer1", r.layer1),
                   ("resnet.layer2", r.layer2), ("finetune", s.finetune), ("pos_enc", s.pos_enc),
                   ("linear (tokens)", s.linear), ("slot_attention", s.slots), ("mlp+norm (feature)", s.head)]
-        stages[name] = items
+        stages[str(name)] = items
     reg = model.regression
     stages["regression"] = [("shared", reg.shared), ("translation head", reg.trans_head),
                             ("rotation head", reg.rot_head)]

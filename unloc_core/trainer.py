@@ -23,7 +23,7 @@ from unloc_core.metrics import pose_errors
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.precision import PRECISIONS, Precision, StepLoss
 from unloc_core.preprocess import Preprocessor, SensorInput, cylinder_features, point_rows
-from unloc_core.sensors import Modality, modality_of
+from unloc_core.sensors import Modality
 
 
 @dataclass(frozen=True)
@@ -258,7 +258,7 @@ class Trainer:
     def _jitter(self, batches: dict[str, tuple[Any, list[int]]], gen: torch.Generator) -> None:
         """Per-image gain (0.75–1.25) and offset (±0.25 std) on camera batches, drawn from `gen`."""
         for sensor, (batch, have) in batches.items():
-            if modality_of(sensor) is not Modality.CAMERA:
+            if batch.modality is not Modality.CAMERA:
                 continue
             img = batch.tensors["image"]
             n = img.shape[0]
@@ -271,7 +271,7 @@ class Trainer:
         """Move every LiDAR point by N(0, σ²) per axis, drawn from `gen`, and re-partition the points."""
         sigma = self.settings.point_jitter_m
         for sensor, (batch, have) in batches.items():
-            if modality_of(sensor) is not Modality.LIDAR:
+            if batch.modality is not Modality.LIDAR:
                 continue
             feats = batch.tensors["features"].cpu()
             noise = torch.randn(feats.shape[0], 3, generator=gen, dtype=torch.float64) * sigma

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from unloc_core.frames import Frame, ImageFrame, LidarFrame, RadarFrame
-from unloc_core.sensors import Modality, modality_of
+from unloc_core.sensors import Modality
 from unloc_stream.datasets import navtech
 from unloc_stream.datasets.velodyne import points_to_xyzi
 from unloc_stream.errors import ConfigError, FormatError
@@ -70,12 +70,16 @@ def radar_frame(decoded: Any, source: str = "radar") -> RadarFrame:
     )
 
 
-def to_frame(sensor: str, decoded: Any) -> Frame:
-    """The unloc_core frame of one decoded sensor message, chosen by the sensor's modality."""
-    try:
-        modality = modality_of(sensor)
-    except (KeyError, ValueError) as exc:
-        raise ConfigError(f"unknown sensor {sensor!r}: {exc}") from None
+def to_frame(sensor: str, decoded: Any, modality: Modality | None = None) -> Frame:
+    """The unloc_core frame of one decoded sensor message, chosen by the sensor's modality (the rig's;
+    without one, the default rig's for that name)."""
+    if modality is None:
+        from unloc_stream.rig import default_sensors
+
+        try:
+            modality = default_sensors().modality_of(sensor)
+        except ValueError as exc:
+            raise ConfigError(f"unknown sensor {sensor!r}: {exc}") from None
     source = f"/{sensor} at {_timestamp_ns(decoded)} ns"
     if modality is Modality.LIDAR:
         return lidar_frame(decoded, source)

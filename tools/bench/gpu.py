@@ -43,12 +43,13 @@ from unloc_core.config import ModelConfig, preset  # noqa: E402
 from unloc_core.model import UnLoc  # noqa: E402
 from unloc_core.normalize import PoseNormalizer  # noqa: E402
 from unloc_core.preprocess import Preprocessor  # noqa: E402
-from unloc_core.sensors import PAPER_SENSORS, modality_of  # noqa: E402
 from unloc_core.summary import dummy_frames  # noqa: E402
 from unloc_core.trainer import Trainer, TrainSample, TrainSettings  # noqa: E402
 from unloc_stream.batch.background import Prefetch  # noqa: E402
+from unloc_stream.rig import default_sensors, paper_sensors  # noqa: E402
 
-KIND = {"lidar": "velodyne_left", "camera": "mono_left", "radar": "radar"}
+PAPER_SENSORS = paper_sensors()
+SENSOR_SET = default_sensors().subset(PAPER_SENSORS)
 
 
 def _synced(fn, device: torch.device):
@@ -65,7 +66,7 @@ def _samples(cfg: ModelConfig, n: int, points: int) -> list[TrainSample]:
     out = []
     for i in range(n):
         frames = dummy_frames(cfg, points, seed=i)
-        inputs = {s: pre.prepare(s, frames[KIND[str(modality_of(s))]]) for s in PAPER_SENSORS}
+        inputs = {s: pre.prepare(s, frames[SENSOR_SET.modality_of(s)]) for s in PAPER_SENSORS}
         out.append(TrainSample(inputs, np.array([10.0 * i, 2.0 * i, 0.0]), np.array([0.0, 0.0, 0.0, 1.0])))
     return out
 
@@ -74,7 +75,7 @@ def _trainer(cfg: ModelConfig, samples: list[TrainSample], batch: int, precision
              device: torch.device) -> Trainer:
     torch.manual_seed(0)
     norm = PoseNormalizer.fit(np.stack([s.position for s in samples]))
-    return Trainer(UnLoc(cfg), Preprocessor(cfg), norm, list(PAPER_SENSORS),
+    return Trainer(UnLoc(cfg, SENSOR_SET), Preprocessor(cfg), norm, list(PAPER_SENSORS),
                    TrainSettings(batch_size=batch, precision=precision), device)
 
 
@@ -142,9 +143,9 @@ def bench_sparse(cfg: ModelConfig, points: int, repeat: int, device: torch.devic
     from unloc_core.sparse import SparseTensor
 
     torch.manual_seed(0)
-    model = UnLoc(cfg).to(device)
+    model = UnLoc(cfg, SENSOR_SET).to(device)
     pre = Preprocessor(cfg)
-    scan = dummy_frames(cfg, points)["velodyne_left"]
+    scan = dummy_frames(cfg, points)["lidar"]
     b = pre.collate("velodyne_left", [pre.prepare("velodyne_left", scan)])
     b = b.to(device)
     lidar = model.lidar

@@ -22,9 +22,9 @@ from unloc_core.config import preset
 from unloc_core.loss import PoseLoss
 from unloc_core.model import UnLoc, count_parameters
 from unloc_core.preprocess import Preprocessor
-from unloc_core.sensors import PAPER_SENSORS, modality_of
 from unloc_core.sparse import spconv_available
 from unloc_core.summary import dummy_frames
+from unloc_stream.rig import default_sensors, paper_sensors
 
 
 def _time(fn, repeat: int, warmup: int = 1) -> float:
@@ -43,7 +43,7 @@ def bench_forward(name: str, repeat: int, points: int) -> dict:
     """Forward time per stream, batch 1, at 2 and 1 threads."""
     cfg = preset(name)
     torch.manual_seed(0)
-    model = UnLoc(cfg).eval()
+    model = UnLoc(cfg, default_sensors().subset(paper_sensors())).eval()
     pre = Preprocessor(cfg)
     frames = dummy_frames(cfg, points)
     out: dict = {"params": {"total": count_parameters(model), "lidar": count_parameters(model.lidar),
@@ -60,7 +60,7 @@ def bench_forward(name: str, repeat: int, points: int) -> dict:
         per = {}
         with torch.inference_mode():
             for sensor, batch in batches.items():
-                per[str(modality_of(sensor))] = _time(lambda s=sensor, b=batch: model({s: b}), repeat)
+                per[sensor] = _time(lambda s=sensor, b=batch: model({s: b}), repeat)
         out["forward_ms"][f"{threads}_threads"] = per
     torch.set_num_threads(2)
     return out
@@ -71,14 +71,15 @@ def bench_train_step(name: str, batch: int, repeat: int, points: int, threads: i
     cfg = preset(name)
     torch.manual_seed(0)
     torch.set_num_threads(threads)
-    model = UnLoc(cfg).train()
+    sensors = default_sensors().subset(paper_sensors())
+    model = UnLoc(cfg, sensors).train()
     loss_fn = PoseLoss()
     opt = torch.optim.Adam([*model.parameters(), *loss_fn.parameters()], lr=1e-4, weight_decay=5e-4)
     pre = Preprocessor(cfg)
     sets = [dummy_frames(cfg, points, seed=i) for i in range(batch)]
     batches = {}
-    for sensor in PAPER_SENSORS:
-        kind = {"lidar": "velodyne_left", "camera": "mono_left", "radar": "radar"}[str(modality_of(sensor))]
+    for sensor in sensors:
+        kind = sensors.modality_of(sensor)
         batches[sensor] = pre.collate(sensor, [pre.prepare(sensor, fs[kind]) for fs in sets])
     t_true = torch.randn(batch, 3)
     q_true = torch.randn(batch, 3) * 0.1
@@ -101,7 +102,7 @@ def bench_sparse(points: int, repeat: int) -> dict:
     torch.set_num_threads(1)
     model = UnLoc(cfg).eval()
     pre = Preprocessor(cfg)
-    frame = dummy_frames(cfg, points)["velodyne_left"]
+    frame = dummy_frames(cfg, points)["lidar"]
     b = pre.collate("velodyne_left", [pre.prepare("velodyne_left", frame)])
     lidar = model.lidar
     with torch.inference_mode():

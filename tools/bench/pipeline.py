@@ -351,6 +351,7 @@ def tiny_checkpoint(path: Path) -> Path:
     from unloc_core.config import preset
     from unloc_core.model import UnLoc
     from unloc_core.normalize import PoseNormalizer
+    from unloc_stream.rig import default_sensors
 
     torch.manual_seed(0)
     cfg = preset("small", grid_size=(16, 12, 8), max_points=1024, image_size=32, radar_size=32, cb_channels=8,
@@ -358,7 +359,8 @@ def tiny_checkpoint(path: Path) -> Path:
                  ft_channels=((8,), (8,), (8,)), feature_dim=16, num_slots=2, slot_iters=1,
                  slot_mlp_hidden=16, shared_fc=(16,), head_fc=(16,))
     # `lidar` is never streamed: a worker selecting only it receives without predicting.
-    save_checkpoint(path, UnLoc(cfg), PoseNormalizer((0.0, 0.0, 0.0), 10.0), [*SENSORS, "lidar"])
+    chosen = default_sensors().subset([*SENSORS, "lidar"])
+    save_checkpoint(path, UnLoc(cfg, chosen), PoseNormalizer((0.0, 0.0, 0.0), 10.0), chosen)
     return path
 
 

@@ -145,6 +145,7 @@ def main() -> int:
     from unloc_core.config import preset
     from unloc_core.model import UnLoc
     from unloc_core.normalize import PoseNormalizer
+    from unloc_stream.rig import default_sensors
 
     sensors = tuple(s.strip() for s in args.sensors.split(",") if s.strip())
     with tempfile.TemporaryDirectory(prefix="unloc-bench-score-") as tmp:
@@ -157,7 +158,9 @@ def main() -> int:
             torch.manual_seed(0)
             _, pos, _ = trajectory(args.samples, 0, 1)
             model = d / "model.pt"
-            save_checkpoint(model, UnLoc(preset(args.preset)), PoseNormalizer.fit(np.asarray(pos)), sensors)
+            chosen = default_sensors().subset(sensors)
+            save_checkpoint(model, UnLoc(preset(args.preset), chosen), PoseNormalizer.fit(np.asarray(pos)),
+                            chosen)
         r1 = _run_child(one, model, d / "scored_1x.mcap", args, forward=True)
         r4 = _run_child(four, model, d / "scored_4x.mcap", args, forward=False)
     result = {

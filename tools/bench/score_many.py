@@ -64,6 +64,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     from unloc_core.config import preset
     from unloc_core.model import UnLoc
     from unloc_core.normalize import PoseNormalizer
+    from unloc_stream.rig import default_sensors
 
     sensors = ("velodyne_left", "mono_left", "radar")
     with tempfile.TemporaryDirectory(prefix="unloc-bench-many-") as tmp:
@@ -73,7 +74,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         torch.manual_seed(0)
         _, pos, _ = trajectory(args.samples, 0, 1)
         cfg = preset("small", **TINY_CONFIG) if args.tiny else preset("small")
-        save_checkpoint(d / "model.pt", UnLoc(cfg), PoseNormalizer.fit(pos), sensors)
+        chosen = default_sensors().subset(sensors)
+        save_checkpoint(d / "model.pt", UnLoc(cfg, chosen), PoseNormalizer.fit(pos), chosen)
         common = {"model": d / "model.pt", "workers": args.workers, "threads": args.threads, "quiet": True,
                   "no_plots": True}
         _timed([files[1]], d / "r0", common)

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 
 from unloc_core.place_recognition import DescriptorSettings, describe, retrieve, similarity
+from unloc_core.preprocess import frame_modality
+from unloc_core.sensors import Modality
 from unloc_stream.batch.estimate_sink import Combination
 from unloc_stream.batch.report import Track
 from unloc_stream.batch.samples import SampleGroup, iter_sample_inputs, read_samples
@@ -31,22 +33,24 @@ class DescriptorFactory:
     def __init__(self, settings: DescriptorSettings | None = None) -> None:
         self.settings = settings or DescriptorSettings()
 
-    def __call__(self) -> Callable[[str, Any], np.ndarray]:
-        """(sensor, frame) → descriptor."""
+    def __call__(self) -> Callable[[str, Any], tuple[Modality, np.ndarray]]:
+        """(sensor, frame) → (the frame's modality, its descriptor)."""
         settings = self.settings
-        return lambda sensor, frame: describe(sensor, frame, settings)
+        return lambda sensor, frame: (frame_modality(frame, sensor), describe(sensor, frame, settings))
 
 
 def _descriptors(path: Path, samples: list[SampleGroup], sensors: Sequence[str], workers: int,
-                 quiet: bool) -> dict[str, tuple[list[int], np.ndarray]]:
-    """{sensor: (indices into `samples` that have it, stacked descriptors)}."""
+                 quiet: bool, modalities: dict[str, Modality]) -> dict[str, tuple[list[int], np.ndarray]]:
+    """{sensor: (indices into `samples` that have it, stacked descriptors)}; each sensor's modality goes
+    into `modalities`."""
     rows: dict[str, list[int]] = {s: [] for s in sensors}
     descs: dict[str, list[np.ndarray]] = {s: [] for s in sensors}
     position = {g.index: i for i, g in enumerate(samples)}
     with Progress(f"baseline {path.name}: descriptors", total=len(samples), unit="samples",
                   enabled=not quiet) as bar:
         for group, inputs in iter_sample_inputs(path, samples, sensors, DescriptorFactory(), workers):
-            for s, d in inputs.items():
+            for s, (modality, d) in inputs.items():
+                modalities[s] = modality
                 rows[s].append(position[group.index])
                 descs[s].append(d)
             bar.update(1)
@@ -64,14 +68,15 @@ def baseline_tracks(path: Path, samples: list[SampleGroup], database: Sequence[P
     sensors = sorted({s for c in combos for s in c.sensors})
     db_groups: list[SampleGroup] = []
     db_desc: dict[str, list[tuple[list[int], np.ndarray]]] = {s: [] for s in sensors}
+    modalities: dict[str, Modality] = {}
     for f in database:
         f = Path(f)
         groups = read_samples(f)
         offset = len(db_groups)
         db_groups += groups
-        for s, (rows, d) in _descriptors(f, groups, sensors, workers, quiet).items():
+        for s, (rows, d) in _descriptors(f, groups, sensors, workers, quiet, modalities).items():
             db_desc[s].append(([offset + r for r in rows], d))
-    q_desc = _descriptors(Path(path), samples, sensors, workers, quiet)
+    q_desc = _descriptors(Path(path), samples, sensors, workers, quiet, modalities)
     db_pos = np.stack([g.position for g in db_groups])
     db_quat = np.stack([g.orientation for g in db_groups])
     tracks: dict[str, Track] = {}
@@ -95,7 +100,8 @@ def baseline_tracks(path: Path, samples: list[SampleGroup], database: Sequence[P
             db_rows = [r for rows, _ in db_desc[s] for r in rows]
             db_d = np.concatenate([d for _, d in db_desc[s]])
             db_at = {r: i for i, r in enumerate(db_rows)}
-            sims[s] = similarity(s, q_d[[q_at[r] for r in queries]], db_d[[db_at[r] for r in keys]])
+            sims[s] = similarity(modalities[s], q_d[[q_at[r] for r in queries]],
+                                 db_d[[db_at[r] for r in keys]])
         best = np.asarray(keys)[retrieve(sims, combo.sensors).best]
         tracks[combo.name] = Track(
             combo.name,

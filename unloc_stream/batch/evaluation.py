@@ -115,7 +115,6 @@ class Evaluation:
 
 def _score(s: ScoreSettings) -> tuple[ScoreResult, dict[str, object], int]:
     """The estimates (by the model, or recorded in the file), the report's facts, the decoder processes."""
-    from unloc_core.sensors import resolve_sensors
     from unloc_stream.batch import scoring
     from unloc_stream.batch.report import check_report_dir
     from unloc_stream.batch.samples import default_workers
@@ -135,10 +134,7 @@ def _score(s: ScoreSettings) -> tuple[ScoreResult, dict[str, object], int]:
     if s.output is not None:
         refuse_existing(s.output, s.force)
     check_device(s.device)
-    try:
-        sensors = list(resolve_sensors(s.sensors)) if s.sensors else None
-    except ValueError as exc:
-        raise ConfigError(f"--sensors: {exc}") from None
+    sensors = list(s.sensors) if s.sensors else None  # resolved against the checkpoint's sensors
     workers = default_workers() if s.workers is None else max(0, s.workers)
     result = scoring.score_with_model(
         s.file, s.model, s.output, sensors=sensors, ablation=s.ablation, batch_size=s.batch_size,

@@ -23,10 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from unloc_core.sensors import SENSOR_MODALITY, short_name
+from unloc_core.sensors import Modality, SensorSet
 from unloc_stream import topics
 from unloc_stream.errors import ConfigError, FormatError, InputError, UnlocError, os_reason
 from unloc_stream.progress import Progress
+from unloc_stream.rig import default_sensors
 
 CACHE_VERSION = 2
 
@@ -157,11 +158,12 @@ def read_frame_samples(path: Path, sensors: Iterable[str]) -> list[SampleGroup]:
 
 
 def available_sensors(samples: Iterable[SampleGroup]) -> list[str]:
-    """Sensors that appear in at least one group, in the order of unloc_core.sensors."""
+    """Sensors that appear in at least one group: the default rig's in its order, then the others by name."""
     seen: set[str] = set()
     for s in samples:
         seen.update(s.frames)
-    return [s for s in SENSOR_MODALITY if s in seen] + sorted(seen - set(SENSOR_MODALITY))
+    known = default_sensors().names
+    return [s for s in known if s in seen] + sorted(seen - set(known))
 
 
 def check_sensors(path: Path, samples: list[SampleGroup], wanted: Iterable[str]) -> None:
@@ -169,11 +171,29 @@ def check_sensors(path: Path, samples: list[SampleGroup], wanted: Iterable[str])
     have = available_sensors(samples)
     missing = [s for s in wanted if s not in have]
     if missing:
-        names = ", ".join(f"{s} ({short_name(s)})" for s in missing)
+        short = default_sensors().labels()
+        names = ", ".join(f"{s} ({short[s]})" if short.get(s, s) != s else s for s in missing)
         raise ConfigError(
             f"{path}: the samples have no frames of {names}; the file has {', '.join(have) or 'none'} "
             f"(--sensors chooses the sensors to use; by default every sensor any of the files has)"
         )
+
+
+def sensor_modalities(sensors: Iterable[str], rig: SensorSet | None, path: Path) -> dict[str, Modality]:
+    """Each sensor's modality: the rig's; without one the default rig's, and for names it lacks the rig
+    the file records (unloc/convert.json). ConfigError naming the file for a sensor of neither."""
+    from unloc_stream.rig import rig_of_file
+
+    default = default_sensors()
+    out = {}
+    for sensor in sensors:
+        found = rig if rig is not None else default
+        if sensor not in found and rig is None:
+            rig = found = rig_of_file(path).sensor_set()
+        if sensor not in found:
+            raise ConfigError(f"{path}: sensor {sensor!r} is not in its rig ({', '.join(found)})")
+        out[sensor] = found.modality_of(sensor)
+    return out
 
 
 # --- decoding, in worker processes ---------------------------------------------------------------
@@ -209,12 +229,12 @@ def _worker_init(prepare_factory: Callable[[], Callable[[str, Any], Any]] | None
     _set_prepare(prepare_factory)
 
 
-def _decode_job(sensor: str, raw: Any, where: str) -> Any:
+def _decode_job(sensor: str, raw: Any, where: str, modality: Any = None) -> Any:
     from unloc_stream.mcap.reader import decode
     from unloc_stream.sensor_frames import to_frame
 
     try:
-        frame = to_frame(sensor, decode(raw))
+        frame = to_frame(sensor, decode(raw), modality)
         return _PREPARE(sensor, frame) if _PREPARE is not None else frame
     except UnlocError as exc:
         raise FormatError(f"{where}: {exc}") from None
@@ -222,7 +242,7 @@ def _decode_job(sensor: str, raw: Any, where: str) -> Any:
         raise FormatError(f"{where}: {exc}") from None
 
 
-def _decode_jobs_pickled(jobs: list[tuple[str, Any, str]]) -> bytes:
+def _decode_jobs_pickled(jobs: list[tuple[str, Any, str, Any]]) -> bytes:
     # Several frames per job (fewer round trips through the pool), returned as plain pickle bytes
     # of numpy arrays: cheap to load, and no torch in the worker at all.
     return pickle.dumps([_decode_job(*job) for job in jobs], protocol=pickle.HIGHEST_PROTOCOL)
@@ -281,6 +301,7 @@ def iter_sample_inputs(
     progress: Progress | None = None,
     executor: ProcessPoolExecutor | None = None,
     tensors: bool = True,
+    rig: SensorSet | None = None,
 ) -> Iterator[tuple[SampleGroup, dict[str, Any]]]:
     """Yield (group, {sensor: frame or prepared input}) in sample order, streaming the file once.
 
@@ -288,10 +309,12 @@ def iter_sample_inputs(
     workers > 0 decoding runs in that many spawn processes (or in `executor`, a `DecoderPool`
     the caller owns and shuts down), at most `window` messages in flight; until the pool is up, this
     process decodes itself. Prepared inputs hold torch tensors, or numpy arrays with tensors=False.
+    `rig` gives the sensors' modalities (the default rig's for names it lacks).
     """
     received = _received if tensors else _as_is
     path = Path(path)
     sensors = list(sensors)
+    modality = sensor_modalities(sensors, rig, path)
     order = sorted(samples, key=lambda s: s.index)
     # (topic, time) -> sensor, and how many groups still need that frame
     needed: dict[tuple[str, int], str] = {}
@@ -392,9 +415,9 @@ def iter_sample_inputs(
                 where = f"{path}: {topic} message at log time {t}"
                 inline = inline and not pool_up()
                 if inline:
-                    ready[key] = received(_decode_job(needed[key], msg, where))
+                    ready[key] = received(_decode_job(needed[key], msg, where, modality[needed[key]]))
                 else:
-                    pending.append((key, (needed[key], msg, where)))
+                    pending.append((key, (needed[key], msg, where, modality[needed[key]])))
                     if len(pending) >= per_job:
                         submit()
                 if progress is not None:

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from unloc_core.metrics import interpolate_poses
-from unloc_core.sensors import PAPER_SENSORS, SENSOR_MODALITY, resolve_sensors, short_name
+from unloc_core.sensors import SensorSet
 from unloc_stream import topics
 from unloc_stream.batch.background import Prefetch
 from unloc_stream.batch.estimate_sink import Combination, EstimateSink, SinkProcess
@@ -35,6 +35,7 @@ from unloc_stream.batch.samples import (
 )
 from unloc_stream.errors import ConfigError, FormatError, InputError, UnlocError
 from unloc_stream.progress import Progress
+from unloc_stream.rig import default_sensors, known_sensors, paper_sensors
 
 TABLE_II: tuple[str, ...] = ("L1", "L2", "C1", "R", "L1+C1+R", "L2+C2+R", "L1+L2+R", "all")
 """The sensor combinations of the paper's ablation (Table II)."""
@@ -42,26 +43,31 @@ TABLE_II: tuple[str, ...] = ("L1", "L2", "C1", "R", "L1+C1+R", "L2+C2+R", "L1+L2
 ESTIMATE_PREFIX = "/unloc/estimate/"
 
 
-def sensor_order(sensors: Iterable[str]) -> tuple[str, ...]:
-    """Sensors in the canonical order (L1 L2 C1 C2 C3 R, then the rest as known to unloc_core.sensors)."""
-    order = {s: i for i, s in enumerate([*PAPER_SENSORS, *SENSOR_MODALITY])}
+def sensor_order(sensors: Iterable[str], rig: SensorSet | None = None) -> tuple[str, ...]:
+    """Sensors in the canonical order (L1 L2 C1 C2 C3 R, the rest of the default rig, then `rig`'s order,
+    then by name)."""
+    order: dict[str, int] = {}
+    for s in [*paper_sensors(), *default_sensors(), *(rig or ())]:
+        order.setdefault(s, len(order))
     return tuple(sorted(set(sensors), key=lambda s: (order.get(s, len(order)), s)))
 
 
 def combination_name(sensors: Iterable[str]) -> str:
-    """'L1+C1+R': the paper's short names joined by '+' in canonical order."""
-    return "+".join(short_name(s) for s in sensor_order(sensors))
+    """'L1+C1+R': the sensors' short names (their names where they have none) joined by '+' in canonical
+    order."""
+    return "+".join(default_sensors().short_name(s) for s in sensor_order(sensors))
 
 
-def ablation_combinations(available: Sequence[str], names: Sequence[str] = TABLE_II
-                          ) -> tuple[list[Combination], list[str]]:
+def ablation_combinations(available: Sequence[str], names: Sequence[str] = TABLE_II,
+                          known: SensorSet | None = None) -> tuple[list[Combination], list[str]]:
     """The combinations of `names` (default Table II; `all` is every available sensor) that the
     available sensors allow, and the names of those skipped."""
     have = set(available)
     out: list[Combination] = []
     skipped: list[str] = []
     for name in names:
-        sensors = sensor_order(have) if name == "all" else resolve_sensors(name.split("+"))
+        sensors = sensor_order(have) if name == "all" else (known or default_sensors()).resolve_many(
+            name.split("+"))
         if set(sensors) <= have and sensors:
             out.append(Combination(name, sensor_order(sensors)))
         else:
@@ -73,7 +79,7 @@ def selected_combinations(sensors: Sequence[str]) -> list[Combination]:
     """`fused` over the selected sensors, then each sensor alone under its short name."""
     ordered = sensor_order(sensors)
     out = [Combination("fused", ordered)]
-    out += [Combination(short_name(s), (s,)) for s in ordered]
+    out += [Combination(default_sensors().short_name(s), (s,)) for s in ordered]
     return out
 
 
@@ -122,7 +128,7 @@ def world_frame_of(path: Path) -> str:
 def plan_sensors(
     path: Path,
     samples: list[SampleGroup],
-    model_sensors: Sequence[str],
+    model_set: SensorSet,
     requested: Sequence[str] | None,
     ablation: bool,
     model_path: Path,
@@ -130,6 +136,7 @@ def plan_sensors(
 ) -> tuple[list[Combination], list[str], tuple[str, ...]]:
     """Combinations to score, skipped Table II names and the sensors to decode; UnlocError on a mismatch.
     `combinations` names them explicitly (`L1`, `L1+C1+R`, `all`), as --ablation does Table II's."""
+    model_sensors, known = model_set.names, known_sensors(model_set)
     in_file = available_sensors(samples)
     usable = [s for s in in_file if s in model_sensors]
     if not usable:
@@ -153,10 +160,10 @@ def plan_sensors(
         for name in combinations:
             if name != "all":
                 try:
-                    resolve_sensors(name.split("+"))
+                    known.resolve_many(name.split("+"))
                 except ValueError as exc:
                     raise ConfigError(f"--combinations {name}: {exc}") from None
-        combos, skipped = ablation_combinations(usable, combinations)
+        combos, skipped = ablation_combinations(usable, combinations, known)
         if skipped:
             raise ConfigError(f"{path}: --combinations {', '.join(skipped)} need sensors that the model and "
                              f"the file do not both have (they have {', '.join(usable)})")
@@ -195,9 +202,9 @@ def score_with_model(
 
     if out_path is not None:  # said at once, not after the first batch in the sink process
         check_writable_dir(Path(out_path))
-    from unloc_core.checkpoint import load_checkpoint
     from unloc_core.fusion import choose_fusion
     from unloc_core.localizer import Localizer, refine_mode
+    from unloc_stream.rig import load_checkpoint
 
     path, model_path = Path(path), Path(model_path)
     samples = read_samples(path)
@@ -210,8 +217,11 @@ def score_with_model(
         fuser = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(model_path), refined=mode != "none")
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
-    requested = list(resolve_sensors(list(sensors))) if sensors else None
-    plan = plan_sensors(path, samples, ckpt.sensors, requested, ablation, model_path, combinations)
+    try:
+        requested = list(known_sensors(ckpt.sensor_set).resolve_many(list(sensors))) if sensors else None
+    except ValueError as exc:
+        raise ConfigError(f"--sensors: {exc}") from None
+    plan = plan_sensors(path, samples, ckpt.sensor_set, requested, ablation, model_path, combinations)
     # The feeder process (spawn; numpy and OpenCV, no torch) starts reading and decoding while this
     # process builds the network.
     combos, needed = plan[0], plan[2]
@@ -219,7 +229,8 @@ def score_with_model(
               if workers > 0 else None)
     # With worker processes the fusing and writing run in one more too (no GIL shared with the network).
     metadata = {"source": str(path), "model": str(model_path), "model_id": ckpt.model_id,
-                "combinations": ",".join(c.name for c in combos), "fusion": fuser.describe(needed),
+                "combinations": ",".join(c.name for c in combos),
+                "fusion": fuser.describe(needed, ckpt.sensor_set.labels()),
                 "refine": mode}
     sink_kind = SinkProcess if feeder is not None else EstimateSink
     try:
@@ -228,7 +239,7 @@ def score_with_model(
             try:
                 model = ckpt.build_model()
                 # Only the per-sensor poses are used here; the sink fuses every combination.
-                localizer = Localizer(model, ckpt.normalizer, ckpt.sensors, ckpt.model_id, device,
+                localizer = Localizer(model, ckpt.normalizer, ckpt.sensor_set, ckpt.model_id, device,
                                       place_map=ckpt.place_map, refine=mode)
             except ValueError as exc:
                 raise UnlocError(str(exc)) from None

@@ -40,7 +40,9 @@ def epoch_scalars(
     samples_per_s: float,
 ) -> dict[str, float]:
     """One epoch's figures under their TensorBoard tags (`train/loss`, `val/L1/t_mean_m`, ...)."""
-    from unloc_core.sensors import short_name
+    from unloc_stream.rig import default_sensors
+
+    short_name = default_sensors().short_name
 
     out = {"train/loss": float(train_loss), "train/lr": float(lr),
            "train/samples_per_s": float(samples_per_s),

@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from unloc_core.config import ModelConfig
     from unloc_core.place_map import PlaceMap
     from unloc_core.preprocess import SensorBatch
+    from unloc_core.sensors import SensorSet
     from unloc_core.trainer import Trainer, TrainSample
     from unloc_stream.batch.train_scale import TrainWorld
 
@@ -212,9 +213,10 @@ def adopt_run_options(settings: TrainSettings, stored: dict[str, object] | None,
 
 def val_text(val: dict[str, dict[str, float]]) -> str:
     """Per-sensor validation errors on one line: `L1 1.23 m 2.34° | C1 ...`."""
-    from unloc_core.sensors import short_name
+    from unloc_stream.rig import default_sensors
 
-    return " | ".join(f"{short_name(s)} {v['t_mean_m']:.2f} m {v['r_mean_deg']:.2f}°" for s, v in val.items())
+    short = default_sensors().short_name
+    return " | ".join(f"{short(s)} {v['t_mean_m']:.2f} m {v['r_mean_deg']:.2f}°" for s, v in val.items())
 
 
 def custom_config(path: Path, base: ModelConfig) -> ModelConfig:
@@ -266,8 +268,8 @@ def _check_paths(s: TrainSettings) -> None:
 def _start(s: TrainSettings) -> tuple[TrainSettings, Checkpoint | None, ModelConfig]:
     """The checkpoint a run starts from (resume or init) with the settings a resume holds to, and the
     model's configuration."""
-    from unloc_core.checkpoint import load_checkpoint
     from unloc_core.config import preset
+    from unloc_stream.rig import load_checkpoint as read_checkpoint
 
     base = None
     if s.resume or s.init:
@@ -276,7 +278,7 @@ def _start(s: TrainSettings) -> tuple[TrainSettings, Checkpoint | None, ModelCon
         if s.resume and not (src.is_file() and s.state_path.is_file()):
             raise InputError(f"{src}: nothing to resume (need {src} and {s.state_path.name})")
         try:
-            base = load_checkpoint(src)
+            base = read_checkpoint(src)
         except ValueError as exc:
             raise InputError(str(exc)) from None
         cfg = base.config
@@ -294,21 +296,23 @@ def _start(s: TrainSettings) -> tuple[TrainSettings, Checkpoint | None, ModelCon
     return s, base, cfg
 
 
-def _sensors(s: TrainSettings, base: Checkpoint | None) -> list[str]:
-    """The sensors to train: as given, the resumed run's, or every sensor in the training files."""
-    from unloc_core.sensors import resolve_sensors
+def _sensors(s: TrainSettings, base: Checkpoint | None) -> SensorSet:
+    """The sensors to train, with their modalities from the training files' rigs: as given, the resumed
+    run's, or every sensor in the training files."""
     from unloc_stream.batch.samples import available_sensors, read_samples
     from unloc_stream.batch.scoring import sensor_order
+    from unloc_stream.rig import rig_of_files
 
+    if s.resume and base is not None and not s.sensors:
+        return base.sensor_set
+    rig = rig_of_files(s.files).sensor_set()
     try:
         if s.sensors:
-            return list(resolve_sensors(s.sensors))
-        if s.resume and base is not None:
-            return list(base.sensors)
+            return rig.subset(s.sensors)
         found: set[str] = set()
         for f in s.files:
             found.update(available_sensors(read_samples(f)))
-        return list(sensor_order(found))
+        return rig.subset(sensor_order(found, rig))
     except ValueError as exc:
         raise ConfigError(f"--sensors: {exc}") from None
 
@@ -450,7 +454,7 @@ def build_place_map_with_errors(trainer: Trainer, train: list[TrainSample], val:
     return place_map, errors
 
 
-def _build_trainer(s: TrainSettings, cfg: ModelConfig, base: Checkpoint | None, sensors: list[str],
+def _build_trainer(s: TrainSettings, cfg: ModelConfig, base: Checkpoint | None, sensors: SensorSet,
                    train_samples: list[TrainSample], device: torch.device) -> tuple[Trainer, int]:
     """The model (new or the checkpoint's), its pose normaliser and the loop; also the samples one epoch
     steps through (for the progress bar)."""
@@ -468,12 +472,12 @@ def _build_trainer(s: TrainSettings, cfg: ModelConfig, base: Checkpoint | None, 
     else:
         normalizer = PoseNormalizer.fit(np.stack([x.position for x in train_samples]))
     torch.manual_seed(s.seed)
-    model = base.build_model() if base is not None else UnLoc(cfg)
+    model = base.build_model() if base is not None else UnLoc(cfg, sensors)
     loop = LoopSettings(s.batch_size, s.lr, s.weight_decay, s.seed, loss_weight_lr=s.loss_weight_lr,
                         loss_init=parse_loss_init(s.loss_init), augment=s.augment,
                         point_jitter_m=s.point_jitter, accumulate=s.accumulate, precision=s.precision,
                         frozen_batchnorm=s.batch_norm == "frozen")
-    trainer = Trainer(model, Preprocessor(cfg), normalizer, sensors, loop, device)
+    trainer = Trainer(model, Preprocessor(cfg), normalizer, list(sensors), loop, device)
     first_epoch = trainer.epoch_steps(train_samples, 0)
     steps_per_epoch, rows_per_epoch = len(first_epoch), sum(len(rows) for rows in first_epoch)
     if s.schedule == "cosine":
@@ -482,7 +486,7 @@ def _build_trainer(s: TrainSettings, cfg: ModelConfig, base: Checkpoint | None, 
     return trainer, rows_per_epoch
 
 
-def _save(s: TrainSettings, trainer: Trainer, sensors: list[str], meta: dict[str, object],
+def _save(s: TrainSettings, trainer: Trainer, sensors: SensorSet, meta: dict[str, object],
           place_map: PlaceMap | None) -> None:
     """The checkpoint and its train state, as one pair: Ctrl-C or SIGTERM waits until both are saved."""
     import os
@@ -512,15 +516,16 @@ def train(settings: TrainSettings) -> Checkpoint | None:
 
     import torch
 
-    from unloc_core.checkpoint import load_checkpoint
     from unloc_core.localizer import resolve_device
     from unloc_stream.batch.train_metrics import MetricsLog, epoch_scalars
     from unloc_stream.batch.train_scale import start_world
     from unloc_stream.progress import Progress
+    from unloc_stream.rig import load_checkpoint, rig_of_files
 
     _check_paths(settings)
     s, base, cfg = _start(settings)
-    sensors = _sensors(s, base)
+    sensor_set = _sensors(s, base)
+    sensors = list(sensor_set)
     cache_dir = _cache_dir(s)
     device = resolve_device(s.device)
     world = start_world(device)
@@ -528,7 +533,7 @@ def train(settings: TrainSettings) -> Checkpoint | None:
         s = replace(s, quiet=True)
     torch.set_num_threads(max(1, s.threads or (os.cpu_count() or 1) // world.local_size))
     train_samples, val = _prepare_samples(s, cfg, sensors, cache_dir, world)
-    trainer, rows_per_epoch = _build_trainer(s, cfg, base, sensors, train_samples, device)
+    trainer, rows_per_epoch = _build_trainer(s, cfg, base, sensor_set, train_samples, device)
     if s.resume:
         _load_state(s, trainer, device, base)
         if trainer.epoch >= s.epochs:
@@ -547,6 +552,7 @@ def train(settings: TrainSettings) -> Checkpoint | None:
         "init": str(s.init) if s.init else "",
         "seed": s.seed,
         "run_options": s.run_options(),
+        "rig": rig_of_files(s.files).only(sensors).to_dict(),
         "settings": s.record(),
         **s.extra_meta,
     }
@@ -573,7 +579,7 @@ def train(settings: TrainSettings) -> Checkpoint | None:
         if trainer.epoch == s.epochs and not s.no_map:
             place_map, meta["place_map_validation"] = build_place_map_with_errors(trainer, train_samples, val,
                                                                                   s.quiet)
-        _save(s, trainer, sensors, meta, place_map)
+        _save(s, trainer, sensor_set, meta, place_map)
         metrics.write(result.epoch, trainer.steps, scalars)  # the epochs the checkpoint holds
     world.finish()
     if metrics is None:

@@ -57,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_refine_argument(parser)
     add_ros2_arguments(parser, "the estimates (geometry_msgs/msg/PoseWithCovarianceStamped on --ros2-topic)")
     parser.add_argument("--ros2-topic", default="/unloc/pose", help="the ROS 2 topic of --ros2")
+    parser.add_argument("--rig", type=Path, default=None, metavar="DRIVE.mcap",
+                        help="a converted drive whose recorded rig gives the sensors' topics and nominal "
+                             "rates (default: the rig the model was trained on, else the default rig)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final status here")
     add_quiet_argument(parser, "no ready line on stderr and no final status on stdout (warnings stay)")
     add_zenoh_arguments(parser)
@@ -69,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
     from unloc_stream.live.summaries import worker_text
     from unloc_stream.live.worker import Predictor, Worker, WorkerOptions
     from unloc_stream.live.worker_settings import WorkerSettings
+    from unloc_stream.rig import rig_of_file
 
     settings = settings_from_file_or_args(WorkerSettings, args, "--model CKPT", args.model)
     name = settings.name
@@ -84,7 +88,9 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(settings.threads)
-    settings.check_trained_for(tuple(predictor.sensors))
+    settings.check_trained_for(predictor.sensor_set or tuple(predictor.sensors))
+    sensors, pace = settings.chosen(predictor.sensor_set)
+    rig = rig_of_file(settings.rig) if settings.rig is not None else None
     # Before subscribing: a slow first prediction would hold up the receivers while the first frames
     # arrive, and a frame replaced before the worker's first of its sensor cannot be told from one
     # sent before it subscribed.
@@ -95,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     sys.setswitchinterval(0.001)
     with stop_on_signals() as stop, session_scope(opts) as session:
         options = WorkerOptions(opts.prefix, name, sensors, pace, settings.max_age,
-                                ros2_domain=settings.ros2_domain, ros2_topic=settings.ros2_topic)
+                                ros2_domain=settings.ros2_domain, ros2_topic=settings.ros2_topic, rig=rig)
         worker = Worker(session, predictor, options)
 
         def ready() -> None:

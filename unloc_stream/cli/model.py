@@ -70,8 +70,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _checkpoint_info(path: str) -> dict:
     """A checkpoint's config (a ModelConfig, under "config"), sensors, epochs and held-out errors."""
-    from unloc_core.checkpoint import load_checkpoint
     from unloc_core.fusion import choose_fusion, held_out_errors
+    from unloc_stream.rig import load_checkpoint
 
     try:
         ckpt = load_checkpoint(path)
@@ -81,16 +81,15 @@ def _checkpoint_info(path: str) -> dict:
     found = held_out_errors(ckpt.meta)
     fusion = choose_fusion("auto", ckpt.meta, ckpt.sensors, path)
     return {"config": ckpt.config, "model_id": ckpt.model_id, "sensors": list(ckpt.sensors),
+            "short_names": ckpt.sensor_set.labels(),
             "preset": ckpt.meta.get("preset"), "epochs": ckpt.meta.get("epochs"),
             "train_files": ckpt.meta.get("train_files", []), "val_files": ckpt.meta.get("val_files", []),
             "held_out": found[0] if found else {}, "held_out_source": found[1] if found else None,
-            "fusion": fusion.describe(ckpt.sensors)}
+            "fusion": fusion.describe(ckpt.sensors, ckpt.sensor_set.labels())}
 
 
 def _print_checkpoint(path: str, info: dict) -> None:
     """What the checkpoint was trained for, before the shapes table."""
-    from unloc_core.sensors import short_name
-
     print(f"checkpoint {path}: {info['model_id']}, preset {info['preset'] or 'custom'}, "
           f"{info['epochs'] if info['epochs'] is not None else '?'} epochs")
     print(f"  trained on {', '.join(info['train_files']) or '?'}"
@@ -100,7 +99,8 @@ def _print_checkpoint(path: str, info: dict) -> None:
         for s in info["sensors"]:
             e = info["held_out"].get(s)
             if e is not None:
-                print(f"    {short_name(s):<3} {s:<16} {e['t_mean_m']:9.3f} m {e['r_mean_deg']:8.3f} deg "
+                short = info["short_names"].get(s, s)
+                print(f"    {short:<3} {s:<16} {e['t_mean_m']:9.3f} m {e['r_mean_deg']:8.3f} deg "
                       f"({int(e.get('count', 0))} samples)")
     else:
         print("  no held-out errors (trained without validation)")

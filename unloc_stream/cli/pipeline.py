@@ -74,24 +74,25 @@ def _check_replayable(settings: ReplaySettings) -> list[str]:
 def _check_worker(settings: WorkerSettings) -> tuple[str, ...]:
     """The worker's own checks of its checkpoint, made before any process starts; the sensors it will use
     (--sensors, else those the model was trained for)."""
-    from unloc_core.checkpoint import load_checkpoint
+    from unloc_stream.rig import load_checkpoint
 
     if not settings.model.is_file():
         raise InputError(f"{settings.model}: no such checkpoint")
-    sensors, _ = settings.chosen()
     try:
-        known = tuple(load_checkpoint(settings.model).sensors)
+        model = load_checkpoint(settings.model).sensor_set
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
-    settings.check_trained_for(known)
-    return sensors or known
+    settings.check_trained_for(model)
+    sensors, _ = settings.chosen(model)
+    return sensors or model.names
 
 
 def _check_sensors_meet(path: Path, topics: list[str], used: tuple[str, ...], chosen: bool) -> None:
     """UnlocError when the replay would send no frame of a sensor the worker uses: no pose could come."""
-    from unloc_stream.live.replay import SENSOR_TOPICS
+    from unloc_stream.live.replay import sensor_topics
 
-    sent = [t.lstrip("/") for t in topics if t in SENSOR_TOPICS]
+    known = sensor_topics(path)
+    sent = [known[t] for t in topics if t in known]
     if not set(sent) & set(used):
         whose = "chosen by --sensors" if chosen else "those the model was trained for"
         raise UnlocError(f"{path}: none of the sensors it sends ({', '.join(sent)}) is one the worker uses "
@@ -114,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     out = check_new_mcap(args.output, args.force)
     replay = settings_from_args(ReplaySettings, args)
     topics = _check_replayable(replay)
-    worker = settings_from_args(WorkerSettings, args)
+    worker = settings_from_args(WorkerSettings, args, rig=args.file)  # the worker runs with the drive's rig
     _check_sensors_meet(args.file, topics, _check_worker(worker), bool(args.sensors))
     spec = PipelineSpec(replay=replay, worker=worker, output=out, drain_s=args.drain,
                         startup_timeout_s=args.startup_timeout, prefix=args.prefix.strip("/"),

@@ -19,7 +19,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from unloc_core.sensors import SHORT_NAMES
 from unloc_stream import topics
 from unloc_stream.datasets import navtech, velodyne
 from unloc_stream.datasets.base import (
@@ -364,9 +363,12 @@ def rows_around(t_ns: np.ndarray, lo: int, hi: int | None, cut: bool) -> np.ndar
 def _resolve_sensors(names: tuple[str, ...] | None) -> set[str] | None:
     if names is None:
         return None
+    from unloc_stream.rig import default_sensors
+
+    short = {alias.upper(): name for alias, name in default_sensors().aliases}
     out: set[str] = set()
     for raw in names:
-        name = SHORT_NAMES.get(raw.upper(), raw)
+        name = short.get(raw.upper(), raw)
         if name == "stereo":
             out.update(("stereo_left", "stereo_centre", "stereo_right"))
         elif name in SENSORS or name in POSE_CHANNELS:

@@ -17,7 +17,6 @@ from typing import TextIO
 
 import numpy as np
 
-from unloc_core.sensors import SENSOR_MODALITY
 from unloc_stream import topics
 from unloc_stream.datasets.base import ConvertOptions, Listing, SourceFrame, warn
 from unloc_stream.datasets.decoding import Skipped, decode_ordered
@@ -86,7 +85,9 @@ def _gt_and_samples(
             if covered:
                 frame_pose[(sensor, int(t))] = (fp.positions[k], fp.quats_xyzw[k])
                 k += 1
-    model_sensors = [s for s in SENSOR_MODALITY if s in poses]
+    from unloc_stream.rig import default_sensors
+
+    model_sensors = [s for s in default_sensors() if s in poses]
     if not model_sensors:
         return frame_pose, []
     anchor = choose_anchor(model_sensors)

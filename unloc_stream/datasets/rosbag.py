@@ -43,7 +43,7 @@ POINT_FIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "
 
 def parse_map(text: str | None) -> dict[str, str]:
     """`SENSOR=/topic,...,poses=/topic` -> {sensor (full name) or "poses": topic}; ConfigError if bad."""
-    from unloc_core.sensors import resolve_sensor
+    from unloc_stream.rig import default_sensors
 
     if not text:
         raise ConfigError(
@@ -58,7 +58,7 @@ def parse_map(text: str | None) -> dict[str, str]:
             raise ConfigError(f"--map {item!r}: expected SENSOR=/topic (or poses=/topic)")
         if name != POSE_KEY:
             try:
-                name = resolve_sensor(name)
+                name = default_sensors().resolve(name)
             except ValueError as exc:
                 raise ConfigError(f"--map {item!r}: {exc}") from None
         if name in out:
@@ -147,14 +147,13 @@ class RosbagDataset(Dataset):
 
     def list(self) -> Listing:
         """Every message of the mapped sensor topics as a frame; the pose topic as the ground truth."""
-        from unloc_core.sensors import SENSOR_MODALITY, Modality
+        from unloc_core.sensors import Modality
         from unloc_stream.datasets.groundtruth import Trajectory
+        from unloc_stream.rig import default_sensors
 
         spec = self.settings.topics()
         if self.options.sensors is not None:
-            from unloc_core.sensors import resolve_sensors
-
-            wanted = set(resolve_sensors(",".join(self.options.sensors)))
+            wanted = set(default_sensors().resolve_many(",".join(self.options.sensors)))
             unknown = wanted - set(spec)
             if unknown:
                 raise ConfigError(f"--sensors: {', '.join(sorted(unknown))} not in --map")
@@ -174,7 +173,7 @@ class RosbagDataset(Dataset):
                 POSE_TYPES
                 if key == POSE_KEY
                 else LIDAR_TYPES
-                if SENSOR_MODALITY[key] == Modality.LIDAR
+                if default_sensors().modality_of(key) is Modality.LIDAR
                 else IMAGE_TYPES
             )
             if conn.msgtype not in allowed:
@@ -281,8 +280,10 @@ class RosbagDataset(Dataset):
 
 def decode_bag_frame(frame: SourceFrame) -> DecodeResult:
     """One sensor message of the bag as the project's message for that sensor."""
-    from unloc_core.sensors import SENSOR_MODALITY, Modality
+    from unloc_core.sensors import Modality
+    from unloc_stream.rig import default_sensors
 
+    radar = default_sensors().modality_of(frame.sensor) is Modality.RADAR
     params = dict(frame.params)
     reader = _open(params["bag"])
     conns = [c for c in reader.connections if c.topic == params["topic"]]
@@ -302,7 +303,7 @@ def decode_bag_frame(frame: SourceFrame) -> DecodeResult:
     out = DecodeResult(len(raw))
     if conn.msgtype == "sensor_msgs/msg/CompressedImage":
         data = bytes(msg.data)
-        if SENSOR_MODALITY[frame.sensor] == Modality.RADAR:
+        if radar:
             out.add(
                 frame.topic,
                 fm.COMPRESSED_IMAGE,
@@ -315,7 +316,7 @@ def decode_bag_frame(frame: SourceFrame) -> DecodeResult:
         image, encoding = _decompress(data, where)
     else:
         image, encoding = image_array(msg, where)
-        if SENSOR_MODALITY[frame.sensor] == Modality.RADAR:
+        if radar:
             import cv2
 
             ok, png = cv2.imencode(".png", image)

@@ -15,16 +15,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from unloc_core.sensors import SENSOR_MODALITY
-from unloc_stream.errors import ConfigError, FormatError
+from unloc_stream.errors import ConfigError, FormatError, UnlocError
 from unloc_stream.live.file_records import FileRecordServer, read_file_records
 from unloc_stream.live.ros2_live import resolve_domain
 from unloc_stream.live.wire import MAX_WIRE_INT, SchemaInfo, SchemaServer, TopicPublisher
 from unloc_stream.progress import Progress
 from unloc_stream.settings_file import JsonSettings
-from unloc_stream.topics import TF_STATIC, sensor_topic
+from unloc_stream.topics import TF_STATIC
 
-SENSOR_TOPICS = frozenset(sensor_topic(s) for s in SENSOR_MODALITY)
+
+def sensor_topics(path: Path) -> dict[str, str]:
+    """Topic -> sensor of the file's rig (its unloc/convert.json; the default rig for a file without one,
+    or one whose rig cannot be read: the replay goes on with what it can read)."""
+    from unloc_stream.rig import default_rig, rig_of_file
+
+    try:
+        rig = rig_of_file(path)
+    except UnlocError:
+        rig = default_rig()
+    return {topic: sensor for sensor, topic in rig.topics().items()}
 
 
 @dataclass
@@ -58,9 +67,10 @@ def choose_topics(path: Path, available: list[str], topics: list[str] | None) ->
             raise FormatError(f"{path}: no channel {missing[0]!r} (channels: {', '.join(sorted(available))})")
     else:
         wanted = list(available)
-    if not any(t in SENSOR_TOPICS for t in wanted):
+    known = sensor_topics(path)
+    if not any(t in known for t in wanted):
         raise FormatError(f"{path}: no sensor topics among {', '.join(sorted(wanted)) or 'no channels'} "
-                         f"(expected one of {', '.join(sorted(SENSOR_TOPICS))})")
+                         f"(expected one of {', '.join(sorted(known))})")
     return wanted
 
 

@@ -25,8 +25,9 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from unloc_core.sensors import SENSOR_MODALITY, resolve_sensor, short_name
+from unloc_core.sensors import Modality, SensorSet
 from unloc_stream.errors import NetworkError
+from unloc_stream.rig import Rig, default_rig, default_sensors, known_sensors
 from unloc_stream.topics import (
     WORLD_FRAME,
     estimate_pose_topic,
@@ -80,9 +81,23 @@ def status_key(prefix: str, name: str) -> str:
 
 def nominal_rates() -> dict[str, float]:
     """Nominal sensor rates (Hz): the default rig's (unloc_stream.rig, from schemas/topics.json)."""
-    from unloc_stream.rig import default_rig
-
     return default_rig().rates()
+
+
+def worker_rig(rig: Rig | None, sensors: SensorSet | None) -> Rig:
+    """The rig a worker runs with: the drive's (`rig`), else the default rig; a sensor of the model the
+    rig lacks is added on the topic of its name with no nominal rate (the default rig's where it has one)."""
+    from unloc_stream.rig import SensorSpec
+
+    base = rig or default_rig()
+    have = set(base.names())
+    fallback = {s.name: s for s in default_rig().sensors}
+    extra = []
+    for name in (sensors or ()):
+        if name not in have:
+            modality = str(sensors.modality_of(name)) if sensors is not None else ""
+            extra.append(fallback.get(name) or SensorSpec(name, modality, sensor_topic(name), 0.0, name))
+    return Rig((*base.sensors, *extra))
 
 
 @dataclass(frozen=True)
@@ -96,11 +111,16 @@ class Estimate:
 class Predictor:
     """The model behind the worker: a Localizer from a checkpoint (or any object with the same calls)."""
 
-    def __init__(self, localizer: Any, model_id: str, sensors: tuple[str, ...], fusion: str = "") -> None:
+    def __init__(self, localizer: Any, model_id: str, sensors: tuple[str, ...], fusion: str = "",
+                 sensor_set: SensorSet | None = None, rig: Rig | None = None) -> None:
         self.localizer = localizer
         self.model_id = model_id
         self.sensors = sensors
         self.fusion = fusion
+        self.sensor_set = sensor_set
+        """The model's sensors with their modalities (None: the default rig's)."""
+        self.rig = rig
+        """The rig the model was trained on (its checkpoint's), None where it records none."""
 
     @staticmethod
     def from_checkpoint(path: Path, device: str = "cpu", fusion: str = "auto", refine: str = "auto"
@@ -109,10 +129,13 @@ class Predictor:
         `refine`: unloc_core.localizer.REFINE_MODES)."""
         from unloc_core.localizer import Localizer
 
-        loc = Localizer.from_checkpoint(path, device=device, fusion=fusion, refine=refine)
+        loc = Localizer.from_checkpoint(path, device=device, fusion=fusion, refine=refine,
+                                        legacy=default_sensors())
         model_id = str(getattr(loc, "model_id", "") or "unknown")
-        sensors = tuple(getattr(loc, "sensors", ()) or SENSOR_MODALITY)
-        return Predictor(loc, model_id, sensors, loc.fusion.describe())
+        recorded = loc.meta.get("rig")
+        rig = Rig.from_dict(recorded, f"{path}: meta") if recorded is not None else None
+        return Predictor(loc, model_id, loc.sensors, loc.fusion.describe(None, loc.sensor_set.labels()),
+                         loc.sensor_set, rig)
 
     def warm_up(self) -> float:
         """One prediction from dummy frames before the first real one (`Localizer.warm_up`); seconds."""
@@ -134,6 +157,7 @@ class SensorState:
 
     sensor: str
     nominal_hz: float
+    """The rig's nominal rate; 0: unknown (the observed frame intervals alone set the max age)."""
     frames_in: int = 0
     frames_used: int = 0
     dropped_stale: int = 0
@@ -157,9 +181,11 @@ class SensorState:
         """How old the newest frame may be (wall clock) before the sensor counts as stopped."""
         if override is not None:
             return override
-        period = 1.0 / self.nominal_hz
+        period = 1.0 / self.nominal_hz if self.nominal_hz > 0 else 0.0
         if len(self.intervals) >= 3:
             period = max(period, float(np.median(self.intervals)))
+        elif period == 0.0:
+            return MAX_AGE_CAP_S
         return float(np.clip(MAX_AGE_PERIODS * period, MAX_AGE_FLOOR_S, MAX_AGE_CAP_S))
 
     def alive(self, now: float, override: float | None) -> bool:
@@ -182,35 +208,44 @@ class WorkerOptions:
     ros2_domain: int | None = None
     """Also publish the estimates for ROS 2 nodes (rmw_zenoh) in this domain; None: not."""
     ros2_topic: str = "/unloc/pose"
+    rig: Rig | None = None
+    """The drive's rig (topics and nominal rates of its sensors); None: the model's, else the default."""
 
 
-def _decode_sample(sensor: str, data: bytes, encoding: str, log_time_ns: int) -> Any:
+def _decode_sample(sensor: str, data: bytes, encoding: str, log_time_ns: int, topic: str | None = None,
+                   modality: Modality | None = None) -> Any:
     """Payload bytes -> unloc_core frame, through the MCAP layer's decoder and the converter's to_frame."""
     from unloc_stream.live.wire import parse_encoding
     from unloc_stream.mcap.reader import RawMessage, decode
     from unloc_stream.sensor_frames import to_frame
 
     message_encoding, schema_name = parse_encoding(encoding)
-    msg = RawMessage(sensor_topic(sensor), schema_name, message_encoding, message_encoding, log_time_ns,
-                     log_time_ns, 0, data)
-    return to_frame(sensor, decode(msg))
+    msg = RawMessage(topic or sensor_topic(sensor), schema_name, message_encoding, message_encoding,
+                     log_time_ns, log_time_ns, 0, data)
+    return to_frame(sensor, decode(msg), modality)
 
 
 class Worker:
     """Run with `run(stop)`; `status()` and `handle_sensors_request()` are also its queryables."""
 
     def __init__(self, session: Any, predictor: Predictor, opts: WorkerOptions,
-                 decode: Callable[[str, bytes, str, int], Any] = _decode_sample) -> None:
+                 decode: Callable[..., Any] | None = None) -> None:
         self.session = session
         self.predictor = predictor
         self.opts = opts
         self.prefix = opts.prefix.rstrip("/")
-        self._decode = decode
         self._lock = threading.Lock()
-        rates = nominal_rates()
-        self.states = {s: SensorState(s, rates.get(s, 10.0)) for s in SENSOR_MODALITY}
-        known = tuple(s for s in predictor.sensors if s in SENSOR_MODALITY) or tuple(SENSOR_MODALITY)
+        model_set: SensorSet | None = getattr(predictor, "sensor_set", None)
+        self.rig = worker_rig(opts.rig or getattr(predictor, "rig", None), model_set)
+        self.known = known_sensors(model_set)
+        rates, self.topics = self.rig.rates(), self.rig.topics()
+        self.states = {s: SensorState(s, rates.get(s, 0.0)) for s in self.rig.names()}
+        self.topic_sensor = {topic: s for s, topic in self.topics.items()}
+        known = tuple(s for s in predictor.sensors if s in self.states) or self.rig.names()
         self.model_sensors = known
+        modality = {s.name: Modality(s.modality) for s in self.rig.sensors if s.modality in tuple(Modality)}
+        self._decode = decode or (lambda sensor, data, encoding, t: _decode_sample(
+            sensor, data, encoding, t, self.topics[sensor], modality.get(sensor)))
         self.selected: tuple[str, ...] = tuple(opts.sensors) if opts.sensors else known
         self.pace = opts.pace
         self.estimates = 0
@@ -247,7 +282,7 @@ class Worker:
         unknown: list[str] = []
         for name in names:
             try:
-                sensor = resolve_sensor(name)
+                sensor = self.known.resolve(name)
             except ValueError:
                 unknown.append(name)
                 continue
@@ -343,8 +378,8 @@ class Worker:
         import zenoh
 
         topic = "/" + str(sample.key_expr)[len(self.prefix) + 1:]
-        sensor = topic.lstrip("/")
-        if sensor in self.states:
+        sensor = self.topic_sensor.get(topic)
+        if sensor is not None:
             with self._lock:
                 self.states[sensor].token = sample.kind == zenoh.SampleKind.PUT
 
@@ -465,7 +500,7 @@ class Worker:
             "timestamp_ns": int(pace_ns), "frame_id": WORLD_FRAME,
             "pose": {"position": dict(zip("xyz", pos, strict=True)),
                      "orientation": dict(zip("xyzw", quat, strict=True))},
-            "combination": "+".join(short_name(s) for s in order),
+            "combination": "+".join(self.known.short_name(s) for s in order),
             "sensors": [{"sensor": s, "timestamp_ns": int(self.states[s].frame_ns)} for s in order],
             "model_id": self.predictor.model_id, "latency_ms": round(latency_ms, 3),
         }
@@ -573,7 +608,7 @@ class Worker:
             try:
                 for s in self.states:
                     subs[s] = self.session.declare_subscriber(
-                        topic_to_key(sensor_topic(s), self.prefix), zenoh.handlers.RingChannel(1))
+                        topic_to_key(self.topics[s], self.prefix), zenoh.handlers.RingChannel(1))
                 # The receivers run before the token tells publishers that the worker is there.
                 inbox = _Inbox()
                 for s, sub in subs.items():

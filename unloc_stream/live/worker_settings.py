@@ -6,6 +6,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from unloc_core.sensors import SensorSet
 from unloc_stream.errors import ConfigError
 from unloc_stream.live.ros2_live import DEFAULT_POSE_TOPIC, check_topic_name, resolve_domain
 from unloc_stream.settings_file import JsonSettings
@@ -44,9 +45,14 @@ class WorkerSettings(JsonSettings):
     """The ROS domain of `ros2` (None: $ROS_DOMAIN_ID, else 0), resolved when the settings are made."""
     ros2_topic: str = DEFAULT_POSE_TOPIC
     """The ROS 2 topic of the estimates."""
+    rig: Path | None = None
+    """A converted drive whose recorded rig (unloc/convert.json) gives the sensors' topics and nominal
+    rates (None: the rig the model was trained on, else the default rig)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model", Path(self.model))
+        if self.rig is not None:
+            object.__setattr__(self, "rig", Path(self.rig))
         check_name(self.name)
         self.chosen()
         if self.max_age is not None and not self.max_age > 0:
@@ -61,22 +67,24 @@ class WorkerSettings(JsonSettings):
         """The ROS domain the estimates also go to; None: no ROS 2 topic."""
         return self.domain if self.ros2 else None
 
-    def chosen(self) -> tuple[tuple[str, ...] | None, str | None]:
-        """The sensors (None: the model's) and the pacing sensor, by their full names."""
-        from unloc_core.sensors import resolve_sensor, resolve_sensors
+    def chosen(self, model: SensorSet | None = None) -> tuple[tuple[str, ...] | None, str | None]:
+        """The sensors (None: the model's) and the pacing sensor, by their full names (resolved against
+        the model's sensor set where given)."""
+        from unloc_stream.rig import resolve_names
 
         try:
-            sensors = resolve_sensors(self.sensors) if self.sensors else None
-            pace = resolve_sensor(self.pace) if self.pace else None
+            sensors = resolve_names(self.sensors, model) if self.sensors else None
+            pace = resolve_names(self.pace, model)[0] if self.pace else None
         except ValueError as exc:
             raise ConfigError(f"--sensors/--pace: {exc}") from None
         if pace and sensors and pace not in sensors:
             raise ConfigError(f"--pace {self.pace}: not among --sensors {self.sensors}")
         return (tuple(sensors) if sensors else None), pace
 
-    def check_trained_for(self, known: tuple[str, ...]) -> None:
+    def check_trained_for(self, model: SensorSet | tuple[str, ...]) -> None:
         """ConfigError when the sensors or the pacing sensor are ones the checkpoint was not trained for."""
-        sensors, pace = self.chosen()
+        sensors, pace = self.chosen(model if isinstance(model, SensorSet) else None)
+        known = tuple(model)
         unknown = [s for s in (sensors or ()) if s not in known]
         if unknown:
             raise ConfigError(f"--sensors: {self.model} was not trained for {', '.join(unknown)} "
