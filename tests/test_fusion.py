@@ -54,8 +54,9 @@ def test_weighted_is_inverse_variance_when_the_poses_agree() -> None:
     # the order of the sensors does not matter; the weights follow the names
     p2, _ = fusion.fuse([B, A], pos[::-1], np.stack([_yaw(2), _yaw(0)]))
     np.testing.assert_allclose(p2, p, atol=1e-12)
-    assert fusion.describe([A, B], default_sensors().labels()) == ("weighted by held-out error (test): translation L1 0.900, C1 0.100; "
-                                       "rotation L1 0.900, C1 0.100")
+    labels = default_sensors().labels()
+    assert fusion.describe([A, B], labels) == ("weighted by held-out error (test): translation L1 0.900, "
+                                               "C1 0.100; rotation L1 0.900, C1 0.100")
     assert fusion.t_error_m == {A: 1.0, B: 3.0} and fusion.mode == "weighted"
 
 

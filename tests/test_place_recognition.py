@@ -61,7 +61,7 @@ def test_radar_and_camera_descriptors_retrieve_their_place() -> None:
     qi = pr.describe("mono_left", ImageFrame(darker, 0, "rgb8"), S)
     assert pr.similarity("camera", qi[None], dbi).argmax() == 1
     with pytest.raises(ValueError, match="mono_left: no descriptor for a LidarFrame"):
-        pr.describe("mono_left", LidarFrame(scene(0), 0), S)
+        pr.describe("mono_left", LidarFrame(scene(0), 0), S, modality=pr.Modality.CAMERA)
 
 
 def test_fused_retrieval_sums_standardised_similarities() -> None:

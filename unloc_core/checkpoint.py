@@ -48,6 +48,8 @@ class Checkpoint:
     version: int = FORMAT_VERSION
     path: str = ""
     place_map: PlaceMap | None = None
+    camera_streams: tuple[str, ...] | None = None
+    """The cameras with a stream of their own (None: as the config gives them for the sensor set)."""
 
     @property
     def sensors(self) -> tuple[str, ...]:
@@ -61,7 +63,7 @@ class Checkpoint:
 
     def build_model(self) -> UnLoc:
         """UnLoc(config) with the stored weights; ValueError when they do not fit the config."""
-        model = UnLoc(self.config, self.sensor_set)
+        model = UnLoc(self.config, self.sensor_set, self.camera_streams)
         try:
             model.load_state_dict(self.state_dict, strict=True)
         except RuntimeError as exc:
@@ -77,17 +79,13 @@ def save_checkpoint(path: str | Path, model: UnLoc, normalizer: PoseNormalizer,
                     place_map: PlaceMap | None = None) -> str:
     """Write the checkpoint atomically (temporary file then rename); returns its model_id."""
     p = Path(path)
-    own = model.cfg.own_camera_streams(sensors)
-    if sorted(model.cameras) != sorted(own):
-        raise ValueError(f"{p}: the model has camera streams of its own for "
-                         f"{', '.join(model.cameras) or 'none'}, "
-                         f"its config gives {', '.join(own) or 'none'} for sensors {', '.join(sensors)}: "
-                         "build it with UnLoc(config, sensors)")
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     obj = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
         "config": model.cfg.to_dict(),
+        # By name: a model fine-tuned on fewer sensors keeps the camera streams it was built with.
+        "camera_streams": list(model.cameras),
         "state_dict": state,
         "normalizer": normalizer.to_dict(),
         "sensors": list(sensors.names),
@@ -139,7 +137,11 @@ def load_checkpoint(path: str | Path, legacy: SensorSet | None = None) -> Checkp
         raise ValueError(f"{p}: {exc}") from None
     meta = dict(obj.get("meta") or {})
     place_map = PlaceMap.from_state(obj["place_map"], str(p)) if obj.get("place_map") is not None else None
-    return Checkpoint(cfg, obj["state_dict"], normalizer, sensors, meta, version, str(p), place_map)
+    own = obj.get("camera_streams")
+    if own is not None and (not isinstance(own, list) or not all(isinstance(n, str) for n in own)):
+        raise ValueError(f"{p}: 'camera_streams' is not a list of camera names")
+    return Checkpoint(cfg, obj["state_dict"], normalizer, sensors, meta, version, str(p), place_map,
+                      tuple(own) if own is not None else None)
 
 
 def _sensor_set(obj: dict[str, Any], version: int, legacy: SensorSet | None) -> SensorSet:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -20,12 +21,13 @@ MODALITY_INDEX = {Modality.LIDAR: 0, Modality.CAMERA: 1, Modality.RADAR: 2}
 
 class UnLoc(nn.Module):
     """forward({sensor: SensorBatch}) → {sensor: (t_norm (B, 3), logq (B, 3))}; `sensors` (the sensor set
-    it is built for) names the cameras of camera_streams 'each'."""
+    it is built for) names the cameras of camera_streams 'each'; `own_cameras` names them outright."""
 
-    def __init__(self, cfg: ModelConfig, sensors: SensorSet | None = None) -> None:
+    def __init__(self, cfg: ModelConfig, sensors: SensorSet | None = None,
+                 own_cameras: Sequence[str] | None = None) -> None:
         super().__init__()
         self.cfg = cfg
-        own_cameras = cfg.own_camera_streams(sensors)
+        own_cameras = tuple(own_cameras) if own_cameras is not None else cfg.own_camera_streams(sensors)
         self.lidar = LidarStream(cfg)
         self.camera = ImageStream(cfg, 3, cfg.image_size)
         self.radar = ImageStream(cfg, 1, cfg.radar_size)

@@ -85,12 +85,14 @@ def thumbnail(rgb: np.ndarray, s: DescriptorSettings) -> np.ndarray:
     return cv2.resize(grey, (s.thumb_width, s.thumb_height), interpolation=cv2.INTER_AREA).astype(np.float32)
 
 
-def describe(sensor: str, frame: Frame, s: DescriptorSettings | None = None) -> np.ndarray:
-    """The global descriptor of one frame for its modality (its frame type); ValueError for other types."""
+def describe(sensor: str, frame: Frame, s: DescriptorSettings | None = None,
+             modality: Modality | None = None) -> np.ndarray:
+    """The global descriptor of one frame for its sensor's `modality` (default: the frame type's);
+    ValueError for a frame of another type."""
     from unloc_core.preprocess import frame_modality, image_to_rgb
 
     s = s or DescriptorSettings()
-    modality = frame_modality(frame, sensor)
+    modality = modality or frame_modality(frame, sensor)
     if modality is Modality.LIDAR and isinstance(frame, LidarFrame):
         return scan_context(frame.points, s)
     if modality is Modality.RADAR and isinstance(frame, RadarFrame):

@@ -119,9 +119,9 @@ class SensorSet:
         """{sensor: its short name (or its name)} for every sensor, for reports."""
         return {n: self.short_name(n) for n in self.names}
 
-    def subset(self, names: Iterable[str]) -> SensorSet:
+    def subset(self, names: str | Iterable[str]) -> SensorSet:
         """The named sensors (names or aliases) in the given order, with their aliases."""
-        keep = self.resolve_many(list(names))
+        keep = self.resolve_many(names if isinstance(names, str) else list(names))
         mods = dict(self.modalities)
         aliases = tuple((a, n) for a, n in self.aliases if n in keep)
         return SensorSet(tuple((n, mods[n]) for n in keep), aliases)

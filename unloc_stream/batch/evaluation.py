@@ -134,7 +134,7 @@ def _score(s: ScoreSettings) -> tuple[ScoreResult, dict[str, object], int]:
     if s.output is not None:
         refuse_existing(s.output, s.force)
     check_device(s.device)
-    sensors = list(s.sensors) if s.sensors else None  # resolved against the checkpoint's sensors
+    sensors = s.sensors or None  # names or short names, resolved against the checkpoint's sensors
     workers = default_workers() if s.workers is None else max(0, s.workers)
     result = scoring.score_with_model(
         s.file, s.model, s.output, sensors=sensors, ablation=s.ablation, batch_size=s.batch_size,

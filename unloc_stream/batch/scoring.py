@@ -183,7 +183,7 @@ def score_with_model(
     path: Path,
     model_path: Path,
     out_path: Path | None,
-    sensors: Sequence[str] | None = None,
+    sensors: str | Sequence[str] | None = None,
     ablation: bool = False,
     batch_size: int = 8,
     workers: int = 1,
@@ -218,7 +218,7 @@ def score_with_model(
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     try:
-        requested = list(known_sensors(ckpt.sensor_set).resolve_many(list(sensors))) if sensors else None
+        requested = list(known_sensors(ckpt.sensor_set).resolve_many(sensors)) if sensors else None
     except ValueError as exc:
         raise ConfigError(f"--sensors: {exc}") from None
     plan = plan_sensors(path, samples, ckpt.sensor_set, requested, ablation, model_path, combinations)
