@@ -30,7 +30,10 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "PipelineSpec": ("unloc_stream.live.pipeline", "PipelineSpec"),
     "Localizer": ("unloc_core.localizer", "Localizer"),
     "Checkpoint": ("unloc_core.checkpoint", "Checkpoint"),
-    "load_checkpoint": ("unloc_core.checkpoint", "load_checkpoint"),
+    "load_checkpoint": ("unloc_stream.rig", "load_checkpoint"),
+    "Rig": ("unloc_stream.rig", "Rig"),
+    "rig_of_file": ("unloc_stream.rig", "rig_of_file"),
+    "SensorSet": ("unloc_core.sensors", "SensorSet"),
     "McapReader": ("unloc_stream.mcap.reader", "McapReader"),
     "McapWriter": ("unloc_stream.mcap.writer", "McapWriter"),
     **{name: ("unloc_stream.errors", name) for name in
