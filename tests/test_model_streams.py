@@ -166,8 +166,8 @@ def test_cameras_with_own_streams_go_through_them_and_the_others_share_one() -> 
     torch.manual_seed(0)
     model = UnLoc(cfg).eval()
     assert sorted(model.cameras) == ["mono_left", "mono_rear"]
-    assert model.image_stream("mono_left") is model.cameras["mono_left"]
-    assert model.image_stream("mono_right") is model.camera
+    assert model.image_stream("mono_left", Modality.CAMERA) is model.cameras["mono_left"]
+    assert model.image_stream("mono_right", Modality.CAMERA) is model.camera
     assert model.image_stream("radar", Modality.RADAR) is model.radar
     pre = Preprocessor(cfg)
     img = np.random.default_rng(0).integers(0, 256, (32, 32), dtype=np.uint8)

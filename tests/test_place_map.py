@@ -32,6 +32,7 @@ from unloc_stream.cli.main import main
 from unloc_stream.rig import default_sensors
 
 CFG = preset("small", **TINY_CONFIG)
+L1 = "velodyne_left"
 N = 16
 
 
@@ -50,7 +51,7 @@ def _frames() -> tuple[np.ndarray, np.ndarray, list[LidarFrame], list[ImageFrame
 def _map(model: UnLoc, pre: Preprocessor, rows: list[int]) -> PlaceMap:
     pos, quats, lidar, cams = _frames()
     parts = {
-        "velodyne_left": [(pre.collate("velodyne_left", [pre.prepare("L1", lidar[i]) for i in rows]),
+        "velodyne_left": [(pre.collate(L1, [pre.prepare(L1, lidar[i]) for i in rows]),
                            pos[rows], quats[rows])],
         "mono_left": [(pre.collate("mono_left", [pre.prepare("C1", cams[i]) for i in rows]),
                        pos[rows], quats[rows])],
@@ -65,7 +66,7 @@ def test_a_mapped_frame_is_found_at_its_own_pose_and_a_new_one_between_its_neigh
     every = list(range(N))
     pm = _map(model, pre, every)
     with torch.no_grad():
-        raw = raw_descriptor(model, pre.collate("L1", [pre.prepare("L1", f) for f in lidar]), pm.settings)
+        raw = raw_descriptor(model, pre.collate(L1, [pre.prepare(L1, f) for f in lidar]), pm.settings)
         p, q, score = pm.locate("velodyne_left", raw)
     np.testing.assert_allclose(p, pos, atol=1e-9)
     np.testing.assert_allclose(np.abs(np.sum(q * quats, axis=1)), 1.0, atol=1e-9)
@@ -73,7 +74,7 @@ def test_a_mapped_frame_is_found_at_its_own_pose_and_a_new_one_between_its_neigh
     # Odd frames left out of the map: each is placed at a neighbouring even frame, not across the drive.
     pm = _map(model, pre, every[::2])
     with torch.no_grad():
-        raw = raw_descriptor(model, pre.collate("L1", [pre.prepare("L1", lidar[i]) for i in every[1::2]]),
+        raw = raw_descriptor(model, pre.collate(L1, [pre.prepare(L1, lidar[i]) for i in every[1::2]]),
                              pm.settings)
         p, _, _ = pm.locate("velodyne_left", raw)
     step = np.linalg.norm(np.diff(pos, axis=0), axis=1).max()
@@ -92,14 +93,14 @@ def test_a_frame_taken_the_other_way_round_is_found_turned() -> None:
     pos, quats, lidar, _ = _frames()
     pm = _map(model, pre, list(range(N)))
     turned = [LidarFrame(f.points * np.array([-1, -1, 1, 1], np.float32), f.timestamp_ns) for f in lidar]
-    batch = pre.collate("L1", [pre.prepare("L1", f) for f in turned])
+    batch = pre.collate(L1, [pre.prepare(L1, f) for f in turned])
     p, _, _ = pm.locate_batch(model, batch)
     assert np.linalg.norm(p - pos, axis=1).mean() > 1.0  # compared as it is, it matches badly
     pm.settings = replace(pm.settings, turned=True)
     p, q, _ = pm.locate_batch(model, batch)
     np.testing.assert_allclose(p, pos, atol=1e-6)
     np.testing.assert_allclose(rotation_error_deg(q, quats), 180.0, atol=1e-4)  # the heading turned
-    p, q, _ = pm.locate_batch(model, pre.collate("L1", [pre.prepare("L1", f) for f in lidar]))
+    p, q, _ = pm.locate_batch(model, pre.collate(L1, [pre.prepare(L1, f) for f in lidar]))
     np.testing.assert_allclose(p, pos, atol=1e-6)  # untouched frames still match as they are
     np.testing.assert_allclose(rotation_error_deg(q, quats), 0.0, atol=1e-4)
 
@@ -124,8 +125,8 @@ def test_the_map_round_trips_through_a_weights_only_checkpoint(tmp_path: Path) -
     state["sensors"]["mono_left"]["positions"] = torch.zeros(3, 3)
     with pytest.raises(ValueError, match=r"m\.pt: place map of mono_left: inconsistent shapes"):
         PlaceMap.from_state(state, "m.pt")
-    loc = Localizer(ck.build_model(), ck.normalizer, ck.sensors, ck.model_id, "cpu", place_map=ck.place_map,
-                    refine="retrieval")
+    loc = Localizer(ck.build_model(), ck.normalizer, ck.sensor_set, ck.model_id, "cpu",
+                    place_map=ck.place_map, refine="retrieval")
     pos, _, lidar, cams = _frames()
     pred = loc.predict({"L1": lidar[5], "C1": cams[5]})
     np.testing.assert_allclose(pred.per_sensor["velodyne_left"].position, pos[5], atol=1e-6)

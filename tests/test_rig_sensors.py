@@ -74,11 +74,12 @@ def test_a_checkpoint_of_format_2_loads_with_the_default_rig(tmp_path: Path) -> 
     model = UnLoc(cfg.with_(camera_streams=("mono_left", "mono_right", "mono_rear")))
     path = tmp_path / "v2.pt"
     # The format this unloc wrote before sensor sets: sensor names only, camera streams in the config.
+    normalizer = PoseNormalizer((1.0, 2.0, 0.0), 5.0).to_dict()
     torch.save({"format": "unloc-checkpoint", "version": 2, "config": model.cfg.to_dict(),
-                "state_dict": model.state_dict(), "normalizer": PoseNormalizer((1.0, 2.0, 0.0), 5.0).to_dict(),
+                "state_dict": model.state_dict(), "normalizer": normalizer,
                 "sensors": list(sensors.names), "meta": {"epochs": 3}}, path)
-    with pytest.raises(ValueError, match=r"v2\.pt: checkpoint format version 2 names its sensors without their "
-                                         "modality"):
+    with pytest.raises(ValueError, match=r"v2\.pt: checkpoint format version 2 names its sensors without "
+                                         "their modality"):
         load_core(path)
     ck = load_checkpoint(path)
     assert ck.sensors == ("velodyne_left", "mono_left", "radar")

@@ -48,7 +48,7 @@ class UnLoc(nn.Module):
             f = self.image_stream(batch.sensor, batch.modality)(batch.tensors["image"])
         return f + self.modality_encoding[MODALITY_INDEX[batch.modality]]
 
-    def image_stream(self, sensor: str, modality: Modality = Modality.CAMERA) -> ImageStream:
+    def image_stream(self, sensor: str, modality: Modality) -> ImageStream:
         """The image stream that a camera or a radar goes through."""
         if modality is Modality.RADAR:
             return self.radar

@@ -85,7 +85,7 @@ def raw_descriptor(model: torch.nn.Module, batch: SensorBatch, settings: MapSett
         grid = dense.view(batch.size, rho, theta, c).permute(0, 3, 1, 2)
         pooled = F.adaptive_max_pool2d(grid, (min(settings.rings, rho), theta))
     else:
-        stream = model.image_stream(batch.sensor)
+        stream = model.image_stream(batch.sensor, batch.modality)
         img = batch.tensors["image"]
         if stream.radar_conv is not None:
             # The radar's ResNet features are dominated by speckle; its first convolution keeps the
