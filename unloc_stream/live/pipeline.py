@@ -179,9 +179,12 @@ def _summary(spec: PipelineSpec, figures: dict[str, Any], codes: dict[str, int],
     recorder = figures.get("recorder") or {}
     sent = replay.get("per_topic", {})
     transport = worker.get("transport_ms") or {}
+    from unloc_stream.live.replay import sensor_topics
+
+    topic_of = {sensor: topic for topic, sensor in sensor_topics(spec.replay.file).items()}
     per_sensor = {}
     for sensor, st in (worker.get("sensors") or {}).items():
-        n_sent = int(sent.get(f"/{sensor}", 0))
+        n_sent = int(sent.get(topic_of.get(sensor, f"/{sensor}"), 0))
         tr = transport.get(sensor) or {}
         skipped, before = int(tr.get("ring_skipped", 0)), int(tr.get("before_first", 0))
         lost = max(0, n_sent - st["frames_in"] - skipped - before)

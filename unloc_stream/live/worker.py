@@ -84,18 +84,19 @@ def nominal_rates() -> dict[str, float]:
     return default_rig().rates()
 
 
-def worker_rig(rig: Rig | None, sensors: SensorSet | None) -> Rig:
-    """The rig a worker runs with: the drive's (`rig`), else the default rig; a sensor of the model the
-    rig lacks is added on the topic of its name with no nominal rate (the default rig's where it has one)."""
+def worker_rig(rig: Rig | None, names: tuple[str, ...], sensors: SensorSet | None) -> Rig:
+    """The rig a worker runs with: the drive's (`rig`), else the default rig; a sensor of the model
+    (`names`, with their modalities in `sensors`) that the rig lacks is added on the topic of its name with
+    no nominal rate (the default rig's entry where it has one)."""
     from unloc_stream.rig import SensorSpec
 
     base = rig or default_rig()
     have = set(base.names())
     fallback = {s.name: s for s in default_rig().sensors}
     extra = []
-    for name in (sensors or ()):
+    for name in names:
         if name not in have:
-            modality = str(sensors.modality_of(name)) if sensors is not None else ""
+            modality = str(sensors.modality_of(name)) if sensors is not None and name in sensors else ""
             extra.append(fallback.get(name) or SensorSpec(name, modality, sensor_topic(name), 0.0, name))
     return Rig((*base.sensors, *extra))
 
@@ -236,7 +237,8 @@ class Worker:
         self.prefix = opts.prefix.rstrip("/")
         self._lock = threading.Lock()
         model_set: SensorSet | None = getattr(predictor, "sensor_set", None)
-        self.rig = worker_rig(opts.rig or getattr(predictor, "rig", None), model_set)
+        self.rig = worker_rig(opts.rig or getattr(predictor, "rig", None), tuple(predictor.sensors),
+                              model_set)
         self.known = known_sensors(model_set)
         rates, self.topics = self.rig.rates(), self.rig.topics()
         self.states = {s: SensorState(s, rates.get(s, 0.0)) for s in self.rig.names()}
