@@ -33,6 +33,7 @@ EXAMPLES = """examples:
   unloc localize --model model.pt --sensors L1,C1,R --name car1
   unloc localize --model model.pt --sensors R --pace radar --max-age 0.5
   unloc localize --model model.pt --fusion mean      # equal weights instead of the held-out ones
+  unloc localize --model model.pt --rig drive.mcap   # the topics and rates of that drive's sensors
   unloc localize --model model.pt --mode client --connect tcp/127.0.0.1:7447
 """
 
@@ -59,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ros2-topic", default="/unloc/pose", help="the ROS 2 topic of --ros2")
     parser.add_argument("--rig", type=Path, default=None, metavar="DRIVE.mcap",
                         help="a converted drive whose recorded rig gives the sensors' topics and nominal "
-                             "rates (default: the rig the model was trained on, else the default rig)")
+                             "rates (else the rig the model was trained on, else the project's rig)")
     parser.add_argument("--summary-json", default=None, metavar="PATH", help="write the final status here")
     add_quiet_argument(parser, "no ready line on stderr and no final status on stdout (warnings stay)")
     add_zenoh_arguments(parser)
