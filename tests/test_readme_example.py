@@ -23,7 +23,7 @@ def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
                           sensors=("radar", "velodyne_left", "mono_left"))
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("UNLOC_CACHE", str(tmp_path / "cache"))  # the prepared-input cache stays in here
-    exec(compile(code, str(README), "exec"), {})  # noqa: S102 - the project's own README
+    exec(compile(code, str(README), "exec"), {})
     lines = capsys.readouterr().out.strip().splitlines()
     assert "'/velodyne_left'" in lines[0] and "'/unloc/samples'" in lines[0]
     assert "'radar': 4.0" in lines[1]
