@@ -88,9 +88,10 @@ class ModelConfig:
             raise ValueError(f"config {self.name}: num_slots and slot_iters must be >= 1")
         if self.max_points is not None and self.max_points < 1:
             raise ValueError(f"config {self.name}: max_points must be positive or None")
-        if isinstance(self.camera_streams, str) and self.camera_streams != EACH_CAMERA:
-            raise ValueError(f"config {self.name}: camera_streams must be camera names or {EACH_CAMERA!r}")
-        if len(set(self.camera_streams)) != len(self.camera_streams) and self.camera_streams != EACH_CAMERA:
+        if isinstance(self.camera_streams, str):
+            if self.camera_streams != EACH_CAMERA:
+                raise ValueError(f"config {self.name}: camera_streams must be camera names or {EACH_CAMERA!r}")
+        elif len(set(self.camera_streams)) != len(self.camera_streams):
             raise ValueError(f"config {self.name}: camera_streams names a camera twice")
         if self.point_selection not in ("voxel", "index"):
             raise ValueError(f"config {self.name}: point_selection must be 'voxel' or 'index'")
