@@ -90,7 +90,8 @@ class ModelConfig:
             raise ValueError(f"config {self.name}: max_points must be positive or None")
         if isinstance(self.camera_streams, str):
             if self.camera_streams != EACH_CAMERA:
-                raise ValueError(f"config {self.name}: camera_streams must be camera names or {EACH_CAMERA!r}")
+                raise ValueError(f"config {self.name}: camera_streams must be camera names or "
+                                 f"{EACH_CAMERA!r}")
         elif len(set(self.camera_streams)) != len(self.camera_streams):
             raise ValueError(f"config {self.name}: camera_streams names a camera twice")
         if self.point_selection not in ("voxel", "index"):
