@@ -9,7 +9,16 @@ import time
 from pathlib import Path
 
 import pytest
-from live_helpers import T0, processes, session, unloc, wait_for, write_drive, write_no_sensor_file
+from live_helpers import (
+    T0,
+    processes,
+    session,
+    tiny_checkpoint,
+    unloc,
+    wait_for,
+    write_drive,
+    write_no_sensor_file,
+)
 from mcap_chunks import chunks, zstd_at
 
 from unloc_stream.cli.main import main
@@ -238,6 +247,10 @@ def test_record_and_localize_bad_arguments(tmp_path: Path, capsys: pytest.Captur
     assert main(["localize", "--model", str(tmp_path / "none.pt")]) == 2
     assert "none.pt: no such checkpoint" in capsys.readouterr().err
     (tmp_path / "m.pt").write_bytes(b"x")
+    assert main(["localize", "--model", str(tmp_path / "m.pt"), "--sensors", "L1"]) == 2
+    assert "m.pt: not a readable torch checkpoint" in capsys.readouterr().err
+    # Sensor names are the model's (its rig's): checked against the checkpoint, before any session.
+    tiny_checkpoint(tmp_path / "m.pt")
     assert main(["localize", "--model", str(tmp_path / "m.pt"), "--sensors", "L1,Z3"]) == 2
     assert "unknown sensor 'Z3'" in capsys.readouterr().err
     assert main(["localize", "--model", str(tmp_path / "m.pt"), "--name", "a/b"]) == 2

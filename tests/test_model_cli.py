@@ -31,7 +31,8 @@ def test_unloc_model_json_small(capsys: pytest.CaptureFixture[str]) -> None:
     assert cam["mlp+norm (feature)"]["shape"] == [1, 128]
     radar = [r["stage"] for r in info["streams"]["radar"]]
     assert radar[0] == "conv 3x3 1->3"
-    assert info["params"]["total"] == count_parameters(UnLoc(preset("small")))
+    paper = default_sensors().subset("L1,L2,C1,C2,C3,R")  # the preset shown for the paper's six sensors
+    assert info["params"]["total"] == count_parameters(UnLoc(preset("small"), paper)) == 3_275_606
     assert info["params"]["total"] == sum(v for k, v in info["params"].items() if k != "total")
 
 

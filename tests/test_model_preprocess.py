@@ -46,7 +46,7 @@ def test_lidar_prepare_drops_nan_and_subsamples_deterministically() -> None:
     pts = rng.uniform(-20, 20, (5000, 4)).astype(np.float32)
     pts[::7, 1] = np.nan
     pre = Preprocessor(CFG.with_(point_selection="index"))
-    a = pre.prepare("L1", LidarFrame(pts, 5))
+    a = pre.prepare("velodyne_left", LidarFrame(pts, 5))
     b = pre.prepare("velodyne_left", LidarFrame(pts, 5))
     assert a.sensor == "velodyne_left" and a.timestamp_ns == 5
     assert a.tensors["features"].shape == (CFG.max_points, 9)

@@ -18,8 +18,10 @@ from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.preprocess import Preprocessor, cylinder_features, point_rows
 from unloc_core.trainer import Trainer, TrainSample, TrainSettings
+from unloc_stream.rig import default_sensors
 
 SENSORS = ["velodyne_left", "mono_left"]
+SENSOR_SET = default_sensors().subset(SENSORS)  # mono_left has a stream of its own, as training builds
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +50,8 @@ def data() -> tuple[Preprocessor, list[TrainSample], list[TrainSample]]:
 def _trainer(pre: Preprocessor, train: list[TrainSample], seed: int = 0, lr: float = 1e-3) -> Trainer:
     torch.manual_seed(seed)
     norm = PoseNormalizer.fit(np.stack([s.position for s in train]))
-    return Trainer(UnLoc(pre.cfg), pre, norm, SENSORS, TrainSettings(batch_size=2, lr=lr, seed=seed))
+    settings = TrainSettings(batch_size=2, lr=lr, seed=seed)
+    return Trainer(UnLoc(pre.cfg, SENSOR_SET), pre, norm, SENSORS, settings)
 
 
 def test_short_training_lowers_validation_error(data) -> None:
@@ -97,10 +100,10 @@ def test_loss_init_and_loss_weight_lr(data) -> None:
     pre, train, _ = data
     norm = PoseNormalizer.fit(np.stack([s.position for s in train]))
     torch.manual_seed(0)
-    default = Trainer(UnLoc(pre.cfg), pre, norm, SENSORS, TrainSettings(batch_size=2))
+    default = Trainer(UnLoc(pre.cfg, SENSOR_SET), pre, norm, SENSORS, TrainSettings(batch_size=2))
     assert (default.loss_fn.s_t.item(), default.loss_fn.s_r.item()) == (0.0, -3.0)  # DESIGN.md
     settings = TrainSettings(batch_size=2, lr=1e-4, loss_weight_lr=0.05, loss_init=(0.5, -1.0))
-    trainer = Trainer(UnLoc(pre.cfg), pre, norm, SENSORS, settings)
+    trainer = Trainer(UnLoc(pre.cfg, SENSOR_SET), pre, norm, SENSORS, settings)
     assert (trainer.loss_fn.s_t.item(), trainer.loss_fn.s_r.item()) == (0.5, -1.0)
     assert [g["lr"] for g in trainer.optimizer.param_groups] == [1e-4, 0.05]
     trainer.train_epoch(train[:2])  # one step: Adam's first step moves each weight by about its lr
@@ -134,8 +137,9 @@ def test_camera_jitter_changes_only_cameras_and_is_seeded(data) -> None:
 
 def test_point_jitter_moves_lidar_points_by_sigma_and_is_seeded(data) -> None:
     pre, train, _ = data
-    trainer = Trainer(UnLoc(pre.cfg), pre, PoseNormalizer.fit(np.stack([s.position for s in train])),
-                      SENSORS, TrainSettings(batch_size=2, point_jitter_m=0.05))
+    norm = PoseNormalizer.fit(np.stack([s.position for s in train]))
+    settings = TrainSettings(batch_size=2, point_jitter_m=0.05)
+    trainer = Trainer(UnLoc(pre.cfg, SENSOR_SET), pre, norm, SENSORS, settings)
     rows = [0, 1, 2, 4]
     batches = trainer._batch_inputs(train, rows, min_rows=2)
     before = {k: v.clone() for k, v in batches["velodyne_left"][0].tensors.items()}
@@ -176,7 +180,7 @@ def test_cosine_schedule_warms_up_decays_to_zero_and_resumes_exactly(data) -> No
     def trainer(seed: int) -> Trainer:
         torch.manual_seed(seed)
         norm = PoseNormalizer.fit(np.stack([s.position for s in train]))
-        return Trainer(UnLoc(pre.cfg), pre, norm, SENSORS, replace(settings, seed=3))
+        return Trainer(UnLoc(pre.cfg, SENSOR_SET), pre, norm, SENSORS, replace(settings, seed=3))
 
     seen: list[float] = []
     a = trainer(3)

@@ -17,6 +17,7 @@ from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.preprocess import Preprocessor
 from unloc_core.trainer import Trainer, TrainSample, TrainSettings
+from unloc_stream.rig import default_sensors
 
 SENSORS = ["velodyne_left", "mono_left"]
 
@@ -51,7 +52,8 @@ def one_torch_thread_module() -> object:
 def _trainer(pre: Preprocessor, samples: list[TrainSample], **settings: object) -> Trainer:
     torch.manual_seed(0)
     norm = PoseNormalizer.fit(np.stack([s.position for s in samples]))
-    return Trainer(UnLoc(pre.cfg), pre, norm, SENSORS, TrainSettings(batch_size=6, lr=1e-3, **settings))
+    model = UnLoc(pre.cfg, default_sensors().subset(SENSORS))  # a stream per camera, as training builds
+    return Trainer(model, pre, norm, SENSORS, TrainSettings(batch_size=6, lr=1e-3, **settings))
 
 
 def _weights(trainer: Trainer) -> torch.Tensor:

@@ -12,7 +12,7 @@ from unloc_core.config import ModelConfig
 from unloc_core.frames import ImageFrame, LidarFrame, RadarFrame
 from unloc_core.model import UnLoc, count_parameters
 from unloc_core.preprocess import Preprocessor
-from unloc_core.sensors import Modality
+from unloc_core.sensors import Modality, SensorSet
 from unloc_core.sparse import SparseTensor
 
 
@@ -67,10 +67,12 @@ def _stages(model: UnLoc) -> dict[str, list[tuple[str, nn.Module]]]:
     return stages
 
 
-def describe(cfg: ModelConfig, points: int = 20000) -> dict[str, Any]:
-    """{'config', 'streams': {stream: [{'stage', 'shape', 'params', ...}]}, 'params': {...}} for batch 1."""
+def describe(cfg: ModelConfig, points: int = 20000, sensors: SensorSet | None = None,
+             own_cameras: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """{'config', 'streams': {stream: [{'stage', 'shape', 'params', ...}]}, 'params': {...}} for batch 1,
+    of the network built for `sensors` (its cameras' own streams count in the camera parameters)."""
     torch.manual_seed(0)
-    model = UnLoc(cfg).eval()
+    model = UnLoc(cfg, sensors, own_cameras).eval()
     pre = Preprocessor(cfg)
     frames = dummy_frames(cfg, points)
     stages = _stages(model)

@@ -93,7 +93,7 @@ class Rig:
             if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 <= rate < 1e6:
                 raise FormatError(f"{at} ({name}): rate_hz {rate!r} is not a rate in Hz")
             extrinsics = row.get("extrinsics")
-            if extrinsics is not None and (not isinstance(extrinsics, list) or len(extrinsics) != 7
+            if extrinsics is not None and (not isinstance(extrinsics, list | tuple) or len(extrinsics) != 7
                                            or not all(isinstance(v, int | float) for v in extrinsics)):
                 raise FormatError(f"{at} ({name}): extrinsics must be 7 numbers (x y z qx qy qz qw)")
             out.append(SensorSpec(name, modality, topic, float(rate), frame,

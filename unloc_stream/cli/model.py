@@ -40,12 +40,18 @@ def run(args: argparse.Namespace) -> int:
     """Build the preset (or the checkpoint's network), run the dummy input, print the table or JSON."""
     from unloc_core.config import preset
     from unloc_core.summary import describe
+    from unloc_stream.rig import default_sensors, paper_sensors
 
     if args.points < 1:
         raise ConfigError(f"--points must be positive, got {args.points}")
     trained = _checkpoint_info(args.checkpoint) if args.checkpoint else None
     try:
-        info = describe(trained.pop("config") if trained else preset(args.preset), points=args.points)
+        if trained:
+            built = trained.pop("built")
+            info = describe(trained.pop("config"), args.points, built.sensor_set, built.camera_streams)
+        else:  # a preset for the paper's six sensors
+            paper = default_sensors().subset(paper_sensors())
+            info = describe(preset(args.preset), args.points, paper)
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     if trained:
@@ -80,7 +86,7 @@ def _checkpoint_info(path: str) -> dict:
         raise UnlocError(str(exc).splitlines()[0]) from None
     found = held_out_errors(ckpt.meta)
     fusion = choose_fusion("auto", ckpt.meta, ckpt.sensors, path)
-    return {"config": ckpt.config, "model_id": ckpt.model_id, "sensors": list(ckpt.sensors),
+    return {"config": ckpt.config, "built": ckpt, "model_id": ckpt.model_id, "sensors": list(ckpt.sensors),
             "short_names": ckpt.sensor_set.labels(),
             "preset": ckpt.meta.get("preset"), "epochs": ckpt.meta.get("epochs"),
             "train_files": ckpt.meta.get("train_files", []), "val_files": ckpt.meta.get("val_files", []),
