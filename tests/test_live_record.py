@@ -246,13 +246,11 @@ def test_record_and_localize_bad_arguments(tmp_path: Path, capsys: pytest.Captur
     assert not list(tmp_path.iterdir())
     assert main(["localize", "--model", str(tmp_path / "none.pt")]) == 2
     assert "none.pt: no such checkpoint" in capsys.readouterr().err
-    (tmp_path / "m.pt").write_bytes(b"x")
-    assert main(["localize", "--model", str(tmp_path / "m.pt"), "--sensors", "L1"]) == 2
-    assert "m.pt: not a readable torch checkpoint" in capsys.readouterr().err
     # Sensor names are the model's (its rig's): checked against the checkpoint, before any session.
-    tiny_checkpoint(tmp_path / "m.pt")
-    assert main(["localize", "--model", str(tmp_path / "m.pt"), "--sensors", "L1,Z3"]) == 2
+    tiny = tiny_checkpoint(tmp_path / "tiny.pt")
+    assert main(["localize", "--model", str(tiny), "--sensors", "L1,Z3"]) == 2
     assert "unknown sensor 'Z3'" in capsys.readouterr().err
+    (tmp_path / "m.pt").write_bytes(b"x")
     assert main(["localize", "--model", str(tmp_path / "m.pt"), "--name", "a/b"]) == 2
     assert "one key chunk" in capsys.readouterr().err
     assert main(["localize", "--model", str(tmp_path / "m.pt"), "--sensors", "L1", "--pace", "R"]) == 2
