@@ -19,7 +19,7 @@ def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     code = blocks[0]
     folder = re.search(r'convert\("oxford", "([^"]+)"', code)
     assert folder is not None
-    write_oxford_sequence(tmp_path / folder.group(1), duration_s=0.75,
+    write_oxford_sequence(tmp_path / folder.group(1), duration_s=0.5,
                           sensors=("radar", "velodyne_left", "mono_left"))
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("UNLOC_CACHE", str(tmp_path / "cache"))  # the prepared-input cache stays in here
