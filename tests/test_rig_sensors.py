@@ -12,12 +12,13 @@ import torch
 from tools.fixtures.sample_mcap import TINY_CONFIG, write_drive
 from unloc_core.checkpoint import load_checkpoint as load_core
 from unloc_core.config import preset
-from unloc_core.frames import ImageFrame, LidarFrame
+from unloc_core.frames import ImageFrame, LidarFrame, RadarFrame
 from unloc_core.localizer import Localizer
 from unloc_core.model import UnLoc
 from unloc_core.normalize import PoseNormalizer
 from unloc_core.sensors import Modality, SensorSet
 from unloc_stream import ScoreSettings, TrainSettings, evaluate, train
+from unloc_stream.cli.main import main
 from unloc_stream.errors import FormatError
 from unloc_stream.mcap.reader import McapReader
 from unloc_stream.rig import Rig, default_rig, default_sensors, load_checkpoint, rig_of_file
@@ -86,6 +87,11 @@ def test_a_checkpoint_of_format_2_loads_with_the_default_rig(tmp_path: Path) -> 
     assert ck.sensor_set.short_name("radar") == "R" and ck.sensor_set.modality_of("C1") is Modality.CAMERA
     assert sorted(ck.build_model().cameras) == ["mono_left", "mono_rear", "mono_right"]
     assert ck.model_id == load_checkpoint(path).model_id
+    loc = Localizer.from_checkpoint(path, device="cpu", legacy=default_sensors())
+    scan = RadarFrame(np.random.default_rng(0).uniform(0, 1, (60, 200)).astype(np.float32),
+                      np.linspace(0, 2 * np.pi, 60, endpoint=False), 9, 0.3)
+    assert loc.predict({"R": scan}).combination == "R"
+    assert main(["model", "--checkpoint", str(path), "--points", "200", "--json"]) == 0
 
 
 def test_sensor_sets_and_rigs_refuse_what_they_cannot_mean(tmp_path: Path) -> None:

@@ -155,5 +155,6 @@ def _sensor_set(obj: dict[str, Any], version: int, legacy: SensorSet | None) -> 
         return stored
     if legacy is None:
         raise ValueError(f"checkpoint format version {version} names its sensors without their modality; "
-                         "load it with the rig it was trained on (unloc_stream.load_checkpoint)")
+                         "give the sensor set it was trained with (legacy=; unloc_stream.load_checkpoint "
+                         "and the commands give the default rig's)")
     return legacy.subset(names)
