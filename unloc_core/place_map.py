@@ -93,7 +93,7 @@ def raw_descriptor(model: torch.nn.Module, batch: SensorBatch, settings: MapSett
         pool = F.adaptive_avg_pool2d if settings.lidar_pool == "avg" else F.adaptive_max_pool2d
         pooled = pool(grid, (min(settings.rings, rho), theta))
     else:
-        stream = model.image_stream(batch.sensor)
+        stream = model.image_stream(batch.sensor, batch.modality)
         img = batch.tensors["image"]
         if stream.radar_conv is not None:
             # The radar's ResNet features are dominated by speckle; its first convolution keeps the

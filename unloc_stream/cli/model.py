@@ -40,12 +40,18 @@ def run(args: argparse.Namespace) -> int:
     """Build the preset (or the checkpoint's network), run the dummy input, print the table or JSON."""
     from unloc_core.config import preset
     from unloc_core.summary import describe
+    from unloc_stream.rig import default_sensors, paper_sensors
 
     if args.points < 1:
         raise ConfigError(f"--points must be positive, got {args.points}")
     trained = _checkpoint_info(args.checkpoint) if args.checkpoint else None
     try:
-        info = describe(trained.pop("config") if trained else preset(args.preset), points=args.points)
+        if trained:
+            built = trained.pop("built")
+            info = describe(trained.pop("config"), args.points, built.sensor_set, built.camera_streams)
+        else:  # a preset for the paper's six sensors
+            paper = default_sensors().subset(paper_sensors())
+            info = describe(preset(args.preset), args.points, paper)
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
     if trained:
@@ -70,8 +76,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _checkpoint_info(path: str) -> dict:
     """A checkpoint's config (a ModelConfig, under "config"), sensors, epochs and held-out errors."""
-    from unloc_core.checkpoint import load_checkpoint
     from unloc_core.fusion import choose_fusion, held_out_errors
+    from unloc_stream.rig import load_checkpoint
 
     try:
         ckpt = load_checkpoint(path)
@@ -80,17 +86,16 @@ def _checkpoint_info(path: str) -> dict:
         raise UnlocError(str(exc).splitlines()[0]) from None
     found = held_out_errors(ckpt.meta)
     fusion = choose_fusion("auto", ckpt.meta, ckpt.sensors, path)
-    return {"config": ckpt.config, "model_id": ckpt.model_id, "sensors": list(ckpt.sensors),
+    return {"config": ckpt.config, "built": ckpt, "model_id": ckpt.model_id, "sensors": list(ckpt.sensors),
+            "short_names": ckpt.sensor_set.labels(),
             "preset": ckpt.meta.get("preset"), "epochs": ckpt.meta.get("epochs"),
             "train_files": ckpt.meta.get("train_files", []), "val_files": ckpt.meta.get("val_files", []),
             "held_out": found[0] if found else {}, "held_out_source": found[1] if found else None,
-            "fusion": fusion.describe(ckpt.sensors)}
+            "fusion": fusion.describe(ckpt.sensors, ckpt.sensor_set.labels())}
 
 
 def _print_checkpoint(path: str, info: dict) -> None:
     """What the checkpoint was trained for, before the shapes table."""
-    from unloc_core.sensors import short_name
-
     print(f"checkpoint {path}: {info['model_id']}, preset {info['preset'] or 'custom'}, "
           f"{info['epochs'] if info['epochs'] is not None else '?'} epochs")
     print(f"  trained on {', '.join(info['train_files']) or '?'}"
@@ -100,7 +105,8 @@ def _print_checkpoint(path: str, info: dict) -> None:
         for s in info["sensors"]:
             e = info["held_out"].get(s)
             if e is not None:
-                print(f"    {short_name(s):<3} {s:<16} {e['t_mean_m']:9.3f} m {e['r_mean_deg']:8.3f} deg "
+                short = info["short_names"].get(s, s)
+                print(f"    {short:<3} {s:<16} {e['t_mean_m']:9.3f} m {e['r_mean_deg']:8.3f} deg "
                       f"({int(e.get('count', 0))} samples)")
     else:
         print("  no held-out errors (trained without validation)")
