@@ -19,6 +19,9 @@ from tools.fixtures.mcap_dump import attachments, cloud_points, metadata, read_a
 from tools.fixtures.oxford import OXFORD_EXTRINSICS  # noqa: E402
 from tools.fixtures.oxford_sequence import vehicle_pose, write_oxford_sequence  # noqa: E402
 from unloc_stream.cli.main import main  # noqa: E402
+from unloc_stream.frames import native_poses_from_map  # noqa: E402
+
+LOCAL_MAP = "map: the drive's start, x forward, y left, z up (no geographic origin)"
 
 CAMERA_DIRS = {
     "stereo_left": "stereo/left",
@@ -214,7 +217,7 @@ def test_sick_points_exact(converted):
 
 
 def test_ins_gps_and_odometry_channels(converted):
-    info, _, msgs = converted
+    info, out, msgs = converted
     rows = (info.root / "gps" / "ins.csv").read_text().splitlines()[1:]
     kept = [r.split(",") for r in rows]  # without --start/--duration every row, also those before a frame
     first_frame = min(s[0] for s in info.timestamps.values())
@@ -222,13 +225,17 @@ def test_ins_gps_and_odometry_channels(converted):
     assert [m.log_time for m in msgs["/gps/fix"]] == [int(r[0]) * 1000 for r in kept]
     assert [m.value.latitude for m in msgs["/gps/fix"]] == [float(r[2]) for r in kept]
     xyz, _ = vehicle_pose(np.array([int(r[0]) for r in kept]))
+    assert {m.value.frame_id for m in msgs["/gps/ins"]} == {"map"}
     got = np.array(
         [
             [m.value.pose.position.x, m.value.pose.position.y, m.value.pose.position.z]
             for m in msgs["/gps/ins"]
         ]
     )
-    np.testing.assert_allclose(got, xyz, atol=1e-6)
+    quats = np.array([[m.value.pose.orientation.x, m.value.pose.orientation.y, m.value.pose.orientation.z,
+                       m.value.pose.orientation.w] for m in msgs["/gps/ins"]])
+    native, _ = native_poses_from_map(metadata(out)["frames"], got, quats)
+    np.testing.assert_allclose(native, xyz, atol=1e-6)
     assert msgs["/gps/gps"] and msgs["/gps/gps"][0].value.position_covariance[0] == pytest.approx(0.25)
     gps = (info.root / "gps" / "gps.csv").read_text().splitlines()[1:]
     assert [m.log_time for m in msgs["/gps/gps"]] == [int(r.split(",")[0]) * 1000 for r in gps]
@@ -236,8 +243,12 @@ def test_ins_gps_and_odometry_channels(converted):
     assert len(msgs["/vo"]) == len(vo)
     first = vo[0].split(",")
     m = msgs["/vo"][0]
-    assert m.log_time == int(first[0]) * 1000 and m.value.frame_id == f"vehicle@{first[1]}"
-    assert m.value.pose.position.x == pytest.approx(float(first[2]))
+    # Chained in `odom` (base_link at the first row): the first row's motion, y and z mirrored into FLU.
+    assert m.log_time == int(first[0]) * 1000 and m.value.frame_id == "odom"
+    assert (m.value.pose.position.x, m.value.pose.position.y, m.value.pose.position.z) == pytest.approx(
+        (float(first[2]), -float(first[3]), -float(first[4])))
+    tfs = {t.value.child_frame_id: t.value for t in msgs["/tf_static"]}
+    assert tfs["odom"].parent_frame_id == "map" and tfs["radar_odom"].parent_frame_id == "map"
     assert len(msgs["/radar_odometry"]) == len(info.timestamps["radar"]) - 1
 
 
@@ -253,15 +264,22 @@ def test_tf_static_has_published_extrinsics_and_inverted_monos(converted):
         "ins",
         "lms_front",
     } <= set(tfs)
-    assert all(t.parent_frame_id == "vehicle" for t in tfs.values())
+    sensors = {k: t for k, t in tfs.items() if not k.endswith("_optical") and "odom" not in k}
+    assert all(t.parent_frame_id == "base_link" for t in sensors.values())
+    # base_link is the vehicle frame turned FLU: y and z change sign.
     v = tfs["velodyne_left"]
-    assert (v.translation.x, v.translation.y, v.translation.z) == pytest.approx(
-        OXFORD_EXTRINSICS["velodyne_left"][:3]
-    )
+    x, y, z = OXFORD_EXTRINSICS["velodyne_left"][:3]
+    assert (v.translation.x, v.translation.y, v.translation.z) == pytest.approx((x, -y, -z))
     inv = np.linalg.inv(_se3(OXFORD_EXTRINSICS["mono_left"]))
     m = tfs["mono_left"]
-    assert (m.translation.x, m.translation.y, m.translation.z) == pytest.approx(tuple(inv[:3, 3]))
-    assert m.translation.y < 0  # the left camera sits on the left (-y) once inverted
+    assert (m.translation.x, m.translation.y, m.translation.z) == pytest.approx(
+        (inv[0, 3], -inv[1, 3], -inv[2, 3]))
+    assert m.translation.y > 0  # the left camera sits on the left (+y in base_link) once inverted
+    optical = tfs["mono_left_optical"]
+    assert optical.parent_frame_id == "mono_left"
+    r = Rotation.from_quat([optical.rotation.x, optical.rotation.y, optical.rotation.z, optical.rotation.w])
+    np.testing.assert_allclose(r.apply([0, 0, 1]), [1, 0, 0], atol=1e-12)  # optical z: the camera's x
+    np.testing.assert_allclose(r.apply([0, 1, 0]), [0, 0, 1], atol=1e-12)  # optical y down: the camera's z
 
 
 def test_camera_models_and_facts_stored(converted):
@@ -277,7 +295,10 @@ def test_camera_models_and_facts_stored(converted):
     meta = metadata(out)
     assert meta["camera_model/stereo_centre"]["fx"] == "964.828979"
     assert meta["dataset"]["utm_zone"] == "30U"
-    assert meta["dataset"]["world_frame"] == "UTM: x northing, y easting, z down"
+    assert meta["dataset"]["world_frame"] == "map: ENU: x east, y north, z up"
+    assert meta["frames"]["native_world"] == "UTM (northing, easting, down) (x north, y east, z down)"
+    assert meta["frames"]["utm_zone"] == "30U"
+    assert meta["frames"]["geographic_origin"].startswith("UTM zone 30U")
 
 
 def _expected_vehicle(root: Path, t_us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -298,7 +319,8 @@ def _expected_vehicle(root: Path, t_us: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def test_ground_truth_at_each_frame_stamp(converted):
-    info, _, msgs = converted
+    info, out, msgs = converted
+    meta = metadata(out)["frames"]
     for sensor in ("radar", "velodyne_left", "mono_rear", "stereo_centre"):
         gt = msgs[f"/ground_truth/{sensor}"]
         stamps = info.timestamps["stereo" if sensor.startswith("stereo") else sensor]
@@ -319,6 +341,8 @@ def test_ground_truth_at_each_frame_stamp(converted):
                 for m in gt
             ]
         )
+        assert {m.value.frame_id for m in gt} == {"map"}
+        p, q = native_poses_from_map(meta, p, q)
         np.testing.assert_allclose(p, p_ref, atol=1e-6)
         np.testing.assert_allclose(np.abs(np.sum(q * q_ref, axis=1)), 1.0, atol=1e-9)
         # The synthetic drive is known exactly: the composed INS pose is the vehicle's own pose.
@@ -414,25 +438,30 @@ def test_odometry_stands_in_without_ins(tmp_path):
     msgs = read_all(out)
     samples = [m.value for m in msgs["/unloc/samples"]]
     assert samples and {s["source"] for s in samples} == {"radar_odometry"}
-    assert metadata(out)["dataset"]["world_frame"] == (
-        "the vehicle frame at the first radar odometry pose (x forward, y right, z down)")
-    assert "utm_zone" not in metadata(out)["dataset"]
+    meta = metadata(out)
+    assert meta["dataset"]["world_frame"] == LOCAL_MAP
+    assert meta["frames"]["native_world"] == (
+        "the vehicle frame at the first radar odometry pose (x forward, y right, z down) "
+        "(x forward, y right, z down)")
+    assert "utm_zone" not in meta["dataset"]
+    assert meta["frames"]["geographic_origin"] == "none: a local world"
     # Relative to the first radar scan, the radar-odometry vehicle track matches the true one.
     radar = [m.log_time // 1000 for m in msgs["/radar"]]
     xyz, rpy = vehicle_pose(np.array(radar))
     t0 = _se3(np.concatenate([xyz[0], rpy[0]]))
     for k, m in enumerate(msgs["/ground_truth/radar"]):
         rel = np.linalg.inv(t0) @ _se3(np.concatenate([xyz[k], rpy[k]]))
-        p = m.value.pose.position
-        np.testing.assert_allclose([p.x, p.y, p.z], rel[:3, 3], atol=1e-6)
+        p, o = m.value.pose.position, m.value.pose.orientation
+        native, _ = native_poses_from_map(meta["frames"], np.array([p.x, p.y, p.z]),
+                                          np.array([o.x, o.y, o.z, o.w]))
+        np.testing.assert_allclose(native.ravel(), rel[:3, 3], atol=1e-6)
 
 
 def test_world_frame_names_the_ground_truth_used(tmp_path):
     """Metadata `world_frame` follows the pose source: VO (without INS and radar odometry) starts at the
     identity like radar odometry, and without any pose table there is no world frame."""
     for name, tables, source, world in (
-        ("vo", {"with_radar_odometry": False}, "vo",
-         "the vehicle frame at the first VO pose (x forward, y right, z down)"),
+        ("vo", {"with_radar_odometry": False}, "vo", LOCAL_MAP),
         ("none", {"with_radar_odometry": False, "with_vo": False}, None,
          "none: no ground truth (no gps/ins.csv, gt/radar_odometry.csv or vo/vo.csv)"),
     ):
@@ -482,7 +511,7 @@ def test_extrinsics_dir_and_original_robotcar_layout(tmp_path):
     msgs = read_all(out)
     assert len(msgs["/stereo_centre"]) == len(info.timestamps["stereo"])
     tf = {m.value.child_frame_id: m.value.translation for m in msgs["/tf_static"]}
-    assert (tf["ldmrs"].x, tf["ldmrs"].y, tf["ldmrs"].z) == (1.0, 2.0, 3.0)
+    assert (tf["ldmrs"].x, tf["ldmrs"].y, tf["ldmrs"].z) == (1.0, -2.0, -3.0)  # under base_link (FLU)
     assert metadata(out)["dataset"]["extrinsics"] == "ext"  # the folder's name: no bytes depend on the place
     # The groups anchor on a camera when there is neither radar nor LiDAR.
     assert {m.value["anchor"] for m in msgs["/unloc/samples"]} == {"stereo_centre"}

@@ -5,6 +5,7 @@ from __future__ import annotations
 DEFAULT_PREFIX = "unloc/car"
 
 TF_STATIC = "/tf_static"
+TF = "/tf"
 SAMPLES = "/unloc/samples"
 INS_POSE = "/gps/ins"
 INS_FIX = "/gps/fix"
@@ -13,8 +14,17 @@ VO = "/vo"
 RADAR_ODOMETRY = "/radar_odometry"
 RADAR_CARTESIAN = "/radar/cartesian"
 
-WORLD_FRAME = "world"
-VEHICLE_FRAME = "vehicle"
+WORLD_FRAME = "map"
+"""The fixed frame of every pose (REP-105 `map`: ENU, z up, a local origin)."""
+VEHICLE_FRAME = "base_link"
+"""The vehicle frame (REP-103: x forward, y left, z up); the sensors hang under it on /tf_static."""
+ODOM_FRAME = "odom"
+"""The frame of the dataset's visual odometry (/vo): base_link at its first row."""
+
+
+def estimate_frame(name: str) -> str:
+    """The frame an estimate places the vehicle at (`base_link/fused`), a child of `map` on /tf."""
+    return f"{VEHICLE_FRAME}/{name}"
 
 
 def sensor_topic(sensor: str) -> str:

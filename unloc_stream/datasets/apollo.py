@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 
-from unloc_stream import topics
 from unloc_stream.datasets.base import (
     Dataset,
     Listing,
@@ -33,6 +32,7 @@ from unloc_stream.datasets.pose_tables import (
     seconds_to_ns,
 )
 from unloc_stream.errors import FormatError, InputError
+from unloc_stream.frames import NATIVE_VEHICLE, NativeFrames
 
 DECODER = "unloc_stream.datasets.pcd:decode_pcd"
 
@@ -122,7 +122,7 @@ class ApolloDataset(Dataset):
             trajectory=Trajectory.from_matrices(np.array(times, dtype=np.int64), mats, "poses"),
         )
         listing.transforms = [
-            StaticTransform(topics.VEHICLE_FRAME, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+            StaticTransform(NATIVE_VEHICLE, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         ]
         listing.metadata["dataset"] = {
             "name": "apollo",
@@ -130,6 +130,7 @@ class ApolloDataset(Dataset):
             "vehicle_frame": "the LiDAR frame (gt_poses are T_world_lidar)",
             "time": "gt_poses.txt timestamps (seconds) × 1e9",
         }
+        listing.native = NativeFrames("enu", "flu", "gt_poses.txt's world (UTM-like; no zone given)")
         return listing
 
 

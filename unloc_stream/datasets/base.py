@@ -23,6 +23,7 @@ from unloc_stream.errors import ConfigError, FormatError, InputError, UnlocError
 
 if TYPE_CHECKING:
     from unloc_stream.datasets.groundtruth import Trajectory
+    from unloc_stream.frames import NativeFrames
     from unloc_stream.progress import Progress
 
 MAX_TIME_NS = 2**63 - 1
@@ -99,6 +100,9 @@ class Listing:
     attachments: list[Attachment] = field(default_factory=list)
     trajectory: Trajectory | None = None
     skipped: list[str] = field(default_factory=list)
+    native: NativeFrames | None = None
+    """The dataset's own world and vehicle frames (None: already REP-103); the converter turns them into
+    `map` and `base_link` (unloc_stream.frames)."""
 
 
 class Dataset(ABC):

@@ -146,6 +146,7 @@ def convert(dataset: str, src: str | Path, output: str | Path, settings: Convert
             own: object | None = None) -> Summary:
     """Convert the dataset folder `src` into the MCAP file `output`; the summary of what was written.
     `own`: the dataset's own settings (e.g. OxfordSettings), its defaults when None."""
+    from unloc_stream import frames
     from unloc_stream.datasets import get_dataset, heap
     from unloc_stream.datasets.base import Attachment, ConvertOptions, source_path
     from unloc_stream.datasets.pipeline import convert_listing
@@ -164,6 +165,7 @@ def convert(dataset: str, src: str | Path, output: str | Path, settings: Convert
     jobs = settings.jobs if settings.jobs is not None else (default_jobs() if cls.decode_in_workers else 0)
     listing = _listing(cls(src, options), src, settings)
     check_times(listing, dataset)
+    frames.to_rep103(listing, listing.native or frames.REP103)
     # Always one attachment: what was converted and how (no wall-clock time, so the bytes stay the same).
     facts = {
         "dataset": dataset,

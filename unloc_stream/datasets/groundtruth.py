@@ -148,7 +148,7 @@ def build_samples(
     sensor_topics: Mapping[str, str],
     anchor: str,
     max_gap_ns: int | None = 1_000_000_000,
-    frame_id: str = "world",
+    frame_id: str = "map",
 ) -> list[dict]:
     """unloc.Sample groups: every covered anchor frame with the nearest-by-position frame of each sensor.
 

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 
-from unloc_stream import topics
 from unloc_stream.datasets.base import (
     Dataset,
     Listing,
@@ -33,6 +32,7 @@ from unloc_stream.datasets.pose_tables import (
 )
 from unloc_stream.datasets.velodyne import XYZI_DTYPE
 from unloc_stream.errors import ConfigError, FormatError, InputError
+from unloc_stream.frames import NATIVE_VEHICLE, NativeFrames
 from unloc_stream.mcap import foxglove_msgs as fm
 
 
@@ -180,17 +180,18 @@ class KittiDataset(Dataset):
             raise FormatError(f"{root}: no scans inside {window_text(self.options)}")
         listing = Listing(frames=frames, skipped=skipped, trajectory=trajectory)
         listing.transforms = [
-            StaticTransform(topics.VEHICLE_FRAME, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+            StaticTransform(NATIVE_VEHICLE, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         ]
         if "Tr" in calib:
             p, q = geometry.matrix_to_pose(geometry.invert_se3(homogeneous(calib["Tr"])))
-            listing.transforms.append(StaticTransform(topics.VEHICLE_FRAME, "camera_0", tuple(p), tuple(q)))
+            listing.transforms.append(StaticTransform(NATIVE_VEHICLE, "camera_0", tuple(p), tuple(q)))
         listing.metadata["dataset"] = {
             "name": "kitti",
             "source": self.source.name,
             "vehicle_frame": "the Velodyne frame (poses are Tr⁻¹ · P · Tr)",
             "time": "times.txt + --time-offset",
         }
+        listing.native = NativeFrames("flu", "flu", "the Velodyne frame at the first scan", local=True)
         listing.metadata["calibration"] = {
             k: " ".join(repr(float(v)) for v in m.ravel()) for k, m in calib.items()
         }

@@ -48,6 +48,7 @@ from unloc_stream.datasets.base import (
 from unloc_stream.datasets.decoding import DecodeResult, open_regular, point_cloud_result, read_bytes
 from unloc_stream.datasets.png_gray import decode_png_gray
 from unloc_stream.errors import ConfigError, FormatError, InputError
+from unloc_stream.frames import NATIVE_VEHICLE, NATIVE_WORLD, CameraModel, NativeFrames
 from unloc_stream.mcap import foxglove_msgs as fm
 
 if TYPE_CHECKING:
@@ -541,19 +542,8 @@ class OxfordDataset(Dataset):
                 continue
             src, dst, xyzrpy, radar_times = read_relative(path, header, opts.skip_bad, skipped)
             rel = geometry.se3_from_xyzrpy(xyzrpy).reshape(-1, 4, 4)
-            frame = "radar" if source == "radar_odometry" else topics.VEHICLE_FRAME
             if want(source):
-                for s, d, r, kept in zip(src, dst, rel, keep_rows(src * 1000), strict=True):
-                    if kept:
-                        p, q = geometry.matrix_to_pose(r)
-                        listing.messages.append(
-                            Message(
-                                topic,
-                                fm.POSE_IN_FRAME,
-                                fm.pose_in_frame(int(s) * 1000, f"{frame}@{int(d)}", p, q),
-                                int(s) * 1000,
-                            )
-                        )
+                self._odometry_messages(listing, topic, source, src, rel, ext, keep_rows(src * 1000))
             if listing.trajectory is None:
                 if source == "radar_odometry":
                     # Radar odometry moves the radar frame: T_v = G_vr · T_r · inv(G_vr).
@@ -571,6 +561,15 @@ class OxfordDataset(Dataset):
             listing.metadata["dataset"]["world_frame"] = WORLD_FRAMES[listing.trajectory.source]
         if own.models is not None:
             self._camera_models(listing, own.models, {f.sensor for f in frames})
+        cameras = self._camera_intrinsics(listing)
+        if listing.trajectory is not None and listing.trajectory.source == "ins":
+            listing.native = NativeFrames("ned", "frd", "UTM (northing, easting, down)",
+                                          utm_zone=listing.metadata["dataset"].get("utm_zone", ""),
+                                          cameras=cameras)
+        else:
+            listing.native = NativeFrames("frd", "frd", WORLD_FRAMES.get(
+                listing.trajectory.source if listing.trajectory else "", "no ground truth"), local=True,
+                cameras=cameras)
         listing.messages.sort(key=lambda m: (m.log_time_ns, m.topic))
         return listing
 
@@ -675,7 +674,7 @@ class OxfordDataset(Dataset):
                 p, q = geometry.matrix_to_pose(sensor_pose_in_vehicle(name, values))
                 out.append(
                     StaticTransform(
-                        topics.VEHICLE_FRAME, child, tuple(float(v) for v in p), tuple(float(v) for v in q)
+                        NATIVE_VEHICLE, child, tuple(float(v) for v in p), tuple(float(v) for v in q)
                     )
                 )
         return out
@@ -738,6 +737,46 @@ class OxfordDataset(Dataset):
         if absent:
             warn(f"{models}: no camera model {', '.join(absent)} (left out)")
 
+    @staticmethod
+    def _camera_intrinsics(listing: Listing) -> dict[str, CameraModel]:
+        """The pinhole model of each camera with a `camera_model/<sensor>` record (--models), its image
+        size from the first frame's PNG header."""
+        out = {}
+        for sensor in CAMERA_MODELS:
+            meta = listing.metadata.get(f"camera_model/{sensor}")
+            first = next((f for f in listing.frames if f.sensor == sensor), None)
+            if meta is None or first is None:
+                continue
+            size = png_size(Path(first.path))
+            if size is None:
+                continue
+            fx, fy, cx, cy = (float(meta[k]) for k in ("fx", "fy", "cx", "cy"))
+            out[sensor] = CameraModel(fx, fy, cx, cy, size[0], size[1], "plumb_bob", (0.0,) * 5)
+        return out
+
+    @staticmethod
+    def _odometry_messages(listing: Listing, topic: str, source: str, src: np.ndarray, rel: np.ndarray,
+                           ext: dict[str, tuple[float, ...]], kept: np.ndarray) -> None:
+        """`/vo` (frame `odom`) or `/radar_odometry` (frame `radar_odom`): the relative motions chained into
+        base_link poses in a frame that is base_link at the table's first row."""
+        from unloc_core import geometry
+        from unloc_stream.frames import odometry_chain
+
+        motions = rel
+        if source == "radar_odometry":  # the table moves the radar frame: T_v = G_vr · T_r · inv(G_vr)
+            if "radar" not in ext:
+                return
+            g_vr = sensor_pose_in_vehicle("radar", ext["radar"])
+            motions = g_vr[None] @ rel @ geometry.invert_se3(g_vr)[None]
+        chain = odometry_chain(motions, NativeFrames("frd", "frd", ""))[1:]
+        frame = "odom" if source == "vo" else "radar_odom"
+        pos, quat = geometry.matrix_to_pose(chain)
+        for k, (s, keep) in enumerate(zip(src.tolist(), kept.tolist(), strict=True)):
+            if keep:
+                t = int(s) * 1000
+                listing.messages.append(
+                    Message(topic, fm.POSE_IN_FRAME, fm.pose_in_frame(t, frame, pos[k], quat[k]), t))
+
     def _utm_zone(self, ins_path: Path) -> str:
         import io
 
@@ -766,7 +805,7 @@ class OxfordDataset(Dataset):
                 Message(
                     topics.INS_POSE,
                     fm.POSE_IN_FRAME,
-                    fm.pose_in_frame(t, topics.WORLD_FRAME, pos[k], quat[k]),
+                    fm.pose_in_frame(t, NATIVE_WORLD, pos[k], quat[k]),
                     t,
                 )
             )
@@ -804,6 +843,18 @@ class OxfordDataset(Dataset):
 
 
 # --- decoders (run in worker processes) ----------------------------------------------------------
+
+
+def png_size(path: Path) -> tuple[int, int] | None:
+    """Width and height from a PNG file's header; None where the file is no PNG."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError:
+        return None
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
 
 def decode_radar(frame: SourceFrame) -> DecodeResult:

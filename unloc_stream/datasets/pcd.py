@@ -42,6 +42,7 @@ from unloc_stream.datasets.pose_tables import (
     seconds_to_ns,
 )
 from unloc_stream.errors import ConfigError, FormatError, InputError, UnlocError
+from unloc_stream.frames import NATIVE_VEHICLE, NativeFrames
 
 T = TypeVar("T")
 
@@ -470,7 +471,7 @@ class PcdFolderDataset(Dataset):
         ]
         listing = Listing(frames=frames, skipped=skipped, trajectory=trajectory)
         listing.transforms = [
-            StaticTransform(topics.VEHICLE_FRAME, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+            StaticTransform(NATIVE_VEHICLE, "lidar", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         ]
         listing.metadata["dataset"] = {
             "name": "pcd",
@@ -479,6 +480,7 @@ class PcdFolderDataset(Dataset):
             "pose_format": fmt,
             "vehicle_frame": "the LiDAR frame (poses are T_world_lidar)",
         }
+        listing.native = NativeFrames("enu", "flu", f"{poses_path.name}'s world")
         return listing
 
 

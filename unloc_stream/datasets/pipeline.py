@@ -91,7 +91,8 @@ def _gt_and_samples(
         return frame_pose, []
     anchor = choose_anchor(model_sensors)
     sensor_topics = {s: by_sensor[s][0].topic for s in model_sensors}
-    samples = build_samples(traj, {s: poses[s] for s in model_sensors}, sensor_topics, anchor, max_gap_ns)
+    samples = build_samples(traj, {s: poses[s] for s in model_sensors}, sensor_topics, anchor, max_gap_ns,
+                            topics.WORLD_FRAME)
     return frame_pose, samples
 
 

@@ -26,6 +26,7 @@ from unloc_stream import topics
 from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, in_window, window_ns
 from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result
 from unloc_stream.errors import ConfigError, FormatError, InputError
+from unloc_stream.frames import NATIVE_VEHICLE, NativeFrames
 from unloc_stream.mcap import foxglove_msgs as fm
 
 POSE_KEY = "poses"
@@ -235,6 +236,8 @@ class RosbagDataset(Dataset):
         listing = Listing(frames=frames, trajectory=trajectory)
         ros_frames = {sensor: frame_id for _, sensor, _, _, frame_id in rows}
         listing.transforms = self._extrinsics(reader, by_topic, ros_frames)
+        listing.native = NativeFrames("enu", "flu", f"the frame of {spec.get(POSE_KEY, 'the poses')}",
+                                      local=True, camera_axes="optical")
         listing.metadata["dataset"] = {
             "name": "rosbag",
             "source": self.source.name,
@@ -274,7 +277,7 @@ class RosbagDataset(Dataset):
                             tf.header.frame_id, sensor, (t.x, t.y, t.z), (q.x, q.y, q.z, q.w)
                         )
         return [
-            found.get(s, StaticTransform(topics.VEHICLE_FRAME, s, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)))
+            found.get(s, StaticTransform(NATIVE_VEHICLE, s, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)))
             for s in sorted(ros_frames)
         ]
 

@@ -8,6 +8,7 @@ from functools import cache
 from typing import Any
 
 import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
@@ -30,6 +31,7 @@ COMPRESSED_IMAGE = "foxglove.CompressedImage"
 POSE_IN_FRAME = "foxglove.PoseInFrame"
 FRAME_TRANSFORM = "foxglove.FrameTransform"
 LOCATION_FIX = "foxglove.LocationFix"
+CAMERA_CALIBRATION = "foxglove.CameraCalibration"
 
 _T = PackedElementField.NumericType
 # PackedElementField numeric type <-> little-endian numpy type string.
@@ -78,6 +80,7 @@ MESSAGE_CLASSES: dict[str, type[Message]] = {
     POSE_IN_FRAME: PoseInFrame,
     FRAME_TRANSFORM: FrameTransform,
     LOCATION_FIX: LocationFix,
+    CAMERA_CALIBRATION: CameraCalibration,
 }
 
 
@@ -272,6 +275,27 @@ def location_fix(
         if len(cov) != 9:
             raise FormatError(f"location_fix: covariance needs 9 values, got {len(cov)}")
         msg.position_covariance.extend(cov)
+    return msg
+
+
+def camera_calibration(
+    timestamp_ns: int,
+    frame_id: str,
+    width: int,
+    height: int,
+    k: Sequence[float],
+    p: Sequence[float],
+    distortion_model: str = "",
+    d: Sequence[float] = (),
+) -> CameraCalibration:
+    """A CameraCalibration: intrinsics K (3x3) and projection P (3x4), row-major, R the identity."""
+    msg = CameraCalibration(frame_id=frame_id, width=int(width), height=int(height),
+                            distortion_model=distortion_model)
+    _stamp(msg, timestamp_ns)
+    msg.K.extend(float(v) for v in k)
+    msg.P.extend(float(v) for v in p)
+    msg.R.extend([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
+    msg.D.extend(float(v) for v in d)
     return msg
 
 

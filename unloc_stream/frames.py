@@ -1,0 +1,385 @@
+"""Coordinate frames by REP-103/105: how a dataset's own world and vehicle frames become `map` and
+`base_link`, and what a converted file records about them.
+
+`map` is ENU (x east, y north, z up) with a local origin where the world is UTM-like (the corner of the
+100 km grid square of the first ground-truth pose, so every drive of one place shares one map), or the
+start of the drive's odometry where the world is local. `base_link` is x forward, y left, z up. Sensor
+frames keep their own axes (their payloads are unchanged); `/tf_static` places them under `base_link`, and
+each camera has `<camera>_optical` (z forward, x right, y down) under it. A rigid change of frame leaves
+every translation and rotation error as it was.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from unloc_core import geometry
+from unloc_stream import topics
+
+if TYPE_CHECKING:
+    from unloc_stream.datasets.base import Listing, StaticTransform
+
+NATIVE_WORLD = "world"
+"""The world frame of files converted before REP-103 frames (and of a dataset's own poses)."""
+NATIVE_VEHICLE = "vehicle"
+"""The vehicle frame of files converted before REP-103 frames (and of a dataset's own extrinsics)."""
+GRID_M = 100_000.0
+"""The map origin of a UTM-like world is the corner of this grid square (m) around the first pose."""
+METADATA = "frames"
+"""The MCAP metadata record that says how the file's frames are laid out."""
+
+# Each rotation takes coordinates in the named axes to their REP-103 counterpart (ENU or FLU).
+AXES: dict[str, np.ndarray] = {
+    "ned": np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]),  # x north, y east, z down
+    "frd": np.diag([1.0, -1.0, -1.0]),  # x forward, y right, z down
+    "enu": np.eye(3),
+    "flu": np.eye(3),
+}
+AXES_TEXT = {
+    "ned": "x north, y east, z down",
+    "frd": "x forward, y right, z down",
+    "enu": "x east, y north, z up",
+    "flu": "x forward, y left, z up",
+}
+# The rotation of `<camera>_optical` (z forward, x right, y down) in a camera frame of the named axes.
+OPTICAL_IN: dict[str, np.ndarray] = {
+    "frd": np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
+    "flu": np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]),
+    "optical": np.eye(3),
+}
+
+
+def optical_frame(camera_frame: str) -> str:
+    """The optical frame of a camera frame: `mono_left` -> `mono_left_optical`."""
+    return f"{camera_frame}_optical"
+
+
+def calibration_topic(camera: str) -> str:
+    """The foxglove.CameraCalibration topic of a camera: `/mono_left/calibration`."""
+    return f"{topics.sensor_topic(camera)}/calibration"
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """A camera's pinhole intrinsics (px) and image size, for foxglove.CameraCalibration."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    distortion_model: str = ""
+    """"" where the images are undistorted by other means (Oxford's look-up tables) or have none."""
+    distortion: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class NativeFrames:
+    """A dataset's own frames: the axes of its world and vehicle frames, and whether the world is UTM."""
+
+    world_axes: str
+    vehicle_axes: str
+    world: str
+    """The world in words (recorded in the file's `frames` metadata)."""
+    utm_zone: str = ""
+    """The UTM zone (`30U`) where the world's x, y are UTM easting/northing (or northing/easting)."""
+    local: bool = False
+    """The world starts at the drive (odometry): the map origin is the world's, not a grid corner."""
+    camera_axes: str = "frd"
+    """The axes of the camera frames (frd, flu, or optical where they are already optical frames)."""
+    cameras: dict[str, CameraModel] = field(default_factory=dict)
+    """Intrinsics per camera sensor, where the dataset has them."""
+
+    def base_in_vehicle(self) -> np.ndarray:
+        """T_vehicle_base_link (4x4): base_link has the vehicle frame's origin and FLU axes."""
+        out = np.eye(4)
+        out[:3, :3] = AXES[self.vehicle_axes].T
+        return out
+
+    def map_from_world(self, first_position: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """T_map_world (4x4) and the map origin in ENU world coordinates (3,)."""
+        rot = AXES[self.world_axes]
+        origin = np.zeros(3)
+        if not self.local and first_position is not None:
+            enu = rot @ np.asarray(first_position, dtype=np.float64)
+            origin[:2] = np.floor(enu[:2] / GRID_M) * GRID_M
+        out = np.eye(4)
+        out[:3, :3] = rot
+        out[:3, 3] = -origin
+        return out, origin
+
+
+REP103 = NativeFrames("enu", "flu", "ENU (REP-103)")
+"""A dataset whose poses already follow REP-103 (ENU world, FLU vehicle)."""
+
+
+def _pose(matrix: np.ndarray) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+    p, q = geometry.matrix_to_pose(matrix)
+    return (float(p[0]), float(p[1]), float(p[2])), (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+
+def _matrix(tf: StaticTransform) -> np.ndarray:
+    return geometry.pose_to_matrix(np.asarray(tf.translation), np.asarray(tf.rotation_xyzw))
+
+
+def metadata(native: NativeFrames, origin: np.ndarray) -> dict[str, str]:
+    """The `frames` metadata record: the tree, the map's origin and what the dataset's own frames were."""
+    geographic = bool(native.utm_zone) and not native.local
+    out = {
+        "convention": "REP-103/REP-105",
+        "map": "ENU: x east, y north, z up" if not native.local else
+               "the drive's start, x forward, y left, z up (no geographic origin)",
+        "base_link": "x forward, y left, z up, at the vehicle frame's origin",
+        "optical": "<camera>_optical: z forward, x right, y down",
+        "tree": "map -> base_link (/tf, ground truth); base_link -> sensors (/tf_static); "
+                "map -> base_link/<estimate> (/tf, scored and live files)",
+        "native_world": f"{native.world} ({AXES_TEXT[native.world_axes]})",
+        "native_vehicle": AXES_TEXT[native.vehicle_axes],
+        "native_world_axes": native.world_axes,
+        "native_vehicle_axes": native.vehicle_axes,
+        "map_origin_x": repr(float(origin[0])),
+        "map_origin_y": repr(float(origin[1])),
+        "map_origin_z": repr(float(origin[2])),
+    }
+    if geographic:
+        out["utm_zone"] = native.utm_zone
+        out["geographic_origin"] = (f"UTM zone {native.utm_zone}: easting {origin[0]:.0f} m, "
+                                    f"northing {origin[1]:.0f} m")
+    else:
+        out["geographic_origin"] = "none: a local world" if native.local else "none: the UTM zone is unknown"
+    return out
+
+
+def to_rep103(listing: Listing, native: NativeFrames) -> None:
+    """Rewrite a dataset listing in REP-103 frames: the ground truth as T_map_base_link, the extrinsics
+    under base_link, an optical frame per camera, the dataset's world poses in `map`, a `/tf`
+    `map -> base_link` at every ground-truth pose around the frames, and camera calibrations."""
+    from unloc_stream.datasets.base import Message, StaticTransform
+    from unloc_stream.datasets.groundtruth import Trajectory
+    from unloc_stream.mcap import foxglove_msgs as fm
+
+    traj = listing.trajectory
+    t_vb = native.base_in_vehicle()
+    t_bv = geometry.invert_se3(t_vb)
+    first = None
+    if traj is not None:
+        start = geometry.pose_to_matrix(traj.positions[:1], traj.quats_xyzw[:1]) @ traj.body_to_vehicle
+        first = start[0, :3, 3]
+    t_mw, origin = native.map_from_world(first)
+    if traj is not None:
+        mats = t_mw[None] @ geometry.pose_to_matrix(traj.positions, traj.quats_xyzw)
+        listing.trajectory = traj = Trajectory.from_matrices(traj.times_ns, mats, traj.source,
+                                                             traj.body_to_vehicle @ t_vb)
+    placed = []
+    for tf in listing.transforms:
+        if tf.parent == NATIVE_VEHICLE:
+            p, q = _pose(t_bv @ _matrix(tf))
+            tf = StaticTransform(topics.VEHICLE_FRAME, tf.child, p, q)
+        placed.append(tf)
+    cameras = sorted({(f.sensor, f.frame_id) for f in listing.frames if _is_camera(f.sensor)})
+    for _, frame in cameras:
+        rot = np.eye(4)
+        rot[:3, :3] = OPTICAL_IN[native.camera_axes]
+        p, q = _pose(rot)
+        placed.append(StaticTransform(frame, optical_frame(frame), p, q))
+    messages = []
+    for m in listing.messages:
+        if m.schema == fm.POSE_IN_FRAME and m.payload.frame_id == NATIVE_WORLD:
+            pose = m.payload.pose
+            t_wv = geometry.pose_to_matrix(
+                np.array([pose.position.x, pose.position.y, pose.position.z]),
+                np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]))
+            p, q = _pose(t_mw @ t_wv @ t_vb)
+            m = Message(m.topic, m.schema, fm.pose_in_frame(m.log_time_ns, topics.WORLD_FRAME, p, q),
+                        m.log_time_ns)
+        messages.append(m)
+    placed += _odometry_frames(messages, traj)
+    listing.transforms = placed
+    if traj is not None and listing.frames:
+        messages += _ground_truth_tf(traj, listing.frames[0].timestamp_ns, listing.frames[-1].timestamp_ns)
+    for sensor, frame in cameras:
+        model = native.cameras.get(sensor)
+        if model is not None:
+            messages += [Message(calibration_topic(sensor), fm.CAMERA_CALIBRATION,
+                                 camera_calibration(f.timestamp_ns, optical_frame(frame), model),
+                                 f.timestamp_ns) for f in listing.frames if f.sensor == sensor]
+    messages.sort(key=lambda m: (m.log_time_ns, m.topic))
+    listing.messages = messages
+    listing.metadata[METADATA] = meta = metadata(native, origin)
+    if "dataset" in listing.metadata and traj is not None:  # what the report's map view reads
+        listing.metadata["dataset"]["world_frame"] = f"map: {meta['map']}"
+
+
+ODOMETRY_FRAMES = (topics.ODOM_FRAME, "radar_odom")
+"""Frames of a dataset's odometry poses (base_link at the odometry's first row)."""
+
+
+def _odometry_frames(messages: list[Any], traj: Any) -> list[StaticTransform]:
+    """`map -> odom` (and `radar_odom`) where odometry poses are given: the ground truth at the first pose
+    it covers times the inverse of the odometry pose then (the identity without ground truth)."""
+    from unloc_stream.datasets.base import StaticTransform
+    from unloc_stream.mcap import foxglove_msgs as fm
+
+    out = []
+    for frame in ODOMETRY_FRAMES:
+        poses = [m for m in messages if m.schema == fm.POSE_IN_FRAME and m.payload.frame_id == frame]
+        if not poses:
+            continue
+        t_map_odom = np.eye(4)
+        covered = [m for m in poses if traj is not None and traj.covers(np.array([m.log_time_ns]))[0]]
+        if covered:
+            m = covered[0]
+            pos, quat = traj.vehicle_poses(np.array([m.log_time_ns]))
+            o = m.payload.pose
+            t_odom_base = geometry.pose_to_matrix(np.array([o.position.x, o.position.y, o.position.z]),
+                                                  np.array([o.orientation.x, o.orientation.y,
+                                                            o.orientation.z, o.orientation.w]))
+            t_map_odom = geometry.pose_to_matrix(pos[0], quat[0]) @ geometry.invert_se3(t_odom_base)
+        p, q = _pose(t_map_odom)
+        out.append(StaticTransform(topics.WORLD_FRAME, frame, p, q))
+    return out
+
+
+def _is_camera(sensor: str) -> bool:
+    from unloc_core.sensors import SENSOR_MODALITY, Modality
+
+    return SENSOR_MODALITY.get(sensor) == Modality.CAMERA
+
+
+def _ground_truth_tf(traj: Any, t_lo: int, t_hi: int) -> list[Any]:
+    """`/tf` map -> base_link at every pose of the trajectory within [t_lo, t_hi] and one on each side."""
+    from unloc_stream.datasets.base import Message
+    from unloc_stream.mcap import foxglove_msgs as fm
+
+    t = traj.times_ns
+    lo = max(0, int(np.searchsorted(t, t_lo, side="right")) - 1)
+    hi = min(len(t), int(np.searchsorted(t, t_hi, side="left")) + 1)
+    times = t[lo:hi]
+    pos, quat = traj.vehicle_poses(times)
+    return [Message(topics.TF, fm.FRAME_TRANSFORM,
+                    fm.frame_transform(int(s), topics.WORLD_FRAME, topics.VEHICLE_FRAME, p, q), int(s))
+            for s, p, q in zip(times.tolist(), pos, quat, strict=True)]
+
+
+def camera_calibration(timestamp_ns: int, frame_id: str, model: CameraModel) -> Any:
+    """A foxglove.CameraCalibration of a pinhole model: K, the identity R and P = [K | 0]."""
+    from unloc_stream.mcap import foxglove_msgs as fm
+
+    k = [model.fx, 0.0, model.cx, 0.0, model.fy, model.cy, 0.0, 0.0, 1.0]
+    p = [model.fx, 0.0, model.cx, 0.0, 0.0, model.fy, model.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    return fm.camera_calibration(timestamp_ns, frame_id, model.width, model.height, k, p,
+                                 model.distortion_model, list(model.distortion))
+
+
+def odometry_chain(relative: Iterable[np.ndarray], native: NativeFrames) -> np.ndarray:
+    """Relative vehicle motions T_prev_next (native vehicle axes) chained into T_odom_base_link (N+1, 4, 4):
+    `odom` is base_link at the first row."""
+    t_vb = native.base_in_vehicle()
+    t_bv = geometry.invert_se3(t_vb)
+    out = [np.eye(4)]
+    for rel in relative:
+        out.append(out[-1] @ (t_bv @ rel @ t_vb))
+    return np.stack(out)
+
+
+def native_transforms(frames_metadata: dict[str, str]) -> tuple[np.ndarray, np.ndarray]:
+    """T_world_map and T_base_link_vehicle of a file's `frames` metadata: a pose T_map_base_link is
+    T_world_map · T_map_base_link · T_base_link_vehicle in the dataset's own frames (those of files
+    converted before REP-103 frames). ValueError when the metadata does not say."""
+    try:
+        world, vehicle = frames_metadata["native_world_axes"], frames_metadata["native_vehicle_axes"]
+        origin = np.array([float(frames_metadata[f"map_origin_{a}"]) for a in "xyz"])
+        t_mw = np.eye(4)
+        t_mw[:3, :3] = AXES[world]
+        t_vb = NativeFrames(world, vehicle, "").base_in_vehicle()
+    except (KeyError, ValueError, TypeError):
+        raise ValueError("the frames metadata does not give the dataset's own frames and map origin") from None
+    t_mw[:3, 3] = -origin
+    return geometry.invert_se3(t_mw), geometry.invert_se3(t_vb)
+
+
+def map_poses_from_native(frames_metadata: dict[str, str], positions: np.ndarray, quats_xyzw: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Vehicle poses in the dataset's own world/vehicle frames (N, 3), (N, 4) as base_link poses in `map`."""
+    t_wm, t_bv = native_transforms(frames_metadata)
+    mats = geometry.invert_se3(t_wm)[None] @ geometry.pose_to_matrix(positions, quats_xyzw).reshape(-1, 4, 4)
+    return geometry.matrix_to_pose(mats @ geometry.invert_se3(t_bv)[None])
+
+
+def native_poses_from_map(frames_metadata: dict[str, str], positions: np.ndarray, quats_xyzw: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of `map_poses_from_native`: base_link poses in `map` in the dataset's own frames."""
+    t_wm, t_bv = native_transforms(frames_metadata)
+    mats = t_wm[None] @ geometry.pose_to_matrix(positions, quats_xyzw).reshape(-1, 4, 4) @ t_bv[None]
+    return geometry.matrix_to_pose(mats)
+
+
+# --- UTM -> WGS84 --------------------------------------------------------------------------------
+
+_A = 6378137.0
+_F = 1 / 298.257223563
+_K0 = 0.9996
+BANDS = "CDEFGHJKLMNPQRSTUVWX"
+"""UTM latitude bands, south to north; N and later are north of the equator."""
+
+
+def parse_zone(zone: str) -> tuple[int, bool]:
+    """`30U` -> (30, north); `55H` -> (55, south); ValueError on anything else."""
+    text = zone.strip().upper()
+    digits = "".join(ch for ch in text if ch.isdigit())
+    letter = text[len(digits):]
+    if not digits or not 1 <= int(digits) <= 60 or (letter and (len(letter) > 1 or letter not in BANDS)):
+        raise ValueError(f"UTM zone {zone!r} is not a zone number 1..60 and a latitude band letter")
+    return int(digits), (letter or "N") >= "N"
+
+
+def utm_to_wgs84(easting: float, northing: float, zone: str) -> tuple[float, float]:
+    """Latitude and longitude (degrees) of a UTM point, by Krüger's series (sub-millimetre in a zone)."""
+    number, north = parse_zone(zone)
+    n = _F / (2 - _F)
+    a_hat = _A / (1 + n) * (1 + n**2 / 4 + n**4 / 64)
+    beta = (n / 2 - 2 * n**2 / 3 + 37 * n**3 / 96, n**2 / 48 + n**3 / 15, 17 * n**3 / 480)
+    delta = (2 * n - 2 * n**2 / 3 - 2 * n**3, 7 * n**2 / 3 - 8 * n**3 / 5, 56 * n**3 / 15)
+    xi = (northing - (0.0 if north else 10_000_000.0)) / (_K0 * a_hat)
+    eta = (easting - 500_000.0) / (_K0 * a_hat)
+    xi_p = xi - sum(b * math.sin(2 * j * xi) * math.cosh(2 * j * eta) for j, b in enumerate(beta, 1))
+    eta_p = eta - sum(b * math.cos(2 * j * xi) * math.sinh(2 * j * eta) for j, b in enumerate(beta, 1))
+    chi = math.asin(math.sin(xi_p) / math.cosh(eta_p))
+    lat = chi + sum(d * math.sin(2 * j * chi) for j, d in enumerate(delta, 1))
+    lon0 = math.radians(number * 6 - 183)
+    lon = lon0 + math.atan2(math.sinh(eta_p), math.cos(xi_p))
+    return math.degrees(lat), math.degrees(lon)
+
+
+@dataclass(frozen=True)
+class Geographic:
+    """A file's map origin in UTM, so that map positions can be given as latitude and longitude."""
+
+    zone: str
+    origin: tuple[float, float, float]
+
+    def lat_lon_alt(self, position: np.ndarray) -> tuple[float, float, float]:
+        """WGS84 latitude, longitude (degrees) and height (m) of a map position."""
+        x, y, z = (float(v) for v in position)
+        lat, lon = utm_to_wgs84(self.origin[0] + x, self.origin[1] + y, self.zone)
+        return lat, lon, self.origin[2] + z
+
+
+def geographic(frames_metadata: dict[str, str] | None) -> Geographic | None:
+    """The UTM origin of a file's `frames` metadata; None where the map has no geographic origin."""
+    meta = frames_metadata or {}
+    zone = meta.get("utm_zone", "")
+    try:
+        parse_zone(zone)
+        origin = tuple(float(meta[f"map_origin_{a}"]) for a in "xyz")
+    except (KeyError, ValueError):
+        return None
+    if not all(math.isfinite(v) for v in origin):
+        return None
+    return Geographic(zone, origin)  # type: ignore[arg-type]
