@@ -64,8 +64,9 @@ def test_a_bag_converts_to_the_file_it_came_from(bags, tmp_path: Path, which: st
     with McapReader(out) as r:
         tf = {decode(m).child_frame_id: decode(m) for m in r.messages(topics=["/tf_static"])}
         meta = {m.name: m.data for m in r.metadata()}
-    assert sorted(tf) == ["mono_left", "velodyne_left", "velodyne_right"]
-    assert tf["mono_left"].parent_frame_id == "vehicle"
+    assert sorted(tf) == ["mono_left", "mono_left_optical", "velodyne_left", "velodyne_right"]
+    assert tf["mono_left"].parent_frame_id == "base_link"  # the bag's `vehicle` read as its base_link
+    assert tf["mono_left_optical"].parent_frame_id == "mono_left"
     assert np.allclose(tf["mono_left"].translation, [1, 0, -1.5])
     assert meta["dataset"]["name"] == "rosbag" and "poses=" in meta["dataset"]["topics"]
 
@@ -246,7 +247,8 @@ def test_a_hand_written_bag_of_every_sensor_kind(tmp_path: Path) -> None:
         "/mono_left": 8,
         "/mono_right": 8,
         "/radar": 8,
-        "/tf_static": 4,
+        "/tf_static": 6,  # four sensors and the two cameras' optical frames
+        "/tf": 16,  # map -> base_link at every pose
         "/unloc/samples": 8,
     }
     first = {
@@ -267,4 +269,4 @@ def test_a_hand_written_bag_of_every_sensor_kind(tmp_path: Path) -> None:
     assert tfs["velodyne_left"].parent_frame_id == "base_link" and np.allclose(
         tfs["velodyne_left"].translation, [0.5, 0, 1.8]
     )
-    assert tfs["mono_left"].parent_frame_id == "vehicle"  # no extrinsics in the bag: at the origin
+    assert tfs["mono_left"].parent_frame_id == "base_link"  # no extrinsics in the bag: at the origin

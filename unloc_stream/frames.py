@@ -299,7 +299,8 @@ def native_transforms(frames_metadata: dict[str, str]) -> tuple[np.ndarray, np.n
         t_mw[:3, :3] = AXES[world]
         t_vb = NativeFrames(world, vehicle, "").base_in_vehicle()
     except (KeyError, ValueError, TypeError):
-        raise ValueError("the frames metadata does not give the dataset's own frames and map origin") from None
+        raise ValueError("the frames metadata does not give the dataset's own frames and map origin"
+                         ) from None
     t_mw[:3, 3] = -origin
     return geometry.invert_se3(t_mw), geometry.invert_se3(t_vb)
 
