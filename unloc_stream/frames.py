@@ -384,3 +384,44 @@ def geographic(frames_metadata: dict[str, str] | None) -> Geographic | None:
     if not all(math.isfinite(v) for v in origin):
         return None
     return Geographic(zone, origin)  # type: ignore[arg-type]
+
+
+def frames_metadata_of(path: Any) -> dict[str, str] | None:
+    """The `frames` metadata record of an MCAP file; None in files converted before REP-103 frames."""
+    from unloc_stream.mcap.reader import McapReader
+
+    with McapReader(path) as reader:
+        for record in reader.metadata():
+            if record.name == METADATA:
+                return dict(record.data)
+    return None
+
+
+class EstimateFrames:
+    """What a scored or live file adds to each pose so that its scene hangs together: `/tf`
+    `map -> base_link` (truth) and `map -> base_link/<estimate>`, and a LocationFix of each estimate
+    where the map has a geographic origin."""
+
+    def __init__(self, frames_metadata: dict[str, str] | None) -> None:
+        self.geo = geographic(frames_metadata)
+
+    @staticmethod
+    def write_truth(writer: Any, stamp: int, frame_id: str, position: Any, quat: Any) -> None:
+        from unloc_stream.mcap import foxglove_msgs as fm
+
+        if frame_id == topics.WORLD_FRAME:
+            writer.write(topics.TF, fm.FRAME_TRANSFORM, fm.frame_transform(
+                stamp, frame_id, topics.VEHICLE_FRAME, list(position), list(quat)), stamp)
+
+    def write_estimate(self, writer: Any, stamp: int, name: str, frame_id: str, position: Any, quat: Any
+                       ) -> None:
+        from unloc_stream.mcap import foxglove_msgs as fm
+
+        if frame_id != topics.WORLD_FRAME:  # a file of the world/vehicle frames: nothing to hang it on
+            return
+        writer.write(topics.TF, fm.FRAME_TRANSFORM, fm.frame_transform(
+            stamp, frame_id, topics.estimate_frame(name), list(position), list(quat)), stamp)
+        if self.geo is not None:
+            lat, lon, alt = self.geo.lat_lon_alt(np.asarray(position, dtype=np.float64))
+            writer.write(topics.estimate_fix_topic(name), fm.LOCATION_FIX,
+                         fm.location_fix(stamp, topics.estimate_frame(name), lat, lon, alt), stamp)

@@ -47,6 +47,11 @@ def estimate_pose_topic(combination: str) -> str:
     return f"/unloc/pose/{combination}"
 
 
+def estimate_fix_topic(combination: str) -> str:
+    """foxglove.LocationFix twin of `estimate_topic`, where the map has a geographic origin (Map panel)."""
+    return f"/unloc/fix/{combination}"
+
+
 def worker_status_topic(name: str) -> str:
     """unloc.WorkerStatus published periodically by a live worker."""
     return f"/unloc/worker/{name}/status"

@@ -89,7 +89,9 @@ class EstimateSink:
     them beside the truth when `out_path` is given."""
 
     def __init__(self, out_path: Path | None, combos: Sequence[Combination], groups: Sequence[SampleGroup],
-                 metadata: dict[str, str], model_id: str, fusion: Fusion | None = None) -> None:
+                 metadata: dict[str, str], model_id: str, fusion: Fusion | None = None,
+                 frames_metadata: dict[str, str] | None = None) -> None:
+        from unloc_stream.frames import METADATA, EstimateFrames
         from unloc_stream.mcap.writer import McapWriter
 
         self.fusion = fusion or Fusion()
@@ -98,8 +100,11 @@ class EstimateSink:
         self._groups = {g.index: g for g in groups}
         self._builders = {c.name: _TrackBuilder(c.name) for c in self.combos}
         self._writer = McapWriter(out_path) if out_path is not None else None
+        self._frames = EstimateFrames(frames_metadata)
         if self._writer is not None:
             self._writer.add_metadata("unloc.score", metadata)
+            if frames_metadata:
+                self._writer.add_metadata(METADATA, frames_metadata)
 
     def add(self, index: int, poses: dict[str, SensorPose], latency_ms: float) -> None:
         """Record and write every combination of one sample."""
@@ -111,6 +116,7 @@ class EstimateSink:
             writer.write(TRUTH_POSE_TOPIC, fm.POSE_IN_FRAME,
                          fm.pose_in_frame(stamp, group.frame_id, group.position.tolist(),
                                           group.orientation.tolist()), stamp)
+            self._frames.write_truth(writer, stamp, group.frame_id, group.position, group.orientation)
         for combo in self.combos:
             used = [s for s in combo.sensors if s in poses]
             if not used:
@@ -133,6 +139,7 @@ class EstimateSink:
             writer.write(topics.estimate_topic(combo.name), "unloc.PoseEstimate", estimate, stamp)
             writer.write(topics.estimate_pose_topic(combo.name), fm.POSE_IN_FRAME,
                          fm.pose_in_frame(stamp, group.frame_id, pos.tolist(), quat.tolist()), stamp)
+            self._frames.write_estimate(writer, stamp, combo.name, group.frame_id, pos, quat)
 
     def add_batch(self, rows: list[tuple[int, dict[str, SensorPose], float]]) -> None:
         """`add` for each (index, per-sensor poses, latency) of one batch."""
@@ -156,14 +163,15 @@ class SinkProcess:
     tracks; an error there (a full disk, say) is raised here at the next `add` or at `close`."""
 
     def __init__(self, out_path: Path | None, combos: Sequence[Combination], groups: Sequence[SampleGroup],
-                 metadata: dict[str, str], model_id: str, fusion: Fusion | None = None) -> None:
+                 metadata: dict[str, str], model_id: str, fusion: Fusion | None = None,
+                 frames_metadata: dict[str, str] | None = None) -> None:
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_serve, name="unloc-sink", daemon=True,
                                  args=(child, out_path, list(combos), list(groups), metadata, model_id,
-                                       fusion))
+                                       fusion, frames_metadata))
         self._proc.start()
         child.close()
         self._closed = False
@@ -216,14 +224,15 @@ class SinkProcess:
 
 
 def _serve(conn: Any, out_path: Path | None, combos: list[Combination], groups: list[SampleGroup],
-           metadata: dict[str, str], model_id: str, fusion: Fusion | None) -> None:
+           metadata: dict[str, str], model_id: str, fusion: Fusion | None,
+           frames_metadata: dict[str, str] | None = None) -> None:
     """The sink process: apply what arrives until `close` or `abort`."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the scorer decides when this process stops
     sink: EstimateSink | None = None
     try:
-        sink = EstimateSink(out_path, combos, groups, metadata, model_id, fusion)
+        sink = EstimateSink(out_path, combos, groups, metadata, model_id, fusion, frames_metadata)
         while True:
             try:
                 msg = pickle.loads(conn.recv_bytes())

@@ -34,6 +34,7 @@ from unloc_stream.batch.samples import (
     read_samples,
 )
 from unloc_stream.errors import ConfigError, FormatError, InputError, UnlocError
+from unloc_stream.frames import frames_metadata_of
 from unloc_stream.progress import Progress
 
 TABLE_II: tuple[str, ...] = ("L1", "L2", "C1", "R", "L1+C1+R", "L2+C2+R", "L1+L2+R", "all")
@@ -223,7 +224,8 @@ def score_with_model(
                 "refine": mode}
     sink_kind = SinkProcess if feeder is not None else EstimateSink
     try:
-        sink = sink_kind(out_path, combos, samples, metadata, ckpt.model_id, fuser)
+        sink = sink_kind(out_path, combos, samples, metadata, ckpt.model_id, fuser,
+                         frames_metadata_of(path))
         try:
             try:
                 model = ckpt.build_model()
@@ -336,8 +338,9 @@ def _score(
 # --- scoring estimates already in a file ---------------------------------------------------------
 
 
-def _truth_from(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str] | None:
-    """Dense truth of a file: every `/ground_truth/<sensor>` pose and every sample pose, merged by time."""
+def _truth_from(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, set[str]] | None:
+    """Dense truth of a file: every `/ground_truth/<sensor>` pose and every sample pose, merged by time
+    (with the topics read and the frames their poses are in)."""
     from unloc_stream.mcap.reader import McapReader, decode
 
     with McapReader(path) as reader:
@@ -349,8 +352,10 @@ def _truth_from(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str] | 
         stamps: list[int] = []
         pos: list[list[float]] = []
         quat: list[list[float]] = []
+        frame_ids: set[str] = set()
         for msg in reader.messages(topics=wanted):
             d = decode(msg)
+            frame_ids.add(str(d.get("frame_id", "")) if msg.topic == topics.SAMPLES else d.frame_id)
             if msg.topic == topics.SAMPLES:
                 p, o = d["pose"]["position"], d["pose"]["orientation"]
                 stamps.append(int(d["timestamp_ns"]))
@@ -368,7 +373,19 @@ def _truth_from(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str] | 
     keep = np.concatenate([[True], np.diff(t) > 0])
     p_arr = np.asarray(pos, dtype=np.float64)[order][keep]
     q_arr = np.asarray(quat, dtype=np.float64)[order][keep]
-    return t[keep], p_arr, q_arr, ", ".join(wanted)
+    return t[keep], p_arr, q_arr, ", ".join(wanted), frame_ids
+
+
+def check_same_frame(poses_path: Path, estimate_frames: set[str], truth_path: Path, truth_frames: set[str]
+                     ) -> None:
+    """UnlocError when the estimates and the truth are in different frames (a file converted before the
+    REP-103 frames holds `world` poses, one converted since `map` poses): their errors would mean nothing."""
+    est, truth = estimate_frames - {""}, truth_frames - {""}
+    if est and truth and est != truth:
+        raise UnlocError(
+            f"{poses_path}: the estimates are in frame {', '.join(sorted(est))} but the truth of "
+            f"{truth_path} in {', '.join(sorted(truth))}: score them against the file they were made from, "
+            "or convert the drive again and score again")
 
 
 def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreResult:
@@ -391,8 +408,10 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
                 "give --model to run a model over the samples instead"
             )
         rows: dict[str, list[tuple[int, int, list[float]]]] = {}
+        estimate_frames: set[str] = set()
         for msg in reader.messages(topics=est_topics):
             d = decode(msg)
+            estimate_frames.add(str(d.get("frame_id", "")) if isinstance(d, dict) else "")
             name = msg.topic[len(ESTIMATE_PREFIX) :]
             try:
                 p, o = d["pose"]["position"], d["pose"]["orientation"]
@@ -416,7 +435,8 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
             f"{truth_src}: no ground truth: neither {topics.SAMPLES} nor /ground_truth/<sensor> topics; "
             "give --truth SOURCE.mcap (the converted file the poses were made from)"
         )
-    t_times, t_pos, t_quat, truth_topics = truth
+    t_times, t_pos, t_quat, truth_topics, truth_frames = truth
+    check_same_frame(poses_path, estimate_frames, truth_src, truth_frames)
     tracks: dict[str, Track] = {}
     notes = [f"truth: {truth_src} ({truth_topics}), interpolated at each estimate's time"]
     count = 0
