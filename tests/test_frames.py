@@ -1,0 +1,152 @@
+"""REP-103/105 frames of converted files: the errors and the sensors' world poses are those of the dataset's
+own frames, the tree is complete, cameras are calibrated, estimates carry /tf and LocationFix."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tools.fixtures.mcap_dump import metadata, read_all
+from tools.fixtures.oxford import OXFORD_EXTRINSICS
+from tools.fixtures.oxford_sequence import write_oxford_sequence
+from unloc_core import geometry
+from unloc_stream import frames
+from unloc_stream.batch.scoring import score_recorded
+from unloc_stream.cli.main import main
+from unloc_stream.datasets.oxford import sensor_pose_in_vehicle
+from unloc_stream.errors import UnlocError
+from unloc_stream.mcap import foxglove_msgs as fm
+from unloc_stream.mcap.writer import McapWriter
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    """A 0.6 s Oxford drive with INS, radar, one LiDAR and one calibrated camera, converted once."""
+    tmp = tmp_path_factory.mktemp("frames")
+    write_oxford_sequence(tmp / "seq", duration_s=0.6, sensors=("radar", "velodyne_left", "mono_left"),
+                          with_models=True)
+    out = tmp / "out.mcap"
+    assert main(["convert", "oxford", str(tmp / "seq"), "-o", str(out), "--jobs", "0", "--quiet",
+                 "--models", str(tmp / "seq" / "models")]) == 0
+    return out, read_all(out), metadata(out)
+
+
+def _poses(msgs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = np.array([m.log_time for m in msgs], dtype=np.int64)
+    p = np.array([[m.value.pose.position.x, m.value.pose.position.y, m.value.pose.position.z] for m in msgs])
+    q = np.array([[m.value.pose.orientation.x, m.value.pose.orientation.y, m.value.pose.orientation.z,
+                   m.value.pose.orientation.w] for m in msgs])
+    return t, p, q
+
+
+def _write_scored(path: Path, frame: str, t: np.ndarray, truth: tuple, est: tuple) -> None:
+    """A file with /ground_truth/radar and one estimate channel, all in `frame`."""
+    with McapWriter(path) as w:
+        for k, stamp in enumerate(t.tolist()):
+            w.write("/ground_truth/radar", fm.POSE_IN_FRAME,
+                    fm.pose_in_frame(stamp, frame, truth[0][k], truth[1][k]), stamp)
+            p, q = est[0][k], est[1][k]
+            w.write("/unloc/estimate/R", "unloc.PoseEstimate", {
+                "timestamp_ns": stamp, "frame_id": frame, "combination": "R", "sensors": [], "model_id": "m",
+                "latency_ms": 1.0, "sample_index": k,
+                "pose": {"position": dict(zip("xyz", map(float, p), strict=True)),
+                         "orientation": dict(zip("xyzw", map(float, q), strict=True))}}, stamp)
+
+
+def test_errors_are_the_same_in_the_old_and_the_new_frames(drive, tmp_path):
+    _, msgs, meta = drive
+    t, p_map, q_map = _poses(msgs["/ground_truth/radar"])
+    assert {m.value.frame_id for m in msgs["/ground_truth/radar"]} == {"map"}
+    rng = np.random.default_rng(3)
+    delta = geometry.pose_to_matrix(rng.normal(0, 0.5, (len(t), 3)),
+                                    Rotation.from_rotvec(rng.normal(0, 0.03, (len(t), 3))).as_quat())
+    est = geometry.matrix_to_pose(geometry.pose_to_matrix(p_map, q_map) @ delta)
+    # The same truth and estimates in the dataset's own frames, as files converted before held them.
+    old_truth = frames.native_poses_from_map(meta["frames"], p_map, q_map)
+    old_est = frames.native_poses_from_map(meta["frames"], *est)
+    assert old_truth[0][0, 0] > 5e6 and old_truth[0][0, 2] < 0  # UTM northing; z down (114 m up)
+    _write_scored(tmp_path / "new.mcap", "map", t, (p_map, q_map), est)
+    _write_scored(tmp_path / "old.mcap", "world", t, old_truth, old_est)
+    new = score_recorded(tmp_path / "new.mcap").tracks["R"].errors()
+    old = score_recorded(tmp_path / "old.mcap").tracks["R"].errors()
+    np.testing.assert_allclose(new.translation_m, old.translation_m, atol=1e-6)
+    np.testing.assert_allclose(new.rotation_deg, old.rotation_deg, atol=1e-6)
+    assert new.translation_m.mean() > 0.3  # the errors are there, and the same
+    # The per-axis errors only trade names: ENU x is NED y; yaw, roll and pitch keep their magnitudes.
+    np.testing.assert_allclose(np.abs(new.axis[:, [1, 0, 2]]), np.abs(old.axis[:, :3]), atol=1e-6)
+    np.testing.assert_allclose(np.abs(new.axis[:, 3:]), np.abs(old.axis[:, 3:]), atol=1e-6)
+    # Estimates in one frame against truth in the other: one clear error, no numbers.
+    with pytest.raises(UnlocError, match=r"estimates are in frame world but the truth .* in map"):
+        score_recorded(tmp_path / "old.mcap", tmp_path / "new.mcap")
+
+
+def test_map_base_link_sensor_composes_to_the_old_sensor_pose(drive):
+    _, msgs, meta = drive
+    tf = {m.value.child_frame_id: m.value for m in msgs["/tf_static"]}
+    tf_dyn = {m.log_time: m.value for m in msgs["/tf"]}
+    assert {v.parent_frame_id for v in tf_dyn.values()} == {"map"}
+    assert {v.child_frame_id for v in tf_dyn.values()} == {"base_link"}
+    t_world_map, t_base_vehicle = frames.native_transforms(meta["frames"])
+    for sensor in ("radar", "velodyne_left", "mono_left"):
+        s = tf[sensor]
+        assert s.parent_frame_id == "base_link"
+        t_base_sensor = geometry.pose_to_matrix(
+            np.array([s.translation.x, s.translation.y, s.translation.z]),
+            np.array([s.rotation.x, s.rotation.y, s.rotation.z, s.rotation.w]))
+        for stamp in sorted(tf_dyn)[1:4]:
+            d = tf_dyn[stamp]
+            t_map_base = geometry.pose_to_matrix(
+                np.array([d.translation.x, d.translation.y, d.translation.z]),
+                np.array([d.rotation.x, d.rotation.y, d.rotation.z, d.rotation.w]))
+            now = t_world_map @ t_map_base @ t_base_sensor
+            # Before: T_world_vehicle (the map pose in the old frames) times the SDK's extrinsics.
+            p_old, q_old = frames.native_poses_from_map(meta["frames"], t_map_base[:3, 3],
+                                                        geometry.matrix_to_pose(t_map_base)[1])
+            before = geometry.pose_to_matrix(p_old[0], q_old[0]) @ sensor_pose_in_vehicle(
+                sensor, OXFORD_EXTRINSICS[sensor])
+            np.testing.assert_allclose(now, before, atol=1e-6)
+        np.testing.assert_allclose(t_base_vehicle[:3, :3], np.diag([1.0, -1.0, -1.0]))
+
+
+def test_tf_follows_the_ground_truth_and_cameras_are_calibrated(drive):
+    _, msgs, meta = drive
+    gt = {m.log_time: m.value for m in msgs["/gps/ins"]}
+    tf = msgs["/tf"]
+    assert len(tf) >= 20  # the INS rate (50 Hz) over 0.6 s
+    for m in tf:
+        if m.log_time in gt:
+            g = gt[m.log_time].pose.position
+            assert (m.value.translation.x, m.value.translation.y) == pytest.approx((g.x, g.y), abs=1e-6)
+    assert meta["frames"]["map_origin_x"] == "600000.0" and meta["frames"]["map_origin_y"] == "5700000.0"
+    cal = msgs["/mono_left/calibration"]
+    assert len(cal) == len(msgs["/mono_left"])
+    c = cal[0].value
+    model = meta["camera_model/mono_left"]
+    assert c.frame_id == "mono_left_optical" and (c.width, c.height) == (64, 64)
+    assert list(c.K) == pytest.approx([float(model["fx"]), 0, float(model["cx"]), 0, float(model["fy"]),
+                                       float(model["cy"]), 0, 0, 1])
+    assert msgs["/mono_left"][0].value.frame_id == "mono_left"  # the image itself is as it was
+
+
+@pytest.mark.parametrize(("zone", "easting", "northing", "lat", "lon"), [
+    ("30U", 620057.410348, 5735848.358489, 51.760642, -1.260381),  # a real Oxford ins.csv row (FORMATS §1.8)
+    ("31N", 500000.0, 0.0, 0.0, 3.0),  # the equator on zone 31's central meridian
+    ("55H", 500000.0, 10_000_000.0, 0.0, 147.0),  # the equator from the south (false northing)
+])
+def test_utm_to_wgs84_known_points(zone, easting, northing, lat, lon):
+    got = frames.utm_to_wgs84(easting, northing, zone)
+    assert got == pytest.approx((lat, lon), abs=1e-6)
+
+
+def test_utm_zones_are_checked():
+    assert frames.parse_zone("30U") == (30, True) and frames.parse_zone("55H") == (55, False)
+    for bad in ("", "61U", "30I", "U30", "30UU"):
+        with pytest.raises(ValueError, match="UTM zone"):
+            frames.parse_zone(bad)
+    assert frames.geographic({"utm_zone": "none", "map_origin_x": "0"}) is None
