@@ -150,3 +150,24 @@ def test_utm_zones_are_checked():
         with pytest.raises(ValueError, match="UTM zone"):
             frames.parse_zone(bad)
     assert frames.geographic({"utm_zone": "none", "map_origin_x": "0"}) is None
+
+
+def test_ros2_export_follows_the_frames(drive, tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    from unloc_stream.batch.ros2_export import export_ros2
+
+    src, _, _ = drive
+    export_ros2(src, tmp_path / "bag", progress=False)
+    got: dict[str, list] = {}
+    with AnyReader([tmp_path / "bag"]) as reader:
+        for conn, _t, raw in reader.messages():
+            got.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
+    tf = got["/tf"][0].transforms[0]
+    assert (tf.header.frame_id, tf.child_frame_id) == ("map", "base_link")
+    static = {t.child_frame_id: t.header.frame_id for m in got["/tf_static"] for t in m.transforms}
+    assert static["mono_left"] == "base_link" and static["mono_left_optical"] == "mono_left"
+    info = got["/mono_left/calibration"][0]
+    assert info.header.frame_id == "mono_left_optical" and info.width == 64 and info.k[0] > 0
+    odom = got["/ground_truth/radar"][0]
+    assert (odom.header.frame_id, odom.child_frame_id) == ("map", "base_link")
