@@ -171,3 +171,34 @@ def test_ros2_export_follows_the_frames(drive, tmp_path):
     assert info.header.frame_id == "mono_left_optical" and info.width == 64 and info.k[0] > 0
     odom = got["/ground_truth/radar"][0]
     assert (odom.header.frame_id, odom.child_frame_id) == ("map", "base_link")
+
+
+def test_scene_check_resolves_every_frame_to_map(drive, tmp_path):
+    from tools.scene_check import check
+
+    src, msgs, meta = drive
+    assert check(src) == []
+    # A scored file of this drive: the truth and an estimate on /tf, the estimate also as a LocationFix.
+    from unloc_stream.frames import EstimateFrames
+
+    t, p, q = _poses(msgs["/ground_truth/radar"])
+    scored = tmp_path / "scored.mcap"
+    est = EstimateFrames(meta["frames"])
+    with McapWriter(scored) as w:
+        for m in msgs["/tf_static"]:
+            w.write("/tf_static", fm.FRAME_TRANSFORM, m.value, m.log_time)
+        for k, stamp in enumerate(t.tolist()):
+            est.write_truth(w, stamp, "map", p[k], q[k])
+            est.write_estimate(w, stamp, "R", "map", p[k] + 0.5, q[k])
+            w.write("/unloc/pose/R", fm.POSE_IN_FRAME,
+                    fm.pose_in_frame(stamp, "map", p[k] + 0.5, q[k]), stamp)
+    assert check(scored) == []
+    fixes = read_all(scored)["/unloc/fix/R"]
+    lat, lon = fixes[0].value.latitude, fixes[0].value.longitude
+    assert 51.6 < lat < 51.9 and -1.5 < lon < -1.0  # the synthetic drive is in Oxford
+    # A frame outside the tree is named.
+    broken = tmp_path / "broken.mcap"
+    with McapWriter(broken) as w:
+        w.write("/gps/ins", fm.POSE_IN_FRAME, fm.pose_in_frame(5, "world", (0, 0, 0), (0, 0, 0, 1)), 5)
+    (line,) = check(broken)
+    assert "/gps/ins: 1 message(s) whose frame 'world' does not resolve to map" in line

@@ -202,14 +202,16 @@ def to_rep103(listing: Listing, native: NativeFrames) -> None:
     placed += _odometry_frames(messages, traj)
     listing.transforms = placed
     if traj is not None and listing.frames:
-        messages += _ground_truth_tf(traj, listing.frames[0].timestamp_ns, listing.frames[-1].timestamp_ns)
+        times = [listing.frames[0].timestamp_ns, listing.frames[-1].timestamp_ns,
+                 *(m.log_time_ns for m in messages)]
+        messages += _ground_truth_tf(traj, min(times), max(times))
     for sensor, frame in cameras:
         model = native.cameras.get(sensor)
         if model is not None:
             messages += [Message(calibration_topic(sensor), fm.CAMERA_CALIBRATION,
                                  camera_calibration(f.timestamp_ns, optical_frame(frame), model),
                                  f.timestamp_ns) for f in listing.frames if f.sensor == sensor]
-    messages.sort(key=lambda m: (m.log_time_ns, m.topic))
+    messages.sort(key=lambda m: (m.log_time_ns, m.topic != topics.TF, m.topic))  # the tree before its users
     listing.messages = messages
     listing.metadata[METADATA] = meta = metadata(native, origin)
     if "dataset" in listing.metadata and traj is not None:  # what the report's map view reads
@@ -253,7 +255,8 @@ def _is_camera(sensor: str) -> bool:
 
 
 def _ground_truth_tf(traj: Any, t_lo: int, t_hi: int) -> list[Any]:
-    """`/tf` map -> base_link at every pose of the trajectory within [t_lo, t_hi] and one on each side."""
+    """`/tf` map -> base_link at every pose of the trajectory within [t_lo, t_hi] (the file's first and last
+    message) and one on each side."""
     from unloc_stream.datasets.base import Message
     from unloc_stream.mcap import foxglove_msgs as fm
 

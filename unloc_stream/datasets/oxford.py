@@ -836,7 +836,7 @@ class OxfordDataset(Dataset):
                 Message(
                     topics.GPS_FIX,
                     fm.LOCATION_FIX,
-                    fm.location_fix(t, "gps", lat, lon, alt, cov, covariance_type=2),
+                    fm.location_fix(t, "ins", lat, lon, alt, cov, covariance_type=2),
                     t,
                 )
             )
