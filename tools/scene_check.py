@@ -113,7 +113,11 @@ def check(path: Path, scene: dict | None = None) -> list[str]:
 
 def _collect(scene: dict, topic: str, schema: str, value, pose: np.ndarray, t: int) -> None:
     if schema == fm.POINT_CLOUD and len(scene.setdefault("clouds", [])) < 6:
-        pts = np.frombuffer(value.data, dtype=np.float32).reshape(-1, value.point_stride // 4)[:, :3]
+        offsets = {f.name: f.offset for f in value.fields}
+        dtype = np.dtype({"names": ["x", "y", "z"], "formats": ["<f4"] * 3,
+                          "offsets": [offsets[a] for a in "xyz"], "itemsize": value.point_stride})
+        rec = np.frombuffer(value.data, dtype=dtype)
+        pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
         scene["clouds"].append(geometry.transform_points(pose, pts[:: max(1, len(pts) // 4000)]))
     elif schema == fm.FRAME_TRANSFORM and topic == "/tf":
         scene.setdefault("tracks", {}).setdefault(value.child_frame_id, []).append(
