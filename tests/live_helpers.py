@@ -59,7 +59,7 @@ def write_drive(path: Path, seconds: float = 2.0, sensors: tuple[str, ...] = SEN
         if extra_topics:
             for sensor in sensors:
                 w.write("/tf_static", "foxglove.FrameTransform",
-                        fm.frame_transform(T0, "vehicle", sensor, (1.0, 0.0, -1.5), (0, 0, 0, 1)), T0)
+                        fm.frame_transform(T0, "base_link", sensor, (1.0, 0.0, -1.5), (0, 0, 0, 1)), T0)
                 counts["/tf_static"] = counts.get("/tf_static", 0) + 1
         for t, sensor in events:
             if sensor.startswith("velodyne"):
@@ -72,7 +72,7 @@ def write_drive(path: Path, seconds: float = 2.0, sensors: tuple[str, ...] = SEN
             if ground_truth and sensor == "velodyne_left":
                 x = (t - T0) / 1e9 * 5.0
                 w.write(GT_TOPIC, "foxglove.PoseInFrame",
-                        fm.pose_in_frame(t, "world", (100.0 + x, 200.0, 0.0), (0, 0, 0, 1)), t)
+                        fm.pose_in_frame(t, "map", (100.0 + x, 200.0, 0.0), (0, 0, 0, 1)), t)
                 counts[GT_TOPIC] = counts.get(GT_TOPIC, 0) + 1
     return counts
 
@@ -85,7 +85,7 @@ def write_no_sensor_file(path: Path) -> None:
     with McapWriter(path) as w:
         for i in range(3):
             t = T0 + i * 50_000_000
-            pose = fm.pose_in_frame(t, "world", (0, 0, 0), (0, 0, 0, 1))
+            pose = fm.pose_in_frame(t, "map", (0, 0, 0), (0, 0, 0, 1))
             w.write(GT_TOPIC, "foxglove.PoseInFrame", pose, t)
 
 

@@ -202,3 +202,24 @@ def test_scene_check_resolves_every_frame_to_map(drive, tmp_path):
         w.write("/gps/ins", fm.POSE_IN_FRAME, fm.pose_in_frame(5, "world", (0, 0, 0), (0, 0, 0, 1)), 5)
     (line,) = check(broken)
     assert "/gps/ins: 1 message(s) whose frame 'world' does not resolve to map" in line
+
+
+def test_a_checkpoint_records_its_frame_and_is_not_scored_in_another(drive, tmp_path):
+    from unloc_stream.batch.scoring import check_model_frame
+    from unloc_stream.batch.training import training_frame
+    from unloc_stream.errors import ConfigError
+
+    src, _, _ = drive
+    old = tmp_path / "old.mcap"
+    with McapWriter(old) as w:  # a file of the older converter: no frames metadata, poses in world
+        w.write("/gps/ins", fm.POSE_IN_FRAME, fm.pose_in_frame(5, "world", (0, 0, 0), (0, 0, 0, 1)), 5)
+    frame = training_frame([src, src])
+    assert frame == {"frame_id": "map", "map_origin": [600000.0, 5700000.0, 0.0], "utm_zone": "30U"}
+    assert training_frame([old]) == {"frame_id": "world"}
+    with pytest.raises(ConfigError, match=r"old.mcap: its poses are in world, those of .*out.mcap in map "
+                                          r"\(origin 600000, 5700000, 0; zone 30U\)"):
+        training_frame([src, old])
+    check_model_frame(Path("m.pt"), {"frame": frame}, src)  # the same frame: fine
+    check_model_frame(Path("m.pt"), {}, src)  # a checkpoint that does not say: taken as it is
+    with pytest.raises(UnlocError, match=r"m.pt: trained on poses in world but .*out.mcap has them in map"):
+        check_model_frame(Path("m.pt"), {"frame": {"frame_id": "world"}}, src)

@@ -74,6 +74,11 @@ def test_pipeline_replays_localizes_records_and_sums_up(tmp_path: Path) -> None:
     # The LiDAR (20 Hz) paces; the camera takes over only while the LiDAR looks stalled (a loaded machine).
     assert sum(e["timestamp_ns"] in lidar_times for e in ests) >= 0.8 * len(ests)
     assert "/unloc/worker/worker/status" in msgs and GT_TOPIC in msgs
+    # Each estimate also hangs the estimated vehicle in the tree: /tf map -> base_link/worker.
+    tfs = [decode(m) for m in msgs["/tf"]]
+    assert len(tfs) == len(ests) and {(t.parent_frame_id, t.child_frame_id) for t in tfs} == {
+        ("map", "base_link/worker")}
+    assert [float(t.translation[0]) for t in tfs] == [e["pose"]["position"]["x"] for e in ests]
     # The worker's status is on the drive's clock, so the recording keeps the drive's timeline.
     drive_times = [m.log_time_ns for topic in counts for m in msgs[topic]]
     status_times = [m.log_time_ns for m in msgs["/unloc/worker/worker/status"]]

@@ -313,8 +313,8 @@ def test_live_view_serves_frames_estimates_truth_and_status(live: Live) -> None:
     assert channels[f"/unloc/estimate/{NAME}"]["schemaName"] == "unloc.PoseEstimate"
     assert len(PointCloud.FromString(got["/velodyne_left"]).data) == 300 * 22
     assert RawImage.FromString(got["/mono_left"]).encoding == "bayer_rggb8"
-    assert PoseInFrame.FromString(got[GT_TOPIC]).frame_id == "world"
-    assert PoseInFrame.FromString(got[f"/unloc/pose/{NAME}"]).frame_id == "world"
+    assert PoseInFrame.FromString(got[GT_TOPIC]).frame_id == "map"
+    assert PoseInFrame.FromString(got[f"/unloc/pose/{NAME}"]).frame_id == "map"
     schemas.validate("unloc.PoseEstimate", json.loads(got[f"/unloc/estimate/{NAME}"]))
     schemas.validate("unloc.WorkerStatus", json.loads(got[f"/unloc/worker/{NAME}/status"]))
     err = json.loads(got[f"/unloc/view/error/{NAME}"])

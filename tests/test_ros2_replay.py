@@ -81,7 +81,7 @@ def test_replay_publishes_the_frames_for_ros2_nodes(tmp_path: Path) -> None:
     odom = next(
         k for k in got if k.startswith(f"{DOMAIN}/ground_truth/velodyne_left/nav_msgs::msg::dds_::Odometry_/")
     )
-    assert store.deserialize_cdr(got[odom][0][0], "nav_msgs/msg/Odometry").child_frame_id == "vehicle"
+    assert store.deserialize_cdr(got[odom][0][0], "nav_msgs/msg/Odometry").child_frame_id == "base_link"
     publishers = {t.split("/")[9]: t.split("/")[-1] for t in tokens if "/MP/" in t}
     assert {"%velodyne_left", "%mono_left", "%tf_static", "%" + GT_TOPIC.strip("/").replace("/", "%")} <= set(
         publishers

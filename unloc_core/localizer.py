@@ -86,6 +86,8 @@ class Localizer:
         self.normalizer = normalizer
         self.sensors = tuple(sensors)
         self.model_id = model_id
+        self.meta: dict = {}
+        """The checkpoint's meta (its training files, the frame of their poses, ...) when loaded from one."""
         self.preprocessor = Preprocessor(self.cfg)
         self.refine = refine_mode(refine, place_map, "model")
         # retrieval-turned also compares LiDAR and radar frames turned 180° (streets driven the other way)
@@ -102,8 +104,10 @@ class Localizer:
         ckpt: Checkpoint = load_checkpoint(path)
         mode = refine_mode(refine, ckpt.place_map, str(path))
         chosen = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(path), refined=mode != "none")
-        return cls(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device, chosen,
-                   ckpt.place_map, mode)
+        loc = cls(ckpt.build_model(), ckpt.normalizer, ckpt.sensors, ckpt.model_id, device, chosen,
+                  ckpt.place_map, mode)
+        loc.meta = dict(ckpt.meta)
+        return loc
 
     def load_resnet_weights(self, path: str | Path) -> int:
         """Load torchvision-named resnet152 weights into the image streams' ResNet prefix."""

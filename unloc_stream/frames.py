@@ -400,6 +400,25 @@ def frames_metadata_of(path: Any) -> dict[str, str] | None:
     return None
 
 
+def pose_frame(frames_metadata: dict[str, str] | None) -> dict[str, Any]:
+    """The frame a file's poses are in, as a checkpoint records it: `map` with its origin and zone, or
+    `world` for a file converted before REP-103 frames."""
+    if not frames_metadata:
+        return {"frame_id": NATIVE_WORLD}
+    origin = [float(frames_metadata.get(f"map_origin_{a}", "nan")) for a in "xyz"]
+    return {"frame_id": topics.WORLD_FRAME, "map_origin": origin,
+            "utm_zone": frames_metadata.get("utm_zone", "")}
+
+
+def frame_text(frame: dict[str, Any]) -> str:
+    """A recorded pose frame in words: `map (origin 600000, 5700000, 0; zone 30U)` or `world`."""
+    if frame.get("frame_id") != topics.WORLD_FRAME:
+        return str(frame.get("frame_id", "?"))
+    origin = ", ".join(f"{v:.0f}" for v in frame.get("map_origin", []))
+    zone = f"; zone {frame['utm_zone']}" if frame.get("utm_zone") else ""
+    return f"map (origin {origin}{zone})"
+
+
 class EstimateFrames:
     """What a scored or live file adds to each pose so that its scene hangs together: `/tf`
     `map -> base_link` (truth) and `map -> base_link/<estimate>`, and a LocationFix of each estimate

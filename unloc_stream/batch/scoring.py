@@ -211,6 +211,7 @@ def score_with_model(
         fuser = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(model_path), refined=mode != "none")
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
+    check_model_frame(model_path, ckpt.meta, path)
     requested = list(resolve_sensors(list(sensors))) if sensors else None
     plan = plan_sensors(path, samples, ckpt.sensors, requested, ablation, model_path, combinations)
     # The feeder process (spawn; numpy and OpenCV, no torch) starts reading and decoding while this
@@ -374,6 +375,21 @@ def _truth_from(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, se
     p_arr = np.asarray(pos, dtype=np.float64)[order][keep]
     q_arr = np.asarray(quat, dtype=np.float64)[order][keep]
     return t[keep], p_arr, q_arr, ", ".join(wanted), frame_ids
+
+
+def check_model_frame(model_path: Path, meta: dict, path: Path) -> None:
+    """UnlocError when the checkpoint was trained on poses in another frame than the file's (a checkpoint
+    that does not record its frame is taken as it is)."""
+    from unloc_stream.frames import frame_text, frames_metadata_of, pose_frame
+
+    trained = meta.get("frame") if isinstance(meta, dict) else None
+    if not trained:
+        return
+    here = pose_frame(frames_metadata_of(path))
+    if trained != here:
+        raise UnlocError(f"{model_path}: trained on poses in {frame_text(trained)} but {path} has them in "
+                         f"{frame_text(here)}: its estimates would not be comparable; train on drives "
+                         "converted alike")
 
 
 def check_same_frame(poses_path: Path, estimate_frames: set[str], truth_path: Path, truth_frames: set[str]

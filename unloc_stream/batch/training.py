@@ -10,6 +10,7 @@ every step (unloc_stream.batch.train_scale). `unloc train` only maps its argumen
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -482,6 +483,20 @@ def _build_trainer(s: TrainSettings, cfg: ModelConfig, base: Checkpoint | None, 
     return trainer, rows_per_epoch
 
 
+def training_frame(files: Sequence[Path]) -> dict[str, object]:
+    """The frame every training file's poses are in (the checkpoint records it, so that its estimates are
+    never scored in another); ConfigError naming two files whose frames differ."""
+    from unloc_stream.frames import frame_text, frames_metadata_of, pose_frame
+
+    frames = [(f, pose_frame(frames_metadata_of(f))) for f in files]
+    for f, frame in frames[1:]:
+        if frame != frames[0][1]:
+            raise ConfigError(f"{f}: its poses are in {frame_text(frame)}, those of {frames[0][0]} in "
+                              f"{frame_text(frames[0][1])}: train on drives converted alike (convert them "
+                              "again)")
+    return frames[0][1] if frames else {}
+
+
 def _save(s: TrainSettings, trainer: Trainer, sensors: list[str], meta: dict[str, object],
           place_map: PlaceMap | None) -> None:
     """The checkpoint and its train state, as one pair: Ctrl-C or SIGTERM waits until both are saved."""
@@ -527,6 +542,7 @@ def train(settings: TrainSettings) -> Checkpoint | None:
     if not world.main:
         s = replace(s, quiet=True)
     torch.set_num_threads(max(1, s.threads or (os.cpu_count() or 1) // world.local_size))
+    frame = training_frame(s.files)  # before the slow part: a mix of frames is refused at once
     train_samples, val = _prepare_samples(s, cfg, sensors, cache_dir, world)
     trainer, rows_per_epoch = _build_trainer(s, cfg, base, sensors, train_samples, device)
     if s.resume:
@@ -541,6 +557,7 @@ def train(settings: TrainSettings) -> Checkpoint | None:
         f"{', '.join(sensors)}, device {device}, {torch.get_num_threads()} threads{world.describe()}"
     )
     meta_base = {
+        "frame": frame,
         "preset": cfg.name,
         "train_files": [str(f) for f in s.files],
         "val_files": [str(f) for f in s.val],

@@ -28,7 +28,9 @@ import numpy as np
 from unloc_core.sensors import SENSOR_MODALITY, resolve_sensor, short_name
 from unloc_stream.errors import NetworkError
 from unloc_stream.topics import (
+    TF,
     WORLD_FRAME,
+    estimate_frame,
     estimate_pose_topic,
     estimate_topic,
     sensor_topic,
@@ -101,6 +103,8 @@ class Predictor:
         self.model_id = model_id
         self.sensors = sensors
         self.fusion = fusion
+        self.frame_id = WORLD_FRAME
+        """The frame of the checkpoint's training poses, which its estimates are in (`map` unless it says)."""
 
     @staticmethod
     def from_checkpoint(path: Path, device: str = "cpu", fusion: str = "auto", refine: str = "auto"
@@ -112,7 +116,10 @@ class Predictor:
         loc = Localizer.from_checkpoint(path, device=device, fusion=fusion, refine=refine)
         model_id = str(getattr(loc, "model_id", "") or "unknown")
         sensors = tuple(getattr(loc, "sensors", ()) or SENSOR_MODALITY)
-        return Predictor(loc, model_id, sensors, loc.fusion.describe())
+        pred = Predictor(loc, model_id, sensors, loc.fusion.describe())
+        frame = getattr(loc, "meta", {}).get("frame") or {}
+        pred.frame_id = str(frame.get("frame_id") or WORLD_FRAME)
+        return pred
 
     def warm_up(self) -> float:
         """One prediction from dummy frames before the first real one (`Localizer.warm_up`); seconds."""
@@ -454,26 +461,29 @@ class Worker:
 
     def _publish(self, publishers: dict[str, Any], frames: dict[str, Any], pace: str, est: Estimate,
                  arrival: float) -> None:
-        from unloc_stream.mcap.foxglove_msgs import pose_in_frame
+        from unloc_stream.mcap.foxglove_msgs import frame_transform, pose_in_frame
 
         pace_ns = self.states[pace].frame_ns
+        frame_id = getattr(self.predictor, "frame_id", WORLD_FRAME)
         order = list(frames)  # selection order, as gathered (the selection may change meanwhile)
         latency_ms = (time.monotonic() - arrival) * 1e3
         pos = [float(v) for v in est.position]
         quat = [float(v) for v in est.orientation_xyzw]
         estimate = {
-            "timestamp_ns": int(pace_ns), "frame_id": WORLD_FRAME,
+            "timestamp_ns": int(pace_ns), "frame_id": frame_id,
             "pose": {"position": dict(zip("xyz", pos, strict=True)),
                      "orientation": dict(zip("xyzw", quat, strict=True))},
             "combination": "+".join(short_name(s) for s in order),
             "sensors": [{"sensor": s, "timestamp_ns": int(self.states[s].frame_ns)} for s in order],
             "model_id": self.predictor.model_id, "latency_ms": round(latency_ms, 3),
         }
-        pose_pb = pose_in_frame(int(pace_ns), WORLD_FRAME, np.asarray(pos), np.asarray(quat))
+        pose_pb = pose_in_frame(int(pace_ns), frame_id, np.asarray(pos), np.asarray(quat))
         publishers["pose"].put(pose_pb.SerializeToString(), pace_ns)
+        tf = frame_transform(int(pace_ns), frame_id, estimate_frame(self.opts.name), pos, quat)
+        publishers["tf"].put(tf.SerializeToString(), pace_ns)
         publishers["estimate"].put(json.dumps(estimate).encode(), pace_ns)
         if "ros2" in publishers:
-            publishers["ros2"].put_pose(int(pace_ns), WORLD_FRAME, pos, quat)
+            publishers["ros2"].put_pose(int(pace_ns), frame_id, pos, quat)
         with self._lock:
             self.estimates += 1
             self.latencies.append(latency_ms)
@@ -563,6 +573,7 @@ class Worker:
                 role: TopicPublisher(self.session, self.prefix, _schema_info(topic, schema), schemas)
                 for role, topic, schema in (("pose", estimate_pose_topic(name), "foxglove.PoseInFrame"),
                                             ("estimate", estimate_topic(name), "unloc.PoseEstimate"),
+                                            ("tf", TF, "foxglove.FrameTransform"),
                                             ("status", worker_status_topic(name), "unloc.WorkerStatus"))
             }
             if self.opts.ros2_domain is not None:
