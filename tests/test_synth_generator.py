@@ -15,6 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tools.fixtures.oxford import INS_HEADER, VO_HEADER  # noqa: E402
+from tools.synth.camera import image_rays  # noqa: E402
 from tools.synth.drive import DriveSpec, build_world, generate  # noqa: E402
 from tools.synth.rig import vehicle_from_sensor  # noqa: E402
 from unloc_core.geometry import invert_se3, se3_from_xyzrpy  # noqa: E402
@@ -135,12 +136,21 @@ def test_mono_extrinsics_are_inverted_and_velodynes_face_back() -> None:
 def test_converter_accepts_the_drive(tiny_drive: Path, tmp_path: Path) -> None:
     out = tmp_path / "tiny.mcap"
     res = subprocess.run([sys.executable, "-m", "unloc_stream", "convert", "oxford", str(tiny_drive), "-o",
-                          str(out), "--quiet"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+                          str(out), "--quiet", "--models", str(tiny_drive / "models")],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert res.returncode == 0, res.stderr
-    from unloc_stream.mcap.reader import McapReader
+    from unloc_stream.mcap.reader import McapReader, decode
 
     with McapReader(out) as r:
         counts = {c.topic: c.count for c in r.channels()}
+        cal = decode(next(iter(r.messages(topics=["/mono_left/calibration"]))))
+    # The pinhole the renderer casts its rays with: the ray of pixel (5, 7) projects back onto it.
+    assert counts["/mono_left/calibration"] == counts["/mono_left"]
+    assert cal.frame_id == "mono_left_optical" and (cal.width, cal.height) == (32, 24)
+    ray_cam = image_rays(32, 24).reshape(24, 32, 3)[7, 5]  # camera frame x forward, y right, z down
+    ray_optical = np.array([ray_cam[1], ray_cam[2], ray_cam[0]])
+    u, v, w = np.asarray(cal.K, dtype=np.float64).reshape(3, 3) @ ray_optical
+    assert (u / w, v / w) == pytest.approx((5.0, 7.0), abs=1e-9)
     assert counts["/radar"] == 4 and counts["/mono_rear"] >= 13
     assert counts["/velodyne_left"] == len(_names(tiny_drive / "velodyne_left"))
     assert counts["/unloc/samples"] >= 3 and counts["/gps/ins"] > 100

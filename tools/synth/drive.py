@@ -19,13 +19,14 @@ import numpy as np
 
 from tools.fixtures.oxford import (
     write_bayer_png,
+    write_camera_model,
     write_radar_png,
     write_timestamps,
     write_velodyne_bin,
     write_velodyne_png,
 )
 from tools.synth import camera, lidar, navigation, radar
-from tools.synth.rig import CAMERAS, LIDARS
+from tools.synth.rig import CAMERAS, G_CAMERA_IMAGE, LIDARS, MONO_FOCAL_PX_AT_1024
 from tools.synth.route import Trajectory, make_trajectory
 from tools.synth.town import Town, build_town, drive_objects, stable_hash
 from unloc_stream.progress import Progress
@@ -254,3 +255,14 @@ def _write_all(spec: DriveSpec, root: Path, workers: int, progress: Progress | N
                 done(results)
     for sensor in spec.sensors:
         write_timestamps(root / f"{sensor}.timestamps", [stamps[sensor][i] for i in sorted(stamps[sensor])])
+    write_pinhole_models(root / "models", [c for c in CAMERAS if c in spec.sensors], spec.image_width,
+                         spec.image_height)
+
+
+def write_pinhole_models(directory: Path, cameras: list[str], width: int, height: int) -> None:
+    """The synthetic cameras' pinhole models in the SDK's `models/<camera>.txt` form (`unloc convert oxford
+    --models DIR` gives them to foxglove.CameraCalibration): focal length as rendered, the principal point
+    at the image centre (pixel centres at integer coordinates)."""
+    f = MONO_FOCAL_PX_AT_1024 * width / 1024.0
+    for name in cameras:
+        write_camera_model(directory, name, f, f, width / 2 - 0.5, height / 2 - 0.5, G_CAMERA_IMAGE)
