@@ -188,17 +188,18 @@ def to_rep103(listing: Listing, native: NativeFrames) -> None:
         rot[:3, :3] = OPTICAL_IN[native.camera_axes]
         p, q = _pose(rot)
         placed.append(StaticTransform(frame, optical_frame(frame), p, q))
-    messages = []
-    for m in listing.messages:
-        if m.schema == fm.POSE_IN_FRAME and m.payload.frame_id == NATIVE_WORLD:
-            pose = m.payload.pose
-            t_wv = geometry.pose_to_matrix(
-                np.array([pose.position.x, pose.position.y, pose.position.z]),
-                np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]))
-            p, q = _pose(t_mw @ t_wv @ t_vb)
-            m = Message(m.topic, m.schema, fm.pose_in_frame(m.log_time_ns, topics.WORLD_FRAME, p, q),
-                        m.log_time_ns)
-        messages.append(m)
+    messages = list(listing.messages)
+    world = [k for k, m in enumerate(messages)
+             if m.schema == fm.POSE_IN_FRAME and m.payload.frame_id == NATIVE_WORLD]
+    if world:  # the dataset's own vehicle poses in its world (Oxford's /gps/ins), all at once
+        poses = [messages[k].payload.pose for k in world]
+        pos = np.array([[p.position.x, p.position.y, p.position.z] for p in poses])
+        quat = np.array([[p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w] for p in poses])
+        pos, quat = geometry.matrix_to_pose(t_mw[None] @ geometry.pose_to_matrix(pos, quat) @ t_vb[None])
+        for k, p, q in zip(world, pos.reshape(-1, 3), quat.reshape(-1, 4), strict=True):
+            m = messages[k]
+            pose = fm.pose_in_frame(m.log_time_ns, topics.WORLD_FRAME, p, q)
+            messages[k] = Message(m.topic, m.schema, pose, m.log_time_ns)
     placed += _odometry_frames(messages, traj)
     listing.transforms = placed
     if traj is not None and listing.frames:
@@ -234,9 +235,10 @@ def _odometry_frames(messages: list[Any], traj: Any) -> list[StaticTransform]:
         if not poses:
             continue
         t_map_odom = np.eye(4)
-        covered = [m for m in poses if traj is not None and traj.covers(np.array([m.log_time_ns]))[0]]
-        if covered:
-            m = covered[0]
+        inside = (traj.covers(np.array([m.log_time_ns for m in poses], dtype=np.int64)) if traj is not None
+                  else np.zeros(len(poses), dtype=bool))
+        if inside.any():
+            m = poses[int(np.argmax(inside))]
             pos, quat = traj.vehicle_poses(np.array([m.log_time_ns]))
             o = m.payload.pose
             t_odom_base = geometry.pose_to_matrix(np.array([o.position.x, o.position.y, o.position.z]),
