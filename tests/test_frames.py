@@ -27,10 +27,10 @@ from unloc_stream.mcap.writer import McapWriter
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
-    """A 0.6 s Oxford drive with INS, radar, one LiDAR and one calibrated camera, converted once."""
+    """A 0.6 s Oxford drive with INS, VO, radar, one LiDAR and calibrated cameras, converted once."""
     tmp = tmp_path_factory.mktemp("frames")
-    write_oxford_sequence(tmp / "seq", duration_s=0.6, sensors=("radar", "velodyne_left", "mono_left"),
-                          with_models=True)
+    write_oxford_sequence(tmp / "seq", duration_s=0.6,
+                          sensors=("radar", "velodyne_left", "mono_left", "stereo"), with_models=True)
     out = tmp / "out.mcap"
     assert main(["convert", "oxford", str(tmp / "seq"), "-o", str(out), "--jobs", "0", "--quiet",
                  "--models", str(tmp / "seq" / "models")]) == 0
@@ -223,3 +223,26 @@ def test_a_checkpoint_records_its_frame_and_is_not_scored_in_another(drive, tmp_
     check_model_frame(Path("m.pt"), {}, src)  # a checkpoint that does not say: taken as it is
     with pytest.raises(UnlocError, match=r"m.pt: trained on poses in world but .*out.mcap has them in map"):
         check_model_frame(Path("m.pt"), {"frame": {"frame_id": "world"}}, src)
+
+
+def test_vo_chain_in_odom_agrees_with_the_ground_truth(drive, tmp_path):
+    _, msgs, _ = drive
+    static = {m.value.child_frame_id: m.value for m in msgs["/tf_static"]}
+    o = static["odom"]
+    t_map_odom = geometry.pose_to_matrix(np.array([o.translation.x, o.translation.y, o.translation.z]),
+                                         np.array([o.rotation.x, o.rotation.y, o.rotation.z, o.rotation.w]))
+    t_vo, p_vo, q_vo = _poses(msgs["/vo"])
+    t_gt, p_gt, _ = _poses(msgs["/gps/ins"])
+    # /vo placed in map by map -> odom follows the INS truth (the fixture's VO is the true motion).
+    truth = np.stack([np.interp(t_vo[:5], t_gt, p_gt[:, a]) for a in range(3)], axis=1)
+    in_map = t_map_odom[None] @ geometry.pose_to_matrix(p_vo[:5], q_vo[:5])
+    np.testing.assert_allclose(in_map[:, :3, 3], truth, atol=0.01)
+    assert np.linalg.norm(truth[-1] - truth[0]) > 0.5  # it moved
+    # Without INS the VO is the ground truth: odom and map coincide.
+    write_oxford_sequence(tmp_path / "vo", duration_s=0.5, sensors=("stereo",), with_ins=False,
+                          with_gps=False, with_radar_odometry=False)
+    out = tmp_path / "vo.mcap"
+    assert main(["convert", "oxford", str(tmp_path / "vo"), "-o", str(out), "--jobs", "0", "--quiet"]) == 0
+    odom = {m.value.child_frame_id: m.value for m in read_all(out)["/tf_static"]}["odom"]
+    assert (odom.translation.x, odom.translation.y, odom.translation.z) == pytest.approx((0, 0, 0), abs=1e-9)
+    assert abs(odom.rotation.w) == pytest.approx(1.0, abs=1e-12)
