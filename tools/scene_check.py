@@ -113,14 +113,15 @@ def check(path: Path, scene: dict | None = None) -> list[str]:
 
 def _collect(scene: dict, topic: str, schema: str, value, pose: np.ndarray, t: int) -> None:
     if schema == fm.POINT_CLOUD and len(scene.setdefault("clouds", [])) < 6:
-        offsets = {f.name: f.offset for f in value.fields}
-        dtype = np.dtype({"names": ["x", "y", "z"], "formats": ["<f4"] * 3,
-                          "offsets": [offsets[a] for a in "xyz"], "itemsize": value.point_stride})
+        fields = {f.name: f for f in value.fields}
+        dtype = np.dtype({"names": ["x", "y", "z"],
+                          "formats": [fm.NUMERIC_TO_DTYPE[fields[a].type] for a in "xyz"],
+                          "offsets": [fields[a].offset for a in "xyz"], "itemsize": value.point_stride})
         rec = np.frombuffer(value.data, dtype=dtype)
         pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
         scene["clouds"].append(geometry.transform_points(pose, pts[:: max(1, len(pts) // 4000)]))
     elif schema == fm.FRAME_TRANSFORM and topic == "/tf":
-        scene.setdefault("tracks", {}).setdefault(value.child_frame_id, []).append(
+        scene.setdefault("tracks", {}).setdefault((scene.get("file", ""), value.child_frame_id), []).append(
             (pose @ _matrix(value.translation, value.rotation))[:3, 3])
     elif schema == "foxglove.CameraCalibration" and value.frame_id not in scene.setdefault("frusta", {}):
         k = np.array(value.K).reshape(3, 3)
@@ -142,10 +143,11 @@ def render(scene: dict, png: Path) -> None:
     for ax, (i, j, name) in zip(axes, views, strict=True):
         for cloud in scene.get("clouds", []):
             ax.scatter(cloud[:, i], cloud[:, j], s=0.3, c="0.6", rasterized=True)
-        for child, points in sorted(scene.get("tracks", {}).items()):
+        for (file, child), points in sorted(scene.get("tracks", {}).items()):
             p = np.array(points)
-            ax.plot(p[:, i], p[:, j], lw=2 if child == "base_link" else 1,
-                    label="ground truth (base_link)" if child == "base_link" else child)
+            truth = child == "base_link"
+            ax.plot(p[:, i], p[:, j], lw=3 if truth else 1, alpha=0.5 if truth else 1.0,
+                    label=f"{'ground truth (base_link)' if truth else child}, {file}")
         for frame, f in scene.get("frusta", {}).items():
             for c in range(1, 5):
                 ax.plot(f[[0, c], i], f[[0, c], j], c="tab:red", lw=0.8)
@@ -171,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     scene: dict = {}
     problems = []
     for path in args.files:
+        scene["file"] = path.name
         problems += check(path, scene if args.png else None)
     for line in problems:
         print(line, file=sys.stderr)
