@@ -3,6 +3,8 @@ own frames, the tree is complete, cameras are calibrated, estimates carry /tf an
 
 from __future__ import annotations
 
+import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -246,3 +248,20 @@ def test_vo_chain_in_odom_agrees_with_the_ground_truth(drive, tmp_path):
     odom = {m.value.child_frame_id: m.value for m in read_all(out)["/tf_static"]}["odom"]
     assert (odom.translation.x, odom.translation.y, odom.translation.z) == pytest.approx((0, 0, 0), abs=1e-9)
     assert abs(odom.rotation.w) == pytest.approx(1.0, abs=1e-12)
+
+
+NODE_CHECK = Path(__file__).resolve().parents[1] / "tools" / "scene_check_node"
+
+
+@pytest.mark.skipif(shutil.which("node") is None or not (NODE_CHECK / "node_modules/@mcap/core").is_dir(),
+                    reason="node and `npm ci --prefix tools/scene_check_node` needed")
+def test_foxglove_typescript_reader_resolves_every_frame(drive, tmp_path):
+    src, _, _ = drive
+    broken = tmp_path / "broken.mcap"
+    with McapWriter(broken, compression="zstd") as w:
+        w.write("/gps/ins", fm.POSE_IN_FRAME, fm.pose_in_frame(5, "world", (0, 0, 0), (0, 0, 0, 1)), 5)
+    res = subprocess.run(["node", str(NODE_CHECK / "check.mjs"), str(src), str(broken)], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 1
+    assert "every frame_id resolves to map (@mcap/core)" in res.stdout
+    assert "broken.mcap: /gps/ins: 1 message(s) whose frame 'world' does not resolve to map" in res.stderr
