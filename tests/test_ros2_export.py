@@ -154,14 +154,14 @@ def test_export_reads_back_with_the_source_values(tmp_path: Path, capsys) -> Non
         "velodyne_left",
         "velodyne_right",
     ]
-    assert {t.header.frame_id for t in tf_static.transforms} == {"vehicle"}
+    assert {t.header.frame_id for t in tf_static.transforms} == {"base_link"}
     tf = bag["/tf"][0][1].transforms[0]
     assert (tf.header.frame_id, tf.child_frame_id, tf.transform.translation.z) == ("map", "base_link", 3.0)
     for (t, odom), m in zip(bag[GT_TOPIC], source[GT_TOPIC], strict=True):
         gt = decode(m)
         p = odom.pose.pose.position
         assert t == m.log_time_ns and np.allclose([p.x, p.y, p.z], gt.position)
-        assert odom.header.frame_id == "world" and odom.child_frame_id == "vehicle"
+        assert odom.header.frame_id == "map" and odom.child_frame_id == "base_link"
     ((t_est, est),) = bag["/unloc/estimate/L1_C1"]
     assert t_est == ESTIMATE["timestamp_ns"] and _ns(est.header.stamp) == ESTIMATE["timestamp_ns"]
     q = est.pose.pose.orientation
