@@ -18,7 +18,7 @@ from tools.fixtures.mcap_dump import metadata, read_all
 from tools.fixtures.oxford import OXFORD_EXTRINSICS
 from tools.fixtures.oxford_sequence import write_oxford_sequence
 from unloc_core import geometry
-from unloc_stream import frames
+from unloc_stream import frames, utm
 from unloc_stream.batch.scoring import score_recorded
 from unloc_stream.cli.main import main
 from unloc_stream.datasets.oxford import sensor_pose_in_vehicle
@@ -142,15 +142,15 @@ def test_tf_follows_the_ground_truth_and_cameras_are_calibrated(drive):
     ("55H", 500000.0, 10_000_000.0, 0.0, 147.0),  # the equator from the south (false northing)
 ])
 def test_utm_to_wgs84_known_points(zone, easting, northing, lat, lon):
-    got = frames.utm_to_wgs84(easting, northing, zone)
+    got = utm.utm_to_wgs84(easting, northing, zone)
     assert got == pytest.approx((lat, lon), abs=1e-6)
 
 
 def test_utm_zones_are_checked():
-    assert frames.parse_zone("30U") == (30, True) and frames.parse_zone("55H") == (55, False)
+    assert utm.parse_zone("30U") == (30, True) and utm.parse_zone("55H") == (55, False)
     for bad in ("", "61U", "30I", "U30", "30UU"):
         with pytest.raises(ValueError, match="UTM zone"):
-            frames.parse_zone(bad)
+            utm.parse_zone(bad)
     assert frames.geographic({"utm_zone": "none", "map_origin_x": "0"}) is None
 
 
@@ -265,3 +265,21 @@ def test_foxglove_typescript_reader_resolves_every_frame(drive, tmp_path):
     assert res.returncode == 1
     assert "every frame_id resolves to map (@mcap/core)" in res.stdout
     assert "broken.mcap: /gps/ins: 1 message(s) whose frame 'world' does not resolve to map" in res.stderr
+
+
+def test_a_utm_like_world_gets_a_grid_corner_origin_and_no_zone(tmp_path):
+    from tools.fixtures.apollo import write_apollo_session
+
+    info = write_apollo_session(tmp_path / "s", frames=4, points=200)
+    table = info.root / "poses" / "gt_poses.txt"
+    rows = [line.split() for line in table.read_text().splitlines()]
+    for r in rows:  # the same drive in UTM-like coordinates (San Jose: ~ 590 km E, 4 136 km N)
+        r[2], r[3] = repr(float(r[2]) + 590_123.0), repr(float(r[3]) + 4_136_456.0)
+    table.write_text("\n".join(" ".join(r) for r in rows) + "\n")
+    out = tmp_path / "a.mcap"
+    assert main(["convert", "apollo", str(tmp_path / "s"), "-o", str(out), "--quiet", "--jobs", "0"]) == 0
+    meta = metadata(out)["frames"]
+    assert (meta["map_origin_x"], meta["map_origin_y"]) == ("500000.0", "4100000.0")
+    assert meta["geographic_origin"] == "none: the UTM zone is unknown" and "utm_zone" not in meta
+    _, p, _ = _poses(read_all(out)["/ground_truth/lidar"])
+    np.testing.assert_allclose(p, np.asarray(info.xyz) + np.array([90_123.0, 36_456.0, 0.0]), atol=1e-6)

@@ -20,6 +20,7 @@ import numpy as np
 
 from unloc_core import geometry
 from unloc_stream import topics
+from unloc_stream.utm import parse_zone, utm_to_wgs84
 
 if TYPE_CHECKING:
     from unloc_stream.datasets.base import Listing, StaticTransform
@@ -29,7 +30,8 @@ NATIVE_WORLD = "world"
 NATIVE_VEHICLE = "vehicle"
 """The vehicle frame of files converted before REP-103 frames (and of a dataset's own extrinsics)."""
 GRID_M = 100_000.0
-"""The map origin of a UTM-like world is the corner of this grid square (m) around the first pose."""
+"""The map origin of a UTM-like world: the first pose's x and y rounded toward zero to this (m), the corner
+of its 100 km UTM grid square."""
 METADATA = "frames"
 """The MCAP metadata record that says how the file's frames are laid out."""
 
@@ -108,7 +110,7 @@ class NativeFrames:
         origin = np.zeros(3)
         if not self.local and first_position is not None:
             enu = rot @ np.asarray(first_position, dtype=np.float64)
-            origin[:2] = np.floor(enu[:2] / GRID_M) * GRID_M
+            origin[:2] = np.trunc(enu[:2] / GRID_M) * GRID_M  # toward zero: a small world keeps 0
         out = np.eye(4)
         out[:3, :3] = rot
         out[:3, 3] = -origin
@@ -128,13 +130,21 @@ def _matrix(tf: StaticTransform) -> np.ndarray:
     return geometry.pose_to_matrix(np.asarray(tf.translation), np.asarray(tf.rotation_xyzw))
 
 
+def map_text(native: NativeFrames) -> str:
+    """The map frame in words: ENU, or the drive's start (odometry, KITTI), or a source's own local map."""
+    if not native.local:
+        return "ENU: x east, y north, z up"
+    if native.world_axes in ("frd", "flu"):
+        return "the drive's start, x forward, y left, z up (no geographic origin)"
+    return f"{native.world}, x east, y north, z up (no geographic origin)"
+
+
 def metadata(native: NativeFrames, origin: np.ndarray) -> dict[str, str]:
     """The `frames` metadata record: the tree, the map's origin and what the dataset's own frames were."""
     geographic = bool(native.utm_zone) and not native.local
     out = {
         "convention": "REP-103/REP-105",
-        "map": "ENU: x east, y north, z up" if not native.local else
-               "the drive's start, x forward, y left, z up (no geographic origin)",
+        "map": map_text(native),
         "base_link": "x forward, y left, z up, at the vehicle frame's origin",
         "optical": "<camera>_optical: z forward, x right, y down",
         "tree": "map -> base_link (/tf, ground truth); base_link -> sensors (/tf_static); "
@@ -324,43 +334,6 @@ def native_poses_from_map(frames_metadata: dict[str, str], positions: np.ndarray
     t_wm, t_bv = native_transforms(frames_metadata)
     mats = t_wm[None] @ geometry.pose_to_matrix(positions, quats_xyzw).reshape(-1, 4, 4) @ t_bv[None]
     return geometry.matrix_to_pose(mats)
-
-
-# --- UTM -> WGS84 --------------------------------------------------------------------------------
-
-_A = 6378137.0
-_F = 1 / 298.257223563
-_K0 = 0.9996
-BANDS = "CDEFGHJKLMNPQRSTUVWX"
-"""UTM latitude bands, south to north; N and later are north of the equator."""
-
-
-def parse_zone(zone: str) -> tuple[int, bool]:
-    """`30U` -> (30, north); `55H` -> (55, south); ValueError on anything else."""
-    text = zone.strip().upper()
-    digits = "".join(ch for ch in text if ch.isdigit())
-    letter = text[len(digits):]
-    if not digits or not 1 <= int(digits) <= 60 or (letter and (len(letter) > 1 or letter not in BANDS)):
-        raise ValueError(f"UTM zone {zone!r} is not a zone number 1..60 and a latitude band letter")
-    return int(digits), (letter or "N") >= "N"
-
-
-def utm_to_wgs84(easting: float, northing: float, zone: str) -> tuple[float, float]:
-    """Latitude and longitude (degrees) of a UTM point, by Krüger's series (sub-millimetre in a zone)."""
-    number, north = parse_zone(zone)
-    n = _F / (2 - _F)
-    a_hat = _A / (1 + n) * (1 + n**2 / 4 + n**4 / 64)
-    beta = (n / 2 - 2 * n**2 / 3 + 37 * n**3 / 96, n**2 / 48 + n**3 / 15, 17 * n**3 / 480)
-    delta = (2 * n - 2 * n**2 / 3 - 2 * n**3, 7 * n**2 / 3 - 8 * n**3 / 5, 56 * n**3 / 15)
-    xi = (northing - (0.0 if north else 10_000_000.0)) / (_K0 * a_hat)
-    eta = (easting - 500_000.0) / (_K0 * a_hat)
-    xi_p = xi - sum(b * math.sin(2 * j * xi) * math.cosh(2 * j * eta) for j, b in enumerate(beta, 1))
-    eta_p = eta - sum(b * math.cos(2 * j * xi) * math.sinh(2 * j * eta) for j, b in enumerate(beta, 1))
-    chi = math.asin(math.sin(xi_p) / math.cosh(eta_p))
-    lat = chi + sum(d * math.sin(2 * j * chi) for j, d in enumerate(delta, 1))
-    lon0 = math.radians(number * 6 - 183)
-    lon = lon0 + math.atan2(math.sinh(eta_p), math.cos(xi_p))
-    return math.degrees(lat), math.degrees(lon)
 
 
 @dataclass(frozen=True)
