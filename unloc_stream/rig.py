@@ -30,7 +30,8 @@ class SensorSpec:
     """Nominal frames per second (a converted drive's: its median frame period)."""
     frame_id: str
     extrinsics: tuple[float, ...] | None = None
-    """The sensor's pose in the vehicle frame: x y z (m), qx qy qz qw; None where the source gives none."""
+    """The sensor's pose in base_link (REP-103: x forward, y left, z up): x y z (m), qx qy qz qw; None where
+    the source gives none."""
 
 
 @dataclass(frozen=True)
