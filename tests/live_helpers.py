@@ -89,8 +89,9 @@ def write_no_sensor_file(path: Path) -> None:
             w.write(GT_TOPIC, "foxglove.PoseInFrame", pose, t)
 
 
-def tiny_checkpoint(path: Path, sensors: tuple[str, ...] = SENSORS) -> Path:
-    """A random-weight checkpoint of a very small custom preset (fast on CPU)."""
+def tiny_checkpoint(path: Path, sensors: tuple[str, ...] = SENSORS, meta: dict | None = None) -> Path:
+    """A random-weight checkpoint of a very small custom preset (fast on CPU); `meta` as training writes it
+    (the frame of its poses, say)."""
     import torch
 
     from unloc_core.checkpoint import save_checkpoint
@@ -103,7 +104,7 @@ def tiny_checkpoint(path: Path, sensors: tuple[str, ...] = SENSORS) -> Path:
                  cbd_channels=(8, 8, 8, 8), point_mlp=(8, 8), resnet_width=8, resnet_layers=(1, 1),
                  ft_channels=((8,), (8,), (8,)), feature_dim=16, num_slots=2, slot_iters=1,
                  slot_mlp_hidden=16, shared_fc=(16,), head_fc=(16,))
-    save_checkpoint(path, UnLoc(cfg), PoseNormalizer((100.0, 200.0, 0.0), 10.0), list(sensors))
+    save_checkpoint(path, UnLoc(cfg), PoseNormalizer((100.0, 200.0, 0.0), 10.0), list(sensors), meta)
     return path
 
 

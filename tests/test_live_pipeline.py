@@ -26,6 +26,7 @@ from unloc_stream.live.recorder import recorder_token_key
 from unloc_stream.live.worker import status_key, worker_token_key
 from unloc_stream.mcap import schemas
 from unloc_stream.mcap.reader import McapReader, decode
+from unloc_stream.utm import utm_to_wgs84
 
 
 def _read(path: Path) -> dict[str, list]:
@@ -37,7 +38,9 @@ def _read(path: Path) -> dict[str, list]:
 
 
 def test_pipeline_replays_localizes_records_and_sums_up(tmp_path: Path) -> None:
-    ckpt = tiny_checkpoint(tmp_path / "tiny.pt")
+    # Trained (as its meta says) on a map with a UTM origin: the worker also gives LocationFix.
+    frame = {"frame_id": "map", "map_origin": [600000.0, 5700000.0, 0.0], "utm_zone": "30U"}
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt", meta={"frame": frame})
     drive = tmp_path / "drive.mcap"
     counts = write_drive(drive, seconds=1.5)
     out = tmp_path / "poses.mcap"
@@ -79,6 +82,11 @@ def test_pipeline_replays_localizes_records_and_sums_up(tmp_path: Path) -> None:
     assert len(tfs) == len(ests) and {(t.parent_frame_id, t.child_frame_id) for t in tfs} == {
         ("map", "base_link/worker")}
     assert [float(t.translation[0]) for t in tfs] == [e["pose"]["position"]["x"] for e in ests]
+    fixes = [decode(m) for m in msgs["/unloc/fix/worker"]]
+    p = ests[0]["pose"]["position"]
+    lat, lon = utm_to_wgs84(600000.0 + p["x"], 5700000.0 + p["y"], "30U")
+    assert len(fixes) == len(ests) and (fixes[0].latitude, fixes[0].longitude) == pytest.approx((lat, lon))
+    assert fixes[0].frame_id == "base_link/worker"
     # The worker's status is on the drive's clock, so the recording keeps the drive's timeline.
     drive_times = [m.log_time_ns for topic in counts for m in msgs[topic]]
     status_times = [m.log_time_ns for m in msgs["/unloc/worker/worker/status"]]

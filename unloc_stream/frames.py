@@ -385,6 +385,16 @@ def pose_frame(frames_metadata: dict[str, str] | None) -> dict[str, Any]:
             "utm_zone": frames_metadata.get("utm_zone", "")}
 
 
+def frame_geographic(frame: dict[str, Any]) -> Geographic | None:
+    """The UTM origin of a recorded pose frame (`pose_frame`, a checkpoint's `meta.frame`); None where it
+    has none."""
+    if frame.get("frame_id") != topics.WORLD_FRAME:
+        return None
+    origin = frame.get("map_origin") or []
+    return geographic({"utm_zone": str(frame.get("utm_zone", "")),
+                       **{f"map_origin_{a}": str(v) for a, v in zip("xyz", origin, strict=False)}})
+
+
 def frame_text(frame: dict[str, Any]) -> str:
     """A recorded pose frame in words: `map (origin 600000, 5700000, 0; zone 30U)` or `world`."""
     if frame.get("frame_id") != topics.WORLD_FRAME:
@@ -418,7 +428,17 @@ class EstimateFrames:
             return
         writer.write(topics.TF, fm.FRAME_TRANSFORM, fm.frame_transform(
             stamp, frame_id, topics.estimate_frame(name), list(position), list(quat)), stamp)
-        if self.geo is not None:
-            lat, lon, alt = self.geo.lat_lon_alt(np.asarray(position, dtype=np.float64))
-            writer.write(topics.estimate_fix_topic(name), fm.LOCATION_FIX,
-                         fm.location_fix(stamp, topics.estimate_frame(name), lat, lon, alt), stamp)
+        fix = estimate_fix(self.geo, stamp, name, position)
+        if fix is not None:
+            writer.write(topics.estimate_fix_topic(name), fm.LOCATION_FIX, fix, stamp)
+
+
+def estimate_fix(geo: Geographic | None, stamp: int, name: str, position: Any) -> Any:
+    """The foxglove.LocationFix of an estimate's map position (frame `base_link/<name>`); None without a
+    geographic origin."""
+    from unloc_stream.mcap import foxglove_msgs as fm
+
+    if geo is None:
+        return None
+    lat, lon, alt = geo.lat_lon_alt(np.asarray(position, dtype=np.float64))
+    return fm.location_fix(stamp, topics.estimate_frame(name), lat, lon, alt)

@@ -27,9 +27,11 @@ import numpy as np
 
 from unloc_core.sensors import SENSOR_MODALITY, resolve_sensor, short_name
 from unloc_stream.errors import NetworkError
+from unloc_stream.frames import Geographic, estimate_fix, frame_geographic
 from unloc_stream.topics import (
     TF,
     WORLD_FRAME,
+    estimate_fix_topic,
     estimate_frame,
     estimate_pose_topic,
     estimate_topic,
@@ -105,6 +107,8 @@ class Predictor:
         self.fusion = fusion
         self.frame_id = WORLD_FRAME
         """The frame of the checkpoint's training poses, which its estimates are in (`map` unless it says)."""
+        self.geo: Geographic | None = None
+        """That map's UTM origin, where the checkpoint records one: estimates go out as LocationFix too."""
 
     @staticmethod
     def from_checkpoint(path: Path, device: str = "cpu", fusion: str = "auto", refine: str = "auto"
@@ -119,6 +123,7 @@ class Predictor:
         pred = Predictor(loc, model_id, sensors, loc.fusion.describe())
         frame = getattr(loc, "meta", {}).get("frame") or {}
         pred.frame_id = str(frame.get("frame_id") or WORLD_FRAME)
+        pred.geo = frame_geographic(frame)
         return pred
 
     def warm_up(self) -> float:
@@ -481,6 +486,9 @@ class Worker:
         publishers["pose"].put(pose_pb.SerializeToString(), pace_ns)
         tf = frame_transform(int(pace_ns), frame_id, estimate_frame(self.opts.name), pos, quat)
         publishers["tf"].put(tf.SerializeToString(), pace_ns)
+        if "fix" in publishers:
+            fix = estimate_fix(self.predictor.geo, int(pace_ns), self.opts.name, pos)
+            publishers["fix"].put(fix.SerializeToString(), pace_ns)
         publishers["estimate"].put(json.dumps(estimate).encode(), pace_ns)
         if "ros2" in publishers:
             publishers["ros2"].put_pose(int(pace_ns), frame_id, pos, quat)
@@ -576,6 +584,10 @@ class Worker:
                                             ("tf", TF, "foxglove.FrameTransform"),
                                             ("status", worker_status_topic(name), "unloc.WorkerStatus"))
             }
+            if getattr(self.predictor, "geo", None) is not None:
+                publishers["fix"] = TopicPublisher(
+                    self.session, self.prefix, _schema_info(estimate_fix_topic(name), "foxglove.LocationFix"),
+                    schemas)
             if self.opts.ros2_domain is not None:
                 from unloc_stream.live.ros2_live import Ros2PosePublisher
 
