@@ -283,3 +283,20 @@ def test_a_utm_like_world_gets_a_grid_corner_origin_and_no_zone(tmp_path):
     assert meta["geographic_origin"] == "none: the UTM zone is unknown" and "utm_zone" not in meta
     _, p, _ = _poses(read_all(out)["/ground_truth/lidar"])
     np.testing.assert_allclose(p, np.asarray(info.xyz) + np.array([90_123.0, 36_456.0, 0.0]), atol=1e-6)
+
+
+def test_a_drive_through_a_ros2_bag_keeps_its_frames(drive, tmp_path):
+    from unloc_stream.batch.ros2_export import export_ros2
+
+    src, msgs, _ = drive
+    export_ros2(src, tmp_path / "bag", progress=False)
+    out = tmp_path / "back.mcap"
+    spec = "mono_left=/mono_left,velodyne_left=/velodyne_left,poses=/ground_truth/velodyne_left"
+    assert main(["convert", "rosbag", str(tmp_path / "bag"), "-o", str(out), "--map", spec, "--quiet"]) == 0
+    before = {m.value.child_frame_id: m.value for m in msgs["/tf_static"]}
+    after = {m.value.child_frame_id: m.value for m in read_all(out)["/tf_static"]}
+    for child in ("mono_left", "mono_left_optical", "velodyne_left"):
+        a, b = after[child], before[child]
+        assert a.parent_frame_id == b.parent_frame_id
+        assert [a.rotation.x, a.rotation.y, a.rotation.z, a.rotation.w] == pytest.approx(
+            [b.rotation.x, b.rotation.y, b.rotation.z, b.rotation.w])

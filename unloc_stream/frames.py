@@ -193,7 +193,10 @@ def to_rep103(listing: Listing, native: NativeFrames) -> None:
             tf = StaticTransform(topics.VEHICLE_FRAME, tf.child, p, q)
         placed.append(tf)
     cameras = sorted({(f.sensor, f.frame_id) for f in listing.frames if _is_camera(f.sensor)})
+    given = {tf.child for tf in placed}
     for _, frame in cameras:
+        if optical_frame(frame) in given:  # the source places it (a bag exported by unloc)
+            continue
         rot = np.eye(4)
         rot[:3, :3] = OPTICAL_IN[native.camera_axes]
         p, q = _pose(rot)

@@ -26,7 +26,7 @@ from unloc_stream import topics
 from unloc_stream.datasets.base import Dataset, Listing, SourceFrame, StaticTransform, in_window, window_ns
 from unloc_stream.datasets.decoding import DecodeResult, point_cloud_result
 from unloc_stream.errors import ConfigError, FormatError, InputError
-from unloc_stream.frames import NATIVE_VEHICLE, NativeFrames
+from unloc_stream.frames import NATIVE_VEHICLE, NativeFrames, optical_frame
 from unloc_stream.mcap import foxglove_msgs as fm
 
 POSE_KEY = "poses"
@@ -263,23 +263,29 @@ class RosbagDataset(Dataset):
         reader: Any, by_topic: dict[str, Any], ros_frames: dict[str, str]
     ) -> list[StaticTransform]:
         """Each sensor's pose in its parent from /tf_static (the parent named as in the bag), else at the
-        vehicle frame's origin."""
+        vehicle frame's origin; and a sensor's `<frame>_optical` under it where the bag has one (a bag
+        written by `unloc export ros2`), which then replaces the optical frame taken as the sensor's own."""
         found: dict[str, StaticTransform] = {}
+        optical: list[StaticTransform] = []
         conn = by_topic.get("/tf_static")
         if conn is not None:
             child_of = {frame_id: sensor for sensor, frame_id in ros_frames.items()}
             for c, _t, raw in reader.messages(connections=[conn]):
                 for tf in reader.deserialize(raw, c.msgtype).transforms:
+                    t, q = tf.transform.translation, tf.transform.rotation
                     sensor = child_of.get(tf.child_frame_id)
                     if sensor is not None:
-                        t, q = tf.transform.translation, tf.transform.rotation
                         found[sensor] = StaticTransform(
                             tf.header.frame_id, sensor, (t.x, t.y, t.z), (q.x, q.y, q.z, q.w)
                         )
+                    sensor = child_of.get(tf.header.frame_id)
+                    if sensor is not None and tf.child_frame_id == optical_frame(tf.header.frame_id):
+                        optical.append(StaticTransform(sensor, optical_frame(sensor), (t.x, t.y, t.z),
+                                                       (q.x, q.y, q.z, q.w)))
         return [
             found.get(s, StaticTransform(NATIVE_VEHICLE, s, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)))
             for s in sorted(ros_frames)
-        ]
+        ] + optical
 
 
 def decode_bag_frame(frame: SourceFrame) -> DecodeResult:
