@@ -82,7 +82,7 @@ class Localizer:
                  meta: Mapping[str, object] | None = None) -> None:
         self.device = resolve_device(device)
         self.meta = dict(meta or {})
-        """The checkpoint's free metadata (its training run)."""
+        """The checkpoint's meta (its training files, the frame of their poses, ...)."""
         self.fusion = fusion or Fusion()
         self.model = model.to(self.device).eval()
         self.cfg = model.cfg

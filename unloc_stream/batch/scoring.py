@@ -34,6 +34,7 @@ from unloc_stream.batch.samples import (
     read_samples,
 )
 from unloc_stream.errors import ConfigError, FormatError, InputError, UnlocError
+from unloc_stream.frames import frames_metadata_of
 from unloc_stream.progress import Progress
 from unloc_stream.rig import default_sensors, known_sensors, paper_sensors
 
@@ -217,6 +218,7 @@ def score_with_model(
         fuser = choose_fusion(fusion, ckpt.meta, ckpt.sensors, str(model_path), refined=mode != "none")
     except ValueError as exc:
         raise UnlocError(str(exc)) from None
+    check_model_frame(model_path, ckpt.meta, path)
     try:
         requested = list(known_sensors(ckpt.sensor_set).resolve_many(sensors)) if sensors else None
     except ValueError as exc:
@@ -234,7 +236,8 @@ def score_with_model(
                 "refine": mode}
     sink_kind = SinkProcess if feeder is not None else EstimateSink
     try:
-        sink = sink_kind(out_path, combos, samples, metadata, ckpt.model_id, fuser)
+        sink = sink_kind(out_path, combos, samples, metadata, ckpt.model_id, fuser,
+                         frames_metadata_of(path))
         try:
             try:
                 model = ckpt.build_model()
@@ -347,8 +350,9 @@ def _score(
 # --- scoring estimates already in a file ---------------------------------------------------------
 
 
-def _truth_from(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str] | None:
-    """Dense truth of a file: every `/ground_truth/<sensor>` pose and every sample pose, merged by time."""
+def _truth_from(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, set[str]] | None:
+    """Dense truth of a file: every `/ground_truth/<sensor>` pose and every sample pose, merged by time
+    (with the topics read and the frames their poses are in)."""
     from unloc_stream.mcap.reader import McapReader, decode
 
     with McapReader(path) as reader:
@@ -360,8 +364,10 @@ def _truth_from(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str] | 
         stamps: list[int] = []
         pos: list[list[float]] = []
         quat: list[list[float]] = []
+        frame_ids: set[str] = set()
         for msg in reader.messages(topics=wanted):
             d = decode(msg)
+            frame_ids.add(str(d.get("frame_id", "")) if msg.topic == topics.SAMPLES else d.frame_id)
             if msg.topic == topics.SAMPLES:
                 p, o = d["pose"]["position"], d["pose"]["orientation"]
                 stamps.append(int(d["timestamp_ns"]))
@@ -379,7 +385,34 @@ def _truth_from(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str] | 
     keep = np.concatenate([[True], np.diff(t) > 0])
     p_arr = np.asarray(pos, dtype=np.float64)[order][keep]
     q_arr = np.asarray(quat, dtype=np.float64)[order][keep]
-    return t[keep], p_arr, q_arr, ", ".join(wanted)
+    return t[keep], p_arr, q_arr, ", ".join(wanted), frame_ids
+
+
+def check_model_frame(model_path: Path, meta: dict, path: Path) -> None:
+    """UnlocError when the checkpoint was trained on poses in another frame than the file's (a checkpoint
+    that does not record its frame is taken as it is)."""
+    from unloc_stream.frames import frame_text, frames_metadata_of, pose_frame
+
+    trained = meta.get("frame") if isinstance(meta, dict) else None
+    if not trained:
+        return
+    here = pose_frame(frames_metadata_of(path))
+    if trained != here:
+        raise UnlocError(f"{model_path}: trained on poses in {frame_text(trained)} but {path} has them in "
+                         f"{frame_text(here)}: its estimates would not be comparable; train on drives "
+                         "converted alike")
+
+
+def check_same_frame(poses_path: Path, estimate_frames: set[str], truth_path: Path, truth_frames: set[str]
+                     ) -> None:
+    """UnlocError when the estimates and the truth are in different frames (a file converted before the
+    REP-103 frames holds `world` poses, one converted since `map` poses): their errors would mean nothing."""
+    est, truth = estimate_frames - {""}, truth_frames - {""}
+    if est and truth and est != truth:
+        raise UnlocError(
+            f"{poses_path}: the estimates are in frame {', '.join(sorted(est))} but the truth of "
+            f"{truth_path} in {', '.join(sorted(truth))}: score them against the file they were made from, "
+            "or convert the drive again and score again")
 
 
 def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreResult:
@@ -402,8 +435,10 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
                 "give --model to run a model over the samples instead"
             )
         rows: dict[str, list[tuple[int, int, list[float]]]] = {}
+        estimate_frames: set[str] = set()
         for msg in reader.messages(topics=est_topics):
             d = decode(msg)
+            estimate_frames.add(str(d.get("frame_id", "")) if isinstance(d, dict) else "")
             name = msg.topic[len(ESTIMATE_PREFIX) :]
             try:
                 p, o = d["pose"]["position"], d["pose"]["orientation"]
@@ -427,7 +462,8 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
             f"{truth_src}: no ground truth: neither {topics.SAMPLES} nor /ground_truth/<sensor> topics; "
             "give --truth SOURCE.mcap (the converted file the poses were made from)"
         )
-    t_times, t_pos, t_quat, truth_topics = truth
+    t_times, t_pos, t_quat, truth_topics, truth_frames = truth
+    check_same_frame(poses_path, estimate_frames, truth_src, truth_frames)
     tracks: dict[str, Track] = {}
     notes = [f"truth: {truth_src} ({truth_topics}), interpolated at each estimate's time"]
     count = 0

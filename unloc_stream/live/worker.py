@@ -27,9 +27,13 @@ import numpy as np
 
 from unloc_core.sensors import Modality, SensorSet
 from unloc_stream.errors import NetworkError
+from unloc_stream.frames import Geographic, estimate_fix, frame_geographic
 from unloc_stream.rig import Rig, default_rig, default_sensors, known_sensors
 from unloc_stream.topics import (
+    TF,
     WORLD_FRAME,
+    estimate_fix_topic,
+    estimate_frame,
     estimate_pose_topic,
     estimate_topic,
     sensor_topic,
@@ -122,6 +126,10 @@ class Predictor:
         """The model's sensors with their modalities (None: the default rig's)."""
         self.rig = rig
         """The rig the model was trained on (its checkpoint's), None where it records none."""
+        self.frame_id = WORLD_FRAME
+        """The frame of the checkpoint's training poses, which its estimates are in (`map` unless it says)."""
+        self.geo: Geographic | None = None
+        """That map's UTM origin, where the checkpoint records one: estimates go out as LocationFix too."""
 
     @staticmethod
     def from_checkpoint(path: Path, device: str = "cpu", fusion: str = "auto", refine: str = "auto"
@@ -135,8 +143,12 @@ class Predictor:
         model_id = str(getattr(loc, "model_id", "") or "unknown")
         recorded = loc.meta.get("rig")
         rig = Rig.from_dict(recorded, f"{path}: meta") if recorded is not None else None
-        return Predictor(loc, model_id, loc.sensors, loc.fusion.describe(None, loc.sensor_set.labels()),
+        pred = Predictor(loc, model_id, loc.sensors, loc.fusion.describe(None, loc.sensor_set.labels()),
                          loc.sensor_set, rig)
+        frame = loc.meta.get("frame") or {}
+        pred.frame_id = str(frame.get("frame_id") or WORLD_FRAME)
+        pred.geo = frame_geographic(frame)
+        return pred
 
     def warm_up(self) -> float:
         """One prediction from dummy frames before the first real one (`Localizer.warm_up`); seconds."""
@@ -491,26 +503,32 @@ class Worker:
 
     def _publish(self, publishers: dict[str, Any], frames: dict[str, Any], pace: str, est: Estimate,
                  arrival: float) -> None:
-        from unloc_stream.mcap.foxglove_msgs import pose_in_frame
+        from unloc_stream.mcap.foxglove_msgs import frame_transform, pose_in_frame
 
         pace_ns = self.states[pace].frame_ns
+        frame_id = getattr(self.predictor, "frame_id", WORLD_FRAME)
         order = list(frames)  # selection order, as gathered (the selection may change meanwhile)
         latency_ms = (time.monotonic() - arrival) * 1e3
         pos = [float(v) for v in est.position]
         quat = [float(v) for v in est.orientation_xyzw]
         estimate = {
-            "timestamp_ns": int(pace_ns), "frame_id": WORLD_FRAME,
+            "timestamp_ns": int(pace_ns), "frame_id": frame_id,
             "pose": {"position": dict(zip("xyz", pos, strict=True)),
                      "orientation": dict(zip("xyzw", quat, strict=True))},
             "combination": "+".join(self.known.short_name(s) for s in order),
             "sensors": [{"sensor": s, "timestamp_ns": int(self.states[s].frame_ns)} for s in order],
             "model_id": self.predictor.model_id, "latency_ms": round(latency_ms, 3),
         }
-        pose_pb = pose_in_frame(int(pace_ns), WORLD_FRAME, np.asarray(pos), np.asarray(quat))
+        pose_pb = pose_in_frame(int(pace_ns), frame_id, np.asarray(pos), np.asarray(quat))
         publishers["pose"].put(pose_pb.SerializeToString(), pace_ns)
+        tf = frame_transform(int(pace_ns), frame_id, estimate_frame(self.opts.name), pos, quat)
+        publishers["tf"].put(tf.SerializeToString(), pace_ns)
+        if "fix" in publishers:
+            fix = estimate_fix(self.predictor.geo, int(pace_ns), self.opts.name, pos)
+            publishers["fix"].put(fix.SerializeToString(), pace_ns)
         publishers["estimate"].put(json.dumps(estimate).encode(), pace_ns)
         if "ros2" in publishers:
-            publishers["ros2"].put_pose(int(pace_ns), WORLD_FRAME, pos, quat)
+            publishers["ros2"].put_pose(int(pace_ns), frame_id, pos, quat)
         with self._lock:
             self.estimates += 1
             self.latencies.append(latency_ms)
@@ -600,8 +618,13 @@ class Worker:
                 role: TopicPublisher(self.session, self.prefix, _schema_info(topic, schema), schemas)
                 for role, topic, schema in (("pose", estimate_pose_topic(name), "foxglove.PoseInFrame"),
                                             ("estimate", estimate_topic(name), "unloc.PoseEstimate"),
+                                            ("tf", TF, "foxglove.FrameTransform"),
                                             ("status", worker_status_topic(name), "unloc.WorkerStatus"))
             }
+            if getattr(self.predictor, "geo", None) is not None:
+                publishers["fix"] = TopicPublisher(
+                    self.session, self.prefix, _schema_info(estimate_fix_topic(name), "foxglove.LocationFix"),
+                    schemas)
             if self.opts.ros2_domain is not None:
                 from unloc_stream.live.ros2_live import Ros2PosePublisher
 
