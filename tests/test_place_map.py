@@ -135,26 +135,33 @@ def test_the_map_round_trips_through_a_weights_only_checkpoint(tmp_path: Path) -
     np.testing.assert_allclose(pred.fused.position, pos[5], atol=1e-6)
 
 
-def test_a_version_1_map_reads_with_the_grid_maxed_over_rings_as_it_was_built() -> None:
+def test_a_version_1_map_reads_with_the_grid_maxed_over_rings_only_as_it_was_built() -> None:
     torch.manual_seed(0)
     model, pre = UnLoc(CFG).eval(), Preprocessor(CFG)
     pm = _map(model, pre, list(range(N)))
     state = pm.to_state()
-    assert state["version"] == 2 and state["settings"]["lidar_pool"] == "avg"
+    assert state["version"] == 2 and state["settings"]["avg_rings"] == 12
     state["version"] = 1
-    del state["settings"]["lidar_pool"]
+    del state["settings"]["avg_rings"]
     old = PlaceMap.from_state(state, "old.pt")
-    assert old.settings.lidar_pool == "max" and old.settings.rings == pm.settings.rings
-    batch = pre.collate("L1", [pre.prepare("L1", f) for f in _frames()[2][:3]])
+    assert old.settings.avg_rings == 0 and old.settings.rings == pm.settings.rings
+    batch = pre.collate(L1, [pre.prepare(L1, f) for f in _frames()[2][:3]])
     with torch.no_grad():
-        avg = raw_descriptor(model, batch, MapSettings(rings=6))
-        top = raw_descriptor(model, batch, MapSettings(rings=6, lidar_pool="max"))
-    assert avg.shape == top.shape and not torch.allclose(avg, top)
+        both = raw_descriptor(model, batch, MapSettings(rings=12, avg_rings=6))
+        maxed = raw_descriptor(model, batch, MapSettings(rings=12, avg_rings=0))
+        maxed6 = raw_descriptor(model, batch, MapSettings(rings=6, avg_rings=0))
+    # side by side, each view centred and of unit length: both count alike in the cosine
+    half = maxed.shape[1]
+    assert both.shape[1] == half + maxed6.shape[1]
+    np.testing.assert_allclose(both[:, :half].norm(dim=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(both[:, half:].norm(dim=1), 1.0, atol=1e-5)
+    torch.testing.assert_close(both[:, :half], maxed / maxed.norm(dim=1, keepdim=True))
+    assert not torch.allclose(both[:, half:], maxed6 / maxed6.norm(dim=1, keepdim=True), atol=1e-3)
     state["version"] = 3
     with pytest.raises(ValueError, match=r"old\.pt: place map version 3, this unloc reads 1 to 2"):
         PlaceMap.from_state(state, "old.pt")
     with pytest.raises(ValueError, match="bad place-map settings"):
-        MapSettings(lidar_pool="sum")
+        MapSettings(avg_rings=-1)
 
 
 def test_train_stores_a_map_and_score_retrieves_beside_the_baseline(tmp_path: Path,

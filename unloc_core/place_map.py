@@ -5,7 +5,8 @@ This goes beyond the paper (which regresses the pose only). Absolute pose regres
 drives learns the training frames rather than the places, so a frame of another day regresses far off,
 while the network's early features still say which training frame looks alike. The descriptor is taken
 where the features are still spatial: for LiDAR the point MLP's features scattered into the cylinder grid
-(max over z, averaged to `rings` × all sectors); for cameras the ResNet prefix's feature map (average-pooled
+(max over z; max-pooled to `rings` × all sectors beside averaged to `avg_rings` × all sectors, each view
+unit-normalised); for cameras the ResNet prefix's feature map (average-pooled
 to `side` × `side`); for radar its first convolution (`radar_side` × `radar_side`). Each is centred,
 projected on the map's principal axes and normalised, so a dot product is a cosine similarity. The pose
 is the mean of the best `k` map frames that lie within `radius_m` of the best one (interpolating between
@@ -28,22 +29,23 @@ from unloc_core.preprocess import SensorBatch, cylinder_features, point_rows
 from unloc_core.sensors import Modality
 
 DESCRIPTOR_VERSION = 2
-"""2: LiDAR grids averaged over rings, 512 axes (version 1, read too: maxed, 256 axes)."""
+"""2: LiDAR grids maxed and averaged over rings, 512 axes (version 1, read too: maxed only, 256 axes)."""
 
 
 @dataclass(frozen=True)
 class MapSettings:
     """Descriptor and neighbour settings; stored with the map."""
 
-    rings: int = 12
+    rings: int = 24
     side: int = 6
     radar_side: int = 24
     dims: int = 512
-    # Averaging the grid's rings keeps every cell's evidence, where the maximum keeps the one strongest
-    # cell: on the accuracy bench the maximum put 2-3 of 158 test frames 45-190 m off (L1 1.85 m mean,
-    # L2 1.87 m) and the average none (0.31 m, 0.28 m). 512 axes for the same reason: 256 lost the
-    # low-variance directions that tell two similar streets apart (L1 0.35 m, max 2.8 m).
-    lidar_pool: str = "avg"
+    # The LiDAR grid is also averaged to `avg_rings` (0: not): the maximum keeps each cell's strongest
+    # feature, the average every feature's evidence, and each view alone put 1-3 of the accuracy bench's
+    # 158 test frames 45-190 m off (a near tie with a far street; L1 1.85 m / 0.91 m mean) where the
+    # two side by side put none (0.29 m, max 1.0 m; tools/bench/accuracy.py). 512 axes, not 256, keep
+    # the low-variance directions that tell two similar streets apart.
+    avg_rings: int = 12
     k: int = 4
     radius_m: float = 3.0
     # Also compare LiDAR and radar frames turned by 180° about the vertical: a street driven the other
@@ -53,11 +55,11 @@ class MapSettings:
 
     def __post_init__(self) -> None:
         if (min(self.rings, self.side, self.radar_side, self.dims, self.k) < 1 or not self.radius_m > 0
-                or self.lidar_pool not in ("avg", "max")):
+                or self.avg_rings < 0):
             raise ValueError(f"bad place-map settings {self}")
 
 
-_SETTING_KEYS = ("rings", "side", "radar_side", "dims", "k", "radius_m", "turned", "lidar_pool")
+_SETTING_KEYS = ("rings", "side", "radar_side", "dims", "k", "radius_m", "turned", "avg_rings")
 _TURN = np.array([0.0, 0.0, 1.0, 0.0])  # 180° about z (x, y, z, w)
 
 
@@ -90,8 +92,12 @@ def raw_descriptor(model: torch.nn.Module, batch: SensorBatch, settings: MapSett
         dense = dense.scatter_reduce(0, cells[:, None].expand(-1, c), x.features, "amax", include_self=True)
         dense = torch.where(dense < -1e3, torch.zeros_like(dense), dense)
         grid = dense.view(batch.size, rho, theta, c).permute(0, 3, 1, 2)
-        pool = F.adaptive_avg_pool2d if settings.lidar_pool == "avg" else F.adaptive_max_pool2d
-        pooled = pool(grid, (min(settings.rings, rho), theta))
+        views = [F.adaptive_max_pool2d(grid, (min(settings.rings, rho), theta))]
+        if settings.avg_rings:
+            views.append(F.adaptive_avg_pool2d(grid, (min(settings.avg_rings, rho), theta)))
+        if len(views) > 1:
+            return torch.cat([_unit(_centred(v)) for v in views], dim=1)
+        pooled = views[0]
     else:
         stream = model.image_stream(batch.sensor, batch.modality)
         img = batch.tensors["image"]
@@ -101,8 +107,16 @@ def raw_descriptor(model: torch.nn.Module, batch: SensorBatch, settings: MapSett
             pooled = F.adaptive_avg_pool2d(stream.radar_conv(img), settings.radar_side)
         else:
             pooled = F.adaptive_avg_pool2d(stream.resnet(img), settings.side)
+    return _centred(pooled)
+
+
+def _centred(pooled: torch.Tensor) -> torch.Tensor:
     flat = pooled.flatten(1).float()
     return flat - flat.mean(dim=1, keepdim=True)
+
+
+def _unit(x: torch.Tensor) -> torch.Tensor:
+    return x / x.norm(dim=1, keepdim=True).clamp(min=1e-9)
 
 
 @dataclass
@@ -118,7 +132,7 @@ class SensorPlaces:
     def project(self, raw: torch.Tensor) -> torch.Tensor:
         """Raw (B, F) features → unit (B, d) descriptors in this map's space."""
         z = (raw.float() - self.mean) @ self.axes
-        return z / z.norm(dim=1, keepdim=True).clamp(min=1e-9)
+        return _unit(z)
 
 
 def fit_places(raw: torch.Tensor, positions: np.ndarray, quats_xyzw: np.ndarray, dims: int) -> SensorPlaces:
@@ -184,7 +198,7 @@ class PlaceMap:
             "version": DESCRIPTOR_VERSION,
             "settings": {k: getattr(self.settings, k) for k in _SETTING_KEYS},
             "sensors": {
-                s: {"mean": p.mean, "axes": p.axes, "descriptors": p.descriptors.half(),
+                s: {"mean": p.mean, "axes": p.axes.half(), "descriptors": p.descriptors.half(),
                     "positions": torch.from_numpy(p.positions), "quats": torch.from_numpy(p.quats_xyzw)}
                 for s, p in self.sensors.items()
             },
@@ -199,7 +213,7 @@ class PlaceMap:
                                  f"{DESCRIPTOR_VERSION}")
             stored = dict(state["settings"])
             if state["version"] == 1:
-                stored["lidar_pool"] = "max"
+                stored["avg_rings"] = 0
             settings = MapSettings(**{k: stored[k] for k in _SETTING_KEYS if k in stored})
             sensors = {}
             for name, p in state["sensors"].items():
