@@ -149,19 +149,21 @@ def test_a_version_1_map_reads_with_the_grid_maxed_over_rings_only_as_it_was_bui
     with torch.no_grad():
         both = raw_descriptor(model, batch, MapSettings(rings=12, avg_rings=6))
         maxed = raw_descriptor(model, batch, MapSettings(rings=12, avg_rings=0))
-        maxed6 = raw_descriptor(model, batch, MapSettings(rings=6, avg_rings=0))
+        averaged = raw_descriptor(model, batch, MapSettings(rings=0, avg_rings=6))
     # side by side, each view centred and of unit length: both count alike in the cosine
     half = maxed.shape[1]
-    assert both.shape[1] == half + maxed6.shape[1]
+    assert both.shape[1] == half + averaged.shape[1]
     np.testing.assert_allclose(both[:, :half].norm(dim=1), 1.0, atol=1e-5)
     np.testing.assert_allclose(both[:, half:].norm(dim=1), 1.0, atol=1e-5)
     torch.testing.assert_close(both[:, :half], maxed / maxed.norm(dim=1, keepdim=True))
-    assert not torch.allclose(both[:, half:], maxed6 / maxed6.norm(dim=1, keepdim=True), atol=1e-3)
+    torch.testing.assert_close(both[:, half:], averaged / averaged.norm(dim=1, keepdim=True))
     state["version"] = 3
     with pytest.raises(ValueError, match=r"old\.pt: place map version 3, this unloc reads 1 to 2"):
         PlaceMap.from_state(state, "old.pt")
     with pytest.raises(ValueError, match="bad place-map settings"):
         MapSettings(avg_rings=-1)
+    with pytest.raises(ValueError, match="bad place-map settings"):
+        MapSettings(rings=0, avg_rings=0)
 
 
 def test_train_stores_a_map_and_score_retrieves_beside_the_baseline(tmp_path: Path,
@@ -226,3 +228,21 @@ def test_the_prepared_input_cache_cannot_run_code(tmp_path: Path) -> None:
     assert torch.equal(*feats)
     _, third, hit = load_prepared(*args)
     assert hit and third[0]["velodyne_left"].timestamp_ns == first[0]["velodyne_left"].timestamp_ns
+
+
+def test_the_descriptor_benchmark_places_a_mapped_drive_on_itself_with_every_variant(tmp_path: Path) -> None:
+    from tools.bench import place_descriptors
+
+    drive = write_drive(tmp_path / "d.mcap", n_samples=12, sensors=(L1, "radar"))
+    sensors = default_sensors().subset((L1, "radar"))
+    torch.manual_seed(0)
+    ckpt = tmp_path / "m.pt"
+    save_checkpoint(ckpt, UnLoc(CFG, sensors), PoseNormalizer.fit(_frames()[0]), sensors)
+    out = tmp_path / "figures.json"
+    assert place_descriptors.main(["--model", str(ckpt), "--map", str(drive), "--queries", str(drive),
+                                   "--workers", "0", "-q", "--json", str(out)]) == 0
+    results = json.loads(out.read_text())["results"]
+    assert list(results) == [L1] and list(results[L1]) == list(place_descriptors.VARIANTS)
+    for figures in results[L1].values():
+        # every sample's LiDAR frame is in the map: found at (or beside) its own pose
+        assert figures["count"] == 12 and figures["far"] == 0 and figures["max_m"] < 0.5

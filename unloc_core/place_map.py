@@ -40,11 +40,11 @@ class MapSettings:
     side: int = 6
     radar_side: int = 24
     dims: int = 512
-    # The LiDAR grid is also averaged to `avg_rings` (0: not): the maximum keeps each cell's strongest
-    # feature, the average every feature's evidence, and each view alone put 1-3 of the accuracy bench's
-    # 158 test frames 45-190 m off (a near tie with a far street; L1 1.85 m / 0.91 m mean) where the
-    # two side by side put none (0.29 m, max 1.0 m; tools/bench/accuracy.py). 512 axes, not 256, keep
-    # the low-variance directions that tell two similar streets apart.
+    # The LiDAR grid is maxed to `rings` and averaged to `avg_rings` (0: that view left out). The maximum
+    # keeps each cell's strongest feature, the average every feature's evidence; each view alone put 1-3
+    # of the accuracy bench's 158 test frames 45-190 m off (a near tie with a far street), the two side
+    # by side none, and 512 axes keep the low-variance directions that tell two similar streets apart
+    # (figures: docs/model.md, "Retrieval refinement", from tools/bench/place_descriptors.py).
     avg_rings: int = 12
     k: int = 4
     radius_m: float = 3.0
@@ -54,8 +54,8 @@ class MapSettings:
     turned: bool = False
 
     def __post_init__(self) -> None:
-        if (min(self.rings, self.side, self.radar_side, self.dims, self.k) < 1 or not self.radius_m > 0
-                or self.avg_rings < 0):
+        if (min(self.side, self.radar_side, self.dims, self.k) < 1 or not self.radius_m > 0
+                or min(self.rings, self.avg_rings) < 0 or self.rings + self.avg_rings < 1):
             raise ValueError(f"bad place-map settings {self}")
 
 
@@ -79,35 +79,44 @@ def turned_batch(batch: SensorBatch, cfg: ModelConfig) -> SensorBatch | None:
     return replace(batch, tensors={**batch.tensors, "features": features, "coords": coords})
 
 
+def lidar_grid(model: torch.nn.Module, batch: SensorBatch) -> torch.Tensor:
+    """(B, C, rings, sectors) the LiDAR point MLP's features scattered into the cylinder grid (scatter-max,
+    as the stream does), max over z; empty cells 0."""
+    stream = model.lidar
+    x = stream.voxelize(stream.point_mlp(batch.tensors["features"]), batch.tensors["coords"], batch.size)
+    rho, theta, _ = stream.voxelize.grid_size
+    idx = x.indices
+    cells = (idx[:, 0] * rho + idx[:, 1]) * theta + idx[:, 2]
+    c = x.features.shape[1]
+    dense = x.features.new_full((batch.size * rho * theta, c), -1e4)
+    dense = dense.scatter_reduce(0, cells[:, None].expand(-1, c), x.features, "amax", include_self=True)
+    dense = torch.where(dense < -1e3, torch.zeros_like(dense), dense)
+    return dense.view(batch.size, rho, theta, c).permute(0, 3, 1, 2)
+
+
+def grid_descriptor(grid: torch.Tensor, settings: MapSettings) -> torch.Tensor:
+    """(B, F) the LiDAR descriptor of a `lidar_grid`: its max-pooled and its averaged views over rings,
+    each centred; side by side each is of unit length, so both weigh alike in a cosine."""
+    rho, theta = grid.shape[2], grid.shape[3]
+    views = []
+    if settings.rings:
+        views.append(_centred(F.adaptive_max_pool2d(grid, (min(settings.rings, rho), theta))))
+    if settings.avg_rings:
+        views.append(_centred(F.adaptive_avg_pool2d(grid, (min(settings.avg_rings, rho), theta))))
+    return views[0] if len(views) == 1 else torch.cat([_unit(v) for v in views], dim=1)
+
+
 def raw_descriptor(model: torch.nn.Module, batch: SensorBatch, settings: MapSettings) -> torch.Tensor:
     """(B, F) float32 spatial features of one sensor's batch (before the map's projection)."""
     if batch.modality is Modality.LIDAR:
-        stream = model.lidar
-        x = stream.voxelize(stream.point_mlp(batch.tensors["features"]), batch.tensors["coords"], batch.size)
-        rho, theta, _ = stream.voxelize.grid_size
-        idx = x.indices
-        cells = (idx[:, 0] * rho + idx[:, 1]) * theta + idx[:, 2]
-        c = x.features.shape[1]
-        dense = x.features.new_full((batch.size * rho * theta, c), -1e4)
-        dense = dense.scatter_reduce(0, cells[:, None].expand(-1, c), x.features, "amax", include_self=True)
-        dense = torch.where(dense < -1e3, torch.zeros_like(dense), dense)
-        grid = dense.view(batch.size, rho, theta, c).permute(0, 3, 1, 2)
-        views = [F.adaptive_max_pool2d(grid, (min(settings.rings, rho), theta))]
-        if settings.avg_rings:
-            views.append(F.adaptive_avg_pool2d(grid, (min(settings.avg_rings, rho), theta)))
-        if len(views) > 1:
-            return torch.cat([_unit(_centred(v)) for v in views], dim=1)
-        pooled = views[0]
-    else:
-        stream = model.image_stream(batch.sensor, batch.modality)
-        img = batch.tensors["image"]
-        if stream.radar_conv is not None:
-            # The radar's ResNet features are dominated by speckle; its first convolution keeps the
-            # layout of the scan (measured in docs/model.md, "Retrieval refinement").
-            pooled = F.adaptive_avg_pool2d(stream.radar_conv(img), settings.radar_side)
-        else:
-            pooled = F.adaptive_avg_pool2d(stream.resnet(img), settings.side)
-    return _centred(pooled)
+        return grid_descriptor(lidar_grid(model, batch), settings)
+    stream = model.image_stream(batch.sensor, batch.modality)
+    img = batch.tensors["image"]
+    if stream.radar_conv is not None:
+        # The radar's ResNet features are dominated by speckle; its first convolution keeps the
+        # layout of the scan (measured in docs/model.md, "Retrieval refinement").
+        return _centred(F.adaptive_avg_pool2d(stream.radar_conv(img), settings.radar_side))
+    return _centred(F.adaptive_avg_pool2d(stream.resnet(img), settings.side))
 
 
 def _centred(pooled: torch.Tensor) -> torch.Tensor:
