@@ -116,9 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     results: dict[str, dict[str, dict[str, float]]] = {}
     for sensor in sensors:
-        common = (sensor, args.cache_dir, args.workers, args.quiet)
-        m = lidar_grids(model, pre, list(args.map), common[0], "frames", *common[1:])
-        q = lidar_grids(model, pre, [args.queries], common[0], "samples", *common[1:])
+        m, q = (lidar_grids(model, pre, files, sensor, kind, args.cache_dir, args.workers, args.quiet)
+                for files, kind in ((list(args.map), "frames"), ([args.queries], "samples")))
         results[sensor] = {name: score_variant(sensor, MapSettings(**v), *m, q[0], q[1])
                            for name, v in VARIANTS.items()}
     print(f"LiDAR place descriptors: {len(m[0])} map frames, {len(q[0])} queries of {args.queries.name}, "
