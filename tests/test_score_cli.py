@@ -240,12 +240,20 @@ def test_an_interrupted_report_leaves_no_scored_file(setup, tmp_path: Path, monk
 def test_report_takes_the_world_frame_from_the_file(setup, tmp_path) -> None:
     """A converted file's metadata `dataset.world_frame` reaches the report (its meta, and the plots'
     orientation: Oxford's x northing goes up); recorded estimates take it from the --truth file."""
-    from unloc_stream.batch.scoring import world_frame_of
+    from unloc_stream.batch.scoring import map_origin_of, world_frame_of
+    from unloc_stream.errors import FormatError
 
     world = "UTM: x northing, y easting, z down"
     drive = write_drive(tmp_path / "oxford.mcap", n_samples=N, sensors=SENSORS,
                         metadata={"dataset": {"name": "oxford", "world_frame": world}})
     assert world_frame_of(drive) == world and world_frame_of(setup["drive"]) == ""
+    framed = write_drive(tmp_path / "map.mcap", n_samples=2, sensors=SENSORS, metadata={
+        "frames": {"map_origin_x": "600000.0", "map_origin_y": "5700000.0"}})
+    assert map_origin_of(framed) == (600_000.0, 5_700_000.0) and map_origin_of(drive) == (0.0, 0.0)
+    bad = write_drive(tmp_path / "bad.mcap", n_samples=2, sensors=SENSORS,
+                      metadata={"frames": {"map_origin_x": "east"}})
+    with pytest.raises(FormatError, match=r"bad\.mcap: metadata frames: map_origin_x/_y is not a number"):
+        map_origin_of(bad)
     assert main(["score", str(drive), "--model", str(setup["model"]), "--threads", "1", "-q", "--workers",
                  "0", "-o", str(tmp_path / "s.mcap"), "--report", str(tmp_path / "rep"), "--no-plots"]) == 0
     assert json.loads((tmp_path / "rep" / "report.json").read_text())["meta"]["world frame"] == world

@@ -159,6 +159,40 @@ def test_trajectory_plots_are_maps_east_right_north_up_in_plain_metres() -> None
         plt.close("all")
 
 
+def test_trajectory_plots_of_a_rep103_map_and_of_an_older_world() -> None:
+    """A file in REP-103 frames (`map: ENU`, x east, y north, origin at the UTM grid corner) draws map x
+    to the right and y up, labelled in easting/northing with the grid corner added back; a file of the
+    older converter (Oxford's `world`, x northing, y easting, z down) keeps y to the right and x up."""
+    import matplotlib.pyplot as plt
+
+    old = _utm_track("fused", 0.5, 1, n=8)
+    corner = np.array([600_000.0, 5_700_000.0, 0.0])
+    to_map = lambda t: t[:, [1, 0, 2]] * [1.0, 1.0, -1.0] - corner  # noqa: E731  NED to ENU, less the corner
+    new = Track("fused", old.timestamps_ns, to_map(old.t_true), old.q_true, to_map(old.t_est), old.q_est,
+                old.sample_index)
+    cases = (("map: ENU: x east, y north, z up", new, (600_000.0, 5_700_000.0), 0),
+             (OXFORD_WORLD, old, (0.0, 0.0), 1))
+    try:
+        for world, tr, map_origin, right in cases:
+            fig = figures({"fused": tr}, {"fused": tr.errors()}, world, map_origin)["trajectory_fused.png"]
+            ax = fig.axes[0]
+            assert (ax.get_xlabel(), ax.get_ylabel()) == ("easting − 620078 (m)", "northing − 5735812 (m)")
+            truth = next(line for line in ax.get_lines() if line.get_label() == "truth")
+            first = np.round(tr.t_true[0])
+            assert np.allclose(truth.get_xdata(), tr.t_true[:, right] - first[right])
+            assert np.allclose(truth.get_ydata(), tr.t_true[:, 1 - right] - first[1 - right])
+            # the same drive, seen the same way from above: east to the right, north up
+            assert np.allclose(truth.get_xdata(), old.t_true[:, 1] - 620078)
+            assert np.allclose(truth.get_ydata(), old.t_true[:, 0] - 5735812)
+            plt.close(fig)
+    finally:
+        plt.close("all")
+    local = map_view("map: the drive's start, x forward, y left, z up (no geographic origin)")
+    assert (local.right, local.up, local.right_name) == (0, 1, "map x (forward at the start)")
+    enu = map_view("map: gt_poses.txt's world, x east, y north, z up (no geographic origin)", None, (1e5, 0))
+    assert (enu.right, enu.up) == (0, 1) and enu.labels() == ("map x east − 0 (m)", "map y north − 0 (m)")
+
+
 def test_map_view_follows_the_world_frame() -> None:
     assert (map_view(OXFORD_WORLD).right, map_view(OXFORD_WORLD).up) == (1, 0)
     forward = map_view("the vehicle frame at the first VO pose (x forward, y right, z down)")

@@ -187,7 +187,8 @@ def evaluate(settings: ScoreSettings) -> Evaluation:
     if s.report is not None:
         try:
             stats = write_report(s.report, result.tracks, sequence=s.file.stem, meta=meta,
-                                 plots=not s.no_plots, world_frame=result.world_frame, baseline=baseline)
+                                 plots=not s.no_plots, world_frame=result.world_frame, baseline=baseline,
+                                 map_origin=result.map_origin)
         except BaseException:  # Ctrl-C or a failure while reporting: the run leaves neither output
             if s.output is not None:
                 s.output.unlink(missing_ok=True)

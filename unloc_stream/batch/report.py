@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from unloc_core.metrics import AXES, ErrorStats, PoseErrors, error_stats, pose_errors
+from unloc_stream import topics
 from unloc_stream.errors import FormatError, InputError, OutputError, UnlocError, os_reason
 
 
@@ -216,49 +217,65 @@ def combination_json(s: ErrorStats) -> dict[str, object]:
 @dataclass(frozen=True)
 class MapView:
     """How a trajectory is drawn from above: which world axis goes to the right and which up (indices
-    into a position), their names, and the origin (m) subtracted from each so ticks are plain metres."""
+    into a position), their names, the origin (m) subtracted from each so ticks are plain metres, and
+    the map's own origin along them (a REP-103 map's UTM grid corner), which the labels add back."""
 
     right: int
     up: int
     right_name: str
     up_name: str
     origin: tuple[float, float] = (0.0, 0.0)  # (right, up)
+    offset: tuple[float, float] = (0.0, 0.0)  # (right, up): the map origin, in the labels only
 
     def xy(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Plot coordinates of (N, 3) world positions: metres to the right and up from the origin."""
         return positions[:, self.right] - self.origin[0], positions[:, self.up] - self.origin[1]
 
     def labels(self) -> tuple[str, str]:
-        """Axis labels that say the origin subtracted."""
-        return (f"{self.right_name} − {self.origin[0]:.0f} (m)", f"{self.up_name} − {self.origin[1]:.0f} (m)")
+        """Axis labels that say the origin subtracted (in the named coordinate: easting, not map x)."""
+        right, up = (o + d for o, d in zip(self.origin, self.offset, strict=True))
+        return (f"{self.right_name} − {right:.0f} (m)", f"{self.up_name} − {up:.0f} (m)")
 
 
-def map_view(world_frame: str | None, positions: np.ndarray | None = None) -> MapView:
-    """East (or what stands for it) to the right and north (or ahead) up, for the file's `world` frame
-    (metadata `dataset.world_frame`). Oxford's UTM world is x northing, y easting, z down, so y goes to
-    the right and x up; any other z-down frame (x forward, y right) likewise; a z-up frame (or one not
-    named) x to the right and y up. Both are views from above, not mirrored. The origin is the first of
-    `positions` rounded to the metre."""
+def map_view(world_frame: str | None, positions: np.ndarray | None = None,
+             map_origin: tuple[float, float] = (0.0, 0.0)) -> MapView:
+    """East (or what stands for it) to the right and north (or ahead) up, for the file's world frame
+    (metadata `dataset.world_frame`). A REP-103 map (`map: ...`, z up) has x to the right and y up:
+    easting and northing where it is ENU with a grid-corner origin (`map_origin`, frames metadata
+    `map_origin_x`/`_y`, added back in the labels), x east/y north for a source's local ENU map, x/y
+    forward/left at the start for a drive's own. Files converted before: Oxford's UTM world is x
+    northing, y easting, z down, so y goes to the right and x up; any other z-down frame (x forward,
+    y right) likewise; a z-up frame (or one not named) x to the right and y up. All are views from
+    above, not mirrored. The origin is the first of `positions` rounded to the metre."""
     text = (world_frame or "").lower()
-    if "x northing" in text and "y easting" in text:
+    offset = (0.0, 0.0)
+    if text.startswith(f"{topics.WORLD_FRAME}:"):
+        if "x forward" in text:
+            view = MapView(0, 1, "map x (forward at the start)", "map y (left at the start)")
+        elif "no geographic origin" in text:
+            view = MapView(0, 1, "map x east", "map y north")
+        else:
+            view = MapView(0, 1, "easting", "northing")
+            offset = (float(map_origin[0]), float(map_origin[1]))
+    elif "x northing" in text and "y easting" in text:
         view = MapView(1, 0, "easting", "northing")
     elif "z down" in text:
         view = MapView(1, 0, "world y (right)", "world x (forward)")
     else:
         view = MapView(0, 1, "world x", "world y")
+    origin = (0.0, 0.0)
     if positions is not None and len(positions):
         first = np.asarray(positions, dtype=np.float64)[0]
-        view = MapView(view.right, view.up, view.right_name, view.up_name,
-                       (float(np.round(first[view.right])), float(np.round(first[view.up]))))
-    return view
+        origin = (float(np.round(first[view.right])), float(np.round(first[view.up])))
+    return MapView(view.right, view.up, view.right_name, view.up_name, origin, offset)
 
 
 FUSED_STYLE = {"color": "black", "lw": 2.2, "zorder": 10}
 OTHER_STYLE = {"lw": 0.9, "alpha": 0.8, "zorder": 2}
 
 
-def figures(tracks: dict[str, Track], errors: dict[str, PoseErrors], world_frame: str | None = None
-            ) -> dict[str, Any]:
+def figures(tracks: dict[str, Track], errors: dict[str, PoseErrors], world_frame: str | None = None,
+            map_origin: tuple[float, float] = (0.0, 0.0)) -> dict[str, Any]:
     """The report's matplotlib figures by file name: a trajectory from above per combination (one
     colour scale for all), the errors over time and their CDF (the fused combination drawn on top in
     black, the legend beside the axes). The caller saves and closes them."""
@@ -271,7 +288,7 @@ def figures(tracks: dict[str, Track], errors: dict[str, PoseErrors], world_frame
 
     out: dict[str, Any] = {}
     longest = max(tracks.values(), key=lambda tr: len(tr.timestamps_ns))
-    view = map_view(world_frame, longest.t_true)
+    view = map_view(world_frame, longest.t_true, map_origin)
     top = max(float(np.max(e.translation_m)) for e in errors.values() if len(e))
     norm = Normalize(vmin=0.0, vmax=top if top > 0 else 1.0)
     cmap = matplotlib.colormaps["viridis"]
@@ -348,12 +365,12 @@ def figures(tracks: dict[str, Track], errors: dict[str, PoseErrors], world_frame
 
 
 def _plot(out_dir: Path, tracks: dict[str, Track], errors: dict[str, PoseErrors],
-          world_frame: str | None = None) -> list[str]:
+          world_frame: str | None = None, map_origin: tuple[float, float] = (0.0, 0.0)) -> list[str]:
     """Write the figures as PNG; returns the file names."""
     import matplotlib.pyplot as plt
 
     files: list[str] = []
-    for fname, fig in figures(tracks, errors, world_frame).items():
+    for fname, fig in figures(tracks, errors, world_frame, map_origin).items():
         fig.savefig(out_dir / fname, dpi=100, bbox_inches="tight")
         plt.close(fig)
         files.append(fname)
@@ -445,9 +462,11 @@ def write_report(
     plots: bool = True,
     world_frame: str | None = None,
     baseline: dict[str, Track] | None = None,
+    map_origin: tuple[float, float] = (0.0, 0.0),
 ) -> dict[str, ErrorStats]:
     """Write report.md, report.json, the plots and TUM files into out_dir, all at once (temp dir + rename).
-    `world_frame` (the file's metadata `dataset.world_frame`) decides how the trajectories are drawn;
+    `world_frame` (the file's metadata `dataset.world_frame`) decides how the trajectories are drawn,
+    `map_origin` (its `frames` metadata `map_origin_x`/`_y`) what the map's easting/northing labels add;
     `baseline`: the place-recognition baseline's tracks, reported beside the model's with the ratio."""
     out_dir = Path(out_dir)
     if not tracks:
@@ -472,7 +491,7 @@ def write_report(
                 write_tum(tmp / f"truth_{label}.tum", tr.timestamps_ns, tr.t_true, tr.q_true)
                 tum_files.append(f"truth_{label}.tum")
                 own_truth[name] = f"truth_{label}.tum"
-        files = _plot(tmp, tracks, errors, world_frame) if plots else []
+        files = _plot(tmp, tracks, errors, world_frame, map_origin) if plots else []
         doc = {
             "title": title,
             "sequence": sequence,

@@ -98,6 +98,7 @@ class ScoreResult:
     first_batch: tuple[int, float] = (0, 0.0)  # samples and seconds when the first batch was written
     fusion: str = ""  # how the combinations were fused (Fusion.describe)
     world_frame: str = ""  # the file's metadata dataset.world_frame ("" when it has none)
+    map_origin: tuple[float, float] = (0.0, 0.0)  # its frames metadata map_origin_x, _y (the report's labels)
     refine: str = ""  # "none" (the paper's regression) or "retrieval" (the place map)
 
     @property
@@ -124,6 +125,19 @@ def world_frame_of(path: Path) -> str:
             if record.name == "dataset" and record.data.get("world_frame"):
                 return record.data["world_frame"]
     return ""
+
+
+def map_origin_of(path: Path) -> tuple[float, float]:
+    """The map origin's x and y (m) of a file in REP-103 frames (metadata `frames`, keys `map_origin_x`,
+    `map_origin_y`: the UTM grid corner the map starts at); (0, 0) in files converted before."""
+    meta = frames_metadata_of(path) or {}
+    try:
+        origin = (float(meta.get("map_origin_x", 0.0)), float(meta.get("map_origin_y", 0.0)))
+    except ValueError:
+        raise FormatError(f"{path}: metadata frames: map_origin_x/_y is not a number") from None
+    if not all(math.isfinite(v) for v in origin):
+        raise FormatError(f"{path}: metadata frames: map_origin_x/_y is not finite")
+    return origin
 
 
 def plan_sensors(
@@ -250,6 +264,7 @@ def score_with_model(
                             threads)
             result.fusion = metadata["fusion"]
             result.world_frame = world_frame_of(path)
+            result.map_origin = map_origin_of(path)
             result.refine = mode
             return result
         except BaseException:
@@ -490,6 +505,6 @@ def score_recorded(poses_path: Path, truth_path: Path | None = None) -> ScoreRes
             f"[{int(t_times[0])}, {int(t_times[-1])}] ns of {truth_src}"
         )
     combos = [Combination(n, ()) for n in tracks]
-    world = world_frame_of(truth_src) or (world_frame_of(poses_path) if truth_src != poses_path else "")
+    src = truth_src if world_frame_of(truth_src) or truth_src == poses_path else poses_path
     return ScoreResult(tracks, count, time.perf_counter() - start, 0.0, combos, [], notes,
-                       world_frame=world)
+                       world_frame=world_frame_of(src), map_origin=map_origin_of(src))
