@@ -128,7 +128,7 @@ def test_the_demo_keys_every_step_on_its_code_and_inputs(tmp_path: Path, monkeyp
 
         def step(self, key, title, outputs, params, cmd, inputs=(), code=None, call=None) -> bool:
             calls.append({"key": key, "outputs": outputs, "cmd": [str(c) for c in cmd],
-                          "inputs": [Path(i) for i in inputs], "code": code})
+                          "inputs": [Path(i) for i in inputs], "code": code, "call": call})
             return True
 
     monkeypatch.setattr(demo, "Runner", Recorder)
@@ -143,6 +143,9 @@ def test_the_demo_keys_every_step_on_its_code_and_inputs(tmp_path: Path, monkeyp
         assert set(call["inputs"]) <= written, call["key"]
         written |= {Path(o) for o in call["outputs"]}
     by_key = {c["key"]: c for c in calls}
+    # the library does the work; the live pipeline's three processes are unloc pipeline's, as a user runs them
+    by_cli = {c["key"] for c in calls if c["call"] is None}
+    assert by_cli == {"generate-train", "generate-test", "generate-val", "pipeline"}
     out = (tmp_path / "out").resolve()
     assert set(by_key["train"]["inputs"]) == {out / "train.mcap", out / "val.mcap"}
     assert {out / "model.pt", out / "test.mcap"} <= set(by_key["score"]["inputs"])
@@ -150,7 +153,8 @@ def test_the_demo_keys_every_step_on_its_code_and_inputs(tmp_path: Path, monkeyp
 
 def test_the_accuracy_benchmark_trains_through_the_library(tmp_path: Path, monkeypatch) -> None:
     """The benchmark's train step calls unloc's train() with the train drives, the val drive and the
-    recipe (its steps recorded, not run; the step after training stops it)."""
+    recipe, and converts and scores through the library too (its steps recorded, not run; the first score
+    step stops it)."""
     from tools.bench import accuracy
 
     trained: list[object] = []
@@ -160,12 +164,13 @@ def test_the_accuracy_benchmark_trains_through_the_library(tmp_path: Path, monke
             out.mkdir(parents=True, exist_ok=True)
 
         def step(self, key, title, outputs, params, cmd, inputs=(), code=None, call=None) -> bool:
+            assert key.startswith("generate") or call is not None, f"{key}: runs the CLI"
             if key.startswith("score"):
                 raise demo.DemoError("stop after training")
             for p in outputs:
                 p.parent.mkdir(parents=True, exist_ok=True)
                 p.touch()  # the next steps stat the files this one writes
-            if call is not None:
+            if key == "train":
                 call()
             return True
 

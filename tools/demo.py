@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tools.synth.drive import DriveSpec  # noqa: E402
+from unloc_stream.batch.evaluation import ScoreSettings  # noqa: E402
 from unloc_stream.batch.training import TrainSettings, train  # noqa: E402
 
 # A short CPU training run learns translation only with these (docs/model.md, "Learning on the synthetic
@@ -252,6 +253,20 @@ class Runner:
             return str(p)
 
 
+def convert_call(seq: Path, mcap: Path) -> Callable[[], object]:
+    """`unloc convert oxford SEQ -o MCAP --force` as the library call (the command names the step)."""
+    from unloc_stream.datasets.convert import ConvertSettings, convert
+
+    return lambda: convert("oxford", seq, mcap, ConvertSettings(force=True))
+
+
+def score_call(settings: ScoreSettings) -> Callable[[], object]:
+    """`unloc score` with these settings as the library call (the command names the step)."""
+    from unloc_stream.batch.evaluation import evaluate
+
+    return lambda: evaluate(settings)
+
+
 def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int = 1, force: bool = False,
              workers: int = 2) -> dict[str, Path]:
     """Run (or resume) the whole demo under `out`; returns the paths it printed."""
@@ -275,7 +290,7 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
         mcap[role] = out / f"{role}.mcap"
         r.step(f"convert-{role}", f"convert the {role} drive to MCAP", [mcap[role]], None,
                [*unloc_cmd, "convert", "oxford", str(seq), "-o", str(mcap[role]), "--force"],
-               inputs=[seq], code=UNLOC_CODE)
+               inputs=[seq], code=UNLOC_CODE, call=convert_call(seq, mcap[role]))
     model = out / "model.pt"
     config = None
     if p.config:
@@ -297,7 +312,8 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
     live_report = out / "live_report"
     r.step("score-live", "score the live poses against the ground truth", [live_report / "report.md"],
            None, inputs=[live, mcap["test"]], code=UNLOC_CODE,
-           cmd=[*unloc_cmd, "score", str(live), "--truth", str(mcap["test"]), "--report", str(live_report)])
+           cmd=[*unloc_cmd, "score", str(live), "--truth", str(mcap["test"]), "--report", str(live_report)],
+           call=score_call(ScoreSettings(files=(live,), truth=mcap["test"], report=live_report)))
     scored = out / "scored.mcap"
     report = out / "report"
     r.step("score", "score every sensor and the paper's combinations on the test drive (retrieval "
@@ -305,12 +321,17 @@ def run_demo(out: Path, tiny: bool = False, epochs: int | None = None, seed: int
            [scored, report / "report.md"], None, inputs=[model, mcap["test"], mcap["train"]], code=UNLOC_CODE,
            cmd=[*unloc_cmd, "score", str(mcap["test"]), "--model", str(model), "-o", str(scored), "--force",
             "--report", str(report), "--combinations", DEMO_COMBINATIONS, "--refine", "retrieval",
-            "--baseline", str(mcap["train"])])
+            "--baseline", str(mcap["train"])],
+           call=score_call(ScoreSettings(files=(mcap["test"],), model=model, output=scored, force=True,
+                                         report=report, combinations=DEMO_COMBINATIONS, refine="retrieval",
+                                         baseline=(mcap["train"],))))
     regression = out / "report_regression"
     r.step("score-regression", "score the same with the paper's regression only",
            [regression / "report.md"], None, inputs=[model, mcap["test"]], code=UNLOC_CODE,
            cmd=[*unloc_cmd, "score", str(mcap["test"]), "--model", str(model), "--report", str(regression),
-            "--combinations", DEMO_COMBINATIONS, "--refine", "none"])
+            "--combinations", DEMO_COMBINATIONS, "--refine", "none"],
+           call=score_call(ScoreSettings(files=(mcap["test"],), model=model, report=regression,
+                                         combinations=DEMO_COMBINATIONS, refine="none")))
     return {"train": mcap["train"], "test": mcap["test"], "live": live, "scored": scored, "report": report,
             "live_report": live_report, "regression": regression}
 

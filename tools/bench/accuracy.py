@@ -23,8 +23,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from tools.demo import CPU_TRAIN_RECIPE, DemoError, Runner  # noqa: E402
+from tools.demo import CPU_TRAIN_RECIPE, DemoError, Runner, convert_call, score_call  # noqa: E402
 from tools.synth.drive import DriveSpec  # noqa: E402
+from unloc_stream.batch.evaluation import ScoreSettings  # noqa: E402
 from unloc_stream.batch.training import TrainSettings, train  # noqa: E402
 
 EXAMPLES = """examples:
@@ -158,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
             timings[f"generate {spec.drive}"] = time.monotonic() - t
             mcap = out / f"{spec.drive}.mcap"
             runner.step(f"convert-{spec.drive}", f"convert {spec.drive}", [mcap], seq.stat().st_mtime_ns,
-                        [*unloc, "convert", "oxford", str(seq), "-o", str(mcap), "--force"])
+                        [*unloc, "convert", "oxford", str(seq), "-o", str(mcap), "--force"],
+                        call=convert_call(seq, mcap))
             if role == "train":
                 mcaps.append(mcap)
         val_mcap = out / f"{val.drive}.mcap"
@@ -182,11 +184,16 @@ def main(argv: list[str] | None = None) -> int:
                         "place-recognition baseline)", [refined / "report.json"], stamp,
                         [*unloc, "score", str(drive), "--model", str(model), "--report", str(refined),
                          "--combinations", combos, "--refine", mode, "--device", "cpu", "--baseline",
-                         ",".join(map(str, mcaps))])
+                         ",".join(map(str, mcaps))],
+                        call=score_call(ScoreSettings(files=(drive,), model=model, report=refined,
+                                                      combinations=combos, refine=mode, device="cpu",
+                                                      baseline=tuple(mcaps))))
             runner.step(f"score-{split}-regression", f"score the {split} drive (the paper's regression)",
                         [regression / "report.json"], stamp,
                         [*unloc, "score", str(drive), "--model", str(model), "--report", str(regression),
-                         "--combinations", combos, "--refine", "none", "--device", "cpu"])
+                         "--combinations", combos, "--refine", "none", "--device", "cpu"],
+                        call=score_call(ScoreSettings(files=(drive,), model=model, report=regression,
+                                                      combinations=combos, refine="none", device="cpu")))
             timings[f"score {split}"] = time.monotonic() - t
             reports[split] = (refined, regression)
     except DemoError as exc:
