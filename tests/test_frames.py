@@ -3,6 +3,7 @@ own frames, the tree is complete, cameras are calibrated, estimates carry /tf an
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -265,6 +266,50 @@ def test_foxglove_typescript_reader_resolves_every_frame(drive, tmp_path):
     assert res.returncode == 1
     assert "every frame_id resolves to map (@mcap/core)" in res.stdout
     assert "broken.mcap: /gps/ins: 1 message(s) whose frame 'world' does not resolve to map" in res.stderr
+
+
+
+@pytest.mark.skipif(shutil.which("node") is None
+                    or not (NODE_CHECK / "node_modules/@foxglove/ws-protocol").is_dir(),
+                    reason="node and `npm ci --prefix tools/scene_check_node` needed")
+def test_foxglove_ws_client_resolves_every_frame_of_the_live_view(drive, tmp_path):
+    """A replay and a worker seen through `unloc view` by @foxglove/ws-protocol's client: every frame,
+    the estimates' included, resolves to map; a topic in a frame outside the tree is named."""
+    from live_helpers import processes, tiny_checkpoint, unloc, wait_for
+
+    from unloc_stream.live.config import free_port
+    from unloc_stream.live.worker import worker_token_key
+    from unloc_stream.mcap.reader import McapReader
+
+    src, msgs, _ = drive
+    played = tmp_path / "played.mcap"
+    with McapReader(src) as r, McapWriter(played, compression="zstd") as w:
+        for m in r.messages():
+            w.write_raw(m.topic, m.schema_name, m.message_encoding, m.schema_encoding, m.schema_data, m.data,
+                        m.log_time_ns, m.publish_time_ns, m.sequence)
+        t = m.log_time_ns
+        w.write("/stray", fm.POSE_IN_FRAME, fm.pose_in_frame(t, "world", (0, 0, 0), (0, 0, 0, 1)), t)
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt", sensors=("velodyne_left",))
+    zenoh, prefix = f"tcp/127.0.0.1:{free_port()}", "unloc/fv"
+    with processes(tmp_path) as procs:
+        procs.start("view", unloc("view", "--port", "0", "--prefix", prefix, "--listen", zenoh))
+        url = wait_for(lambda: re.search(r"serving on (ws://\S+)", procs.stdout("view")), 30.0, "the view")[1]
+        procs.start("worker", unloc("localize", "--model", str(ckpt), "--prefix", prefix, "--connect", zenoh))
+        check = procs.start("check", ["node", str(NODE_CHECK / "live.mjs"), url, "--idle", "3",
+                                      "--timeout", "90"])
+        wait_for(lambda: "connected to unloc" in procs.stdout("check"), 20.0, "the ws-protocol client")
+        replay = procs.start("replay", unloc("replay", str(played), "--quiet", "--prefix", prefix,
+                                             "--connect", zenoh, "--wait-for", worker_token_key(prefix, "worker"),
+                                             "--wait-subscribers", "10"))
+        assert replay.wait(timeout=60) == 0, procs.stderr("replay")
+        assert check.wait(timeout=30) == 1, procs.stderr("check")
+        out, err = procs.stdout("check"), procs.stderr("check")
+    assert err.strip().splitlines() == [
+        f"{url}: /stray: 1 message(s) whose frame 'world' does not resolve to map (the first at {t} ns)"], err
+    assert f"{url}: /tf links: map -> base_link, map -> base_link/worker\n" in out
+    # Every message of the drive came through (the view may repeat one sent while the client subscribed).
+    got = int(re.search(r": (\d+) messages on \d+ channels, 1 topic\(s\) do not resolve", out)[1])
+    assert got >= sum(len(v) for v in msgs.values()) + 1
 
 
 def test_a_utm_like_world_gets_a_grid_corner_origin_and_no_zone(tmp_path):

@@ -576,3 +576,26 @@ def test_the_status_names_the_sensors_that_send_when_none_of_the_selected_does()
                               "come from lidar, which it does not use")
     worker._update_state(20.0)  # the lidar frames stopped too
     assert worker.message == "no selected sensor alive (velodyne_left, radar): publishing nothing"
+
+
+def test_the_view_keeps_a_new_topic_s_messages_for_its_first_subscriber() -> None:
+    """Until a topic's first subscription (within YOUNG_S of its first message) every message is kept, so a
+    client connected when the channel appeared misses none; afterwards only the newest."""
+    from unloc_stream.live import view as view_mod
+    from unloc_stream.live.foxglove_ws import FoxgloveServer
+
+    view = view_mod.LiveView(None, "unloc/k", port=0)
+    view.server = FoxgloveServer("127.0.0.1", 0).start()
+    try:
+        for n in range(3):
+            view._publish("/tf", 1, b"%d" % n, n)
+            view._publish("/old", 2, b"%d" % n, n)
+        view._young["/old"] -= view_mod.YOUNG_S + 0.1  # as if its first message came long ago
+        view._publish("/old", 2, b"3", 3)
+        assert view.kept("/tf") == [(b"0", 0), (b"1", 1), (b"2", 2)]
+        assert view.kept("/tf") == [(b"2", 2)]  # the first subscription settled it
+        view._publish("/tf", 1, b"4", 4)
+        assert view.kept("/tf") == [(b"4", 4)]
+        assert view.kept("/old") == [(b"3", 3)]
+    finally:
+        view.server.stop()

@@ -8,7 +8,9 @@ carries ground truth.
 
 The view keeps the newest message of every topic (all of /tf_static) and sends it to a client when it
 subscribes: a client that subscribes after a topic's first (or only) message, or mid-drive, sees it at
-once.
+once. Until a topic's first subscription, within YOUNG_S of its first message, it keeps all of them: a
+client connected when the channel appears gets the messages that went by before its subscription came
+(the first /tf poses of a drive, say), not only the newest.
 
 The WebSocket server is the project's own (foxglove_ws.py): it accepts only local browser origins and
 the Foxglove app's by default, so a web page the user opens cannot read the live stream. A topic is
@@ -79,6 +81,10 @@ def rotation_error_deg(q_a: np.ndarray, q_b: np.ndarray) -> float:
     return float(np.degrees(2.0 * np.arccos(dot)))
 
 
+YOUNG_S = 1.0
+"""How long after a topic's first message all its messages are kept for its first subscriber."""
+
+
 class LiveView:
     """Forward Zenoh traffic to a Foxglove WebSocket server until `stop` is set."""
 
@@ -98,6 +104,7 @@ class LiveView:
         self._pending: list[tuple[str, dict[str, Any]]] = []
         # The newest message of each topic (all of /tf_static), sent to a client when it subscribes.
         self._kept: dict[str, deque[tuple[bytes, int]]] = {}
+        self._young: dict[str, float] = {}  # topic -> arrival of its first message, until it settles
         self._kept_lock = threading.Lock()
         self.dropped = 0
         self.bad = 0
@@ -152,15 +159,28 @@ class LiveView:
     def kept(self, topic: str) -> list[tuple[bytes, int]]:
         """The kept messages of a topic, which a client that subscribes gets first."""
         with self._kept_lock:
-            return list(self._kept.get(topic, ()))
+            kept = list(self._kept.get(topic, ()))
+            self._settle(topic)
+            return kept
+
+    def _settle(self, topic: str) -> None:
+        """From now on keep only the topic's newest message (all of a latched topic's); the lock is held."""
+        self._young.pop(topic, None)
+        kept = self._kept.get(topic)
+        if kept is not None and kept.maxlen != 1 and topic not in LATCHED_TOPICS:
+            self._kept[topic] = deque(list(kept)[-1:], maxlen=1)
 
     def _publish(self, topic: str, chan: int, data: bytes, log_time: int) -> None:
         """Send a message to the topic's subscribers and keep it for those that subscribe later."""
         with self._kept_lock:
             kept = self._kept.get(topic)
+            now = time.monotonic()
             if kept is None:
-                kept = self._kept[topic] = deque(maxlen=MAX_LATCHED if topic in LATCHED_TOPICS else 1)
+                kept = self._kept[topic] = deque(maxlen=MAX_LATCHED)
+                self._young[topic] = now
             kept.append((data, log_time))
+            if topic in self._young and now - self._young[topic] > YOUNG_S:
+                self._settle(topic)
         self.server.log(chan, data, log_time)
         self.forwarded += 1
 
