@@ -299,8 +299,8 @@ def test_foxglove_ws_client_resolves_every_frame_of_the_live_view(drive, tmp_pat
                                       "--timeout", "90"])
         wait_for(lambda: "connected to unloc" in procs.stdout("check"), 20.0, "the ws-protocol client")
         replay = procs.start("replay", unloc("replay", str(played), "--quiet", "--prefix", prefix,
-                                             "--connect", zenoh, "--wait-for", worker_token_key(prefix, "worker"),
-                                             "--wait-subscribers", "10"))
+                                             "--connect", zenoh, "--wait-subscribers", "10",
+                                             "--wait-for", worker_token_key(prefix, "worker")))
         assert replay.wait(timeout=60) == 0, procs.stderr("replay")
         assert check.wait(timeout=30) == 1, procs.stderr("check")
         out, err = procs.stdout("check"), procs.stderr("check")
