@@ -14,6 +14,8 @@ panel, display frame `map`, every topic shown.
 from __future__ import annotations
 
 import argparse
+import base64
+import contextlib
 import functools
 import json
 import re
@@ -49,6 +51,10 @@ class RangeHandler(SimpleHTTPRequestHandler):
         super().end_headers()
 
     def do_GET(self) -> None:
+        with contextlib.suppress(ConnectionError):  # the browser closed the page mid-transfer
+            self._get()
+
+    def _get(self) -> None:
         match = RANGE.match(self.headers.get("Range", "").strip())
         path = Path(self.translate_path(self.path))
         if match is None or not path.is_file():
@@ -77,17 +83,24 @@ class RangeHandler(SimpleHTTPRequestHandler):
                 left -= len(chunk)
 
 
-def layout(topics: list[str], distance: float) -> dict:
-    """One 3D panel in `map`, every topic shown, the camera looking down at 60° from `distance` m."""
+def layout(topics: list[str], target: tuple[float, float, float], distance: float) -> dict:
+    """One 3D panel in `map`, every topic shown (point clouds kept for 10 s), the camera looking down at
+    `target` (map coordinates) from `distance` m."""
+    shown: dict[str, dict] = {t: {"visible": True} for t in topics}
+    for t in topics:
+        if t.startswith(("/velodyne", "/lms", "/ldmrs", "/lidar")):
+            shown[t].update(decayTime=10, pointSize=3)
     config = {
         "followTf": "map", "followMode": "follow-none",
-        "cameraState": {"distance": distance, "perspective": True, "phi": 50, "thetaOffset": 30,
-                        "target": [0, 0, 0], "targetOffset": [0, 0, 0], "targetOrientation": [0, 0, 0, 1],
+        "cameraState": {"distance": distance, "perspective": True, "phi": 45, "thetaOffset": 30,
+                        "target": [0, 0, 0], "targetOffset": list(target), "targetOrientation": [0, 0, 0, 1],
                         "fovy": 45, "near": 0.5, "far": 5000},
-        "scene": {"transforms": {"showLabel": True, "axisScale": 2.0}},
+        "scene": {"transforms": {"showLabel": True, "axisScale": 1.5, "labelSize": 0.4,
+                                 "enablePreloading": True}},
         "transforms": {},
-        "topics": {t: {"visible": True} for t in topics},
-        "layers": {"grid": {"visible": True, "layerId": "foxglove.Grid", "size": 200, "divisions": 20}},
+        "topics": shown,
+        "layers": {"grid": {"visible": True, "layerId": "foxglove.Grid", "frameId": "map", "size": 100,
+                            "divisions": 20, "position": [target[0], target[1], target[2] - 1.5]}},
     }
     return {"configById": {PANEL: config}, "layout": PANEL, "globalVariables": {}, "userNodes": {},
             "playbackConfig": {"speed": 1.0}}
@@ -102,6 +115,23 @@ def file_topics(paths: list[Path]) -> list[str]:
         with McapReader(p) as r:
             topics.update(r.topics())
     return sorted(topics)
+
+
+def vehicle_at(path: Path, fraction: float) -> tuple[int, tuple[float, float, float]]:
+    """The log time `fraction` into the file's /tf map -> base_link, and the vehicle's map position then."""
+    from unloc_stream.mcap.reader import read_all
+
+    tf = [m for m in read_all(path, ["/tf"]) if (m.parent_frame_id, m.child_frame_id) == ("map", "base_link")]
+    if not tf:
+        raise SystemExit(f"app_screenshots: {path}: no /tf map -> base_link (convert it again)")
+    m = tf[min(len(tf) - 1, int(fraction * len(tf)))]
+    return m.timestamp_ns, (float(m.translation[0]), float(m.translation[1]), float(m.translation[2]))
+
+
+def rfc3339(ns: int) -> str:
+    """A log time as the app's `time` URL parameter."""
+    sec, nsec = divmod(ns, 1_000_000_000)
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(sec)) + f".{nsec:09d}Z"
 
 
 def serve(root: Path, extra: dict[str, Path]) -> tuple[ThreadingHTTPServer, int]:
@@ -126,12 +156,16 @@ def shoot(chromium: str, url: str, out: Path, wait_s: float, log: list[str]) -> 
             page.goto(url, wait_until="load", timeout=120_000)
             page.wait_for_selector("canvas", timeout=int(wait_s * 1000))
             time.sleep(wait_s)
-            page.screenshot(path=str(out))
+            # Through CDP: a page busy drawing a live stream may never let Playwright's own wait for
+            # fonts finish.
+            shot = page.context.new_cdp_session(page).send("Page.captureScreenshot", {"format": "png"})
+            out.write_bytes(base64.b64decode(shot["data"]))
         finally:
             browser.close()
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Serve the app, open each scene and write its PNG; 0 on success, 2 on a missing input."""
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--app", type=Path, required=True, help="the built web app (its index.html folder)")
@@ -140,7 +174,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("docs/img"), help="folder of the PNGs")
     parser.add_argument("--chromium", default="/usr/bin/chromium-headless-shell", help="the browser binary")
     parser.add_argument("--wait", type=float, default=25.0, help="seconds to let the app load and draw")
-    parser.add_argument("--distance", type=float, default=60.0, help="camera distance (m)")
+    parser.add_argument("--distance", type=float, default=40.0, help="camera distance (m)")
+    parser.add_argument("--at", type=float, default=0.5,
+                        help="where in the first file to look, as a fraction of its /tf (default 0.5)")
+    parser.add_argument("--target", type=lambda v: tuple(float(x) for x in v.split(",")),
+                        help="X,Y,Z in map the live view's camera looks at (default: the first file's "
+                             "vehicle at --at)")
     args = parser.parse_args(argv)
     if not (args.app / "index.html").is_file():
         print(f"app_screenshots: {args.app}: no index.html (build the app first)", file=sys.stderr)
@@ -154,13 +193,19 @@ def main(argv: list[str] | None = None) -> int:
         extra = {f"/unloc/{quote(p.name)}": p.resolve() for p in args.files}
         shots = []
         if args.files:
-            Path(tmp, "files.json").write_text(json.dumps(layout(file_topics(args.files), args.distance)))
+            at, target = vehicle_at(args.files[0], args.at)
+            Path(tmp, "files.json").write_text(json.dumps(layout(file_topics(args.files), target,
+                                                                 args.distance)))
             extra["/unloc/layout_files.json"] = Path(tmp, "files.json")
             urls = [("ds.url", f"/unloc/{quote(p.name)}") for p in args.files]
-            shots.append(([("ds", "remote-file"), *urls, ("layoutUrl", "/unloc/layout_files.json")],
-                          args.out / "app_files_map.png"))
+            shots.append(([("ds", "remote-file"), *urls, ("layoutUrl", "/unloc/layout_files.json"),
+                           ("time", rfc3339(at))], args.out / "app_files_map.png"))
         if args.ws:
-            Path(tmp, "live.json").write_text(json.dumps(layout([], args.distance)))
+            if args.target is None and not args.files:
+                parser.error("--ws needs --target X,Y,Z (the vehicle's map position) or --files")
+            live_target = args.target or vehicle_at(args.files[0], args.at)[1]
+            live_topics = file_topics(args.files) if args.files else []
+            Path(tmp, "live.json").write_text(json.dumps(layout(live_topics, live_target, args.distance)))
             extra["/unloc/layout_live.json"] = Path(tmp, "live.json")
             shots.append(([("ds", "foxglove-websocket"), ("ds.url", args.ws),
                            ("layoutUrl", "/unloc/layout_live.json")], args.out / "app_live_map.png"))
